@@ -1,0 +1,59 @@
+"""Session arrays in the form every fusion mode consumes, built once per session."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+from models import so3
+from models.arm import ArmGeometry
+from models.camera import PinholeCamera
+from sensors.session import Session
+
+__all__ = ["FusionInputs", "prepare"]
+
+_euler_to_matrix = jax.jit(so3.euler_zyx_to_matrix)
+
+
+class FusionInputs(eqx.Module):
+    """IMU orientations and camera pixels on one clock (s), plus the subject and camera models.
+
+    ``imu_R`` maps sensor (M) coordinates to the shoulder frame S (the device's Euler angles composed
+    with ``imu.reference_to_shoulder``); ``cam_uv`` holds raw pixels, NaN where the band was lost.
+    """
+
+    imu_t: Float[Array, " n"]
+    imu_R: Float[Array, "n 3 3"]
+    cam_t: Float[Array, " m"]
+    cam_uv: Float[Array, "m 2"]
+    cam_valid: Bool[Array, " m"]
+    geometry: ArmGeometry
+    camera: PinholeCamera
+
+
+def prepare(session: Session, dtype=None) -> FusionInputs:
+    """Convert a session (Euler degrees, CSV columns) to :class:`FusionInputs`."""
+    cam = session.require_camera()
+    dtype = dtype or jnp.zeros(()).dtype
+    imu = session.imu
+    rpy = np.radians(imu.stack("roll", "pitch", "yaw"))
+    R = session.reference_to_shoulder @ np.asarray(_euler_to_matrix(rpy.astype(dtype)))
+    uv = cam.stack("u", "v")
+    valid = ~np.isnan(uv).any(axis=1)
+    return FusionInputs(
+        jnp.asarray(imu["t"], dtype),
+        jnp.asarray(R, dtype),
+        jnp.asarray(cam["t"], dtype),
+        jnp.asarray(uv, dtype),
+        jnp.asarray(valid),
+        jax_tree_astype(session.geometry, dtype),
+        jax_tree_astype(session.camera_model, dtype),
+    )
+
+
+def jax_tree_astype(tree, dtype):
+    """Cast every floating leaf of a pytree (e.g. a geometry or a camera) to ``dtype``."""
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), tree)

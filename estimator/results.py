@@ -1,0 +1,26 @@
+"""The named result every fusion mode returns."""
+
+from __future__ import annotations
+
+import equinox as eqx
+from jaxtyping import Array, Float
+
+__all__ = ["FusionResult"]
+
+
+class FusionResult(eqx.Module):
+    """Estimates at the camera frame times ``t`` (s), in the shoulder frame S (m).
+
+    Rows without an estimate hold NaN (empty cells in ``EST.csv``). ``flexion`` is in rad;
+    ``elbow_std``/``wrist_std`` (m, root of the trace of the position covariance) are None for
+    deterministic modes. ``diagnostics`` holds per-mode counts (e.g. the geometric cases).
+    """
+
+    t: Float[Array, " m"]
+    elbow: Float[Array, "m 3"]
+    wrist: Float[Array, "m 3"]
+    R: Float[Array, "m 3 3"]
+    flexion: Float[Array, " m"]
+    elbow_std: Float[Array, " m"] | None = None
+    wrist_std: Float[Array, " m"] | None = None
+    diagnostics: dict = eqx.field(static=True, default_factory=dict)

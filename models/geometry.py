@@ -1,0 +1,58 @@
+"""Ray-sphere intersection: the wrist lies on the camera ray and on the sphere of radius FL about
+the elbow (paper eq. 4-7). Pure geometry; the decision rules built on it live in the estimator."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float, Int
+
+__all__ = ["RaySphere", "ray_sphere", "MISS", "TANGENT", "TWO_POINTS"]
+
+MISS, TANGENT, TWO_POINTS = 0, 1, 2
+
+
+class RaySphere(NamedTuple):
+    """Intersection of the ray ``o + λ d`` (|d| = 1) with the sphere ``|X - c| = r``.
+
+    ``count`` is ``MISS`` (0), ``TANGENT`` (1) or ``TWO_POINTS`` (2); ``distance`` is the distance L
+    from the centre to the ray line (m); ``closest`` the ray point nearest the centre; ``near`` and
+    ``far`` the intersections with the smaller and larger λ (both equal ``closest`` unless there are
+    two; with a miss they are the closest point too). ``lam_near``, ``lam_far`` their ray parameters.
+    """
+
+    count: Int[Array, ...]
+    distance: Float[Array, ...]
+    closest: Float[Array, "... 3"]
+    near: Float[Array, "... 3"]
+    far: Float[Array, "... 3"]
+    lam_near: Float[Array, ...]
+    lam_far: Float[Array, ...]
+
+
+def ray_sphere(
+    origin: Float[ArrayLike, "... 3"],
+    direction: Float[ArrayLike, "... 3"],
+    center: Float[ArrayLike, "... 3"],
+    radius: Float[ArrayLike, ...],
+    tangent_tol: float = 1e-9,
+) -> RaySphere:
+    """Intersect rays with spheres (batched). ``tangent_tol`` (m): |L - r| below it is a tangent."""
+    direction = jnp.asarray(direction)
+    origin = jnp.asarray(origin, dtype=direction.dtype)
+    center = jnp.asarray(center, dtype=direction.dtype)
+    radius = jnp.asarray(radius, dtype=direction.dtype)
+    lam_c = jnp.sum((center - origin) * direction, axis=-1)
+    closest = origin + lam_c[..., None] * direction
+    L = jnp.linalg.norm(center - closest, axis=-1)
+    h_sq = radius * radius - L * L
+    count = jnp.where(
+        L > radius + tangent_tol, MISS, jnp.where(L >= radius - tangent_tol, TANGENT, TWO_POINTS)
+    )
+    two = count == TWO_POINTS
+    h = jnp.sqrt(jnp.where(two, h_sq, 1.0)) * two  # safe sqrt: zero half-chord unless two points
+    lam_near, lam_far = lam_c - h, lam_c + h
+    near = origin + lam_near[..., None] * direction
+    far = origin + lam_far[..., None] * direction
+    return RaySphere(count, L, closest, near, far, lam_near, lam_far)

@@ -1,0 +1,204 @@
+"""CAMSHIFT tracking of the coloured wristband (paper section 3), with lost-target handling.
+
+The user (or the simulator's metadata) gives a region around the band in the first frame. Its hue
+histogram (H of HSV, pixels with enough saturation and brightness only, so that grey and dark
+background does not vote) is back-projected onto every frame and ``cv2.CamShift`` finds the mode.
+The reported position is the centroid of the back-projection inside the converged window (the paper:
+"the mean position of the detected foreground").
+
+Lost target: when the back-projection mass in the window falls below ``lost_fraction`` of the mass
+seen at initialisation, or the window collapses, the frame is reported lost (empty ``u, v``) and the
+tracker searches the whole frame for the largest blob of the stored histogram, re-acquiring when
+one holds enough mass.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+__all__ = ["TrackerConfig", "CamShiftTracker", "TrackPoint", "read_video", "track_frames"]
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Tracker settings. Hue in OpenCV units (0-180), saturation and value 0-255."""
+
+    hue_bins: int = 30
+    hist_floor: float = 0.2  # histogram bins below this fraction of the peak are dropped
+    min_saturation: int = 60
+    min_value: int = 40
+    lost_fraction: float = 0.25  # window mass / initial mass below this: lost
+    min_window_px: int = 4
+    reacquire_fraction: float = 0.4  # blob mass / initial mass needed to re-acquire
+    max_iterations: int = 10
+    epsilon_px: float = 0.5
+
+
+@dataclass(frozen=True)
+class TrackPoint:
+    """One frame's result: centroid (px, raw image) or NaN when lost; back-projection mass ratio."""
+
+    u: float
+    v: float
+    confidence: float
+
+    @property
+    def tracked(self) -> bool:
+        return not np.isnan(self.u)
+
+
+class CamShiftTracker:
+    """Stateful CAMSHIFT over a frame sequence. ``roi`` is ``(x, y, w, h)`` in the first frame (px)."""
+
+    def __init__(
+        self, first_frame: np.ndarray, roi: tuple[int, int, int, int], config: TrackerConfig | None = None
+    ):
+        self.config = config or TrackerConfig()
+        h_img, w_img = first_frame.shape[:2]
+        x, y, w, h = (int(round(c)) for c in roi)
+        x, y = max(0, x), max(0, y)
+        w, h = min(w, w_img - x), min(h, h_img - y)
+        if w < 2 or h < 2:
+            raise ValueError(
+                f"roi {roi}: expected a region of at least 2x2 px inside the {w_img}x{h_img} image"
+            )
+        hsv = cv2.cvtColor(first_frame, cv2.COLOR_BGR2HSV)
+        mask = self._mask(hsv)
+        patch, patch_mask = hsv[y : y + h, x : x + w], mask[y : y + h, x : x + w]
+        if cv2.countNonZero(patch_mask) < 4:
+            raise ValueError(f"roi {roi}: no saturated colour in the region; is the band inside it?")
+        hist = cv2.calcHist([patch], [0], patch_mask, [self.config.hue_bins], [0, 180])
+        # A region drawn around the band also catches some skin or background: keep the dominant hues.
+        hist[hist < self.config.hist_floor * hist.max()] = 0
+        cv2.normalize(hist, hist, 0, 255, cv2.NORM_MINMAX)
+        self.hist = hist
+        self.window = (x, y, w, h)
+        self.reference_mass = max(float(self._backproject(hsv, mask)[y : y + h, x : x + w].sum()), 1.0)
+        self.lost = False
+
+    def _mask(self, hsv: np.ndarray) -> np.ndarray:
+        c = self.config
+        return cv2.inRange(hsv, (0, c.min_saturation, c.min_value), (180, 255, 255))
+
+    def _backproject(self, hsv: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        prob = cv2.calcBackProject([hsv], [0], self.hist, [0, 180], 1)
+        prob &= mask
+        return prob
+
+    def _reacquire(self, prob: np.ndarray) -> tuple[int, int, int, int] | None:
+        _, binary = cv2.threshold(prob, 64, 255, cv2.THRESH_BINARY)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+        if n <= 1:
+            return None
+        best, best_mass = None, 0.0
+        for k in range(1, n):
+            x, y, w, h, _area = stats[k]
+            mass = float(prob[y : y + h, x : x + w][labels[y : y + h, x : x + w] == k].sum())
+            if mass > best_mass:
+                best, best_mass = (int(x), int(y), int(w), int(h)), mass
+        if best_mass < self.config.reacquire_fraction * self.reference_mass:
+            return None
+        return best
+
+    def update(self, frame: np.ndarray) -> TrackPoint:
+        """Track one BGR frame."""
+        c = self.config
+        hsv = cv2.cvtColor(frame, cv2.COLOR_BGR2HSV)
+        prob = self._backproject(hsv, self._mask(hsv))
+        if self.lost:
+            found = self._reacquire(prob)
+            if found is None:
+                return TrackPoint(np.nan, np.nan, 0.0)
+            self.window, self.lost = found, False
+        criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, c.max_iterations, c.epsilon_px)
+        _, window = cv2.CamShift(prob, self.window, criteria)
+        x, y, w, h = window
+        if w < c.min_window_px or h < c.min_window_px:
+            self.lost = True
+            return TrackPoint(np.nan, np.nan, 0.0)
+        sub = prob[y : y + h, x : x + w]
+        m = cv2.moments(sub)
+        confidence = float(sub.sum()) / self.reference_mass
+        if m["m00"] <= 0 or confidence < c.lost_fraction:
+            self.lost = True
+            return TrackPoint(np.nan, np.nan, confidence)
+        self.window = window
+        # Pixel centres: column index i covers [i - 0.5, i + 0.5] in OpenCV's sub-pixel convention.
+        return TrackPoint(x + m["m10"] / m["m00"], y + m["m01"] / m["m00"], min(confidence, 1.0))
+
+
+def read_video(path: str | Path) -> Iterator[tuple[float, np.ndarray]]:
+    """Frames of a video file with their container timestamps (s)."""
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise OSError(f"{path}: cannot open video")
+    try:
+        while True:
+            ok, frame = cap.read()
+            if not ok:
+                break
+            yield cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0, frame
+    finally:
+        cap.release()
+
+
+def track_frames(
+    frames: Iterable[np.ndarray], roi: tuple[int, int, int, int], config: TrackerConfig | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Track every frame; returns ``(uv, confidence)`` with ``uv`` NaN where the band was lost."""
+    it = iter(frames)
+    try:
+        first = next(it)
+    except StopIteration:
+        raise ValueError("no frames to track") from None
+    tracker = CamShiftTracker(first, roi, config)
+    points = [tracker.update(first)]
+    points += [tracker.update(f) for f in it]
+    uv = np.array([[p.u, p.v] for p in points], float)
+    return uv, np.array([p.confidence for p in points], float)
+
+
+def track_session(session, roi: tuple[int, int, int, int] | None = None, config: TrackerConfig | None = None):
+    """CAMSHIFT over a session's video; returns the ``camera.csv`` table (with a ``confidence``
+    column). Frame times come from ``video_t0``/``video_fps`` in ``session.json`` when given, else
+    from the container's timestamps. ``roi`` defaults to the simulator's ``simulation.band_roi``."""
+    from .session import SessionError, camera_table
+
+    video = session.video_path
+    if video is None:
+        raise SessionError(
+            f"{session.path / 'session.json'}: field 'video': missing; this session has no video to track"
+        )
+    if not video.exists():
+        raise SessionError(f"{video}: video named in session.json not found")
+    if roi is None:
+        roi = session.meta.get("simulation", {}).get("band_roi")
+        if roi is None:
+            raise SessionError(
+                f"{session.path}: no default region for the band; give --roi X,Y,W,H (px, first frame)"
+            )
+    stamps, frames = [], []
+
+    def frames_of():
+        for ts, frame in read_video(video):
+            stamps.append(ts)
+            yield frame
+
+    try:
+        uv, confidence = track_frames(frames_of(), tuple(roi), config)
+    except OSError as exc:
+        raise SessionError(str(exc)) from None
+    except ValueError as exc:
+        raise SessionError(f"{video}: {exc}") from None
+    del frames
+    meta = session.meta
+    if "video_fps" in meta:
+        t = float(meta.get("video_t0", 0.0)) + np.arange(len(uv)) / float(meta["video_fps"])
+    else:
+        t = np.asarray(stamps) + float(meta.get("video_t0", 0.0))
+    return camera_table(t, uv, {"confidence": [f"{c:.3f}" for c in confidence]})

@@ -1,0 +1,400 @@
+"""Read, validate and write the session folder of the architecture's contract.
+
+A session folder holds ``session.json``, ``imu.csv``, ``camera.csv`` and/or a video, and optionally
+``truth.csv``. Readers reject malformed input with a :class:`SessionError` whose one-line message
+names the file, the line or field, and what was expected; they never guess. Unknown extra columns and
+JSON fields are kept verbatim and written back unchanged. Writers replace each file atomically
+(write to a temporary file in the same folder, then rename), so a failed write never leaves a
+half-written file behind and never destroys the previous one.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from models.arm import DEFAULT_FLEXION_LIMITS_DEG, ArmGeometry
+from models.camera import PinholeCamera
+
+__all__ = [
+    "FORMAT",
+    "SessionError",
+    "Table",
+    "Session",
+    "IMU_SCHEMA",
+    "CAMERA_SCHEMA",
+    "TRUTH_SCHEMA",
+    "read_session",
+    "write_session",
+    "read_table",
+    "write_table",
+    "atomic_write_text",
+    "validate_meta",
+    "camera_table",
+]
+
+FORMAT = "armtrack-session/1"
+
+
+class SessionError(ValueError):
+    """Malformed session input. The message is one line: file, line or field, what was expected."""
+
+
+@dataclass(frozen=True)
+class Schema:
+    """Columns of one CSV file of the session folder."""
+
+    name: str
+    required: tuple[str, ...]
+    optional_groups: tuple[tuple[str, ...], ...] = ()
+    nullable: tuple[str, ...] = ()  # columns that may be empty (together)
+
+    @property
+    def known(self) -> tuple[str, ...]:
+        return self.required + tuple(c for g in self.optional_groups for c in g)
+
+
+IMU_SCHEMA = Schema(
+    "imu.csv",
+    ("t", "roll", "pitch", "yaw"),
+    (("gyr_x", "gyr_y", "gyr_z"), ("acc_x", "acc_y", "acc_z"), ("mag_x", "mag_y", "mag_z")),
+)
+CAMERA_SCHEMA = Schema("camera.csv", ("t", "u", "v"), nullable=("u", "v"))
+TRUTH_SCHEMA = Schema("truth.csv", ("t", "elbow_x", "elbow_y", "elbow_z", "wrist_x", "wrist_y", "wrist_z"))
+
+
+@dataclass
+class Table:
+    """One CSV file: known columns parsed to float arrays (NaN where a nullable cell is empty), and
+    unknown columns kept as their raw strings, in the file's column order."""
+
+    data: dict[str, np.ndarray]
+    extra: dict[str, list[str]] = field(default_factory=dict)
+    columns: list[str] = field(default_factory=list)
+
+    def __post_init__(self):
+        if not self.columns:
+            self.columns = list(self.data) + [c for c in self.extra if c not in self.data]
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.data[name]
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.data
+
+    def __len__(self) -> int:
+        return len(self.data["t"])
+
+    def stack(self, *names: str) -> np.ndarray:
+        """Columns side by side, shape ``(rows, len(names))``."""
+        return np.stack([self.data[n] for n in names], axis=-1)
+
+
+def _parse_float(cell: str, where: str, column: str, nullable: bool) -> float:
+    text = cell.strip()
+    if text == "":
+        if nullable:
+            return math.nan
+        raise SessionError(f"{where}: column '{column}' is empty; expected a number")
+    try:
+        value = float(text)
+    except ValueError:
+        raise SessionError(f"{where}: column '{column}': expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise SessionError(
+            f"{where}: column '{column}': expected a finite number, got {text!r}"
+            + (" (leave the cell empty where there is no value)" if nullable else "")
+        )
+    return value
+
+
+def read_table(path: Path, schema: Schema, display: str | None = None) -> Table:
+    """Read and validate one CSV of the session folder (header row, then one row per sample)."""
+    display = display or str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SessionError(f"{display}: file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SessionError(f"{display}: cannot be read ({exc})") from None
+    rows = list(csv.reader(io.StringIO(text)))
+    if not rows or not any(c.strip() for c in rows[0]):
+        raise SessionError(f"{display}:1: empty file; expected a header starting {','.join(schema.required)}")
+    header = [c.strip() for c in rows[0]]
+    dupes = sorted({c for c in header if header.count(c) > 1})
+    if dupes:
+        raise SessionError(f"{display}:1: duplicate column(s) {', '.join(dupes)}")
+    missing = [c for c in schema.required if c not in header]
+    if missing:
+        raise SessionError(
+            f"{display}:1: missing column(s) {', '.join(missing)}; expected at least "
+            f"{','.join(schema.required)}"
+        )
+    present = list(schema.required)
+    for group in schema.optional_groups:
+        have = [c for c in group if c in header]
+        if have and len(have) != len(group):
+            lacking = [c for c in group if c not in header]
+            raise SessionError(
+                f"{display}:1: column(s) {', '.join(have)} given without {', '.join(lacking)}; "
+                f"expected all of {','.join(group)}"
+            )
+        present += have
+    index = {c: i for i, c in enumerate(header)}
+    body = [(n, r) for n, r in enumerate(rows[1:], start=2) if any(c.strip() for c in r)]
+    if not body:
+        raise SessionError(f"{display}: no data rows after the header")
+    values = {c: np.empty(len(body)) for c in present}
+    extra = {c: [] for c in header if c not in present}
+    for k, (line, row) in enumerate(body):
+        where = f"{display}:{line}"
+        if len(row) != len(header):
+            raise SessionError(f"{where}: {len(row)} cells; expected {len(header)} as in the header")
+        for c in present:
+            values[c][k] = _parse_float(row[index[c]], where, c, c in schema.nullable)
+        for c in extra:
+            extra[c].append(row[index[c]])
+        if schema.nullable:
+            empty = [math.isnan(values[c][k]) for c in schema.nullable]
+            if any(empty) and not all(empty):
+                raise SessionError(
+                    f"{where}: columns {', '.join(schema.nullable)} must be empty together (lost "
+                    "target) or all hold numbers"
+                )
+    t = values["t"]
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if bad.size:
+        k = int(bad[0]) + 1
+        raise SessionError(
+            f"{display}:{body[k][0]}: column 't': time must increase, got {t[k]!r} after {t[k - 1]!r}"
+        )
+    return Table(values, extra, header)
+
+
+def _format_cell(x: float) -> str:
+    return "" if math.isnan(x) else repr(float(x))
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename (all or nothing)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_table(path: Path, table: Table) -> None:
+    """Write a table atomically; floats round-trip exactly, extra columns are written verbatim."""
+    n = len(table)
+    for name, col in list(table.data.items()) + list(table.extra.items()):
+        if len(col) != n:
+            raise ValueError(f"{path}: column '{name}' has {len(col)} rows, expected {n}")
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(table.columns)
+    cols = [
+        [_format_cell(x) for x in table.data[c]] if c in table.data else table.extra[c] for c in table.columns
+    ]
+    w.writerows(zip(*cols, strict=True))
+    atomic_write_text(path, buf.getvalue())
+
+
+# --- session.json ----------------------------------------------------------------------------------
+
+
+def _matrix(meta: Mapping, key: str, shape: tuple[int, ...], display: str) -> np.ndarray:
+    obj = meta
+    for part in key.split("."):
+        obj = obj[part]
+    try:
+        arr = np.asarray(obj, dtype=float)
+    except (TypeError, ValueError):
+        raise SessionError(f"{display}: field '{key}': expected numbers, got {obj!r}") from None
+    if arr.shape != shape:
+        want = "x".join(map(str, shape)) if len(shape) > 1 else f"{shape[0]} numbers"
+        got = "x".join(map(str, arr.shape)) or "a scalar"
+        raise SessionError(f"{display}: field '{key}': expected {want}, got {got}")
+    if not np.all(np.isfinite(arr)):
+        raise SessionError(f"{display}: field '{key}': expected finite numbers")
+    return arr
+
+
+def _rotation(meta: Mapping, key: str, display: str) -> np.ndarray:
+    R = _matrix(meta, key, (3, 3), display)
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-5 or np.linalg.det(R) < 0:
+        raise SessionError(f"{display}: field '{key}': expected a rotation matrix (orthonormal, det +1)")
+    return R
+
+
+def _positive(meta: Mapping, section: str, key: str, display: str) -> float:
+    value = meta.get(section, {}).get(key)
+    if not isinstance(value, int | float) or isinstance(value, bool) or not value > 0:
+        raise SessionError(
+            f"{display}: field '{section}.{key}': expected a positive number (m), got {value!r}"
+        )
+    return float(value)
+
+
+def validate_meta(meta: object, display: str = "session.json") -> dict:
+    """Check ``session.json`` content; returns it unchanged (unknown fields are kept)."""
+    if not isinstance(meta, dict):
+        raise SessionError(f"{display}: expected a JSON object at the top level")
+    fmt = meta.get("format")
+    if fmt != FORMAT:
+        raise SessionError(f"{display}: field 'format': expected {FORMAT!r}, got {fmt!r}")
+    for section in ("subject", "imu", "camera"):
+        if not isinstance(meta.get(section), dict):
+            raise SessionError(f"{display}: field '{section}': expected an object")
+    _positive(meta, "subject", "upper_arm_length", display)
+    _positive(meta, "subject", "forearm_length", display)
+    if "elbow_flexion_limits_deg" in meta["subject"]:
+        lo, hi = _matrix(meta, "subject.elbow_flexion_limits_deg", (2,), display)
+        if not lo < hi:
+            raise SessionError(
+                f"{display}: field 'subject.elbow_flexion_limits_deg': expected [min, max] with min < max"
+            )
+    euler = meta["imu"].get("euler", "zyx-deg")
+    if euler != "zyx-deg":
+        raise SessionError(f"{display}: field 'imu.euler': expected 'zyx-deg', got {euler!r}")
+    if "reference_to_shoulder" in meta["imu"]:
+        _rotation(meta, "imu.reference_to_shoulder", display)
+    cam = meta["camera"]
+    for key in ("width", "height"):
+        v = cam.get(key)
+        if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+            raise SessionError(
+                f"{display}: field 'camera.{key}': expected a positive integer (px), got {v!r}"
+            )
+    K = _matrix(meta, "camera.K", (3, 3), display)
+    if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1]) and K[1, 0] == 0):
+        raise SessionError(f"{display}: field 'camera.K': expected [[fx,s,cx],[0,fy,cy],[0,0,1]], fx, fy > 0")
+    dist = cam.get("dist", [0.0] * 5)
+    if not isinstance(dist, list) or len(dist) not in (4, 5):
+        raise SessionError(f"{display}: field 'camera.dist': expected 4 or 5 numbers [k1,k2,p1,p2(,k3)]")
+    _matrix(meta, "camera.dist", (len(dist),), display)
+    _rotation(meta, "camera.R", display)
+    _matrix(meta, "camera.t", (3,), display)
+    video = meta.get("video")
+    if video is not None and not isinstance(video, str):
+        raise SessionError(f"{display}: field 'video': expected a file name, got {video!r}")
+    return meta
+
+
+@dataclass
+class Session:
+    """A session in memory. ``meta`` is ``session.json``; tables follow the contract's columns."""
+
+    meta: dict
+    imu: Table
+    camera: Table | None = None
+    truth: Table | None = None
+    path: Path | None = None
+
+    @property
+    def geometry(self) -> ArmGeometry:
+        s = self.meta["subject"]
+        limits = s.get("elbow_flexion_limits_deg", DEFAULT_FLEXION_LIMITS_DEG)
+        return ArmGeometry.from_degrees(s["upper_arm_length"], s["forearm_length"], tuple(limits))
+
+    @property
+    def camera_model(self) -> PinholeCamera:
+        c = self.meta["camera"]
+        return PinholeCamera(
+            np.asarray(c["K"], float),
+            np.asarray(c.get("dist", [0.0] * 5), float),
+            np.asarray(c["R"], float),
+            np.asarray(c["t"], float),
+            c["width"],
+            c["height"],
+        )
+
+    @property
+    def reference_to_shoulder(self) -> np.ndarray:
+        return np.asarray(self.meta["imu"].get("reference_to_shoulder", np.eye(3)), float)
+
+    @property
+    def video_path(self) -> Path | None:
+        name = self.meta.get("video")
+        if name is None or self.path is None:
+            return None
+        return self.path / name
+
+    def require_camera(self) -> Table:
+        """The camera track, or a SessionError that says how to make one."""
+        if self.camera is not None:
+            return self.camera
+        where = self.path / "camera.csv" if self.path else "camera.csv"
+        hint = (
+            f"; run `armtrack track {self.path}` to make it from {self.meta['video']}"
+            if self.meta.get("video")
+            else ""
+        )
+        raise SessionError(f"{where}: file not found{hint}")
+
+
+def read_session(folder: str | os.PathLike) -> Session:
+    """Read and validate a session folder."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise SessionError(f"{folder}: not a session folder (no such directory)")
+    meta_path = folder / "session.json"
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SessionError(f"{meta_path}: file not found") from None
+    except json.JSONDecodeError as exc:
+        raise SessionError(f"{meta_path}:{exc.lineno}: invalid JSON ({exc.msg})") from None
+    validate_meta(meta, str(meta_path))
+    imu = read_table(folder / "imu.csv", IMU_SCHEMA)
+    camera = read_table(folder / "camera.csv", CAMERA_SCHEMA) if (folder / "camera.csv").exists() else None
+    if camera is None:
+        video = meta.get("video")
+        if not video:
+            raise SessionError(f"{folder / 'camera.csv'}: file not found, and session.json names no 'video'")
+        if not (folder / video).exists():
+            raise SessionError(f"{folder / video}: video named in session.json not found, and no camera.csv")
+    truth = read_table(folder / "truth.csv", TRUTH_SCHEMA) if (folder / "truth.csv").exists() else None
+    return Session(meta, imu, camera, truth, folder)
+
+
+def write_session(session: Session, folder: str | os.PathLike) -> Path:
+    """Write a session folder (creating it); each file is replaced atomically after validation."""
+    folder = Path(folder)
+    validate_meta(session.meta, str(folder / "session.json"))
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, table in (
+        ("imu.csv", session.imu),
+        ("camera.csv", session.camera),
+        ("truth.csv", session.truth),
+    ):
+        if table is not None:
+            write_table(folder / name, table)
+    atomic_write_text(folder / "session.json", json.dumps(session.meta, indent=2) + "\n")
+    session.path = folder
+    return folder
+
+
+def camera_table(t: Sequence[float], uv: np.ndarray, extra: dict[str, list[str]] | None = None) -> Table:
+    """A ``camera.csv`` table from frame times (s) and pixels (NaN rows: target lost)."""
+    uv = np.asarray(uv, float)
+    return Table({"t": np.asarray(t, float), "u": uv[:, 0], "v": uv[:, 1]}, dict(extra or {}))

@@ -1,0 +1,478 @@
+"""Physically plausible synthetic sessions with known truth, seeded and reproducible.
+
+What is simulated
+-----------------
+- **Motion**: a rehabilitation exercise (``EXERCISES``) as smooth repetitions whose period and
+  amplitude vary from one repetition to the next, plus slow postural sway. The upper arm is described
+  by its elevation ``e`` (angle from hanging down), the plane of elevation ``p`` (0: forward, -90°:
+  sideways for the right arm), humeral rotation ``r``, and the elbow flexion α. In the contract's
+  ZYX Euler angles: ``R_SM = Rz(p) Ry(90° - e) Rx(r)``; the arm hanging down is pitch 90° (gimbal
+  lock), as for every patient at rest. S: x forward, y to the subject's left, z up.
+- **IMU** (MT9-like, 100 Hz): Euler angles of ``Rz(b(t)) R_SM Exp(w(t)) Exp(n)``, with n white noise
+  (``imu_noise_deg`` per axis), b a heading drift (linear plus random walk) about the vertical, and w
+  the soft-tissue wobble of the skin-mounted sensor: a damped 6 Hz response to the segment's angular
+  acceleration plus a slow rotation with muscle contraction (flexion).
+- **Camera** (30 Hz) in front of the subject with the real lens of ``../shared/data/opencv-calib``
+  (K and distortion of OpenCV's own calibration), looking at the arm's workspace.
+- **Video**: a cluttered room (furniture-like blocks, posters, distractors of other hues), the
+  subject's torso, head and arm, and a green band around the wrist, with sensor noise, slow lighting
+  changes and MJPG compression. ``truth_camera.csv`` gives the wrist's true pixel per frame.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import cv2
+import jax
+import numpy as np
+
+from models import so3
+from models.arm import ArmGeometry, forward_kinematics
+from models.camera import PinholeCamera, project
+
+from .session import FORMAT, Session, SessionError, Table, camera_table, write_session, write_table
+
+# Compiled once per shape: eager JAX would compile every primitive separately.
+_fk = jax.jit(forward_kinematics)
+_project = jax.jit(project)
+_euler_to_matrix = jax.jit(so3.euler_zyx_to_matrix)
+_matrix_to_euler = jax.jit(so3.matrix_to_euler_zyx)
+_exp = jax.jit(so3.exp)
+_boxminus = jax.jit(so3.boxminus)
+_interpolate = jax.jit(so3.interpolate)
+
+__all__ = [
+    "EXERCISES",
+    "SimulationConfig",
+    "Simulation",
+    "simulate",
+    "write_simulation",
+    "look_at",
+    "DEFAULT_K",
+    "DEFAULT_DIST",
+]
+
+# The real lens of ../shared/data/opencv-calib (OpenCV's calibration of those views).
+DEFAULT_K = ((535.9157, 0.0, 342.2832), (0.0, 535.9157, 235.5708), (0.0, 0.0, 1.0))
+DEFAULT_DIST = (-0.26637, -0.03859, 0.00178, -0.00028, 0.23839)
+
+
+def look_at(position, target, up=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Extrinsics ``(R, t)`` of a camera at ``position`` (S, m) looking at ``target``: image x to the
+    right, image y down, optical axis z forward; ``X_C = R X_S + t``."""
+    c, target, up = (np.asarray(a, float) for a in (position, target, up))
+    z = target - c
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    return R, -R @ c
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    """Everything that defines a synthetic session. Angles in degrees, lengths in metres."""
+
+    seconds: float = 20.0
+    seed: int = 0
+    exercise: str = "reach"
+    imu_rate_hz: float = 100.0
+    camera_rate_hz: float = 30.0
+    camera_start_s: float = 0.013  # the streams are not aligned: one clock, different phases
+    upper_arm_length: float = 0.30
+    forearm_length: float = 0.27
+    flexion_limits_deg: tuple[float, float] = (0.0, 149.75)
+    imu_noise_deg: float = 1.0
+    heading_drift_deg_per_s: float = 0.1
+    heading_random_walk_deg: float = 0.15  # per sqrt(s)
+    soft_tissue_deg: float = 1.0
+    mounting_error_deg: float = 2.0  # the sensor's x axis is never exactly along the humerus
+    shoulder_motion_m: float = 0.02  # shoulder-girdle lift per 90 deg of arm elevation
+    extrinsics_error_deg: float = 0.5  # session.json's camera pose is a calibration, not the truth
+    extrinsics_error_m: float = 0.01
+    pixel_noise_px: float = 1.5  # only for camera.csv written without video
+    camera_position: tuple[float, float, float] = (1.9, -0.6, 0.1)
+    camera_target: tuple[float, float, float] = (0.2, -0.15, -0.2)
+    width: int = 640
+    height: int = 480
+    K: tuple = DEFAULT_K
+    dist: tuple = DEFAULT_DIST
+    band_radius: float = 0.035
+    band_width: float = 0.05
+    band_bgr: tuple[int, int, int] = (40, 200, 60)  # saturated green (OpenCV hue ~ 62)
+    video: bool = True
+
+    def validate(self) -> SimulationConfig:
+        if self.exercise not in EXERCISES:
+            raise SessionError(
+                f"exercise {self.exercise!r} unknown; expected one of {', '.join(sorted(EXERCISES))}"
+            )
+        if not self.seconds > 0.5:
+            raise SessionError(f"seconds: expected more than 0.5 s, got {self.seconds}")
+        return self
+
+
+@dataclass
+class Simulation:
+    """A simulated session and its truth. Arrays are numpy; times in s, positions in m (frame S)."""
+
+    config: SimulationConfig
+    session: Session
+    imu_t: np.ndarray
+    R_true: np.ndarray  # (n, 3, 3) true upper-arm orientation at imu_t
+    flexion_true: np.ndarray  # (n,) rad
+    cam_t: np.ndarray
+    wrist_pixel: np.ndarray  # (m, 2) true wrist pixel per frame
+    visible: np.ndarray  # (m,) bool: the band's centre is in the image
+    frames: list[np.ndarray] | None = field(default=None, repr=False)
+
+
+# --- exercises --------------------------------------------------------------------------------------
+
+
+def _smooth_noise(rng: np.random.Generator, t: np.ndarray, scale: float, max_hz: float = 0.4) -> np.ndarray:
+    """A smooth random signal (sum of a few low-frequency sines), unit-ish RMS times ``scale``."""
+    out = np.zeros_like(t)
+    for _ in range(4):
+        f = rng.uniform(0.05, max_hz)
+        out += np.sin(2 * np.pi * f * t + rng.uniform(0, 2 * np.pi))
+    return scale * out / 2.0
+
+
+def _repetitions(rng: np.random.Generator, t: np.ndarray, period: float) -> np.ndarray:
+    """Repetition profile in [0, ~1]: 0 at rest, 1 at the end of the movement, with period and
+    amplitude varying by ~10 % from one repetition to the next, and a short hold at both ends."""
+    freq = (1.0 / period) * (1.0 + _smooth_noise(rng, t, 0.1, 0.15))
+    phase = np.concatenate([[0.0], np.cumsum(0.5 * (freq[1:] + freq[:-1]) * np.diff(t))])
+    c = 0.5 * (1.0 - np.cos(2 * np.pi * phase))
+    c = c * c * (3.0 - 2.0 * c)  # smoothstep: dwell at rest and at the target
+    return c * (1.0 + _smooth_noise(rng, t, 0.08, 0.1))
+
+
+def _reach(rng, t):
+    c = _repetitions(rng, t, 4.5)
+    e = 20.0 + 60.0 * c + _smooth_noise(rng, t, 2.0)
+    p = -15.0 + _smooth_noise(rng, t, 8.0, 0.1)
+    r = -25.0 + 10.0 * c + _smooth_noise(rng, t, 3.0)
+    a = 95.0 - 75.0 * c + _smooth_noise(rng, t, 3.0)
+    return e, p, r, a
+
+
+def _elbow_flexion(rng, t):
+    c = _repetitions(rng, t, 3.5)
+    e = 15.0 + 5.0 * c + _smooth_noise(rng, t, 2.0)
+    p = -20.0 + _smooth_noise(rng, t, 5.0, 0.1)
+    r = -30.0 + _smooth_noise(rng, t, 3.0)
+    a = 15.0 + 110.0 * c + _smooth_noise(rng, t, 3.0)
+    return e, p, r, a
+
+
+def _abduction(rng, t):
+    c = _repetitions(rng, t, 5.0)
+    e = 15.0 + 65.0 * c + _smooth_noise(rng, t, 2.0)
+    p = -80.0 + 10.0 * c + _smooth_noise(rng, t, 4.0, 0.1)
+    r = -80.0 + _smooth_noise(rng, t, 4.0)
+    a = 35.0 + 15.0 * c + _smooth_noise(rng, t, 3.0)
+    return e, p, r, a
+
+
+def _mixed(rng, t):
+    """Reach, then elbow flexion, then abduction, blended smoothly over the session."""
+    parts = [f(rng, t) for f in (_reach, _elbow_flexion, _abduction)]
+    span = t[-1] - t[0] if len(t) > 1 else 1.0
+    centres = t[0] + span * np.array([1 / 6, 1 / 2, 5 / 6])
+    w = np.exp(-0.5 * ((t[None, :] - centres[:, None]) / (span / 6.0)) ** 2)
+    w /= w.sum(axis=0, keepdims=True)
+    return tuple(sum(w[k] * parts[k][j] for k in range(3)) for j in range(4))
+
+
+EXERCISES: dict[str, Callable] = {
+    "reach": _reach,
+    "elbow_flexion": _elbow_flexion,
+    "abduction": _abduction,
+    "mixed": _mixed,
+}
+
+
+def _arm_truth(cfg: SimulationConfig, rng, t):
+    e, p, r, a = EXERCISES[cfg.exercise](rng, t)
+    lo, hi = cfg.flexion_limits_deg
+    a = np.clip(a, lo + 1.0, hi - 1.0)
+    rpy = np.radians(np.stack([r, 90.0 - e, p], -1))
+    return np.asarray(_euler_to_matrix(rpy)), np.radians(a)
+
+
+def _imu_measurements(cfg: SimulationConfig, rng, t, R_true, flexion):
+    n = len(t)
+    dt = np.diff(t, append=t[-1] + (t[-1] - t[-2]))
+    # Body angular velocity and acceleration of the segment (finite differences on SO(3)).
+    omega = np.asarray(_boxminus(R_true[1:], R_true[:-1])) / dt[:-1, None]
+    omega = np.vstack([omega, omega[-1:]])
+    alpha_dot = np.gradient(omega, t, axis=0)
+    # Soft tissue: damped oscillator (6 Hz, damping 0.3) driven by angular acceleration.
+    wn, zeta = 2 * np.pi * 6.0, 0.3
+    wob, wob_rate = np.zeros(3), np.zeros(3)
+    wobble = np.empty((n, 3))
+    gain = math.radians(cfg.soft_tissue_deg) / 25.0  # ~1 unit of wobble per 25 rad/s^2
+    for k in range(n):
+        acc = -wn * wn * wob - 2 * zeta * wn * wob_rate - wn * wn * gain * alpha_dot[k]
+        wob_rate = wob_rate + acc * dt[k]
+        wob = wob + wob_rate * dt[k]
+        wobble[k] = wob
+    muscle_axis = rng.normal(size=3)
+    muscle_axis /= np.linalg.norm(muscle_axis)
+    wobble += math.radians(cfg.soft_tissue_deg) * (flexion / math.radians(150.0))[:, None] * muscle_axis
+    heading = math.radians(cfg.heading_drift_deg_per_s) * (t - t[0]) * rng.choice([-1.0, 1.0])
+    heading += np.cumsum(rng.normal(size=n) * np.sqrt(dt)) * math.radians(cfg.heading_random_walk_deg)
+    heading += rng.uniform(-1.0, 1.0) * math.radians(0.5)
+    noise = rng.normal(size=(n, 3)) * math.radians(cfg.imu_noise_deg)
+    Rz = np.asarray(_exp(np.stack([np.zeros(n), np.zeros(n), heading], -1)))
+    mount = _random_rotation(rng, cfg.mounting_error_deg)
+    R_meas = Rz @ R_true @ mount @ np.asarray(_exp(wobble)) @ np.asarray(_exp(noise))
+    return np.degrees(np.asarray(_matrix_to_euler(R_meas)))
+
+
+def _random_rotation(rng, angle_deg: float) -> np.ndarray:
+    axis = rng.normal(size=3)
+    return np.asarray(_exp(axis / np.linalg.norm(axis) * math.radians(angle_deg)))
+
+
+def _joints(cfg: SimulationConfig, R, flexion, geom):
+    """True shoulder, elbow and wrist in S. The shoulder joint rises (and moves slightly forward and
+    out) with arm elevation, as the shoulder girdle does; the 4-DOF model assumes it fixed."""
+    elevation = np.arccos(np.clip(-R[:, 2, 0], -1.0, 1.0))
+    direction = np.array([0.3, -0.2, 0.93]) / np.linalg.norm([0.3, -0.2, 0.93])
+    shoulder = cfg.shoulder_motion_m * (elevation / (np.pi / 2))[:, None] * direction
+    elbow, wrist = (np.asarray(x) for x in _fk(R, flexion, geom))
+    return shoulder, shoulder + elbow, shoulder + wrist
+
+
+def _interp_truth(t_query, t, R, flexion):
+    Rq = np.asarray(_interpolate(t_query, t, R))
+    return Rq, np.interp(t_query, t, flexion)
+
+
+def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
+    """Simulate a session (in memory). Keyword overrides replace fields of ``config``."""
+    cfg = replace(config or SimulationConfig(), **overrides).validate()
+    rng = np.random.default_rng(cfg.seed)
+    imu_t = np.arange(0.0, cfg.seconds, 1.0 / cfg.imu_rate_hz)
+    R_true, flexion = _arm_truth(cfg, rng, imu_t)
+    euler_deg = _imu_measurements(cfg, rng, imu_t, R_true, flexion)
+    geom = ArmGeometry.from_degrees(cfg.upper_arm_length, cfg.forearm_length, cfg.flexion_limits_deg)
+    _, elbow, wrist = _joints(cfg, R_true, flexion, geom)
+
+    R_cam, t_cam = look_at(cfg.camera_position, cfg.camera_target)
+    cam = PinholeCamera(np.asarray(cfg.K), np.asarray(cfg.dist), R_cam, t_cam, cfg.width, cfg.height)
+    # What a calibration of this camera would report: the true pose, slightly off.
+    R_cal = R_cam @ _random_rotation(rng, cfg.extrinsics_error_deg)
+    offset = rng.normal(size=3)
+    t_cal = t_cam + cfg.extrinsics_error_m * offset / np.linalg.norm(offset)
+    cam_t = np.arange(cfg.camera_start_s, imu_t[-1], 1.0 / cfg.camera_rate_hz)
+    Rc, flex_c = _interp_truth(cam_t, imu_t, R_true, flexion)
+    _, _, wrist_c = _joints(cfg, Rc, flex_c, geom)
+    wrist_px = np.asarray(_project(cam, wrist_c))
+    depth = (wrist_c @ R_cam.T + t_cam)[:, 2]
+    margin = 4.0
+    visible = (
+        (depth > 0.1)
+        & (wrist_px[:, 0] > margin)
+        & (wrist_px[:, 0] < cfg.width - margin)
+        & (wrist_px[:, 1] > margin)
+        & (wrist_px[:, 1] < cfg.height - margin)
+    )
+
+    meta = {
+        "format": FORMAT,
+        "subject": {
+            "upper_arm_length": cfg.upper_arm_length,
+            "forearm_length": cfg.forearm_length,
+            "elbow_flexion_limits_deg": list(cfg.flexion_limits_deg),
+        },
+        "imu": {"euler": "zyx-deg", "reference_to_shoulder": np.eye(3).tolist(), "rate_hz": cfg.imu_rate_hz},
+        "camera": {
+            "width": cfg.width,
+            "height": cfg.height,
+            "K": [list(r) for r in cfg.K],
+            "dist": list(cfg.dist),
+            "R": R_cal.tolist(),
+            "t": t_cal.tolist(),
+            "rate_hz": cfg.camera_rate_hz,
+        },
+        "simulation": {"generator": "armtrack.sensors.simulate", **_jsonable(asdict(cfg))},
+    }
+    imu = Table({"t": imu_t, "roll": euler_deg[:, 0], "pitch": euler_deg[:, 1], "yaw": euler_deg[:, 2]})
+    truth = Table(
+        {
+            "t": imu_t,
+            **{f"elbow_{a}": elbow[:, i] for i, a in enumerate("xyz")},
+            **{f"wrist_{a}": wrist[:, i] for i, a in enumerate("xyz")},
+        },
+        {"elbow_flexion_deg": [repr(float(x)) for x in np.degrees(flexion)]},
+    )
+    frames = None
+    camera = None
+    if cfg.video:
+        frames, roi = _render(cfg, rng, cam, Rc, flex_c, geom, visible)
+        meta["video"] = "video.avi"
+        meta["video_fps"] = cfg.camera_rate_hz
+        meta["video_t0"] = float(cam_t[0])
+        meta["simulation"]["band_roi"] = roi
+    else:
+        noisy = wrist_px + rng.normal(size=wrist_px.shape) * cfg.pixel_noise_px
+        noisy[~visible] = np.nan
+        camera = camera_table(cam_t, noisy)
+    session = Session(meta, imu, camera, truth)
+    return Simulation(cfg, session, imu_t, R_true, flexion, cam_t, wrist_px, visible, frames)
+
+
+def _jsonable(d):
+    return {
+        k: ([list(x) if isinstance(x, tuple) else x for x in v] if isinstance(v, tuple) else v)
+        for k, v in d.items()
+    }
+
+
+# --- rendering --------------------------------------------------------------------------------------
+
+
+def _background(cfg: SimulationConfig, rng: np.random.Generator) -> np.ndarray:
+    h, w = cfg.height, cfg.width
+    y = np.linspace(0, 1, h)[:, None, None]
+    wall = np.array([150, 160, 175]) * (0.85 + 0.15 * y) + np.zeros((h, w, 3))
+    img = wall.astype(np.uint8)
+    band_hue = _hue(cfg.band_bgr)
+    # Furniture, posters, shelves: colours well away from the band's hue.
+    for _ in range(28):
+        colour = _random_colour(rng, band_hue, min_gap=30)
+        x0, y0 = int(rng.integers(0, w)), int(rng.integers(0, h))
+        x1, y1 = x0 + int(rng.integers(20, 180)), y0 + int(rng.integers(15, 140))
+        if rng.random() < 0.7:
+            cv2.rectangle(img, (x0, y0), (x1, y1), colour, -1)
+        else:
+            cv2.circle(img, (x0, y0), int(rng.integers(8, 50)), colour, -1)
+    for _ in range(15):
+        colour = _random_colour(rng, band_hue, min_gap=30)
+        p0 = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+        p1 = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+        cv2.line(img, p0, p1, colour, int(rng.integers(1, 5)))
+    # A distractor of nearby hue (a plant pot) in a corner the arm does not reach.
+    cv2.circle(img, (int(w * 0.93), int(h * 0.1)), 18, _bgr_from_hsv(band_hue + 22, 200, 170), -1)
+    return img
+
+
+def _hue(bgr) -> int:
+    return int(cv2.cvtColor(np.uint8([[bgr]]), cv2.COLOR_BGR2HSV)[0, 0, 0])
+
+
+def _bgr_from_hsv(h, s, v) -> tuple[int, int, int]:
+    px = cv2.cvtColor(np.uint8([[[int(h) % 180, int(s), int(v)]]]), cv2.COLOR_HSV2BGR)[0, 0]
+    return tuple(int(c) for c in px)
+
+
+def _random_colour(rng, avoid_hue: int, min_gap: int) -> tuple[int, int, int]:
+    while True:
+        h = int(rng.integers(0, 180))
+        if min(abs(h - avoid_hue), 180 - abs(h - avoid_hue)) >= min_gap:
+            return _bgr_from_hsv(h, rng.integers(30, 220), rng.integers(60, 230))
+
+
+def _band_outline(wrist, forearm_dir, cfg: SimulationConfig, n: int = 16) -> np.ndarray:
+    """3D points on the rims of the band: a short cylinder around the forearm at the wrist."""
+    d = forearm_dir / np.linalg.norm(forearm_dir)
+    a = np.cross(d, [0.0, 0.0, 1.0])
+    if np.linalg.norm(a) < 1e-6:
+        a = np.cross(d, [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(d, a)
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    ring = cfg.band_radius * (np.cos(ang)[:, None] * a + np.sin(ang)[:, None] * b)
+    half = 0.5 * cfg.band_width * d
+    return np.concatenate([wrist + half + ring, wrist - half + ring])
+
+
+def _render(cfg, rng, cam, Rc, flex_c, geom, visible):
+    """Render the video frames; returns the frames and the band's bounding box in the first frame."""
+    background = _background(cfg, rng)
+    shoulder_c, elbow, wrist = _joints(cfg, Rc, flex_c, geom)
+    forearm = wrist - elbow
+    unit = forearm / np.linalg.norm(forearm, axis=-1, keepdims=True)
+    hand_start = wrist + (0.5 * cfg.band_width + 0.035) * unit
+    hand = wrist + 0.11 * unit
+    R_cam, t_cam = np.asarray(cam.R), np.asarray(cam.t)
+    torso = np.array([[0.0, 0.05, 0.05], [0.0, 0.38, 0.05], [0.02, 0.33, -0.55], [0.02, 0.02, -0.55]])
+    head = np.array([0.0, 0.19, 0.28])
+    fixed_px = np.asarray(_project(cam, np.vstack([torso, head[None]])))
+    shoulder_px = np.asarray(_project(cam, shoulder_c))
+    m = len(Rc)
+    band_pts = np.stack([_band_outline(wrist[k], forearm[k], cfg) for k in range(m)])
+    band_px = np.asarray(_project(cam, band_pts.reshape(-1, 3))).reshape(m, -1, 2)
+    arm_px = np.asarray(_project(cam, np.stack([elbow, wrist, hand_start, hand], 1).reshape(-1, 3)))
+    arm_px = arm_px.reshape(m, 4, 2)
+    depth = lambda X: (X @ R_cam.T + t_cam)[..., 2]  # noqa: E731
+    f = float(cam.K[0, 0])
+    skin, shirt = (120, 160, 215), (110, 70, 60)
+    noise = np.empty((cfg.height, cfg.width, 3), np.uint8)
+    frames = []
+    roi = None
+    light_phase = rng.uniform(0, 2 * np.pi)
+    for k in range(m):
+        img = background.copy()
+        cv2.fillConvexPoly(img, np.round(fixed_px[:4]).astype(np.int32), shirt)
+        cv2.circle(img, tuple(int(round(c)) for c in fixed_px[4]), int(f * 0.1 / depth(head)), skin, -1)
+        sh = tuple(int(round(c)) for c in shoulder_px[k])
+        el, wr, hs, ha = (tuple(int(round(c)) for c in arm_px[k, j]) for j in range(4))
+        cv2.line(img, sh, el, shirt, max(2, int(f * 0.09 / depth(elbow[k]))))
+        cv2.line(img, el, wr, skin, max(2, int(f * 0.065 / depth(wrist[k]))))
+        hull = cv2.convexHull(np.round(band_px[k] * 16).astype(np.int32))
+        hand_in_front = depth(hand[k]) < depth(wrist[k])
+        if not hand_in_front:
+            cv2.line(img, hs, ha, skin, max(2, int(f * 0.035 / depth(hand[k]))))
+        if visible[k]:
+            cv2.fillConvexPoly(img, hull, cfg.band_bgr, lineType=cv2.LINE_AA, shift=4)
+            if roi is None:
+                # The inner half of the band's bounding box, as a user would draw it.
+                x, y, w, h = cv2.boundingRect(hull // 16)
+                roi = [int(x + w // 4), int(y + h // 4), max(2, w // 2), max(2, h // 2)]
+        if hand_in_front:
+            cv2.line(img, hs, ha, skin, max(2, int(f * 0.035 / depth(hand[k]))))
+        gain = 1.0 + 0.06 * math.sin(2 * math.pi * 0.07 * k / cfg.camera_rate_hz + light_phase)
+        cv2.randn(noise, (128, 128, 128), (3, 3, 3))
+        frames.append(cv2.addWeighted(img, gain, noise, 1.0, -128.0))
+    return frames, roi
+
+
+def write_simulation(sim: Simulation, folder: str | Path, overwrite: bool = False) -> Path:
+    """Write a simulated session folder: the contract's files, the video, and ``truth_camera.csv``
+    (true wrist pixel and visibility per video frame)."""
+    folder = Path(folder)
+    if (folder / "session.json").exists() and not overwrite:
+        raise SessionError(f"{folder}: already holds a session; choose another folder")
+    folder.mkdir(parents=True, exist_ok=True)
+    if sim.frames is not None:
+        tmp = folder / ".video.tmp.avi"
+        writer = cv2.VideoWriter(
+            str(tmp),
+            cv2.VideoWriter_fourcc(*"MJPG"),
+            sim.config.camera_rate_hz,
+            (sim.config.width, sim.config.height),
+        )
+        if not writer.isOpened():
+            raise OSError(f"{tmp}: OpenCV cannot write MJPG video here")
+        for frame in sim.frames:
+            writer.write(frame)
+        writer.release()
+        tmp.replace(folder / sim.session.meta["video"])
+    write_table(
+        folder / "truth_camera.csv",
+        Table(
+            {"t": sim.cam_t, "u": sim.wrist_pixel[:, 0], "v": sim.wrist_pixel[:, 1]},
+            {"visible": [str(int(v)) for v in sim.visible]},
+        ),
+    )
+    return write_session(sim.session, folder)

@@ -1,0 +1,14 @@
+"""Test configuration: float64 by default (precision checks); float32 tests cast explicitly."""
+
+import jax
+import pytest
+
+jax.config.update("jax_enable_x64", True)
+
+
+@pytest.fixture(scope="session")
+def short_video_sim():
+    """A 4 s simulated session with rendered video (shared: rendering is the slow part)."""
+    from sensors.simulate import simulate
+
+    return simulate(seconds=4.0, seed=3, exercise="elbow_flexion")

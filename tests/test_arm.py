@@ -1,0 +1,63 @@
+import jax
+import numpy as np
+import pytest
+
+from models import so3
+from models.arm import ArmGeometry, arc_distance, elbow_position, flexion_from_wrist, forward_kinematics
+
+GEOM = ArmGeometry.from_degrees(0.30, 0.27)
+
+
+def test_forward_kinematics_hand_computed():
+    I = np.eye(3)
+    e, w = forward_kinematics(I, 0.0, GEOM)
+    np.testing.assert_allclose(e, [0.30, 0, 0])
+    np.testing.assert_allclose(w, [0.57, 0, 0])
+    _, w = forward_kinematics(I, np.pi / 2, GEOM)
+    np.testing.assert_allclose(w, [0.30, 0, 0.27], atol=1e-15)
+    # Arm hanging down (pitch 90 deg), elbow flexed 90 deg: the forearm points forward (+x of S).
+    down = so3.euler_zyx_to_matrix(np.array([0.0, np.pi / 2, 0.0]))
+    e, w = forward_kinematics(down, np.pi / 2, GEOM)
+    np.testing.assert_allclose(e, [0, 0, -0.30], atol=1e-15)
+    np.testing.assert_allclose(w, [0.27, 0, -0.30], atol=1e-15)
+    # Arm raised sideways (yaw -90 deg, pitch 0): elbow on the subject's right (-y).
+    side = so3.euler_zyx_to_matrix(np.array([0.0, 0.0, -np.pi / 2]))
+    np.testing.assert_allclose(elbow_position(side, GEOM), [0, -0.30, 0], atol=1e-15)
+
+
+def test_batched_and_vmapped_over_geometry():
+    rng = np.random.default_rng(0)
+    R = so3.exp(rng.normal(size=(7, 3)))
+    a = rng.uniform(0, 2.5, size=7)
+    e, w = forward_kinematics(R, a, GEOM)
+    assert e.shape == w.shape == (7, 3)
+    np.testing.assert_allclose(np.linalg.norm(w - e, axis=1), 0.27, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(e, axis=1), 0.30, atol=1e-12)
+    geoms = ArmGeometry(np.array([0.25, 0.35]), np.array([0.2, 0.3]), np.zeros(2), np.full(2, 2.6))
+    E = jax.vmap(lambda g: elbow_position(R[0], g))(geoms)
+    np.testing.assert_allclose(np.linalg.norm(E, axis=1), [0.25, 0.35], atol=1e-12)
+
+
+def test_flexion_from_wrist_inverts_fk():
+    R = so3.exp(np.array([0.3, 1.2, -0.4]))
+    for a in (0.0, 0.5, 2.0, 2.6):
+        _, w = forward_kinematics(R, a, GEOM)
+        alpha, off = flexion_from_wrist(R, w, GEOM)
+        assert alpha == pytest.approx(a, abs=1e-12)
+        assert off == pytest.approx(0.0, abs=1e-12)
+
+
+def test_arc_distance_cases():
+    I = np.eye(3)
+    _, on_arc = forward_kinematics(I, 1.0, GEOM)
+    assert arc_distance(I, on_arc, GEOM) == pytest.approx(0.0, abs=1e-12)
+    # Off the plane by 5 cm: distance 5 cm.
+    assert arc_distance(I, on_arc + np.array([0, 0.05, 0]), GEOM) == pytest.approx(0.05, abs=1e-12)
+    # Hyper-extended by 90 deg (alpha = -90 deg): nearest point is the straight arm, end alpha = 0.
+    p = np.array([0.30, 0.0, -0.27])
+    assert arc_distance(I, p, GEOM) == pytest.approx(np.hypot(0.27, 0.27), abs=1e-12)
+    # Beyond the upper limit (alpha = 170 deg): nearest end is 149.75 deg.
+    a = np.radians(170.0)
+    p = np.array([0.30 + 0.27 * np.cos(a), 0, 0.27 * np.sin(a)])
+    chord = 2 * 0.27 * np.sin(np.radians(170.0 - 149.75) / 2)
+    assert arc_distance(I, p, GEOM) == pytest.approx(chord, abs=1e-12)
