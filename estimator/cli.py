@@ -72,7 +72,8 @@ def _build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _print_table(rows: list[dict], file=sys.stdout) -> None:
+def _print_table(rows: list[dict], file=None) -> None:
+    file = file or sys.stdout
     widths = (("mode", 11), ("elbow mean", 11), ("elbow p95", 10), ("wrist mean", 11), ("wrist p95", 10))
     widths += (("wrist max", 10), ("frames", 8), ("time s", 8))
     head = "".join(f"{name:<{w}}" if i == 0 else f"{name:>{w}}" for i, (name, w) in enumerate(widths))

@@ -1,0 +1,135 @@
+import csv
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from estimator.cli import main
+from sensors.simulate import simulate
+
+EST_COLUMNS = [
+    "t", "elbow_x", "elbow_y", "elbow_z", "wrist_x", "wrist_y", "wrist_z",
+    "roll", "pitch", "yaw", "elbow_flexion",
+]  # fmt: skip
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.reader(f))
+
+
+@pytest.fixture(scope="module")
+def sim_folder(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("cli") / "s"
+    assert main(["simulate", str(folder), "--seconds", "3", "--no-video", "--seed", "4"]) == 0
+    return folder
+
+
+def test_replay_writes_the_contract_files(sim_folder, tmp_path, capsys):
+    est, met, plot = tmp_path / "EST.csv", tmp_path / "M.json", tmp_path / "p.png"
+    argv = ["replay", str(sim_folder), "--mode", "geometric", "--out", str(est), "--metrics", str(met)]
+    assert main(argv + ["--plot", str(plot)]) == 0
+    rows = _rows(est)
+    assert rows[0] == EST_COLUMNS
+    assert len(rows) - 1 == len(_rows(sim_folder / "camera.csv")) - 1
+    m = json.loads(met.read_text())
+    assert m["mode"] == "geometric" and m["frames"] == len(rows) - 1
+    assert set(m["wrist"]) >= {"mean_cm", "rmse_cm", "p95_cm", "max_cm", "rmse_xyz_cm"}
+    assert 0.1 < m["elbow"]["mean_cm"] < 3.0 and 0.1 < m["wrist"]["mean_cm"] < 6.0  # sane, not a target
+    assert plot.stat().st_size > 10_000
+    assert "geometric" in capsys.readouterr().out
+
+
+def test_replay_on_a_session_this_project_did_not_write(tmp_path):
+    """Columns in another order, extra columns, CRLF lines, irregular 50 Hz IMU, 15 Hz camera with
+    lost frames, no truth.csv: EST.csv has one row per camera row, empty where no estimate."""
+    sim = simulate(seconds=3.0, seed=8, video=False, imu_rate_hz=50.0, camera_rate_hz=15.0)
+    folder = tmp_path / "foreign"
+    folder.mkdir()
+    meta = dict(sim.session.meta)
+    meta.pop("simulation")
+    meta["camera"] = {k: v for k, v in meta["camera"].items() if k != "rate_hz"}
+    meta["camera"]["dist"] = meta["camera"]["dist"][:4]  # a 4-coefficient calibration
+    (folder / "session.json").write_text(json.dumps(meta, indent=4))
+    imu = sim.session.imu
+    t = imu["t"] + np.random.default_rng(0).uniform(0, 0.004, len(imu))
+    lines = ["yaw,t,pitch,roll,battery"] + [
+        f"{imu['yaw'][k]:.4f},{t[k]:.5f},{imu['pitch'][k]:.4f},{imu['roll'][k]:.4f},97"
+        for k in range(len(imu))
+    ]
+    (folder / "imu.csv").write_text("\r\n".join(lines) + "\r\n")
+    cam = sim.session.camera
+    cam_lines = ["t,v,u"]
+    for k in range(len(cam)):
+        cells = ("", "") if k % 7 == 3 else (f"{cam['v'][k]:.2f}", f"{cam['u'][k]:.2f}")
+        cam_lines.append(f"{cam['t'][k]:.4f},{cells[0]},{cells[1]}")
+    (folder / "camera.csv").write_text("\n".join(cam_lines) + "\n")
+    assert main(["replay", str(folder), "--mode", "geometric"]) == 0
+    rows = _rows(folder / "est_geometric.csv")
+    assert rows[0] == EST_COLUMNS
+    body = rows[1:]
+    assert len(body) == len(cam)
+    lost_rows = [r for k, r in enumerate(body) if k % 7 == 3]
+    assert all(r[4] == "" and r[1] != "" for r in lost_rows)  # no wrist, but an elbow
+    m = json.loads((folder / "metrics_geometric.json").read_text())
+    assert "wrist" not in m and m["frames"] == len(cam)
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["replay", "{missing}", "--mode", "geometric"], "not a session folder"),
+        (["replay", "{sim}", "--mode", "kalman"], "unknown mode 'kalman'; available: geometric"),
+        (["replay", "{sim}"], "the following arguments are required: --mode"),
+        (["track", "{sim}"], "field 'video': missing"),
+        (["track", "{sim}", "--roi", "1,2,3"], "expected X,Y,W,H"),
+        (["simulate", "{sim}", "--no-video"], "already holds a session"),
+        (["simulate", "{tmp}/x", "--exercise", "yoga"], "exercise 'yoga' unknown"),
+        (["frobnicate"], "invalid choice"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line(argv, needle, sim_folder, tmp_path, capsys):
+    subst = {"{missing}": str(tmp_path / "nope"), "{sim}": str(sim_folder), "{tmp}": str(tmp_path)}
+    argv = [subst.get(a, a.replace("{tmp}", str(tmp_path))) for a in argv]
+    before = {p.name: p.read_bytes() for p in sim_folder.iterdir()}
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert {p.name: p.read_bytes() for p in sim_folder.iterdir()} == before  # nothing touched
+
+
+def test_corrupt_session_exits_2_from_the_console_entry_point(sim_folder, tmp_path):
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for name in ("session.json", "camera.csv"):
+        (bad / name).write_bytes((sim_folder / name).read_bytes())
+    (bad / "imu.csv").write_text("t,roll,pitch,yaw\n0,1,2,3\n0.01,1,two,3\n")
+    proc = subprocess.run(
+        [sys.executable, "-m", "estimator", "replay", str(bad), "--mode", "geometric"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2
+    assert (
+        proc.stderr.strip()
+        == f"armtrack: error: {bad / 'imu.csv'}:3: column 'pitch': expected a number, got 'two'"
+    )
+    assert not (bad / "est_geometric.csv").exists()
+
+
+def test_demo_prints_the_table_and_writes_both_files(tmp_path, capsys):
+    """The default demo session (20 s reach, seed 0, rendered and tracked): the paper's accuracy."""
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "geometric" in text and "wrist mean" in text
+    metrics = json.loads((out / "metrics.json").read_text())
+    (geo,) = [m for m in metrics["modes"] if m["mode"] == "geometric"]
+    assert geo["elbow"]["mean_cm"] <= 2.0 and geo["wrist"]["mean_cm"] <= 6.0
+    assert metrics["tracking"]["lost"] == 0 and metrics["tracking"]["median_px"] < 4.0
+    assert (out / "comparison.png").stat().st_size > 20_000
+    assert (out / "session" / "camera.csv").exists()

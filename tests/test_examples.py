@@ -1,0 +1,21 @@
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_quickstart_runs_and_reports_paper_level_errors(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "quickstart.py"), str(tmp_path / "s")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 0, proc.stderr
+    m = re.search(r"geometric: elbow ([\d.]+) cm, wrist ([\d.]+) cm", proc.stdout)
+    assert m, proc.stdout
+    assert float(m.group(1)) <= 2.0 and float(m.group(2)) <= 6.0
+    assert (tmp_path / "s" / "camera.csv").exists()

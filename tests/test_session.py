@@ -1,0 +1,146 @@
+import json
+import os
+
+import numpy as np
+import pytest
+
+from sensors.session import SessionError, read_session, write_session
+
+META = {
+    "format": "armtrack-session/1",
+    "subject": {"upper_arm_length": 0.30, "forearm_length": 0.27, "elbow_flexion_limits_deg": [0.0, 149.75]},
+    "imu": {"euler": "zyx-deg", "reference_to_shoulder": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]},
+    "camera": {
+        "width": 640,
+        "height": 480,
+        "K": [[535.9, 0, 342.3], [0, 535.9, 235.6], [0, 0, 1]],
+        "dist": [-0.266, -0.039, 0.0018, -0.0003, 0.238],
+        "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]],
+        "t": [0, 0, 2],
+    },
+    "lab_notes": {"operator": "kept as is"},
+}
+IMU = (
+    "t,roll,pitch,yaw,temperature\n0.0,1.0,80.0,-3.0,21.5\n0.01,1.1,80.5,-3.1,21.5\n0.02,1.2,81.0,-3.2,21.6\n"
+)
+CAMERA = "t,u,v,confidence\n0.005,320.5,240.25,0.9\n0.038,,,0.0\n"
+TRUTH = (
+    "t,elbow_x,elbow_y,elbow_z,wrist_x,wrist_y,wrist_z\n0.0,0,0,-0.3,0.2,0,-0.3\n0.02,0,0,-0.3,0.2,0,-0.3\n"
+)
+
+
+def make_session(folder, meta=None, imu=IMU, camera=CAMERA, truth=TRUTH):
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "session.json").write_text(json.dumps(META if meta is None else meta))
+    (folder / "imu.csv").write_text(imu)
+    if camera is not None:
+        (folder / "camera.csv").write_text(camera)
+    if truth is not None:
+        (folder / "truth.csv").write_text(truth)
+    return folder
+
+
+def test_read_write_round_trip_keeps_unknown_columns_and_fields(tmp_path):
+    s = read_session(make_session(tmp_path / "a"))
+    assert s.imu.extra["temperature"] == ["21.5", "21.5", "21.6"]
+    assert np.isnan(s.camera["u"][1]) and s.camera["u"][0] == 320.5
+    write_session(s, tmp_path / "b")
+    again = read_session(tmp_path / "b")
+    assert (tmp_path / "b" / "imu.csv").read_text() == (tmp_path / "a" / "imu.csv").read_text()
+    assert again.camera.columns == ["t", "u", "v", "confidence"]
+    assert again.camera.extra["confidence"] == ["0.9", "0.0"]
+    assert json.loads((tmp_path / "b" / "session.json").read_text())["lab_notes"] == {
+        "operator": "kept as is"
+    }
+    np.testing.assert_array_equal(again.imu["pitch"], [80.0, 80.5, 81.0])
+    assert again.geometry.forearm_length == 0.27
+
+
+def _bad_meta(path, value):
+    meta = json.loads(json.dumps(META))
+    obj = meta
+    keys = path.split(".")
+    for k in keys[:-1]:
+        obj = obj[k]
+    obj[keys[-1]] = value
+    return meta
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"imu": "t,roll,pitch\n0,1,2\n"}, "imu.csv:1: missing column(s) yaw"),
+        (
+            {"imu": "t,roll,pitch,yaw\n0,1,2,3\n0.1,1,x,3\n"},
+            "imu.csv:3: column 'pitch': expected a number, got 'x'",
+        ),
+        ({"imu": "t,roll,pitch,yaw\n0,1,2,nan\n"}, "imu.csv:2: column 'yaw': expected a finite number"),
+        (
+            {"imu": "t,roll,pitch,yaw\n0,1,2,3\n0.1,1,2,\n"},
+            "imu.csv:3: column 'yaw' is empty; expected a number",
+        ),
+        ({"imu": "t,roll,pitch,yaw\n0,1,2,3\n0,1,2,3\n"}, "imu.csv:3: column 't': time must increase"),
+        ({"imu": "t,roll,pitch,yaw\n0,1,2,3\n0.1,1,2\n"}, "imu.csv:3: 3 cells; expected 4"),
+        (
+            {"imu": "t,roll,pitch,yaw,gyr_x\n0,1,2,3,4\n"},
+            "imu.csv:1: column(s) gyr_x given without gyr_y, gyr_z",
+        ),
+        ({"imu": "t,roll,pitch,yaw\n"}, "imu.csv: no data rows"),
+        ({"camera": "t,u,v\n0,1,\n"}, "camera.csv:2: columns u, v must be empty together"),
+        ({"camera": "t,u,v\n0,nan,nan\n"}, "camera.csv:2: column 'u': expected a finite number"),
+        ({"truth": "t,elbow_x\n0,1\n"}, "truth.csv:1: missing column(s) elbow_y"),
+        (
+            {"meta": _bad_meta("format", "armtrack-session/9")},
+            "field 'format': expected 'armtrack-session/1'",
+        ),
+        ({"meta": _bad_meta("camera.K", [[1, 0, 0], [0, 1, 0]])}, "field 'camera.K': expected 3x3, got 2x3"),
+        ({"meta": _bad_meta("camera.t", [0, 0])}, "field 'camera.t': expected 3 numbers, got 2"),
+        (
+            {"meta": _bad_meta("camera.R", [[1, 0, 0], [0, 1, 0], [0, 0, 2]])},
+            "field 'camera.R': expected a rotation",
+        ),
+        ({"meta": _bad_meta("camera.dist", [0.1, 0.2])}, "field 'camera.dist': expected 4 or 5 numbers"),
+        (
+            {"meta": _bad_meta("subject.forearm_length", -1)},
+            "field 'subject.forearm_length': expected a positive",
+        ),
+        ({"meta": _bad_meta("camera.width", "640")}, "field 'camera.width': expected a positive integer"),
+        ({"meta": _bad_meta("imu.euler", "xyz-rad")}, "field 'imu.euler': expected 'zyx-deg'"),
+        (
+            {"meta": _bad_meta("subject.elbow_flexion_limits_deg", [150, 0])},
+            "expected [min, max] with min < max",
+        ),
+        ({"camera": None}, "camera.csv: file not found, and session.json names no 'video'"),
+    ],
+)
+def test_each_bad_input_gets_its_message(tmp_path, kwargs, message):
+    folder = make_session(tmp_path / "s", **kwargs)
+    with pytest.raises(SessionError) as exc:
+        read_session(folder)
+    text = str(exc.value)
+    assert message in text
+    assert "\n" not in text
+    assert str(folder) in text  # names the file
+
+
+def test_invalid_json_names_the_line(tmp_path):
+    folder = make_session(tmp_path / "s")
+    (folder / "session.json").write_text('{\n  "format": "armtrack-session/1",\n  oops\n}')
+    with pytest.raises(SessionError, match=r"session.json:3: invalid JSON"):
+        read_session(folder)
+
+
+def test_failed_write_leaves_previous_files_intact(tmp_path):
+    folder = make_session(tmp_path / "s")
+    before = {p.name: p.read_bytes() for p in folder.iterdir()}
+    s = read_session(folder)
+    s.meta = _bad_meta("camera.K", [[1, 2]])
+    with pytest.raises(SessionError):
+        write_session(s, folder)
+    # A table whose columns disagree in length fails before anything is replaced.
+    s = read_session(folder)
+    s.imu.data["roll"] = s.imu.data["roll"][:1]
+    with pytest.raises(ValueError):
+        write_session(s, folder)
+    assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
+    assert not [n for n in os.listdir(folder) if n.endswith(".tmp")]
