@@ -69,6 +69,9 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", type=Path, help="EST.csv path (default: SESSION/est_MODE.csv)")
     r.add_argument("--metrics", type=Path, help="metrics JSON path (default: SESSION/metrics_MODE.json)")
     r.add_argument("--plot", type=Path, help="write the Fig. 11 comparison plot here")
+    r.add_argument(
+        "--camera-model", choices=("pixel", "ray_sphere"), help="camera measurement model of a filter mode"
+    )
     return p
 
 
@@ -131,7 +134,8 @@ def _cmd_replay(args) -> int:
     from estimator.replay import replay
     from sensors.session import read_session
 
-    mode = get_mode(args.mode)
+    params = {"camera_model": args.camera_model} if args.camera_model else {}
+    mode = get_mode(args.mode, **params)
     session = read_session(args.session)
     rep = replay(session, mode)
     est = args.out or args.session / f"est_{mode.name}.csv"
@@ -208,13 +212,13 @@ _COMMANDS = {"demo": _cmd_demo, "simulate": _cmd_simulate, "track": _cmd_track, 
 
 
 def main(argv: list[str] | None = None) -> int:
-    from estimator.modes import UnknownModeError
+    from estimator.modes import ModeParameterError, UnknownModeError
     from sensors.session import SessionError
 
     try:
         args = _build_parser().parse_args(argv)
         return _COMMANDS[args.command](args)
-    except (UsageError, SessionError, UnknownModeError) as exc:
+    except (UsageError, SessionError, UnknownModeError, ModeParameterError) as exc:
         print(f"armtrack: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

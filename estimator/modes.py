@@ -8,12 +8,20 @@ to ``armtrack replay --mode`` and to ``armtrack demo`` without touching the CLI.
 from __future__ import annotations
 
 import abc
+import dataclasses
 from typing import ClassVar
 
 from .inputs import FusionInputs
 from .results import FusionResult
 
-__all__ = ["FusionMode", "register_mode", "get_mode", "available_modes", "UnknownModeError"]
+__all__ = [
+    "FusionMode",
+    "register_mode",
+    "get_mode",
+    "available_modes",
+    "UnknownModeError",
+    "ModeParameterError",
+]
 
 _REGISTRY: dict[str, type[FusionMode]] = {}
 
@@ -21,6 +29,10 @@ _REGISTRY: dict[str, type[FusionMode]] = {}
 class UnknownModeError(KeyError):
     def __str__(self) -> str:  # KeyError would quote the whole message
         return str(self.args[0])
+
+
+class ModeParameterError(ValueError):
+    """A parameter the mode does not have, or a value it refuses."""
 
 
 class FusionMode(abc.ABC):
@@ -53,4 +65,14 @@ def get_mode(name: str, **params) -> FusionMode:
         cls = _REGISTRY[name]
     except KeyError:
         raise UnknownModeError(f"unknown mode {name!r}; available: {', '.join(available_modes())}") from None
-    return cls(**params)
+    known = {f.name for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else set()
+    unknown = sorted(set(params) - known)
+    if unknown:
+        raise ModeParameterError(
+            f"mode {name!r} has no parameter {', '.join(map(repr, unknown))}; "
+            f"it takes: {', '.join(sorted(known)) or 'none'}"
+        )
+    try:
+        return cls(**params)
+    except (TypeError, ValueError) as exc:
+        raise ModeParameterError(f"mode {name!r}: {exc}") from None

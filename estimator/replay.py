@@ -5,6 +5,9 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+import equinox as eqx
+import numpy as np
+
 from sensors.session import Session
 
 from .inputs import prepare
@@ -31,6 +34,8 @@ def replay(session: Session, mode: FusionMode | str, dtype=None) -> Replay:
     result = mode.run(inputs)
     result.wrist.block_until_ready()
     runtime = time.perf_counter() - start
+    # Report at the session's own frame times (exact, whatever dtype the mode computed in).
+    result = eqx.tree_at(lambda r: r.t, result, np.asarray(session.require_camera()["t"]))
     g = inputs.geometry
     metrics = compute_metrics(
         mode.name, result, session.truth, (float(g.flexion_min), float(g.flexion_max)), runtime

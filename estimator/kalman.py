@@ -1,0 +1,232 @@
+"""Error-state extended and unscented Kalman filters as pure functions over ``lax.scan``.
+
+A :class:`System` bundles a state space (``boxplus``/``boxminus``/``constrain``), a process model and
+a tuple of measurement models (one per sensor kind). :class:`Events` is the time-ordered stream of
+measurements of all kinds: each event predicts from the previous event's time to its own (any
+``dt >= 0``) and updates with the model of its ``kind``; an invalid event (a lost camera frame) is a
+masked update. The same ``step`` function serves the whole-session ``scan`` and the online
+``init``/``step`` interface.
+
+Updates are in error-state form: the correction ``δ = K y`` lives in the tangent space and is applied
+with ``boxplus``; covariances use the Joseph form ``(I - K H) P (I - K H)ᵀ + K R Kᵀ`` (for the UKF with
+the statistically linearised ``H = P_xzᵀ P⁻¹``; ``ukf_covariance_update="standard"`` gives the textbook
+``P - K S Kᵀ`` instead) and are symmetrised after every step. Updates whose innovation exceeds the
+model's chi-square ``gate`` are rejected and counted.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+__all__ = [
+    "System",
+    "Events",
+    "FilterResult",
+    "MerweScaledSigmaPoints",
+    "EKF",
+    "UKF",
+    "run_filter",
+    "init",
+    "step",
+]
+
+
+class System(eqx.Module):
+    space: Any
+    process: Any
+    measurements: tuple
+
+
+class Events(eqx.Module):
+    """Time-ordered measurements. ``z[k]`` holds kind ``k``'s measurement for every event (filler
+    where the event is of another kind); ``valid`` masks lost measurements."""
+
+    t: Float[Array, " N"]
+    kind: Int[Array, " N"]
+    z: tuple
+    valid: Bool[Array, " N"]
+
+    def __getitem__(self, i):
+        return jax.tree_util.tree_map(lambda a: a[i], self)
+
+
+class FilterResult(eqx.Module):
+    """Named results of a filter run, one row per event."""
+
+    filtered_means: Any
+    filtered_covariances: Float[Array, "N n n"]
+    predicted_means: Any
+    predicted_covariances: Float[Array, "N n n"]
+    log_likelihood: Float[Array, ""]
+    nis: Float[Array, " N"]  # normalised innovation squared of each update (NaN if masked)
+    accepted: Bool[Array, " N"]
+    rejected: Bool[Array, " N"]  # valid measurements refused by the gate or by the model
+
+
+class MerweScaledSigmaPoints(eqx.Module):
+    """Van der Merwe's scaled sigma points: ``2n + 1`` points ``0, ±columns of chol((n + λ) P)``,
+    ``λ = α² (n + κ) - n`` (the same scheme as filterpy's ``MerweScaledSigmaPoints``)."""
+
+    alpha: float = 0.5
+    beta: float = 2.0
+    kappa: float = 0.0
+
+    def weights(self, n: int, dtype):
+        lam = self.alpha**2 * (n + self.kappa) - n
+        wm = jnp.full(2 * n + 1, 0.5 / (n + lam), dtype)
+        wc = wm
+        wm = wm.at[0].set(lam / (n + lam))
+        wc = wc.at[0].set(lam / (n + lam) + 1.0 - self.alpha**2 + self.beta)
+        return wm, wc
+
+    def offsets(self, P):
+        n = P.shape[0]
+        lam = self.alpha**2 * (n + self.kappa) - n
+        L = jnp.linalg.cholesky((n + lam) * P)
+        cols = L.T  # row i = column i of L
+        return jnp.concatenate([jnp.zeros((1, n), P.dtype), cols, -cols])
+
+
+class EKF(eqx.Module):
+    """Extended Kalman filter; Jacobians by ``jax.jacfwd`` on the tangent space."""
+
+    def predict(self, system: System, x, P, dt):
+        space, process = system.space, system.process
+        x_pred = process.predict(space, x, dt)
+        zero = jnp.zeros(space.dim, P.dtype)
+        F = jax.jacfwd(lambda d: space.boxminus(process.predict(space, space.boxplus(x, d), dt), x_pred))(
+            zero
+        )
+        return x_pred, _sym(F @ P @ F.T + process.noise(space, dt))
+
+    def update(self, system: System, model, x, P, z):
+        space = system.space
+        z_eff, Rm, ok = model.prepare(space, x, P, z)
+        zero = jnp.zeros(space.dim, P.dtype)
+        y = model.residual(space, x, z_eff)
+        H = -jax.jacfwd(lambda d: model.residual(space, space.boxplus(x, d), z_eff))(zero)
+        S = H @ P @ H.T + Rm
+        K = jnp.linalg.solve(S, H @ P).T  # P Hᵀ S⁻¹ (S, P symmetric)
+        x_new = space.constrain(space.boxplus(x, K @ y))
+        return x_new, _joseph(P, K, H, Rm), y, S, ok
+
+
+class UKF(eqx.Module):
+    """Unscented Kalman filter on the tangent space; the sigma-point scheme is an object."""
+
+    points: MerweScaledSigmaPoints = MerweScaledSigmaPoints()
+    covariance_update: str = eqx.field(static=True, default="joseph")
+
+    def _sigmas(self, space, x, P):
+        offsets = self.points.offsets(P)
+        return offsets, jax.vmap(lambda d: space.boxplus(x, d))(offsets)
+
+    def predict(self, system: System, x, P, dt):
+        space, process = system.space, system.process
+        wm, wc = self.points.weights(space.dim, P.dtype)
+        _, chi = self._sigmas(space, x, P)
+        ys = jax.vmap(lambda c: process.predict(space, c, dt))(chi)
+        ref = jax.tree_util.tree_map(lambda a: a[0], ys)
+        e = jax.vmap(lambda y: space.boxminus(y, ref))(ys)
+        e_mean = wm @ e
+        x_pred = space.boxplus(ref, e_mean)
+        dev = e - e_mean
+        return x_pred, _sym((wc[:, None] * dev).T @ dev + process.noise(space, dt))
+
+    def update(self, system: System, model, x, P, z):
+        space = system.space
+        wm, wc = self.points.weights(space.dim, P.dtype)
+        z_eff, Rm, ok = model.prepare(space, x, P, z)
+        offsets, chi = self._sigmas(space, x, P)
+        r = jax.vmap(lambda c: model.residual(space, c, z_eff))(chi)
+        y = wm @ r
+        dr = r - y
+        S = (wc[:, None] * dr).T @ dr + Rm
+        Pxz = -(wc[:, None] * offsets).T @ dr  # state vs predicted measurement (h = z - r)
+        K = jnp.linalg.solve(S, Pxz.T).T
+        x_new = space.constrain(space.boxplus(x, K @ y))
+        if self.covariance_update == "standard":
+            P_new = _sym(P - K @ S @ K.T)
+        else:
+            H = jnp.linalg.solve(P, Pxz).T  # statistical linearisation
+            P_new = _joseph(P, K, H, Rm)
+        return x_new, P_new, y, S, ok
+
+
+def _sym(P):
+    return 0.5 * (P + P.T)
+
+
+def _joseph(P, K, H, Rm):
+    A = jnp.eye(P.shape[0], dtype=P.dtype) - K @ H
+    return _sym(A @ P @ A.T + K @ Rm @ K.T)
+
+
+def _gaussian_loglik(y, S):
+    _, logdet = jnp.linalg.slogdet(S)
+    nis = y @ jnp.linalg.solve(S, y)
+    return -0.5 * (nis + logdet + y.shape[0] * math.log(2 * math.pi)), nis
+
+
+def init(x0, P0, t0):
+    """The online filter's state: ``(mean, covariance, time of the last event)``."""
+    return (x0, jnp.asarray(P0), jnp.asarray(t0, jnp.asarray(P0).dtype))
+
+
+def step(filt, system: System, carry, event: Events):
+    """Advance by one event: predict to ``event.t``, update with its model (masked if invalid).
+
+    Returns the new carry and the per-event outputs
+    ``(x_pred, P_pred, x, P, log_likelihood, nis, accepted, rejected)``.
+    """
+    x, P, t_prev = carry
+    dt = jnp.maximum(event.t - t_prev, 0.0)
+    x_pred, P_pred = filt.predict(system, x, P, dt)
+
+    def branch(k):
+        model = system.measurements[k]
+
+        def run(args):
+            xp, Pp, z, valid = args
+            x_new, P_new, y, S, ok = filt.update(system, model, xp, Pp, z[k])
+            ll, nis = _gaussian_loglik(y, S)
+            nis = jnp.where(ok, nis, jnp.inf)
+            accept = valid & ok & (nis <= model.gate)
+            x_out = jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), x_new, xp)
+            P_out = jnp.where(accept, P_new, Pp)
+            return (
+                x_out,
+                P_out,
+                jnp.where(accept, ll, 0.0),
+                jnp.where(valid, nis, jnp.nan),
+                accept,
+                valid & ~accept,
+            )
+
+        return run
+
+    branches = [branch(k) for k in range(len(system.measurements))]
+    args = (x_pred, P_pred, event.z, event.valid)
+    if len(branches) == 1:
+        out = branches[0](args)
+    else:
+        out = jax.lax.switch(event.kind, branches, args)
+    x_new, P_new, ll, nis, accept, reject = out
+    return (x_new, P_new, event.t), (x_pred, P_pred, x_new, P_new, ll, nis, accept, reject)
+
+
+@eqx.filter_jit
+def run_filter(filt, system: System, events: Events, x0, P0, t0) -> FilterResult:
+    """Filter a whole event stream (``lax.scan``); compiled once per shape and model structure."""
+
+    def body(carry, event):
+        return step(filt, system, carry, event)
+
+    _, (xp, Pp, xf, Pf, ll, nis, acc, rej) = jax.lax.scan(body, init(x0, P0, t0), events)
+    return FilterResult(xf, Pf, xp, Pp, jnp.sum(ll), nis, acc, rej)
