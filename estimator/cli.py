@@ -36,6 +36,18 @@ def _roi(text: str) -> tuple[int, int, int, int]:
     return parts
 
 
+_UNMODELLED_HELP = (
+    "add what a real set-up has beyond sensor noise: sensor mounting error, shoulder motion, "
+    "camera pose calibration error"
+)
+
+
+def _sim_overrides(args) -> dict:
+    from sensors.simulate import UNMODELLED_ERRORS
+
+    return dict(UNMODELLED_ERRORS) if args.unmodelled_errors else {}
+
+
 def _build_parser() -> argparse.ArgumentParser:
     from estimator.modes import available_modes
 
@@ -49,6 +61,7 @@ def _build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seconds", type=float, default=20.0, help="session length (s)")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--exercise", default="reach")
+    d.add_argument("--unmodelled-errors", action="store_true", help=_UNMODELLED_HELP)
 
     s = sub.add_parser("simulate", help="write a synthetic session folder")
     s.add_argument("out_dir", type=Path)
@@ -58,6 +71,7 @@ def _build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--no-video", action="store_true", help="write camera.csv from the projected truth instead"
     )
+    s.add_argument("--unmodelled-errors", action="store_true", help=_UNMODELLED_HELP)
 
     t = sub.add_parser("track", help="CAMSHIFT over the session's video, writes SESSION/camera.csv")
     t.add_argument("session", type=Path)
@@ -108,7 +122,13 @@ def _cmd_simulate(args) -> int:
     from sensors.simulate import simulate, write_simulation
 
     start = time.perf_counter()
-    sim = simulate(seconds=args.seconds, seed=args.seed, exercise=args.exercise, video=not args.no_video)
+    sim = simulate(
+        seconds=args.seconds,
+        seed=args.seed,
+        exercise=args.exercise,
+        video=not args.no_video,
+        **_sim_overrides(args),
+    )
     folder = write_simulation(sim, args.out_dir)
     took = time.perf_counter() - start
     print(f"wrote {folder} ({args.exercise}, {args.seconds:g} s, seed {args.seed}) in {took:.1f} s")
@@ -167,7 +187,7 @@ def _cmd_demo(args) -> int:
     start = time.perf_counter()
     out: Path = args.out
     folder = out / "session"
-    sim = simulate(seconds=args.seconds, seed=args.seed, exercise=args.exercise)
+    sim = simulate(seconds=args.seconds, seed=args.seed, exercise=args.exercise, **_sim_overrides(args))
     write_simulation(sim, folder, overwrite=True)
     print(f"simulated {args.seconds:g} s of '{args.exercise}' (seed {args.seed}) with video -> {folder}")
     session = read_session(folder)

@@ -75,7 +75,9 @@ def session_events(inputs: FusionInputs) -> tuple[Events, np.ndarray]:
 
 def arm_system(inputs: FusionInputs, mode: ArmFilterMode) -> System:
     space = ArmStateSpace(inputs.geometry, heading_bias=mode.heading_bias)
-    process = ConstantRateArm(mode.q_rotation, mode.q_flexion, mode.q_heading)
+    process = ConstantRateArm(
+        mode.q_rotation, mode.q_flexion, mode.q_heading, mode.flexion_rate_time_constant
+    )
     imu = ImuOrientation(math.radians(mode.imu_noise_deg))
     gate = float(chi2.ppf(mode.gate_probability, 3 if mode.camera_model == "ray_sphere" else 2))
     if mode.camera_model == "pixel":
@@ -114,11 +116,12 @@ class ArmFilterMode(FusionMode):
 
     probabilistic: ClassVar[bool] = True
     camera_model: str = "pixel"
-    imu_noise_deg: float = 1.5
-    pixel_noise_px: float = 2.0
-    q_rotation: float = 20.0
-    q_flexion: float = 40.0
+    imu_noise_deg: float = 1.0
+    pixel_noise_px: float = 1.5
+    q_rotation: float = 5.0
+    q_flexion: float = 10.0
     q_heading: float = 1e-5
+    flexion_rate_time_constant: float = 0.5
     heading_bias: bool = True
     heading_prior_deg: float = 5.0
     gate_probability: float = 0.999
@@ -155,17 +158,12 @@ class ArmFilterMode(FusionMode):
 
 
 @jax.jit
-def _positions_and_std(space: ArmStateSpace, means, covs):
+def _positions_and_covariances(space: ArmStateSpace, means, covs):
     def one(x, P):
         zero = jnp.zeros(space.dim, P.dtype)
         Je = jax.jacfwd(lambda d: space.elbow(space.boxplus(x, d)))(zero)
         Jw = jax.jacfwd(lambda d: space.wrist(space.boxplus(x, d)))(zero)
-        return (
-            space.elbow(x),
-            space.wrist(x),
-            jnp.sqrt(jnp.trace(Je @ P @ Je.T)),
-            jnp.sqrt(jnp.trace(Jw @ P @ Jw.T)),
-        )
+        return space.elbow(x), space.wrist(x), Je @ P @ Je.T, Jw @ P @ Jw.T
 
     return jax.vmap(one)(means, covs)
 
@@ -175,8 +173,20 @@ def camera_frame_result(system: System, res: FilterResult, cam_index, cam_t, dia
     idx = jnp.asarray(cam_index)
     means = jax.tree_util.tree_map(lambda a: a[idx], res.filtered_means)
     covs = res.filtered_covariances[idx]
-    elbow, wrist, elbow_std, wrist_std = _positions_and_std(system.space, means, covs)
-    return FusionResult(cam_t, elbow, wrist, means.R, means.v[:, 0], elbow_std, wrist_std, diagnostics)
+    elbow, wrist, elbow_cov, wrist_cov = _positions_and_covariances(system.space, means, covs)
+    std = lambda c: jnp.sqrt(jnp.trace(c, axis1=1, axis2=2))  # noqa: E731
+    return FusionResult(
+        cam_t,
+        elbow,
+        wrist,
+        means.R,
+        means.v[:, 0],
+        std(elbow_cov),
+        std(wrist_cov),
+        elbow_cov,
+        wrist_cov,
+        diagnostics,
+    )
 
 
 @register_mode

@@ -31,7 +31,7 @@ import numpy as np
 from models import so3
 from models.arm import arc_distance, elbow_position, flexion_from_wrist
 from models.camera import back_project
-from models.geometry import TANGENT, TWO_POINTS, ray_sphere
+from models.geometry import TANGENT, TWO_POINTS, choose_candidate, ray_sphere
 
 from .inputs import FusionInputs
 from .modes import FusionMode, register_mode
@@ -42,18 +42,6 @@ __all__ = ["GeometricMode", "geometric_fusion", "CASES"]
 # Per-frame decision codes, reported in the diagnostics.
 LOST, HOLD, NEAR_MISS, ONE_POINT, TWO_CHOSEN = 0, 1, 2, 3, 4
 CASES = ("lost", "hold", "near_miss", "tangent", "two_points")
-
-
-def _choose(prev, has_prev, near, far, ok_near, ok_far, arc_near, arc_far):
-    """Two-candidate choice by the flexion arc, then motion smoothness (the paper's 3a and 3b)."""
-    closer_to_prev = jnp.linalg.norm(near - prev) <= jnp.linalg.norm(far - prev)
-    closer_to_arc = arc_near <= arc_far
-    pick_near = jnp.where(
-        ok_near & ok_far,
-        jnp.where(has_prev, closer_to_prev, closer_to_arc),
-        jnp.where(ok_near | ok_far, ok_near, closer_to_arc),
-    )
-    return jnp.where(pick_near, near, far)
 
 
 @jax.jit
@@ -79,7 +67,7 @@ def geometric_fusion(inputs: FusionInputs, epsilon, arc_tolerance):
     def step(carry, x):
         prev, has_prev = carry
         valid, count, dist, closest, near, far, okn, okf, an, af = x
-        chosen = _choose(prev, has_prev, near, far, okn, okf, an, af)
+        chosen = choose_candidate(prev, has_prev, near, far, okn, okf, an, af)
         near_miss = dist <= fl + epsilon
         case = jnp.where(
             ~valid,

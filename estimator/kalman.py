@@ -174,51 +174,59 @@ def _gaussian_loglik(y, S):
     return -0.5 * (nis + logdet + y.shape[0] * math.log(2 * math.pi)), nis
 
 
-def init(x0, P0, t0):
-    """The online filter's state: ``(mean, covariance, time of the last event)``."""
-    return (x0, jnp.asarray(P0), jnp.asarray(t0, jnp.asarray(P0).dtype))
+def init(x0, P0, t0, n_kinds: int = 2):
+    """The online filter's state: ``(mean, covariance, time of the last event, rejection streaks)``.
+
+    The streaks count each measurement kind's consecutive gated-out updates (see :func:`step`)."""
+    P0 = jnp.asarray(P0)
+    return (x0, P0, jnp.asarray(t0, P0.dtype), jnp.zeros(n_kinds, jnp.int32))
 
 
 def step(filt, system: System, carry, event: Events):
     """Advance by one event: predict to ``event.t``, update with its model (masked if invalid).
 
-    Returns the new carry and the per-event outputs
+    Re-acquisition: a model with ``reset_after > 0`` whose last ``reset_after`` valid measurements
+    were all refused by the gate (typically after a long gap, when the prediction has drifted off)
+    re-seeds the state from the measurement with ``model.reinitialize(space, x, P, z)`` and updates
+    without the gate. Returns the new carry and the per-event outputs
     ``(x_pred, P_pred, x, P, log_likelihood, nis, accepted, rejected)``.
     """
-    x, P, t_prev = carry
+    x, P, t_prev, streak = carry
     dt = jnp.maximum(event.t - t_prev, 0.0)
     x_pred, P_pred = filt.predict(system, x, P, dt)
 
     def branch(k):
         model = system.measurements[k]
+        reset_after = getattr(model, "reset_after", 0)
 
         def run(args):
-            xp, Pp, z, valid = args
+            xp, Pp, z, valid, streak = args
+            do_reset = jnp.asarray(False)
+            if reset_after > 0:
+                do_reset = valid & (streak[k] >= reset_after)
+                xr, Pr = model.reinitialize(system.space, xp, Pp, z[k])
+                xp = jax.tree_util.tree_map(lambda a, b: jnp.where(do_reset, a, b), xr, xp)
+                Pp = jnp.where(do_reset, Pr, Pp)
             x_new, P_new, y, S, ok = filt.update(system, model, xp, Pp, z[k])
             ll, nis = _gaussian_loglik(y, S)
             nis = jnp.where(ok, nis, jnp.inf)
-            accept = valid & ok & (nis <= model.gate)
+            accept = valid & ok & ((nis <= model.gate) | do_reset)
             x_out = jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), x_new, xp)
             P_out = jnp.where(accept, P_new, Pp)
-            return (
-                x_out,
-                P_out,
-                jnp.where(accept, ll, 0.0),
-                jnp.where(valid, nis, jnp.nan),
-                accept,
-                valid & ~accept,
-            )
+            streak = streak.at[k].set(jnp.where(valid, jnp.where(accept, 0, streak[k] + 1), streak[k]))
+            ll = jnp.where(accept, ll, 0.0)
+            return x_out, P_out, ll, jnp.where(valid, nis, jnp.nan), accept, valid & ~accept, streak
 
         return run
 
     branches = [branch(k) for k in range(len(system.measurements))]
-    args = (x_pred, P_pred, event.z, event.valid)
+    args = (x_pred, P_pred, event.z, event.valid, streak)
     if len(branches) == 1:
         out = branches[0](args)
     else:
         out = jax.lax.switch(event.kind, branches, args)
-    x_new, P_new, ll, nis, accept, reject = out
-    return (x_new, P_new, event.t), (x_pred, P_pred, x_new, P_new, ll, nis, accept, reject)
+    x_new, P_new, ll, nis, accept, reject, streak = out
+    return (x_new, P_new, event.t, streak), (x_pred, P_pred, x_new, P_new, ll, nis, accept, reject)
 
 
 @eqx.filter_jit
@@ -228,5 +236,6 @@ def run_filter(filt, system: System, events: Events, x0, P0, t0) -> FilterResult
     def body(carry, event):
         return step(filt, system, carry, event)
 
-    _, (xp, Pp, xf, Pf, ll, nis, acc, rej) = jax.lax.scan(body, init(x0, P0, t0), events)
+    carry0 = init(x0, P0, t0, len(system.measurements))
+    _, (xp, Pp, xf, Pf, ll, nis, acc, rej) = jax.lax.scan(body, carry0, events)
     return FilterResult(xf, Pf, xp, Pp, jnp.sum(ll), nis, acc, rej)

@@ -12,8 +12,9 @@ class FusionResult(eqx.Module):
     """Estimates at the camera frame times ``t`` (s), in the shoulder frame S (m).
 
     Rows without an estimate hold NaN (empty cells in ``EST.csv``). ``flexion`` is in rad;
-    ``elbow_std``/``wrist_std`` (m, root of the trace of the position covariance) are None for
-    deterministic modes. ``diagnostics`` holds per-mode counts (e.g. the geometric cases).
+    ``elbow_std``/``wrist_std`` (m, root of the trace of the position covariance) and the
+    covariances themselves, ``elbow_cov``/``wrist_cov`` (m²), are None for deterministic
+    modes. ``diagnostics`` holds per-mode counts (e.g. the geometric cases).
     """
 
     t: Float[Array, " m"]
@@ -23,4 +24,6 @@ class FusionResult(eqx.Module):
     flexion: Float[Array, " m"]
     elbow_std: Float[Array, " m"] | None = None
     wrist_std: Float[Array, " m"] | None = None
+    elbow_cov: Float[Array, "m 3 3"] | None = None
+    wrist_cov: Float[Array, "m 3 3"] | None = None
     diagnostics: dict = eqx.field(static=True, default_factory=dict)

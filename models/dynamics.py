@@ -12,7 +12,7 @@ import jax.numpy as jnp
 from . import so3
 from .state import FLEXION, FLEXION_RATE, OMEGA, ArmState, ArmStateSpace, EuclideanSpace
 
-__all__ = ["ConstantRateArm", "ConstantVelocity", "white_acceleration_block"]
+__all__ = ["ConstantRateArm", "ConstantVelocity", "white_acceleration_block", "damped_rate_block"]
 
 
 def white_acceleration_block(q, dt):
@@ -20,22 +20,38 @@ def white_acceleration_block(q, dt):
     return q * jnp.array([[dt**3 / 3.0, dt**2 / 2.0], [dt**2 / 2.0, dt]])
 
 
-class ConstantRateArm(eqx.Module):
-    """Constant angular velocity and flexion rate, driven by white angular acceleration.
+def damped_rate_block(q, tau, dt):
+    """(angle, rate) transition and covariance over ``dt`` when the rate decays with time constant
+    ``tau`` (s) and is driven by white acceleration of density ``q`` (an Ornstein-Uhlenbeck rate)."""
+    e = jnp.exp(-dt / tau)
+    F = jnp.array([[1.0, tau * (1.0 - e)], [0.0, e]])
+    q11 = 0.5 * q * tau**3 * (2.0 * dt / tau - 3.0 + 4.0 * e - e * e)
+    q12 = 0.5 * q * tau**2 * (1.0 - e) ** 2
+    q22 = 0.5 * q * tau * (1.0 - e * e)
+    return F, jnp.array([[q11, q12], [q12, q22]])
 
-    ``R' = R Exp(ω dt)``, ``α' = α + α̇ dt``; ``q_rotation`` (rad²/s³ per body axis) and
-    ``q_flexion`` (rad²/s³) are the acceleration spectral densities; ``q_heading`` (rad²/s) lets the
-    heading bias random-walk.
+
+class ConstantRateArm(eqx.Module):
+    """Constant angular velocity and a decaying flexion rate, driven by white acceleration.
+
+    ``R' = R Exp(ω dt)``; the flexion rate relaxes to zero with time constant
+    ``flexion_rate_time_constant`` (s), so that a prediction through a long camera gap stays near the
+    last seen flexion instead of running to a limit (the IMU observes ω at its own rate, so ω keeps a
+    constant-rate model). ``q_rotation`` (rad²/s³ per body axis) and ``q_flexion`` (rad²/s³) are the
+    acceleration spectral densities; ``q_heading`` (rad²/s) lets the heading bias random-walk.
     """
 
-    q_rotation: float = 20.0
-    q_flexion: float = 40.0
+    q_rotation: float = 5.0
+    q_flexion: float = 10.0
     q_heading: float = 1e-5
+    flexion_rate_time_constant: float = 0.5
 
     def predict(self, space: ArmStateSpace, x: ArmState, dt) -> ArmState:
         omega = x.v[OMEGA]
         R = so3.boxplus(x.R, omega * dt)
-        v = x.v.at[FLEXION].add(x.v[FLEXION_RATE] * dt)
+        F, _ = damped_rate_block(1.0, self.flexion_rate_time_constant, dt)
+        a, rate = x.v[FLEXION], x.v[FLEXION_RATE]
+        v = x.v.at[FLEXION].set(a + F[0, 1] * rate).at[FLEXION_RATE].set(F[1, 1] * rate)
         return ArmState(R, v)
 
     def noise(self, space: ArmStateSpace, dt):

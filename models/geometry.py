@@ -8,7 +8,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, Int
 
-__all__ = ["RaySphere", "ray_sphere", "MISS", "TANGENT", "TWO_POINTS"]
+__all__ = ["RaySphere", "ray_sphere", "choose_candidate", "MISS", "TANGENT", "TWO_POINTS"]
 
 MISS, TANGENT, TWO_POINTS = 0, 1, 2
 
@@ -56,3 +56,21 @@ def ray_sphere(
     near = origin + lam_near[..., None] * direction
     far = origin + lam_far[..., None] * direction
     return RaySphere(count, L, closest, near, far, lam_near, lam_far)
+
+
+def choose_candidate(prev, has_prev, near, far, ok_near, ok_far, arc_near, arc_far):
+    """The paper's two-candidate rule (section 4.4, 3a and 3b) for one frame.
+
+    ``ok_*``: the candidate lies on the elbow-flexion arc (and in front of the camera); ``arc_*``:
+    its distance to the arc (m). Both on the arc: the one nearer ``prev`` (motion smoothness), or
+    without a previous wrist the one nearer the arc; one on the arc: that one; neither: the one
+    nearer the arc.
+    """
+    closer_to_prev = jnp.linalg.norm(near - prev) <= jnp.linalg.norm(far - prev)
+    closer_to_arc = arc_near <= arc_far
+    pick_near = jnp.where(
+        ok_near & ok_far,
+        jnp.where(has_prev, closer_to_prev, closer_to_arc),
+        jnp.where(ok_near | ok_far, ok_near, closer_to_arc),
+    )
+    return jnp.where(pick_near, near, far)

@@ -1,64 +1,127 @@
 """Measurement models. Each returns the unwhitened residual ``z ⊟ h(x)`` and its noise covariance.
 
-Interface: ``dim`` (residual size); ``prepare(space, x, P, z) -> (z_eff, R, ok)`` turns the raw
-measurement into what the residual compares against, at the predicted state (identity for most
-models; the ray-sphere model builds its 3-D wrist pseudo-measurement here); ``residual(space, x, z)``;
-``gate`` is the chi-square threshold on the innovation above which an update is rejected
-(``inf``: never). The same models serve the EKF, the UKF, the smoothers and the batch solver.
+Interface: ``dim`` (residual size); ``predict(space, x)`` is ``h(x)``; ``difference(z, z_hat)`` is
+``⊟`` on the measurement's own manifold; ``residual(space, x, z) = difference(z, predict(space, x))``;
+``prepare(space, x, P, z) -> (z_eff, R, ok)`` turns the raw measurement into what the residual
+compares against, at the predicted state (identity for most models; the ray-sphere model builds its
+3-D wrist pseudo-measurement here); ``gate`` is the chi-square threshold on the innovation above
+which an update is rejected (``inf``: never). Camera models also give ``reset_after`` and
+``reinitialize`` for re-acquisition (see ``estimator.kalman.step``). The same models serve the EKF,
+the UKF, the smoothers and the batch solver.
 """
 
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from . import so3
+from .arm import arc_distance, flexion_from_wrist
 from .camera import PinholeCamera, back_project, project
-from .geometry import TWO_POINTS, ray_sphere
-from .state import ArmState, ArmStateSpace
+from .geometry import TWO_POINTS, choose_candidate, ray_sphere
+from .state import FLEXION, FLEXION_RATE, ArmState, ArmStateSpace
 
-__all__ = ["ImuOrientation", "WristPixel", "RaySphereWrist", "LinearGaussian", "RangeBearing"]
+__all__ = [
+    "MeasurementModel",
+    "reacquire_flexion",
+    "ImuOrientation",
+    "WristPixel",
+    "RaySphereWrist",
+    "LinearGaussian",
+    "RangeBearing",
+]
 
 
 def _rz(angle):
     return so3.exp(jnp.stack([jnp.zeros_like(angle), jnp.zeros_like(angle), angle]))
 
 
-class ImuOrientation(eqx.Module):
+class MeasurementModel(eqx.Module):
+    """Base of the measurement models: the residual from ``predict`` and ``difference``."""
+
+    rotation_valued: ClassVar[bool] = False  # measurements are rotation matrices
+
+    def residual(self, space, x, z):
+        return self.difference(z, self.predict(space, x))
+
+    def difference(self, z, z_hat):
+        return z - z_hat
+
+
+class ImuOrientation(MeasurementModel):
     """The IMU's orientation (3x3, already mapped to S): ``h(x) = Rz(b) R``, residual
     ``Log(h(x)ᵀ z)`` (rad, 3-D), isotropic noise ``sigma`` (rad)."""
 
-    sigma: float = math.radians(1.5)
+    rotation_valued: ClassVar[bool] = True
+    sigma: float = math.radians(1.0)
     gate: float = math.inf
     dim: int = eqx.field(static=True, default=3)
 
     def prepare(self, space, x, P, z):
         return z, jnp.eye(3, dtype=P.dtype) * self.sigma**2, jnp.asarray(True)
 
-    def residual(self, space: ArmStateSpace, x: ArmState, z):
-        pred = _rz(space.heading(x)) @ x.R
-        return so3.boxminus(z, pred)
+    def predict(self, space: ArmStateSpace, x: ArmState):
+        return _rz(space.heading(x)) @ x.R
+
+    def difference(self, z, z_hat):
+        return so3.boxminus(z, z_hat)
 
 
-class WristPixel(eqx.Module):
+def reacquire_flexion(
+    space: ArmStateSpace,
+    camera: PinholeCamera,
+    x: ArmState,
+    P,
+    uv,
+    arc_tolerance: float = 0.05,
+    flexion_sigma: float = math.radians(10.0),
+    rate_sigma: float = 1.0,
+):
+    """Re-seed the flexion from one pixel by the paper's geometry: the ray-sphere candidate on the
+    flexion arc nearest the predicted wrist (the closest ray point if the ray misses). The flexion
+    rate is set to zero; both get fresh, uncorrelated variances (rad², (rad/s)²)."""
+    geom = space.geometry
+    origin, d = back_project(camera, uv)
+    rs = ray_sphere(origin, d, space.elbow(x), jnp.asarray(geom.forearm_length, P.dtype))
+    arc_n, arc_f = arc_distance(x.R, rs.near, geom), arc_distance(x.R, rs.far, geom)
+    ok_n = (arc_n <= arc_tolerance) & (rs.lam_near > 0)
+    ok_f = (arc_f <= arc_tolerance) & (rs.lam_far > 0)
+    w = choose_candidate(space.wrist(x), True, rs.near, rs.far, ok_n, ok_f, arc_n, arc_f)
+    w = jnp.where(rs.count == TWO_POINTS, w, rs.closest)
+    a, _ = flexion_from_wrist(x.R, w, geom)
+    a = jnp.clip(a, geom.flexion_min, geom.flexion_max)
+    v = x.v.at[FLEXION].set(a).at[FLEXION_RATE].set(0.0)
+    i, j = 3 + FLEXION, 3 + FLEXION_RATE  # tangent indices
+    keep = jnp.ones(P.shape[0], bool).at[i].set(False).at[j].set(False)
+    P = P * (keep[:, None] & keep[None, :])
+    P = P.at[i, i].set(flexion_sigma**2).at[j, j].set(rate_sigma**2)
+    return ArmState(x.R, v), P
+
+
+class WristPixel(MeasurementModel):
     """Tight coupling: the wrist projected through the calibrated, distorted camera (2-D, px)."""
 
     camera: PinholeCamera
-    sigma_px: float = 2.0
+    sigma_px: float = 1.5
     gate: float = math.inf
+    reset_after: int = eqx.field(static=True, default=3)
     dim: int = eqx.field(static=True, default=2)
 
     def prepare(self, space, x, P, z):
         return z, jnp.eye(2, dtype=P.dtype) * self.sigma_px**2, jnp.asarray(True)
 
-    def residual(self, space: ArmStateSpace, x: ArmState, z):
-        return z - project(self.camera, space.wrist(x))
+    def reinitialize(self, space, x, P, z):
+        return reacquire_flexion(space, self.camera, x, P, z)
+
+    def predict(self, space: ArmStateSpace, x: ArmState):
+        return project(self.camera, space.wrist(x))
 
 
-class RaySphereWrist(eqx.Module):
+class RaySphereWrist(MeasurementModel):
     """Loose coupling: the paper's geometry as a 3-D wrist pseudo-measurement (m).
 
     At the predicted state, the pixel's ray is intersected with the sphere of radius FL about the
@@ -71,11 +134,15 @@ class RaySphereWrist(eqx.Module):
     """
 
     camera: PinholeCamera
-    sigma_px: float = 2.0
+    sigma_px: float = 1.5
     epsilon: float = 0.03
     min_half_chord: float = 0.01
     gate: float = math.inf
+    reset_after: int = eqx.field(static=True, default=3)
     dim: int = eqx.field(static=True, default=3)
+
+    def reinitialize(self, space, x, P, z):
+        return reacquire_flexion(space, self.camera, x, P, z)
 
     def _candidates(self, uv, elbow, fl):
         origin, d = back_project(self.camera, uv)
@@ -102,11 +169,11 @@ class RaySphereWrist(eqx.Module):
         ok = two | (rs.distance <= fl + self.epsilon)
         return points[k], cov[k], ok
 
-    def residual(self, space: ArmStateSpace, x: ArmState, z):
-        return z - space.wrist(x)
+    def predict(self, space: ArmStateSpace, x: ArmState):
+        return space.wrist(x)
 
 
-class LinearGaussian(eqx.Module):
+class LinearGaussian(MeasurementModel):
     """``z = H x + noise`` on a Euclidean state: for reduction tests against the Kalman filter."""
 
     H: jax.Array
@@ -120,11 +187,11 @@ class LinearGaussian(eqx.Module):
     def prepare(self, space, x, P, z):
         return z, jnp.asarray(self.R, P.dtype), jnp.asarray(True)
 
-    def residual(self, space, x, z):
-        return z - self.H @ x
+    def predict(self, space, x):
+        return self.H @ x
 
 
-class RangeBearing(eqx.Module):
+class RangeBearing(MeasurementModel):
     """Range (m) and bearing (rad) of a 2-D position ``x[:2]`` seen from ``origin``: a small nonlinear
     Euclidean model for cross-checks against filterpy."""
 
@@ -134,7 +201,7 @@ class RangeBearing(eqx.Module):
     gate: float = math.inf
     dim: int = eqx.field(static=True, default=2)
 
-    def h(self, x):
+    def predict(self, space, x):
         d = x[:2] - self.origin
         return jnp.stack([jnp.linalg.norm(d), jnp.arctan2(d[1], d[0])])
 
@@ -145,6 +212,6 @@ class RangeBearing(eqx.Module):
             jnp.asarray(True),
         )
 
-    def residual(self, space, x, z):
-        r = z - self.h(x)
-        return r.at[1].set(jnp.arctan2(jnp.sin(r[1]), jnp.cos(r[1])))
+    def difference(self, z, z_hat):
+        r = z - z_hat
+        return r.at[1].set(jnp.arctan2(jnp.sin(r[1]), jnp.cos(r[1])))  # bearings wrap

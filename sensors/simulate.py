@@ -45,7 +45,17 @@ _exp = jax.jit(so3.exp)
 _boxminus = jax.jit(so3.boxminus)
 _interpolate = jax.jit(so3.interpolate)
 
+# What a real set-up adds on top of the sensor noise: a 2 deg sensor mounting error, 2 cm of
+# shoulder-girdle motion per 90 deg of elevation, and a camera pose calibrated to 0.5 deg / 1 cm.
+UNMODELLED_ERRORS = {
+    "mounting_error_deg": 2.0,
+    "shoulder_motion_m": 0.02,
+    "extrinsics_error_deg": 0.5,
+    "extrinsics_error_m": 0.01,
+}
+
 __all__ = [
+    "UNMODELLED_ERRORS",
     "EXERCISES",
     "SimulationConfig",
     "Simulation",
@@ -91,11 +101,14 @@ class SimulationConfig:
     heading_drift_deg_per_s: float = 0.1
     heading_random_walk_deg: float = 0.15  # per sqrt(s)
     soft_tissue_deg: float = 1.0
-    mounting_error_deg: float = 2.0  # the sensor's x axis is never exactly along the humerus
-    shoulder_motion_m: float = 0.02  # shoulder-girdle lift per 90 deg of arm elevation
-    extrinsics_error_deg: float = 0.5  # session.json's camera pose is a calibration, not the truth
-    extrinsics_error_m: float = 0.01
+    # Error sources the 4-DOF model does not represent, off by default (see UNMODELLED_ERRORS):
+    mounting_error_deg: float = 0.0  # the sensor's x axis is never exactly along the humerus
+    shoulder_motion_m: float = 0.0  # shoulder-girdle lift per 90 deg of arm elevation
+    extrinsics_error_deg: float = 0.0  # session.json's camera pose is a calibration, not the truth
+    extrinsics_error_m: float = 0.0
     pixel_noise_px: float = 1.5  # only for camera.csv written without video
+    outlier_fraction: float = 0.0  # camera.csv without video: frames off by outlier_px
+    outlier_px: tuple[float, float] = (20.0, 60.0)
     camera_position: tuple[float, float, float] = (1.9, -0.6, 0.1)
     camera_target: tuple[float, float, float] = (0.2, -0.15, -0.2)
     width: int = 640
@@ -325,6 +338,11 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
         meta["simulation"]["band_roi"] = roi
     else:
         noisy = wrist_px + rng.normal(size=wrist_px.shape) * cfg.pixel_noise_px
+        outliers = rng.random(len(noisy)) < cfg.outlier_fraction
+        angle = rng.uniform(0, 2 * np.pi, outliers.sum())
+        dist = rng.uniform(*cfg.outlier_px, outliers.sum())
+        noisy[outliers] += dist[:, None] * np.stack([np.cos(angle), np.sin(angle)], -1)
+        meta["simulation"]["outlier_frames"] = np.flatnonzero(outliers).tolist()
         noisy[~visible] = np.nan
         camera = camera_table(cam_t, noisy)
     session = Session(meta, imu, camera, truth)

@@ -3,11 +3,12 @@ import numpy as np
 import pytest
 
 from estimator import get_mode, prepare, replay
-from estimator.geometric import CASES, _choose, geometric_fusion
+from estimator.geometric import CASES, geometric_fusion
 from estimator.inputs import FusionInputs
 from models import so3
 from models.arm import ArmGeometry, forward_kinematics
 from models.camera import PinholeCamera, project
+from models.geometry import choose_candidate
 from sensors.simulate import look_at, simulate
 
 GEOM = ArmGeometry.from_degrees(0.30, 0.27)
@@ -67,7 +68,7 @@ def test_motion_smoothness_picks_the_branch_of_the_previous_frame():
     # The rule itself: with the previous wrist on the other branch, the other candidate is taken.
     near, far = _wrist(180 - a), _wrist(a)
     for prev, expected in ((_wrist(120.0), near), (_wrist(30.0), far)):
-        got = _choose(prev, True, near, far, True, True, 0.0, 0.0)
+        got = choose_candidate(prev, True, near, far, True, True, 0.0, 0.0)
         np.testing.assert_allclose(got, expected)
 
 

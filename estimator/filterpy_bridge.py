@@ -1,0 +1,83 @@
+"""The armtrack models as filterpy callables (``fx``, ``F``, ``Q``, ``hx``, ``HJacobian``, residuals).
+
+filterpy works on plain vectors. Euclidean systems map one to one. The arm state is offered as the
+vector ``[rotation vector of R (3), v]``: filterpy's additive update ``x + K y`` then acts on the
+rotation vector directly (not the error-state form of ``estimator.kalman``), which agrees with it to
+first order and is what a filterpy user can run. Jacobians come from ``jax.jacfwd``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from models import so3
+from models.state import ArmState, EuclideanSpace
+
+__all__ = ["FilterpyModel", "filterpy_callables", "arm_to_vector", "arm_from_vector"]
+
+
+@dataclass
+class FilterpyModel:
+    """Callables for ``filterpy.kalman.ExtendedKalmanFilter`` / ``UnscentedKalmanFilter``, for one
+    measurement model. All take and return numpy arrays."""
+
+    fx: Any  # fx(x, dt) -> x
+    F: Any  # F(x, dt) = ∂fx/∂x
+    Q: Any  # Q(dt)
+    hx: Any  # hx(x) -> z (vector form)
+    HJacobian: Any  # HJacobian(x) = ∂hx/∂x
+    R: np.ndarray
+    residual_z: Any  # residual_z(z, z_hat) on the measurement's manifold
+
+
+def arm_to_vector(x: ArmState) -> jax.Array:
+    return jnp.concatenate([so3.log(x.R), x.v])
+
+
+def arm_from_vector(x) -> ArmState:
+    return ArmState(so3.exp(x[:3]), x[3:])
+
+
+def _np(f):
+    f = jax.jit(f)
+    return lambda *a: np.asarray(f(*(jnp.asarray(v) for v in a)), float)
+
+
+def filterpy_callables(system, model, measurement_noise: np.ndarray) -> FilterpyModel:
+    """Callables for ``system`` (Euclidean or arm) and one of its measurement models.
+
+    Rotation-valued measurements (the IMU) appear to filterpy as rotation vectors; their residual is
+    the SO(3) difference ``Log(exp(b)ᵀ exp(a))``."""
+    space, process = system.space, system.process
+    arm = not isinstance(space, EuclideanSpace)
+    to_state = arm_from_vector if arm else (lambda x: x)
+    to_vec = arm_to_vector if arm else (lambda x: x)
+
+    def fx(x, dt):
+        return to_vec(process.predict(space, to_state(x), dt))
+
+    rotation_valued = model.rotation_valued
+
+    def hx(x):
+        z = model.predict(space, to_state(x))
+        return so3.log(z) if rotation_valued else z
+
+    def residual_z(a, b):
+        if rotation_valued:
+            return model.difference(so3.exp(a), so3.exp(b))
+        return model.difference(a, b)
+
+    return FilterpyModel(
+        _np(fx),
+        _np(jax.jacfwd(fx)),
+        _np(lambda dt: process.noise(space, dt)),
+        _np(hx),
+        _np(jax.jacfwd(hx)),
+        np.asarray(measurement_noise, float),
+        _np(residual_z),
+    )
