@@ -52,7 +52,7 @@ def filterpy_callables(system, model, measurement_noise: np.ndarray) -> Filterpy
     """Callables for ``system`` (Euclidean or arm) and one of its measurement models.
 
     Rotation-valued measurements (the IMU) appear to filterpy as rotation vectors; their residual is
-    the SO(3) difference ``Log(exp(b)ᵀ exp(a))``."""
+    the rotation-vector difference on the branch nearest the prediction."""
     space, process = system.space, system.process
     arm = not isinstance(space, EuclideanSpace)
     to_state = arm_from_vector if arm else (lambda x: x)
@@ -69,7 +69,11 @@ def filterpy_callables(system, model, measurement_noise: np.ndarray) -> Filterpy
 
     def residual_z(a, b):
         if rotation_valued:
-            return model.difference(so3.exp(a), so3.exp(b))
+            # Rotation vectors a and a - 2π â are the same rotation: take the one nearest b, so that
+            # the residual is in the coordinates HJacobian differentiates (plain rotation vectors).
+            n = jnp.linalg.norm(a)
+            alt = a - 2 * jnp.pi * a / jnp.where(n > 0, n, 1.0)
+            return jnp.where(jnp.linalg.norm(alt - b) < jnp.linalg.norm(a - b), alt, a) - b
         return model.difference(a, b)
 
     return FilterpyModel(

@@ -194,6 +194,7 @@ def step(filt, system: System, carry, event: Events):
     x, P, t_prev, streak = carry
     dt = jnp.maximum(event.t - t_prev, 0.0)
     x_pred, P_pred = filt.predict(system, x, P, dt)
+    x_pred = system.space.constrain(x_pred)  # a prediction may run past a limit too
 
     def branch(k):
         model = system.measurements[k]

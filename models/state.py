@@ -39,7 +39,7 @@ class ArmState(eqx.Module):
 class ArmStateSpace(eqx.Module):
     """The arm's state manifold SO(3) x R^k. ``heading_bias`` adds the IMU heading bias state.
 
-    Constraint (flexion limits): after every update the mean's flexion is projected onto
+    Constraint (flexion limits): after every prediction and update the mean's flexion is projected onto
     ``[flexion_min, flexion_max]`` (estimate projection); when the projection is active, a flexion
     rate pointing further out of the range is zeroed as well. The covariance is left as it is.
     """

@@ -81,7 +81,11 @@ def test_replay_on_a_session_this_project_did_not_write(tmp_path):
     "argv, needle",
     [
         (["replay", "{missing}", "--mode", "geometric"], "not a session folder"),
-        (["replay", "{sim}", "--mode", "kalman"], "unknown mode 'kalman'; available: geometric"),
+        (["replay", "{sim}", "--mode", "kalman"], "unknown mode 'kalman'; available: geometric, ekf, ukf"),
+        (
+            ["replay", "{sim}", "--mode", "geometric", "--camera-model", "pixel"],
+            "has no parameter 'camera_model'",
+        ),
         (["replay", "{sim}"], "the following arguments are required: --mode"),
         (["track", "{sim}"], "field 'video': missing"),
         (["track", "{sim}", "--roi", "1,2,3"], "expected X,Y,W,H"),
@@ -133,3 +137,16 @@ def test_demo_prints_the_table_and_writes_both_files(tmp_path, capsys):
     assert metrics["tracking"]["lost"] == 0 and metrics["tracking"]["median_px"] < 4.0
     assert (out / "comparison.png").stat().st_size > 20_000
     assert (out / "session" / "camera.csv").exists()
+
+
+@pytest.mark.parametrize("camera_model", ["pixel", "ray_sphere"])
+def test_replay_filter_modes_write_std_columns(sim_folder, tmp_path, camera_model):
+    est = tmp_path / "EST.csv"
+    argv = ["replay", str(sim_folder), "--mode", "ukf", "--camera-model", camera_model, "--out", str(est)]
+    assert main(argv + ["--metrics", str(tmp_path / "m.json")]) == 0
+    rows = _rows(est)
+    assert rows[0] == EST_COLUMNS + ["wrist_std", "elbow_std"]
+    std = np.array([[float(r[-2]), float(r[-1])] for r in rows[1:]])
+    assert np.all(std > 0) and np.all(std < 0.05)  # metres
+    m = json.loads((tmp_path / "m.json").read_text())
+    assert m["mode"] == "ukf" and m["camera_rejected"] >= 0

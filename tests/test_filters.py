@@ -1,0 +1,231 @@
+"""The ekf and ukf modes on simulated sessions: the filters issue's targets, measured."""
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from filterpy.kalman import ExtendedKalmanFilter
+
+from estimator import get_mode, prepare, replay
+from estimator.filterpy_bridge import arm_from_vector, arm_to_vector, filterpy_callables
+from estimator.filters import CAMERA, arm_system, initial_state, session_events
+from estimator.kalman import EKF, init, run_filter, step
+from models import so3
+from sensors.simulate import simulate
+
+EXERCISES = ("reach", "elbow_flexion", "abduction", "mixed")
+
+
+@pytest.fixture(scope="module")
+def sessions():
+    return {ex: simulate(seed=21, exercise=ex, video=False) for ex in EXERCISES}
+
+
+@pytest.fixture(scope="module")
+def runs(sessions):
+    out = {}
+    for ex, s in sessions.items():
+        for name, kw in (
+            ("geometric", {}),
+            ("ekf", {}),
+            ("ukf", {}),
+            ("ekf-rs", {"camera_model": "ray_sphere"}),
+        ):
+            out[ex, name] = replay(s.session, get_mode(name.split("-")[0], **kw))
+    return out
+
+
+def _wrist_truth(sim, t):
+    tr = sim.session.truth
+    return np.stack([np.interp(t, tr["t"], tr[f"wrist_{a}"]) for a in "xyz"], -1)
+
+
+@pytest.mark.parametrize("name", ["ekf", "ukf", "ekf-rs"])
+def test_accuracy_targets_on_default_sessions(runs, name):
+    """Wrist mean <= 2.5 cm, p95 <= 5 cm, elbow <= 1 cm; better than the paper's per-frame rule."""
+    for ex in EXERCISES:
+        m = runs[ex, name].metrics
+        assert m["wrist"]["mean_cm"] <= 2.5, ex
+        assert m["wrist"]["p95_cm"] <= 5.0, ex
+        assert m["elbow"]["mean_cm"] <= 1.0, ex
+        assert m["flexion_limit_violations"] == 0, ex
+    mean = lambda n: np.mean([runs[ex, n].metrics["wrist"]["mean_cm"] for ex in EXERCISES])  # noqa: E731
+    assert mean(name) < 0.85 * mean("geometric")
+
+
+@pytest.mark.parametrize("name", ["ekf", "ukf"])
+def test_covariance_is_consistent(sessions, runs, name):
+    """NEES of the wrist and NIS of the camera, per degree of freedom, within a factor of two of 1."""
+    for ex in EXERCISES:
+        r = runs[ex, name].result
+        e = np.asarray(r.wrist) - _wrist_truth(sessions[ex], np.asarray(r.t))
+        C = np.asarray(r.wrist_cov)
+        nees = np.mean(np.einsum("ki,kij,kj->k", e, np.linalg.inv(C), e)) / 3
+        nis = runs[ex, name].metrics["camera_mean_nis"] / 2
+        assert 0.5 <= nees <= 2.0, (ex, nees)
+        assert 0.5 <= nis <= 2.0, (ex, nis)
+        np.testing.assert_allclose(np.asarray(r.wrist_std) ** 2, np.trace(C, axis1=1, axis2=2), rtol=1e-9)
+
+
+def test_branch_ambiguity_resolved_when_the_camera_looks_along_the_forearm_plane():
+    """Abduction towards a camera at the subject's side: the per-frame rule flips branch; the
+    filters do not (p95 bounded)."""
+    p95 = {"geometric": [], "ekf": [], "ukf": []}
+    for seed in range(2):
+        sim = simulate(
+            seed=seed,
+            exercise="abduction",
+            video=False,
+            camera_position=(0.3, -2.0, 0.0),
+            camera_target=(0.1, -0.3, -0.2),
+        )
+        for name in p95:
+            m = replay(sim.session, name).metrics
+            p95[name].append(m["wrist"]["p95_cm"])
+            if name != "geometric":
+                assert m["wrist"]["max_cm"] < 8.0
+    assert min(p95["geometric"]) > 5.0  # the paper's rule locks onto the wrong branch at times
+    assert max(p95["ekf"]) < 2.5 and max(p95["ukf"]) < 2.5
+
+
+def _occlude(sim, start, seconds=1.0):
+    cam = sim.session.camera
+    t = cam["t"]
+    lost = (t >= start) & (t < start + seconds)
+    cam.data["u"] = np.where(lost, np.nan, cam["u"])
+    cam.data["v"] = np.where(lost, np.nan, cam["v"])
+    return lost
+
+
+@pytest.mark.parametrize("name", ["ekf", "ukf"])
+def test_one_second_occlusion(name):
+    """During a 1 s camera loss the wrist error is bounded by how far the unseen forearm moved
+    (FL |Δα|, the IMU on the upper arm cannot see the elbow) and stays under 8 cm when the elbow
+    moved less than 15 deg; within 0.5 s of the band's return the error is back to normal."""
+    checked_small = 0
+    for ex, start in (("abduction", 8.0), ("reach", 8.0), ("elbow_flexion", 11.0), ("mixed", 14.5)):
+        sim = simulate(seed=2, exercise=ex, video=False)
+        lost = _occlude(sim, start)
+        r = replay(sim.session, name)
+        t = np.asarray(r.result.t)
+        err = np.linalg.norm(np.asarray(r.result.wrist) - _wrist_truth(sim, t), axis=1) * 100
+        flex = np.interp(t, sim.imu_t, sim.flexion_true)
+        k0 = np.flatnonzero(lost)[0] - 1  # last frame seen
+        moved = np.abs(flex[lost] - flex[k0])
+        assert err[lost].max() <= 100 * 0.27 * moved.max() + 5.0, ex
+        if moved.max() < np.radians(15):
+            assert err[lost].max() < 8.0, ex
+            checked_small += 1
+        back = (t >= start + 1.5) & (t < start + 3.0)
+        assert err[back].max() < 3.0, ex
+    assert checked_small >= 1
+
+
+def test_outliers_are_gated():
+    """2 % of frames tens of pixels off: the gate keeps the mean error within 20 % of the clean run."""
+    for ex in ("reach", "elbow_flexion"):
+        clean = replay(simulate(seed=3, exercise=ex, video=False).session, "ekf").metrics
+        sim = simulate(seed=3, exercise=ex, video=False, outlier_fraction=0.02)
+        noisy = replay(sim.session, "ekf").metrics
+        ungated = replay(sim.session, get_mode("ekf", gate_probability=1.0)).metrics
+        n_out = len(sim.session.meta["simulation"]["outlier_frames"])
+        assert n_out >= 6
+        assert noisy["wrist"]["mean_cm"] <= 1.2 * clean["wrist"]["mean_cm"]
+        assert noisy["camera_rejected"] >= 0.8 * n_out
+        assert ungated["wrist"]["mean_cm"] > noisy["wrist"]["mean_cm"]
+
+
+def test_flexion_never_leaves_the_limits(sessions):
+    """With limits narrower than the motion, every estimate stays on the arc."""
+    sim = sessions["elbow_flexion"]
+    sim.session.meta["subject"]["elbow_flexion_limits_deg"] = [40.0, 100.0]
+    try:
+        for name in ("ekf", "ukf"):
+            r = replay(sim.session, name)
+            flex = np.degrees(np.asarray(r.result.flexion))
+            assert flex.min() >= 40.0 - 1e-6 and flex.max() <= 100.0 + 1e-6
+            assert r.metrics["flexion_limit_violations"] == 0
+        assert replay(sim.session, "geometric").metrics["flexion_limit_violations"] > 50
+    finally:
+        sim.session.meta["subject"]["elbow_flexion_limits_deg"] = [0.0, 149.75]
+
+
+def test_heading_bias_state_lets_vision_correct_inertial_drift():
+    sim = simulate(seed=0, exercise="reach", video=False, heading_drift_deg_per_s=1.0)
+    with_bias = replay(sim.session, "ekf").metrics
+    without = replay(sim.session, get_mode("ekf", heading_bias=False)).metrics
+    geometric = replay(sim.session, "geometric").metrics
+    assert with_bias["elbow"]["mean_cm"] < 1.0 < 2.0 < without["elbow"]["mean_cm"]
+    assert geometric["elbow"]["mean_cm"] > 2.0  # the drift itself: ~20 deg over the session
+
+
+@pytest.fixture(scope="module")
+def short_session():
+    return simulate(seconds=4.0, seed=6, exercise="mixed", video=False).session
+
+
+def test_online_step_reproduces_the_batch_filter(short_session):
+    inputs = prepare(short_session)
+    mode = get_mode("ekf")
+    system = arm_system(inputs, mode)
+    events, _ = session_events(inputs)
+    x0, P0, t0 = initial_state(inputs, system, mode)
+    res = run_filter(EKF(), system, events, x0, P0, t0)
+    online = eqx.filter_jit(lambda c, e: step(EKF(), system, c, e))
+    carry = init(x0, P0, t0)
+    for k in range(0, events.t.shape[0]):
+        carry, _ = online(carry, events[k])
+        if k % 50 == 0:
+            np.testing.assert_allclose(carry[0].R, res.filtered_means.R[k], atol=1e-10)
+            np.testing.assert_allclose(carry[1], res.filtered_covariances[k], atol=1e-12)
+    assert online._cached._cache_size() == 1  # compiled once, not per call
+
+
+def test_filterpy_ekf_on_the_arm_model_follows_the_same_trajectory(short_session):
+    """filterpy's ExtendedKalmanFilter with the bridge's callables (additive rotation-vector
+    update) against the error-state JAX EKF on the same models and data."""
+    inputs = prepare(short_session)
+    mode = get_mode("ekf", heading_bias=False, gate_probability=1.0)
+    system = arm_system(inputs, mode)
+    events, cam_index = session_events(inputs)
+    x0, P0, t0 = initial_state(inputs, system, mode)
+    ours = run_filter(EKF(), system, events, x0, P0, t0)
+    imu_model, cam_model = system.measurements
+    fp_imu = filterpy_callables(system, imu_model, np.eye(3) * imu_model.sigma**2)
+    fp_cam = filterpy_callables(system, cam_model, np.eye(2) * cam_model.sigma_px**2)
+    ekf = ExtendedKalmanFilter(8, 2)
+    ekf.x, ekf.P = np.asarray(arm_to_vector(x0)), np.asarray(P0)
+    t_prev = float(t0)
+    kinds, ts = np.asarray(events.kind), np.asarray(events.t)
+    z_imu, z_cam = (np.asarray(z) for z in events.z)
+    wrists = []
+    for k in range(len(ts)):
+        dt = ts[k] - t_prev
+        ekf.F, ekf.Q = fp_imu.F(ekf.x, dt), fp_imu.Q(dt)
+        ekf.x = fp_imu.fx(ekf.x, dt)
+        ekf.P = ekf.F @ ekf.P @ ekf.F.T + ekf.Q
+        if kinds[k] == CAMERA:
+            ekf.update(z_cam[k], fp_cam.HJacobian, fp_cam.hx, R=fp_cam.R)
+            wrists.append(np.asarray(system.space.wrist(arm_from_vector(jnp.asarray(ekf.x)))))
+        else:
+            z = np.asarray(so3.log(z_imu[k]))
+            ekf.update(z, fp_imu.HJacobian, fp_imu.hx, R=fp_imu.R, residual=fp_imu.residual_z)
+        t_prev = ts[k]
+    means = ours.filtered_means
+    ours_wrist = np.stack(
+        [np.asarray(system.space.wrist(type(means)(means.R[i], means.v[i]))) for i in cam_index]
+    )
+    diff = np.linalg.norm(np.array(wrists) - ours_wrist, axis=1)
+    # Additive rotation-vector updates vs error-state ones: the same trajectory to a few mm, against
+    # wrist errors of ~6 mm on this session.
+    assert np.median(diff) < 1e-3 and diff.max() < 5e-3
+
+
+def test_float32_agrees_with_float64(sessions):
+    s = sessions["reach"].session
+    mode = get_mode("ekf")
+    r64 = mode.run(prepare(s, jnp.float64))
+    r32 = mode.run(prepare(s, jnp.float32))
+    assert r32.wrist.dtype == jnp.float32
+    diff = np.linalg.norm(np.asarray(r32.wrist, float) - np.asarray(r64.wrist), axis=1)
+    assert np.median(diff) < 5e-4 and diff.max() < 5e-3
