@@ -1,0 +1,35 @@
+"""Every fusion mode on every exercise over several seeds: mean elbow and wrist errors (cm).
+
+    python examples/evaluate_modes.py [--seeds 3] [--unmodelled-errors] [--camera-model ray_sphere]
+
+Sessions are simulated without video (camera pixels = projected wrist + 1.5 px noise), 20 s each.
+"""
+
+import argparse
+import time
+
+import numpy as np
+
+from estimator import available_modes, get_mode, replay
+from sensors.simulate import EXERCISES, UNMODELLED_ERRORS, simulate
+
+parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+parser.add_argument("--seeds", type=int, default=3)
+parser.add_argument("--unmodelled-errors", action="store_true")
+parser.add_argument("--camera-model", default=None, help="pixel or ray_sphere (filter modes)")
+args = parser.parse_args()
+extra = UNMODELLED_ERRORS if args.unmodelled_errors else {}
+
+print(f"{'exercise':<14}{'mode':<11}{'elbow mean':>11}{'wrist mean':>11}{'wrist p95':>10}{'s/session':>10}")
+for exercise in EXERCISES:
+    for name in available_modes():
+        params = {"camera_model": args.camera_model} if args.camera_model and name != "geometric" else {}
+        rows, times = [], []
+        for seed in range(args.seeds):
+            sim = simulate(seed=seed, exercise=exercise, video=False, **extra)
+            start = time.perf_counter()
+            m = replay(sim.session, get_mode(name, **params)).metrics
+            times.append(time.perf_counter() - start)
+            rows.append((m["elbow"]["mean_cm"], m["wrist"]["mean_cm"], m["wrist"]["p95_cm"]))
+        e, w, p = np.mean(rows, axis=0)
+        print(f"{exercise:<14}{name:<11}{e:>11.2f}{w:>11.2f}{p:>10.2f}{np.median(times):>10.2f}")
