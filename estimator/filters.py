@@ -30,6 +30,7 @@ from .inputs import FusionInputs
 from .kalman import EKF, UKF, Events, FilterResult, MerweScaledSigmaPoints, System, run_filter
 from .modes import FusionMode, register_mode
 from .results import FusionResult
+from .smoother import SmootherResult, rts_smoother
 
 __all__ = [
     "ArmFilterMode",
@@ -137,15 +138,19 @@ class ArmFilterMode(FusionMode):
     def filter_algorithm(self):
         """The filter object (``EKF()`` or ``UKF(points)``)."""
 
-    def filter(self, inputs: FusionInputs) -> tuple[System, FilterResult, np.ndarray]:
+    def filter(self, inputs: FusionInputs) -> tuple[System, Events, FilterResult, np.ndarray]:
+        """Run the filter over the session: ``(system, events, result, camera event indices)``."""
         system = arm_system(inputs, self)
         events, cam_index = session_events(inputs)
         x0, P0, t0 = initial_state(inputs, system, self)
-        return system, run_filter(self.filter_algorithm(), system, events, x0, P0, t0), cam_index
+        return system, events, run_filter(self.filter_algorithm(), system, events, x0, P0, t0), cam_index
 
     def run(self, inputs: FusionInputs) -> FusionResult:
-        system, res, cam_index = self.filter(inputs)
-        return camera_frame_result(system, res, cam_index, inputs.cam_t, self._diagnostics(res, cam_index))
+        system, _, res, cam_index = self.filter(inputs)
+        diagnostics = self._diagnostics(res, cam_index)
+        return camera_frame_result(
+            system, res.filtered_means, res.filtered_covariances, cam_index, inputs.cam_t, diagnostics
+        )
 
     def _diagnostics(self, res: FilterResult, cam_index) -> dict:
         nis = np.asarray(res.nis)[cam_index]
@@ -168,11 +173,11 @@ def _positions_and_covariances(space: ArmStateSpace, means, covs):
     return jax.vmap(one)(means, covs)
 
 
-def camera_frame_result(system: System, res: FilterResult, cam_index, cam_t, diagnostics) -> FusionResult:
-    """The filter's posterior at the camera frame times, as a :class:`FusionResult`."""
+def camera_frame_result(system: System, means, covs, cam_index, cam_t, diagnostics) -> FusionResult:
+    """A posterior (filtered or smoothed, one row per event) at the camera frame times."""
     idx = jnp.asarray(cam_index)
-    means = jax.tree_util.tree_map(lambda a: a[idx], res.filtered_means)
-    covs = res.filtered_covariances[idx]
+    means = jax.tree_util.tree_map(lambda a: a[idx], means)
+    covs = covs[idx]
     elbow, wrist, elbow_cov, wrist_cov = _positions_and_covariances(system.space, means, covs)
     std = lambda c: jnp.sqrt(jnp.trace(c, axis1=1, axis2=2))  # noqa: E731
     return FusionResult(
@@ -212,3 +217,32 @@ class UKFMode(ArmFilterMode):
 
     def filter_algorithm(self):
         return UKF(MerweScaledSigmaPoints(self.sigma_alpha, self.sigma_beta, self.sigma_kappa))
+
+
+@register_mode
+@dataclass(frozen=True)
+class RTSMode(ArmFilterMode):
+    """The filter followed by a Rauch-Tung-Striebel smoother (offline): extended by default,
+    unscented with ``unscented=True``."""
+
+    name: ClassVar[str] = "rts"
+    unscented: bool = False
+    sigma_alpha: float = 0.5
+    sigma_beta: float = 2.0
+    sigma_kappa: float = 0.0
+
+    def filter_algorithm(self):
+        if self.unscented:
+            return UKF(MerweScaledSigmaPoints(self.sigma_alpha, self.sigma_beta, self.sigma_kappa))
+        return EKF()
+
+    def smooth(self, inputs: FusionInputs) -> tuple[System, Events, FilterResult, SmootherResult, np.ndarray]:
+        system, events, res, cam_index = self.filter(inputs)
+        return system, events, res, rts_smoother(self.filter_algorithm(), system, events, res), cam_index
+
+    def run(self, inputs: FusionInputs) -> FusionResult:
+        system, _, res, sm, cam_index = self.smooth(inputs)
+        diagnostics = self._diagnostics(res, cam_index)
+        return camera_frame_result(
+            system, sm.smoothed_means, sm.smoothed_covariances, cam_index, inputs.cam_t, diagnostics
+        )

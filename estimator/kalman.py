@@ -105,6 +105,15 @@ class EKF(eqx.Module):
         )
         return x_pred, _sym(F @ P @ F.T + process.noise(space, dt))
 
+    def smoother_gain(self, system: System, x, P, x_pred, P_pred, dt):
+        """RTS gain ``G = P Fᵀ P_pred⁻¹`` of the step from ``(x, P)`` to the prediction ``x_pred``."""
+        space, process = system.space, system.process
+        zero = jnp.zeros(space.dim, P.dtype)
+        F = jax.jacfwd(lambda d: space.boxminus(process.predict(space, space.boxplus(x, d), dt), x_pred))(
+            zero
+        )
+        return jnp.linalg.solve(P_pred, F @ P).T
+
     def update(self, system: System, model, x, P, z):
         space = system.space
         z_eff, Rm, ok = model.prepare(space, x, P, z)
@@ -138,6 +147,16 @@ class UKF(eqx.Module):
         x_pred = space.boxplus(ref, e_mean)
         dev = e - e_mean
         return x_pred, _sym((wc[:, None] * dev).T @ dev + process.noise(space, dt))
+
+    def smoother_gain(self, system: System, x, P, x_pred, P_pred, dt):
+        """Unscented RTS gain ``G = C P_pred⁻¹``, C the sigma-point cross-covariance of the step."""
+        space, process = system.space, system.process
+        wm, wc = self.points.weights(space.dim, P.dtype)
+        offsets, chi = self._sigmas(space, x, P)
+        ys = jax.vmap(lambda c: process.predict(space, c, dt))(chi)
+        e = jax.vmap(lambda y: space.boxminus(y, x_pred))(ys)
+        C = (wc[:, None] * offsets).T @ (e - wm @ e)
+        return jnp.linalg.solve(P_pred, C.T).T
 
     def update(self, system: System, model, x, P, z):
         space = system.space

@@ -81,7 +81,10 @@ def test_replay_on_a_session_this_project_did_not_write(tmp_path):
     "argv, needle",
     [
         (["replay", "{missing}", "--mode", "geometric"], "not a session folder"),
-        (["replay", "{sim}", "--mode", "kalman"], "unknown mode 'kalman'; available: geometric, ekf, ukf"),
+        (
+            ["replay", "{sim}", "--mode", "kalman"],
+            "unknown mode 'kalman'; available: geometric, ekf, ukf, rts",
+        ),
         (
             ["replay", "{sim}", "--mode", "geometric", "--camera-model", "pixel"],
             "has no parameter 'camera_model'",

@@ -25,12 +25,9 @@ def sessions():
 def runs(sessions):
     out = {}
     for ex, s in sessions.items():
-        for name, kw in (
-            ("geometric", {}),
-            ("ekf", {}),
-            ("ukf", {}),
-            ("ekf-rs", {"camera_model": "ray_sphere"}),
-        ):
+        modes = (("geometric", {}), ("ekf", {}), ("ukf", {}), ("ekf-rs", {"camera_model": "ray_sphere"}))
+        modes += (("rts", {}), ("rts-u", {"unscented": True}))
+        for name, kw in modes:
             out[ex, name] = replay(s.session, get_mode(name.split("-")[0], **kw))
     return out
 
@@ -51,6 +48,18 @@ def test_accuracy_targets_on_default_sessions(runs, name):
         assert m["flexion_limit_violations"] == 0, ex
     mean = lambda n: np.mean([runs[ex, n].metrics["wrist"]["mean_cm"] for ex in EXERCISES])  # noqa: E731
     assert mean(name) < 0.85 * mean("geometric")
+
+
+@pytest.mark.parametrize("name", ["rts", "rts-u"])
+def test_smoother_targets(runs, name):
+    """rts: wrist mean <= 1.8 cm and p95 <= 4 cm, better than the filter it smooths."""
+    for ex in EXERCISES:
+        m, f = runs[ex, name].metrics, runs[ex, "ekf"].metrics
+        assert m["wrist"]["mean_cm"] <= 1.8 and m["wrist"]["p95_cm"] <= 4.0, ex
+        assert m["wrist"]["mean_cm"] < 0.9 * f["wrist"]["mean_cm"], ex
+        assert m["flexion_limit_violations"] == 0, ex
+        r, rf = runs[ex, name].result, runs[ex, "ekf"].result
+        assert np.all(np.asarray(r.wrist_std) <= np.asarray(rf.wrist_std) + 1e-9)  # smoothing shrinks
 
 
 @pytest.mark.parametrize("name", ["ekf", "ukf"])

@@ -146,3 +146,32 @@ def test_gate_rejects_outliers_and_counts_them(data):
     clean = run_filter(EKF(), system, _events(t, pos), jnp.asarray(X0), jnp.asarray(P0), 0.0)
     err = np.abs(np.asarray(res.filtered_means)[-1] - np.asarray(clean.filtered_means)[-1])
     assert err.max() < 0.1
+
+
+def _smoother_reference(t, means, covs):
+    """Textbook RTS on the Kalman filter's output (numpy), with filterpy's rts_smoother too."""
+    from filterpy.kalman import rts_smoother as fp_rts
+
+    dts = np.diff(t)
+    Fs = [np.kron(np.array([[1, dt], [0, 1]]), np.eye(2)) for dt in dts] + [np.eye(4)]
+    Qs = [np.asarray(PROCESS.noise(SPACE, dt)) for dt in dts] + [np.zeros((4, 4))]
+    return fp_rts(np.asarray(means), np.asarray(covs), Fs, Qs)
+
+
+@pytest.mark.parametrize("filt", [EKF(), UKF()])
+def test_rts_reduces_to_the_kalman_smoother_and_agrees_with_filterpy(data, filt):
+    from estimator.smoother import rts_smoother
+
+    t, pos, _ = data
+    H, R = np.eye(2, 4), np.eye(2) * 0.01
+    system = System(SPACE, PROCESS, (LinearGaussian(jnp.asarray(H), jnp.asarray(R)),))
+    events = _events(t, pos)
+    res = run_filter(filt, system, events, jnp.asarray(X0), jnp.asarray(P0), 0.0)
+    sm = rts_smoother(filt, system, events, res)
+    means, covs, _ = _kalman_reference(t, pos, H, R)
+    xs, Ps, K, _ = _smoother_reference(t, means, covs)
+    np.testing.assert_allclose(sm.smoothed_means, xs, atol=1e-9)
+    np.testing.assert_allclose(sm.smoothed_covariances, Ps, atol=1e-9)
+    np.testing.assert_allclose(sm.smoothed_cross_covariances, K[:-1] @ Ps[1:], atol=1e-9)
+    # Smoothing never increases the uncertainty.
+    assert np.all(np.trace(Ps, axis1=1, axis2=2) <= np.trace(covs, axis1=1, axis2=2) + 1e-12)
