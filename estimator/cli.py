@@ -7,12 +7,15 @@ internal error. Modes are looked up in the registry, so a new mode needs no chan
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
 import time
 import traceback
 from pathlib import Path
+
+import numpy as np
 
 __all__ = ["main"]
 
@@ -48,6 +51,35 @@ def _sim_overrides(args) -> dict:
     return dict(UNMODELLED_ERRORS) if args.unmodelled_errors else {}
 
 
+def _param_range(text: str) -> tuple[str, list[float]]:
+    name, sep, values = text.partition("=")
+    try:
+        parsed = [float(v) for v in values.split(",")] if sep else []
+    except ValueError:
+        parsed = []
+    if not name or not parsed:
+        raise argparse.ArgumentTypeError(f"expected NAME=V1,V2,... with numbers, got {text!r}")
+    return name.strip(), parsed
+
+
+def _load_params(path: Path | None) -> dict:
+    """Mode parameters from a JSON object; a file written by `armtrack tune` keeps them in 'params'."""
+    from sensors.session import SessionError
+
+    if path is None:
+        return {}
+    try:
+        obj = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SessionError(f"{path}: file not found") from None
+    except json.JSONDecodeError as exc:
+        raise SessionError(f"{path}:{exc.lineno}: invalid JSON ({exc.msg})") from None
+    obj = obj.get("params", obj) if isinstance(obj, dict) else obj
+    if not isinstance(obj, dict) or not all(isinstance(v, int | float | str | bool) for v in obj.values()):
+        raise SessionError(f"{path}: expected a JSON object of parameter names to values")
+    return obj
+
+
 def _build_parser() -> argparse.ArgumentParser:
     from estimator.modes import available_modes
 
@@ -62,6 +94,7 @@ def _build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--exercise", default="reach")
     d.add_argument("--unmodelled-errors", action="store_true", help=_UNMODELLED_HELP)
+    d.add_argument("--params", type=Path, help="parameters for the filter modes from a JSON file")
 
     s = sub.add_parser("simulate", help="write a synthetic session folder")
     s.add_argument("out_dir", type=Path)
@@ -86,6 +119,33 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--camera-model", choices=("pixel", "ray_sphere"), help="camera measurement model of a filter mode"
     )
+    r.add_argument("--params", type=Path, help="mode parameters from a JSON file (e.g. from `armtrack tune`)")
+
+    w = sub.add_parser("sweep", help="one mode over many sessions and parameter settings (batched)")
+    w.add_argument("sessions", type=Path, nargs="+")
+    w.add_argument("--mode", required=True)
+    w.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        type=_param_range,
+        metavar="NAME=V1,V2,...",
+        help="a parameter and its values; several --param give their product",
+    )
+    w.add_argument("--params", type=Path, help="base mode parameters from a JSON file")
+    w.add_argument(
+        "--out", type=Path, default=Path("sweep"), help="writes OUT.csv and OUT.json (default: sweep)"
+    )
+
+    u = sub.add_parser("tune", help="learn a filter's noise parameters by maximum likelihood")
+    u.add_argument("sessions", type=Path, nargs="+")
+    u.add_argument("--mode", default="ekf")
+    u.add_argument("--out", type=Path, required=True, help="params JSON to write (for --params)")
+    u.add_argument(
+        "--names", default="imu_noise_deg,pixel_noise_px,q_rotation,q_flexion", help="parameters to learn"
+    )
+    u.add_argument("--params", type=Path, help="starting parameters from a JSON file")
+    u.add_argument("--max-steps", type=int, default=60)
     return p
 
 
@@ -154,7 +214,9 @@ def _cmd_replay(args) -> int:
     from estimator.replay import replay
     from sensors.session import read_session
 
-    params = {"camera_model": args.camera_model} if args.camera_model else {}
+    params = _load_params(args.params)
+    if args.camera_model:
+        params["camera_model"] = args.camera_model
     mode = get_mode(args.mode, **params)
     session = read_session(args.session)
     rep = replay(session, mode)
@@ -207,8 +269,10 @@ def _cmd_demo(args) -> int:
     )
     session = read_session(folder)
     results, rows = {}, []
+    params = _load_params(args.params)
     for name in available_modes():
-        mode = get_mode(name)
+        accepted = {f.name for f in dataclasses.fields(get_mode(name))}
+        mode = get_mode(name, **{k: v for k, v in params.items() if k in accepted})
         rep = replay(session, mode)
         write_estimates(out / f"est_{name}.csv", rep.result, mode.probabilistic)
         results[name] = rep.result
@@ -228,7 +292,97 @@ def _cmd_demo(args) -> int:
     return 0
 
 
-_COMMANDS = {"demo": _cmd_demo, "simulate": _cmd_simulate, "track": _cmd_track, "replay": _cmd_replay}
+def _cmd_sweep(args) -> int:
+    from tqdm import tqdm
+
+    from estimator.many import parameter_grid, replay_many
+    from estimator.modes import ModeParameterError, get_mode
+    from sensors.session import Table, read_session, write_table
+
+    mode = get_mode(args.mode, **_load_params(args.params))
+    names = [n for n, _ in args.param]
+    if len(set(names)) != len(names):
+        raise ModeParameterError("each --param name may be given once")
+    grid = parameter_grid(dict(args.param)) if args.param else [{}]
+    for setting in grid[:1]:
+        get_mode(args.mode, **{**_load_params(args.params), **setting})  # clear error on a bad name
+    sessions = [read_session(p) for p in args.sessions]
+    with tqdm(total=len(sessions) * len(grid), desc=f"sweep {mode.name}", unit="run", disable=None) as bar:
+        results = replay_many(sessions, mode, grid, progress=lambda done, total: bar.update(done - bar.n))
+    rows = []
+    for path, per_setting in zip(args.sessions, results, strict=True):
+        for rep in per_setting:
+            m = rep.metrics
+            row = {"session": str(path), **m["params"]}
+            for joint in ("elbow", "wrist"):
+                for key in ("mean_cm", "p95_cm", "max_cm"):
+                    row[f"{joint}_{key}"] = m.get(joint, {}).get(key)
+            row["frames"] = m["frames"]
+            row["camera_rejected"] = m.get("camera_rejected")
+            row["log_likelihood"] = m.get("log_likelihood")
+            rows.append(row)
+    columns = list(rows[0])
+    numeric = {c: np.array([np.nan if r[c] is None else float(r[c]) for r in rows]) for c in columns[1:]}
+    table = Table(numeric, {"session": [r["session"] for r in rows]}, columns)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    csv_path, json_path = args.out.with_suffix(".csv"), args.out.with_suffix(".json")
+    write_table(csv_path, table)
+    _write_json(json_path, {"mode": mode.name, "rows": rows})
+    head = (
+        f"{'session':<28}"
+        + "".join(f"{n:>16}" for n in names)
+        + f"{'elbow mean':>12}{'wrist mean':>12}{'wrist p95':>11}"
+    )
+    print(head)
+    for r in rows:
+        cells = "".join(f"{r[n]:>16g}" for n in names)
+        fmt = lambda v: f"{v:.2f}" if v is not None else "-"  # noqa: E731
+        print(
+            f"{Path(r['session']).name[:27]:<28}{cells}{fmt(r['elbow_mean_cm']):>12}{fmt(r['wrist_mean_cm']):>12}"
+            f"{fmt(r['wrist_p95_cm']):>11}"
+        )
+    print(f"wrote {csv_path} and {json_path}")
+    return 0
+
+
+def _cmd_tune(args) -> int:
+    from estimator.modes import get_mode
+    from estimator.tune import tune
+    from sensors.session import read_session
+
+    mode = get_mode(args.mode, **_load_params(args.params))
+    sessions = [read_session(p) for p in args.sessions]
+    names = [n.strip() for n in args.names.split(",") if n.strip()]
+    print(f"tuning {', '.join(names)} of {mode.name} on {len(sessions)} session(s)...")
+    start = time.perf_counter()
+    res = tune(sessions, mode, names, max_steps=args.max_steps)
+    out = {
+        "mode": mode.name,
+        "params": res.params,
+        "initial": res.initial,
+        "log_likelihood_per_event": res.log_likelihood_per_event,
+        "initial_log_likelihood_per_event": res.initial_log_likelihood_per_event,
+        "converged": res.converged,
+        "message": res.message,
+        "steps": res.steps,
+        "sessions": [str(p) for p in args.sessions],
+    }
+    _write_json(args.out, out)
+    for name in names:
+        print(f"  {name:<16} {res.initial[name]:>10.4g} -> {res.params[name]:.4g}")
+    status = "converged" if res.converged else f"NOT converged ({res.message})"
+    print(f"{status} after {res.steps} steps in {time.perf_counter() - start:.1f} s; wrote {args.out}")
+    return 0 if res.converged else 1
+
+
+_COMMANDS = {
+    "demo": _cmd_demo,
+    "simulate": _cmd_simulate,
+    "track": _cmd_track,
+    "replay": _cmd_replay,
+    "sweep": _cmd_sweep,
+    "tune": _cmd_tune,
+}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -92,7 +92,8 @@ class Table:
         return name in self.data
 
     def __len__(self) -> int:
-        return len(self.data["t"])
+        cols = self.data or self.extra
+        return len(cols["t"]) if "t" in cols else len(next(iter(cols.values()), []))
 
     def stack(self, *names: str) -> np.ndarray:
         """Columns side by side, shape ``(rows, len(names))``."""

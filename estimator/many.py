@@ -1,0 +1,155 @@
+"""Batched replays: one mode over many sessions and many parameter settings with ``jax.vmap``.
+
+Sessions of different lengths are padded to a common length with masked events (a padded event has
+``dt = 0`` and no valid measurement, so it changes nothing) and the results are unpadded again. A grid
+of settings is the product of sessions and settings; each job's models carry its own values, so the
+whole grid runs as one vectorised computation (in chunks, for a progress bar and bounded memory).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import time
+from collections.abc import Mapping, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sensors.session import Session
+
+from .filters import ArmFilterMode, RTSMode, arm_system, camera_frame_result, initial_state, session_events
+from .inputs import FusionInputs, prepare
+from .kalman import Events, run_filter
+from .metrics import compute_metrics
+from .modes import FusionMode, ModeParameterError, get_mode
+from .replay import Replay
+from .smoother import rts_smoother
+
+__all__ = ["replay_many", "parameter_grid"]
+
+
+def parameter_grid(ranges: Mapping[str, Sequence[float]]) -> list[dict]:
+    """All combinations of the given parameter values, e.g. ``{"imu_noise_deg": [0.5, 1, 2]}``."""
+    names = list(ranges)
+    return [dict(zip(names, combo, strict=True)) for combo in itertools.product(*(ranges[n] for n in names))]
+
+
+def _stack(trees):
+    try:
+        return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
+    except ValueError as exc:
+        raise ModeParameterError(
+            "these sessions or settings change the model's structure (e.g. image size, heading_bias) "
+            f"and cannot be batched together: {exc}"
+        ) from None
+
+
+def _pad_events(events: Events, n: int) -> Events:
+    pad = n - events.t.shape[0]
+    if pad == 0:
+        return events
+
+    def extend(a, fill_last=True):
+        return jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])
+
+    return Events(
+        extend(events.t),
+        extend(events.kind),
+        tuple(extend(z) for z in events.z),
+        jnp.concatenate([events.valid, jnp.zeros(pad, bool)]),
+    )
+
+
+@eqx.filter_jit
+def _filter_many(filt, systems, events, x0, P0, t0):
+    return eqx.filter_vmap(lambda s, e, x, P, t: run_filter(filt, s, e, x, P, t))(systems, events, x0, P0, t0)
+
+
+@eqx.filter_jit
+def _smooth_many(filt, systems, events, results):
+    return eqx.filter_vmap(lambda s, e, r: rts_smoother(filt, s, e, r))(systems, events, results)
+
+
+def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
+    """One vectorised filter (and smoother) run; returns per-job FusionResults."""
+    filt = jobs[0][1].filter_algorithm()
+    systems, events, cam_idx, starts = [], [], [], []
+    for inputs, mode in jobs:
+        system = arm_system(inputs, mode)
+        ev, ci = session_events(inputs)
+        systems.append(system)
+        events.append(ev)
+        cam_idx.append(ci)
+        starts.append(initial_state(inputs, system, mode))
+    n = max(e.t.shape[0] for e in events)
+    ev = _stack([_pad_events(e, n) for e in events])
+    sys = _stack(systems)
+    x0, P0, t0 = (_stack([s[k] for s in starts]) for k in range(3))
+    res = _filter_many(filt, sys, ev, x0, P0, t0)
+    smoothed = isinstance(jobs[0][1], RTSMode)
+    if smoothed:
+        sm = _smooth_many(filt, sys, ev, res)
+    out = []
+    for b, ((inputs, mode), system, ci) in enumerate(zip(jobs, systems, cam_idx, strict=True)):
+        take = lambda tree: jax.tree_util.tree_map(lambda a: a[b], tree)  # noqa: E731,B023
+        r = take(res)
+        means, covs = (
+            (take(sm.smoothed_means), sm.smoothed_covariances[b])
+            if smoothed
+            else (
+                r.filtered_means,
+                r.filtered_covariances,
+            )
+        )
+        out.append(camera_frame_result(system, means, covs, ci, inputs.cam_t, mode._diagnostics(r, ci)))
+    return out
+
+
+def replay_many(
+    sessions: Sequence[Session],
+    mode: FusionMode | str,
+    params: Sequence[Mapping] | None = None,
+    dtype=None,
+    chunk_size: int = 64,
+    progress=None,
+) -> list[list[Replay]]:
+    """Run ``mode`` over every session and every setting in ``params`` (a list of parameter dicts;
+    default: the mode as given). Returns ``results[session][setting]`` as :class:`Replay` objects.
+
+    Filter modes (``ekf``, ``ukf``, ``rts``) run vectorised with ``jax.vmap``, ``chunk_size`` jobs
+    at a time (each chunk padded to the same shape, so one compilation serves them all); other modes
+    run one session at a time. ``progress`` is an optional callable ``progress(done, total)``.
+    """
+    mode = get_mode(mode) if isinstance(mode, str) else mode
+    settings = [dict(p) for p in params] if params else [{}]
+    try:
+        modes = [dataclasses.replace(mode, **p) for p in settings]
+    except TypeError as exc:
+        raise ModeParameterError(f"mode {mode.name!r}: {exc}") from None
+    inputs = [prepare(s, dtype) for s in sessions]
+    jobs = [(i, j) for i in range(len(sessions)) for j in range(len(modes))]
+    results: dict[tuple[int, int], Replay] = {}
+    batched = isinstance(mode, ArmFilterMode)
+    step = chunk_size if batched else 1
+    for start in range(0, len(jobs), step):
+        chunk = jobs[start : start + step]
+        t0 = time.perf_counter()
+        if batched:
+            padded = chunk + [chunk[-1]] * (step - len(chunk)) if len(jobs) > step else chunk
+            fused = _run_filter_jobs([(inputs[i], modes[j]) for i, j in padded])[: len(chunk)]
+        else:
+            fused = [modes[j].run(inputs[i]) for i, j in chunk]
+        runtime = (time.perf_counter() - t0) / len(chunk)
+        for (i, j), res in zip(chunk, fused, strict=True):
+            res = eqx.tree_at(lambda r: r.t, res, np.asarray(sessions[i].require_camera()["t"]))
+            g = inputs[i].geometry
+            limits = (float(g.flexion_min), float(g.flexion_max))
+            metrics = compute_metrics(mode.name, res, sessions[i].truth, limits, runtime)
+            metrics["params"] = settings[j]
+            results[i, j] = Replay(modes[j], res, metrics)
+        if progress is not None:
+            progress(min(start + step, len(jobs)), len(jobs))
+    return [[results[i, j] for j in range(len(modes))] for i in range(len(sessions))]

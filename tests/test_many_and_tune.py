@@ -1,0 +1,82 @@
+"""Batched replays (vmap), the sweep command, and maximum-likelihood tuning."""
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from estimator import get_mode, replay
+from estimator.cli import main
+from estimator.many import parameter_grid, replay_many
+from estimator.tune import tune
+from sensors.simulate import simulate, write_simulation
+
+
+@pytest.fixture(scope="module")
+def mixed_lengths():
+    """Three sessions of different lengths and exercises."""
+    spec = [(5.0, "reach"), (7.0, "mixed"), (6.0, "abduction")]
+    return [simulate(seconds=s, seed=k, exercise=e, video=False).session for k, (s, e) in enumerate(spec)]
+
+
+@pytest.mark.parametrize("name", ["ekf", "rts", "geometric"])
+def test_replay_many_equals_one_at_a_time(mixed_lengths, name):
+    grid = parameter_grid({"imu_noise_deg": [0.5, 1.0]}) if name != "geometric" else None
+    out = replay_many(mixed_lengths, name, grid, chunk_size=4)
+    assert len(out) == 3 and all(len(row) == (2 if grid else 1) for row in out)
+    for session, row in zip(mixed_lengths, out, strict=True):
+        single = replay(session, get_mode(name, **(grid[-1] if grid else {})))
+        got = row[-1]
+        assert got.result.wrist.shape == single.result.wrist.shape  # unpadded
+        np.testing.assert_allclose(np.asarray(got.result.wrist), np.asarray(single.result.wrist), atol=1e-8)
+        assert got.metrics["wrist"]["mean_cm"] == pytest.approx(single.metrics["wrist"]["mean_cm"], abs=1e-6)
+        if grid:
+            assert got.metrics["params"] == {"imu_noise_deg": 1.0}
+            # the two settings really differ
+            assert not np.allclose(np.asarray(row[0].result.wrist), np.asarray(got.result.wrist))
+
+
+def test_parameter_grid_is_the_product():
+    g = parameter_grid({"a": [1, 2], "b": [3, 4, 5]})
+    assert len(g) == 6 and {"a": 2, "b": 5} in g
+
+
+def test_sweep_writes_csv_and_json(tmp_path, capsys):
+    folders = []
+    for k in range(2):
+        sim = simulate(seconds=3.0, seed=30 + k, video=False)
+        folders.append(str(write_simulation(sim, tmp_path / f"s{k}")))
+    out = tmp_path / "sw"
+    argv = ["sweep", *folders, "--mode", "ekf", "--param", "pixel_noise_px=1,3", "--out", str(out)]
+    assert main(argv) == 0
+    rows = json.loads((tmp_path / "sw.json").read_text())["rows"]
+    assert len(rows) == 4 and {r["pixel_noise_px"] for r in rows} == {1.0, 3.0}
+    assert all(0 < r["wrist_mean_cm"] < 5 for r in rows)
+    lines = (tmp_path / "sw.csv").read_text().splitlines()
+    assert lines[0].startswith("session,pixel_noise_px,elbow_mean_cm") and len(lines) == 5
+    assert "wrist mean" in capsys.readouterr().out
+    assert main(["sweep", folders[0], "--mode", "ekf", "--param", "nope=1"]) == 2
+
+
+def test_tune_recovers_the_simulated_noise_levels():
+    """From a start 3x off, the learned IMU and pixel noise land within 30 % of the simulator's."""
+    sessions = [
+        simulate(seconds=6.0, seed=40 + k, exercise=e, video=False).session
+        for k, e in enumerate(("reach", "mixed"))
+    ]
+    start = get_mode("ekf", imu_noise_deg=3.0, pixel_noise_px=4.5)
+    res = tune(sessions, start, names=("imu_noise_deg", "pixel_noise_px"), dtype=jnp.float64)
+    assert res.converged, res.message
+    assert res.params["imu_noise_deg"] == pytest.approx(1.0, rel=0.3)  # simulator: 1 deg white noise
+    assert res.params["pixel_noise_px"] == pytest.approx(1.5, rel=0.3)  # simulator: 1.5 px
+    assert res.log_likelihood_per_event > res.initial_log_likelihood_per_event + 0.1
+
+
+def test_tune_refuses_modes_without_a_likelihood(mixed_lengths):
+    from estimator.modes import ModeParameterError
+
+    with pytest.raises(ModeParameterError, match="no likelihood"):
+        tune(mixed_lengths[:1], "geometric")
+    with pytest.raises(ModeParameterError, match="cannot tune"):
+        tune(mixed_lengths[:1], "ekf", names=("epsilon",))
