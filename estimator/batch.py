@@ -18,7 +18,7 @@ tridiagonal. :class:`BlockTridiagonalSolver` is a lineax solver that extracts it
 Cholesky elimination over the states, so the cost per iteration is linear in session length. The
 same factorisation gives the diagonal blocks of ``(JᵀJ)⁻¹``, the posterior covariance behind the
 ``*_std`` columns. The solve is Levenberg-Marquardt from optimistix; its result status is reported
-(``batch_status``), never hidden.
+(``batch_status``), never hidden. The solve runs in float64 whatever the caller's precision.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ import numpy as np
 import optimistix as optx
 
 from .filters import RTSMode, camera_frame_result, initial_state
-from .inputs import FusionInputs
+from .inputs import FusionInputs, jax_tree_astype
 from .modes import register_mode
 from .results import FusionResult
 
@@ -236,6 +236,12 @@ class BatchMode(RTSMode):
         return system, res, cam_index, means, covs, sol
 
     def run(self, inputs: FusionInputs) -> FusionResult:
+        # Process residuals between events a few ms apart are stiff (Q ~ dt³): float32 Cholesky
+        # factors of the normal matrix lose all precision, so the whole solve runs in float64.
+        with jax.enable_x64(True):
+            return self._run64(jax_tree_astype(inputs, jnp.float64))
+
+    def _run64(self, inputs: FusionInputs) -> FusionResult:
         system, res, cam_index, means, covs, sol = self.solve(inputs)
         diagnostics = self._diagnostics(res, cam_index)
         diagnostics["batch_status"] = (

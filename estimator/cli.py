@@ -146,6 +146,11 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     u.add_argument("--params", type=Path, help="starting parameters from a JSON file")
     u.add_argument("--max-steps", type=int, default=60)
+
+    b = sub.add_parser("bench", help="benchmarks: batch smoothing scale, batched filter throughput")
+    b.add_argument("--only", choices=("batch", "many"), help="run one benchmark")
+    b.add_argument("--sessions", type=int, default=256, help="sessions for the batched filter benchmark")
+    b.add_argument("--out", type=Path, help="write the numbers as JSON")
     return p
 
 
@@ -375,6 +380,20 @@ def _cmd_tune(args) -> int:
     return 0 if res.converged else 1
 
 
+def _cmd_bench(args) -> int:
+    from estimator import bench
+
+    print(f"machine: {bench.machine()}")
+    results = {"machine": bench.machine()}
+    if args.only in (None, "many"):
+        results["many"] = bench.bench_many(args.sessions)
+    if args.only in (None, "batch"):
+        results["batch"] = {str(k): v for k, v in bench.bench_batch().items()}
+    if args.out:
+        _write_json(args.out, results)
+    return 0
+
+
 _COMMANDS = {
     "demo": _cmd_demo,
     "simulate": _cmd_simulate,
@@ -382,6 +401,7 @@ _COMMANDS = {
     "replay": _cmd_replay,
     "sweep": _cmd_sweep,
     "tune": _cmd_tune,
+    "bench": _cmd_bench,
 }
 
 

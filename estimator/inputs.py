@@ -55,5 +55,11 @@ def prepare(session: Session, dtype=None) -> FusionInputs:
 
 
 def jax_tree_astype(tree, dtype):
-    """Cast every floating leaf of a pytree (e.g. a geometry or a camera) to ``dtype``."""
-    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), tree)
+    """Cast every floating leaf of a pytree (a geometry, a camera, FusionInputs) to ``dtype``;
+    integer and boolean leaves are kept."""
+
+    def cast(x):
+        x = jnp.asarray(x)
+        return x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
+
+    return jax.tree_util.tree_map(cast, tree)
