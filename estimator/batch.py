@@ -202,6 +202,14 @@ class _Problem(eqx.Module):
         return prior, r_proc, r_imu, r_cam, r_lim
 
 
+@eqx.filter_jit
+def _least_squares(problem, solver, delta0, max_steps):
+    # One compiled call for the whole solve, with optimistix's own jit inlined in it: called
+    # directly, optimistix's wrapper waited on an equinox error marker that never completed on
+    # XLA's CPU runtime for some sessions (a hang with no CPU use); the status still reports failures.
+    return optx.least_squares(problem.residuals, solver, delta0, max_steps=max_steps, throw=False)
+
+
 @register_mode
 @dataclass(frozen=True)
 class BatchMode(RTSMode):
@@ -209,8 +217,8 @@ class BatchMode(RTSMode):
 
     name: ClassVar[str] = "batch"
     max_steps: int = 30
-    rtol: float = 1e-6
-    atol: float = 1e-8
+    rtol: float = 1e-4
+    atol: float = 1e-6
     robust_loss: str = "cauchy"
     robust_threshold: float = 3.0  # in standard deviations of the pixel noise
 
@@ -227,7 +235,7 @@ class BatchMode(RTSMode):
         solver = optx.LevenbergMarquardt(
             rtol=self.rtol, atol=self.atol, linear_solver=BlockTridiagonalSolver(n_states, space.dim)
         )
-        sol = optx.least_squares(problem.residuals, solver, delta0, max_steps=self.max_steps, throw=False)
+        sol = _least_squares(problem, solver, delta0, self.max_steps)
         delta = sol.value
         jac = lx.JacobianLinearOperator(problem.residuals, delta, None)
         D, U = _blocks(jac, n_states, space.dim, delta.dtype)
