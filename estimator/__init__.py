@@ -1,7 +1,6 @@
 """Inference for armtrack: fusion modes (``geometric``; filters and smoothers plug into the same
 registry), replays, metrics, plots and the ``armtrack`` command line."""
 
-from . import batch as batch  # registers "batch"
 from . import filters as filters  # registers "ekf", "ukf", "rts"
 from . import geometric as geometric  # registers the "geometric" mode
 from .inputs import FusionInputs as FusionInputs

@@ -1,7 +1,5 @@
 """Benchmarks (``armtrack bench``): timings belong here, never in the tests.
 
-- ``batch``: the batch MAP mode on a 60 s and a 600 s session (compilation timed separately), and
-  the ratio time(600 s) / time(60 s) that shows the linear cost;
 - ``many``: ``ekf`` over many 20 s sessions at once with ``replay_many``'s vectorised filter, in
   filter steps (events) per second, against filterpy's ExtendedKalmanFilter on the same models run
   one session after another.
@@ -27,9 +25,8 @@ from .filters import CAMERA, arm_system, initial_state, session_events
 from .inputs import prepare
 from .many import _filter_many, _pad_events, _stack
 from .modes import get_mode
-from .replay import replay
 
-__all__ = ["bench_batch", "bench_many", "machine"]
+__all__ = ["bench_many", "machine"]
 
 
 def machine() -> str:
@@ -45,36 +42,6 @@ def _timed(fn, repeats=1):
         out = fn()
         times.append(time.perf_counter() - start)
     return out, float(np.median(times))
-
-
-def bench_batch(lengths=(60.0, 600.0), log=print) -> dict:
-    """Batch MAP time per session length (after compilation)."""
-    mode = get_mode("batch")
-    out = {}
-    for seconds in lengths:
-        sim = simulate(seconds=seconds, seed=0, exercise="mixed", video=False)
-        _, first = _timed(lambda s=sim: replay(s.session, mode))
-        rep, warm = _timed(lambda s=sim: replay(s.session, mode))
-        events = len(sim.session.imu) + len(sim.session.camera)
-        out[seconds] = {
-            "events": events,
-            "first_call_s": first,
-            "warm_s": warm,
-            "status": rep.metrics["batch_status"],
-            "steps": rep.metrics["batch_steps"],
-            "wrist_mean_cm": rep.metrics["wrist"]["mean_cm"],
-        }
-        log(
-            f"batch {seconds:>5.0f} s session ({events} events): {warm:.2f} s after compilation "
-            f"(first call {first:.1f} s), {rep.metrics['batch_steps']} LM steps, "
-            f"{rep.metrics['batch_status']}, wrist {rep.metrics['wrist']['mean_cm']:.2f} cm"
-        )
-    if len(lengths) == 2:
-        a, b = lengths
-        ratio = out[b]["warm_s"] / out[a]["warm_s"]
-        out["ratio"] = ratio
-        log(f"time({b:.0f} s) / time({a:.0f} s) = {ratio:.1f} (length ratio {b / a:.0f})")
-    return out
 
 
 def _filterpy_steps_per_second(session, n_sessions=2) -> float:

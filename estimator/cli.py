@@ -147,8 +147,7 @@ def _build_parser() -> argparse.ArgumentParser:
     u.add_argument("--params", type=Path, help="starting parameters from a JSON file")
     u.add_argument("--max-steps", type=int, default=60)
 
-    b = sub.add_parser("bench", help="benchmarks: batch smoothing scale, batched filter throughput")
-    b.add_argument("--only", choices=("batch", "many"), help="run one benchmark")
+    b = sub.add_parser("bench", help="benchmarks: batched filter throughput against filterpy")
     b.add_argument("--sessions", type=int, default=256, help="sessions for the batched filter benchmark")
     b.add_argument("--out", type=Path, help="write the numbers as JSON")
     return p
@@ -385,10 +384,7 @@ def _cmd_bench(args) -> int:
 
     print(f"machine: {bench.machine()}")
     results = {"machine": bench.machine()}
-    if args.only in (None, "many"):
-        results["many"] = bench.bench_many(args.sessions)
-    if args.only in (None, "batch"):
-        results["batch"] = {str(k): v for k, v in bench.bench_batch().items()}
+    results["many"] = bench.bench_many(args.sessions)
     if args.out:
         _write_json(args.out, results)
     return 0
