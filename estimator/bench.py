@@ -15,15 +15,12 @@ import time
 
 import jax
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
 
-from models import so3
 from sensors.simulate import simulate
 
-from .filterpy_bridge import arm_to_vector, filterpy_callables
-from .filters import CAMERA, arm_system, initial_state, session_events
+from .filterpy_bridge import filterpy_arm_ekf
 from .inputs import prepare
-from .many import _filter_many, _pad_events, _stack
+from .many import _filter_many, stack_jobs
 from .modes import get_mode
 
 __all__ = ["bench_many", "machine"]
@@ -45,35 +42,10 @@ def _timed(fn, repeats=1):
 
 
 def _filterpy_steps_per_second(session, n_sessions=2) -> float:
-    inputs = prepare(session)
-    mode = get_mode("ekf", heading_bias=False, gate_probability=1.0)
-    system = arm_system(inputs, mode)
-    events, _ = session_events(inputs)
-    imu_model, cam_model = system.measurements
-    fp_imu = filterpy_callables(system, imu_model, np.eye(3) * imu_model.sigma**2)
-    fp_cam = filterpy_callables(system, cam_model, np.eye(2) * cam_model.sigma_px**2)
-    kinds, ts = np.asarray(events.kind), np.asarray(events.t)
-    z_imu = np.asarray(so3.log(events.z[0]))
-    z_cam = np.asarray(events.z[1])
-    x0, P0, t0 = initial_state(inputs, system, mode)
-
-    def one():
-        ekf = ExtendedKalmanFilter(8, 2)
-        ekf.x, ekf.P, t_prev = np.asarray(arm_to_vector(x0)), np.asarray(P0), float(t0)
-        for k in range(len(ts)):
-            dt = ts[k] - t_prev
-            ekf.F, ekf.Q = fp_imu.F(ekf.x, dt), fp_imu.Q(dt)
-            ekf.x = fp_imu.fx(ekf.x, dt)
-            ekf.P = ekf.F @ ekf.P @ ekf.F.T + ekf.Q
-            if kinds[k] == CAMERA:
-                ekf.update(z_cam[k], fp_cam.HJacobian, fp_cam.hx, R=fp_cam.R)
-            else:
-                ekf.update(z_imu[k], fp_imu.HJacobian, fp_imu.hx, R=fp_imu.R, residual=fp_imu.residual_z)
-            t_prev = ts[k]
-
-    one()  # compile the callables
-    _, t = _timed(lambda: [one() for _ in range(n_sessions)])
-    return n_sessions * len(ts) / t
+    run = filterpy_arm_ekf(prepare(session), get_mode("ekf", heading_bias=False, gate_probability=1.0))
+    run()  # compile the callables
+    _, t = _timed(lambda: [run() for _ in range(n_sessions)])
+    return n_sessions * run.n_events / t
 
 
 def bench_many(n_sessions=256, log=print) -> dict:
@@ -84,16 +56,8 @@ def bench_many(n_sessions=256, log=print) -> dict:
     ]
     mode = get_mode("ekf")
     inputs = [prepare(base[k % len(base)].session) for k in range(n_sessions)]
-    systems, events, starts = [], [], []
-    for inp in inputs:
-        s = arm_system(inp, mode)
-        systems.append(s)
-        events.append(session_events(inp)[0])
-        starts.append(initial_state(inp, s, mode))
-    n = max(e.t.shape[0] for e in events)
-    ev = _stack([_pad_events(e, n) for e in events])
-    sy = _stack(systems)
-    x0, P0, t0 = (_stack([st[k] for st in starts]) for k in range(3))
+    _, _, sy, ev, x0, P0, t0 = stack_jobs([(inp, mode) for inp in inputs])
+    n = ev.t.shape[1]
     filt = mode.filter_algorithm()
     run = lambda: jax.block_until_ready(_filter_many(filt, sy, ev, x0, P0, t0))  # noqa: E731
     _, compile_s = _timed(run)

@@ -18,7 +18,7 @@ import numpy as np
 from models import so3
 from models.state import ArmState, EuclideanSpace
 
-__all__ = ["FilterpyModel", "filterpy_callables", "arm_to_vector", "arm_from_vector"]
+__all__ = ["FilterpyModel", "filterpy_callables", "filterpy_arm_ekf", "arm_to_vector", "arm_from_vector"]
 
 
 @dataclass
@@ -85,3 +85,43 @@ def filterpy_callables(system, model, measurement_noise: np.ndarray) -> Filterpy
         np.asarray(measurement_noise, float),
         _np(residual_z),
     )
+
+
+def filterpy_arm_ekf(inputs, mode):
+    """filterpy's ExtendedKalmanFilter over one prepared session with the arm filter's models (no
+    gating, no constraints: filterpy has neither). Returns a callable that runs the whole session
+    and returns the wrist (m, frame S) after every camera update; ``.n_events`` is its length."""
+    from filterpy.kalman import ExtendedKalmanFilter
+
+    from .filters import CAMERA, arm_system, initial_state, session_events
+
+    system = arm_system(inputs, mode)
+    events, _ = session_events(inputs)
+    imu_model, cam_model = system.measurements
+    fp_imu = filterpy_callables(system, imu_model, np.eye(3) * float(imu_model.sigma) ** 2)
+    fp_cam = filterpy_callables(system, cam_model, np.eye(2) * float(cam_model.sigma_px) ** 2)
+    kinds, ts = np.asarray(events.kind), np.asarray(events.t)
+    z_imu = np.asarray(so3.log(events.z[0]))
+    z_cam = np.asarray(events.z[1])
+    x0, P0, t0 = initial_state(inputs, system, mode)
+    wrist = jax.jit(lambda x: system.space.wrist(arm_from_vector(x)))
+
+    def run():
+        ekf = ExtendedKalmanFilter(system.space.dim, 2)
+        ekf.x, ekf.P, t_prev = np.asarray(arm_to_vector(x0)), np.asarray(P0), float(t0)
+        wrists = []
+        for k in range(len(ts)):
+            dt = ts[k] - t_prev
+            ekf.F, ekf.Q = fp_imu.F(ekf.x, dt), fp_imu.Q(dt)
+            ekf.x = fp_imu.fx(ekf.x, dt)
+            ekf.P = ekf.F @ ekf.P @ ekf.F.T + ekf.Q
+            if kinds[k] == CAMERA:
+                ekf.update(z_cam[k], fp_cam.HJacobian, fp_cam.hx, R=fp_cam.R)
+                wrists.append(np.asarray(wrist(jnp.asarray(ekf.x))))
+            else:
+                ekf.update(z_imu[k], fp_imu.HJacobian, fp_imu.hx, R=fp_imu.R, residual=fp_imu.residual_z)
+            t_prev = ts[k]
+        return np.array(wrists)
+
+    run.n_events = len(ts)
+    return run

@@ -28,7 +28,7 @@ from .modes import FusionMode, ModeParameterError, get_mode
 from .replay import Replay
 from .smoother import rts_smoother
 
-__all__ = ["replay_many", "parameter_grid"]
+__all__ = ["replay_many", "parameter_grid", "stack_jobs"]
 
 
 def parameter_grid(ranges: Mapping[str, Sequence[float]]) -> list[dict]:
@@ -73,9 +73,10 @@ def _smooth_many(filt, systems, events, results):
     return eqx.filter_vmap(lambda s, e, r: rts_smoother(filt, s, e, r))(systems, events, results)
 
 
-def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
-    """One vectorised filter (and smoother) run; returns per-job FusionResults."""
-    filt = jobs[0][1].filter_algorithm()
+def stack_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
+    """Per-job systems, events and initial states, padded to one length and stacked for vmap.
+
+    Returns ``(systems, camera_indices, stacked_system, stacked_events, x0, P0, t0)``."""
     systems, events, cam_idx, starts = [], [], [], []
     for inputs, mode in jobs:
         system = arm_system(inputs, mode)
@@ -86,8 +87,14 @@ def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
         starts.append(initial_state(inputs, system, mode))
     n = max(e.t.shape[0] for e in events)
     ev = _stack([_pad_events(e, n) for e in events])
-    sys = _stack(systems)
     x0, P0, t0 = (_stack([s[k] for s in starts]) for k in range(3))
+    return systems, cam_idx, _stack(systems), ev, x0, P0, t0
+
+
+def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
+    """One vectorised filter (and smoother) run; returns per-job FusionResults."""
+    filt = jobs[0][1].filter_algorithm()
+    systems, cam_idx, sys, ev, x0, P0, t0 = stack_jobs(jobs)
     res = _filter_many(filt, sys, ev, x0, P0, t0)
     smoothed = isinstance(jobs[0][1], RTSMode)
     if smoothed:

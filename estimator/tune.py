@@ -20,10 +20,10 @@ import optimistix as optx
 
 from sensors.session import Session
 
-from .filters import ArmFilterMode, arm_system, initial_state, session_events
+from .filters import ArmFilterMode
 from .inputs import prepare
 from .kalman import run_filter
-from .many import _pad_events, _stack
+from .many import stack_jobs
 from .modes import FusionMode, ModeParameterError, get_mode
 
 __all__ = ["TUNABLE", "TuneResult", "tune"]
@@ -65,17 +65,8 @@ def tune(
     mode = dataclasses.replace(mode, gate_probability=1.0)
     filt = mode.filter_algorithm()
     inputs = [prepare(s, dtype) for s in sessions]
-    systems, events, starts = [], [], []
-    for inp in inputs:
-        system = arm_system(inp, mode)
-        systems.append(system)
-        events.append(session_events(inp)[0])
-        starts.append(initial_state(inp, system, mode))
-    n = max(e.t.shape[0] for e in events)
-    n_events = sum(int(e.t.shape[0]) for e in events)
-    ev = _stack([_pad_events(e, n) for e in events])
-    sys0 = _stack(systems)
-    x0, P0, t0 = (_stack([s[k] for s in starts]) for k in range(3))
+    _, _, sys0, ev, x0, P0, t0 = stack_jobs([(inp, mode) for inp in inputs])
+    n_events = sum(int(inp.imu_t.shape[0] + inp.cam_t.shape[0]) for inp in inputs)
 
     def with_params(log_values):
         sys = sys0

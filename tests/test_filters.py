@@ -4,13 +4,11 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from filterpy.kalman import ExtendedKalmanFilter
 
 from estimator import get_mode, prepare, replay
-from estimator.filterpy_bridge import arm_from_vector, arm_to_vector, filterpy_callables
-from estimator.filters import CAMERA, arm_system, initial_state, session_events
+from estimator.filterpy_bridge import filterpy_arm_ekf
+from estimator.filters import arm_system, initial_state, session_events
 from estimator.kalman import EKF, init, run_filter, step
-from models import so3
 from sensors.simulate import simulate
 
 EXERCISES = ("reach", "elbow_flexion", "abduction", "mixed")
@@ -199,34 +197,12 @@ def test_filterpy_ekf_on_the_arm_model_follows_the_same_trajectory(short_session
     events, cam_index = session_events(inputs)
     x0, P0, t0 = initial_state(inputs, system, mode)
     ours = run_filter(EKF(), system, events, x0, P0, t0)
-    imu_model, cam_model = system.measurements
-    fp_imu = filterpy_callables(system, imu_model, np.eye(3) * imu_model.sigma**2)
-    fp_cam = filterpy_callables(system, cam_model, np.eye(2) * cam_model.sigma_px**2)
-    ekf = ExtendedKalmanFilter(8, 2)
-    ekf.x, ekf.P = np.asarray(arm_to_vector(x0)), np.asarray(P0)
-    t_prev = float(t0)
-    kinds, ts = np.asarray(events.kind), np.asarray(events.t)
-    z_imu, z_cam = (np.asarray(z) for z in events.z)
-    wrists = []
-    for k in range(len(ts)):
-        dt = ts[k] - t_prev
-        ekf.F, ekf.Q = fp_imu.F(ekf.x, dt), fp_imu.Q(dt)
-        ekf.x = fp_imu.fx(ekf.x, dt)
-        ekf.P = ekf.F @ ekf.P @ ekf.F.T + ekf.Q
-        if kinds[k] == CAMERA:
-            ekf.update(z_cam[k], fp_cam.HJacobian, fp_cam.hx, R=fp_cam.R)
-            wrists.append(np.asarray(system.space.wrist(arm_from_vector(jnp.asarray(ekf.x)))))
-        else:
-            z = np.asarray(so3.log(z_imu[k]))
-            ekf.update(z, fp_imu.HJacobian, fp_imu.hx, R=fp_imu.R, residual=fp_imu.residual_z)
-        t_prev = ts[k]
+    wrists = filterpy_arm_ekf(inputs, mode)()
     means = ours.filtered_means
     ours_wrist = np.stack(
         [np.asarray(system.space.wrist(type(means)(means.R[i], means.v[i]))) for i in cam_index]
     )
-    diff = np.linalg.norm(np.array(wrists) - ours_wrist, axis=1)
-    # Additive rotation-vector updates vs error-state ones: the same trajectory to a few mm, against
-    # wrist errors of ~6 mm on this session.
+    diff = np.linalg.norm(wrists - ours_wrist, axis=1)
     assert np.median(diff) < 1e-3 and diff.max() < 5e-3
 
 
