@@ -64,16 +64,11 @@ def _param_range(text: str) -> tuple[str, list[float]]:
 
 def _load_params(path: Path | None) -> dict:
     """Mode parameters from a JSON object; a file written by `armtrack tune` keeps them in 'params'."""
-    from sensors.session import SessionError
+    from sensors.session import SessionError, read_json
 
     if path is None:
         return {}
-    try:
-        obj = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SessionError(f"{path}: file not found") from None
-    except json.JSONDecodeError as exc:
-        raise SessionError(f"{path}:{exc.lineno}: invalid JSON ({exc.msg})") from None
+    obj = read_json(path)
     obj = obj.get("params", obj) if isinstance(obj, dict) else obj
     if not isinstance(obj, dict) or not all(isinstance(v, int | float | str | bool) for v in obj.values()):
         raise SessionError(f"{path}: expected a JSON object of parameter names to values")

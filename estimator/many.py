@@ -52,7 +52,7 @@ def _pad_events(events: Events, n: int) -> Events:
     if pad == 0:
         return events
 
-    def extend(a, fill_last=True):
+    def extend(a):
         return jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])
 
     return Events(

@@ -34,6 +34,7 @@ __all__ = [
     "CAMERA_SCHEMA",
     "TRUTH_SCHEMA",
     "read_session",
+    "read_json",
     "write_session",
     "read_table",
     "write_table",
@@ -353,18 +354,23 @@ class Session:
         raise SessionError(f"{where}: file not found{hint}")
 
 
+def read_json(path: Path):
+    """A JSON file, or a SessionError naming the file (and line) when it is missing or malformed."""
+    try:
+        return json.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SessionError(f"{path}: file not found") from None
+    except json.JSONDecodeError as exc:
+        raise SessionError(f"{path}:{exc.lineno}: invalid JSON ({exc.msg})") from None
+
+
 def read_session(folder: str | os.PathLike) -> Session:
     """Read and validate a session folder."""
     folder = Path(folder)
     if not folder.is_dir():
         raise SessionError(f"{folder}: not a session folder (no such directory)")
     meta_path = folder / "session.json"
-    try:
-        meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SessionError(f"{meta_path}: file not found") from None
-    except json.JSONDecodeError as exc:
-        raise SessionError(f"{meta_path}:{exc.lineno}: invalid JSON ({exc.msg})") from None
+    meta = read_json(meta_path)
     validate_meta(meta, str(meta_path))
     imu = read_table(folder / "imu.csv", IMU_SCHEMA)
     camera = read_table(folder / "camera.csv", CAMERA_SCHEMA) if (folder / "camera.csv").exists() else None
