@@ -51,6 +51,13 @@ def _sim_overrides(args) -> dict:
     return dict(UNMODELLED_ERRORS) if args.unmodelled_errors else {}
 
 
+def _vector(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(p) for p in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
 def _param_range(text: str) -> tuple[str, list[float]]:
     name, sep, values = text.partition("=")
     try:
@@ -141,6 +148,45 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     u.add_argument("--params", type=Path, help="starting parameters from a JSON file")
     u.add_argument("--max-steps", type=int, default=60)
+
+    c = sub.add_parser("calibrate", help="camera intrinsics from chessboard images, a video or a camera")
+    c.add_argument("images", nargs="+", help="image files; or one video file; or one camera index (e.g. 0)")
+    c.add_argument("--board", default="9x6", help="inner corners COLSxROWS (default 9x6)")
+    c.add_argument("--square", type=float, default=0.025, help="square size in m (default 0.025)")
+    c.add_argument("--out", type=Path, required=True, help="CAMERA.json to write")
+    c.add_argument("--fix-aspect-ratio", action="store_true", help="fx = fy (OpenCV CALIB_FIX_ASPECT_RATIO)")
+    c.add_argument("--drop-outliers", action="store_true", help="recalibrate without the outlier views")
+    c.add_argument("--views", type=int, default=20, help="views to pick from a video or camera (default 20)")
+    c.add_argument("--seconds", type=float, default=30.0, help="how long to read a live camera (s)")
+
+    q = sub.add_parser("calibrate-pose", help="the camera-to-shoulder pose into SESSION/session.json")
+    q.add_argument("session", type=Path)
+    q.add_argument(
+        "--camera", type=Path, help="intrinsics from `armtrack calibrate` (default: the session's)"
+    )
+    q.add_argument("--board-image", type=Path, help="use a chessboard held at a known pose (solvePnP)")
+    q.add_argument("--board", default="9x6", help="inner corners COLSxROWS (with --board-image)")
+    q.add_argument("--square", type=float, default=0.025, help="square size in m (with --board-image)")
+    q.add_argument(
+        "--board-origin", type=_vector, default=(0.0, 0.0, 0.0), help="board origin in S: X,Y,Z (m)"
+    )
+    q.add_argument(
+        "--board-rpy",
+        type=_vector,
+        default=(0.0, 0.0, 0.0),
+        help="board axes in S as roll,pitch,yaw (deg, ZYX like the IMU)",
+    )
+    q.add_argument("--window", type=_vector, help="self-calibration: T0,T1 (s) of the calibration motion")
+    q.add_argument(
+        "--initial-position",
+        type=_vector,
+        help="self-calibration initial guess: camera centre X,Y,Z in S (m)",
+    )
+    q.add_argument(
+        "--look-at", type=_vector, default=(0.2, -0.15, -0.2), help="with --initial-position: X,Y,Z in S (m)"
+    )
+    q.add_argument("--estimate-forearm", action="store_true", help="also estimate the forearm length")
+    q.add_argument("--dry-run", action="store_true", help="print the result, do not write session.json")
 
     b = sub.add_parser("bench", help="benchmarks: batched filter throughput against filterpy")
     b.add_argument("--sessions", type=int, default=256, help="sessions for the batched filter benchmark")
@@ -374,6 +420,132 @@ def _cmd_tune(args) -> int:
     return 0 if res.converged else 1
 
 
+def _calibration_frames(args):
+    """Views for `calibrate`: image files, or frames of one video file or live camera."""
+    from sensors import calibration as cal
+    from sensors.video import VideoSource
+
+    board = cal.Board.parse(args.board, args.square)
+    one = args.images[0] if len(args.images) == 1 else None
+    if one is not None and (one.isdigit() or Path(one).suffix.lower() in cal.VIDEO_SUFFIXES):
+        source = VideoSource.open(int(one) if one.isdigit() else one, max_seconds=args.seconds)
+        with source:
+            views, scanned = cal.video_views(((f.t, f.image) for f in source), board, count=args.views)
+        print(f"scanned {scanned} frames of {one}: board found in {len(views)} picked views")
+        return board, views
+    return board, list(cal.load_images(args.images))
+
+
+def _cmd_calibrate(args) -> int:
+    from sensors import calibration as cal
+
+    board, views = _calibration_frames(args)
+    res = cal.calibrate(
+        views, board, fix_aspect_ratio=args.fix_aspect_ratio, drop_outliers=args.drop_outliers
+    )
+    for v in res.views:
+        state = "no board" if v.corners is None else f"{v.rms:6.3f} px" if v.rms == v.rms else "dropped"
+        flag = "  OUTLIER" if v.outlier else ""
+        print(f"  {v.name:<40} {state}{flag}")
+    K = res.K
+    print(
+        f"RMS reprojection error {res.rms:.4f} px over {len(res.used)} views "
+        f"({len(res.failed)} without a board, {len(res.outliers)} outliers)"
+    )
+    print(
+        f"fx {K[0, 0]:.2f}  fy {K[1, 1]:.2f}  cx {K[0, 2]:.2f}  cy {K[1, 2]:.2f}  "
+        f"dist {np.round(res.dist, 5).tolist()}"
+    )
+    _write_json(args.out, res.to_json())
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _cmd_calibrate_pose(args) -> int:
+    from estimator.inputs import prepare
+    from models import so3
+    from sensors import calibration as cal
+    from sensors.session import SessionError, read_json, read_session, validate_meta
+
+    path = args.session / "session.json"
+    meta = read_json(path)
+    updates = cal.read_camera_json(args.camera) if args.camera else {}
+    if args.board_image is not None:
+        board = cal.Board.parse(args.board, args.square)
+        cam_meta = {**meta.get("camera", {}), **updates} if isinstance(meta, dict) else updates
+        if "K" not in cam_meta or "dist" not in cam_meta:
+            raise SessionError(f"{path}: field 'camera.K': missing; give --camera CAMERA.json")
+        view = next(cal.load_images([args.board_image]))
+        det = cal.detect(view[1], board, str(args.board_image))
+        K, dist = np.asarray(cam_meta["K"], float), np.asarray(cam_meta["dist"], float)
+        R_CB, t_CB, rms = cal.board_pose(det, board, K, dist)
+        if len(args.board_origin) != 3 or len(args.board_rpy) != 3:
+            raise UsageError("--board-origin and --board-rpy take three numbers each")
+        R_SB = np.asarray(so3.euler_zyx_to_matrix(np.radians(np.asarray(args.board_rpy, float))))
+        R, t = cal.camera_pose_from_board(R_CB, t_CB, R_SB, np.asarray(args.board_origin, float))
+        provenance = {
+            "method": "board",
+            "image": str(args.board_image),
+            "rms_px": rms,
+            "board": board.to_json(),
+        }
+        print(f"board pose from {args.board_image}: reprojection RMS {rms:.3f} px")
+    else:
+        if isinstance(meta, dict) and isinstance(meta.get("camera"), dict):
+            meta = {**meta, "camera": {**meta["camera"], **updates}}
+            if args.initial_position is not None:
+                from sensors.simulate import look_at
+
+                if len(args.initial_position) != 3 or len(args.look_at) != 3:
+                    raise UsageError("--initial-position and --look-at take three numbers each")
+                R0, t0 = look_at(args.initial_position, args.look_at)
+                meta["camera"].update(R=R0.tolist(), t=t0.tolist())
+        validate_meta(meta, str(path))
+        session = read_session(args.session)
+        session.meta = meta
+        window = None
+        if args.window is not None:
+            if len(args.window) != 2 or not args.window[1] > args.window[0]:
+                raise UsageError(f"--window: expected T0,T1 with T1 > T0, got {args.window}")
+            window = tuple(args.window)
+        from estimator.selfcal import self_calibrate
+
+        start = time.perf_counter()
+        try:
+            res = self_calibrate(prepare(session), window=window, estimate_forearm=args.estimate_forearm)
+        except ValueError as exc:
+            raise SessionError(f"{args.session}: {exc}") from None
+        R, t = res.R, res.t
+        provenance = {"method": "self-calibration", **res.to_json()}
+        provenance.pop("R"), provenance.pop("t")
+        print(
+            f"self-calibration over {len(res.frame_t)} frames: RMS {res.rms_px:.2f} px, "
+            f"{res.inliers} inliers, {res.steps} steps, {time.perf_counter() - start:.1f} s, {res.result}"
+        )
+        if args.estimate_forearm:
+            print(f"forearm length {res.forearm_length:.3f} m (weakly determined: prefer a tape measure)")
+            updates_subject = res.forearm_length
+        if not res.converged:
+            print(
+                "armtrack: warning: the solve did not converge; check the result before use", file=sys.stderr
+            )
+    centre = -R.T @ t
+    print(f"camera centre in S: {np.round(centre, 4).tolist()} m; t = {np.round(t, 4).tolist()}")
+    if args.dry_run:
+        return 0
+    backup = cal.update_session_camera(
+        args.session, {**updates, "R": R.tolist(), "t": t.tolist()}, provenance
+    )
+    if args.board_image is None and args.estimate_forearm:
+        from sensors.session import atomic_write_text
+
+        new = read_json(path)
+        new["subject"]["forearm_length"] = updates_subject
+        atomic_write_text(path, json.dumps(new, indent=2) + "\n")
+    print(f"wrote {path} (previous kept as {backup.name})")
+    return 0
+
+
 def _cmd_bench(args) -> int:
     from estimator import bench
 
@@ -393,6 +565,8 @@ _COMMANDS = {
     "sweep": _cmd_sweep,
     "tune": _cmd_tune,
     "bench": _cmd_bench,
+    "calibrate": _cmd_calibrate,
+    "calibrate-pose": _cmd_calibrate_pose,
 }
 
 

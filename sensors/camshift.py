@@ -133,18 +133,12 @@ class CamShiftTracker:
 
 
 def read_video(path: str | Path) -> Iterator[tuple[float, np.ndarray]]:
-    """Frames of a video file with their container timestamps (s)."""
-    cap = cv2.VideoCapture(str(path))
-    if not cap.isOpened():
-        raise OSError(f"{path}: cannot open video")
-    try:
-        while True:
-            ok, frame = cap.read()
-            if not ok:
-                break
-            yield cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0, frame
-    finally:
-        cap.release()
+    """Frames of a video file with their container timestamps (s); see :mod:`sensors.video`."""
+    from .video import VideoSource
+
+    with VideoSource.open(path) as source:
+        for f in source:
+            yield f.t, f.image
 
 
 def track_frames(
@@ -182,22 +176,30 @@ def track_session(session, roi: tuple[int, int, int, int] | None = None, config:
             raise SessionError(
                 f"{session.path}: no default region for the band; give --roi X,Y,W,H (px, first frame)"
             )
-    stamps, frames = [], []
+    from .video import VideoSource
 
-    def frames_of():
-        for ts, frame in read_video(video):
-            stamps.append(ts)
-            yield frame
+    stamps = []
+    with VideoSource.open(video) as source:
 
-    try:
-        uv, confidence = track_frames(frames_of(), tuple(roi), config)
-    except OSError as exc:
-        raise SessionError(str(exc)) from None
-    except ValueError as exc:
-        raise SessionError(f"{video}: {exc}") from None
-    del frames
+        def frames_of():
+            for f in source:
+                stamps.append(f.t)
+                yield f.image
+
+        try:
+            uv, confidence = track_frames(frames_of(), tuple(roi), config)
+        except SessionError:
+            raise
+        except ValueError as exc:
+            raise SessionError(f"{video}: {exc}") from None
     meta = session.meta
-    if "video_fps" in meta:
+    if source.dropped:
+        import warnings
+
+        warnings.warn(
+            f"{video}: {source.dropped} dropped frames detected in {len(source.gaps)} gaps", stacklevel=2
+        )
+    if "video_fps" in meta and not source.dropped:
         t = float(meta.get("video_t0", 0.0)) + np.arange(len(uv)) / float(meta["video_fps"])
     else:
         t = np.asarray(stamps) + float(meta.get("video_t0", 0.0))

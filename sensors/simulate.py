@@ -143,6 +143,8 @@ class Simulation:
     wrist_pixel: np.ndarray  # (m, 2) true wrist pixel per frame
     visible: np.ndarray  # (m,) bool: the band's centre is in the image
     frames: list[np.ndarray] | None = field(default=None, repr=False)
+    heading_true: np.ndarray | None = None  # (n,) rad: the IMU's heading error about S's z axis
+    camera_true: PinholeCamera | None = None  # the true camera (session.json may carry a calibration)
 
 
 # --- exercises --------------------------------------------------------------------------------------
@@ -204,7 +206,18 @@ def _mixed(rng, t):
     return tuple(sum(w[k] * parts[k][j] for k in range(3)) for j in range(4))
 
 
+def _calibration(rng, t):
+    """The camera self-calibration motion (README): slow wide sweeps of the whole arm, elbow near
+    straight, so that the wrist covers a large part of the image and of the reach sphere."""
+    e = 60.0 + 45.0 * np.sin(2 * np.pi * t / 6.0) + _smooth_noise(rng, t, 3.0)
+    p = -30.0 + 40.0 * np.sin(2 * np.pi * t / 4.3 + 1.0) + _smooth_noise(rng, t, 3.0)
+    r = -20.0 + _smooth_noise(rng, t, 10.0)
+    a = 20.0 + 15.0 * np.sin(2 * np.pi * t / 7.1) + _smooth_noise(rng, t, 3.0)
+    return e, p, r, a
+
+
 EXERCISES: dict[str, Callable] = {
+    "calibration": _calibration,
     "reach": _reach,
     "elbow_flexion": _elbow_flexion,
     "abduction": _abduction,
@@ -247,7 +260,7 @@ def _imu_measurements(cfg: SimulationConfig, rng, t, R_true, flexion):
     Rz = np.asarray(_exp(np.stack([np.zeros(n), np.zeros(n), heading], -1)))
     mount = _random_rotation(rng, cfg.mounting_error_deg)
     R_meas = Rz @ R_true @ mount @ np.asarray(_exp(wobble)) @ np.asarray(_exp(noise))
-    return np.degrees(np.asarray(_matrix_to_euler(R_meas)))
+    return np.degrees(np.asarray(_matrix_to_euler(R_meas))), heading
 
 
 def _random_rotation(rng, angle_deg: float) -> np.ndarray:
@@ -276,7 +289,7 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
     rng = np.random.default_rng(cfg.seed)
     imu_t = np.arange(0.0, cfg.seconds, 1.0 / cfg.imu_rate_hz)
     R_true, flexion = _arm_truth(cfg, rng, imu_t)
-    euler_deg = _imu_measurements(cfg, rng, imu_t, R_true, flexion)
+    euler_deg, heading = _imu_measurements(cfg, rng, imu_t, R_true, flexion)
     geom = ArmGeometry.from_degrees(cfg.upper_arm_length, cfg.forearm_length, cfg.flexion_limits_deg)
     _, elbow, wrist = _joints(cfg, R_true, flexion, geom)
 
@@ -346,7 +359,7 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
         noisy[~visible] = np.nan
         camera = camera_table(cam_t, noisy)
     session = Session(meta, imu, camera, truth)
-    return Simulation(cfg, session, imu_t, R_true, flexion, cam_t, wrist_px, visible, frames)
+    return Simulation(cfg, session, imu_t, R_true, flexion, cam_t, wrist_px, visible, frames, heading, cam)
 
 
 def _jsonable(d):

@@ -1,0 +1,245 @@
+"""Camera-to-shoulder pose from a short calibration motion (self-calibration).
+
+Given a few seconds of free arm movement — IMU orientations and tracked wrist pixels — the camera
+pose ``X_C = R X_S + t`` is the one under which the arm model's wrist projects onto the tracked
+pixels. The unknowns are the pose (a rotation increment ``δ`` on the initial guess, ``R = R0
+exp(δ)``, and ``t``), one elbow flexion per camera frame (the IMU on the upper arm does not see it;
+bounded parameterisation ``α = lo + (hi - lo) sigmoid(s)`` keeps it inside the flexion limits),
+optionally the forearm length, and optionally a heading drift rate of the IMU (a rotation about the
+shoulder's vertical growing linearly in time). Pixel residuals (``σ = pixel_noise_px``) go through a
+Cauchy loss of scale ``loss_scale`` σ, applied as a residual transformation so that
+Levenberg–Marquardt (optimistix) sees a plain least-squares problem; a few outlier pixels then
+barely pull the solution.
+
+What the data cannot tell, and is therefore not estimated:
+
+- the overall scale when both segment lengths are free (pixels are unchanged when the arm and the
+  camera distance scale together): the upper-arm length, measured with a tape, fixes the scale and
+  only the forearm length can be estimated;
+- a constant IMU heading offset, which is the same as a camera rotation about the vertical: the
+  recovered pose is the camera pose *in the IMU's reference frame*, which is what fusion needs.
+
+Flexion is initialised per frame by a grid search under the initial pose, then everything is solved
+jointly. The optimistix result code is returned (``converged``); nothing is hidden when it fails.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from models import so3
+from models.arm import ArmGeometry, wrist_position
+from models.camera import PinholeCamera, project
+
+from .inputs import FusionInputs
+
+__all__ = ["PoseCalibration", "self_calibrate", "robust_residual"]
+
+
+@dataclass
+class PoseCalibration:
+    """Result of :func:`self_calibrate`. Angles in rad unless named ``_deg``; lengths in m."""
+
+    R: np.ndarray
+    t: np.ndarray
+    forearm_length: float
+    heading_rate_deg_per_s: float
+    flexion: np.ndarray  # (frames,) rad, at the used camera frames
+    frame_t: np.ndarray  # (frames,) s
+    residual_px: np.ndarray  # (frames,) reprojection error after the fit
+    rms_px: float  # over inliers (error < 3 loss scales)
+    inliers: int
+    converged: bool
+    result: str
+    steps: int
+
+    def to_json(self) -> dict:
+        return {
+            "R": self.R.tolist(),
+            "t": self.t.tolist(),
+            "forearm_length": self.forearm_length,
+            "heading_rate_deg_per_s": self.heading_rate_deg_per_s,
+            "rms_px": self.rms_px,
+            "frames": int(len(self.frame_t)),
+            "inliers": self.inliers,
+            "converged": self.converged,
+            "result": self.result,
+            "steps": self.steps,
+        }
+
+
+def robust_residual(r: jax.Array, scale: float) -> jax.Array:
+    """Cauchy-weighted residuals: ``sign(r) sqrt(c² log(1 + (r/c)²))`` elementwise, so that the sum
+    of squares is the Cauchy cost; equal to ``r`` near zero, and smooth there."""
+    z = (r / scale) ** 2
+    # log1p(z)/z -> 1 as z -> 0; the safe branch keeps gradients finite at r = 0.
+    small = z < 1e-8
+    ratio = jnp.where(small, 1.0 - 0.5 * z, jnp.log1p(jnp.where(small, 1.0, z)) / jnp.where(small, 1.0, z))
+    return r * jnp.sqrt(ratio)
+
+
+class _Problem(eqx.Module):
+    R_imu: jax.Array  # (m, 3, 3) at the frames
+    dt: jax.Array  # (m,) s from the window's middle
+    uv: jax.Array  # (m, 2)
+    W: jax.Array  # (m, knots): linear interpolation of the flexion knots at the frames
+    knot_h: jax.Array  # knot spacing (s)
+    R0: jax.Array
+    geometry: ArmGeometry
+    K: jax.Array
+    dist: jax.Array
+    sigma: jax.Array
+    scale: jax.Array
+    accel_sigma: jax.Array
+    width: int = eqx.field(static=True)
+    height: int = eqx.field(static=True)
+    with_forearm: bool = eqx.field(static=True)
+    with_heading: bool = eqx.field(static=True)
+
+    def flexion(self, s):
+        lo, hi = self.geometry.flexion_min, self.geometry.flexion_max
+        return lo + (hi - lo) * jax.nn.sigmoid(s)
+
+    def unpack(self, y):
+        R = self.R0 @ so3.exp(y["delta"])
+        fl = jnp.exp(y["log_fl"]) if self.with_forearm else self.geometry.forearm_length
+        rate = y["rate"] if self.with_heading else jnp.zeros((), self.R0.dtype)
+        return R, y["t"], fl, rate
+
+    def pixels(self, y):
+        R, t, fl, rate = self.unpack(y)
+        cam = PinholeCamera(self.K, self.dist, R, t, self.width, self.height)
+        geom = ArmGeometry(
+            self.geometry.upper_arm_length, fl, self.geometry.flexion_min, self.geometry.flexion_max
+        )
+        z = jnp.zeros_like(self.dt)
+        R_corr = so3.exp(jnp.stack([z, z, -rate * self.dt], -1)) @ self.R_imu
+        return project(cam, wrist_position(R_corr, self.W @ self.flexion(y["s"]), geom))
+
+    def __call__(self, y, args):
+        r = (self.pixels(y) - self.uv) / self.sigma
+        # Smooth flexion: a weak white-noise angular acceleration prior on the knots.
+        a = self.flexion(y["s"])
+        acc = (a[2:] - 2.0 * a[1:-1] + a[:-2]) / self.knot_h**2
+        return robust_residual(r, self.scale), acc * jnp.sqrt(self.knot_h) / self.accel_sigma
+
+
+@eqx.filter_jit
+def _grid_flexion(problem: _Problem, y0) -> jax.Array:
+    """Per-frame flexion (rad) minimising the pixel error under the initial pose, on a 1° grid."""
+    geom = problem.geometry
+    grid = jnp.linspace(geom.flexion_min, geom.flexion_max, 150)
+    R, t, fl, _ = problem.unpack(y0)
+    cam = PinholeCamera(problem.K, problem.dist, R, t, problem.width, problem.height)
+    g = ArmGeometry(geom.upper_arm_length, fl, geom.flexion_min, geom.flexion_max)
+    px = jax.vmap(lambda a: project(cam, wrist_position(problem.R_imu, jnp.full(problem.dt.shape, a), g)))(
+        grid
+    )
+    err = jnp.sum((px - problem.uv[None]) ** 2, -1)  # (grid, m)
+    return grid[jnp.argmin(err, axis=0)]
+
+
+@eqx.filter_jit
+def _solve(problem: _Problem, y0, rtol: float, atol: float, max_steps: int):
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+    return optx.least_squares(problem, solver, y0, max_steps=max_steps, throw=False)
+
+
+def self_calibrate(
+    inputs: FusionInputs,
+    window: tuple[float, float] | None = None,
+    estimate_forearm: bool = False,
+    estimate_heading_rate: bool = True,
+    pixel_noise_px: float = 3.0,
+    flexion_accel_rad_s2: float = 10.0,
+    knot_spacing_s: float = 0.25,
+    loss_scale: float = 2.0,
+    max_steps: int = 400,
+) -> PoseCalibration:
+    """Estimate the camera pose from the camera frames in ``window`` (s; default: all).
+
+    The initial guess is the session's camera pose (``inputs.camera.R, t``); the intrinsics are kept.
+    Needs at least 20 tracked frames with the upper arm moving (a still arm leaves the pose
+    undetermined along the viewing rays).
+    """
+    t_cam = np.asarray(inputs.cam_t)
+    valid = np.asarray(inputs.cam_valid) & np.isfinite(np.asarray(inputs.cam_uv)).all(1)
+    if window is not None:
+        valid &= (t_cam >= window[0]) & (t_cam <= window[1])
+    if valid.sum() < 20:
+        raise ValueError(f"only {int(valid.sum())} tracked camera frames in the window; need at least 20")
+    dtype = inputs.imu_R.dtype
+    ft = jnp.asarray(t_cam[valid], dtype)
+    R_imu = so3.interpolate(ft, inputs.imu_t, inputs.imu_R)
+    cam = inputs.camera
+    # Flexion is a piecewise-linear curve with knots every knot_spacing_s: far fewer unknowns than
+    # frames (the dense LM step stays cheap) and smooth by construction.
+    f_np = np.asarray(ft)
+    knots = np.arange(f_np[0], f_np[-1] + knot_spacing_s, knot_spacing_s)
+    j = np.clip(np.searchsorted(knots, f_np, side="right") - 1, 0, len(knots) - 2)
+    w1 = (f_np - knots[j]) / knot_spacing_s
+    W = np.zeros((len(f_np), len(knots)))
+    W[np.arange(len(f_np)), j] = 1.0 - w1
+    W[np.arange(len(f_np)), j + 1] = w1
+    problem = _Problem(
+        R_imu,
+        ft - 0.5 * (ft[0] + ft[-1]),
+        jnp.asarray(np.asarray(inputs.cam_uv)[valid], dtype),
+        jnp.asarray(W, dtype),
+        jnp.asarray(knot_spacing_s, dtype),
+        jnp.asarray(cam.R, dtype),
+        inputs.geometry,
+        jnp.asarray(cam.K, dtype),
+        jnp.asarray(cam.dist, dtype),
+        jnp.asarray(pixel_noise_px, dtype),
+        jnp.asarray(loss_scale, dtype),
+        jnp.asarray(flexion_accel_rad_s2, dtype),
+        cam.width,
+        cam.height,
+        estimate_forearm,
+        estimate_heading_rate,
+    )
+    y = {"delta": jnp.zeros(3, dtype), "t": jnp.asarray(cam.t, dtype), "s": jnp.zeros(len(knots), dtype)}
+    if estimate_forearm:
+        y["log_fl"] = jnp.log(jnp.asarray(inputs.geometry.forearm_length, dtype))
+    if estimate_heading_rate:
+        y["rate"] = jnp.zeros((), dtype)
+    geom = inputs.geometry
+    lo, hi = float(geom.flexion_min), float(geom.flexion_max)
+    eps = 1e-6 if dtype == jnp.float64 else 1e-4
+    steps = 0
+    # Continuation: a wide loss first (a poor initial pose makes many frames look like outliers),
+    # then the flexion re-seeded under the improved pose, then the requested loss.
+    for scale in (1e3 * loss_scale, loss_scale):
+        problem = eqx.tree_at(lambda p: p.scale, problem, jnp.asarray(scale, dtype))
+        frame_alpha = np.asarray(_grid_flexion(problem, y))
+        knot_alpha = np.linalg.lstsq(W + 1e-6, frame_alpha, rcond=None)[0]
+        u = np.clip((knot_alpha - lo) / (hi - lo), 0.02, 0.98)
+        y = dict(y, s=jnp.asarray(np.log(u) - np.log1p(-u), dtype))
+        sol = _solve(problem, y, eps, eps, max_steps)
+        y = sol.value
+        steps += int(sol.stats["num_steps"])
+    R, t, fl, rate = (np.asarray(x) for x in problem.unpack(y))
+    err = np.linalg.norm(np.asarray(problem.pixels(y)) - np.asarray(problem.uv), axis=1)
+    inlier = err < 3.0 * loss_scale * pixel_noise_px
+    converged = bool(sol.result == optx.RESULTS.successful)
+    return PoseCalibration(
+        R=R,
+        t=t,
+        forearm_length=float(fl),
+        heading_rate_deg_per_s=float(np.degrees(rate)),
+        flexion=np.asarray(problem.W @ problem.flexion(y["s"])),
+        frame_t=np.asarray(ft),
+        residual_px=err,
+        rms_px=float(np.sqrt(np.mean(err[inlier] ** 2))) if inlier.any() else float("nan"),
+        inliers=int(inlier.sum()),
+        converged=converged,
+        result="successful" if converged else str(optx.RESULTS[sol.result]),
+        steps=steps,
+    )
