@@ -82,3 +82,45 @@ def bench_many(n_sessions=256, log=print) -> dict:
         "filterpy_steps_per_s": theirs,
         "speedup": ours / theirs,
     }
+
+
+def bench_tracker(seconds: float = 10.0, repeats: int = 3, log=print) -> dict:
+    """CAMSHIFT frames per second on 640x480 living-room frames (one OpenCV thread, frames already
+    decoded), and MJPG decoding separately. Medians over ``repeats``."""
+    import tempfile
+    from pathlib import Path
+
+    import cv2
+
+    from sensors.camshift import track_frames
+    from sensors.simulate import LIVING_ROOM, write_simulation
+    from sensors.video import VideoSource
+
+    sim = simulate(seconds=seconds, seed=3, exercise="elbow_flexion", **LIVING_ROOM)
+    roi = sim.session.meta["simulation"]["band_roi"]
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        _, track = _timed(lambda: track_frames(sim.frames, roi), repeats)
+        with tempfile.TemporaryDirectory() as tmp:
+            folder = write_simulation(sim, Path(tmp) / "s")
+
+            def decode():
+                with VideoSource.open(folder / "video.avi") as src:
+                    return sum(1 for _ in src)
+
+            _, dec = _timed(decode, repeats)
+    finally:
+        cv2.setNumThreads(threads)
+    n = len(sim.frames)
+    out = {
+        "frames": n,
+        "size": [sim.config.width, sim.config.height],
+        "track_fps_one_thread": n / track,
+        "decode_fps_one_thread": n / dec,
+    }
+    log(
+        f"CAMSHIFT 640x480, 1 thread: {out['track_fps_one_thread']:.0f} frames/s (decoding excluded); "
+        f"MJPG decoding: {out['decode_fps_one_thread']:.0f} frames/s"
+    )
+    return out

@@ -46,9 +46,12 @@ _UNMODELLED_HELP = (
 
 
 def _sim_overrides(args) -> dict:
-    from sensors.simulate import UNMODELLED_ERRORS
+    from sensors.simulate import LIVING_ROOM, UNMODELLED_ERRORS
 
-    return dict(UNMODELLED_ERRORS) if args.unmodelled_errors else {}
+    out = dict(UNMODELLED_ERRORS) if args.unmodelled_errors else {}
+    if getattr(args, "living_room", False):
+        out.update(LIVING_ROOM)
+    return out
 
 
 def _vector(text: str) -> tuple[float, ...]:
@@ -107,6 +110,11 @@ def _build_parser() -> argparse.ArgumentParser:
         "--no-video", action="store_true", help="write camera.csv from the projected truth instead"
     )
     s.add_argument("--unmodelled-errors", action="store_true", help=_UNMODELLED_HELP)
+    s.add_argument(
+        "--living-room",
+        action="store_true",
+        help="tracker challenges in the video: a ball of nearby hue, occlusions, lamp changes",
+    )
 
     t = sub.add_parser("track", help="CAMSHIFT over the session's video, writes SESSION/camera.csv")
     t.add_argument("session", type=Path)
@@ -188,7 +196,19 @@ def _build_parser() -> argparse.ArgumentParser:
     q.add_argument("--estimate-forearm", action="store_true", help="also estimate the forearm length")
     q.add_argument("--dry-run", action="store_true", help="print the result, do not write session.json")
 
-    b = sub.add_parser("bench", help="benchmarks: batched filter throughput against filterpy")
+    x = sub.add_parser("import-xbus", help="convert a raw Xsens Xbus byte log to a session's imu.csv")
+    x.add_argument("file", type=Path)
+    x.add_argument("--out", type=Path, required=True, help="imu.csv to write")
+    x.add_argument("--rate", type=float, help="sample rate (Hz) when the log has no sample time")
+    x.add_argument(
+        "--legacy-layout",
+        help="legacy MTData layout as MODE,SETTINGS in hex (e.g. 0x6,0x5) when the log lacks the config",
+    )
+
+    b = sub.add_parser("bench", help="benchmarks: batched filters against filterpy, CAMSHIFT frames/s")
+    b.add_argument(
+        "--what", default="many,tracker", help="comma-separated: many (batched filters), tracker (CAMSHIFT)"
+    )
     b.add_argument("--sessions", type=int, default=256, help="sessions for the batched filter benchmark")
     b.add_argument("--out", type=Path, help="write the numbers as JSON")
     return p
@@ -546,12 +566,50 @@ def _cmd_calibrate_pose(args) -> int:
     return 0
 
 
+def _cmd_import_xbus(args) -> int:
+    from sensors import xsens
+    from sensors.session import SessionError, write_table
+
+    if not args.file.exists():
+        raise SessionError(f"{args.file}: file not found")
+    layout = None
+    if args.legacy_layout:
+        try:
+            mode, settings = (int(v, 16) for v in args.legacy_layout.split(","))
+        except ValueError:
+            raise UsageError(
+                f"--legacy-layout: expected MODE,SETTINGS in hex, got {args.legacy_layout!r}"
+            ) from None
+        layout = xsens.LegacyLayout(mode, settings)
+    report = xsens.read_xbus_file(args.file, layout)
+    try:
+        table = xsens.samples_to_imu_table(report.samples, args.rate)
+    except xsens.XbusError as exc:
+        raise SessionError(f"{args.file}: {exc}") from None
+    write_table(args.out, table)
+    print(
+        f"{args.file}: {len(table)} samples, {report.frames} frames, {report.bad_checksums} bad checksums, "
+        f"{report.skipped_bytes} bytes skipped, {report.bad_messages} undecodable, "
+        f"{report.dropped_samples} dropped (counter gaps) -> {args.out}"
+    )
+    for e in report.errors[:5]:
+        print(f"  {e}")
+    return 0
+
+
 def _cmd_bench(args) -> int:
     from estimator import bench
 
     print(f"machine: {bench.machine()}")
     results = {"machine": bench.machine()}
-    results["many"] = bench.bench_many(args.sessions)
+    what = {w.strip() for w in args.what.split(",") if w.strip()}
+    unknown = what - {"many", "tracker"}
+    if unknown:
+        raise UsageError(f"--what: unknown benchmark(s) {', '.join(sorted(unknown))}; expected many, tracker")
+    if "tracker" in what:
+        results["tracker"] = bench.bench_tracker()
+    if "many" in what:
+        results["many"] = bench.bench_many(args.sessions)
     if args.out:
         _write_json(args.out, results)
     return 0
@@ -567,6 +625,7 @@ _COMMANDS = {
     "bench": _cmd_bench,
     "calibrate": _cmd_calibrate,
     "calibrate-pose": _cmd_calibrate_pose,
+    "import-xbus": _cmd_import_xbus,
 }
 
 

@@ -54,7 +54,16 @@ UNMODELLED_ERRORS = {
     "extrinsics_error_m": 0.01,
 }
 
+# A living room instead of a tidy wall: an object of nearby hue moving near the band, someone's
+# hand passing in front of the wrist (0.5-1 s), a lamp switched off and on (brightness and colour).
+LIVING_ROOM = {
+    "distractor_hue_offset": 15,
+    "occlusions": ((2.0, 0.6), (5.0, 1.0)),
+    "lighting_changes": ((3.5, 0.6, 0.05), (6.5, 1.25, -0.05)),
+}
+
 __all__ = [
+    "LIVING_ROOM",
     "UNMODELLED_ERRORS",
     "EXERCISES",
     "SimulationConfig",
@@ -119,6 +128,10 @@ class SimulationConfig:
     band_width: float = 0.05
     band_bgr: tuple[int, int, int] = (40, 200, 60)  # saturated green (OpenCV hue ~ 62)
     video: bool = True
+    # Scene challenges for the tracker (see LIVING_ROOM); times in s of the session clock.
+    distractor_hue_offset: float | None = None  # OpenCV hue units (0-180) from the band's hue
+    occlusions: tuple = ()  # ((start_s, duration_s), ...): an occluder covers the band
+    lighting_changes: tuple = ()  # ((time_s, gain, warmth), ...): brightness gain, colour cast
 
     def validate(self) -> SimulationConfig:
         if self.exercise not in EXERCISES:
@@ -145,6 +158,7 @@ class Simulation:
     frames: list[np.ndarray] | None = field(default=None, repr=False)
     heading_true: np.ndarray | None = None  # (n,) rad: the IMU's heading error about S's z axis
     camera_true: PinholeCamera | None = None  # the true camera (session.json may carry a calibration)
+    band_fraction: np.ndarray | None = None  # (m,) visible fraction of the band's area per frame
 
 
 # --- exercises --------------------------------------------------------------------------------------
@@ -343,8 +357,9 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
     )
     frames = None
     camera = None
+    band_fraction = visible.astype(float)
     if cfg.video:
-        frames, roi = _render(cfg, rng, cam, Rc, flex_c, geom, visible)
+        frames, roi, band_fraction = _render(cfg, rng, cam, Rc, flex_c, geom, visible, cam_t)
         meta["video"] = "video.avi"
         meta["video_fps"] = cfg.camera_rate_hz
         meta["video_t0"] = float(cam_t[0])
@@ -359,7 +374,9 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
         noisy[~visible] = np.nan
         camera = camera_table(cam_t, noisy)
     session = Session(meta, imu, camera, truth)
-    return Simulation(cfg, session, imu_t, R_true, flexion, cam_t, wrist_px, visible, frames, heading, cam)
+    return Simulation(
+        cfg, session, imu_t, R_true, flexion, cam_t, wrist_px, visible, frames, heading, cam, band_fraction
+    )
 
 
 def _jsonable(d):
@@ -427,8 +444,26 @@ def _band_outline(wrist, forearm_dir, cfg: SimulationConfig, n: int = 16) -> np.
     return np.concatenate([wrist + half + ring, wrist - half + ring])
 
 
-def _render(cfg, rng, cam, Rc, flex_c, geom, visible):
-    """Render the video frames; returns the frames and the band's bounding box in the first frame."""
+def _lighting(cfg: SimulationConfig, t: float) -> tuple[float, float]:
+    gain, warmth = 1.0, 0.0
+    for t0, g, w in sorted(cfg.lighting_changes):
+        if t >= t0:
+            gain, warmth = g, w
+    return gain, warmth
+
+
+def _occluded(cfg: SimulationConfig, t: float) -> float:
+    """How far an occluder has slid over the band (0: clear, 1: covered); 2 frames to slide."""
+    slide = 2.0 / cfg.camera_rate_hz
+    cover = 0.0
+    for t0, d in cfg.occlusions:
+        cover = max(cover, min(1.0, max(0.0, min(t - t0 + slide, t0 + d - t + slide) / slide)))
+    return cover
+
+
+def _render(cfg, rng, cam, Rc, flex_c, geom, visible, cam_t):
+    """Render the video frames; returns the frames, the band's bounding box in the first frame, and
+    the visible fraction of the band per frame."""
     background = _background(cfg, rng)
     shoulder_c, elbow, wrist = _joints(cfg, Rc, flex_c, geom)
     forearm = wrist - elbow
@@ -450,10 +485,16 @@ def _render(cfg, rng, cam, Rc, flex_c, geom, visible):
     skin, shirt = (120, 160, 215), (110, 70, 60)
     noise = np.empty((cfg.height, cfg.width, 3), np.uint8)
     frames = []
+    fractions = np.zeros(m)
     roi = None
     light_phase = rng.uniform(0, 2 * np.pi)
+    band_hue = _hue(cfg.band_bgr)
+    if cfg.distractor_hue_offset is not None:
+        distractor_bgr = _bgr_from_hsv(band_hue + cfg.distractor_hue_offset, 200, 190)
+    label = np.zeros((cfg.height, cfg.width), np.uint8)
     for k in range(m):
         img = background.copy()
+        label[:] = 0
         cv2.fillConvexPoly(img, np.round(fixed_px[:4]).astype(np.int32), shirt)
         cv2.circle(img, tuple(int(round(c)) for c in fixed_px[4]), int(f * 0.1 / depth(head)), skin, -1)
         sh = tuple(int(round(c)) for c in shoulder_px[k])
@@ -466,16 +507,41 @@ def _render(cfg, rng, cam, Rc, flex_c, geom, visible):
             cv2.line(img, hs, ha, skin, max(2, int(f * 0.035 / depth(hand[k]))))
         if visible[k]:
             cv2.fillConvexPoly(img, hull, cfg.band_bgr, lineType=cv2.LINE_AA, shift=4)
+            cv2.fillConvexPoly(label, hull, 1, shift=4)
             if roi is None:
                 # The inner half of the band's bounding box, as a user would draw it.
                 x, y, w, h = cv2.boundingRect(hull // 16)
                 roi = [int(x + w // 4), int(y + h // 4), max(2, w // 2), max(2, h // 2)]
+        band_area = max(int(cv2.countNonZero(label)), 1) if visible[k] else 0
         if hand_in_front:
             cv2.line(img, hs, ha, skin, max(2, int(f * 0.035 / depth(hand[k]))))
+            cv2.line(label, hs, ha, 0, max(2, int(f * 0.035 / depth(hand[k]))))
+        bx, by, bw, bh = cv2.boundingRect(hull // 16)
+        centre = np.array([bx + bw / 2, by + bh / 2])
+        if cfg.distractor_hue_offset is not None:
+            # A ball of nearby hue circling the wrist at 1.5-3 band sizes (someone playing nearby).
+            ang = 2 * np.pi * 0.25 * cam_t[k]
+            radius = (1.5 + 0.75 * (1 + np.sin(0.7 * cam_t[k]))) * max(bw, bh, 12)
+            c = centre + radius * np.array([np.cos(ang), np.sin(ang)])
+            r_px = int(0.6 * max(bw, bh, 12))
+            cv2.circle(img, (int(c[0]), int(c[1])), r_px, distractor_bgr, -1, lineType=cv2.LINE_AA)
+        cover = _occluded(cfg, cam_t[k])
+        if cover > 0:
+            # Another hand passes in front of the wrist, sliding in from the left.
+            size = 1.6 * max(bw, bh, 12)
+            x1 = int(centre[0] - size + 2 * size * cover)
+            x0 = x1 - int(3 * size)
+            y0, y1 = int(centre[1] - size), int(centre[1] + size)
+            cv2.rectangle(img, (x0, y0), (x1, y1), (95, 130, 180), -1)
+            cv2.rectangle(label, (x0, y0), (x1, y1), 0, -1)
+        fractions[k] = cv2.countNonZero(label) / band_area if band_area else 0.0
         gain = 1.0 + 0.06 * math.sin(2 * math.pi * 0.07 * k / cfg.camera_rate_hz + light_phase)
+        lamp, warmth = _lighting(cfg, cam_t[k])
+        if lamp != 1.0 or warmth != 0.0:
+            img = cv2.multiply(img, np.array([lamp * (1 - warmth), lamp, lamp * (1 + warmth), 0.0]))
         cv2.randn(noise, (128, 128, 128), (3, 3, 3))
         frames.append(cv2.addWeighted(img, gain, noise, 1.0, -128.0))
-    return frames, roi
+    return frames, roi, fractions
 
 
 def write_simulation(sim: Simulation, folder: str | Path, overwrite: bool = False) -> Path:
@@ -503,7 +569,10 @@ def write_simulation(sim: Simulation, folder: str | Path, overwrite: bool = Fals
         folder / "truth_camera.csv",
         Table(
             {"t": sim.cam_t, "u": sim.wrist_pixel[:, 0], "v": sim.wrist_pixel[:, 1]},
-            {"visible": [str(int(v)) for v in sim.visible]},
+            {
+                "visible": [str(int(v)) for v in sim.visible],
+                "band_fraction": [f"{x:.3f}" for x in sim.band_fraction],
+            },
         ),
     )
     return write_session(sim.session, folder)

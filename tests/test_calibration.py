@@ -158,3 +158,24 @@ def test_cli_calibrate_pose_from_board_image(tmp_path, short_video_sim, capsys):
     assert meta["camera"]["calibration"]["method"] == "board"
     assert (folder / "session.json.bak").exists()
     assert json.loads((folder / "session.json.bak").read_text())["camera"]["R"] == cam["R"]
+
+
+def test_cli_calibrate_from_a_video_picks_views(tmp_path, capsys):
+    K = np.array([[536.0, 0, 342.3], [0, 536.0, 235.5], [0, 0, 1]])
+    dist = np.array([-0.266, -0.039, 0.0018, -0.0003, 0.238])
+    path = tmp_path / "board.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (640, 480))
+    rng = np.random.default_rng(1)
+    for _ in range(10):
+        R = np.asarray(so3.exp(np.radians(rng.uniform(-25, 25, 3))))
+        t = np.array([rng.uniform(-0.12, 0.02), rng.uniform(-0.1, 0.0), rng.uniform(0.45, 0.7)])
+        img = _render_board(K, dist, R, t)
+        for _k in range(5):  # the board held still for half a second per pose
+            writer.write(img)
+    writer.release()
+    out = tmp_path / "camera.json"
+    assert main(["calibrate", str(path), "--views", "8", "--out", str(out)]) == 0
+    cam = json.loads(out.read_text())
+    assert len(cam["views"]) == 8
+    assert cam["K"][0][0] == pytest.approx(536.0, abs=5.0) and cam["rms"] < 0.5
+    assert "scanned 10 frames" in capsys.readouterr().out

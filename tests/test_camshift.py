@@ -59,3 +59,58 @@ def test_track_session_writes_frame_times_and_confidence(tmp_path, short_video_s
     session.meta.pop("simulation")
     with pytest.raises(SessionError, match="give --roi"):
         track_session(session)
+
+
+@pytest.fixture(scope="module", params=[(3, "elbow_flexion"), (2, "abduction")], ids=lambda p: p[1])
+def living_room(request):
+    """8 s clips with a ball of nearby hue (15 hue units off) circling the wrist, a hand passing in
+    front of the band for 0.6 s and 1.0 s, and a lamp going down to 60 % and up to 125 %."""
+    from sensors.simulate import LIVING_ROOM, simulate
+
+    seed, exercise = request.param
+    sim = simulate(seconds=8.0, seed=seed, exercise=exercise, **LIVING_ROOM)
+    uv, conf = track_frames(sim.frames, sim.session.meta["simulation"]["band_roi"])
+    return sim, uv, conf
+
+
+def _runs(mask):
+    runs, k = [], 0
+    while k < len(mask):
+        if mask[k]:
+            j = k
+            while j < len(mask) and mask[j]:
+                j += 1
+            runs.append((k, j))
+            k = j
+        else:
+            k += 1
+    return runs
+
+
+def test_living_room_targets(living_room):
+    sim, uv, conf = living_room
+    visible, hidden = sim.band_fraction >= 0.5, sim.band_fraction < 0.05
+    tracked = ~np.isnan(uv[:, 0])
+    err = np.linalg.norm(uv - sim.wrist_pixel, axis=1)
+    assert visible.sum() > 150 and hidden.sum() > 40
+    assert tracked[visible].mean() >= 0.95
+    assert np.median(err[visible & tracked]) < 2.0
+    runs = _runs(hidden)
+    assert len(runs) == 2
+    for a, b in runs:
+        assert not tracked[a + 2 : b].any()  # never "tracked" while hidden for more than 2 frames
+        back = b + np.flatnonzero(visible[b:])[0]
+        assert tracked[back : back + 5].any()  # re-acquired within 5 frames of reappearing
+        # On the band, not on the ball (which circles at 1.5 band sizes or more, >= 18 px away).
+        assert np.median(err[back : back + 10][tracked[back : back + 10]]) < 6.0
+    assert (conf[hidden] < 0.25).all() and np.median(conf[visible]) > 0.5
+
+
+def test_track_without_video_is_status_2(tmp_path, capsys):
+    from estimator.cli import main
+    from sensors.simulate import simulate
+
+    folder = write_simulation(simulate(seconds=2.0, seed=0, video=False), tmp_path / "s")
+    assert main(["track", str(folder)]) == 2
+    err = capsys.readouterr().err
+    assert "no video to track" in err and len(err.strip().splitlines()) == 1

@@ -1,0 +1,288 @@
+"""Device emulators for tests and demos: an Xsens Xbus device and a text IMU on a pseudo-terminal.
+
+Each emulator opens a pseudo-terminal pair (POSIX) and serves the device side on a thread; drivers
+open ``emulator.path`` (e.g. ``/dev/pts/7``) like a real serial port. The IMU stream is played back
+from a session's ``imu.csv`` table at real-time rate (``speed`` > 1 plays faster; ``speed=None`` as
+fast as the port takes it). :class:`Corruption` injects bit flips, dropped bytes, truncated frames
+and garbage, and records which samples it touched so tests can check that every intact sample
+still arrives.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import struct
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import xsens
+from .serial_imu import euler_to_matrix
+
+__all__ = ["Corruption", "XbusEmulator", "TextImuEmulator"]
+
+
+@dataclass
+class Corruption:
+    """Per message probabilities of damage; ``touched`` lists the sample indices damaged."""
+
+    bit_flip: float = 0.0
+    drop_byte: float = 0.0
+    truncate: float = 0.0
+    garbage: float = 0.0  # random bytes inserted before a message (never damages the message)
+    seed: int = 0
+    touched: list[int] = field(default_factory=list)
+
+    def __post_init__(self):
+        self._rng = np.random.default_rng(self.seed)
+
+    def apply(self, index: int, data: bytes) -> bytes:
+        rng = self._rng
+        out = bytearray(data)
+        damaged = False
+        if rng.random() < self.bit_flip:
+            k = int(rng.integers(len(out)))
+            out[k] ^= 1 << int(rng.integers(8))
+            damaged = True
+        if rng.random() < self.drop_byte and len(out) > 1:
+            del out[int(rng.integers(len(out)))]
+            damaged = True
+        if rng.random() < self.truncate and len(out) > 2:
+            out = out[: int(rng.integers(1, len(out) - 1))]
+            damaged = True
+        if rng.random() < self.garbage:
+            out = bytearray(rng.integers(0, 256, int(rng.integers(1, 20)), dtype=np.uint8).tobytes()) + out
+        if damaged:
+            self.touched.append(index)
+        return bytes(out)
+
+
+class _PtyDevice:
+    def __init__(self, speed: float | None = 1.0):
+        self.master, self._slave = os.openpty()
+        import tty
+
+        tty.setraw(self._slave)
+        tty.setraw(self.master)
+        self.path = os.ttyname(self._slave)
+        self.speed = speed
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.sent = 0  # samples sent
+        self.done = threading.Event()  # the whole stream has been sent
+
+    def start(self):
+        self._thread = threading.Thread(target=self._serve, daemon=True, name=type(self).__name__)
+        self._thread.start()
+        return self
+
+    def stop(self):
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        for fd in (self.master, self._slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    def _write(self, data: bytes):
+        view = memoryview(data)
+        while view and not self._stop.is_set():
+            _, w, _ = select.select([], [self.master], [], 0.05)
+            if w:
+                n = os.write(self.master, view)
+                view = view[n:]
+
+    def _read(self, timeout: float) -> bytes:
+        r, _, _ = select.select([self.master], [], [], max(timeout, 0.0))
+        if not r:
+            return b""
+        try:
+            return os.read(self.master, 4096)
+        except OSError:
+            return b""
+
+    def _serve(self):
+        raise NotImplementedError
+
+
+def _imu_arrays(imu) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+    t = np.asarray(imu["t"], float)
+    rpy = np.radians(imu.stack("roll", "pitch", "yaw"))
+    R = np.stack([euler_to_matrix(a) for a in rpy])
+    gyr = imu.stack("gyr_x", "gyr_y", "gyr_z") if "gyr_x" in imu else None
+    acc = imu.stack("acc_x", "acc_y", "acc_z") if "acc_x" in imu else None
+    return t, R, gyr, acc
+
+
+class XbusEmulator(_PtyDevice):
+    """An MTi-like device: starts in configuration state; answers ReqDID, GoToConfig,
+    SetOutputConfiguration, SetOutputMode/Settings, GoToMeasurement (with acknowledgements) and
+    anything else with an Error message (0x04 invalid message). In measurement it streams the
+    table's samples as MTData2 (quaternion, rate of turn, acceleration, packet counter and sample
+    time fine), or as legacy MTData when SetOutputMode/Settings were the last configuration.
+    ``precision``/``frame`` choose the MTData2 float format and orientation frame bits."""
+
+    DEVICE_ID = 0x03880001
+
+    def __init__(
+        self,
+        imu,
+        speed: float | None = 1.0,
+        corruption: Corruption | None = None,
+        precision: int = xsens.XDI.FLOAT32,
+        frame: int = xsens.XDI.ENU,
+        skip_counter: tuple[int, ...] = (),
+    ):
+        super().__init__(speed)
+        self.t, self.R, self.gyr, self.acc = _imu_arrays(imu)
+        self.corruption = corruption
+        self.precision, self.frame = precision, frame
+        self.skip_counter = set(skip_counter)  # samples the "device" drops (counter still advances)
+        self.measuring = False
+        self.layout: xsens.LegacyLayout | None = None
+        self._mode = self._settings = None
+        self.configured: list[int] = []  # message ids received, in order
+
+    def _payload(self, k: int) -> tuple[int, bytes]:
+        R = self.R[k]
+        if self.frame != xsens.XDI.ENU:
+            R = np.linalg.inv(xsens._TO_ENU[{4: "NED", 8: "NWU"}[self.frame]]) @ R
+        q = _matrix_to_quat(R)
+        ticks = int(round((self.t[k] - self.t[0]) * 10000)) & 0xFFFFFFFF
+        if self.layout is not None:
+            s = xsens.Sample(counter=k & 0xFFFF, R=R, quaternion=q, euler_deg=xsens._matrix_to_euler_deg(R))
+            s.acc = self.acc[k] if self.acc is not None else np.zeros(3)
+            s.gyr = self.gyr[k] if self.gyr is not None else np.zeros(3)
+            s.mag = np.array([0.3, 0.0, -0.4])
+            return xsens.MID.MTData, xsens.encode_mtdata(s, self.layout)
+        packets = [(xsens.XDI.PacketCounter, k), (xsens.XDI.SampleTimeFine, ticks), (xsens.XDI.Quaternion, q)]
+        if self.gyr is not None:
+            packets.append((xsens.XDI.RateOfTurn, self.gyr[k]))
+        if self.acc is not None:
+            packets.append((xsens.XDI.Acceleration, self.acc[k]))
+        packets.append((xsens.XDI.StatusWord, 0))
+        return xsens.MID.MTData2, xsens.encode_mtdata2(packets, self.precision, self.frame)
+
+    def _handle(self, fr: xsens.Frame):
+        M = xsens.MID
+        self.configured.append(fr.mid)
+        reply = None
+        if fr.mid == M.GoToConfig:
+            self.measuring = False
+            reply = (M.GoToConfigAck, b"")
+        elif fr.mid == M.ReqDID:
+            reply = (M.DeviceID, struct.pack(">I", self.DEVICE_ID))
+        elif fr.mid == M.SetOutputConfiguration and not self.measuring:
+            self.layout = None
+            reply = (M.SetOutputConfigurationAck, fr.data)
+        elif fr.mid == M.SetOutputMode and not self.measuring and len(fr.data) == 2:
+            self._mode = fr.data
+            reply = (M.SetOutputModeAck, b"")
+        elif fr.mid == M.SetOutputSettings and not self.measuring and len(fr.data) == 4:
+            self._settings = fr.data
+            reply = (M.SetOutputSettingsAck, b"")
+        elif fr.mid == M.GoToMeasurement:
+            if self._mode is not None and self._settings is not None:
+                self.layout = xsens.LegacyLayout.from_messages(self._mode, self._settings)
+                self._mode = self._settings = None
+            self.measuring = True
+            reply = (M.GoToMeasurementAck, b"")
+        else:
+            reply = (M.Error, bytes([0x04]))
+        self._write(xsens.encode_frame(*reply))
+
+    def _serve(self):
+        dec = xsens.StreamDecoder(known_mids=None)  # a device answers unknown messages with an error
+        k, start = 0, None
+        while not self._stop.is_set():
+            if self.measuring and k < len(self.t):
+                if start is None:
+                    start = time.monotonic() - (self.t[k] - self.t[0]) / (self.speed or 1.0)
+                due = start + (self.t[k] - self.t[0]) / self.speed if self.speed else time.monotonic()
+                wait = due - time.monotonic()
+                incoming = self._read(wait) if wait > 0 else self._read(0.0)
+            else:
+                if k >= len(self.t):
+                    self.done.set()
+                incoming = self._read(0.05)
+                wait = 1.0
+            for fr in dec.feed(incoming):
+                self._handle(fr)
+            if self.measuring and k < len(self.t) and wait <= 0:
+                if k not in self.skip_counter:
+                    msg = xsens.encode_frame(*self._payload(k))
+                    if self.corruption is not None:
+                        msg = self.corruption.apply(k, msg)
+                    self._write(msg)
+                    self.sent += 1
+                k += 1
+
+
+class TextImuEmulator(_PtyDevice):
+    """A microcontroller printing ``t,roll,pitch,yaw`` (s, deg, ZYX) per line from the table;
+    ``bad_lines`` is the fraction of lines replaced by junk (their indices in ``touched``).
+    It starts printing on :meth:`play` (opening a serial port flushes what was sent before)."""
+
+    def __init__(self, imu, speed: float | None = 1.0, bad_lines: float = 0.0, seed: int = 0):
+        super().__init__(speed)
+        self.imu = imu
+        self.bad_lines = bad_lines
+        self.rng = np.random.default_rng(seed)
+        self.touched: list[int] = []
+        self._play = threading.Event()
+
+    def play(self):
+        self._play.set()
+
+    def _serve(self):
+        while not self._play.wait(0.05):
+            if self._stop.is_set():
+                return
+        t = np.asarray(self.imu["t"], float)
+        rpy = self.imu.stack("roll", "pitch", "yaw")
+        start = time.monotonic()
+        junk = [b"ERR sensor timeout", b"1.0,2.0", b"nan,nan,nan,nan", b"\xff\xfe\x00garbage", b"12,ab,3,4"]
+        for k in range(len(t)):
+            if self._stop.is_set():
+                return
+            if self.speed:
+                wait = start + (t[k] - t[0]) / self.speed - time.monotonic()
+                if wait > 0:
+                    self._stop.wait(wait)
+            if self.rng.random() < self.bad_lines:
+                line = junk[int(self.rng.integers(len(junk)))]
+                self.touched.append(k)
+            else:
+                line = f"{t[k]:.4f},{rpy[k, 0]:.4f},{rpy[k, 1]:.4f},{rpy[k, 2]:.4f}".encode()
+            self._write(line + b"\n")
+            self.sent += 1
+        self.done.set()
+
+
+def _matrix_to_quat(R) -> np.ndarray:
+    """(w, x, y, z) with w >= 0 (Shepperd's method)."""
+    tr = np.trace(R)
+    if tr > 0:
+        s = 2.0 * np.sqrt(1.0 + tr)
+        q = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
+    else:
+        i = int(np.argmax(np.diag(R)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
+        q = np.empty(4)
+        q[0] = (R[k, j] - R[j, k]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (R[j, i] + R[i, j]) / s
+        q[1 + k] = (R[k, i] + R[i, k]) / s
+    return q if q[0] >= 0 else -q
