@@ -124,3 +124,49 @@ def bench_tracker(seconds: float = 10.0, repeats: int = 3, log=print) -> dict:
         f"MJPG decoding: {out['decode_fps_one_thread']:.0f} frames/s"
     )
     return out
+
+
+def bench_live(seconds: float = 20.0, record: bool = False, log=print) -> dict:
+    """Live ekf against the emulators in real time: an Xbus device at 100 Hz on a pseudo-terminal
+    and a 30 Hz video played as a camera. Latency is sensor timestamp to estimate."""
+    import io
+    import json
+    import tempfile
+    import time as _time
+    from pathlib import Path
+
+    from sensors.emulators import XbusEmulator
+    from sensors.record import open_imu
+    from sensors.simulate import write_simulation
+    from sensors.video import VideoSource
+
+    from .live import live_fusion, run_live
+
+    sim = simulate(seconds=seconds, seed=3, exercise="elbow_flexion")
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = write_simulation(sim, Path(tmp) / "src")
+        setup = json.loads((folder / "session.json").read_text())
+        start = _time.monotonic()
+        clock = lambda: _time.monotonic() - start  # noqa: E731
+        fusion = live_fusion(setup, get_mode("ekf"), io.StringIO(), clock)
+        with XbusEmulator(sim.session.imu) as emu:
+            source = VideoSource.open(folder / "video.avi", clock=clock, realtime=True)
+            imu = open_imu(emu.path)
+            run_live(
+                fusion,
+                setup,
+                imu,
+                iter(source),
+                tuple(setup["simulation"]["band_roi"]),
+                Path(tmp) / "rec" if record else None,
+            )
+            source.close()
+    out = {"seconds": seconds, "record": record, **fusion.report.summary()}
+    log(
+        f"live ekf{' + recording' if record else ''}, 100 Hz IMU + 30 Hz camera for {seconds:g} s: "
+        f"latency mean {out['mean_latency_ms']:.2f} ms, p95 {out['p95_latency_ms']:.2f} ms, "
+        f"max {out['max_latency_ms']:.1f} ms (camera frames {out['camera_mean_latency_ms']:.2f} ms); "
+        f"backlog {out['backlog_first_half_mean']:.2f} -> "
+        f"{out['backlog_second_half_mean']:.2f} events (first/second half), start-up {out['startup_s']:.2f} s"
+    )
+    return out

@@ -61,6 +61,47 @@ def _vector(text: str) -> tuple[float, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
 
 
+def _sensor_arguments(p) -> None:
+    p.add_argument("--imu", required=True, help="serial port or pyserial URL of the IMU (/dev/ttyUSB0, COM3)")
+    p.add_argument(
+        "--imu-kind",
+        choices=("xbus", "xbus-legacy", "text"),
+        default="xbus",
+        help="Xsens MTi (MTData2), an MT9-class device (legacy MTData), or a text IMU",
+    )
+    p.add_argument(
+        "--text-format", default="euler", help="text IMU line format, e.g. euler:t=0,cols=1,2,3,deg,zyx"
+    )
+    p.add_argument("--imu-rate", type=int, default=100, help="Xsens output rate (Hz)")
+    p.add_argument("--baud", type=int, default=115200)
+    p.add_argument("--camera", help="camera index (0, 1, ...) or a video file played in real time")
+    p.add_argument("--camera-json", type=Path, help="intrinsics from `armtrack calibrate`")
+    p.add_argument("--upper-arm", type=float, default=0.30, help="upper-arm length (m)")
+    p.add_argument("--forearm", type=float, default=0.27, help="forearm length (m)")
+
+
+def _camera_source(args, clock):
+    from sensors.video import VideoSource
+
+    if args.camera is None:
+        return None
+    src = int(args.camera) if args.camera.isdigit() else args.camera
+    return VideoSource.open(src, clock=clock, realtime=not isinstance(src, int))
+
+
+def _camera_meta(args, source) -> dict:
+    from sensors.calibration import read_camera_json
+    from sensors.simulate import DEFAULT_DIST, DEFAULT_K
+
+    if args.camera_json is not None:
+        cam = read_camera_json(args.camera_json)
+    else:
+        cam = {"width": 640, "height": 480, "K": [list(r) for r in DEFAULT_K], "dist": list(DEFAULT_DIST)}
+        print("armtrack: warning: no --camera-json; using a generic 640x480 lens", file=sys.stderr)
+    # The pose is not known yet: `armtrack calibrate-pose` writes it.
+    return {**cam, "R": np.eye(3).tolist(), "t": [0.0, 0.0, 2.0], "pose": "uncalibrated"}
+
+
 def _param_range(text: str) -> tuple[str, list[float]]:
     name, sep, values = text.partition("=")
     try:
@@ -205,9 +246,34 @@ def _build_parser() -> argparse.ArgumentParser:
         help="legacy MTData layout as MODE,SETTINGS in hex (e.g. 0x6,0x5) when the log lacks the config",
     )
 
+    rec = sub.add_parser("record", help="record a session from an IMU on a serial port and a camera")
+    _sensor_arguments(rec)
+    rec.add_argument("out_dir", type=Path)
+    rec.add_argument("--seconds", type=float, help="stop after S seconds (default: until Ctrl-C)")
+
+    lv = sub.add_parser("live", help="fuse live: IMU on a serial port + camera, estimates as CSV")
+    _sensor_arguments(lv)
+    lv.add_argument(
+        "--setup", type=Path, required=True, help="a session.json (or its folder): subject, camera pose"
+    )
+    lv.add_argument("--mode", default="ekf", help="an online filter mode: ekf or ukf")
+    lv.add_argument("--params", type=Path, help="mode parameters from a JSON file")
+    lv.add_argument("--roi", type=_roi, help="X,Y,W,H of the band in the first frame (px)")
+    lv.add_argument("--out", default="-", help="estimates CSV (default: stdout)")
+    lv.add_argument("--record", type=Path, help="also record the session (with the live camera.csv) here")
+    lv.add_argument("--preview", type=Path, help="write the video with the estimated arm drawn on it")
+    lv.add_argument("--seconds", type=float, help="stop after S seconds (default: until Ctrl-C)")
+
+    em = sub.add_parser("emulate-imu", help="serve a session's IMU as a device on a pseudo-terminal")
+    em.add_argument("session", type=Path)
+    em.add_argument("--kind", choices=("xbus", "text"), default="xbus")
+    em.add_argument("--speed", type=float, default=1.0, help="playback speed (1: real time)")
+
     b = sub.add_parser("bench", help="benchmarks: batched filters against filterpy, CAMSHIFT frames/s")
     b.add_argument(
-        "--what", default="many,tracker", help="comma-separated: many (batched filters), tracker (CAMSHIFT)"
+        "--what",
+        default="many,tracker,live",
+        help="comma-separated: many (batched filters), tracker (CAMSHIFT), live (latency against emulators)",
     )
     b.add_argument("--sessions", type=int, default=256, help="sessions for the batched filter benchmark")
     b.add_argument("--out", type=Path, help="write the numbers as JSON")
@@ -597,17 +663,136 @@ def _cmd_import_xbus(args) -> int:
     return 0
 
 
+def _cmd_record(args) -> int:
+    from sensors.record import open_imu, record
+
+    start = time.monotonic()
+    clock = lambda: time.monotonic() - start  # noqa: E731  one clock for both streams
+    source = _camera_source(args, clock)
+    imu = open_imu(args.imu, args.imu_kind, args.text_format, args.imu_rate, args.baud)
+    subject = {"upper_arm_length": args.upper_arm, "forearm_length": args.forearm}
+    frames = iter(source) if source is not None else None
+    print(f"recording to {args.out_dir} (Ctrl-C to stop)", file=sys.stderr)
+    imu_meta = {"kind": args.imu_kind, "port": args.imu}
+    stats = record(
+        args.out_dir,
+        imu,
+        frames,
+        _camera_meta(args, source),
+        subject,
+        args.seconds,
+        clock=clock,
+        imu_meta=imu_meta,
+    )
+    if source is not None:
+        source.close()
+    print(
+        f"recorded {stats.seconds:.1f} s: {stats.imu_samples} IMU samples "
+        f"({stats.imu_dropped} dropped by the "
+        f"device, {stats.malformed} malformed), {stats.frames} frames ({stats.dropped_frames} dropped) "
+        f"-> {args.out_dir}"
+    )
+    for e in stats.errors:
+        print(f"armtrack: error: {e}", file=sys.stderr)
+    return 1 if stats.errors and not stats.imu_samples else 0
+
+
+def _cmd_live(args) -> int:
+    import cv2
+
+    from estimator.filters import ArmFilterMode
+    from estimator.live import live_fusion, run_live
+    from estimator.modes import get_mode
+    from sensors.record import open_imu
+    from sensors.session import SessionError, read_json
+
+    setup_path = args.setup / "session.json" if args.setup.is_dir() else args.setup
+    setup = read_json(setup_path)
+    mode = get_mode(args.mode, **_load_params(args.params))
+    if not isinstance(mode, ArmFilterMode) or args.mode == "rts":
+        raise UsageError(f"--mode {args.mode}: live fusion needs an online filter (ekf or ukf)")
+    if args.camera is None:
+        raise UsageError("--camera: live fusion needs a camera (an index or a video file)")
+    roi = args.roi or (setup.get("simulation", {}) if isinstance(setup, dict) else {}).get("band_roi")
+    start = time.monotonic()
+    clock = lambda: time.monotonic() - start  # noqa: E731
+    out = sys.stdout if args.out == "-" else open(args.out, "x", encoding="utf-8")
+    fusion = live_fusion(setup, mode, out, clock)  # compile before the sensors start streaming
+    source = _camera_source(args, clock)
+    imu = open_imu(args.imu, args.imu_kind, args.text_format, args.imu_rate, args.baud)
+    preview = None
+    if args.preview:
+        cam = setup["camera"]
+        preview = cv2.VideoWriter(
+            str(args.preview), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (cam["width"], cam["height"])
+        )
+    try:
+        run_live(
+            fusion,
+            setup,
+            imu,
+            iter(source),
+            tuple(roi) if roi else None,
+            args.record,
+            args.seconds,
+            preview=preview,
+        )
+    except ValueError as exc:
+        raise SessionError(str(exc)) from None
+    finally:
+        source.close()
+        if out is not sys.stdout:
+            out.close()
+        if preview is not None:
+            preview.release()
+    s = fusion.report.summary()
+    print(
+        f"live {args.mode}: {fusion.rows} estimates, {s['events']} events; "
+        f"latency mean {s['mean_latency_ms']:.2f} ms, "
+        f"p95 {s['p95_latency_ms']:.2f} ms; backlog {s['backlog_first_half_mean']:.2f} -> "
+        f"{s['backlog_second_half_mean']:.2f} events",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def _cmd_emulate_imu(args) -> int:
+    from sensors.emulators import TextImuEmulator, XbusEmulator
+    from sensors.session import read_session
+
+    imu = read_session(args.session).imu
+    emu = (XbusEmulator if args.kind == "xbus" else TextImuEmulator)(imu, speed=args.speed)
+    with emu:
+        print(f"{args.kind} IMU on {emu.path} ({len(imu)} samples); Ctrl-C to stop", flush=True)
+        if args.kind == "text":
+            emu.play()
+        try:
+            while not emu.done.wait(0.2):
+                pass
+            print("stream finished; Ctrl-C to stop", flush=True)
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
 def _cmd_bench(args) -> int:
     from estimator import bench
 
     print(f"machine: {bench.machine()}")
     results = {"machine": bench.machine()}
     what = {w.strip() for w in args.what.split(",") if w.strip()}
-    unknown = what - {"many", "tracker"}
+    unknown = what - {"many", "tracker", "live"}
     if unknown:
-        raise UsageError(f"--what: unknown benchmark(s) {', '.join(sorted(unknown))}; expected many, tracker")
+        raise UsageError(
+            f"--what: unknown benchmark(s) {', '.join(sorted(unknown))}; expected many, tracker, live"
+        )
     if "tracker" in what:
         results["tracker"] = bench.bench_tracker()
+    if "live" in what:
+        results["live"] = bench.bench_live()
+        results["live_recording"] = bench.bench_live(record=True)
     if "many" in what:
         results["many"] = bench.bench_many(args.sessions)
     if args.out:
@@ -626,6 +811,9 @@ _COMMANDS = {
     "calibrate": _cmd_calibrate,
     "calibrate-pose": _cmd_calibrate_pose,
     "import-xbus": _cmd_import_xbus,
+    "record": _cmd_record,
+    "live": _cmd_live,
+    "emulate-imu": _cmd_emulate_imu,
 }
 
 

@@ -99,11 +99,12 @@ def _initial_flexion(inputs: FusionInputs):
     return jnp.clip(a, geom.flexion_min, geom.flexion_max)
 
 
-def initial_state(inputs: FusionInputs, system: System, mode: ArmFilterMode):
-    """Mean and covariance at the first IMU sample; documented prior widths (rad, rad/s)."""
+def initial_state(inputs: FusionInputs, system: System, mode: ArmFilterMode, flexion=None):
+    """Mean and covariance at the first IMU sample; documented prior widths (rad, rad/s). The
+    flexion is the geometric method's at its first resolved frame unless given (rad)."""
     space = system.space
     R0 = inputs.imu_R[0]
-    x0 = space.make(R0, _initial_flexion(inputs))
+    x0 = space.make(R0, _initial_flexion(inputs) if flexion is None else flexion)
     sig = [math.radians(3.0)] * 3 + [math.radians(15.0)] + [0.5] * 3 + [1.0]
     if space.heading_bias:
         sig.append(math.radians(mode.heading_prior_deg))

@@ -199,7 +199,15 @@ def track_session(session, roi: tuple[int, int, int, int] | None = None, config:
         warnings.warn(
             f"{video}: {source.dropped} dropped frames detected in {len(source.gaps)} gaps", stacklevel=2
         )
-    if "video_fps" in meta and not source.dropped:
+    if "video_timestamps" in meta:  # a recording: frame times on the session clock
+        from .session import Schema, read_table
+
+        ts = read_table(session.path / meta["video_timestamps"], Schema(meta["video_timestamps"], ("t",)))[
+            "t"
+        ]
+        n = min(len(ts), len(uv))  # a killed recording may hold one more time than frames, or fewer
+        uv, confidence, t = uv[:n], confidence[:n], ts[:n]
+    elif "video_fps" in meta and not source.dropped:
         t = float(meta.get("video_t0", 0.0)) + np.arange(len(uv)) / float(meta["video_fps"])
     else:
         t = np.asarray(stamps) + float(meta.get("video_t0", 0.0))

@@ -70,8 +70,9 @@ def euler_to_matrix(angles_rad, convention: str = "zyx") -> np.ndarray:
 @dataclass(frozen=True)
 class TextFormat:
     """Column map of a text IMU line. ``kind``: ``euler`` (columns roll, pitch, yaw),
-    ``quaternion`` (w, x, y, z) or ``matrix`` (r00..r22 row-major); ``time`` column index or None
-    (host clock only); optional gyro and accelerometer column triples."""
+    ``quaternion`` (w, x, y, z), ``matrix`` (r00..r22 row-major), or ``raw`` (only ``gyr`` and
+    ``acc`` columns: the orientation is integrated by :class:`TextImu`); ``time`` column index or
+    None (host clock only); optional gyro and accelerometer column triples."""
 
     kind: str = "euler"
     columns: tuple[int, ...] = (1, 2, 3)
@@ -92,10 +93,12 @@ class TextFormat:
         a convention like ``zyx`` or ``xyz``, ``gyr=I,J,K``, ``dps``, ``acc=I,J,K``, ``g``, ``ws``
         (whitespace separated)."""
         kind, _, rest = spec.partition(":")
-        if kind not in ("euler", "quaternion", "matrix"):
-            raise ValueError(f"text IMU format {spec!r}: kind must be euler, quaternion or matrix")
-        n = {"euler": 3, "quaternion": 4, "matrix": 9}[kind]
+        if kind not in ("euler", "quaternion", "matrix", "raw"):
+            raise ValueError(f"text IMU format {spec!r}: kind must be euler, quaternion, matrix or raw")
+        n = {"euler": 3, "quaternion": 4, "matrix": 9, "raw": 0}[kind]
         opts = dict(kind=kind, columns=tuple(range(1, 1 + n)))
+        if kind == "raw":
+            opts.update(gyr=(1, 2, 3), acc=(4, 5, 6))
         tokens = [t for t in rest.split(",") if t] if rest else []
         k = 0
         while k < len(tokens):
@@ -144,7 +147,9 @@ class TextFormat:
         if len(vals) <= need or not all(np.isfinite(vals)):
             return None
         v = np.array([vals[i] for i in self.columns])
-        if self.kind == "euler":
+        if self.kind == "raw":
+            R = None
+        elif self.kind == "euler":
             ang = np.radians(v) if self.angle_unit == "deg" else v
             R = euler_to_matrix(ang, self.convention)
         elif self.kind == "quaternion":
@@ -165,6 +170,47 @@ class TextFormat:
         return t, R, extras
 
 
+def _rotvec(w) -> np.ndarray:
+    a = float(np.linalg.norm(w))
+    if a < 1e-12:
+        return np.eye(3)
+    k = np.asarray(w) / a
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
+
+
+@dataclass
+class RawOrientation:
+    """Orientation from raw gyro and accelerometer lines: gyro integration with a complementary
+    tilt correction towards the measured gravity (gain ``tilt_gain`` 1/s, only while the
+    accelerometer reads within 20 % of g). The heading is the integrated gyro alone and drifts with
+    the gyro bias: the filters' heading-bias state takes up a slow drift."""
+
+    tilt_gain: float = 1.0
+    R: np.ndarray | None = None
+    t: float | None = None
+
+    def update(self, t: float, gyr, acc) -> np.ndarray:
+        acc = np.asarray(acc, float)
+        up = acc / np.linalg.norm(acc) if np.linalg.norm(acc) > 0 else np.array([0.0, 0.0, 1.0])
+        if self.R is None:
+            # Tilt from gravity, zero heading: the rotation taking the sensor's "up" to S's z.
+            z = np.array([0.0, 0.0, 1.0])
+            axis = np.cross(up, z)
+            angle = np.arctan2(np.linalg.norm(axis), up @ z)
+            self.R = _rotvec(axis / (np.linalg.norm(axis) or 1.0) * angle)
+            self.t = t
+            return self.R
+        dt = max(t - self.t, 0.0)
+        self.t = t
+        w = np.asarray(gyr, float)
+        if abs(np.linalg.norm(acc) - 9.80665) < 0.2 * 9.80665:
+            predicted = self.R.T @ np.array([0.0, 0.0, 1.0])
+            w = w + self.tilt_gain * np.cross(up, predicted)
+        self.R = self.R @ _rotvec(w * dt)
+        return self.R
+
+
 @dataclass
 class TextImu:
     """Reads a text IMU line by line; never raises on a bad line (``malformed`` counts them)."""
@@ -174,6 +220,7 @@ class TextImu:
     clock: Callable[[], float] = time.monotonic
     malformed: int = 0
     lines: int = 0
+    raw: RawOrientation = field(default_factory=RawOrientation)
 
     def readings(self, stop: Callable[[], bool] = lambda: False) -> Iterator[ImuReading]:
         pending = b""
@@ -197,7 +244,10 @@ class TextImu:
                     self.malformed += 1
                     continue
                 t_dev, R, extras = parsed
-                yield ImuReading(self.clock(), R, t_dev, None, **extras)
+                host = self.clock()
+                if R is None:  # raw gyro + accelerometer: integrate
+                    R = self.raw.update(t_dev if t_dev is not None else host, extras["gyr"], extras["acc"])
+                yield ImuReading(host, R, t_dev, None, **extras)
 
 
 @dataclass

@@ -5,9 +5,11 @@ Timestamps (s):
 
 - files: the container's presentation time (``CAP_PROP_POS_MSEC``), or ``index / fps`` when the
   container has none;
-- live cameras: the capture clock (``clock()``, by default ``time.monotonic``) read when each frame
-  is returned, so that a dropped frame shows as a longer interval instead of shifting every later
-  frame by one period.
+- live cameras: the capture clock (``clock()``: the session clock of a recording, by default a
+  monotonic clock zeroed when the source opens) read when each frame is returned, so that a dropped
+  frame shows as a longer interval instead of shifting every later frame by one period;
+- files played as a camera (``realtime=True``, for demos and emulated set-ups): each frame is held
+  back until its container time has passed on ``clock()``, then stamped like a live frame.
 
 A frame interval longer than 1.5 nominal periods (``CAP_PROP_FPS``, or the median interval of the
 first frames) is counted as ``round(dt / period) - 1`` dropped frames; each gap is kept in ``gaps``
@@ -57,9 +59,15 @@ class VideoSource:
     live: bool = False
     fps: float | None = None  # nominal; None: from the first intervals
     max_seconds: float | None = None
-    clock: Callable[[], float] = time.monotonic
+    clock: Callable[[], float] | None = None
+    realtime: bool = False
     gaps: list[Gap] = field(default_factory=list)
     frames_read: int = 0
+
+    def __post_init__(self):
+        if self.clock is None:
+            start = time.monotonic()
+            self.clock = lambda: time.monotonic() - start
 
     @classmethod
     def open(cls, source: str | int | Path, max_seconds: float | None = None, **kwargs) -> VideoSource:
@@ -96,24 +104,34 @@ class VideoSource:
 
     def _stamp(self, k: int, t0_clock: float, container: bool) -> float:
         if self.live:
-            return self.clock() - t0_clock
+            return self.clock()
         if container:
             return float(self.capture.get(cv2.CAP_PROP_POS_MSEC)) / 1000.0
         return k / self.fps if self.fps else float(k)
 
     def __iter__(self) -> Iterator[Frame]:
-        t0_clock = self.clock()
+        t0_clock = self.clock() if self.realtime and not self.live else 0.0
         prev_t, intervals, period = None, [], self.fps and 1.0 / self.fps
         container = True  # a file whose container gives no times (all 0) falls back to index / fps
+        file_t0 = 0.0
         k = 0
         while True:
             ok, image = self.capture.read()
             if not ok or image is None:
                 break
             t = self._stamp(k, t0_clock, container)
-            if k == 1 and not self.live and t == 0.0 and prev_t == 0.0:
+            if k == 1 and not self.live and t == 0.0 and file_t0 == 0.0:
                 container = False
                 t = self._stamp(k, t0_clock, container)
+            if self.realtime and not self.live:
+                if k == 0:
+                    file_t0 = t
+                wait = t0_clock + (t - file_t0) - self.clock()
+                if wait > 0:
+                    time.sleep(wait)
+                t = self.clock()
+            elif k == 0:
+                file_t0 = t
             missing = 0
             if prev_t is not None:
                 dt = t - prev_t

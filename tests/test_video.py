@@ -41,9 +41,9 @@ def test_dropped_frames_are_counted_and_time_is_not_shifted():
 
 
 def test_live_clock_stamps_and_period_from_first_intervals():
-    ticks = iter([100.0] + [100.0 + k / 25 for k in range(20) if k != 12])
+    ticks = iter([100.0 + k / 25 for k in range(20) if k != 12])
     src = VideoSource(
-        FakeCapture([0.0] * 19, fps=0.0), "camera 0", live=True, fps=None, clock=lambda: next(ticks)
+        FakeCapture([0.0] * 19, fps=0.0), "camera 0", live=True, fps=None, clock=lambda: next(ticks) - 100.0
     )
     frames = list(src)
     assert frames[0].t == pytest.approx(0.0) and frames[-1].t == pytest.approx(19 / 25)

@@ -222,3 +222,23 @@ def test_text_format_options():
     assert t == pytest.approx(1.5) and np.allclose(R, euler_to_matrix([0.1, 0.2, 0.3], "xyz"))
     with pytest.raises(ValueError, match="unknown option"):
         TextFormat.parse("euler:furlongs")
+
+
+def test_raw_gyro_and_accelerometer_lines_are_integrated():
+    from sensors.serial_imu import RawOrientation, _rotvec
+
+    fmt = TextFormat.parse("raw:t=0,gyr=1,2,3,acc=4,5,6")
+    R_true = euler_to_matrix(np.radians([20.0, -30.0, 0.0]))
+    w = np.array([0.3, -0.2, 0.5])
+    est = RawOrientation()
+    for k in range(1001):
+        if k:
+            R_true = R_true @ _rotvec(w * 0.01)
+        acc = R_true.T @ [0.0, 0.0, 9.81]
+        t, R, extra = fmt.parse_line(f"{k * 0.01},{w[0]},{w[1]},{w[2]},{acc[0]},{acc[1]},{acc[2]}")
+        assert R is None
+        R = est.update(t, extra["gyr"], extra["acc"])
+        if k == 1:
+            est.R = est.R @ _rotvec([0.2, 0.0, 0.0])  # knock the tilt off by 11 degrees
+    up_true, up_est = R_true.T @ [0, 0, 1], R.T @ [0, 0, 1]
+    assert np.degrees(np.arccos(np.clip(up_true @ up_est, -1, 1))) < 0.5  # tilt recovered from gravity

@@ -1,0 +1,468 @@
+"""Live fusion: the online filter at sensor rate.
+
+The IMU and the camera are read on their own threads (:func:`sensors.record.record` runs them, and
+writes the session folder as it goes when a folder is given). Camera frames are tracked with
+CAMSHIFT on the camera thread. Both streams feed one time-ordered queue: an event is released to
+the filter once no earlier event can still arrive from the other stream (the camera's watermark is
+the time of the frame being tracked, or the clock when it is idle; the IMU's is its last sample),
+so the filter sees exactly the order a replay of the recorded session sees.
+
+The filter starts like a replay does: at the first IMU sample, with the elbow flexion of the first
+camera frame that the paper's geometric method resolves (the events until then are buffered and
+then run through). Each event is one call of the compiled online ``step``; each camera frame gives
+one output row in the ``EST.csv`` layout plus ``latency_ms`` (sensor timestamp to estimate).
+"""
+
+from __future__ import annotations
+
+import heapq
+import io
+import math
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from models import so3
+from models.arm import ArmGeometry
+from models.camera import PinholeCamera
+
+from .filters import (
+    IMU,
+    ArmFilterMode,
+    _initial_flexion,
+    _positions_and_covariances,
+    arm_system,
+    initial_state,
+)
+from .geometric import GeometricMode, geometric_fusion
+from .inputs import FusionInputs
+from .kalman import Events, init, step
+
+__all__ = ["LiveFusion", "LatencyReport"]
+
+CAMERA = 1
+EST_COLUMNS = ",".join(
+    ["t", "elbow_x", "elbow_y", "elbow_z", "wrist_x", "wrist_y", "wrist_z", "roll", "pitch", "yaw"]
+    + ["elbow_flexion", "wrist_std", "elbow_std", "latency_ms"]
+)
+
+
+@dataclass
+class LatencyReport:
+    latencies_ms: list[float] = field(default_factory=list)  # per event, once the filter runs
+    camera_latencies_ms: list[float] = field(default_factory=list)
+    startup_s: float | None = None  # first event to the filter's start (buffered meanwhile)
+    buffered: int = 0
+    backlog: list[tuple[float, int]] = field(default_factory=list)  # (t, queued events) per release
+
+    def summary(self) -> dict:
+        lat = np.asarray(self.latencies_ms)
+        cam = np.asarray(self.camera_latencies_ms)
+        b = np.asarray([q for _, q in self.backlog]) if self.backlog else np.zeros(1)
+        half = len(b) // 2
+        return {
+            "startup_s": self.startup_s,
+            "buffered_events": self.buffered,
+            "events": int(lat.size),
+            "mean_latency_ms": float(lat.mean()) if lat.size else None,
+            "p95_latency_ms": float(np.percentile(lat, 95)) if lat.size else None,
+            "max_latency_ms": float(lat.max()) if lat.size else None,
+            "camera_mean_latency_ms": float(cam.mean()) if cam.size else None,
+            "backlog_first_half_mean": float(b[:half].mean()) if half else 0.0,
+            "backlog_second_half_mean": float(b[half:].mean()) if half else 0.0,
+            "backlog_max": int(b.max()),
+        }
+
+
+@eqx.filter_jit
+def _live_step(filt, system, carry, event):
+    """One online step and the outputs of a row: elbow, wrist, R, flexion, wrist and elbow std."""
+    new, _ = step(filt, system, carry, event)
+    x, P = new[0], new[1]
+    one = jax.tree_util.tree_map(lambda a: a[None], x)
+    elbow, wrist, ce, cw = _positions_and_covariances(system.space, one, P[None])
+    rpy = jnp.degrees(so3.matrix_to_euler_zyx(x.R))
+    row = jnp.concatenate(
+        [
+            elbow[0],
+            wrist[0],
+            rpy,
+            jnp.degrees(x.v[:1]),
+            jnp.sqrt(jnp.trace(cw[0]))[None],
+            jnp.sqrt(jnp.trace(ce[0]))[None],
+        ]
+    )
+    return new, row
+
+
+_euler_to_matrix = jax.jit(so3.euler_zyx_to_matrix)
+
+
+_geometric = eqx.filter_jit(geometric_fusion)
+_first_flexion = eqx.filter_jit(_initial_flexion)
+
+
+class LiveFusion:
+    """Consumes ``(kind, t, value)`` samples from the sensor threads, writes estimate rows."""
+
+    def __init__(
+        self,
+        mode: ArmFilterMode,
+        geometry: ArmGeometry,
+        camera: PinholeCamera,
+        reference_to_shoulder: np.ndarray,
+        out: io.TextIOBase,
+        clock: Callable[[], float],
+        dtype=None,
+    ):
+        self.mode, self.geometry, self.camera = mode, geometry, camera
+        self.ref = np.asarray(reference_to_shoulder, float)
+        self.out = out
+        self.clock = clock
+        self.dtype = dtype or jnp.zeros(()).dtype  # float64 with jax_enable_x64, else float32
+        self.filt = mode.filter_algorithm()
+        self._heap: list = []
+        self._seq = 0
+        self._cond = threading.Condition()
+        self._imu_mark = -math.inf
+        self._cam_busy: float | None = None
+        self._cam_ended = False
+        self._imu_ended = False
+        self._has_camera = True
+        self.report = LatencyReport()
+        self._buffer: list = []  # released events before the filter starts
+        self._tried = 0
+        self.carry = None
+        self.system = None
+        self.rows = 0
+        self.on_estimate: Callable | None = None
+        out.write(EST_COLUMNS + "\n")
+        out.flush()
+
+    # --- producers (sensor threads) ---------------------------------------------------------------
+
+    def camera_started(self, t: float) -> None:
+        with self._cond:
+            self._cam_busy = t
+
+    def push(self, kind: int, t: float, z, valid: bool = True) -> None:
+        with self._cond:
+            heapq.heappush(self._heap, (t, kind, self._seq, z, valid))
+            self._seq += 1
+            if kind == IMU:
+                self._imu_mark = max(self._imu_mark, t)
+            else:
+                self._cam_busy = None
+            self._cond.notify()
+
+    def end(self, kind: int) -> None:
+        with self._cond:
+            if kind == IMU:
+                self._imu_ended = True
+            else:
+                self._cam_ended = True
+            self._cond.notify()
+
+    def no_camera(self) -> None:
+        self._has_camera = False
+        self.end(CAMERA)
+
+    # --- consumer ---------------------------------------------------------------------------------
+
+    def _releasable(self):
+        if not self._heap:
+            return None
+        t, kind = self._heap[0][:2]
+        if kind == IMU:
+            if self._cam_ended:
+                return heapq.heappop(self._heap)
+            mark = self._cam_busy if self._cam_busy is not None else self.clock() - 0.002
+            return heapq.heappop(self._heap) if t <= mark else None
+        if self._imu_ended or t <= self._imu_mark:
+            return heapq.heappop(self._heap)
+        return None
+
+    def run(self, stop: threading.Event) -> None:
+        """Process events until both streams have ended (or ``stop`` is set and the queue is empty)."""
+        while True:
+            with self._cond:
+                ev = self._releasable()
+                while ev is None:
+                    if (self._imu_ended and self._cam_ended and not self._heap) or (
+                        stop.is_set() and not self._heap
+                    ):
+                        return
+                    self._cond.wait(timeout=0.002)
+                    ev = self._releasable()
+                queued = len(self._heap)
+            self.report.backlog.append((ev[0], queued))
+            self._process(ev)
+
+    def _process(self, ev) -> None:
+        if self.carry is None:
+            self._buffer.append(ev)
+            self._try_start()
+            return
+        self._run_event(ev)
+
+    def _frame_inputs(self, k: int) -> FusionInputs | None:
+        """The camera frame ``self._buffer[k]`` alone with the IMU samples around it: enough for the
+        geometric method's answer at the first frame it resolves (no earlier estimate to follow)."""
+        t_c = self._buffer[k][0]
+        imu = [e for e in self._buffer if e[1] == IMU]
+        after = [e for e in imu if e[0] >= t_c]
+        before = [e for e in imu if e[0] < t_c]
+        if not after:
+            return None
+        pair = ([before[-1]] if before else []) + [after[0]]
+        n = 16
+        imu_t = np.array([e[0] for e in pair] + [pair[-1][0] + 1.0 + j for j in range(n - len(pair))])
+        imu_R = np.stack([e[3] for e in pair] + [pair[-1][3]] * (n - len(pair)))
+        cx, cy = np.asarray(self.camera.K)[:2, 2]
+        cam_t = np.array([t_c] + [imu_t[-1] + 1.0 + j for j in range(n - 1)])
+        uv = np.array([self._buffer[k][3]] + [[cx, cy]] * (n - 1), float)
+        valid = np.array([True] + [False] * (n - 1))
+        d = self.dtype
+        first = imu[0]
+        inputs = FusionInputs(
+            jnp.asarray(imu_t, d),
+            jnp.asarray(imu_R, d),
+            jnp.asarray(cam_t, d),
+            jnp.asarray(uv, d),
+            jnp.asarray(valid),
+            self.geometry,
+            self.camera,
+        )
+        return inputs, (first[0], first[3])
+
+    def _try_start(self) -> None:
+        while self._tried < len(self._buffer):
+            ev = self._buffer[self._tried]
+            if ev[1] != CAMERA or not ev[4]:
+                self._tried += 1
+                continue
+            got = self._frame_inputs(self._tried)
+            if got is None:
+                return  # wait for the IMU sample after this frame
+            self._tried += 1
+            inputs, (t_first, R_first) = got
+            _, wrist, _, _ = _geometric(inputs, GeometricMode.epsilon, GeometricMode.arc_tolerance)
+            if bool(jnp.isnan(wrist[0]).any()):
+                continue
+            self._start(inputs, t_first, R_first)
+            return
+
+    def _start(self, inputs: FusionInputs, t_first: float, R_first) -> None:
+        """The same start as a replay: this frame's flexion, the state at the first IMU sample."""
+        d = self.dtype
+        flexion = _first_flexion(inputs)
+        imu_t, imu_R = np.array(inputs.imu_t), np.array(inputs.imu_R)  # numpy: nothing to compile
+        imu_t[0], imu_R[0] = t_first, R_first
+        inputs = eqx.tree_at(
+            lambda i: (i.imu_t, i.imu_R), inputs, (jnp.asarray(imu_t, d), jnp.asarray(imu_R, d))
+        )
+        system = arm_system(inputs, self.mode)
+        x0, P0, t0 = initial_state(inputs, system, self.mode, flexion)
+        self.system = system
+        self.carry = init(x0, P0, t0, len(system.measurements))
+        buffered, self._buffer = self._buffer, []
+        self.report.startup_s = self.clock() - buffered[0][0]
+        self.report.buffered = len(buffered)
+        for ev in buffered:
+            self._run_event(ev, record_latency=False)
+
+    def warm_up(self) -> None:
+        """Compile the start and the step before the sensors run (a few seconds, once)."""
+        d = self.dtype
+        R = np.eye(3)
+        K = np.asarray(self.camera.K)
+        self._buffer = [
+            (0.0, IMU, -1, R, True),
+            (0.01, CAMERA, -1, K[:2, 2] + 1.0, True),
+            (0.02, IMU, -1, R, True),
+        ]
+        inputs, first = self._frame_inputs(1)
+        _geometric(inputs, GeometricMode.epsilon, GeometricMode.arc_tolerance)
+        system = arm_system(inputs, self.mode)
+        x0, P0, t0 = initial_state(inputs, system, self.mode, _first_flexion(inputs))
+        carry = init(x0, P0, t0, len(system.measurements))
+        for kind in (IMU, CAMERA):
+            ev = Events(
+                np.asarray(0.01, d),
+                np.asarray(kind, np.int32),
+                (np.asarray(R, d), np.asarray(K[:2, 2], d)),
+                np.asarray(True),
+            )
+            jax.block_until_ready(_live_step(self.filt, system, carry, ev))
+        self.imu_matrix([0.0, 0.0, 0.0])
+        self._buffer = []
+
+    def _run_event(self, ev, record_latency: bool = True) -> None:
+        t, kind, _, z, valid = ev
+        d = self.dtype
+        cx, cy = np.asarray(self.camera.K)[:2, 2]
+        z_imu = z if kind == IMU else np.eye(3)
+        z_cam = np.asarray(z, float) if (kind == CAMERA and valid) else np.array([cx, cy])
+        # numpy leaves: equinox passes them as traced arrays (no per-call device conversion).
+        event = Events(
+            np.asarray(t, d),
+            np.asarray(kind, np.int32),
+            (np.asarray(z_imu, d), np.asarray(z_cam, d)),
+            np.asarray(valid),
+        )
+        self.carry, row = _live_step(self.filt, self.system, self.carry, event)
+        if kind == CAMERA:
+            row = np.asarray(row)
+            latency = 1000.0 * (self.clock() - t)
+            self.out.write(",".join(repr(float(v)) for v in (t, *row, latency)) + "\n")
+            self.out.flush()
+            if self.on_estimate is not None:
+                self.on_estimate(t, row[0:3], row[3:6])
+            self.rows += 1
+            if record_latency:
+                self.report.camera_latencies_ms.append(latency)
+                self.report.latencies_ms.append(latency)
+        elif record_latency:
+            jax.block_until_ready(self.carry)
+            self.report.latencies_ms.append(1000.0 * (self.clock() - t))
+
+    def imu_matrix(self, rpy_deg) -> np.ndarray:
+        """The IMU orientation exactly as a replay builds it from ``imu.csv``'s degrees."""
+        R = np.asarray(_euler_to_matrix(np.radians(np.asarray(rpy_deg, self.dtype))))
+        return self.ref @ R
+
+
+def live_fusion(
+    setup: dict, mode: ArmFilterMode, out: io.TextIOBase, clock: Callable[[], float]
+) -> LiveFusion:
+    """A :class:`LiveFusion` for a ``session.json`` set-up, compiled and ready. Create it before
+    starting the sensors: a device streaming while the filter compiles fills the port's buffer."""
+    from sensors.session import Session, validate_meta
+
+    validate_meta(setup, "setup")
+    session = Session(setup, None, None, None, None)
+    fusion = LiveFusion(
+        mode, session.geometry, session.camera_model, session.reference_to_shoulder, out, clock
+    )
+    fusion.warm_up()
+    return fusion
+
+
+def run_live(
+    fusion: LiveFusion,
+    setup: dict,
+    imu_reader,
+    frames,
+    roi: tuple[int, int, int, int] | None,
+    record_dir=None,
+    seconds: float | None = None,
+    stop: threading.Event | None = None,
+    preview=None,
+) -> tuple[LiveFusion, object]:
+    """Acquire (and record, when ``record_dir`` is given), track and fuse until the streams end,
+    ``seconds`` pass or ``stop`` is set. ``setup`` is the ``session.json`` object the fusion was
+    made from (:func:`live_fusion`); its camera, subject and imu blocks go into the recording.
+    With ``record_dir`` the folder also gets the live ``camera.csv`` (the pixels the
+    filter used), so that ``armtrack replay`` on it reproduces this run. ``preview`` is a
+    ``cv2.VideoWriter`` that receives each frame with the estimated arm drawn on it."""
+    import cv2
+
+    from models.camera import project
+    from sensors.camshift import CamShiftTracker
+    from sensors.record import AppendCsv, imu_row, record
+
+    camera, clock = fusion.camera, fusion.clock
+    stop = stop or threading.Event()
+    tracker = None
+    cam_csv = None
+    frames_for_preview: dict = {}
+    if record_dir is not None and frames is not None:
+        from pathlib import Path
+
+        Path(record_dir).mkdir(parents=True, exist_ok=True)
+
+    def on_read(kind, t):
+        fusion.camera_started(t - 0.002)  # margin for the read-to-callback gap
+
+    def on_sample(kind, t, value):
+        nonlocal tracker, cam_csv
+        if kind == "imu":
+            rpy = imu_row(t, value)[1:4]
+            fusion.push(IMU, t, fusion.imu_matrix(rpy))
+            return
+        image = value.image
+        if tracker is None:
+            if roi is None:
+                raise ValueError("live fusion with a camera needs the band's region (--roi X,Y,W,H)")
+            tracker = CamShiftTracker(image, roi)
+        p = tracker.update(image)
+        if record_dir is not None:
+            if cam_csv is None:
+                cam_csv = AppendCsv(Path(record_dir) / "camera.csv", ["t", "u", "v", "confidence"])
+            cam_csv.write([t, p.u, p.v, p.confidence])
+        if preview is not None:
+            frames_for_preview[t] = image
+        fusion.push(CAMERA, t, (p.u, p.v) if p.tracked else (math.nan, math.nan), p.tracked)
+
+    if preview is not None:
+        sh = np.asarray(project(camera, jnp.zeros(3)))
+
+        def draw(t, elbow, wrist):
+            img = frames_for_preview.pop(t, None)
+            if img is None:
+                return
+            img = img.copy()
+            pts = np.asarray(project(camera, jnp.stack([jnp.asarray(elbow), jnp.asarray(wrist)])))
+            a, b, c = (tuple(int(round(x)) for x in p) for p in (sh, pts[0], pts[1]))
+            cv2.line(img, a, b, (0, 200, 255), 3)
+            cv2.line(img, b, c, (255, 120, 0), 3)
+            for p in (a, b, c):
+                cv2.circle(img, p, 5, (255, 255, 255), -1)
+            preview.write(img)
+
+        fusion.on_estimate = draw
+
+    result = {}
+
+    def acquire():
+        try:
+            result["stats"] = record(
+                record_dir,
+                imu_reader,
+                frames,
+                setup["camera"],
+                setup["subject"],
+                seconds,
+                stop=stop,
+                clock=clock,
+                imu_meta={k: v for k, v in setup["imu"].items() if k != "euler"},
+                on_sample=on_sample,
+                on_read=on_read,
+                write=record_dir is not None,
+            )
+        except BaseException as exc:
+            result["error"] = exc
+        finally:
+            fusion.end(IMU)
+            fusion.end(CAMERA)
+            if cam_csv is not None:
+                cam_csv.close()
+
+    if frames is None:
+        fusion.no_camera()
+    th = threading.Thread(target=acquire, name="acquire", daemon=True)
+    th.start()
+    try:
+        fusion.run(threading.Event())
+    except KeyboardInterrupt:
+        stop.set()
+        fusion.run(threading.Event())
+    th.join()
+    if "error" in result:
+        raise result["error"]
+    return fusion, result.get("stats")

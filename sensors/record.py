@@ -1,0 +1,266 @@
+"""Recording a session from live sensors, safely.
+
+The session folder is written as it goes: ``session.json`` first (atomically), then one line per
+IMU sample appended to ``imu.csv`` and flushed, and every camera frame appended as a JPEG to
+``video.mjpeg`` (a raw MJPEG stream, which OpenCV reads back even when cut short) with its time in
+``video_frames.csv``, both flushed per frame. A recording killed at any point (even SIGKILL) is a
+readable session up to the last flushed sample: at most the sample being written is lost. Ctrl-C
+(or ``stop``) ends it cleanly.
+
+One clock for both streams: the session clock is ``time.monotonic()`` minus its value when the
+recording starts. IMU samples that carry a device time (Xsens sample time, a text IMU's time column)
+are placed on it by ``device time + offset``, the offset being the smallest ``host - device`` seen
+so far (the least delayed sample), which removes the serial-port jitter without drifting.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .serial_imu import ImuReading
+from .session import FORMAT, SessionError, atomic_write_text
+from .xsens import _matrix_to_euler_deg
+
+__all__ = ["ClockMapper", "AppendCsv", "RecordStats", "record", "imu_row", "open_imu"]
+
+
+@dataclass
+class ClockMapper:
+    """Device time to session time: ``device + min(host - device)``; host times only when the
+    device sends none. The result is made strictly increasing (ties by 1 µs)."""
+
+    offset: float | None = None
+    last: float = -math.inf
+
+    def __call__(self, reading: ImuReading, host_t: float) -> float:
+        if reading.device_time is None:
+            t = host_t
+        else:
+            gap = host_t - reading.device_time
+            self.offset = gap if self.offset is None else min(self.offset, gap)
+            t = reading.device_time + self.offset
+        t = max(t, self.last + 1e-6)
+        self.last = t
+        return t
+
+
+def imu_row(t: float, reading: ImuReading) -> list[float]:
+    """``imu.csv`` values: t, roll, pitch, yaw (deg, ZYX), then gyr and acc when present."""
+    row = [t, *_matrix_to_euler_deg(reading.R)]
+    if reading.gyr is not None:
+        row += list(reading.gyr)
+    if reading.acc is not None:
+        row += list(reading.acc)
+    return row
+
+
+class AppendCsv:
+    """A CSV file written one flushed line at a time (survives the process being killed)."""
+
+    def __init__(self, path: Path, header: list[str]):
+        self.path = Path(path)
+        self.header = header
+        self.f = open(self.path, "x", encoding="utf-8", newline="")  # never overwrite a recording
+        self.f.write(",".join(header) + "\n")
+        self.f.flush()
+        self.rows = 0
+
+    def write(self, values) -> None:
+        self.f.write(
+            ",".join("" if (isinstance(v, float) and math.isnan(v)) else repr(float(v)) for v in values)
+            + "\n"
+        )
+        self.f.flush()
+        self.rows += 1
+
+    def close(self) -> None:
+        self.f.close()
+
+
+@dataclass
+class RecordStats:
+    imu_samples: int = 0
+    frames: int = 0
+    dropped_frames: int = 0
+    imu_dropped: int = 0
+    malformed: int = 0
+    seconds: float = 0.0
+    errors: list[str] = field(default_factory=list)
+
+
+def open_imu(
+    url: str, kind: str = "xbus", text_format: str | None = None, rate_hz: int = 100, baudrate=115200
+):
+    """A reader for ``url``: ``kind`` ``xbus`` (configured for MTData2 at ``rate_hz``) or ``text``
+    (``text_format`` as :meth:`sensors.serial_imu.TextFormat.parse`)."""
+    from .serial_imu import TextFormat, TextImu, XsensImu, open_port
+    from .xsens import LegacyLayout, XbusError
+
+    port = open_port(url, baudrate)
+    if kind in ("xbus", "xbus-legacy"):
+        dev = XsensImu(port)
+        # Legacy (MT9 / early MTi): calibrated data and orientation quaternion, with sample counter.
+        legacy = LegacyLayout(mode=0x0006, settings=0x0001) if kind == "xbus-legacy" else None
+        try:
+            dev.configure(rate_hz=rate_hz, legacy=legacy)
+        except XbusError as exc:
+            port.close()
+            raise SessionError(f"{url}: {exc}") from None
+        return dev
+    if kind == "text":
+        try:
+            fmt = TextFormat.parse(text_format or "euler")
+        except ValueError as exc:
+            raise SessionError(str(exc)) from None
+        return TextImu(port, fmt)
+    raise SessionError(f"imu kind {kind!r}: expected xbus, xbus-legacy or text")
+
+
+def _session_meta(camera_meta: dict, subject: dict, imu_meta: dict, video: bool) -> dict:
+    meta = {
+        "format": FORMAT,
+        "subject": subject,
+        "imu": {"euler": "zyx-deg", "reference_to_shoulder": np.eye(3).tolist(), **imu_meta},
+        "camera": camera_meta,
+        "recording": {"started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "clock": "monotonic, s from start"},
+    }
+    if video:
+        meta.update(video="video.mjpeg", video_timestamps="video_frames.csv")
+    return meta
+
+
+def record(
+    out_dir: Path,
+    imu_reader,
+    frames: Iterator | None,
+    camera_meta: dict,
+    subject: dict,
+    seconds: float | None = None,
+    stop: threading.Event | None = None,
+    clock: Callable[[], float] | None = None,
+    imu_meta: dict | None = None,
+    on_sample: Callable[[str, float, object], None] | None = None,
+    on_read: Callable[[str, float], None] | None = None,
+    write: bool = True,
+) -> RecordStats:
+    """Record until ``seconds`` have passed, ``stop`` is set, or a stream ends.
+
+    ``imu_reader`` has ``readings(stop)`` (see :mod:`sensors.serial_imu`); ``frames`` yields
+    :class:`sensors.video.Frame` stamped on ``clock`` (the same session clock). ``on_sample(kind,
+    t, value)`` is called for each sample as it is written (live fusion taps the stream there),
+    ``on_read(kind, t)`` as soon as a camera frame is read (before it is encoded). ``write=False``
+    runs the same acquisition without writing anything (``out_dir`` may be None).
+    """
+    if write:
+        out_dir = Path(out_dir)
+        if (out_dir / "session.json").exists():
+            raise SessionError(f"{out_dir}: already holds a session; choose another folder")
+        out_dir.mkdir(parents=True, exist_ok=True)
+    stop = stop or threading.Event()
+    if clock is None:
+        start = time.monotonic()
+        clock = lambda: time.monotonic() - start  # noqa: E731
+    meta = _session_meta(camera_meta, subject, imu_meta or {}, frames is not None)
+    if write:
+        atomic_write_text(out_dir / "session.json", json.dumps(meta, indent=2) + "\n")
+    stats = RecordStats()
+    lock = threading.Lock()
+    deadline = None if seconds is None else clock() + seconds
+
+    def done() -> bool:
+        return stop.is_set() or (deadline is not None and clock() >= deadline)
+
+    def imu_loop():
+        mapper = ClockMapper()
+        table = None
+        try:
+            for reading in imu_reader.readings(stop=done):
+                t = mapper(reading, clock())
+                row = imu_row(t, reading)
+                if table is None and write:
+                    header = ["t", "roll", "pitch", "yaw"]
+                    header += ["gyr_x", "gyr_y", "gyr_z"] if reading.gyr is not None else []
+                    header += ["acc_x", "acc_y", "acc_z"] if reading.acc is not None else []
+                    table = AppendCsv(out_dir / "imu.csv", header)
+                if table is not None:
+                    table.write(row[: len(table.header)])
+                with lock:
+                    stats.imu_samples += 1
+                if on_sample is not None:
+                    on_sample("imu", t, reading)
+        except Exception as exc:  # a device error ends the recording, recorded data stays
+            stats.errors.append(f"imu: {type(exc).__name__}: {exc}")
+        finally:
+            stop.set()
+            if table is not None:
+                table.close()
+
+    def camera_loop():
+        stamps = AppendCsv(out_dir / "video_frames.csv", ["t", "dropped_before"]) if write else None
+        video = open(out_dir / "video.mjpeg", "xb") if write else None
+        try:
+            for frame in frames:
+                if on_read is not None:
+                    on_read("camera", frame.t)
+                if done():
+                    break
+                if write:
+                    ok, jpg = cv2.imencode(".jpg", frame.image, [cv2.IMWRITE_JPEG_QUALITY, 90])
+                    if not ok:
+                        continue
+                    video.write(jpg.tobytes())
+                    video.flush()
+                    stamps.write([frame.t, frame.dropped_before])
+                with lock:
+                    stats.frames += 1
+                    stats.dropped_frames += frame.dropped_before
+                if on_sample is not None:
+                    on_sample("camera", frame.t, frame)
+        except Exception as exc:
+            stats.errors.append(f"camera: {type(exc).__name__}: {exc}")
+        finally:
+            stop.set()
+            if write:
+                video.close()
+                stamps.close()
+
+    threads = [threading.Thread(target=imu_loop, name="imu", daemon=True)]
+    if frames is not None:
+        threads.append(threading.Thread(target=camera_loop, name="camera", daemon=True))
+    t_start = clock()
+    for th in threads:
+        th.start()
+    try:
+        while any(th.is_alive() for th in threads):
+            for th in threads:
+                th.join(timeout=0.1)
+    except KeyboardInterrupt:
+        stop.set()
+        for th in threads:
+            th.join(timeout=5.0)
+    stats.seconds = clock() - t_start
+    stats.imu_dropped = getattr(imu_reader, "dropped", 0)
+    stats.malformed = getattr(imu_reader, "malformed", 0) + getattr(imu_reader, "bad_messages", 0)
+    meta["recording"].update(
+        {
+            "seconds": stats.seconds,
+            "imu_samples": stats.imu_samples,
+            "frames": stats.frames,
+            "dropped_frames": stats.dropped_frames,
+            "imu_dropped_samples": stats.imu_dropped,
+            "imu_malformed": stats.malformed,
+            "complete": True,
+        }
+    )
+    if write:
+        atomic_write_text(out_dir / "session.json", json.dumps(meta, indent=2) + "\n")
+    return stats

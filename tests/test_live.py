@@ -1,0 +1,76 @@
+"""Live fusion against the emulators: the recorded-then-replayed session gives the live result."""
+
+import io
+import json
+import time
+
+import numpy as np
+import pytest
+
+from estimator.inputs import prepare
+from estimator.live import EST_COLUMNS, live_fusion, run_live
+from estimator.modes import get_mode
+from sensors.emulators import XbusEmulator
+from sensors.record import open_imu
+from sensors.session import read_session
+from sensors.simulate import simulate, write_simulation
+from sensors.video import VideoSource
+
+
+@pytest.fixture(scope="module")
+def live_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("live")
+    sim = simulate(seconds=4.0, seed=3, exercise="elbow_flexion")
+    folder = write_simulation(sim, tmp / "src")
+    setup = json.loads((folder / "session.json").read_text())
+    mode = get_mode("ekf")
+    out = io.StringIO()
+    start = time.monotonic()
+    clock = lambda: time.monotonic() - start  # noqa: E731
+    fusion = live_fusion(setup, mode, out, clock)
+    with XbusEmulator(sim.session.imu) as emu:
+        source = VideoSource.open(folder / "video.avi", clock=clock, realtime=True)
+        imu = open_imu(emu.path)
+        _, stats = run_live(
+            fusion, setup, imu, iter(source), tuple(setup["simulation"]["band_roi"]), tmp / "rec"
+        )
+        source.close()
+    return sim, fusion, stats, out.getvalue(), tmp / "rec", mode
+
+
+def test_live_rows_and_recording(live_run):
+    sim, fusion, stats, text, rec, _ = live_run
+    lines = text.splitlines()
+    assert lines[0] == EST_COLUMNS
+    assert stats.imu_samples == len(sim.session.imu) and stats.frames == len(sim.cam_t)
+    assert fusion.rows == stats.frames == len(lines) - 1
+    session = read_session(rec)
+    assert len(session.camera) == stats.frames and "confidence" in session.camera.extra
+
+
+def test_replay_of_the_recording_equals_the_live_run(live_run):
+    _, _, _, text, rec, mode = live_run
+    rows = np.array([[float(x) for x in line.split(",")] for line in text.splitlines()[1:]])
+    res = mode.run(prepare(read_session(rec)))
+    np.testing.assert_array_equal(np.asarray(res.t), rows[:, 0])
+    np.testing.assert_allclose(np.asarray(res.wrist), rows[:, 4:7], atol=1e-9)
+    np.testing.assert_allclose(np.asarray(res.elbow), rows[:, 1:4], atol=1e-9)
+    np.testing.assert_allclose(np.degrees(np.asarray(res.flexion)), rows[:, 10], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(res.wrist_std), rows[:, 11], rtol=1e-6)
+
+
+def test_live_estimates_follow_the_arm(live_run):
+    # The recording's clock is not the simulator's, but the arm is: the live wrist track spans the
+    # simulated one (elbow flexion about 110 degrees at 27 cm).
+    sim, _, _, text, _, _ = live_run
+    rows = np.array([[float(x) for x in line.split(",")] for line in text.splitlines()[1:]])
+    assert np.ptp(rows[:, 10]) > 60.0
+    assert np.all(np.abs(np.linalg.norm(rows[:, 4:7] - rows[:, 1:4], axis=1) - 0.27) < 1e-6)
+
+
+def test_cli_live_refuses_an_offline_mode(tmp_path, capsys):
+    from estimator.cli import main
+
+    folder = write_simulation(simulate(seconds=1.0, seed=0, video=False), tmp_path / "s")
+    assert main(["live", "--setup", str(folder), "--imu", "/dev/null", "--camera", "0", "--mode", "rts"]) == 2
+    assert "online filter" in capsys.readouterr().err

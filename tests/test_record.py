@@ -1,0 +1,92 @@
+"""`armtrack record` against the emulators: a SIGKILLed recording is still a readable session;
+Ctrl-C ends it cleanly; the recorded session tracks and replays."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from sensors.emulators import XbusEmulator
+from sensors.session import read_session
+from sensors.simulate import simulate, write_simulation
+
+
+@pytest.fixture(scope="module")
+def source_session(tmp_path_factory):
+    sim = simulate(seconds=6.0, seed=3, exercise="elbow_flexion")
+    return sim, write_simulation(sim, tmp_path_factory.mktemp("src") / "s")
+
+
+def _start(emu_path, video, out, seconds=30):
+    cmd = [sys.executable, "-m", "estimator", "record", str(out), "--imu", emu_path, "--camera", str(video)]
+    cmd += ["--seconds", str(seconds)]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_rows(path, rows, timeout=60.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.exists() and path.read_text().count("\n") > rows:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"{path}: fewer than {rows} rows after {timeout} s")
+
+
+def test_sigkill_leaves_a_readable_session(tmp_path, source_session):
+    sim, folder = source_session
+    with XbusEmulator(sim.session.imu) as emu:
+        proc = _start(emu.path, folder / "video.avi", tmp_path / "rec")
+        try:
+            _wait_rows(tmp_path / "rec" / "imu.csv", 150)
+            _wait_rows(tmp_path / "rec" / "video_frames.csv", 30)
+        finally:
+            os.kill(proc.pid, signal.SIGKILL)
+            _, err = proc.communicate()
+            sent = emu.sent
+    session = read_session(tmp_path / "rec")
+    n = len(session.imu)
+    assert 150 <= n <= sent and n >= sent - 3  # at most the samples in flight when killed
+    assert np.all(np.diff(session.imu["t"]) > 0)
+    # The recorded orientations are the emulator's (the device's ENU quaternion -> ZYX degrees).
+    np.testing.assert_allclose(
+        session.imu.stack("roll", "pitch", "yaw")[:100],
+        sim.session.imu.stack("roll", "pitch", "yaw")[:100],
+        atol=1e-3,
+    )
+    # The video up to the kill tracks: frames and times agree up to the frame being written.
+    from sensors.camshift import track_session
+
+    session.meta.setdefault("simulation", {})["band_roi"] = sim.session.meta["simulation"]["band_roi"]
+    table = track_session(session)
+    assert len(table) >= 30 and np.isfinite(table["u"]).mean() > 0.9
+    assert json.loads((tmp_path / "rec" / "session.json").read_text())["recording"].get("complete") is None
+
+
+def test_ctrl_c_finishes_cleanly(tmp_path, source_session):
+    sim, folder = source_session
+    with XbusEmulator(sim.session.imu) as emu:
+        proc = _start(emu.path, folder / "video.avi", tmp_path / "rec")
+        _wait_rows(tmp_path / "rec" / "imu.csv", 100)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    meta = json.loads((tmp_path / "rec" / "session.json").read_text())
+    assert meta["recording"]["complete"] and meta["recording"]["imu_samples"] == len(
+        read_session(tmp_path / "rec").imu
+    )
+    assert "recorded" in out
+
+
+def test_record_refuses_an_existing_session(tmp_path, source_session, capsys):
+    from estimator.cli import main
+
+    _, folder = source_session
+    before = (folder / "session.json").read_text()
+    assert main(["record", str(folder), "--imu", "/dev/does-not-exist"]) == 2
+    assert (folder / "session.json").read_text() == before
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
