@@ -4,6 +4,7 @@ import io
 import json
 import time
 
+import cv2
 import numpy as np
 import pytest
 
@@ -28,13 +29,14 @@ def live_run(tmp_path_factory):
     start = time.monotonic()
     clock = lambda: time.monotonic() - start  # noqa: E731
     fusion = live_fusion(setup, mode, out, clock)
+    preview = cv2.VideoWriter(str(tmp / "preview.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (640, 480))
     with XbusEmulator(sim.session.imu) as emu:
         source = VideoSource.open(folder / "video.avi", clock=clock, realtime=True)
         imu = open_imu(emu.path)
-        _, stats = run_live(
-            fusion, setup, imu, iter(source), tuple(setup["simulation"]["band_roi"]), tmp / "rec"
-        )
+        roi = tuple(setup["simulation"]["band_roi"])
+        _, stats = run_live(fusion, setup, imu, iter(source), roi, tmp / "rec", preview=preview)
         source.close()
+    preview.release()
     return sim, fusion, stats, out.getvalue(), tmp / "rec", mode
 
 
@@ -66,6 +68,16 @@ def test_live_estimates_follow_the_arm(live_run):
     rows = np.array([[float(x) for x in line.split(",")] for line in text.splitlines()[1:]])
     assert np.ptp(rows[:, 10]) > 60.0
     assert np.all(np.abs(np.linalg.norm(rows[:, 4:7] - rows[:, 1:4], axis=1) - 0.27) < 1e-6)
+
+
+def test_preview_shows_the_estimated_arm(live_run):
+    _, fusion, stats, _, rec, _ = live_run
+    with VideoSource.open(rec.parent / "preview.avi") as src:
+        frames = [f.image for f in src]
+    assert len(frames) == fusion.rows  # one preview frame per estimate
+    # The forearm is drawn in (255, 120, 0): present in the preview, absent from the raw video.
+    blue = [((np.abs(f.astype(int) - [255, 120, 0]).sum(-1)) < 60).sum() for f in frames]
+    assert np.median(blue) > 50
 
 
 def test_cli_live_refuses_an_offline_mode(tmp_path, capsys):
