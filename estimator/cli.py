@@ -714,6 +714,10 @@ def _cmd_live(args) -> int:
     if args.camera is None:
         raise UsageError("--camera: live fusion needs a camera (an index or a video file)")
     roi = args.roi or (setup.get("simulation", {}) if isinstance(setup, dict) else {}).get("band_roi")
+    if roi is None:
+        raise UsageError("--roi: live tracking needs the band's box in the first frame (X,Y,W,H in px)")
+    if args.out != "-" and Path(args.out).exists():
+        raise SessionError(f"{args.out}: already exists; live output never overwrites a file")
     start = time.monotonic()
     clock = lambda: time.monotonic() - start  # noqa: E731
     out = sys.stdout if args.out == "-" else open(args.out, "x", encoding="utf-8")

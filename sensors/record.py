@@ -182,6 +182,7 @@ def record(
     def imu_loop():
         mapper = ClockMapper()
         table = None
+        last = None
         try:
             for reading in imu_reader.readings(stop=done):
                 t = mapper(reading, clock())
@@ -192,7 +193,11 @@ def record(
                     header += ["acc_x", "acc_y", "acc_z"] if reading.acc is not None else []
                     table = AppendCsv(out_dir / "imu.csv", header)
                 if table is not None:
-                    table.write(row[: len(table.header)])
+                    if len(row) != len(table.header):  # a sample without the gyro/acc of the first
+                        row = (row[:4] + last[4:])[: len(table.header)] if last else None
+                    if row is not None:
+                        table.write(row)
+                        last = row
                 with lock:
                     stats.imu_samples += 1
                 if on_sample is not None:

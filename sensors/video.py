@@ -123,6 +123,7 @@ class VideoSource:
             if k == 1 and not self.live and t == 0.0 and file_t0 == 0.0:
                 container = False
                 t = self._stamp(k, t0_clock, container)
+            t_source = t  # gaps are judged on the source's own times (a file played late drops nothing)
             if self.realtime and not self.live:
                 if k == 0:
                     file_t0 = t
@@ -134,7 +135,7 @@ class VideoSource:
                 file_t0 = t
             missing = 0
             if prev_t is not None:
-                dt = t - prev_t
+                dt = t_source - prev_t
                 if period is None:
                     intervals.append(dt)
                     if len(intervals) >= 5:
@@ -145,7 +146,7 @@ class VideoSource:
                         self.gaps.append(Gap(k, t, missing))
             self.frames_read = k + 1
             yield Frame(k, t, image, missing)
-            prev_t = t
+            prev_t = t_source
             k += 1
             if self.max_seconds is not None and t >= self.max_seconds:
                 break
