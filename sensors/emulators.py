@@ -73,6 +73,7 @@ class _PtyDevice:
         self._thread: threading.Thread | None = None
         self.sent = 0  # samples sent
         self.done = threading.Event()  # the whole stream has been sent
+        self.paused = threading.Event()  # set: the device goes quiet (tests: "everything sent arrived")
 
     def start(self):
         self._thread = threading.Thread(target=self._serve, daemon=True, name=type(self).__name__)
@@ -206,7 +207,7 @@ class XbusEmulator(_PtyDevice):
         dec = xsens.StreamDecoder(known_mids=None)  # a device answers unknown messages with an error
         k, start = 0, None
         while not self._stop.is_set():
-            if self.measuring and k < len(self.t):
+            if self.measuring and k < len(self.t) and not self.paused.is_set():
                 if start is None:
                     start = time.monotonic() - (self.t[k] - self.t[0]) / (self.speed or 1.0)
                 due = start + (self.t[k] - self.t[0]) / self.speed if self.speed else time.monotonic()
@@ -219,7 +220,7 @@ class XbusEmulator(_PtyDevice):
                 wait = 1.0
             for fr in dec.feed(incoming):
                 self._handle(fr)
-            if self.measuring and k < len(self.t) and wait <= 0:
+            if self.measuring and k < len(self.t) and wait <= 0 and not self.paused.is_set():
                 if k not in self.skip_counter:
                     msg = xsens.encode_frame(*self._payload(k))
                     if self.corruption is not None:

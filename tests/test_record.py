@@ -29,9 +29,10 @@ def _start(emu_path, video, out, seconds=30):
 
 
 def _wait_rows(path, rows, timeout=60.0):
+    """Wait until ``path`` holds at least ``rows`` data rows (after the header)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if path.exists() and path.read_text().count("\n") > rows:
+        if path.exists() and path.read_text().count("\n") - 1 >= rows:
             return
         time.sleep(0.05)
     raise AssertionError(f"{path}: fewer than {rows} rows after {timeout} s")
@@ -44,13 +45,17 @@ def test_sigkill_leaves_a_readable_session(tmp_path, source_session):
         try:
             _wait_rows(tmp_path / "rec" / "imu.csv", 150)
             _wait_rows(tmp_path / "rec" / "video_frames.csv", 30)
+            # The IMU goes quiet and the recorder catches up (the camera keeps streaming), so that
+            # every sample the device sent has reached the recorder when it is killed.
+            emu.paused.set()
+            time.sleep(0.2)
+            sent = emu.sent
+            _wait_rows(tmp_path / "rec" / "imu.csv", sent)
         finally:
             os.kill(proc.pid, signal.SIGKILL)
             _, err = proc.communicate()
-            sent = emu.sent
     session = read_session(tmp_path / "rec")
-    n = len(session.imu)
-    assert 150 <= n <= sent and n >= sent - 3  # at most the samples in flight when killed
+    assert len(session.imu) == sent >= 150  # no received sample lost
     assert np.all(np.diff(session.imu["t"]) > 0)
     # The recorded orientations are the emulator's (the device's ENU quaternion -> ZYX degrees).
     np.testing.assert_allclose(
