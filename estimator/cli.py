@@ -556,6 +556,7 @@ def _cmd_calibrate_pose(args) -> int:
     path = args.session / "session.json"
     meta = read_json(path)
     updates = cal.read_camera_json(args.camera) if args.camera else {}
+    subject = None  # subject fields the pose solve also estimated
     if args.board_image is not None:
         board = cal.Board.parse(args.board, args.square)
         cam_meta = {**meta.get("camera", {}), **updates} if isinstance(meta, dict) else updates
@@ -610,7 +611,7 @@ def _cmd_calibrate_pose(args) -> int:
         )
         if args.estimate_forearm:
             print(f"forearm length {res.forearm_length:.3f} m (weakly determined: prefer a tape measure)")
-            updates_subject = res.forearm_length
+            subject = {"forearm_length": res.forearm_length}
         if not res.converged:
             print(
                 "armtrack: warning: the solve did not converge; check the result before use", file=sys.stderr
@@ -620,14 +621,8 @@ def _cmd_calibrate_pose(args) -> int:
     if args.dry_run:
         return 0
     backup = cal.update_session_camera(
-        args.session, {**updates, "R": R.tolist(), "t": t.tolist()}, provenance
+        args.session, {**updates, "R": R.tolist(), "t": t.tolist()}, provenance, subject
     )
-    if args.board_image is None and args.estimate_forearm:
-        from sensors.session import atomic_write_text
-
-        new = read_json(path)
-        new["subject"]["forearm_length"] = updates_subject
-        atomic_write_text(path, json.dumps(new, indent=2) + "\n")
     print(f"wrote {path} (previous kept as {backup.name})")
     return 0
 

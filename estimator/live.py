@@ -40,7 +40,7 @@ from .filters import (
     initial_state,
 )
 from .geometric import GeometricMode, geometric_fusion
-from .inputs import FusionInputs
+from .inputs import FusionInputs, _euler_to_matrix  # the conversion replay uses
 from .kalman import Events, init, step
 
 __all__ = ["LiveFusion", "LatencyReport"]
@@ -98,9 +98,6 @@ def _live_step(filt, system, carry, event):
         ]
     )
     return new, row
-
-
-_euler_to_matrix = jax.jit(so3.euler_zyx_to_matrix)
 
 
 _geometric = eqx.filter_jit(geometric_fusion)

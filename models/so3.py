@@ -25,6 +25,7 @@ __all__ = [
     "log",
     "boxplus",
     "boxminus",
+    "euler_to_matrix",
     "euler_zyx_to_matrix",
     "matrix_to_euler_zyx",
     "quat_to_matrix",
@@ -161,10 +162,20 @@ def _rz(a):
     return jnp.stack([jnp.stack([c, -s, o], -1), jnp.stack([s, c, o], -1), jnp.stack([o, o, i], -1)], -2)
 
 
+def euler_to_matrix(rpy: Float[ArrayLike, "... 3"], order: str = "zyx") -> Float[Array, "... 3 3"]:
+    """``[roll, pitch, yaw]`` (rad, rotations about x, y, z) to the product of the axis rotations in
+    ``order``, left to right: ``"zyx"`` is ``Rz(yaw) Ry(pitch) Rx(roll)``, ``"xyz"`` is
+    ``Rx(roll) Ry(pitch) Rz(yaw)``."""
+    rpy = jnp.asarray(rpy)
+    if sorted(order) != ["x", "y", "z"]:
+        raise ValueError(f"Euler order {order!r}: expected a permutation of 'xyz'")
+    axis = {"x": _rx(rpy[..., 0]), "y": _ry(rpy[..., 1]), "z": _rz(rpy[..., 2])}
+    return axis[order[0]] @ axis[order[1]] @ axis[order[2]]
+
+
 def euler_zyx_to_matrix(rpy: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3 3"]:
     """``[roll, pitch, yaw]`` (rad) to ``R = Rz(yaw) Ry(pitch) Rx(roll)`` (paper eq. 2)."""
-    rpy = jnp.asarray(rpy)
-    return _rz(rpy[..., 2]) @ _ry(rpy[..., 1]) @ _rx(rpy[..., 0])
+    return euler_to_matrix(rpy, "zyx")
 
 
 def matrix_to_euler_zyx(R: Float[ArrayLike, "... 3 3"], gimbal_tol: float = 1e-7) -> Float[Array, "... 3"]:

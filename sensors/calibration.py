@@ -327,10 +327,11 @@ def read_camera_json(path: Path) -> dict:
     return {k: obj[k] for k in ("width", "height", "K", "dist")}
 
 
-def update_session_camera(folder: Path, updates: dict, provenance: dict) -> Path:
-    """Write ``updates`` into ``session.json``'s camera block, keeping the previous file as
-    ``session.json.bak`` (or ``.bak.1``, ``.bak.2`` ... if backups exist). Returns the backup path.
-    The new file is validated before it replaces the old one, and written atomically."""
+def update_session_camera(folder: Path, updates: dict, provenance: dict, subject: dict | None = None) -> Path:
+    """Write ``updates`` into ``session.json``'s camera block (and ``subject`` into its subject
+    block), keeping the previous file as ``session.json.bak`` (or ``.bak.1``, ``.bak.2`` ... if
+    backups exist). Returns the backup path. The new file is validated before it replaces the old
+    one, and written atomically, once."""
     import json
     import shutil
 
@@ -342,6 +343,8 @@ def update_session_camera(folder: Path, updates: dict, provenance: dict) -> Path
         raise CalibrationError(f"{path}: field 'camera': expected an object")
     new = dict(meta)
     new["camera"] = {**meta["camera"], **updates, "calibration": provenance}
+    if subject:
+        new["subject"] = {**meta.get("subject", {}), **subject}
     validate_meta(new, str(path))
     backup = path.with_name("session.json.bak")
     n = 0

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import xsens
-from .serial_imu import euler_to_matrix
+from .rotations import euler_to_matrix, matrix_to_euler_deg, matrix_to_quat
 
 __all__ = ["Corruption", "XbusEmulator", "TextImuEmulator"]
 
@@ -120,7 +120,7 @@ class _PtyDevice:
 def _imu_arrays(imu) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
     t = np.asarray(imu["t"], float)
     rpy = np.radians(imu.stack("roll", "pitch", "yaw"))
-    R = np.stack([euler_to_matrix(a) for a in rpy])
+    R = euler_to_matrix(rpy)
     gyr = imu.stack("gyr_x", "gyr_y", "gyr_z") if "gyr_x" in imu else None
     acc = imu.stack("acc_x", "acc_y", "acc_z") if "acc_x" in imu else None
     return t, R, gyr, acc
@@ -159,10 +159,10 @@ class XbusEmulator(_PtyDevice):
         R = self.R[k]
         if self.frame != xsens.XDI.ENU:
             R = np.linalg.inv(xsens._TO_ENU[{4: "NED", 8: "NWU"}[self.frame]]) @ R
-        q = _matrix_to_quat(R)
+        q = matrix_to_quat(R)
         ticks = int(round((self.t[k] - self.t[0]) * 10000)) & 0xFFFFFFFF
         if self.layout is not None:
-            s = xsens.Sample(counter=k & 0xFFFF, R=R, quaternion=q, euler_deg=xsens._matrix_to_euler_deg(R))
+            s = xsens.Sample(counter=k & 0xFFFF, R=R, quaternion=q, euler_deg=matrix_to_euler_deg(R))
             s.acc = self.acc[k] if self.acc is not None else np.zeros(3)
             s.gyr = self.gyr[k] if self.gyr is not None else np.zeros(3)
             s.mag = np.array([0.3, 0.0, -0.4])
@@ -269,21 +269,3 @@ class TextImuEmulator(_PtyDevice):
             self._write(line + b"\n")
             self.sent += 1
         self.done.set()
-
-
-def _matrix_to_quat(R) -> np.ndarray:
-    """(w, x, y, z) with w >= 0 (Shepperd's method)."""
-    tr = np.trace(R)
-    if tr > 0:
-        s = 2.0 * np.sqrt(1.0 + tr)
-        q = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
-    else:
-        i = int(np.argmax(np.diag(R)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
-        q = np.empty(4)
-        q[0] = (R[k, j] - R[j, k]) / s
-        q[1 + i] = 0.25 * s
-        q[1 + j] = (R[j, i] + R[i, j]) / s
-        q[1 + k] = (R[k, i] + R[i, k]) / s
-    return q if q[0] >= 0 else -q

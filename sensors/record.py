@@ -26,9 +26,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .rotations import matrix_to_euler_deg
 from .serial_imu import ImuReading
-from .session import FORMAT, SessionError, atomic_write_text
-from .xsens import _matrix_to_euler_deg
+from .session import FORMAT, SessionError, _format_cell, atomic_write_text
 
 __all__ = ["ClockMapper", "AppendCsv", "RecordStats", "record", "imu_row", "open_imu"]
 
@@ -55,7 +55,7 @@ class ClockMapper:
 
 def imu_row(t: float, reading: ImuReading) -> list[float]:
     """``imu.csv`` values: t, roll, pitch, yaw (deg, ZYX), then gyr and acc when present."""
-    row = [t, *_matrix_to_euler_deg(reading.R)]
+    row = [t, *matrix_to_euler_deg(reading.R)]
     if reading.gyr is not None:
         row += list(reading.gyr)
     if reading.acc is not None:
@@ -75,10 +75,7 @@ class AppendCsv:
         self.rows = 0
 
     def write(self, values) -> None:
-        self.f.write(
-            ",".join("" if (isinstance(v, float) and math.isnan(v)) else repr(float(v)) for v in values)
-            + "\n"
-        )
+        self.f.write(",".join(_format_cell(v) for v in values) + "\n")  # one write: whole lines
         self.f.flush()
         self.rows += 1
 

@@ -20,8 +20,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import xsens
+from .rotations import euler_to_matrix, quat_to_matrix, rotvec_to_matrix
 
-__all__ = ["ImuReading", "TextFormat", "TextImu", "XsensImu", "open_port", "euler_to_matrix"]
+__all__ = ["ImuReading", "RawOrientation", "TextFormat", "TextImu", "XsensImu", "open_port"]
 
 
 @dataclass(frozen=True)
@@ -46,25 +47,6 @@ def open_port(url: str, baudrate: int = 115200, timeout: float = 0.05):
         from .session import SessionError
 
         raise SessionError(f"{url}: cannot open serial port ({exc})") from None
-
-
-def _axis(name: str, a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    if name == "x":
-        return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-    if name == "y":
-        return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-
-
-def euler_to_matrix(angles_rad, convention: str = "zyx") -> np.ndarray:
-    """``angles`` are (roll, pitch, yaw) = rotations about x, y, z; ``convention`` is the order of
-    the matrix product, e.g. ``"zyx"``: ``Rz(yaw) Ry(pitch) Rx(roll)`` (armtrack's, Xsens's)."""
-    by_axis = dict(zip("xyz", angles_rad, strict=True))
-    R = np.eye(3)
-    for name in convention:
-        R = R @ _axis(name, by_axis[name])
-    return R
 
 
 @dataclass(frozen=True)
@@ -156,7 +138,7 @@ class TextFormat:
             norm = np.linalg.norm(v)
             if not 0.5 < norm < 1.5:
                 return None
-            R = xsens._quat_to_matrix(v)
+            R = quat_to_matrix(v)
         else:
             R = v.reshape(3, 3)
             if abs(np.linalg.det(R) - 1.0) > 0.05:
@@ -168,15 +150,6 @@ class TextFormat:
             extras["acc"] = np.array([vals[i] for i in self.acc]) * self.acc_unit
         t = vals[self.time] * self.time_unit if self.time is not None else None
         return t, R, extras
-
-
-def _rotvec(w) -> np.ndarray:
-    a = float(np.linalg.norm(w))
-    if a < 1e-12:
-        return np.eye(3)
-    k = np.asarray(w) / a
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
 
 
 @dataclass
@@ -198,7 +171,7 @@ class RawOrientation:
             z = np.array([0.0, 0.0, 1.0])
             axis = np.cross(up, z)
             angle = np.arctan2(np.linalg.norm(axis), up @ z)
-            self.R = _rotvec(axis / (np.linalg.norm(axis) or 1.0) * angle)
+            self.R = rotvec_to_matrix(axis / (np.linalg.norm(axis) or 1.0) * angle)
             self.t = t
             return self.R
         dt = max(t - self.t, 0.0)
@@ -207,7 +180,7 @@ class RawOrientation:
         if abs(np.linalg.norm(acc) - 9.80665) < 0.2 * 9.80665:
             predicted = self.R.T @ np.array([0.0, 0.0, 1.0])
             w = w + self.tilt_gain * np.cross(up, predicted)
-        self.R = self.R @ _rotvec(w * dt)
+        self.R = self.R @ rotvec_to_matrix(w * dt)
         return self.R
 
 
@@ -314,16 +287,11 @@ class XsensImu:
 
     def _reading(self, stamp: float, fr: xsens.Frame) -> ImuReading | None:
         try:
-            if fr.mid == xsens.MID.MTData2:
-                s = xsens.decode_mtdata2(fr.data)
-            elif fr.mid == xsens.MID.MTData and self.layout is not None:
-                s = xsens.decode_mtdata(fr.data, self.layout)
-            else:
-                return None
+            s = xsens.decode_data(fr, self.layout)
         except xsens.XbusError:
             self.bad_messages += 1
             return None
-        if s.R is None:
+        if s is None or s.R is None:
             return None
         s = xsens.to_enu(s)
         self.dropped += xsens.counter_gap(self._last_counter, s.counter)

@@ -34,14 +34,12 @@ from models import so3
 from models.arm import ArmGeometry, forward_kinematics
 from models.camera import PinholeCamera, project
 
+from .rotations import euler_to_matrix, matrix_to_euler_deg, rotvec_to_matrix
 from .session import FORMAT, Session, SessionError, Table, camera_table, write_session, write_table
 
 # Compiled once per shape: eager JAX would compile every primitive separately.
 _fk = jax.jit(forward_kinematics)
 _project = jax.jit(project)
-_euler_to_matrix = jax.jit(so3.euler_zyx_to_matrix)
-_matrix_to_euler = jax.jit(so3.matrix_to_euler_zyx)
-_exp = jax.jit(so3.exp)
 _boxminus = jax.jit(so3.boxminus)
 _interpolate = jax.jit(so3.interpolate)
 
@@ -244,7 +242,7 @@ def _arm_truth(cfg: SimulationConfig, rng, t):
     lo, hi = cfg.flexion_limits_deg
     a = np.clip(a, lo + 1.0, hi - 1.0)
     rpy = np.radians(np.stack([r, 90.0 - e, p], -1))
-    return np.asarray(_euler_to_matrix(rpy)), np.radians(a)
+    return euler_to_matrix(rpy), np.radians(a)
 
 
 def _imu_measurements(cfg: SimulationConfig, rng, t, R_true, flexion):
@@ -271,15 +269,15 @@ def _imu_measurements(cfg: SimulationConfig, rng, t, R_true, flexion):
     heading += np.cumsum(rng.normal(size=n) * np.sqrt(dt)) * math.radians(cfg.heading_random_walk_deg)
     heading += rng.uniform(-1.0, 1.0) * math.radians(0.5)
     noise = rng.normal(size=(n, 3)) * math.radians(cfg.imu_noise_deg)
-    Rz = np.asarray(_exp(np.stack([np.zeros(n), np.zeros(n), heading], -1)))
+    Rz = rotvec_to_matrix(np.stack([np.zeros(n), np.zeros(n), heading], -1))
     mount = _random_rotation(rng, cfg.mounting_error_deg)
-    R_meas = Rz @ R_true @ mount @ np.asarray(_exp(wobble)) @ np.asarray(_exp(noise))
-    return np.degrees(np.asarray(_matrix_to_euler(R_meas))), heading
+    R_meas = Rz @ R_true @ mount @ rotvec_to_matrix(wobble) @ rotvec_to_matrix(noise)
+    return matrix_to_euler_deg(R_meas), heading
 
 
 def _random_rotation(rng, angle_deg: float) -> np.ndarray:
     axis = rng.normal(size=3)
-    return np.asarray(_exp(axis / np.linalg.norm(axis) * math.radians(angle_deg)))
+    return rotvec_to_matrix(axis / np.linalg.norm(axis) * math.radians(angle_deg))
 
 
 def _joints(cfg: SimulationConfig, R, flexion, geom):

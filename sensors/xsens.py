@@ -31,6 +31,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .rotations import euler_to_matrix, matrix_to_euler_deg, quat_to_matrix
+
 __all__ = [
     "MID",
     "XDI",
@@ -40,6 +42,7 @@ __all__ = [
     "Sample",
     "LegacyLayout",
     "encode_frame",
+    "decode_data",
     "decode_mtdata2",
     "encode_mtdata2",
     "decode_mtdata",
@@ -266,13 +269,13 @@ def decode_mtdata2(data: bytes) -> Sample:
                 s.frame = _FRAMES.get(frame, "ENU")
             if kind == XDI.Quaternion:
                 s.quaternion = v
-                s.R = _quat_to_matrix(v)
+                s.R = quat_to_matrix(v)
             elif kind == XDI.RotationMatrix:
                 s.R = v.reshape(3, 3).T  # column-major on the wire
             elif kind == XDI.EulerAngles:
                 s.euler_deg = v
                 if s.R is None:
-                    s.R = _euler_to_matrix(np.radians(v))
+                    s.R = euler_to_matrix(np.radians(v))
             elif kind == XDI.Acceleration:
                 s.acc = v
             elif kind == XDI.RateOfTurn:
@@ -306,33 +309,6 @@ def output_configuration(items: Iterable[tuple[int, int]]) -> bytes:
     return b"".join(struct.pack(">HH", did, rate) for did, rate in items)
 
 
-def _quat_to_matrix(q) -> np.ndarray:
-    w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def _euler_to_matrix(rpy) -> np.ndarray:
-    r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    return Rz @ Ry @ Rx
-
-
-def _matrix_to_euler_deg(R) -> np.ndarray:
-    pitch = np.arcsin(np.clip(-R[2, 0], -1.0, 1.0))
-    if abs(R[2, 0]) > 1 - 1e-9:  # gimbal: yaw absorbs roll
-        return np.degrees([0.0, pitch, np.arctan2(-R[0, 1], R[1, 1])])
-    return np.degrees([np.arctan2(R[2, 1], R[2, 2]), pitch, np.arctan2(R[1, 0], R[0, 0])])
-
-
 # NED -> ENU and NWU -> ENU reference-frame changes: R_ENU = C @ R_frame.
 _TO_ENU = {
     "ENU": np.eye(3),
@@ -347,7 +323,7 @@ def to_enu(sample: Sample) -> Sample:
         return sample
     C = _TO_ENU[sample.frame]
     R = C @ sample.R
-    return Sample(**{**sample.__dict__, "R": R, "frame": "ENU", "euler_deg": _matrix_to_euler_deg(R)})
+    return Sample(**{**sample.__dict__, "R": R, "frame": "ENU", "euler_deg": matrix_to_euler_deg(R)})
 
 
 # --- legacy MTData ----------------------------------------------------------------------------------
@@ -400,9 +376,9 @@ def decode_mtdata(data: bytes, layout: LegacyLayout) -> Sample:
         if name == "temperature":
             s.temperature = float(v[0])
         elif name == "quaternion":
-            s.quaternion, s.R = v, _quat_to_matrix(v)
+            s.quaternion, s.R = v, quat_to_matrix(v)
         elif name == "euler_deg":
-            s.euler_deg, s.R = v, _euler_to_matrix(np.radians(v))
+            s.euler_deg, s.R = v, euler_to_matrix(np.radians(v))
         elif name == "matrix":
             s.R = v.reshape(3, 3).T
         else:
@@ -446,6 +422,18 @@ class DecodeReport:
     errors: list[str]
 
 
+def decode_data(frame: Frame, layout: LegacyLayout | None) -> Sample | None:
+    """The sample of a data message (MTData2, or legacy MTData with its ``layout``); None for any
+    other message. Raises :class:`XbusError` for a data message that does not decode."""
+    if frame.mid == MID.MTData2:
+        return decode_mtdata2(frame.data)
+    if frame.mid == MID.MTData:
+        if layout is None:
+            raise XbusError("MTData (legacy) before any SetOutputMode/Settings: layout unknown")
+        return decode_mtdata(frame.data, layout)
+    return None
+
+
 def decode_stream(
     chunks: Iterable[bytes], layout: LegacyLayout | None = None, decoder: StreamDecoder | None = None
 ) -> Iterator[tuple[Sample | None, Frame, str | None]]:
@@ -458,12 +446,7 @@ def decode_stream(
         for fr in dec.feed(chunk):
             sample, error = None, None
             try:
-                if fr.mid == MID.MTData2:
-                    sample = decode_mtdata2(fr.data)
-                elif fr.mid == MID.MTData:
-                    if layout is None:
-                        raise XbusError("MTData (legacy) before any SetOutputMode/Settings: layout unknown")
-                    sample = decode_mtdata(fr.data, layout)
+                sample = decode_data(fr, layout)
             except XbusError as exc:
                 error = str(exc)
             if fr.mid == MID.SetOutputMode and len(fr.data) == 2:
@@ -524,7 +507,7 @@ def samples_to_imu_table(samples: list[Sample], rate_hz: float | None = None):
         t = np.concatenate([[0.0], np.cumsum(np.diff(c) % 2.0**16)]) / rate_hz
     else:
         raise XbusError("samples carry neither sample time fine nor a packet counter with a known rate")
-    euler = np.array([_matrix_to_euler_deg(s.R) for s in rows])
+    euler = matrix_to_euler_deg(np.stack([s.R for s in rows]))
     cols = {"t": t, "roll": euler[:, 0], "pitch": euler[:, 1], "yaw": euler[:, 2]}
     for name in ("gyr", "acc", "mag"):
         if all(getattr(s, name) is not None for s in rows):

@@ -6,15 +6,20 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_quickstart_runs_and_reports_paper_level_errors(tmp_path):
+def _run_example(name: str, tmp_path: Path, out: str) -> subprocess.CompletedProcess:
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "examples" / "quickstart.py"), str(tmp_path / "s")],
+        [sys.executable, str(ROOT / "examples" / name), str(tmp_path / out)],
         capture_output=True,
         text=True,
         timeout=300,
         cwd=tmp_path,
     )
     assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+def test_quickstart_runs_and_reports_paper_level_errors(tmp_path):
+    proc = _run_example("quickstart.py", tmp_path, "s")
     m = re.search(r"geometric: elbow ([\d.]+) cm, wrist ([\d.]+) cm", proc.stdout)
     assert m, proc.stdout
     assert float(m.group(1)) <= 2.0 and float(m.group(2)) <= 6.0
@@ -22,14 +27,7 @@ def test_quickstart_runs_and_reports_paper_level_errors(tmp_path):
 
 
 def test_live_example_replays_to_the_same_estimates(tmp_path):
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "examples" / "live_emulated.py"), str(tmp_path / "out")],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=tmp_path,
-    )
-    assert proc.returncode == 0, proc.stderr
+    proc = _run_example("live_emulated.py", tmp_path, "out")
     m = re.search(r"largest wrist difference ([\d.e+-]+) m", proc.stdout)
     assert m and float(m.group(1)) < 1e-4, proc.stdout  # float32 here: the CLI's default precision
     assert re.search(r"live: 150 estimates from 500 IMU samples and 150 frames", proc.stdout), proc.stdout

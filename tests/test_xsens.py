@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from sensors import xsens
-from sensors.emulators import Corruption, TextImuEmulator, XbusEmulator, _matrix_to_quat
-from sensors.serial_imu import TextFormat, TextImu, XsensImu, euler_to_matrix, open_port
+from sensors.emulators import Corruption, TextImuEmulator, XbusEmulator
+from sensors.rotations import euler_to_matrix, quat_to_matrix, rotvec_to_matrix
+from sensors.rotations import matrix_to_quat as _matrix_to_quat
+from sensors.serial_imu import TextFormat, TextImu, XsensImu, open_port
 from sensors.session import Table
 from sensors.xsens import MID, XDI
 
@@ -56,7 +58,7 @@ def test_mtdata2_round_trip(precision):
     tol = {XDI.FLOAT32: 1e-6, XDI.FLOAT64: 1e-12, XDI.FP1220: 2e-6, XDI.FP1632: 1e-8}[precision]
     assert s.counter == 65535 and s.sample_time_fine == 123456 and s.status == 3
     np.testing.assert_allclose(s.R, R, atol=tol * 10)  # the matrix packet, column-major on the wire
-    np.testing.assert_allclose(xsens._quat_to_matrix(s.quaternion), R, atol=tol * 10)
+    np.testing.assert_allclose(quat_to_matrix(s.quaternion), R, atol=tol * 10)
     np.testing.assert_allclose(s.euler_deg, [30.0, -80.0, 120.0], atol=tol * 1e3)
     np.testing.assert_allclose(s.acc, [0.1, -9.8, 0.3], atol=tol * 10)
     np.testing.assert_allclose(s.gyr, [0.5, 0.0, -0.25], atol=tol)
@@ -225,7 +227,9 @@ def test_text_format_options():
 
 
 def test_raw_gyro_and_accelerometer_lines_are_integrated():
-    from sensors.serial_imu import RawOrientation, _rotvec
+    from sensors.serial_imu import RawOrientation
+
+    _rotvec = rotvec_to_matrix
 
     fmt = TextFormat.parse("raw:t=0,gyr=1,2,3,acc=4,5,6")
     R_true = euler_to_matrix(np.radians([20.0, -30.0, 0.0]))
