@@ -1,6 +1,11 @@
 """Inference for armtrack: fusion modes (``geometric``; filters and smoothers plug into the same
 registry), replays, metrics, plots and the ``armtrack`` command line."""
 
+from .runtime import configure_xla as _configure_xla
+
+_configure_xla()  # before any JAX computation: see estimator.runtime
+
+from . import batch as batch  # registers "batch"
 from . import filters as filters  # registers "ekf", "ukf", "rts"
 from . import geometric as geometric  # registers the "geometric" mode
 from .inputs import FusionInputs as FusionInputs

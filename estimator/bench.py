@@ -1,5 +1,7 @@
 """Benchmarks (``armtrack bench``): timings belong here, never in the tests.
 
+- ``batch``: the batch MAP mode on a 60 s and a 600 s session (compilation timed separately), and
+  the ratio time(600 s) / time(60 s) that shows the linear cost;
 - ``many``: ``ekf`` over many 20 s sessions at once with ``replay_many``'s vectorised filter, in
   filter steps (events) per second, against filterpy's ExtendedKalmanFilter on the same models run
   one session after another.
@@ -23,7 +25,7 @@ from .inputs import prepare
 from .many import _filter_many, stack_jobs
 from .modes import get_mode
 
-__all__ = ["bench_many", "machine"]
+__all__ = ["bench_batch", "bench_many", "bench_tracker", "bench_live", "machine"]
 
 
 def machine() -> str:
@@ -39,6 +41,42 @@ def _timed(fn, repeats=1):
         out = fn()
         times.append(time.perf_counter() - start)
     return out, float(np.median(times))
+
+
+def bench_batch(lengths=(60.0, 600.0), repeats: int = 3, log=print) -> dict:
+    """Batch MAP time per session length (``mixed`` exercise, default noise), the first call (with
+    compilation) apart from the median of ``repeats`` warm calls."""
+    from .replay import replay
+
+    mode = get_mode("batch")
+    out: dict = {}
+    for seconds in lengths:
+        sim = simulate(seconds=seconds, seed=0, exercise="mixed", video=False)
+        _, first = _timed(lambda s=sim: replay(s.session, mode))
+        rep, warm = _timed(lambda s=sim: replay(s.session, mode), repeats)
+        events = len(sim.session.imu) + len(sim.session.camera)
+        m = rep.metrics
+        out[f"{seconds:g}"] = {
+            "events": events,
+            "first_call_s": first,
+            "warm_s": warm,
+            "status": m["batch_status"],
+            "steps": m["batch_steps"],
+            "wrist_mean_cm": m["wrist"]["mean_cm"],
+            "wrist_p95_cm": m["wrist"]["p95_cm"],
+        }
+        log(
+            f"batch {seconds:>5.0f} s session ({events} events): {warm:.2f} s after compilation "
+            f"(median of {repeats}; first call {first:.1f} s), {m['batch_steps']} LM steps, "
+            f"{m['batch_status']}, wrist mean {m['wrist']['mean_cm']:.2f} cm, "
+            f"p95 {m['wrist']['p95_cm']:.2f} cm"
+        )
+    if len(lengths) == 2:
+        a, b = (f"{x:g}" for x in lengths)
+        ratio = out[b]["warm_s"] / out[a]["warm_s"]
+        out["ratio"] = ratio
+        log(f"time({b} s) / time({a} s) = {ratio:.1f} (length ratio {lengths[1] / lengths[0]:g})")
+    return out
 
 
 def _filterpy_steps_per_second(session, n_sessions=2) -> float:

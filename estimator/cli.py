@@ -269,11 +269,14 @@ def _build_parser() -> argparse.ArgumentParser:
     em.add_argument("--kind", choices=("xbus", "text"), default="xbus")
     em.add_argument("--speed", type=float, default=1.0, help="playback speed (1: real time)")
 
-    b = sub.add_parser("bench", help="benchmarks: batched filters against filterpy, CAMSHIFT frames/s")
+    b = sub.add_parser(
+        "bench", help="benchmarks: batched filters against filterpy, batch MAP scale, CAMSHIFT, live latency"
+    )
     b.add_argument(
         "--what",
-        default="many,tracker,live",
-        help="comma-separated: many (batched filters), tracker (CAMSHIFT), live (latency against emulators)",
+        default="many,batch,tracker,live",
+        help="comma-separated: many (batched filters), batch (MAP mode at 60 s and 600 s), "
+        "tracker (CAMSHIFT), live (latency against emulators)",
     )
     b.add_argument("--sessions", type=int, default=256, help="sessions for the batched filter benchmark")
     b.add_argument("--out", type=Path, help="write the numbers as JSON")
@@ -782,11 +785,13 @@ def _cmd_bench(args) -> int:
     print(f"machine: {bench.machine()}")
     results = {"machine": bench.machine()}
     what = {w.strip() for w in args.what.split(",") if w.strip()}
-    unknown = what - {"many", "tracker", "live"}
+    unknown = what - {"many", "batch", "tracker", "live"}
     if unknown:
         raise UsageError(
-            f"--what: unknown benchmark(s) {', '.join(sorted(unknown))}; expected many, tracker, live"
+            f"--what: unknown benchmark(s) {', '.join(sorted(unknown))}; expected many, batch, tracker, live"
         )
+    if "batch" in what:
+        results["batch"] = bench.bench_batch()
     if "tracker" in what:
         results["tracker"] = bench.bench_tracker()
     if "live" in what:

@@ -117,6 +117,7 @@ class ArmFilterMode(FusionMode):
     """Shared settings of the arm filters (noise in the units named; spectral densities rad²/s³)."""
 
     probabilistic: ClassVar[bool] = True
+    vectorised: ClassVar[bool] = True  # replay_many runs it as one vmapped filter (and smoother)
     camera_model: str = "pixel"
     imu_noise_deg: float = 1.0
     pixel_noise_px: float = 1.5

@@ -139,7 +139,7 @@ def replay_many(
     inputs = [prepare(s, dtype) for s in sessions]
     jobs = [(i, j) for i in range(len(sessions)) for j in range(len(modes))]
     results: dict[tuple[int, int], Replay] = {}
-    batched = isinstance(mode, ArmFilterMode)
+    batched = isinstance(mode, ArmFilterMode) and mode.vectorised
     step = chunk_size if batched else 1
     for start in range(0, len(jobs), step):
         chunk = jobs[start : start + step]

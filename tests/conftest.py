@@ -3,6 +3,9 @@
 import jax
 import pytest
 
+from estimator.runtime import configure_xla
+
+configure_xla()  # before the first computation (see estimator.runtime)
 jax.config.update("jax_enable_x64", True)
 
 

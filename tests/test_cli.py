@@ -83,7 +83,7 @@ def test_replay_on_a_session_this_project_did_not_write(tmp_path):
         (["replay", "{missing}", "--mode", "geometric"], "not a session folder"),
         (
             ["replay", "{sim}", "--mode", "kalman"],
-            "unknown mode 'kalman'; available: geometric, ekf, ukf, rts",
+            "unknown mode 'kalman'; available: geometric, ekf, ukf, rts, batch",
         ),
         (
             ["replay", "{sim}", "--mode", "geometric", "--camera-model", "pixel"],
