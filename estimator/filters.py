@@ -101,9 +101,12 @@ def _initial_flexion(inputs: FusionInputs):
 
 def initial_state(inputs: FusionInputs, system: System, mode: ArmFilterMode, flexion=None):
     """Mean and covariance at the first IMU sample; documented prior widths (rad, rad/s). The
-    flexion is the geometric method's at its first resolved frame unless given (rad)."""
+    flexion is ``flexion`` (rad) if given, else the mode's ``initial_flexion_deg`` if set, else the
+    geometric method's at its first resolved frame."""
     space = system.space
     R0 = inputs.imu_R[0]
+    if flexion is None and getattr(mode, "initial_flexion_deg", None) is not None:
+        flexion = jnp.asarray(math.radians(mode.initial_flexion_deg), R0.dtype)
     x0 = space.make(R0, _initial_flexion(inputs) if flexion is None else flexion)
     sig = [math.radians(3.0)] * 3 + [math.radians(15.0)] + [0.5] * 3 + [1.0]
     if space.heading_bias:
@@ -127,6 +130,7 @@ class ArmFilterMode(FusionMode):
     flexion_rate_time_constant: float = 0.5
     heading_bias: bool = True
     heading_prior_deg: float = 5.0
+    initial_flexion_deg: float | None = None  # start flexion; None: the geometric method picks it
     gate_probability: float = 0.999
     epsilon: float = 0.03
 
@@ -140,11 +144,12 @@ class ArmFilterMode(FusionMode):
     def filter_algorithm(self):
         """The filter object (``EKF()`` or ``UKF(points)``)."""
 
-    def filter(self, inputs: FusionInputs) -> tuple[System, Events, FilterResult, np.ndarray]:
-        """Run the filter over the session: ``(system, events, result, camera event indices)``."""
+    def filter(self, inputs: FusionInputs, flexion=None) -> tuple[System, Events, FilterResult, np.ndarray]:
+        """Run the filter over the session: ``(system, events, result, camera event indices)``;
+        ``flexion`` (rad) overrides the start flexion (see :func:`initial_state`)."""
         system = arm_system(inputs, self)
         events, cam_index = session_events(inputs)
-        x0, P0, t0 = initial_state(inputs, system, self)
+        x0, P0, t0 = initial_state(inputs, system, self, flexion)
         return system, events, run_filter(self.filter_algorithm(), system, events, x0, P0, t0), cam_index
 
     def run(self, inputs: FusionInputs) -> FusionResult:

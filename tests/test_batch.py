@@ -184,3 +184,44 @@ def test_replay_many_runs_the_batch_solve_not_its_rts_start(batch_runs):
     assert got.metrics["batch_status"] == "successful"
     np.testing.assert_allclose(np.asarray(got.result.wrist), np.asarray(batch.result.wrist), atol=1e-9)
     assert not np.allclose(np.asarray(got.result.wrist), np.asarray(rts.result.wrist), atol=1e-6)
+
+
+def _wrist_errors_cm(sim, rep):
+    tr = sim.session.truth
+    t = np.asarray(rep.result.t)
+    truth = np.stack([np.interp(t, tr["t"], tr[f"wrist_{a}"]) for a in "xyz"], -1)
+    return np.linalg.norm(np.asarray(rep.result.wrist) - truth, axis=1) * 100
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_smoothers_resolve_the_branch_the_filter_gets_wrong_at_an_ambiguous_start(seed):
+    """Camera placed in the forearm's flexion plane at the start (elbow flexion exercise): both
+    ray-sphere candidates lie on the arc, the causal filter commits to a branch and is off by more
+    than 5 cm for a while; rts and batch use the frames after the ambiguous stretch and stay on
+    the right branch over the whole session."""
+    el = simulate(seconds=5.0, seed=seed, exercise="elbow_flexion", video=False).session.truth
+    target = tuple(float(el[f"elbow_{a}"][0]) for a in "xyz")
+    sim = simulate(
+        seconds=5.0,
+        seed=seed,
+        exercise="elbow_flexion",
+        video=False,
+        camera_position=(1.2, 0.37, 1.31),
+        camera_target=target,
+    )
+    errors = {name: _wrist_errors_cm(sim, replay(sim.session, name)) for name in ("ekf", "rts", "batch")}
+    assert errors["ekf"].max() > 5.0  # the ambiguity is real for a causal estimate
+    for name in ("rts", "batch"):
+        assert errors[name].max() < 3.0, (name, errors[name].max())
+        assert np.percentile(errors[name], 95) < 1.5, name
+
+
+def test_initial_flexion_can_be_given():
+    from estimator.filters import arm_system, initial_state
+
+    inputs = prepare(simulate(seconds=1.0, seed=2, video=False).session)
+    mode = get_mode("batch", initial_flexion_deg=40.0)
+    x0, _, _ = initial_state(inputs, arm_system(inputs, mode), mode)
+    assert float(x0.v[0]) == pytest.approx(np.radians(40.0))
+    x0, _, _ = initial_state(inputs, arm_system(inputs, mode), mode, flexion=0.3)
+    assert float(x0.v[0]) == pytest.approx(0.3)  # an explicit start wins
