@@ -22,7 +22,7 @@ from sensors.simulate import simulate
 
 from .filterpy_bridge import filterpy_arm_ekf
 from .inputs import prepare
-from .many import _filter_many, stack_jobs
+from .many import _filter_many, shared_schedule, stack_jobs
 from .modes import get_mode
 
 __all__ = ["bench_batch", "bench_many", "bench_tracker", "bench_live", "machine"]
@@ -97,7 +97,8 @@ def bench_many(n_sessions=256, log=print) -> dict:
     _, _, sy, ev, x0, P0, t0 = stack_jobs([(inp, mode) for inp in inputs])
     n = ev.t.shape[1]
     filt = mode.filter_algorithm()
-    run = lambda: jax.block_until_ready(_filter_many(filt, sy, ev, x0, P0, t0))  # noqa: E731
+    shared = shared_schedule(ev)
+    run = lambda: jax.block_until_ready(_filter_many(filt, sy, ev, x0, P0, t0, shared))  # noqa: E731
     _, compile_s = _timed(run)
     _, warm = _timed(run, repeats=3)
     steps = n_sessions * n

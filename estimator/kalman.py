@@ -121,7 +121,7 @@ class EKF(eqx.Module):
         y = model.residual(space, x, z_eff)
         H = -jax.jacfwd(lambda d: model.residual(space, space.boxplus(x, d), z_eff))(zero)
         S = H @ P @ H.T + Rm
-        K = jnp.linalg.solve(S, H @ P).T  # P Hᵀ S⁻¹ (S, P symmetric)
+        K = spd_solve(S, H @ P).T  # P Hᵀ S⁻¹ (S, P symmetric)
         x_new = space.constrain(space.boxplus(x, K @ y))
         return x_new, _joseph(P, K, H, Rm), y, S, ok
 
@@ -168,7 +168,7 @@ class UKF(eqx.Module):
         dr = r - y
         S = (wc[:, None] * dr).T @ dr + Rm
         Pxz = -(wc[:, None] * offsets).T @ dr  # state vs predicted measurement (h = z - r)
-        K = jnp.linalg.solve(S, Pxz.T).T
+        K = spd_solve(S, Pxz.T).T
         x_new = space.constrain(space.boxplus(x, K @ y))
         if self.covariance_update == "standard":
             P_new = _sym(P - K @ S @ K.T)
@@ -187,10 +187,68 @@ def _joseph(P, K, H, Rm):
     return _sym(A @ P @ A.T + K @ Rm @ K.T)
 
 
+# Innovation covariances are 2x2 or 3x3: below this size the Cholesky factor is written out as plain
+# arithmetic (no LAPACK call per step, which dominated the cost of a vmapped filter step).
+_UNROLL_MAX = 4
+
+
+def _unrolled_cholesky(A):
+    """Lower Cholesky factor of a small SPD matrix as nested lists of scalars (no pivoting)."""
+    n = A.shape[-1]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = A[j, j]
+        for k in range(j):
+            d = d - L[j][k] * L[j][k]
+        L[j][j] = jnp.sqrt(d)
+        for i in range(j + 1, n):
+            e = A[i, j]
+            for k in range(j):
+                e = e - L[i][k] * L[j][k]
+            L[i][j] = e / L[j][j]
+    return L
+
+
+def _forward(L, b):
+    y = []
+    for i in range(len(L)):
+        e = b[i]
+        for k in range(i):
+            e = e - L[i][k] * y[k]
+        y.append(e / L[i][i])
+    return y
+
+
+def spd_solve(A, B):
+    """``A⁻¹ B`` for a symmetric positive definite ``A`` (n, n) and ``B`` (n,) or (n, m): Cholesky,
+    written out for n <= 4, LAPACK above."""
+    n = A.shape[-1]
+    if n > _UNROLL_MAX:
+        return jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(A), True), B)
+    L = _unrolled_cholesky(A)
+    y = _forward(L, B)
+    x = [None] * n
+    for i in reversed(range(n)):
+        e = y[i]
+        for k in range(i + 1, n):
+            e = e - L[k][i] * x[k]
+        x[i] = e / L[i][i]
+    return jnp.stack(x)
+
+
 def _gaussian_loglik(y, S):
-    _, logdet = jnp.linalg.slogdet(S)
-    nis = y @ jnp.linalg.solve(S, y)
-    return -0.5 * (nis + logdet + y.shape[0] * math.log(2 * math.pi)), nis
+    """Log-density of the innovation ``y`` under N(0, S), and its NIS ``yᵀ S⁻¹ y``."""
+    n = y.shape[0]
+    if n > _UNROLL_MAX:
+        L = jnp.linalg.cholesky(S)
+        w = jax.scipy.linalg.solve_triangular(L, y, lower=True)
+        logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(L)))
+    else:
+        Ls = _unrolled_cholesky(S)
+        w = jnp.stack(_forward(Ls, y))
+        logdet = 2.0 * sum(jnp.log(Ls[i][i]) for i in range(n))
+    nis = jnp.sum(w * w)
+    return -0.5 * (nis + logdet + n * math.log(2 * math.pi)), nis
 
 
 def init(x0, P0, t0, n_kinds: int = 2):

@@ -28,7 +28,7 @@ from .modes import FusionMode, ModeParameterError, get_mode
 from .replay import Replay
 from .smoother import rts_smoother
 
-__all__ = ["replay_many", "parameter_grid", "stack_jobs"]
+__all__ = ["replay_many", "parameter_grid", "stack_jobs", "shared_schedule", "vmapped_filter"]
 
 
 def parameter_grid(ranges: Mapping[str, Sequence[float]]) -> list[dict]:
@@ -63,9 +63,30 @@ def _pad_events(events: Events, n: int) -> Events:
     )
 
 
-@eqx.filter_jit
-def _filter_many(filt, systems, events, x0, P0, t0):
+def shared_schedule(events: Events) -> bool:
+    """Whether stacked jobs share one event schedule (the same measurement kind at every index), as
+    a grid of settings over one session does, or sessions recorded at the same rates."""
+    kind = np.asarray(events.kind)
+    return bool(np.all(kind == kind[:1]))
+
+
+def vmapped_filter(filt, systems, events, x0, P0, t0, shared_kind: bool = False):
+    """``run_filter`` over stacked jobs with ``vmap``. With ``shared_kind`` (see
+    :func:`shared_schedule`) the kind sequence stays unbatched, so each step runs its own
+    measurement update only: under vmap a ``switch`` on a batched index computes every branch."""
+    if shared_kind:
+        kind = events.kind[0]
+
+        def one(s, t, z, valid, x, P, t_start):
+            return run_filter(filt, s, Events(t, kind, z, valid), x, P, t_start)
+
+        return eqx.filter_vmap(one)(systems, events.t, events.z, events.valid, x0, P0, t0)
     return eqx.filter_vmap(lambda s, e, x, P, t: run_filter(filt, s, e, x, P, t))(systems, events, x0, P0, t0)
+
+
+@eqx.filter_jit
+def _filter_many(filt, systems, events, x0, P0, t0, shared_kind: bool = False):
+    return vmapped_filter(filt, systems, events, x0, P0, t0, shared_kind)
 
 
 @eqx.filter_jit
@@ -95,7 +116,7 @@ def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
     """One vectorised filter (and smoother) run; returns per-job FusionResults."""
     filt = jobs[0][1].filter_algorithm()
     systems, cam_idx, sys, ev, x0, P0, t0 = stack_jobs(jobs)
-    res = _filter_many(filt, sys, ev, x0, P0, t0)
+    res = _filter_many(filt, sys, ev, x0, P0, t0, shared_schedule(ev))
     smoothed = isinstance(jobs[0][1], RTSMode)
     if smoothed:
         sm = _smooth_many(filt, sys, ev, res)

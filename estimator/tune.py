@@ -22,8 +22,7 @@ from sensors.session import Session
 
 from .filters import ArmFilterMode
 from .inputs import prepare
-from .kalman import run_filter
-from .many import stack_jobs
+from .many import shared_schedule, stack_jobs, vmapped_filter
 from .modes import FusionMode, ModeParameterError, get_mode
 
 __all__ = ["TUNABLE", "TuneResult", "tune"]
@@ -76,9 +75,11 @@ def tune(
             sys = eqx.tree_at(where, sys, jnp.broadcast_to(value, (len(inputs),)))
         return sys
 
+    shared = shared_schedule(ev)
+
     def loss(log_values, _):
         sys = with_params(log_values)
-        res = eqx.filter_vmap(lambda s, e, x, P, t: run_filter(filt, s, e, x, P, t))(sys, ev, x0, P0, t0)
+        res = vmapped_filter(filt, sys, ev, x0, P0, t0, shared)
         return -jnp.sum(res.log_likelihood) / n_events
 
     initial = {name: float(getattr(mode, name)) for name in names}

@@ -37,6 +37,27 @@ def test_replay_many_equals_one_at_a_time(mixed_lengths, name):
             assert not np.allclose(np.asarray(row[0].result.wrist), np.asarray(got.result.wrist))
 
 
+def test_a_grid_over_one_session_shares_its_schedule_and_equals_single_runs(mixed_lengths):
+    """One session x a grid of settings: every job has the same event kinds, so the vectorised
+    filter runs only each event's own update (unbatched switch); results equal one-at-a-time runs."""
+    from estimator.filters import session_events
+    from estimator.inputs import prepare
+    from estimator.many import shared_schedule, stack_jobs
+
+    session = mixed_lengths[0]
+    grid = parameter_grid({"pixel_noise_px": [1.0, 2.0], "q_flexion": [5.0, 20.0]})
+    jobs = [(prepare(session), get_mode("ekf", **g)) for g in grid]
+    assert shared_schedule(stack_jobs(jobs)[3])
+    mixed = [(prepare(s), get_mode("ekf")) for s in mixed_lengths]
+    assert not shared_schedule(stack_jobs(mixed)[3])
+    assert len(set(np.asarray(session_events(jobs[0][0])[0].kind))) == 2  # both kinds in the schedule
+    (row,) = replay_many([session], "ekf", grid)
+    for g, got in zip(grid, row, strict=True):
+        single = replay(session, get_mode("ekf", **g))
+        np.testing.assert_allclose(np.asarray(got.result.wrist), np.asarray(single.result.wrist), atol=1e-8)
+        assert got.metrics["log_likelihood"] == pytest.approx(single.metrics["log_likelihood"], rel=1e-9)
+
+
 def test_parameter_grid_is_the_product():
     g = parameter_grid({"a": [1, 2], "b": [3, 4, 5]})
     assert len(g) == 6 and {"a": 2, "b": 5} in g
