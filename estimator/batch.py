@@ -13,14 +13,14 @@ RTS solution, which also starts the solve): ``x_k = x_ref,k ⊞ δ_k``. Residual
 - the flexion limits as an exterior penalty: a hinge residual ``max(0, α - max, min - α) / 1 mrad``
   (zero inside the range, so it biases nothing there; a violation of 1 mrad costs as much as a
   one-sigma measurement), after which the final estimate is projected onto the limits. A bounded
-  parameterisation was not used: the RTS start often sits exactly on a limit, where a saturating
-  map has no gradient and Gauss-Newton steps out of it overshoot.
+  parameterisation was not used: the RTS start can sit exactly on a limit (the filters project
+  onto it), where a saturating map has no gradient and Gauss-Newton steps out of it overshoot.
 
 Each residual touches one state or two consecutive ones, so the Gauss-Newton matrix ``JᵀJ`` is
 block tridiagonal. The solver is optimistix's Gauss-Newton family (:class:`optx.AbstractGaussNewton`
 with its classical trust region, i.e. Levenberg-Marquardt), with a descent that knows this
 structure: at every accepted point it forms the blocks of ``JᵀJ`` and ``Jᵀr`` from per-residual
-Jacobians (``jax.jacfwd`` of the same residual functions, vmapped over the events), and each
+Jacobians (``jax.jacfwd`` of the same residual functions, mapped over the events), and each
 damped step ``(JᵀJ + λI) Δ = Jᵀr`` is a block Cholesky elimination over the states (a ``lax.scan``):
 the cost per iteration is linear in session length. The same factorisation at the solution gives
 the diagonal blocks of ``(JᵀJ)⁻¹``, the posterior covariance behind the ``*_std`` columns.
@@ -51,6 +51,8 @@ from .results import FusionResult
 __all__ = [
     "BatchMode",
     "BlockTridiagonalLM",
+    "BlockTridiagonalDampedNewton",
+    "NormalBlocks",
     "block_tridiagonal_factor",
     "block_tridiagonal_solve",
     "block_tridiagonal_inverse_diagonal",
