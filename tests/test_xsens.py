@@ -1,6 +1,7 @@
 """Xbus codec, stream decoder under corruption, legacy MTData, and the drivers against emulators."""
 
 import struct
+import time
 
 import numpy as np
 import pytest
@@ -160,6 +161,21 @@ def test_import_xbus_file(tmp_path, capsys):
     assert "no orientation samples" in capsys.readouterr().err and not (tmp_path / "x.csv").exists()
 
 
+def _drained(emu, port, quiet_s=0.5):
+    """A ``stop`` for ``readings``: the emulator has sent everything and the port stayed empty for
+    ``quiet_s`` (bytes written to a pseudo-terminal reach the reader asynchronously, so one empty
+    look right after the last write can come before the last frames)."""
+    last = [time.monotonic()]
+
+    def stop():
+        if port.in_waiting or not emu.done.is_set():
+            last[0] = time.monotonic()
+            return False
+        return time.monotonic() - last[0] > quiet_s
+
+    return stop
+
+
 def test_xsens_driver_against_the_emulator_with_corruption():
     imu = _imu_table(300)
     corr = Corruption(bit_flip=0.03, drop_byte=0.03, truncate=0.03, garbage=0.05, seed=2)
@@ -170,7 +186,7 @@ def test_xsens_driver_against_the_emulator_with_corruption():
             dev.request(0x7A)  # a message the device does not know
         dev.configure(rate_hz=100)
         readings = []
-        for r in dev.readings(stop=lambda: emu.done.is_set() and not port.in_waiting):
+        for r in dev.readings(stop=_drained(emu, port)):
             readings.append(r)
         port.close()
     got = {r.counter for r in readings}
@@ -193,7 +209,7 @@ def test_xsens_driver_legacy_mode():
         port = open_port(emu.path)
         dev = XsensImu(port)
         dev.configure(legacy=xsens.LegacyLayout(mode=0x0006, settings=0x1 | 0x8))  # matrix + counter
-        readings = list(dev.readings(stop=lambda: emu.done.is_set() and not port.in_waiting))
+        readings = list(dev.readings(stop=_drained(emu, port)))
         port.close()
     assert [r.counter for r in readings] == list(range(50))
     R_true = euler_to_matrix(np.radians(imu.stack("roll", "pitch", "yaw")[49]))
@@ -206,7 +222,7 @@ def test_text_imu_against_the_emulator_with_bad_lines():
         port = open_port(emu.path)
         reader = TextImu(port, TextFormat.parse("euler:t=0,cols=1,2,3,deg,zyx"))
         emu.play()
-        readings = list(reader.readings(stop=lambda: emu.done.is_set() and not port.in_waiting))
+        readings = list(reader.readings(stop=_drained(emu, port)))
         port.close()
     assert len(readings) == 200 - len(emu.touched) and reader.malformed == len(emu.touched) > 5
     good = np.setdiff1d(np.arange(200), emu.touched)
