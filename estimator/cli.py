@@ -698,7 +698,7 @@ def _cmd_record(args) -> int:
 def _cmd_live(args) -> int:
     import cv2
 
-    from estimator.filters import ArmFilterMode
+    from estimator.filters import ArmFilterMode, RTSMode
     from estimator.live import live_fusion, run_live
     from estimator.modes import get_mode
     from sensors.record import open_imu
@@ -707,7 +707,7 @@ def _cmd_live(args) -> int:
     setup_path = args.setup / "session.json" if args.setup.is_dir() else args.setup
     setup = read_json(setup_path)
     mode = get_mode(args.mode, **_load_params(args.params))
-    if not isinstance(mode, ArmFilterMode) or args.mode == "rts":
+    if not isinstance(mode, ArmFilterMode) or isinstance(mode, RTSMode):  # rts, batch: offline
         raise UsageError(f"--mode {args.mode}: live fusion needs an online filter (ekf or ukf)")
     if args.camera is None:
         raise UsageError("--camera: live fusion needs a camera (an index or a video file)")

@@ -84,8 +84,10 @@ def test_cli_live_refuses_an_offline_mode(tmp_path, capsys):
     from estimator.cli import main
 
     folder = write_simulation(simulate(seconds=1.0, seed=0, video=False), tmp_path / "s")
-    assert main(["live", "--setup", str(folder), "--imu", "/dev/null", "--camera", "0", "--mode", "rts"]) == 2
-    assert "online filter" in capsys.readouterr().err
+    for mode in ("rts", "batch", "geometric"):
+        argv = ["live", "--setup", str(folder), "--imu", "/dev/null", "--camera", "0", "--mode", mode]
+        assert main(argv) == 2
+        assert "online filter" in capsys.readouterr().err
 
 
 def test_cli_live_needs_the_band_region(tmp_path, capsys):
