@@ -2,9 +2,9 @@
 
 - ``batch``: the batch MAP mode on a 60 s and a 600 s session (compilation timed separately), and
   the ratio time(600 s) / time(60 s) that shows the linear cost;
-- ``many``: ``ekf`` over many 20 s sessions at once with ``replay_many``'s vectorised filter, in
-  filter steps (events) per second, against filterpy's ExtendedKalmanFilter on the same models run
-  one session after another.
+- ``many``: ``ekf`` over many 20 s sessions at once with ``replay_many``'s vectorised filter (one
+  slice of the sessions per CPU core, in threads), in filter steps (events) per second, against
+  filterpy's ExtendedKalmanFilter on the same models run one session after another.
 
 Numbers depend on the machine: quote them with its description (``platform.processor()``, cores).
 """
@@ -22,7 +22,7 @@ from sensors.simulate import simulate
 
 from .filterpy_bridge import filterpy_arm_ekf
 from .inputs import prepare
-from .many import _filter_many, shared_schedule, stack_jobs
+from .many import _filter_many, cpu_workers, shared_schedule, split_run, stack_jobs
 from .modes import get_mode
 
 __all__ = ["bench_batch", "bench_many", "bench_tracker", "bench_live", "machine"]
@@ -98,14 +98,17 @@ def bench_many(n_sessions=256, log=print) -> dict:
     n = ev.t.shape[1]
     filt = mode.filter_algorithm()
     shared = shared_schedule(ev)
-    run = lambda: jax.block_until_ready(_filter_many(filt, sy, ev, x0, P0, t0, shared))  # noqa: E731
+    workers = cpu_workers()
+    run = lambda: jax.block_until_ready(  # noqa: E731
+        split_run(lambda *a: _filter_many(filt, *a, shared), (sy, ev, x0, P0, t0), workers, join=False).parts
+    )
     _, compile_s = _timed(run)
     _, warm = _timed(run, repeats=3)
     steps = n_sessions * n
     ours = steps / warm
     log(
-        f"ekf x {n_sessions} sessions of 20 s ({steps} filter steps): {warm:.2f} s after compilation "
-        f"(first call {compile_s:.1f} s) = {ours:,.0f} steps/s"
+        f"ekf x {n_sessions} sessions of 20 s ({steps} filter steps, {workers} thread(s)): {warm:.2f} s "
+        f"after compilation (first call {compile_s:.1f} s) = {ours:,.0f} steps/s"
     )
     theirs = _filterpy_steps_per_second(base[0].session)
     log(
@@ -114,6 +117,7 @@ def bench_many(n_sessions=256, log=print) -> dict:
     )
     return {
         "sessions": n_sessions,
+        "threads": workers,
         "steps": steps,
         "warm_s": warm,
         "compile_s": compile_s,

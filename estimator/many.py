@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import os
 import time
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import equinox as eqx
 import jax
@@ -28,7 +30,15 @@ from .modes import FusionMode, ModeParameterError, get_mode
 from .replay import Replay
 from .smoother import rts_smoother
 
-__all__ = ["replay_many", "parameter_grid", "stack_jobs", "shared_schedule", "vmapped_filter"]
+__all__ = [
+    "replay_many",
+    "parameter_grid",
+    "stack_jobs",
+    "shared_schedule",
+    "vmapped_filter",
+    "split_run",
+    "cpu_workers",
+]
 
 
 def parameter_grid(ranges: Mapping[str, Sequence[float]]) -> list[dict]:
@@ -94,6 +104,64 @@ def _smooth_many(filt, systems, events, results):
     return eqx.filter_vmap(lambda s, e, r: rts_smoother(filt, s, e, r))(systems, events, results)
 
 
+def cpu_workers() -> int:
+    """Threads for :func:`split_run`: the CPU cores this process may use (1 on other backends)."""
+    if jax.default_backend() != "cpu":
+        return 1
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def split_run(fn, args, workers: int | None = None, join: bool = True):
+    """``fn(*args)`` for a vmapped ``fn`` whose array leaves all lead with the job axis, run as
+    ``workers`` equal slices in threads. XLA:CPU runs one small-op vmapped scan on about one core;
+    slices in threads use them all (measured 2.1x on 2 cores for 256 jobs). The last job is
+    repeated to make the slices equal, so that one compilation serves them all.
+
+    Returns the joined result, or with ``join=False`` the :class:`Parts` (no copy of the outputs)."""
+    n = jax.tree_util.tree_leaves(args)[0].shape[0]
+    workers = min(cpu_workers() if workers is None else workers, n)
+    size = -(-n // workers)
+    if workers <= 1:
+        parts = [fn(*args)]
+    else:
+        parts = _in_threads(lambda k: fn(*_part_args(k, size, args)), range(workers))
+    out = Parts(parts, size, n)
+    return out.joined() if join else out
+
+
+def _in_threads(fn, items):
+    items = list(items)
+    with ThreadPoolExecutor(len(items)) as pool:
+        return list(pool.map(lambda item: jax.block_until_ready(fn(item)), items))
+
+
+def _part_args(k: int, size: int, args):
+    """Slice ``k`` (of length ``size``) of every array leaf, the last job repeated past the end."""
+    n = jax.tree_util.tree_leaves(args)[0].shape[0]
+    idx = np.minimum(np.arange(k * size, (k + 1) * size), n - 1)
+    return jax.tree_util.tree_map(lambda a: a[idx] if eqx.is_array(a) else a, args)
+
+
+@dataclasses.dataclass
+class Parts:
+    """Outputs of :func:`split_run` kept per slice: ``take(b)`` is job ``b``'s pytree."""
+
+    parts: list
+    size: int
+    n: int
+
+    def take(self, b: int):
+        return jax.tree_util.tree_map(lambda a: a[b % self.size], self.parts[b // self.size])
+
+    def joined(self):
+        if len(self.parts) == 1:
+            return self.parts[0]
+        return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a)[: self.n], *self.parts)
+
+
 def stack_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
     """Per-job systems, events and initial states, padded to one length and stacked for vmap.
 
@@ -116,22 +184,26 @@ def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
     """One vectorised filter (and smoother) run; returns per-job FusionResults."""
     filt = jobs[0][1].filter_algorithm()
     systems, cam_idx, sys, ev, x0, P0, t0 = stack_jobs(jobs)
-    res = _filter_many(filt, sys, ev, x0, P0, t0, shared_schedule(ev))
+    shared = shared_schedule(ev)
+    res = split_run(lambda *a: _filter_many(filt, *a, shared), (sys, ev, x0, P0, t0), join=False)
     smoothed = isinstance(jobs[0][1], RTSMode)
     if smoothed:
-        sm = _smooth_many(filt, sys, ev, res)
+        if len(res.parts) == 1:
+            smoothed_parts = [_smooth_many(filt, sys, ev, res.parts[0])]
+        else:
+            smoothed_parts = _in_threads(
+                lambda k: _smooth_many(filt, *_part_args(k, res.size, (sys, ev)), res.parts[k]),
+                range(len(res.parts)),
+            )
+        sm = Parts(smoothed_parts, res.size, res.n)
     out = []
     for b, ((inputs, mode), system, ci) in enumerate(zip(jobs, systems, cam_idx, strict=True)):
-        take = lambda tree: jax.tree_util.tree_map(lambda a: a[b], tree)  # noqa: E731,B023
-        r = take(res)
-        means, covs = (
-            (take(sm.smoothed_means), sm.smoothed_covariances[b])
-            if smoothed
-            else (
-                r.filtered_means,
-                r.filtered_covariances,
-            )
-        )
+        r = res.take(b)
+        if smoothed:
+            s_b = sm.take(b)
+            means, covs = s_b.smoothed_means, s_b.smoothed_covariances
+        else:
+            means, covs = r.filtered_means, r.filtered_covariances
         out.append(camera_frame_result(system, means, covs, ci, inputs.cam_t, mode._diagnostics(r, ci)))
     return out
 

@@ -58,6 +58,23 @@ def test_a_grid_over_one_session_shares_its_schedule_and_equals_single_runs(mixe
         assert got.metrics["log_likelihood"] == pytest.approx(single.metrics["log_likelihood"], rel=1e-9)
 
 
+def test_split_run_pads_slices_and_joins_them_in_order():
+    import jax
+
+    from estimator.many import split_run
+
+    x = jnp.arange(5.0)[:, None] * jnp.ones((5, 3))
+    fn = jax.jit(jax.vmap(lambda a, b: (a * 2 + b, jnp.sum(a))))
+    b = jnp.arange(5.0)
+    direct = fn(x, b)
+    for workers in (1, 2, 3, 8):
+        joined = split_run(fn, (x, b), workers)
+        for got, want in zip(joined, direct, strict=True):
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+        parts = split_run(fn, (x, b), workers, join=False)
+        np.testing.assert_array_equal(np.asarray(parts.take(4)[0]), np.asarray(direct[0][4]))
+
+
 def test_parameter_grid_is_the_product():
     g = parameter_grid({"a": [1, 2], "b": [3, 4, 5]})
     assert len(g) == 6 and {"a": 2, "b": 5} in g
