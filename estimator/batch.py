@@ -42,6 +42,7 @@ import optimistix as optx
 from jaxtyping import Array, Float
 
 from models.measurements import WristPixel
+from models.robust import ROBUST_LOSSES, robust_sqrt
 
 from .filters import RTSMode, camera_frame_result, initial_state
 from .inputs import FusionInputs, jax_tree_astype
@@ -57,9 +58,6 @@ __all__ = [
     "block_tridiagonal_solve",
     "block_tridiagonal_inverse_diagonal",
 ]
-
-ROBUST_LOSSES = ("cauchy", "huber")
-
 
 # --- Block-tridiagonal algebra ------------------------------------------------------------------
 
@@ -183,21 +181,6 @@ class BlockTridiagonalLM(optx.AbstractGaussNewton):
 # --- The session problem -------------------------------------------------------------------------
 
 
-def _robust_sqrt(r, threshold, loss: str):
-    """Residual whose square is the robust cost ρ(|r|²) of the whitened residual ``r``: Huber
-    (quadratic inside ``threshold``, then linear) or Cauchy (``c² log(1 + |r|²/c²)``, which all but
-    ignores gross outliers)."""
-    s = jnp.sum(r * r)
-    c2 = threshold**2
-    if loss == "huber":
-        big = s > c2
-        safe = jnp.where(big, s, 1.0)
-        return r * jnp.where(big, jnp.sqrt((2.0 * threshold * jnp.sqrt(safe) - c2) / safe), 1.0)
-    small = s < 1e-12
-    safe = jnp.where(small, 1.0, s)
-    return r * jnp.where(small, 1.0, jnp.sqrt(c2 * jnp.log1p(safe / c2) / safe))
-
-
 def _value_and_jacfwd(f, argnums=0):
     return jax.jacfwd(lambda *a: (f(*a), f(*a)), argnums=argnums, has_aux=True)
 
@@ -240,7 +223,7 @@ class _Problem(eqx.Module):
         imu = self.system.measurements[0]
         x = space.boxplus(x_ref, d)
         ri = imu.residual(space, x, z_imu) / imu.sigma
-        rc = _robust_sqrt(
+        rc = robust_sqrt(
             self.camera.residual(space, x, z_cam) / self.camera.sigma_px,
             self.robust_threshold,
             self.robust_loss,

@@ -100,7 +100,7 @@ def bench_many(n_sessions=256, log=print) -> dict:
     shared = shared_schedule(ev)
     workers = cpu_workers()
     run = lambda: jax.block_until_ready(  # noqa: E731
-        split_run(lambda *a: _filter_many(filt, *a, shared), (sy, ev, x0, P0, t0), workers, join=False).parts
+        split_run(lambda *a: _filter_many(filt, *a, shared), (sy, ev, x0, P0, t0), workers).parts
     )
     _, compile_s = _timed(run)
     _, warm = _timed(run, repeats=3)

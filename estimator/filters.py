@@ -105,7 +105,7 @@ def initial_state(inputs: FusionInputs, system: System, mode: ArmFilterMode, fle
     geometric method's at its first resolved frame."""
     space = system.space
     R0 = inputs.imu_R[0]
-    if flexion is None and getattr(mode, "initial_flexion_deg", None) is not None:
+    if flexion is None and mode.initial_flexion_deg is not None:
         flexion = jnp.asarray(math.radians(mode.initial_flexion_deg), R0.dtype)
     x0 = space.make(R0, _initial_flexion(inputs) if flexion is None else flexion)
     sig = [math.radians(3.0)] * 3 + [math.radians(15.0)] + [0.5] * 3 + [1.0]
@@ -144,12 +144,11 @@ class ArmFilterMode(FusionMode):
     def filter_algorithm(self):
         """The filter object (``EKF()`` or ``UKF(points)``)."""
 
-    def filter(self, inputs: FusionInputs, flexion=None) -> tuple[System, Events, FilterResult, np.ndarray]:
-        """Run the filter over the session: ``(system, events, result, camera event indices)``;
-        ``flexion`` (rad) overrides the start flexion (see :func:`initial_state`)."""
+    def filter(self, inputs: FusionInputs) -> tuple[System, Events, FilterResult, np.ndarray]:
+        """Run the filter over the session: ``(system, events, result, camera event indices)``."""
         system = arm_system(inputs, self)
         events, cam_index = session_events(inputs)
-        x0, P0, t0 = initial_state(inputs, system, self, flexion)
+        x0, P0, t0 = initial_state(inputs, system, self)
         return system, events, run_filter(self.filter_algorithm(), system, events, x0, P0, t0), cam_index
 
     def run(self, inputs: FusionInputs) -> FusionResult:

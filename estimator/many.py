@@ -114,22 +114,26 @@ def cpu_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def split_run(fn, args, workers: int | None = None, join: bool = True):
+def split_run(fn, args, workers: int | None = None, extra: Parts | None = None) -> Parts:
     """``fn(*args)`` for a vmapped ``fn`` whose array leaves all lead with the job axis, run as
-    ``workers`` equal slices in threads. XLA:CPU runs one small-op vmapped scan on about one core;
-    slices in threads use them all (measured 2.1x on 2 cores for 256 jobs). The last job is
-    repeated to make the slices equal, so that one compilation serves them all.
-
-    Returns the joined result, or with ``join=False`` the :class:`Parts` (no copy of the outputs)."""
+    ``workers`` equal slices in threads; the outputs stay per slice (:class:`Parts`). XLA:CPU runs
+    one small-op vmapped scan on about one core; slices in threads use them all (measured 2.1x on
+    2 cores for 256 jobs). The last job is repeated to make the slices equal, so that one
+    compilation serves them all. With ``extra`` (the :class:`Parts` of an earlier call on the same
+    jobs), slice k gets extra's part k as a last argument."""
     n = jax.tree_util.tree_leaves(args)[0].shape[0]
-    workers = min(cpu_workers() if workers is None else workers, n)
-    size = -(-n // workers)
-    if workers <= 1:
-        parts = [fn(*args)]
+    if extra is not None:
+        workers, size = len(extra.parts), extra.size
     else:
-        parts = _in_threads(lambda k: fn(*_part_args(k, size, args)), range(workers))
-    out = Parts(parts, size, n)
-    return out.joined() if join else out
+        workers = min(cpu_workers() if workers is None else workers, n)
+        size = -(-n // workers)
+
+    def call(k):
+        sliced = args if workers == 1 else _part_args(k, size, args)
+        return fn(*sliced, *([] if extra is None else [extra.parts[k]]))
+
+    parts = [call(0)] if workers == 1 else _in_threads(call, range(workers))
+    return Parts(parts, size, n)
 
 
 def _in_threads(fn, items):
@@ -147,7 +151,8 @@ def _part_args(k: int, size: int, args):
 
 @dataclasses.dataclass
 class Parts:
-    """Outputs of :func:`split_run` kept per slice: ``take(b)`` is job ``b``'s pytree."""
+    """Outputs of :func:`split_run` kept per slice: ``take(b)`` is job ``b``'s pytree, ``joined()``
+    the whole batch as one pytree (a copy)."""
 
     parts: list
     size: int
@@ -185,17 +190,10 @@ def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
     filt = jobs[0][1].filter_algorithm()
     systems, cam_idx, sys, ev, x0, P0, t0 = stack_jobs(jobs)
     shared = shared_schedule(ev)
-    res = split_run(lambda *a: _filter_many(filt, *a, shared), (sys, ev, x0, P0, t0), join=False)
+    res = split_run(lambda *a: _filter_many(filt, *a, shared), (sys, ev, x0, P0, t0))
     smoothed = isinstance(jobs[0][1], RTSMode)
     if smoothed:
-        if len(res.parts) == 1:
-            smoothed_parts = [_smooth_many(filt, sys, ev, res.parts[0])]
-        else:
-            smoothed_parts = _in_threads(
-                lambda k: _smooth_many(filt, *_part_args(k, res.size, (sys, ev)), res.parts[k]),
-                range(len(res.parts)),
-            )
-        sm = Parts(smoothed_parts, res.size, res.n)
+        sm = split_run(lambda *a: _smooth_many(filt, *a), (sys, ev), extra=res)
     out = []
     for b, ((inputs, mode), system, ci) in enumerate(zip(jobs, systems, cam_idx, strict=True)):
         r = res.take(b)

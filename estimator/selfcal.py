@@ -36,10 +36,11 @@ import optimistix as optx
 from models import so3
 from models.arm import ArmGeometry, wrist_position
 from models.camera import PinholeCamera, project
+from models.robust import robust_sqrt
 
 from .inputs import FusionInputs
 
-__all__ = ["PoseCalibration", "self_calibrate", "robust_residual"]
+__all__ = ["PoseCalibration", "self_calibrate"]
 
 
 @dataclass
@@ -72,16 +73,6 @@ class PoseCalibration:
             "result": self.result,
             "steps": self.steps,
         }
-
-
-def robust_residual(r: jax.Array, scale: float) -> jax.Array:
-    """Cauchy-weighted residuals: ``sign(r) sqrt(c² log(1 + (r/c)²))`` elementwise, so that the sum
-    of squares is the Cauchy cost; equal to ``r`` near zero, and smooth there."""
-    z = (r / scale) ** 2
-    # log1p(z)/z -> 1 as z -> 0; the safe branch keeps gradients finite at r = 0.
-    small = z < 1e-8
-    ratio = jnp.where(small, 1.0 - 0.5 * z, jnp.log1p(jnp.where(small, 1.0, z)) / jnp.where(small, 1.0, z))
-    return r * jnp.sqrt(ratio)
 
 
 class _Problem(eqx.Module):
@@ -127,7 +118,8 @@ class _Problem(eqx.Module):
         # Smooth flexion: a weak white-noise angular acceleration prior on the knots.
         a = self.flexion(y["s"])
         acc = (a[2:] - 2.0 * a[1:-1] + a[:-2]) / self.knot_h**2
-        return robust_residual(r, self.scale), acc * jnp.sqrt(self.knot_h) / self.accel_sigma
+        cauchy = robust_sqrt(r[..., None], self.scale)[..., 0]  # elementwise
+        return cauchy, acc * jnp.sqrt(self.knot_h) / self.accel_sigma
 
 
 @eqx.filter_jit

@@ -12,12 +12,12 @@ from estimator.batch import (
     BlockTridiagonalDampedNewton,
     BlockTridiagonalLM,
     NormalBlocks,
-    _robust_sqrt,
     block_tridiagonal_factor,
     block_tridiagonal_inverse_diagonal,
     block_tridiagonal_solve,
 )
 from estimator.inputs import jax_tree_astype
+from models.robust import robust_sqrt
 from sensors.simulate import simulate
 
 
@@ -90,13 +90,13 @@ def test_robust_losses_are_square_roots_of_their_costs():
     for s in (0.5, 2.9, 3.1, 10.0, 100.0):
         r = jnp.array([s, 0.0])
         huber = 2 * c * s - c * c if s > c else s * s
-        np.testing.assert_allclose(jnp.sum(_robust_sqrt(r, c, "huber") ** 2), huber, rtol=1e-12)
+        np.testing.assert_allclose(jnp.sum(robust_sqrt(r, c, "huber") ** 2), huber, rtol=1e-12)
         cauchy = c * c * np.log1p(s * s / c / c)
-        np.testing.assert_allclose(jnp.sum(_robust_sqrt(r, c, "cauchy") ** 2), cauchy, rtol=1e-12)
+        np.testing.assert_allclose(jnp.sum(robust_sqrt(r, c, "cauchy") ** 2), cauchy, rtol=1e-12)
     # Near zero both are the plain residual.
     r = jnp.array([1e-7, -2e-7])
     for loss in ("huber", "cauchy"):
-        np.testing.assert_allclose(_robust_sqrt(r, c, loss), r, rtol=1e-12)
+        np.testing.assert_allclose(robust_sqrt(r, c, loss), r, rtol=1e-12)
 
 
 def test_structured_normal_equations_equal_autodiff_of_the_whole_residual_vector():

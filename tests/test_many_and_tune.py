@@ -68,10 +68,10 @@ def test_split_run_pads_slices_and_joins_them_in_order():
     b = jnp.arange(5.0)
     direct = fn(x, b)
     for workers in (1, 2, 3, 8):
-        joined = split_run(fn, (x, b), workers)
+        joined = split_run(fn, (x, b), workers).joined()
         for got, want in zip(joined, direct, strict=True):
             np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
-        parts = split_run(fn, (x, b), workers, join=False)
+        parts = split_run(fn, (x, b), workers)
         np.testing.assert_array_equal(np.asarray(parts.take(4)[0]), np.asarray(direct[0][4]))
 
 

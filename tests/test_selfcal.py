@@ -9,8 +9,9 @@ import pytest
 
 from estimator.cli import main
 from estimator.inputs import prepare
-from estimator.selfcal import robust_residual, self_calibrate
+from estimator.selfcal import self_calibrate
 from models import so3
+from models.robust import robust_sqrt
 from sensors.simulate import simulate, write_simulation
 
 
@@ -33,11 +34,12 @@ def calibration_sim():
     return simulate(seconds=20.0, seed=0, exercise="calibration", video=False, outlier_fraction=0.03)
 
 
-def test_robust_residual_is_the_cauchy_cost():
+def test_elementwise_robust_residual_is_the_cauchy_cost():
     r = jnp.linspace(-20.0, 20.0, 81)
     c = 2.0
-    np.testing.assert_allclose(robust_residual(r, c) ** 2, c**2 * jnp.log1p((r / c) ** 2), rtol=1e-12)
-    np.testing.assert_allclose(robust_residual(jnp.array([1e-6]), c), [1e-6], rtol=1e-9)
+    cost = c**2 * jnp.log1p((r / c) ** 2)
+    np.testing.assert_allclose(robust_sqrt(r[:, None], c)[:, 0] ** 2, cost, rtol=1e-12)
+    np.testing.assert_allclose(robust_sqrt(jnp.array([[1e-6]]), c)[:, 0], [1e-6], rtol=1e-9)
 
 
 def test_pose_recovered_from_a_poor_initial_guess(calibration_sim):
