@@ -77,9 +77,11 @@ def undistort(
         def body(_, xy):
             r = distort(xy, dist) - target
             J = jax.jacfwd(distort)(xy, dist)
-            return xy - jnp.linalg.solve(J, r)
+            det = J[0, 0] * J[1, 1] - J[0, 1] * J[1, 0]  # 2x2 solve written out (no LAPACK call)
+            step = jnp.stack([J[1, 1] * r[0] - J[0, 1] * r[1], J[0, 0] * r[1] - J[1, 0] * r[0]]) / det
+            return xy - step
 
-        return jax.lax.fori_loop(0, iterations, body, target)
+        return jax.lax.fori_loop(0, iterations, body, target, unroll=True)
 
     flat = xy_distorted.reshape(-1, 2)
     return jax.vmap(one)(flat).reshape(xy_distorted.shape)

@@ -15,6 +15,7 @@ thanks to "safe" inputs inside ``jnp.where`` branches.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
@@ -31,12 +32,17 @@ __all__ = [
     "quat_to_matrix",
     "matrix_to_quat",
     "rotation_angle",
+    "right_jacobian",
+    "right_jacobian_inverse",
     "interpolate",
 ]
 
 # Below this squared angle (rad^2) the Taylor expansions are used: their truncation error is
 # ~theta^4/120 ~ 1e-20 there, far below float64 resolution.
 _SMALL_ANGLE_SQ = 1e-8
+# Below this squared angle the right Jacobians' coefficients, which cancel in floating point, are
+# taken from their series (truncation ~theta^4/5040 ~ 2e-12 there).
+_TAYLOR_SQ = 1e-4
 
 
 def hat(w: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3 3"]:
@@ -55,18 +61,49 @@ def vee(W: Float[ArrayLike, "... 3 3"]) -> Float[Array, "... 3"]:
     )
 
 
+@jax.custom_jvp
 def exp(w: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3 3"]:
-    """Rotation vector (axis * angle, rad) to rotation matrix (Rodrigues' formula)."""
-    w = jnp.asarray(w)
-    theta_sq = jnp.sum(w * w, axis=-1)
+    """Rotation vector (axis * angle, rad) to rotation matrix (Rodrigues' formula).
+
+    Derivative (a custom JVP): ``d Exp(w) = Exp(w) [J_r(w) dw]×`` with the right Jacobian of SO(3)."""
+    return _exp(w)
+
+
+def _exp_coefficients(theta_sq):
+    """``sin θ / θ``, ``(1 - cos θ) / θ²`` and ``(θ - sin θ) / θ³``, by Taylor series near 0."""
     small = theta_sq < _SMALL_ANGLE_SQ
     safe_sq = jnp.where(small, 1.0, theta_sq)
     theta = jnp.sqrt(safe_sq)
     a = jnp.where(small, 1.0 - theta_sq / 6.0, jnp.sin(theta) / theta)
     b = jnp.where(small, 0.5 - theta_sq / 24.0, (1.0 - jnp.cos(theta)) / safe_sq)
+    taylor = theta_sq < _TAYLOR_SQ  # (1 - a) / θ² cancels: series well above the angle-0 threshold
+    c = jnp.where(taylor, 1.0 / 6.0 - theta_sq / 120.0, (1.0 - a) / jnp.where(taylor, 1.0, theta_sq))
+    return a, b, c
+
+
+def _exp(w):
+    w = jnp.asarray(w)
+    a, b, _ = _exp_coefficients(jnp.sum(w * w, axis=-1))
     K = hat(w)
     eye = jnp.eye(3, dtype=w.dtype)
     return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def right_jacobian(w: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3 3"]:
+    """``J_r(w) = I - (1 - cos θ)/θ² [w]× + (θ - sin θ)/θ³ [w]×²``: ``Exp(w + δ) ≈ Exp(w) Exp(J_r(w) δ)``."""
+    w = jnp.asarray(w)
+    _, b, c = _exp_coefficients(jnp.sum(w * w, axis=-1))
+    K = hat(w)
+    eye = jnp.eye(3, dtype=w.dtype)
+    return eye - b[..., None, None] * K + c[..., None, None] * (K @ K)
+
+
+@exp.defjvp
+def _exp_jvp(primals, tangents):
+    (w,), (dw,) = primals, tangents
+    w = jnp.asarray(w)
+    R = _exp(w)
+    return R, R @ hat(jnp.einsum("...ij,...j->...i", right_jacobian(w), dw))
 
 
 def matrix_to_quat(R: Float[ArrayLike, "... 3 3"]) -> Float[Array, "... 4"]:
@@ -110,12 +147,22 @@ def quat_to_matrix(q: Float[ArrayLike, "... 4"]) -> Float[Array, "... 3 3"]:
     )
 
 
+@jax.custom_jvp
 def log(R: Float[ArrayLike, "... 3 3"]) -> Float[Array, "... 3"]:
     """Rotation matrix to rotation vector (rad), angle in [0, π].
 
     Computed through the quaternion, ``w = 2 atan2(|v|, q_w) v / |v|``, which stays accurate and has
     finite gradients both at angle 0 and at angle π (where the matrix formula divides by sin θ).
+
+    Derivative (a custom JVP, so that Jacobians by ``jax.jacfwd`` do not differentiate the
+    quaternion's four candidate branches): a tangent ``dR`` moves ``R`` by the body rotation
+    ``δ = vee(Rᵀ dR)`` (the skew part: tangents of rotations are ``R [δ]×``), and
+    ``d log = J_r⁻¹(w) δ`` with the inverse right Jacobian of SO(3), finite on ``[0, π]``.
     """
+    return _log(R)
+
+
+def _log(R):
     q = matrix_to_quat(R)
     qw, v = q[..., 0], q[..., 1:]
     n_sq = jnp.sum(v * v, axis=-1)
@@ -128,6 +175,33 @@ def log(R: Float[ArrayLike, "... 3 3"]) -> Float[Array, "... 3"]:
         2.0 * jnp.arctan2(n, qw) / n,
     )
     return factor[..., None] * v
+
+
+def right_jacobian_inverse(w: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3 3"]:
+    """``J_r⁻¹(w) = I + ½ [w]× + (1/θ² - cot(θ/2) / (2θ)) [w]×²``: ``log(Exp(w) Exp(δ)) ≈ w + J_r⁻¹(w) δ``.
+    Finite for angles in ``[0, π]`` (series coefficient 1/12 + θ²/720 near 0)."""
+    w = jnp.asarray(w)
+    theta_sq = jnp.sum(w * w, axis=-1)
+    small = theta_sq < _TAYLOR_SQ
+    theta = jnp.sqrt(jnp.where(small, 1.0, theta_sq))
+    half = 0.5 * theta
+    c = jnp.where(
+        small,
+        1.0 / 12.0 + theta_sq / 720.0,
+        1.0 / (theta * theta) - jnp.cos(half) / (2.0 * theta * jnp.sin(half)),
+    )
+    W = hat(w)
+    eye = jnp.eye(3, dtype=w.dtype)
+    return eye + 0.5 * W + c[..., None, None] * (W @ W)
+
+
+@log.defjvp
+def _log_jvp(primals, tangents):
+    (R,), (dR,) = primals, tangents
+    R = jnp.asarray(R)
+    w = _log(R)
+    delta = vee(jnp.swapaxes(R, -1, -2) @ dR)
+    return w, jnp.einsum("...ij,...j->...i", right_jacobian_inverse(w), delta)
 
 
 def rotation_angle(R: Float[ArrayLike, "... 3 3"]) -> Float[Array, ...]:

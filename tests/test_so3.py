@@ -113,3 +113,35 @@ def test_float32_agrees_with_float64():
     e32 = so3.matrix_to_euler_zyx(R32)
     assert e32.dtype == jnp.float32
     np.testing.assert_allclose(so3.euler_zyx_to_matrix(e32), R64, atol=1e-5)
+
+
+def _central_jacobian(f, x, h):
+    cols = [(np.asarray(f(x + h * e)) - np.asarray(f(x - h * e))) / (2 * h) for e in np.eye(x.shape[0])]
+    return np.stack(cols, -1)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-6, 3e-3, 0.0101, 0.5, 2.0, np.pi - 1e-3])
+def test_custom_derivatives_of_exp_and_log_match_finite_differences(angle):
+    """exp and log carry analytic JVPs (right Jacobians): they must agree with central differences
+    on either side of the series thresholds and near π, and be differentiable once more."""
+    axis = np.array([0.36, -0.48, 0.8])
+    w = angle * axis
+    R = so3.exp(w)
+    f_exp = lambda d: so3.boxminus(so3.exp(w + d), R)  # noqa: E731  body increment of Exp(w + d)
+    J = np.asarray(jax.jacfwd(f_exp)(np.zeros(3)))
+    np.testing.assert_allclose(J, so3.right_jacobian(w), atol=1e-12)
+    np.testing.assert_allclose(J, _central_jacobian(f_exp, np.zeros(3), 1e-6), atol=1e-8)
+    f_log = lambda d: so3.log(so3.boxplus(R, d))  # noqa: E731
+    J = np.asarray(jax.jacfwd(f_log)(np.zeros(3)))
+    np.testing.assert_allclose(J, so3.right_jacobian_inverse(w), atol=1e-12)
+    np.testing.assert_allclose(J, _central_jacobian(f_log, np.zeros(3), 1e-7), atol=1e-6)
+    np.testing.assert_allclose(so3.right_jacobian(w) @ so3.right_jacobian_inverse(w), np.eye(3), atol=1e-12)
+    # second order (tune differentiates through the filters' Jacobians): finite and consistent
+    g = lambda d: jnp.sum(jax.jacfwd(f_log)(d) ** 2)  # noqa: E731
+    d0 = np.array([1e-3, -2e-3, 1.5e-3])
+    num = _central_jacobian(lambda d: g(d)[None], d0, 1e-6)[0]
+    np.testing.assert_allclose(jax.grad(g)(d0), num, atol=1e-6)
+    # float32 Jacobians agree with float64
+    J32 = jax.jacfwd(lambda d: so3.log(so3.boxplus(R.astype(np.float32), d)))(np.zeros(3, np.float32))
+    assert J32.dtype == jnp.float32
+    np.testing.assert_allclose(J32, so3.right_jacobian_inverse(w), atol=2e-5 if angle < 3 else 2e-3)
