@@ -87,7 +87,9 @@ def _filterpy_steps_per_second(session, n_sessions=2) -> float:
 
 
 def bench_many(n_sessions=256, log=print) -> dict:
-    """Vectorised ekf throughput over ``n_sessions`` 20 s sessions, and filterpy's for reference."""
+    """Vectorised ekf throughput over ``n_sessions`` 20 s sessions, and filterpy's for reference. The
+    filter keeps what ``replay_many`` keeps for ``ekf``: filtered means and covariances, NIS and
+    gate decisions at every event (no predicted moments: only the smoothers need those)."""
     base = [
         simulate(seed=k, exercise=("reach", "mixed", "abduction", "elbow_flexion")[k % 4], video=False)
         for k in range(8)
@@ -100,7 +102,7 @@ def bench_many(n_sessions=256, log=print) -> dict:
     shared = shared_schedule(ev)
     workers = cpu_workers()
     run = lambda: jax.block_until_ready(  # noqa: E731
-        split_run(lambda *a: _filter_many(filt, *a, shared), (sy, ev, x0, P0, t0), workers).parts
+        split_run(lambda *a: _filter_many(filt, *a, shared, False), (sy, ev, x0, P0, t0), workers).parts
     )
     _, compile_s = _timed(run)
     _, warm = _timed(run, repeats=3)

@@ -308,12 +308,16 @@ def step(filt, system: System, carry, event: Events):
 
 
 @eqx.filter_jit
-def run_filter(filt, system: System, events: Events, x0, P0, t0) -> FilterResult:
-    """Filter a whole event stream (``lax.scan``); compiled once per shape and model structure."""
+def run_filter(filt, system: System, events: Events, x0, P0, t0, keep_predicted: bool = True) -> FilterResult:
+    """Filter a whole event stream (``lax.scan``); compiled once per shape and model structure.
+
+    ``keep_predicted=False`` leaves the predicted means and covariances out of the result (None):
+    only the smoothers need them, and storing them is a fifth of a vectorised filter's time."""
 
     def body(carry, event):
-        return step(filt, system, carry, event)
+        carry, (xp, Pp, *rest) = step(filt, system, carry, event)
+        return carry, ((xp, Pp) if keep_predicted else (None, None), *rest)
 
     carry0 = init(x0, P0, t0, len(system.measurements))
-    _, (xp, Pp, xf, Pf, ll, nis, acc, rej) = jax.lax.scan(body, carry0, events)
+    _, ((xp, Pp), xf, Pf, ll, nis, acc, rej) = jax.lax.scan(body, carry0, events)
     return FilterResult(xf, Pf, xp, Pp, jnp.sum(ll), nis, acc, rej)

@@ -80,7 +80,7 @@ def shared_schedule(events: Events) -> bool:
     return bool(np.all(kind == kind[:1]))
 
 
-def vmapped_filter(filt, systems, events, x0, P0, t0, shared_kind: bool = False):
+def vmapped_filter(filt, systems, events, x0, P0, t0, shared_kind: bool = False, keep_predicted: bool = True):
     """``run_filter`` over stacked jobs with ``vmap``. With ``shared_kind`` (see
     :func:`shared_schedule`) the kind sequence stays unbatched, so each step runs its own
     measurement update only: under vmap a ``switch`` on a batched index computes every branch."""
@@ -88,15 +88,17 @@ def vmapped_filter(filt, systems, events, x0, P0, t0, shared_kind: bool = False)
         kind = events.kind[0]
 
         def one(s, t, z, valid, x, P, t_start):
-            return run_filter(filt, s, Events(t, kind, z, valid), x, P, t_start)
+            return run_filter(filt, s, Events(t, kind, z, valid), x, P, t_start, keep_predicted)
 
         return eqx.filter_vmap(one)(systems, events.t, events.z, events.valid, x0, P0, t0)
-    return eqx.filter_vmap(lambda s, e, x, P, t: run_filter(filt, s, e, x, P, t))(systems, events, x0, P0, t0)
+    return eqx.filter_vmap(lambda s, e, x, P, t: run_filter(filt, s, e, x, P, t, keep_predicted))(
+        systems, events, x0, P0, t0
+    )
 
 
 @eqx.filter_jit
-def _filter_many(filt, systems, events, x0, P0, t0, shared_kind: bool = False):
-    return vmapped_filter(filt, systems, events, x0, P0, t0, shared_kind)
+def _filter_many(filt, systems, events, x0, P0, t0, shared_kind: bool = False, keep_predicted: bool = True):
+    return vmapped_filter(filt, systems, events, x0, P0, t0, shared_kind, keep_predicted)
 
 
 @eqx.filter_jit
@@ -190,8 +192,8 @@ def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
     filt = jobs[0][1].filter_algorithm()
     systems, cam_idx, sys, ev, x0, P0, t0 = stack_jobs(jobs)
     shared = shared_schedule(ev)
-    res = split_run(lambda *a: _filter_many(filt, *a, shared), (sys, ev, x0, P0, t0))
     smoothed = isinstance(jobs[0][1], RTSMode)
+    res = split_run(lambda *a: _filter_many(filt, *a, shared, smoothed), (sys, ev, x0, P0, t0))
     if smoothed:
         sm = split_run(lambda *a: _smooth_many(filt, *a), (sys, ev), extra=res)
     out = []

@@ -79,7 +79,7 @@ def tune(
 
     def loss(log_values, _):
         sys = with_params(log_values)
-        res = vmapped_filter(filt, sys, ev, x0, P0, t0, shared)
+        res = vmapped_filter(filt, sys, ev, x0, P0, t0, shared, keep_predicted=False)
         return -jnp.sum(res.log_likelihood) / n_events
 
     initial = {name: float(getattr(mode, name)) for name in names}

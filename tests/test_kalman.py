@@ -133,6 +133,11 @@ def test_online_step_equals_the_scan_and_masks_invalid_updates(data):
     assert np.all(np.diff(tr[10:20]) > 0)
     assert not np.asarray(res.accepted)[10:20].any() and np.asarray(res.accepted)[20:].all()
     assert np.isnan(np.asarray(res.nis)[10:20]).all()
+    # Without the predicted moments (what replay_many keeps for a filter mode) nothing else changes.
+    lean = run_filter(EKF(), system, events, jnp.asarray(X0), jnp.asarray(P0), 0.0, keep_predicted=False)
+    assert lean.predicted_means is None and lean.predicted_covariances is None
+    np.testing.assert_array_equal(lean.filtered_covariances, res.filtered_covariances)
+    np.testing.assert_array_equal(lean.log_likelihood, res.log_likelihood)
 
 
 def test_gate_rejects_outliers_and_counts_them(data):
