@@ -98,11 +98,7 @@ class EKF(eqx.Module):
 
     def predict(self, system: System, x, P, dt):
         space, process = system.space, system.process
-        x_pred = process.predict(space, x, dt)
-        zero = jnp.zeros(space.dim, P.dtype)
-        F = jax.jacfwd(lambda d: space.boxminus(process.predict(space, space.boxplus(x, d), dt), x_pred))(
-            zero
-        )
+        F, x_pred = _transition_jacobian(space, process, x, dt, P.dtype)
         return x_pred, _sym(F @ P @ F.T + process.noise(space, dt))
 
     def smoother_gain(self, system: System, x, P, x_pred, P_pred, dt):
@@ -118,8 +114,13 @@ class EKF(eqx.Module):
         space = system.space
         z_eff, Rm, ok = model.prepare(space, x, P, z)
         zero = jnp.zeros(space.dim, P.dtype)
-        y = model.residual(space, x, z_eff)
-        H = -jax.jacfwd(lambda d: model.residual(space, space.boxplus(x, d), z_eff))(zero)
+
+        def residual(d):
+            r = model.residual(space, space.boxplus(x, d), z_eff)
+            return r, r  # the value at d = 0 (x ⊞ 0 = x exactly) comes with the Jacobian
+
+        H, y = jax.jacfwd(residual, has_aux=True)(zero)
+        H = -H
         S = H @ P @ H.T + Rm
         K = spd_solve(S, H @ P).T  # P Hᵀ S⁻¹ (S, P symmetric)
         x_new = space.constrain(space.boxplus(x, K @ y))
@@ -176,6 +177,19 @@ class UKF(eqx.Module):
             H = jnp.linalg.solve(P, Pxz).T  # statistical linearisation
             P_new = _joseph(P, K, H, Rm)
         return x_new, P_new, y, S, ok
+
+
+def _transition_jacobian(space, process, x, dt, dtype):
+    """``(F, x_pred)``: the process model's prediction and its Jacobian on the tangent space,
+    ``F = ∂/∂δ [f(x ⊞ δ) ⊟ f(x)]`` at δ = 0, from one evaluation of ``f`` (the reference ``f(x)`` is
+    the same evaluation, held constant)."""
+
+    def moved(d):
+        y = process.predict(space, space.boxplus(x, d), dt)
+        ref = jax.lax.stop_gradient(y)  # = f(x): jacfwd evaluates at d = 0
+        return space.boxminus(y, ref), y
+
+    return jax.jacfwd(moved, has_aux=True)(jnp.zeros(space.dim, dtype))
 
 
 def _sym(P):
