@@ -119,7 +119,7 @@ def cpu_workers() -> int:
 def split_run(fn, args, workers: int | None = None, extra: Parts | None = None) -> Parts:
     """``fn(*args)`` for a vmapped ``fn`` whose array leaves all lead with the job axis, run as
     ``workers`` equal slices in threads; the outputs stay per slice (:class:`Parts`). XLA:CPU runs
-    one small-op vmapped scan on about one core; slices in threads use them all (measured 2.1x on
+    one small-op vmapped scan on about one core; slices in threads use them all (measured 1.5-2.1x on
     2 cores for 256 jobs). The last job is repeated to make the slices equal, so that one
     compilation serves them all. With ``extra`` (the :class:`Parts` of an earlier call on the same
     jobs), slice k gets extra's part k as a last argument."""
