@@ -273,14 +273,16 @@ def init(x0, P0, t0, n_kinds: int = 2):
     return (x0, P0, jnp.asarray(t0, P0.dtype), jnp.zeros(n_kinds, jnp.int32))
 
 
-def step(filt, system: System, carry, event: Events):
+def step(filt, system: System, carry, event: Events, batch_axis=None):
     """Advance by one event: predict to ``event.t``, update with its model (masked if invalid).
 
     Re-acquisition: a model with ``reset_after > 0`` whose last ``reset_after`` valid measurements
     were all refused by the gate (typically after a long gap, when the prediction has drifted off)
     re-seeds the state from the measurement with ``model.reinitialize(space, x, P, z)`` and updates
-    without the gate. Returns the new carry and the per-event outputs
-    ``(x_pred, P_pred, x, P, log_likelihood, nis, accepted, rejected)``.
+    without the gate. The re-seed is computed only when some filter needs it (a ``cond``): under
+    ``vmap`` pass the vmapped axis' name as ``batch_axis``, so that the condition is "any job of the
+    batch" (a batched ``cond`` would compute it at every event). Returns the new carry and the
+    per-event outputs ``(x_pred, P_pred, x, P, log_likelihood, nis, accepted, rejected)``.
     """
     x, P, t_prev, streak = carry
     dt = jnp.maximum(event.t - t_prev, 0.0)
@@ -296,9 +298,16 @@ def step(filt, system: System, carry, event: Events):
             do_reset = jnp.asarray(False)
             if reset_after > 0:
                 do_reset = valid & (streak[k] >= reset_after)
-                xr, Pr = model.reinitialize(system.space, xp, Pp, z[k])
-                xp = jax.tree_util.tree_map(lambda a, b: jnp.where(do_reset, a, b), xr, xp)
-                Pp = jnp.where(do_reset, Pr, Pp)
+                needed = do_reset
+                if batch_axis is not None:  # any job of the batch (unbatched: a real cond)
+                    needed = jax.lax.psum(do_reset.astype(jnp.int32), batch_axis) > 0
+
+                def reseed(xp, Pp):
+                    xr, Pr = model.reinitialize(system.space, xp, Pp, z[k])
+                    xr = jax.tree_util.tree_map(lambda a, b: jnp.where(do_reset, a, b), xr, xp)
+                    return xr, jnp.where(do_reset, Pr, Pp)
+
+                xp, Pp = jax.lax.cond(needed, reseed, lambda xp, Pp: (xp, Pp), xp, Pp)
             x_new, P_new, y, S, ok = filt.update(system, model, xp, Pp, z[k])
             ll, nis = _gaussian_loglik(y, S)
             nis = jnp.where(ok, nis, jnp.inf)
@@ -322,14 +331,17 @@ def step(filt, system: System, carry, event: Events):
 
 
 @eqx.filter_jit
-def run_filter(filt, system: System, events: Events, x0, P0, t0, keep_predicted: bool = True) -> FilterResult:
+def run_filter(
+    filt, system: System, events: Events, x0, P0, t0, keep_predicted: bool = True, batch_axis=None
+) -> FilterResult:
     """Filter a whole event stream (``lax.scan``); compiled once per shape and model structure.
 
     ``keep_predicted=False`` leaves the predicted means and covariances out of the result (None):
-    only the smoothers need them, and storing them is a fifth of a vectorised filter's time."""
+    only the smoothers need them. ``batch_axis``: the axis name when this runs under ``vmap`` (see
+    :func:`step`)."""
 
     def body(carry, event):
-        carry, (xp, Pp, *rest) = step(filt, system, carry, event)
+        carry, (xp, Pp, *rest) = step(filt, system, carry, event, batch_axis)
         return carry, ((xp, Pp) if keep_predicted else (None, None), *rest)
 
     carry0 = init(x0, P0, t0, len(system.measurements))

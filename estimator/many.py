@@ -73,6 +73,9 @@ def _pad_events(events: Events, n: int) -> Events:
     )
 
 
+_JOBS = "jobs"  # the vmapped job axis (the filter's re-acquisition asks "does any job need it")
+
+
 def shared_schedule(events: Events) -> bool:
     """Whether stacked jobs share one event schedule (the same measurement kind at every index), as
     a grid of settings over one session does, or sessions recorded at the same rates."""
@@ -88,12 +91,12 @@ def vmapped_filter(filt, systems, events, x0, P0, t0, shared_kind: bool = False,
         kind = events.kind[0]
 
         def one(s, t, z, valid, x, P, t_start):
-            return run_filter(filt, s, Events(t, kind, z, valid), x, P, t_start, keep_predicted)
+            return run_filter(filt, s, Events(t, kind, z, valid), x, P, t_start, keep_predicted, _JOBS)
 
-        return eqx.filter_vmap(one)(systems, events.t, events.z, events.valid, x0, P0, t0)
-    return eqx.filter_vmap(lambda s, e, x, P, t: run_filter(filt, s, e, x, P, t, keep_predicted))(
-        systems, events, x0, P0, t0
-    )
+        return eqx.filter_vmap(one, axis_name=_JOBS)(systems, events.t, events.z, events.valid, x0, P0, t0)
+    return eqx.filter_vmap(
+        lambda s, e, x, P, t: run_filter(filt, s, e, x, P, t, keep_predicted, _JOBS), axis_name=_JOBS
+    )(systems, events, x0, P0, t0)
 
 
 @eqx.filter_jit

@@ -118,3 +118,27 @@ def test_tune_refuses_modes_without_a_likelihood(mixed_lengths):
         tune(mixed_lengths[:1], "geometric")
     with pytest.raises(ModeParameterError, match="cannot tune"):
         tune(mixed_lengths[:1], "ekf", names=("epsilon",))
+
+
+def test_reacquisition_in_one_job_of_a_batch_matches_its_single_run():
+    """A burst of far-off pixels makes one session's filter re-seed from the camera (after
+    ``reset_after`` refused frames); under vmap the re-seed runs only when some job needs it (a
+    cond on "any job"), which must not change that job's result nor the others'."""
+    from estimator.inputs import prepare
+
+    clean = simulate(seconds=4.0, seed=5, exercise="reach", video=False).session
+    burst = simulate(seconds=4.0, seed=5, exercise="reach", video=False).session
+    cam = burst.camera
+    hit = (cam["t"] >= 2.0) & (cam["t"] < 2.3)
+    cam.data["u"] = np.where(hit, cam["u"] + 120.0, cam["u"])
+    mode = get_mode("ekf")
+    _, _, res, cam_index = mode.filter(prepare(burst))
+    nis, accepted = np.asarray(res.nis)[cam_index], np.asarray(res.accepted)[cam_index]
+    gate = float(get_mode("ekf").filter(prepare(burst))[0].measurements[1].gate)
+    assert (accepted & (nis > gate)).any()  # a re-seed happened (accepted past the gate)
+    _, _, res_clean, ci = mode.filter(prepare(clean))
+    assert not (np.asarray(res_clean.accepted)[ci] & (np.asarray(res_clean.nis)[ci] > gate)).any()
+    out = replay_many([clean, burst, clean], "ekf")
+    for session, (got,) in zip([clean, burst, clean], out, strict=True):
+        single = replay(session, "ekf")
+        np.testing.assert_allclose(np.asarray(got.result.wrist), np.asarray(single.result.wrist), atol=1e-8)
