@@ -46,6 +46,7 @@ from models.robust import ROBUST_LOSSES, robust_sqrt
 
 from .filters import RTSMode, camera_frame_result, initial_state
 from .inputs import FusionInputs, jax_tree_astype
+from .kalman import value_and_jacfwd
 from .modes import register_mode
 from .results import FusionResult
 
@@ -181,10 +182,6 @@ class BlockTridiagonalLM(optx.AbstractGaussNewton):
 # --- The session problem -------------------------------------------------------------------------
 
 
-def _value_and_jacfwd(f, argnums=0):
-    return jax.jacfwd(lambda *a: (f(*a), f(*a)), argnums=argnums, has_aux=True)
-
-
 def _map_events(f, *xs):
     """``vmap(f)`` over the leading (event) axis, in chunks that stay in cache (a third faster
     than one vmap over a 10-minute session)."""
@@ -249,11 +246,11 @@ class _Problem(eqx.Module):
         return self.prior(delta[0]), r_proc, r_meas
 
     def normal_blocks(self, delta) -> NormalBlocks:
-        J0, r0 = _value_and_jacfwd(self.prior)(delta[0])
+        J0, r0 = value_and_jacfwd(self.prior)(delta[0])
         xa, xb, W, dt = self._pairs()
-        jac_process = _value_and_jacfwd(self.process, (0, 1))
+        jac_process = value_and_jacfwd(self.process, (0, 1))
         (Ja, Jb), rp = _map_events(jac_process, delta[:-1], delta[1:], xa, xb, W, dt)
-        Jm, rm = _map_events(_value_and_jacfwd(self.measurement), delta, *self._meas_args())
+        Jm, rm = _map_events(value_and_jacfwd(self.measurement), delta, *self._meas_args())
         tt = lambda A, B: jnp.einsum("...ri,...rj->...ij", A, B)  # noqa: E731
         tv = lambda A, r: jnp.einsum("...ri,...r->...i", A, r)  # noqa: E731
         D = tt(Jm, Jm).at[:-1].add(tt(Ja, Ja)).at[1:].add(tt(Jb, Jb)).at[0].add(tt(J0, J0))

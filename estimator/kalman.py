@@ -34,6 +34,7 @@ __all__ = [
     "run_filter",
     "init",
     "step",
+    "value_and_jacfwd",
 ]
 
 
@@ -104,22 +105,18 @@ class EKF(eqx.Module):
     def smoother_gain(self, system: System, x, P, x_pred, P_pred, dt):
         """RTS gain ``G = P Fᵀ P_pred⁻¹`` of the step from ``(x, P)`` to the prediction ``x_pred``."""
         space, process = system.space, system.process
-        zero = jnp.zeros(space.dim, P.dtype)
-        F = jax.jacfwd(lambda d: space.boxminus(process.predict(space, space.boxplus(x, d), dt), x_pred))(
-            zero
-        )
+        # x_pred is the constrained prediction; constrain moves only the Euclidean part, where ⊟ is a
+        # difference, so F is the same as against the unconstrained f(x).
+        F, _ = _transition_jacobian(space, process, x, dt, P.dtype)
         return jnp.linalg.solve(P_pred, F @ P).T
 
     def update(self, system: System, model, x, P, z):
         space = system.space
         z_eff, Rm, ok = model.prepare(space, x, P, z)
-        zero = jnp.zeros(space.dim, P.dtype)
-
-        def residual(d):
-            r = model.residual(space, space.boxplus(x, d), z_eff)
-            return r, r  # the value at d = 0 (x ⊞ 0 = x exactly) comes with the Jacobian
-
-        H, y = jax.jacfwd(residual, has_aux=True)(zero)
+        # the residual at x ⊞ 0 = x (exactly) comes with its Jacobian
+        H, y = value_and_jacfwd(lambda d: model.residual(space, space.boxplus(x, d), z_eff))(
+            jnp.zeros(space.dim, P.dtype)
+        )
         H = -H
         S = H @ P @ H.T + Rm
         K = spd_solve(S, H @ P).T  # P Hᵀ S⁻¹ (S, P symmetric)
@@ -177,6 +174,16 @@ class UKF(eqx.Module):
             H = jnp.linalg.solve(P, Pxz).T  # statistical linearisation
             P_new = _joseph(P, K, H, Rm)
         return x_new, P_new, y, S, ok
+
+
+def value_and_jacfwd(f, argnums=0):
+    """``jax.jacfwd(f)`` that also returns ``f``'s value, from one evaluation: ``(J, f(x))``."""
+
+    def both(*args):
+        value = f(*args)
+        return value, value
+
+    return jax.jacfwd(both, argnums=argnums, has_aux=True)
 
 
 def _transition_jacobian(space, process, x, dt, dtype):

@@ -87,15 +87,14 @@ def vmapped_filter(filt, systems, events, x0, P0, t0, shared_kind: bool = False,
     """``run_filter`` over stacked jobs with ``vmap``. With ``shared_kind`` (see
     :func:`shared_schedule`) the kind sequence stays unbatched, so each step runs its own
     measurement update only: under vmap a ``switch`` on a batched index computes every branch."""
+    event_axes = 0
     if shared_kind:
-        kind = events.kind[0]
-
-        def one(s, t, z, valid, x, P, t_start):
-            return run_filter(filt, s, Events(t, kind, z, valid), x, P, t_start, keep_predicted, _JOBS)
-
-        return eqx.filter_vmap(one, axis_name=_JOBS)(systems, events.t, events.z, events.valid, x0, P0, t0)
+        events = Events(events.t, events.kind[0], events.z, events.valid)
+        event_axes = Events(0, None, 0, 0)
     return eqx.filter_vmap(
-        lambda s, e, x, P, t: run_filter(filt, s, e, x, P, t, keep_predicted, _JOBS), axis_name=_JOBS
+        lambda s, e, x, P, t: run_filter(filt, s, e, x, P, t, keep_predicted, _JOBS),
+        in_axes=(eqx.if_array(0), event_axes, 0, 0, 0),
+        axis_name=_JOBS,
     )(systems, events, x0, P0, t0)
 
 
