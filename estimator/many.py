@@ -24,7 +24,8 @@ from sensors.session import Session
 
 from .filters import ArmFilterMode, RTSMode, arm_system, camera_frame_result, initial_state, session_events
 from .inputs import FusionInputs, prepare
-from .kalman import Events, run_filter
+from .kalman import Events, FilterResult, init, run_filter, step
+from .lanes import from_last, to_last, vmap_last
 from .metrics import compute_metrics
 from .modes import FusionMode, ModeParameterError, get_mode
 from .replay import Replay
@@ -83,10 +84,26 @@ def shared_schedule(events: Events) -> bool:
     return bool(np.all(kind == kind[:1]))
 
 
-def vmapped_filter(filt, systems, events, x0, P0, t0, shared_kind: bool = False, keep_predicted: bool = True):
-    """``run_filter`` over stacked jobs with ``vmap``. With ``shared_kind`` (see
-    :func:`shared_schedule`) the kind sequence stays unbatched, so each step runs its own
-    measurement update only: under vmap a ``switch`` on a batched index computes every branch."""
+def vmapped_filter(
+    filt,
+    systems,
+    events,
+    x0,
+    P0,
+    t0,
+    shared_kind: bool = False,
+    keep_predicted: bool = True,
+    lanes: bool = False,
+):
+    """``run_filter`` over stacked jobs (leading job axis in and out).
+
+    With ``shared_kind`` (see :func:`shared_schedule`) the kind sequence stays unbatched, so each
+    step runs its own measurement update only: under vmap a ``switch`` on a batched index computes
+    every branch. ``lanes=True`` runs the same filter step with the job axis as the minor axis of
+    every array (:func:`estimator.lanes.vmap_last`): the same results, 1.5-2x faster on CPU; forward
+    only (differentiate the default ``jax.vmap`` version)."""
+    if lanes:
+        return _lanes_filter(filt, systems, events, x0, P0, t0, shared_kind, keep_predicted)
     event_axes = 0
     if shared_kind:
         events = Events(events.t, events.kind[0], events.z, events.valid)
@@ -98,14 +115,46 @@ def vmapped_filter(filt, systems, events, x0, P0, t0, shared_kind: bool = False,
     )(systems, events, x0, P0, t0)
 
 
+def _lanes_filter(
+    filt, systems, events, x0, P0, t0, shared_kind, keep_predicted, job_last=False
+) -> FilterResult:
+    """:func:`vmapped_filter` as a scan over events of one batch-last step (job axis minor). With
+    ``job_last`` the results keep that layout (``[event, ..., job]``; log-likelihood ``[job]``),
+    which saves moving every array for callers that pick jobs out (``Parts(axis=-1)``)."""
+    size = events.t.shape[0]
+    kind = events.kind[0] if shared_kind else to_last(events.kind)
+    # [job, event, ...] -> [event, ..., job]: the scan runs over events, every array has the job last
+    ev = Events(to_last(events.t), kind, to_last(events.z), to_last(events.valid))
+    _, _, t, streak = init(x0, P0, t0, len(systems.measurements))  # the carry's types
+    carry = (to_last(x0), to_last(jnp.asarray(P0)), t, jnp.zeros((*streak.shape, size), streak.dtype))
+    one_step = vmap_last(
+        lambda s, c, e: step(filt, s, c, e, _JOBS),
+        size,
+        (True, True, Events(True, not shared_kind, True, True)),
+        _JOBS,
+    )
+    sys_last = to_last(systems)
+
+    def body(carry, e):
+        carry, (xp, Pp, *rest) = one_step(sys_last, carry, e)
+        return carry, ((xp, Pp) if keep_predicted else (None, None), *rest)
+
+    _, out = jax.lax.scan(body, carry, ev)
+    ((xp, Pp), xf, Pf, ll, nis, acc, rej) = out
+    res = FilterResult(xf, Pf, xp, Pp, jnp.sum(ll, axis=0), nis, acc, rej)
+    return res if job_last else from_last(res)
+
+
 @eqx.filter_jit
-def _filter_many(filt, systems, events, x0, P0, t0, shared_kind: bool = False, keep_predicted: bool = True):
-    return vmapped_filter(filt, systems, events, x0, P0, t0, shared_kind, keep_predicted)
+def _filter_many(filt, systems, events, x0, P0, t0, shared_kind=False, keep_predicted=True):
+    """The vectorised filter of :func:`replay_many` and the benchmark: lanes, results job-last."""
+    return _lanes_filter(filt, systems, events, x0, P0, t0, shared_kind, keep_predicted, job_last=True)
 
 
 @eqx.filter_jit
 def _smooth_many(filt, systems, events, results):
-    return eqx.filter_vmap(lambda s, e, r: rts_smoother(filt, s, e, r))(systems, events, results)
+    """The RTS smoother over jobs, from :func:`_filter_many`'s (job-last) results."""
+    return eqx.filter_vmap(lambda s, e, r: rts_smoother(filt, s, e, r))(systems, events, from_last(results))
 
 
 def cpu_workers() -> int:
@@ -118,13 +167,14 @@ def cpu_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def split_run(fn, args, workers: int | None = None, extra: Parts | None = None) -> Parts:
+def split_run(fn, args, workers: int | None = None, extra: Parts | None = None, out_axis: int = 0) -> Parts:
     """``fn(*args)`` for a vmapped ``fn`` whose array leaves all lead with the job axis, run as
     ``workers`` equal slices in threads; the outputs stay per slice (:class:`Parts`). XLA:CPU runs
     one small-op vmapped scan on about one core; slices in threads use them all (measured 1.5-2.1x on
     2 cores for 256 jobs). The last job is repeated to make the slices equal, so that one
     compilation serves them all. With ``extra`` (the :class:`Parts` of an earlier call on the same
-    jobs), slice k gets extra's part k as a last argument."""
+    jobs), slice k gets extra's part k as a last argument. ``out_axis``: where ``fn``'s outputs hold
+    the job axis (0, or -1 for job-last results such as :func:`vmapped_filter`'s with lanes)."""
     n = jax.tree_util.tree_leaves(args)[0].shape[0]
     if extra is not None:
         workers, size = len(extra.parts), extra.size
@@ -137,7 +187,7 @@ def split_run(fn, args, workers: int | None = None, extra: Parts | None = None) 
         return fn(*sliced, *([] if extra is None else [extra.parts[k]]))
 
     parts = [call(0)] if workers == 1 else _in_threads(call, range(workers))
-    return Parts(parts, size, n)
+    return Parts(parts, size, n, out_axis)
 
 
 def _in_threads(fn, items):
@@ -156,19 +206,28 @@ def _part_args(k: int, size: int, args):
 @dataclasses.dataclass
 class Parts:
     """Outputs of :func:`split_run` kept per slice: ``take(b)`` is job ``b``'s pytree, ``joined()``
-    the whole batch as one pytree (a copy)."""
+    the whole batch as one pytree (a copy) with the job axis where the parts have it (``axis``)."""
 
     parts: list
     size: int
     n: int
+    axis: int = 0
 
     def take(self, b: int):
-        return jax.tree_util.tree_map(lambda a: a[b % self.size], self.parts[b // self.size])
+        k = b % self.size
+        pick = (lambda a: a[k]) if self.axis == 0 else (lambda a: a[..., k])
+        return jax.tree_util.tree_map(pick, self.parts[b // self.size])
 
     def joined(self):
         if len(self.parts) == 1:
             return self.parts[0]
-        return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a)[: self.n], *self.parts)
+        n = self.n
+
+        def join(*a):
+            out = jnp.concatenate(a, axis=self.axis)
+            return out[:n] if self.axis == 0 else out[..., :n]
+
+        return jax.tree_util.tree_map(join, *self.parts)
 
 
 def stack_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
@@ -195,7 +254,7 @@ def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
     systems, cam_idx, sys, ev, x0, P0, t0 = stack_jobs(jobs)
     shared = shared_schedule(ev)
     smoothed = isinstance(jobs[0][1], RTSMode)
-    res = split_run(lambda *a: _filter_many(filt, *a, shared, smoothed), (sys, ev, x0, P0, t0))
+    res = split_run(lambda *a: _filter_many(filt, *a, shared, smoothed), (sys, ev, x0, P0, t0), out_axis=-1)
     if smoothed:
         sm = split_run(lambda *a: _smooth_many(filt, *a), (sys, ev), extra=res)
     out = []
