@@ -15,6 +15,7 @@ import os
 import platform
 import time
 
+import equinox as eqx
 import jax
 import numpy as np
 
@@ -22,7 +23,7 @@ from sensors.simulate import simulate
 
 from .filterpy_bridge import filterpy_arm_ekf
 from .inputs import prepare
-from .many import _filter_many, cpu_workers, shared_schedule, split_run, stack_jobs
+from .many import _filter_many, cpu_workers, shared_schedule, split_run, stack_jobs, vmapped_filter
 from .modes import get_mode
 
 __all__ = ["bench_batch", "bench_many", "bench_tracker", "bench_live", "machine"]
@@ -86,10 +87,12 @@ def _filterpy_steps_per_second(session, n_sessions=2) -> float:
     return n_sessions * run.n_events / t
 
 
-def bench_many(n_sessions=256, log=print) -> dict:
-    """Vectorised ekf throughput over ``n_sessions`` 20 s sessions, and filterpy's for reference. The
-    filter keeps what ``replay_many`` keeps for ``ekf``: filtered means and covariances, NIS and
-    gate decisions at every event (no predicted moments: only the smoothers need those)."""
+def bench_many(n_sessions=256, repeats: int = 7, log=print) -> dict:
+    """Vectorised ekf throughput over ``n_sessions`` 20 s sessions (median of ``repeats`` warm runs,
+    and their range), the same filter batched by ``jax.vmap`` (job axis first) side by side, and
+    filterpy's for reference. The filter keeps what ``replay_many`` keeps for ``ekf``: filtered
+    means and covariances, NIS and gate decisions at every event (no predicted moments: only the
+    smoothers need those)."""
     base = [
         simulate(seed=k, exercise=("reach", "mixed", "abduction", "elbow_flexion")[k % 4], video=False)
         for k in range(8)
@@ -101,32 +104,48 @@ def bench_many(n_sessions=256, log=print) -> dict:
     filt = mode.filter_algorithm()
     shared = shared_schedule(ev)
     workers = cpu_workers()
-    run = lambda: jax.block_until_ready(  # noqa: E731
-        split_run(lambda *a: _filter_many(filt, *a, shared, False), (sy, ev, x0, P0, t0), workers).parts
-    )
-    _, compile_s = _timed(run)
-    _, warm = _timed(run, repeats=3)
     steps = n_sessions * n
-    ours = steps / warm
-    log(
-        f"ekf x {n_sessions} sessions of 20 s ({steps} filter steps, {workers} thread(s)): {warm:.2f} s "
-        f"after compilation (first call {compile_s:.1f} s) = {ours:,.0f} steps/s"
-    )
+    variants = {
+        "lanes": lambda *a: _filter_many(filt, *a, shared, False),
+        "vmap": lambda *a: _vmap_filter_many(filt, *a, shared),
+    }
+    out: dict = {"sessions": n_sessions, "threads": workers, "steps": steps}
+    for name, fn in variants.items():
+        run = lambda fn=fn: jax.block_until_ready(split_run(fn, (sy, ev, x0, P0, t0), workers).parts)  # noqa: E731
+        _, compile_s = _timed(run)
+        times = [_timed(run)[1] for _ in range(repeats)]
+        warm = float(np.median(times))
+        out[name] = {
+            "warm_s": warm,
+            "compile_s": compile_s,
+            "steps_per_s": steps / warm,
+            "steps_per_s_range": [steps / max(times), steps / min(times)],
+        }
+        label = "job axis minor (estimator.lanes)" if name == "lanes" else "jax.vmap (job axis first)"
+        log(
+            f"ekf x {n_sessions} sessions of 20 s ({steps} filter steps, {workers} thread(s)), {label}: "
+            f"{warm:.2f} s after compilation (median of {repeats}; first call {compile_s:.1f} s) = "
+            f"{steps / warm:,.0f} steps/s (range {steps / max(times):,.0f}-{steps / min(times):,.0f})"
+        )
+    ours = out["lanes"]["steps_per_s"]
     theirs = _filterpy_steps_per_second(base[0].session)
     log(
         f"filterpy ExtendedKalmanFilter, same models, one session after another: {theirs:,.0f} steps/s "
-        f"-> vectorised JAX is {ours / theirs:.0f}x"
+        f"-> vectorised JAX is {ours / theirs:.0f}x (lanes / vmap: {ours / out['vmap']['steps_per_s']:.2f}x)"
     )
-    return {
-        "sessions": n_sessions,
-        "threads": workers,
-        "steps": steps,
-        "warm_s": warm,
-        "compile_s": compile_s,
-        "steps_per_s": ours,
-        "filterpy_steps_per_s": theirs,
-        "speedup": ours / theirs,
-    }
+    out.update(
+        warm_s=out["lanes"]["warm_s"],
+        compile_s=out["lanes"]["compile_s"],
+        steps_per_s=ours,
+        filterpy_steps_per_s=theirs,
+        speedup=ours / theirs,
+    )
+    return out
+
+
+@eqx.filter_jit
+def _vmap_filter_many(filt, systems, events, x0, P0, t0, shared):
+    return vmapped_filter(filt, systems, events, x0, P0, t0, shared, keep_predicted=False)
 
 
 def bench_tracker(seconds: float = 10.0, repeats: int = 3, log=print) -> dict:
