@@ -144,8 +144,12 @@ class _Interpreter:
                 outs = [outs]
             for var, out in zip(eqn.outvars, outs, strict=True):
                 got = jnp.shape(out[0])[:-1] if out[1] else jnp.shape(out[0])
-                if got != var.aval.shape:  # a rule here is wrong: fail loudly, never compute garbage
-                    raise AssertionError(f"vmap_last: {eqn.primitive} gave {got}, expected {var.aval.shape}")
+                dtype = jnp.result_type(out[0])
+                if got != var.aval.shape or dtype != var.aval.dtype:  # a wrong rule: fail, never guess
+                    raise AssertionError(
+                        f"vmap_last: {eqn.primitive} gave {dtype}{list(got)}, "
+                        f"expected {var.aval.dtype}{list(var.aval.shape)}"
+                    )
                 if not isinstance(var, jcore.DropVar):
                     env[var] = out
         return [read(v) for v in jaxpr.outvars]

@@ -245,7 +245,14 @@ def stack_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
     n = max(e.t.shape[0] for e in events)
     ev = _stack([_pad_events(e, n) for e in events])
     x0, P0, t0 = (_stack([s[k] for s in starts]) for k in range(3))
-    return systems, cam_idx, _stack(systems), ev, x0, P0, t0
+    # the models' Python-float settings stack as float64 under jax_enable_x64: keep the sessions'
+    # precision (a single run sees them as weakly typed scalars)
+    dtype = jobs[0][0].imu_R.dtype
+    stacked = jax.tree_util.tree_map(
+        lambda a: a.astype(dtype) if eqx.is_array(a) and jnp.issubdtype(a.dtype, jnp.floating) else a,
+        _stack(systems),
+    )
+    return systems, cam_idx, stacked, ev, x0, P0, t0
 
 
 def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):

@@ -146,3 +146,28 @@ def test_float32_and_integer_dtypes_are_kept():
 def test_a_batched_input_without_the_batch_axis_last_is_refused():
     with pytest.raises(ValueError, match="last axis of 5"):
         vmap_last(lambda x: x, B)(jnp.ones((B, 3)))
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_the_vectorised_filter_equals_its_vmap_batching(dtype):
+    """The arm ekf over sessions of different lengths and schedules (a batched kind: every branch
+    then a select), lanes against jax.vmap: every named result, in float32 and float64."""
+    import equinox as eqx
+
+    from estimator.inputs import prepare
+    from estimator.many import shared_schedule, stack_jobs, vmapped_filter
+    from estimator.modes import get_mode
+    from sensors.simulate import simulate
+
+    sessions = [simulate(seconds=s, seed=k, video=False).session for k, s in enumerate([1.5, 2.0])]
+    mode = get_mode("ekf")
+    _, _, sy, ev, x0, P0, t0 = stack_jobs([(prepare(s, jnp.dtype(dtype)), mode) for s in sessions])
+    assert not shared_schedule(ev)
+    run = eqx.filter_jit(vmapped_filter)
+    fast = run(mode.filter_algorithm(), sy, ev, x0, P0, t0, False, True, True)
+    ref = run(mode.filter_algorithm(), sy, ev, x0, P0, t0, False, True, False)
+    tol = 2e-4 if dtype == "float32" else 1e-9
+    for got, want in zip(jax.tree_util.tree_leaves(fast), jax.tree_util.tree_leaves(ref), strict=True):
+        assert got.shape == want.shape and got.dtype == want.dtype
+        np.testing.assert_allclose(np.asarray(got, float), np.asarray(want, float), rtol=tol, atol=tol)
+    assert fast.filtered_covariances.dtype == jnp.dtype(dtype)
