@@ -100,8 +100,8 @@ def vmapped_filter(
     With ``shared_kind`` (see :func:`shared_schedule`) the kind sequence stays unbatched, so each
     step runs its own measurement update only: under vmap a ``switch`` on a batched index computes
     every branch. ``lanes=True`` runs the same filter step with the job axis as the minor axis of
-    every array (:func:`estimator.lanes.vmap_last`): the same results, 1.5-2x faster on CPU; forward
-    only (differentiate the default ``jax.vmap`` version)."""
+    every array (:func:`estimator.lanes.vmap_last`): the same results, 1.4-1.6x faster for 128-job
+    slices on a 2-core CPU (``armtrack bench``); forward only (differentiate the ``jax.vmap`` one)."""
     if lanes:
         return _lanes_filter(filt, systems, events, x0, P0, t0, shared_kind, keep_predicted)
     event_axes = 0
@@ -174,7 +174,7 @@ def split_run(fn, args, workers: int | None = None, extra: Parts | None = None, 
     2 cores for 256 jobs). The last job is repeated to make the slices equal, so that one
     compilation serves them all. With ``extra`` (the :class:`Parts` of an earlier call on the same
     jobs), slice k gets extra's part k as a last argument. ``out_axis``: where ``fn``'s outputs hold
-    the job axis (0, or -1 for job-last results such as :func:`vmapped_filter`'s with lanes)."""
+    the job axis (0, or -1 for job-last outputs, as :func:`replay_many`'s vectorised filter gives)."""
     n = jax.tree_util.tree_leaves(args)[0].shape[0]
     if extra is not None:
         workers, size = len(extra.parts), extra.size

@@ -64,7 +64,8 @@ def test_split_run_pads_slices_and_joins_them_in_order():
     from estimator.many import split_run
 
     x = jnp.arange(5.0)[:, None] * jnp.ones((5, 3))
-    fn = jax.jit(jax.vmap(lambda a, b: (a * 2 + b, jnp.sum(a))))
+    fn_one = lambda a, b: (a * 2 + b, jnp.sum(a))  # noqa: E731
+    fn = jax.jit(jax.vmap(fn_one))
     b = jnp.arange(5.0)
     direct = fn(x, b)
     for workers in (1, 2, 3, 8):
@@ -73,6 +74,12 @@ def test_split_run_pads_slices_and_joins_them_in_order():
             np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
         parts = split_run(fn, (x, b), workers)
         np.testing.assert_array_equal(np.asarray(parts.take(4)[0]), np.asarray(direct[0][4]))
+        # outputs with the job axis last (the vectorised filter's layout)
+        last = split_run(jax.jit(jax.vmap(fn_one, out_axes=-1)), (x, b), workers, out_axis=-1)
+        for k in range(5):
+            np.testing.assert_array_equal(np.asarray(last.take(k)[0]), np.asarray(direct[0][k]))
+            assert float(last.take(k)[1]) == float(direct[1][k])
+        np.testing.assert_array_equal(np.asarray(last.joined()[0]), np.asarray(direct[0]).T)
 
 
 def test_parameter_grid_is_the_product():
