@@ -232,14 +232,14 @@ class _Interpreter:
         (v, _), *idx = ins
         if any(b for _, b in idx):
             return self._fallback(prim, ins, dict(slice_sizes=slice_sizes))
-        zero = jnp.zeros((), idx[0][0].dtype if idx else jnp.int32)
+        zero = jnp.zeros((), jnp.result_type(idx[0][0]) if idx else jnp.int32)
         return prim.bind(v, *[i for i, _ in idx], zero, slice_sizes=(*slice_sizes, self.size)), True
 
     def _p_dynamic_update_slice(self, prim, ins, **params):
         (v, vb), (u, ub), *idx = ins
         if any(b for _, b in idx):
             return self._fallback(prim, ins, params)
-        zero = jnp.zeros((), idx[0][0].dtype if idx else jnp.int32)
+        zero = jnp.zeros((), jnp.result_type(idx[0][0]) if idx else jnp.int32)
         v, u = self.batched(v, vb), self.batched(u, ub)
         return prim.bind(v, u, *[i for i, _ in idx], zero, **params), True
 
@@ -260,17 +260,14 @@ class _Interpreter:
         dn = d._replace(offset_dims=(*d.offset_dims, out_rank))
         return prim.bind(v, idx, dimension_numbers=dn, slice_sizes=(*slice_sizes, self.size), **params), True
 
-    def _scatter_like(self, prim, ins, dimension_numbers, **params):
+    def _p_scatter(self, prim, ins, dimension_numbers, **params):
         (v, vb), (idx, ib), (u, ub) = ins
-        if ib or params.get("update_jaxpr") is not None and ub and not vb:
+        if ib:
             return self._fallback(prim, ins, dict(dimension_numbers=dimension_numbers, **params))
         v, u = self.batched(v, vb), self.batched(u, ub)
         d = dimension_numbers
         dn = d._replace(update_window_dims=(*d.update_window_dims, u.ndim - 1))
         return prim.bind(v, idx, u, dimension_numbers=dn, **params), True
-
-    def _p_scatter(self, prim, ins, **params):
-        return self._scatter_like(prim, ins, **params)
 
     _p_scatter_add = _p_scatter
 
@@ -357,8 +354,6 @@ class _Interpreter:
                     continue
                 shape = cases[0].shape
                 sel = lax.broadcast_in_dim(index, shape, (len(shape) - 1,))
-                if len(cases) == 2:
-                    sel = sel.astype(bool) if sel.dtype != bool else sel
                 res.append((lax.select_n(sel, *cases), True))
             return res
         flags = [b for _, b in ops]
