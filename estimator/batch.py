@@ -1,18 +1,22 @@
 """The ``batch`` mode: the maximum a posteriori trajectory of a whole session, with optimistix.
 
-Unknowns: the arm state at every event, as tangent offsets ``δ_k`` from a reference trajectory (the
-RTS solution, which also starts the solve): ``x_k = x_ref,k ⊞ δ_k``. Residuals, all whitened:
+Generic over any :class:`~estimator.kalman.System` (state space, process model, measurement models):
+the unknowns are the state at every event, as tangent offsets ``δ_k`` from a reference trajectory
+(the RTS solution, which also starts the solve): ``x_k = x_ref,k ⊞ δ_k``. Residuals, all weighed by
+noise objects (``models.noise``):
 
-- prior on the first state (the filter's initial mean and covariance);
-- process: ``Q_k^{-1/2} (x_k+1 ⊟ f(x_k, dt_k))`` between consecutive events (the same process model
-  as the filters);
-- IMU orientation residuals and camera residuals (the ``pixel`` model, whatever camera model the
-  RTS start used) at their events, the camera ones through a robust loss (``robust_loss``: Cauchy by
-  default, or Huber; threshold ``robust_threshold`` standard deviations of the pixel noise), as the
-  square-root-of-cost residual ``r sqrt(ρ(|r|²)) / |r|`` so that Gauss-Newton steps apply;
-- the flexion limits as an exterior penalty: a hinge residual ``max(0, α - max, min - α) / 1 mrad``
-  (zero inside the range, so it biases nothing there; a violation of 1 mrad costs as much as a
-  one-sigma measurement), after which the final estimate is projected onto the limits. A bounded
+- prior on the first state (the filter's initial mean and covariance, a :class:`Full` noise);
+- process: ``x_k+1 ⊟ f(x_k, dt_k)`` between consecutive events, whitened by ``Q_k`` (the same
+  process model as the filters);
+- every measurement at its event, prepared at the reference trajectory (``model.prepare``: the
+  pixel model as it is, the ray-sphere pseudo-measurement built at the RTS estimate) and weighed by
+  the prepared noise's ``sqrt_cost``: a ``Robust`` noise (the arm ``batch`` mode's camera default:
+  Cauchy at 3 standard deviations; ``robust_loss``/``robust_threshold``) gives the square-root-of-
+  cost residual ``r sqrt(ρ(|r|²)) / |r|``, so that Gauss-Newton steps apply;
+- the state space's constraints as an exterior penalty (``space.penalty``; the flexion limits: a
+  hinge residual ``max(0, α - max, min - α) / 1 mrad``, zero inside the range, so it biases nothing
+  there; a violation of 1 mrad costs as much as a one-sigma measurement), after which the final
+  estimate is projected onto the limits (``space.constrain``). A bounded
   parameterisation was not used: the RTS start can sit exactly on a limit (the filters project
   onto it), where a saturating map has no gradient and Gauss-Newton steps out of it overshoot.
 
@@ -37,21 +41,34 @@ from typing import Any, ClassVar
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optimistix as optx
-from jaxtyping import Array, Float
+from jaxtyping import Array, Float, PyTree
 
-from models.measurements import WristPixel
-from models.robust import ROBUST_LOSSES, robust_sqrt
+from models.measurements import AbstractCameraMeasurement, Prepared, WristPixel
+from models.noise import Cauchy, Full, Huber, Isotropic, Robust
 
-from .filters import RTSMode, camera_frame_result, initial_state
+from .filters import (
+    ARM_PARAMETERS,
+    ArmFilterMode,
+    SmootherRun,
+    camera_frame_result,
+    initial_state,
+    smooth_session,
+)
 from .inputs import FusionInputs, jax_tree_astype
-from .kalman import value_and_jacfwd
-from .modes import register_mode
+from .kalman import EKF, Events, System, run_filter, value_and_jacfwd
+from .modes import ModeParameterError, Parameter, register_mode
 from .results import FusionResult
+from .smoother import rts_smoother
 
 __all__ = [
     "BatchMode",
+    "MapProblem",
+    "MapResult",
+    "map_problem",
+    "solve_map",
+    "map_trajectory",
+    "ROBUST_LOSSES",
     "BlockTridiagonalLM",
     "BlockTridiagonalDampedNewton",
     "NormalBlocks",
@@ -59,6 +76,26 @@ __all__ = [
     "block_tridiagonal_solve",
     "block_tridiagonal_inverse_diagonal",
 ]
+
+ROBUST_LOSSES = {"cauchy": Cauchy, "huber": Huber}
+
+
+def _robust_loss(name, mode):
+    try:
+        cls = ROBUST_LOSSES[name]
+    except KeyError:
+        raise ModeParameterError(
+            f"robust_loss {name!r}: expected one of {', '.join(ROBUST_LOSSES)}"
+        ) from None
+    old = mode.camera.noise
+    if not isinstance(old, Robust):
+        raise ModeParameterError("the camera noise is not robust")
+    return cls(old.loss.threshold)
+
+
+def _loss_name(loss):
+    return next(k for k, cls in ROBUST_LOSSES.items() if isinstance(loss, cls))
+
 
 # --- Block-tridiagonal algebra ------------------------------------------------------------------
 
@@ -183,61 +220,60 @@ class BlockTridiagonalLM(optx.AbstractGaussNewton):
 
 
 def _map_events(f, *xs):
-    """``vmap(f)`` over the leading (event) axis, in chunks that stay in cache (a third faster
-    than one vmap over a 10-minute session)."""
+    """``vmap(f)`` over the leading (event) axis, in chunks that stay in cache (see the README's
+    batch-mode timings)."""
     return jax.lax.map(lambda a: f(*a), xs, batch_size=_CHUNK)
 
 
 _CHUNK = 2048
 
 
-class _Problem(eqx.Module):
-    """The whole-session least-squares problem (see the module docstring); ``delta``: (N, n)."""
+class MapProblem(eqx.Module):
+    """The whole-session least-squares problem of any :class:`~estimator.kalman.System` (see the
+    module docstring); unknowns ``delta`` (N, n), tangent offsets from ``x_ref``.
 
-    system: Any
-    camera: WristPixel
-    events: Any
-    x_ref: Any
-    x0: Any
-    P0_chol: jax.Array
-    Wq: jax.Array  # (N-1, n, n) inverse Cholesky factors of the process noise of each step
-    robust_threshold: float
-    limit_scale: float
-    robust_loss: str = eqx.field(static=True, default="cauchy")
+    ``prepared[k]`` holds measurement kind ``k``'s :class:`models.measurements.Prepared` at every
+    event (stacked), made at the reference trajectory: each residual is weighed by its prepared
+    noise object's ``sqrt_cost`` (a robust noise gives a robust cost), so any measurement model
+    works here as in the filters."""
+
+    system: System
+    events: Events
+    x_ref: PyTree
+    prepared: tuple[Prepared, ...]
+    prior_mean: PyTree
+    prior_noise: Full
+    process_noise: Full  # stacked over the N-1 steps
 
     def prior(self, d0):
         space = self.system.space
         x = space.boxplus(jax.tree_util.tree_map(lambda a: a[0], self.x_ref), d0)
-        return jax.scipy.linalg.solve_triangular(self.P0_chol, space.boxminus(x, self.x0), lower=True)
+        return self.prior_noise.sqrt_cost(space.boxminus(x, self.prior_mean))
 
-    def process(self, da, db, xa_ref, xb_ref, W, dt):
+    def process(self, da, db, xa_ref, xb_ref, noise, dt):
         space = self.system.space
         xa, xb = space.boxplus(xa_ref, da), space.boxplus(xb_ref, db)
-        return W @ space.boxminus(xb, self.system.process.predict(space, xa, dt))
+        return noise.sqrt_cost(space.boxminus(xb, self.system.process.predict(space, xa, dt)))
 
-    def measurement(self, d, x_ref, z_imu, z_cam, kind, valid):
+    def measurement(self, d, x_ref, prepared, kind, valid):
         space = self.system.space
-        imu = self.system.measurements[0]
         x = space.boxplus(x_ref, d)
-        ri = imu.residual(space, x, z_imu) / imu.sigma
-        rc = robust_sqrt(
-            self.camera.residual(space, x, z_cam) / self.camera.sigma_px,
-            self.robust_threshold,
-            self.robust_loss,
-        )
-        g = space.geometry
-        a = x.v[0]
-        rl = (jax.nn.relu(a - g.flexion_max) + jax.nn.relu(g.flexion_min - a)) / self.limit_scale
-        return jnp.concatenate([ri * ((kind == 0) & valid), rc * ((kind == 1) & valid), rl[None]])
+        parts = []
+        for k, model in enumerate(self.system.measurements):
+            prep = prepared[k]
+            r = prep.noise.sqrt_cost(model.difference(prep.z, model.predict(space, x)))
+            parts.append(jnp.where((kind == k) & valid & prep.ok, r, 0.0))
+        parts.append(space.penalty(x))
+        return jnp.concatenate(parts)
 
     def _pairs(self):
         take = lambda sl: jax.tree_util.tree_map(lambda a: a[sl], self.x_ref)  # noqa: E731
         t = self.events.t
-        return take(slice(None, -1)), take(slice(1, None)), self.Wq, t[1:] - t[:-1]
+        return take(slice(None, -1)), take(slice(1, None)), self.process_noise, t[1:] - t[:-1]
 
     def _meas_args(self):
         ev = self.events
-        return self.x_ref, ev.z[0], ev.z[1], ev.kind, ev.valid
+        return self.x_ref, self.prepared, ev.kind, ev.valid
 
     def residuals(self, delta, _=None):
         xa, xb, W, dt = self._pairs()
@@ -258,11 +294,22 @@ class _Problem(eqx.Module):
         return NormalBlocks(0.5 * (D + jnp.swapaxes(D, 1, 2)), tt(Ja, Jb), g)
 
 
+class MapResult(eqx.Module):
+    """The MAP trajectory (one state per event, constraints projected), the diagonal blocks of the
+    Gauss-Newton posterior covariance, optimistix's result, its step count and the final cost."""
+
+    means: PyTree
+    covariances: Float[Array, "N n n"]
+    result: optx.RESULTS
+    steps: Array
+    cost: Array
+
+
 @eqx.filter_jit
-def _solve(problem: _Problem, rtol, atol, max_steps: int):
+def _solve(problem: MapProblem, rtol, atol, max_steps: int) -> MapResult:
     n_states = problem.events.t.shape[0]
     dim = problem.system.space.dim
-    delta0 = jnp.zeros((n_states, dim), problem.P0_chol.dtype)
+    delta0 = jnp.zeros((n_states, dim), problem.events.t.dtype)
     solver = BlockTridiagonalLM(rtol, atol, descent=BlockTridiagonalDampedNewton(problem.normal_blocks))
     sol = optx.least_squares(problem.residuals, solver, delta0, max_steps=max_steps, throw=False)
     blocks = problem.normal_blocks(sol.value)
@@ -270,74 +317,100 @@ def _solve(problem: _Problem, rtol, atol, max_steps: int):
     space = problem.system.space
     means = jax.vmap(space.constrain)(jax.vmap(space.boxplus)(problem.x_ref, sol.value))
     cost = sum(jnp.sum(r**2) for r in problem.residuals(sol.value))
-    return means, covs, sol.result, sol.stats["num_steps"], cost
+    return MapResult(means, covs, sol.result, sol.stats["num_steps"], cost)
 
 
-@jax.jit
-def _process_whitening(system, dt):
+@eqx.filter_jit
+def map_problem(system: System, events: Events, x0, P0, t0, x_ref, P_ref) -> MapProblem:
+    """The least-squares problem of ``system`` over ``events``: prior ``N(x0, P0)`` at time ``t0``
+    (predicted to the first event, as the filters do), the process model between events, every
+    measurement prepared at the reference trajectory ``(x_ref, P_ref)`` (one state and covariance
+    per event, e.g. the RTS smoother's)."""
     space = system.space
+    t = events.t
+    x0, P0 = EKF().predict(system, x0, jnp.asarray(P0, t.dtype), jnp.maximum(t[0] - t0, 0.0))
+    dt = t[1:] - t[:-1]
+    jitter = 1e-12 * jnp.eye(space.dim, dtype=t.dtype)
+    process_noise = jax.vmap(lambda d: Full.from_covariance(system.process.noise(space, d) + jitter))(dt)
 
-    def one(dt):
-        Q = system.process.noise(space, dt) + 1e-12 * jnp.eye(space.dim, dtype=dt.dtype)
-        L = jnp.linalg.cholesky(Q)
-        return jax.scipy.linalg.solve_triangular(L, jnp.eye(space.dim, dtype=dt.dtype), lower=True)
+    def prepare_all(x, P, z):
+        prepared = tuple(m.prepare(space, x, P, z[k]) for k, m in enumerate(system.measurements))
+        return jax.tree_util.tree_map(jnp.asarray, prepared)  # every leaf gets the event axis
 
-    return jax.vmap(one)(dt)
+    prepared = jax.vmap(prepare_all)(x_ref, P_ref, events.z)
+    return MapProblem(system, events, x_ref, prepared, x0, Full.from_covariance(P0), process_noise)
+
+
+def solve_map(problem: MapProblem, rtol=1e-3, atol=1e-5, max_steps: int = 50) -> MapResult:
+    """Solve a :class:`MapProblem` (optimistix Levenberg-Marquardt with the block-tridiagonal
+    descent). ``rtol``/``atol``: optimistix's Cauchy termination on the step and the residuals."""
+    dtype = problem.events.t.dtype
+    return _solve(problem, jnp.asarray(rtol, dtype), jnp.asarray(atol, dtype), max_steps)
+
+
+def map_trajectory(system: System, events: Events, x0, P0, t0, filt=None, **solver) -> MapResult:
+    """The MAP trajectory of any system: its filter (``EKF()`` by default) and RTS smoother give
+    the start and the linearisation point, then :func:`solve_map`. Use float64 (the process
+    residuals between events a few ms apart are stiff)."""
+    filt = EKF() if filt is None else filt
+    res = run_filter(filt, system, events, x0, P0, t0)
+    sm = rts_smoother(filt, system, events, res)
+    problem = map_problem(system, events, x0, P0, t0, sm.smoothed_means, sm.smoothed_covariances)
+    return solve_map(problem, **solver)
 
 
 @register_mode
 @dataclass(frozen=True)
-class BatchMode(RTSMode):
-    """Maximum a posteriori trajectory of the whole session (offline), started from ``rts``."""
+class BatchMode(ArmFilterMode):
+    """Maximum a posteriori trajectory of the whole session (offline), started from the EKF and RTS
+    smoother on the same models. The camera noise is robust by default (Cauchy at 3 standard
+    deviations); ``robust_loss``/``robust_threshold`` change it."""
 
     name: ClassVar[str] = "batch"
     vectorised: ClassVar[bool] = False  # one session at a time in replay_many
+    PARAMETERS: ClassVar = {
+        **ARM_PARAMETERS,
+        "max_steps": Parameter("max_steps"),
+        "rtol": Parameter("rtol"),
+        "atol": Parameter("atol"),
+        "robust_loss": Parameter("camera", lambda c: c.noise.loss, _robust_loss, _loss_name, "cauchy, huber"),
+        "robust_threshold": Parameter("camera", lambda c: c.noise.loss.threshold, doc="standard deviations"),
+    }
+    camera: AbstractCameraMeasurement = WristPixel(noise=Robust(Cauchy(3.0), Isotropic(1.5)))
     max_steps: int = 50
     rtol: float = 1e-3  # optimistix's Cauchy termination: every state moves less than
     atol: float = 1e-5  # atol + rtol |δ| (rad, m, rad/s) and every residual less than atol + rtol |r|
-    robust_loss: str = "cauchy"
-    robust_threshold: float = 3.0  # in standard deviations of the pixel noise
 
     def __post_init__(self):
         super().__post_init__()
-        if self.robust_loss not in ROBUST_LOSSES:
-            raise ValueError(f"robust_loss {self.robust_loss!r}: expected one of {', '.join(ROBUST_LOSSES)}")
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be at least 1, got {self.max_steps}")
 
-    def problem(self, inputs: FusionInputs):
-        """The RTS start and the least-squares problem: ``(system, filter result, camera event
-        indices, problem)``."""
-        system, events, res, sm, cam_index = self.smooth(inputs)
-        x0, P0, _ = initial_state(inputs, system, self)
-        t = events.t
-        problem = _Problem(
-            system,
-            WristPixel(inputs.camera, self.pixel_noise_px),
-            events,
-            sm.smoothed_means,
-            x0,
-            jnp.linalg.cholesky(P0),
-            _process_whitening(system, t[1:] - t[:-1]),
-            self.robust_threshold,
-            1e-3,
-            self.robust_loss,
+    def filter_algorithm(self):
+        return EKF()
+
+    def problem(self, inputs: FusionInputs) -> tuple[SmootherRun, MapProblem]:
+        """The RTS start and the least-squares problem."""
+        r = smooth_session(self, inputs)
+        x0, P0, t0 = initial_state(inputs, r.run.system, self)
+        sm = r.smoothed
+        problem = map_problem(
+            r.run.system, r.run.events, x0, P0, t0, sm.smoothed_means, sm.smoothed_covariances
         )
-        return system, res, cam_index, problem
+        return r, problem
 
     def run(self, inputs: FusionInputs) -> FusionResult:
         with jax.enable_x64(True):
             return self._run64(jax_tree_astype(inputs, jnp.float64))
 
     def _run64(self, inputs: FusionInputs) -> FusionResult:
-        system, res, cam_index, problem = self.problem(inputs)
-        dtype = problem.P0_chol.dtype
-        tol = jnp.asarray(self.rtol, dtype), jnp.asarray(self.atol, dtype)  # traced: no recompiling
-        means, covs, result, steps, cost = _solve(problem, *tol, self.max_steps)
-        diagnostics = self._diagnostics(res, cam_index)
+        start, problem = self.problem(inputs)
+        sol = solve_map(problem, self.rtol, self.atol, self.max_steps)
+        f = start.run
+        diagnostics = self.diagnostics(f.filtered, f.camera_index)
         diagnostics["batch_status"] = (
-            "successful" if result == optx.RESULTS.successful else str(optx.RESULTS[result]).strip()
+            "successful" if sol.result == optx.RESULTS.successful else str(optx.RESULTS[sol.result]).strip()
         )
-        diagnostics["batch_steps"] = int(steps)
-        diagnostics["batch_cost"] = float(cost)
-        return camera_frame_result(system, means, covs, cam_index, np.asarray(inputs.cam_t), diagnostics)
+        diagnostics["batch_steps"] = int(sol.steps)
+        diagnostics["batch_cost"] = float(sol.cost)
+        return camera_frame_result(inputs, f.system, sol.means, sol.covariances, f.camera_index, diagnostics)

@@ -1,9 +1,11 @@
 """The armtrack models as filterpy callables (``fx``, ``F``, ``Q``, ``hx``, ``HJacobian``, residuals).
 
-filterpy works on plain vectors. Euclidean systems map one to one. The arm state is offered as the
-vector ``[rotation vector of R (3), v]``: filterpy's additive update ``x + K y`` then acts on the
-rotation vector directly (not the error-state form of ``estimator.kalman``), which agrees with it to
-first order and is what a filterpy user can run. Jacobians come from ``jax.jacfwd``.
+filterpy works on plain vectors: a state is offered in its space's vector coordinates
+(``space.to_vector``: the blocks in order, a rotation block as its rotation vector). filterpy's
+additive update ``x + K y`` then acts on the rotation vector directly (not the error-state form of
+``estimator.kalman``), which agrees with it to first order and is what a filterpy user can run.
+Jacobians come from ``jax.jacfwd``; the measurement noise ``R`` is the model's noise object's
+covariance.
 """
 
 from __future__ import annotations
@@ -16,9 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from models import so3
-from models.state import ArmState, EuclideanSpace
 
-__all__ = ["FilterpyModel", "filterpy_callables", "filterpy_arm_ekf", "arm_to_vector", "arm_from_vector"]
+__all__ = ["FilterpyModel", "filterpy_callables", "filterpy_arm_ekf"]
 
 
 @dataclass
@@ -35,28 +36,19 @@ class FilterpyModel:
     residual_z: Any  # residual_z(z, z_hat) on the measurement's manifold
 
 
-def arm_to_vector(x: ArmState) -> jax.Array:
-    return jnp.concatenate([so3.log(x.R), x.v])
-
-
-def arm_from_vector(x) -> ArmState:
-    return ArmState(so3.exp(x[:3]), x[3:])
-
-
 def _np(f):
     f = jax.jit(f)
     return lambda *a: np.asarray(f(*(jnp.asarray(v) for v in a)), float)
 
 
-def filterpy_callables(system, model, measurement_noise: np.ndarray) -> FilterpyModel:
-    """Callables for ``system`` (Euclidean or arm) and one of its measurement models.
+def filterpy_callables(system, model) -> FilterpyModel:
+    """Callables for ``system`` and one of its measurement models (with a state-independent noise:
+    ``R`` is ``model.noise.covariance``).
 
     Rotation-valued measurements (the IMU) appear to filterpy as rotation vectors; their residual is
     the rotation-vector difference on the branch nearest the prediction."""
     space, process = system.space, system.process
-    arm = not isinstance(space, EuclideanSpace)
-    to_state = arm_from_vector if arm else (lambda x: x)
-    to_vec = arm_to_vector if arm else (lambda x: x)
+    to_state, to_vec = space.from_vector, space.to_vector
 
     def fx(x, dt):
         return to_vec(process.predict(space, to_state(x), dt))
@@ -82,7 +74,7 @@ def filterpy_callables(system, model, measurement_noise: np.ndarray) -> Filterpy
         _np(lambda dt: process.noise(space, dt)),
         _np(hx),
         _np(jax.jacfwd(hx)),
-        np.asarray(measurement_noise, float),
+        np.asarray(model.noise.covariance(model.dim, jnp.zeros(()).dtype), float),
         _np(residual_z),
     )
 
@@ -93,22 +85,24 @@ def filterpy_arm_ekf(inputs, mode):
     and returns the wrist (m, frame S) after every camera update; ``.n_events`` is its length."""
     from filterpy.kalman import ExtendedKalmanFilter
 
+    from models.arm import wrist_of
+
     from .filters import CAMERA, arm_system, initial_state, session_events
 
     system = arm_system(inputs, mode)
     events, _ = session_events(inputs)
     imu_model, cam_model = system.measurements
-    fp_imu = filterpy_callables(system, imu_model, np.eye(3) * float(imu_model.sigma) ** 2)
-    fp_cam = filterpy_callables(system, cam_model, np.eye(2) * float(cam_model.sigma_px) ** 2)
+    fp_imu = filterpy_callables(system, imu_model)
+    fp_cam = filterpy_callables(system, cam_model)
     kinds, ts = np.asarray(events.kind), np.asarray(events.t)
     z_imu = np.asarray(so3.log(events.z[0]))
     z_cam = np.asarray(events.z[1])
     x0, P0, t0 = initial_state(inputs, system, mode)
-    wrist = jax.jit(lambda x: system.space.wrist(arm_from_vector(x)))
+    wrist = jax.jit(lambda x: wrist_of(system.space.from_vector(x), inputs.geometry))
 
     def run():
         ekf = ExtendedKalmanFilter(system.space.dim, 2)
-        ekf.x, ekf.P, t_prev = np.asarray(arm_to_vector(x0)), np.asarray(P0), float(t0)
+        ekf.x, ekf.P, t_prev = np.asarray(system.space.to_vector(x0)), np.asarray(P0), float(t0)
         wrists = []
         for k in range(len(ts)):
             dt = ts[k] - t_prev

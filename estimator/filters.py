@@ -15,20 +15,40 @@ import math
 from dataclasses import dataclass
 from typing import ClassVar
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from scipy.stats import chi2
 
-from models.arm import flexion_from_wrist
+from models.arm import elbow_of, flexion_from_wrist, wrist_of
 from models.dynamics import ConstantRateArm
-from models.measurements import ImuOrientation, RaySphereWrist, WristPixel
-from models.state import ArmStateSpace
+from models.measurements import AbstractCameraMeasurement, ImuOrientation, RaySphereWrist, WristPixel
+from models.noise import AbstractGaussian, Robust
+from models.state import (
+    ANGULAR_VELOCITY,
+    FLEXION,
+    FLEXION_RATE,
+    HEADING_BIAS,
+    ORIENTATION,
+    StateSpace,
+    arm_space,
+)
 
 from .geometric import GeometricMode, geometric_fusion
 from .inputs import FusionInputs
-from .kalman import EKF, UKF, Events, FilterResult, MerweScaledSigmaPoints, System, run_filter
-from .modes import FusionMode, register_mode
+from .kalman import (
+    EKF,
+    UKF,
+    Events,
+    FilterResult,
+    MerweScaledSigmaPoints,
+    Stream,
+    System,
+    merge_streams,
+    run_filter,
+)
+from .modes import FusionMode, ModeParameterError, Parameter, register_mode
 from .results import FusionResult
 from .smoother import SmootherResult, rts_smoother
 
@@ -36,56 +56,46 @@ __all__ = [
     "ArmFilterMode",
     "EKFMode",
     "UKFMode",
+    "RTSMode",
+    "FilterRun",
+    "SmootherRun",
+    "ARM_PARAMETERS",
+    "CAMERA_MODELS",
     "arm_system",
     "session_events",
     "initial_state",
+    "filter_session",
+    "smooth_session",
+    "camera_frame_result",
     "IMU",
     "CAMERA",
 ]
 
 IMU, CAMERA = 0, 1
-CAMERA_MODELS = ("pixel", "ray_sphere")
+CAMERA_MODELS = {"pixel": WristPixel, "ray_sphere": RaySphereWrist}
 
 
 def session_events(inputs: FusionInputs) -> tuple[Events, np.ndarray]:
     """Merge the IMU and camera streams into one time-ordered event sequence (IMU first at equal
     times). Returns the events and the event index of every camera frame."""
-    imu_t, cam_t = np.asarray(inputs.imu_t), np.asarray(inputs.cam_t)
-    t = np.concatenate([imu_t, cam_t])
-    kind = np.concatenate([np.full(len(imu_t), IMU), np.full(len(cam_t), CAMERA)])
-    order = np.lexsort((kind, t))
-    n = len(t)
     dtype = inputs.imu_R.dtype
-    z_imu = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
-    z_imu[: len(imu_t)] = np.asarray(inputs.imu_R)
     K = np.asarray(inputs.camera.K)
-    z_cam = np.tile(K[:2, 2], (n, 1))  # filler: the principal point keeps masked maths finite
-    cam_valid = np.asarray(inputs.cam_valid)
-    uv = np.asarray(inputs.cam_uv)
-    z_cam[len(imu_t) :] = np.where(cam_valid[:, None], uv, K[:2, 2])
-    valid = np.concatenate([np.ones(len(imu_t), bool), cam_valid])
-    cam_index = np.argsort(order)[len(imu_t) :]
-    events = Events(
-        jnp.asarray(t[order], dtype),
-        jnp.asarray(kind[order]),
-        (jnp.asarray(z_imu[order], dtype), jnp.asarray(z_cam[order], dtype)),
-        jnp.asarray(valid[order]),
-    )
+    imu = Stream(inputs.imu_t, inputs.imu_R, np.eye(3))
+    # filler: the principal point keeps masked camera maths finite
+    cam = Stream(inputs.cam_t, np.nan_to_num(np.asarray(inputs.cam_uv)), K[:2, 2], inputs.cam_valid)
+    events, (_, cam_index) = merge_streams([imu, cam], dtype)
     return events, cam_index
 
 
 def arm_system(inputs: FusionInputs, mode: ArmFilterMode) -> System:
-    space = ArmStateSpace(inputs.geometry, heading_bias=mode.heading_bias)
-    process = ConstantRateArm(
-        mode.q_rotation, mode.q_flexion, mode.q_heading, mode.flexion_rate_time_constant
-    )
-    imu = ImuOrientation(math.radians(mode.imu_noise_deg))
-    gate = float(chi2.ppf(mode.gate_probability, 3 if mode.camera_model == "ray_sphere" else 2))
-    if mode.camera_model == "pixel":
-        camera = WristPixel(inputs.camera, mode.pixel_noise_px, gate)
-    else:
-        camera = RaySphereWrist(inputs.camera, mode.pixel_noise_px, mode.epsilon, gate=gate)
-    return System(space, process, (imu, camera))
+    """The mode's models bound to a session: the arm state (flexion limits from the subject), the
+    process model, the IMU model and the camera model with the session's camera and the mode's
+    chi-square gate."""
+    geom = inputs.geometry
+    space = arm_space((geom.flexion_min, geom.flexion_max), heading_bias=mode.heading_bias)
+    camera = mode.camera
+    gate = float(chi2.ppf(mode.gate_probability, camera.dim))
+    return System(space, mode.process, (mode.imu, camera.bind(inputs.camera, geom, gate)))
 
 
 def _initial_flexion(inputs: FusionInputs):
@@ -99,66 +109,129 @@ def _initial_flexion(inputs: FusionInputs):
     return jnp.clip(a, geom.flexion_min, geom.flexion_max)
 
 
+# prior standard deviations of the blocks at the first IMU sample (rad, rad/s)
+_PRIOR_SIGMA = {
+    ORIENTATION: math.radians(3.0),
+    FLEXION: math.radians(15.0),
+    ANGULAR_VELOCITY: 0.5,
+    FLEXION_RATE: 1.0,
+}
+
+
 def initial_state(inputs: FusionInputs, system: System, mode: ArmFilterMode, flexion=None):
-    """Mean and covariance at the first IMU sample; documented prior widths (rad, rad/s). The
+    """Mean, covariance and time at the first IMU sample; documented prior widths (rad, rad/s). The
     flexion is ``flexion`` (rad) if given, else the mode's ``initial_flexion_deg`` if set, else the
-    geometric method's at its first resolved frame."""
-    space = system.space
+    geometric method's at its first resolved frame. Blocks beyond the arm's start at zero with a
+    unit standard deviation (a model that adds one sets its own prior through ``system``)."""
+    space: StateSpace = system.space
     R0 = inputs.imu_R[0]
     if flexion is None and mode.initial_flexion_deg is not None:
         flexion = jnp.asarray(math.radians(mode.initial_flexion_deg), R0.dtype)
-    x0 = space.make(R0, _initial_flexion(inputs) if flexion is None else flexion)
-    sig = [math.radians(3.0)] * 3 + [math.radians(15.0)] + [0.5] * 3 + [1.0]
-    if space.heading_bias:
-        sig.append(math.radians(mode.heading_prior_deg))
-    P0 = jnp.diag(jnp.asarray(sig, R0.dtype) ** 2)
-    return x0, P0, inputs.imu_t[0]
+    x0 = space.make(
+        R0.dtype, orientation=R0, flexion=_initial_flexion(inputs) if flexion is None else flexion
+    )
+    sig = {name: _PRIOR_SIGMA.get(name, 1.0) for name in space.names}
+    if HEADING_BIAS in space:
+        sig[HEADING_BIAS] = math.radians(mode.heading_prior_deg)
+    return x0, space.diagonal(sig, R0.dtype), inputs.imu_t[0]
+
+
+class FilterRun(eqx.Module):
+    """A filter over one session: the bound system, the events, the result and the event index
+    of each camera frame."""
+
+    system: System
+    events: Events
+    filtered: FilterResult
+    camera_index: np.ndarray
+
+
+class SmootherRun(eqx.Module):
+    """:class:`FilterRun` followed by the RTS smoother."""
+
+    run: FilterRun
+    smoothed: SmootherResult
+
+
+def _gaussian(noise):
+    return noise.base if isinstance(noise, Robust) else noise
+
+
+def _camera_model(name, mode):
+    try:
+        cls = CAMERA_MODELS[name]
+    except KeyError:
+        raise ModeParameterError(
+            f"camera_model {name!r}: expected one of {', '.join(CAMERA_MODELS)}"
+        ) from None
+    old = mode.camera
+    return cls(noise=old.noise, reset_after=old.reset_after)
+
+
+def _camera_model_name(camera):
+    return next(k for k, cls in CAMERA_MODELS.items() if isinstance(camera, cls))
+
+
+def _epsilon(camera):
+    if not isinstance(camera, RaySphereWrist):
+        raise ModeParameterError("epsilon applies to the ray_sphere camera model only")
+    return camera.epsilon
+
+
+# name -> where it lives in an arm mode's model objects, in the units the user gives
+ARM_PARAMETERS = {
+    "camera_model": Parameter("camera", None, _camera_model, _camera_model_name, "pixel or ray_sphere"),
+    "imu_noise_deg": Parameter(
+        "imu", lambda m: _gaussian(m.noise).sigma, lambda v, _: v * (math.pi / 180.0), math.degrees, "deg"
+    ),
+    "pixel_noise_px": Parameter("camera", lambda m: _gaussian(m.noise).sigma, doc="px"),
+    "q_rotation": Parameter("process", lambda p: p.q_rotation, doc="rad²/s³"),
+    "q_flexion": Parameter("process", lambda p: p.q_flexion, doc="rad²/s³"),
+    "q_heading": Parameter("process", lambda p: p.q_heading, doc="rad²/s"),
+    "flexion_rate_time_constant": Parameter("process", lambda p: p.flexion_rate_time_constant, doc="s"),
+    "heading_bias": Parameter("heading_bias", to_model=lambda v, _: bool(v)),
+    "heading_prior_deg": Parameter("heading_prior_deg"),
+    "initial_flexion_deg": Parameter("initial_flexion_deg"),
+    "gate_probability": Parameter("gate_probability"),
+    "epsilon": Parameter("camera", _epsilon, doc="m (ray_sphere)"),
+}
+
+_SIGMA_POINT_PARAMETERS = {
+    "sigma_alpha": Parameter("points", lambda p: p.alpha),
+    "sigma_beta": Parameter("points", lambda p: p.beta),
+    "sigma_kappa": Parameter("points", lambda p: p.kappa),
+}
 
 
 @dataclass(frozen=True)
 class ArmFilterMode(FusionMode):
-    """Shared settings of the arm filters (noise in the units named; spectral densities rad²/s³)."""
+    """What the arm modes share: the model objects (process, IMU and camera measurement models with
+    their noise objects) and the filter settings. Settings by name: :data:`ARM_PARAMETERS`."""
 
     probabilistic: ClassVar[bool] = True
     vectorised: ClassVar[bool] = True  # replay_many runs it as one vmapped filter (and smoother)
-    camera_model: str = "pixel"
-    imu_noise_deg: float = 1.0
-    pixel_noise_px: float = 1.5
-    q_rotation: float = 5.0
-    q_flexion: float = 10.0
-    q_heading: float = 1e-5
-    flexion_rate_time_constant: float = 0.5
+    smoothed: ClassVar[bool] = False  # replay_many smooths the vectorised filter's result
+    online: ClassVar[bool] = False  # runs live, one event at a time (armtrack live)
+    process: ConstantRateArm = ConstantRateArm()
+    imu: ImuOrientation = ImuOrientation()
+    camera: AbstractCameraMeasurement = WristPixel()
     heading_bias: bool = True
     heading_prior_deg: float = 5.0
     initial_flexion_deg: float | None = None  # start flexion; None: the geometric method picks it
     gate_probability: float = 0.999
-    epsilon: float = 0.03
 
     def __post_init__(self):
-        if self.camera_model not in CAMERA_MODELS:
-            raise ValueError(
-                f"camera_model {self.camera_model!r}: expected one of {', '.join(CAMERA_MODELS)}"
-            )
+        if not isinstance(self.camera, AbstractCameraMeasurement):
+            raise ValueError(f"camera must be a camera measurement model, got {type(self.camera).__name__}")
+        if not isinstance(_gaussian(self.camera.noise), AbstractGaussian):
+            raise ValueError("the camera noise must be Gaussian or Robust(loss, Gaussian)")
 
     @abc.abstractmethod
     def filter_algorithm(self):
         """The filter object (``EKF()`` or ``UKF(points)``)."""
 
-    def filter(self, inputs: FusionInputs) -> tuple[System, Events, FilterResult, np.ndarray]:
-        """Run the filter over the session: ``(system, events, result, camera event indices)``."""
-        system = arm_system(inputs, self)
-        events, cam_index = session_events(inputs)
-        x0, P0, t0 = initial_state(inputs, system, self)
-        return system, events, run_filter(self.filter_algorithm(), system, events, x0, P0, t0), cam_index
-
-    def run(self, inputs: FusionInputs) -> FusionResult:
-        system, _, res, cam_index = self.filter(inputs)
-        diagnostics = self._diagnostics(res, cam_index)
-        return camera_frame_result(
-            system, res.filtered_means, res.filtered_covariances, cam_index, inputs.cam_t, diagnostics
-        )
-
-    def _diagnostics(self, res: FilterResult, cam_index) -> dict:
+    def diagnostics(self, res: FilterResult, cam_index) -> dict:
+        """Camera update counts, the log-likelihood and the mean camera NIS of a filter run."""
         nis = np.asarray(res.nis)[cam_index]
         return {
             "camera_updates": int(np.asarray(res.accepted)[cam_index].sum()),
@@ -168,30 +241,50 @@ class ArmFilterMode(FusionMode):
         }
 
 
+def filter_session(mode: ArmFilterMode, inputs: FusionInputs) -> FilterRun:
+    """Run ``mode``'s filter over a session."""
+    system = arm_system(inputs, mode)
+    events, cam_index = session_events(inputs)
+    x0, P0, t0 = initial_state(inputs, system, mode)
+    return FilterRun(
+        system, events, run_filter(mode.filter_algorithm(), system, events, x0, P0, t0), cam_index
+    )
+
+
+def smooth_session(mode: ArmFilterMode, inputs: FusionInputs) -> SmootherRun:
+    """``mode``'s filter followed by the RTS smoother of the same filter object."""
+    run = filter_session(mode, inputs)
+    return SmootherRun(run, rts_smoother(mode.filter_algorithm(), run.system, run.events, run.filtered))
+
+
 @jax.jit
-def _positions_and_covariances(space: ArmStateSpace, means, covs):
+def _positions_and_covariances(space, geometry, means, covs):
     def one(x, P):
         zero = jnp.zeros(space.dim, P.dtype)
-        Je = jax.jacfwd(lambda d: space.elbow(space.boxplus(x, d)))(zero)
-        Jw = jax.jacfwd(lambda d: space.wrist(space.boxplus(x, d)))(zero)
-        return space.elbow(x), space.wrist(x), Je @ P @ Je.T, Jw @ P @ Jw.T
+        Je = jax.jacfwd(lambda d: elbow_of(space.boxplus(x, d), geometry))(zero)
+        Jw = jax.jacfwd(lambda d: wrist_of(space.boxplus(x, d), geometry))(zero)
+        return elbow_of(x, geometry), wrist_of(x, geometry), Je @ P @ Je.T, Jw @ P @ Jw.T
 
     return jax.vmap(one)(means, covs)
 
 
-def camera_frame_result(system: System, means, covs, cam_index, cam_t, diagnostics) -> FusionResult:
+def camera_frame_result(
+    inputs: FusionInputs, system: System, means, covs, cam_index, diagnostics
+) -> FusionResult:
     """A posterior (filtered or smoothed, one row per event) at the camera frame times."""
     idx = jnp.asarray(cam_index)
     means = jax.tree_util.tree_map(lambda a: a[idx], means)
     covs = covs[idx]
-    elbow, wrist, elbow_cov, wrist_cov = _positions_and_covariances(system.space, means, covs)
+    elbow, wrist, elbow_cov, wrist_cov = _positions_and_covariances(
+        system.space, inputs.geometry, means, covs
+    )
     std = lambda c: jnp.sqrt(jnp.trace(c, axis1=1, axis2=2))  # noqa: E731
     return FusionResult(
-        cam_t,
+        inputs.cam_t,
         elbow,
         wrist,
-        means.R,
-        means.v[:, 0],
+        means[ORIENTATION],
+        means[FLEXION],
         std(elbow_cov),
         std(wrist_cov),
         elbow_cov,
@@ -206,9 +299,19 @@ class EKFMode(ArmFilterMode):
     """Error-state EKF on the 4-DOF arm (Jacobians by JAX)."""
 
     name: ClassVar[str] = "ekf"
+    online: ClassVar[bool] = True
+    PARAMETERS: ClassVar = ARM_PARAMETERS
 
     def filter_algorithm(self):
         return EKF()
+
+    def run(self, inputs: FusionInputs) -> FusionResult:
+        r = filter_session(self, inputs)
+        f = r.filtered
+        diag = self.diagnostics(f, r.camera_index)
+        return camera_frame_result(
+            inputs, r.system, f.filtered_means, f.filtered_covariances, r.camera_index, diag
+        )
 
 
 @register_mode
@@ -217,12 +320,20 @@ class UKFMode(ArmFilterMode):
     """Unscented filter on the same models (Merwe scaled sigma points)."""
 
     name: ClassVar[str] = "ukf"
-    sigma_alpha: float = 0.5
-    sigma_beta: float = 2.0
-    sigma_kappa: float = 0.0
+    online: ClassVar[bool] = True
+    PARAMETERS: ClassVar = {**ARM_PARAMETERS, **_SIGMA_POINT_PARAMETERS}
+    points: MerweScaledSigmaPoints = MerweScaledSigmaPoints()
 
     def filter_algorithm(self):
-        return UKF(MerweScaledSigmaPoints(self.sigma_alpha, self.sigma_beta, self.sigma_kappa))
+        return UKF(self.points)
+
+    def run(self, inputs: FusionInputs) -> FusionResult:
+        r = filter_session(self, inputs)
+        f = r.filtered
+        diag = self.diagnostics(f, r.camera_index)
+        return camera_frame_result(
+            inputs, r.system, f.filtered_means, f.filtered_covariances, r.camera_index, diag
+        )
 
 
 @register_mode
@@ -232,23 +343,22 @@ class RTSMode(ArmFilterMode):
     unscented with ``unscented=True``."""
 
     name: ClassVar[str] = "rts"
+    smoothed: ClassVar[bool] = True
+    PARAMETERS: ClassVar = {
+        **ARM_PARAMETERS,
+        "unscented": Parameter("unscented", to_model=lambda v, _: bool(v)),
+        **_SIGMA_POINT_PARAMETERS,
+    }
     unscented: bool = False
-    sigma_alpha: float = 0.5
-    sigma_beta: float = 2.0
-    sigma_kappa: float = 0.0
+    points: MerweScaledSigmaPoints = MerweScaledSigmaPoints()
 
     def filter_algorithm(self):
-        if self.unscented:
-            return UKF(MerweScaledSigmaPoints(self.sigma_alpha, self.sigma_beta, self.sigma_kappa))
-        return EKF()
-
-    def smooth(self, inputs: FusionInputs) -> tuple[System, Events, FilterResult, SmootherResult, np.ndarray]:
-        system, events, res, cam_index = self.filter(inputs)
-        return system, events, res, rts_smoother(self.filter_algorithm(), system, events, res), cam_index
+        return UKF(self.points) if self.unscented else EKF()
 
     def run(self, inputs: FusionInputs) -> FusionResult:
-        system, _, res, sm, cam_index = self.smooth(inputs)
-        diagnostics = self._diagnostics(res, cam_index)
+        r = smooth_session(self, inputs)
+        sm, f = r.smoothed, r.run
+        diag = self.diagnostics(f.filtered, f.camera_index)
         return camera_frame_result(
-            system, sm.smoothed_means, sm.smoothed_covariances, cam_index, inputs.cam_t, diagnostics
+            inputs, f.system, sm.smoothed_means, sm.smoothed_covariances, f.camera_index, diag
         )

@@ -34,7 +34,7 @@ from models.camera import back_project
 from models.geometry import TANGENT, TWO_POINTS, choose_candidate, ray_sphere
 
 from .inputs import FusionInputs
-from .modes import FusionMode, register_mode
+from .modes import FusionMode, field_parameters, register_mode
 from .results import FusionResult
 
 __all__ = ["GeometricMode", "geometric_fusion", "CASES"]
@@ -119,3 +119,6 @@ class GeometricMode(FusionMode):
         codes = np.asarray(case)
         diagnostics = {f"frames_{name}": int((codes == k).sum()) for k, name in enumerate(CASES)}
         return FusionResult(inputs.cam_t, elbow, wrist, R, flexion, diagnostics=diagnostics)
+
+
+GeometricMode.PARAMETERS = field_parameters(GeometricMode)

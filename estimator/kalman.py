@@ -1,8 +1,9 @@
 """Error-state extended and unscented Kalman filters as pure functions over ``lax.scan``.
 
-A :class:`System` bundles a state space (``boxplus``/``boxminus``/``constrain``), a process model and
-a tuple of measurement models (one per sensor kind). :class:`Events` is the time-ordered stream of
-measurements of all kinds: each event predicts from the previous event's time to its own (any
+A :class:`System` bundles a state space (``boxplus``/``boxminus``/``constrain``, ``models.state``), a
+process model and a tuple of measurement models (one per sensor kind, ``models.measurements``).
+:class:`Events` is the time-ordered stream of measurements of all kinds (:func:`merge_streams`
+builds it from per-sensor streams): each event predicts from the previous event's time to its own (any
 ``dt >= 0``) and updates with the model of its ``kind``; an invalid event (a lost camera frame) is a
 masked update. The same ``step`` function serves the whole-session ``scan`` and the online
 ``init``/``step`` interface.
@@ -11,22 +12,33 @@ Updates are in error-state form: the correction ``δ = K y`` lives in the tangen
 with ``boxplus``; covariances use the Joseph form ``(I - K H) P (I - K H)ᵀ + K R Kᵀ`` (for the UKF with
 the statistically linearised ``H = P_xzᵀ P⁻¹``; ``ukf_covariance_update="standard"`` gives the textbook
 ``P - K S Kᵀ`` instead) and are symmetrised after every step. Updates whose innovation exceeds the
-model's chi-square ``gate`` are rejected and counted.
+model's chi-square ``gate`` are rejected and counted. The measurement noise ``R`` is the prepared
+noise object's covariance (``models.noise``): no filter reads a model's noise fields.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float, Int
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int, PyTree
+
+from models.dynamics import AbstractProcess
+from models.measurements import AbstractMeasurement, AbstractReacquiring
+from models.state import AbstractStateSpace
 
 __all__ = [
     "System",
     "Events",
+    "Stream",
+    "merge_streams",
+    "FilterCarry",
+    "StepOutput",
+    "Update",
     "FilterResult",
     "MerweScaledSigmaPoints",
     "EKF",
@@ -34,14 +46,18 @@ __all__ = [
     "run_filter",
     "init",
     "step",
+    "scan_outputs",
     "value_and_jacfwd",
 ]
 
 
 class System(eqx.Module):
-    space: Any
-    process: Any
-    measurements: tuple
+    """A state space, a process model and the measurement models of each event kind (the kind is
+    the index into ``measurements``)."""
+
+    space: AbstractStateSpace
+    process: AbstractProcess
+    measurements: tuple[AbstractMeasurement, ...]
 
 
 class Events(eqx.Module):
@@ -57,13 +73,92 @@ class Events(eqx.Module):
         return jax.tree_util.tree_map(lambda a: a[i], self)
 
 
+class Stream(eqx.Module):
+    """One sensor's measurements for :func:`merge_streams`: times (s), values ``z`` (leading axis
+    per sample), which samples are valid (default: all), and a ``filler`` value that stands in for
+    this kind at the other kinds' events (it must keep the model's maths finite)."""
+
+    t: Float[Array, " n"]
+    z: Array
+    filler: Array
+    valid: Bool[Array, " n"] | None = None
+
+
+def merge_streams(streams, dtype=None) -> tuple[Events, list[np.ndarray]]:
+    """One time-ordered event sequence from several sensors' streams (kind ``k`` = ``streams[k]``;
+    at equal times the lower kind comes first). Returns the events and, per stream, the event
+    index of each of its samples."""
+    ts = [np.asarray(s.t) for s in streams]
+    n_total = sum(len(t) for t in ts)
+    t = np.concatenate(ts)
+    kind = np.concatenate([np.full(len(tk), k) for k, tk in enumerate(ts)])
+    order = np.lexsort((kind, t))
+    dtype = dtype or np.asarray(streams[0].z).dtype
+    zs, valid = [], []
+    offset = 0
+    for s, tk in zip(streams, ts, strict=True):
+        z_k = np.asarray(s.z)
+        filler = np.asarray(s.filler, z_k.dtype)
+        full = np.broadcast_to(filler, (n_total, *filler.shape)).copy()
+        v = np.ones(len(tk), bool) if s.valid is None else np.asarray(s.valid, bool)
+        full[offset : offset + len(tk)] = np.where(v.reshape(-1, *[1] * filler.ndim), z_k, filler)
+        zs.append(jnp.asarray(full[order], dtype))
+        valid.append(v)
+        offset += len(tk)
+    inverse = np.argsort(order)
+    indices, offset = [], 0
+    for tk in ts:
+        indices.append(inverse[offset : offset + len(tk)])
+        offset += len(tk)
+    events = Events(
+        jnp.asarray(t[order], dtype),
+        jnp.asarray(kind[order]),
+        tuple(zs),
+        jnp.asarray(np.concatenate(valid)[order]),
+    )
+    return events, indices
+
+
+class FilterCarry(eqx.Module):
+    """The online filter's state between events."""
+
+    mean: PyTree
+    covariance: Float[Array, "n n"]
+    time: Float[Array, ""]  # of the last event (s)
+    streak: Int[Array, " kinds"]  # each kind's consecutive gated-out updates (see :func:`step`)
+
+
+class Update(eqx.Module):
+    """A measurement update: the posterior, the innovation, its covariance and whether the model
+    could use the measurement."""
+
+    mean: PyTree
+    covariance: Float[Array, "n n"]
+    innovation: Float[Array, " d"]
+    innovation_covariance: Float[Array, "d d"]
+    ok: Bool[Array, ""]
+
+
+class StepOutput(eqx.Module):
+    """What one event leaves: the prediction to its time and the posterior after its update."""
+
+    predicted_mean: PyTree
+    predicted_covariance: Float[Array, "n n"] | None
+    filtered_mean: PyTree
+    filtered_covariance: Float[Array, "n n"]
+    log_likelihood: Float[Array, ""]  # of the accepted measurement (0 if none)
+    nis: Float[Array, ""]  # normalised innovation squared (NaN if masked, inf if unusable)
+    accepted: Bool[Array, ""]
+    rejected: Bool[Array, ""]  # a valid measurement refused by the gate or by the model
+
+
 class FilterResult(eqx.Module):
     """Named results of a filter run, one row per event."""
 
-    filtered_means: Any
+    filtered_means: PyTree
     filtered_covariances: Float[Array, "N n n"]
-    predicted_means: Any
-    predicted_covariances: Float[Array, "N n n"]
+    predicted_means: PyTree | None
+    predicted_covariances: Float[Array, "N n n"] | None
     log_likelihood: Float[Array, ""]
     nis: Float[Array, " N"]  # normalised innovation squared of each update (NaN if masked)
     accepted: Bool[Array, " N"]
@@ -110,18 +205,19 @@ class EKF(eqx.Module):
         F, _ = _transition_jacobian(space, process, x, dt, P.dtype)
         return jnp.linalg.solve(P_pred, F @ P).T
 
-    def update(self, system: System, model, x, P, z):
+    def update(self, system: System, model, x, P, z) -> Update:
         space = system.space
-        z_eff, Rm, ok = model.prepare(space, x, P, z)
+        prep = model.prepare(space, x, P, z)
+        Rm = prep.noise.covariance(model.dim, P.dtype)
         # the residual at x ⊞ 0 = x (exactly) comes with its Jacobian
-        H, y = value_and_jacfwd(lambda d: model.residual(space, space.boxplus(x, d), z_eff))(
+        H, y = value_and_jacfwd(lambda d: model.residual(space, space.boxplus(x, d), prep.z))(
             jnp.zeros(space.dim, P.dtype)
         )
         H = -H
         S = H @ P @ H.T + Rm
         K = spd_solve(S, H @ P).T  # P Hᵀ S⁻¹ (S, P symmetric)
         x_new = space.constrain(space.boxplus(x, K @ y))
-        return x_new, _joseph(P, K, H, Rm), y, S, ok
+        return Update(x_new, _joseph(P, K, H, Rm), y, S, prep.ok)
 
 
 class UKF(eqx.Module):
@@ -156,12 +252,13 @@ class UKF(eqx.Module):
         C = (wc[:, None] * offsets).T @ (e - wm @ e)
         return jnp.linalg.solve(P_pred, C.T).T
 
-    def update(self, system: System, model, x, P, z):
+    def update(self, system: System, model, x, P, z) -> Update:
         space = system.space
         wm, wc = self.points.weights(space.dim, P.dtype)
-        z_eff, Rm, ok = model.prepare(space, x, P, z)
+        prep = model.prepare(space, x, P, z)
+        Rm = prep.noise.covariance(model.dim, P.dtype)
         offsets, chi = self._sigmas(space, x, P)
-        r = jax.vmap(lambda c: model.residual(space, c, z_eff))(chi)
+        r = jax.vmap(lambda c: model.residual(space, c, prep.z))(chi)
         y = wm @ r
         dr = r - y
         S = (wc[:, None] * dr).T @ dr + Rm
@@ -173,7 +270,7 @@ class UKF(eqx.Module):
         else:
             H = jnp.linalg.solve(P, Pxz).T  # statistical linearisation
             P_new = _joseph(P, K, H, Rm)
-        return x_new, P_new, y, S, ok
+        return Update(x_new, P_new, y, S, prep.ok)
 
 
 def value_and_jacfwd(f, argnums=0):
@@ -188,15 +285,18 @@ def value_and_jacfwd(f, argnums=0):
 
 def _transition_jacobian(space, process, x, dt, dtype):
     """``(F, x_pred)``: the process model's prediction and its Jacobian on the tangent space,
-    ``F = ∂/∂δ [f(x ⊞ δ) ⊟ f(x)]`` at δ = 0, from one evaluation of ``f`` (the reference ``f(x)`` is
-    the same evaluation, held constant)."""
+    ``F = ∂/∂δ [f(x ⊞ δ) ⊟ f(x)]`` at δ = 0.
+
+    The reference ``f(x)`` is a separate evaluation, not the Jacobian's own primal held by
+    ``stop_gradient``: that would also cut its dependence on the filter's parameters, and the
+    likelihood's gradient (``tune``) would miss the second-order term of ``⊟`` (a test checks the
+    gradient against finite differences)."""
+    x_pred = process.predict(space, x, dt)
 
     def moved(d):
-        y = process.predict(space, space.boxplus(x, d), dt)
-        ref = jax.lax.stop_gradient(y)  # = f(x): jacfwd evaluates at d = 0
-        return space.boxminus(y, ref), y
+        return space.boxminus(process.predict(space, space.boxplus(x, d), dt), x_pred)
 
-    return jax.jacfwd(moved, has_aux=True)(jnp.zeros(space.dim, dtype))
+    return jax.jacfwd(moved)(jnp.zeros(space.dim, dtype)), x_pred
 
 
 def _sym(P):
@@ -272,33 +372,32 @@ def _gaussian_loglik(y, S):
     return -0.5 * (nis + logdet + n * math.log(2 * math.pi)), nis
 
 
-def init(x0, P0, t0, n_kinds: int = 2):
-    """The online filter's state: ``(mean, covariance, time of the last event, rejection streaks)``.
-
-    The streaks count each measurement kind's consecutive gated-out updates (see :func:`step`)."""
+def init(x0, P0, t0, n_kinds: int = 2) -> FilterCarry:
+    """The online filter's state at time ``t0`` (s) with mean ``x0`` and covariance ``P0``."""
     P0 = jnp.asarray(P0)
-    return (x0, P0, jnp.asarray(t0, P0.dtype), jnp.zeros(n_kinds, jnp.int32))
+    return FilterCarry(x0, P0, jnp.asarray(t0, P0.dtype), jnp.zeros(n_kinds, jnp.int32))
 
 
-def step(filt, system: System, carry, event: Events, batch_axis=None):
+def step(filt, system: System, carry: FilterCarry, event: Events, batch_axis=None):
     """Advance by one event: predict to ``event.t``, update with its model (masked if invalid).
 
-    Re-acquisition: a model with ``reset_after > 0`` whose last ``reset_after`` valid measurements
-    were all refused by the gate (typically after a long gap, when the prediction has drifted off)
-    re-seeds the state from the measurement with ``model.reinitialize(space, x, P, z)`` and updates
-    without the gate. The re-seed is computed only when some filter needs it (a ``cond``): under
-    ``vmap`` pass the vmapped axis' name as ``batch_axis``, so that the condition is "any job of the
-    batch" (a batched ``cond`` would compute it at every event). Returns the new carry and the
-    per-event outputs ``(x_pred, P_pred, x, P, log_likelihood, nis, accepted, rejected)``.
+    Re-acquisition: a model that is :class:`models.measurements.AbstractReacquiring` with
+    ``reset_after > 0``, whose last ``reset_after`` valid measurements were all refused by the gate
+    (typically after a long gap, when the prediction has drifted off), re-seeds the state from the
+    measurement with ``model.reinitialize(space, x, P, z)`` and updates without the gate. The
+    re-seed is computed only when some filter needs it (a ``cond``): under ``vmap`` pass the vmapped
+    axis' name as ``batch_axis``, so that the condition is "any job of the batch" (a batched
+    ``cond`` would compute it at every event). Returns the new :class:`FilterCarry` and the event's
+    :class:`StepOutput`.
     """
-    x, P, t_prev, streak = carry
-    dt = jnp.maximum(event.t - t_prev, 0.0)
+    x, P, streak = carry.mean, carry.covariance, carry.streak
+    dt = jnp.maximum(event.t - carry.time, 0.0)
     x_pred, P_pred = filt.predict(system, x, P, dt)
     x_pred = system.space.constrain(x_pred)  # a prediction may run past a limit too
 
     def branch(k):
         model = system.measurements[k]
-        reset_after = getattr(model, "reset_after", 0)
+        reset_after = model.reset_after if isinstance(model, AbstractReacquiring) else 0
 
         def run(args):
             xp, Pp, z, valid, streak = args
@@ -315,12 +414,12 @@ def step(filt, system: System, carry, event: Events, batch_axis=None):
                     return xr, jnp.where(do_reset, Pr, Pp)
 
                 xp, Pp = jax.lax.cond(needed, reseed, lambda xp, Pp: (xp, Pp), xp, Pp)
-            x_new, P_new, y, S, ok = filt.update(system, model, xp, Pp, z[k])
-            ll, nis = _gaussian_loglik(y, S)
-            nis = jnp.where(ok, nis, jnp.inf)
-            accept = valid & ok & ((nis <= model.gate) | do_reset)
-            x_out = jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), x_new, xp)
-            P_out = jnp.where(accept, P_new, Pp)
+            up = filt.update(system, model, xp, Pp, z[k])
+            ll, nis = _gaussian_loglik(up.innovation, up.innovation_covariance)
+            nis = jnp.where(up.ok, nis, jnp.inf)
+            accept = valid & up.ok & ((nis <= model.gate) | do_reset)
+            x_out = jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), up.mean, xp)
+            P_out = jnp.where(accept, up.covariance, Pp)
             streak = streak.at[k].set(jnp.where(valid, jnp.where(accept, 0, streak[k] + 1), streak[k]))
             ll = jnp.where(accept, ll, 0.0)
             return x_out, P_out, ll, jnp.where(valid, nis, jnp.nan), accept, valid & ~accept, streak
@@ -334,7 +433,22 @@ def step(filt, system: System, carry, event: Events, batch_axis=None):
     else:
         out = jax.lax.switch(event.kind, branches, args)
     x_new, P_new, ll, nis, accept, reject, streak = out
-    return (x_new, P_new, event.t, streak), (x_pred, P_pred, x_new, P_new, ll, nis, accept, reject)
+    new = FilterCarry(x_new, P_new, event.t, streak)
+    return new, StepOutput(x_pred, P_pred, x_new, P_new, ll, nis, accept, reject)
+
+
+def scan_outputs(outputs: StepOutput, keep_predicted: bool = True) -> FilterResult:
+    """A :class:`FilterResult` from the stacked per-event outputs (event axis first)."""
+    return FilterResult(
+        outputs.filtered_mean,
+        outputs.filtered_covariance,
+        outputs.predicted_mean if keep_predicted else None,
+        outputs.predicted_covariance if keep_predicted else None,
+        jnp.sum(outputs.log_likelihood, axis=0),
+        outputs.nis,
+        outputs.accepted,
+        outputs.rejected,
+    )
 
 
 @eqx.filter_jit
@@ -348,9 +462,11 @@ def run_filter(
     :func:`step`)."""
 
     def body(carry, event):
-        carry, (xp, Pp, *rest) = step(filt, system, carry, event, batch_axis)
-        return carry, ((xp, Pp) if keep_predicted else (None, None), *rest)
+        carry, out = step(filt, system, carry, event, batch_axis)
+        if not keep_predicted:
+            out = dataclasses.replace(out, predicted_mean=None, predicted_covariance=None)
+        return carry, out
 
     carry0 = init(x0, P0, t0, len(system.measurements))
-    _, ((xp, Pp), xf, Pf, ll, nis, acc, rej) = jax.lax.scan(body, carry0, events)
-    return FilterResult(xf, Pf, xp, Pp, jnp.sum(ll), nis, acc, rej)
+    _, outputs = jax.lax.scan(body, carry0, events)
+    return scan_outputs(outputs, keep_predicted)

@@ -2,22 +2,37 @@
 
 ``jax.vmap`` puts the batch axis first. For the filters' tiny arrays (3x3 rotations, 9x9
 covariances) that leaves a minor dimension of 3 or 9, and XLA:CPU's loops over such arrays barely
-vectorise: an elementwise op on ``f32[128, 9, 9]`` takes 6x as long as on ``f32[9, 9, 128]``, and
-batched dots become a loop of tiny matrix products. :func:`vmap_last` runs the same per-job function
-with the batch axis as the minor (last) axis of every batched array, so that every op runs along
-the batch: it traces the function once for one job and evaluates its jaxpr with batch-last rules
-(dot products become broadcast multiplies and sums, which XLA fuses with their neighbours).
+vectorise (the README gives the measured cost of an elementwise op on ``f32[128, 9, 9]`` against
+``f32[9, 9, 128]``), and batched dots become a loop of tiny matrix products. :func:`vmap_last` runs
+the same per-job function with the batch axis as the minor (last) axis of every batched array, so
+that every op runs along the batch: it traces the function once for one job and evaluates its
+jaxpr with batch-last rules (dot products become broadcast multiplies and sums, which XLA fuses
+with their neighbours).
 
 The maths is the traced function's; only the batching differs. Primitives without a rule here run
 through ``jax.vmap``'s own rule (moved to the front and back), so every program gives ``jax.vmap``'s
 results; tests compare the two.
 
-Forward evaluation only: custom JVP/VJP rules inside the function are inlined as their primal
-computation, so differentiate with ``jax.vmap`` instead (``estimator.tune`` does).
+Derivatives: the interpreter evaluates custom JVP/VJP rules inside the function as their primal
+computation, so its own derivative would silently drop them. The mapped function therefore carries
+a custom JVP that is ``jax.vmap``'s (the same per-job function, batch axis last): forward and reverse
+mode through :func:`vmap_last` give ``jax.vmap``'s derivatives, custom rules included.
+
+The interpreter reads jaxprs (``jax.extend.core``) and primitive parameter names, which change
+between JAX releases: it declares the JAX versions it is tested on (:data:`TESTED_JAX`); under any
+other version :func:`vmap_last` warns once and runs ``jax.vmap`` instead. :func:`fallback_counts`
+tells how many equations of a function have no batch-last rule here (they run through
+``jax.vmap``'s rule, moved to the front and back; correct, but slower).
+
+Two batching objects choose between them: :class:`LanesBatching` (this interpreter) and
+:class:`VmapBatching` (``jax.vmap`` with the batch axis last).
 """
 
 from __future__ import annotations
 
+import abc
+import collections
+import warnings
 from collections.abc import Callable, Sequence
 
 import equinox as eqx
@@ -27,7 +42,43 @@ import numpy as np
 from jax import lax
 from jax.extend import core as jcore
 
-__all__ = ["vmap_last", "to_last", "from_last"]
+__all__ = [
+    "vmap_last",
+    "to_last",
+    "from_last",
+    "fallback_counts",
+    "TESTED_JAX",
+    "AbstractBatching",
+    "LanesBatching",
+    "VmapBatching",
+]
+
+# (major, minor) releases of JAX the interpreter is tested on (the test suite compares every rule
+# with jax.vmap); pyproject.toml keeps jax below the next untested minor.
+TESTED_JAX = ((0, 10),)
+
+
+def _jax_minor() -> tuple[int, int]:
+    parts = jax.__version__.split(".")
+    return int(parts[0]), int("".join(c for c in parts[1] if c.isdigit()) or 0)
+
+
+_warned: list[bool] = []
+
+
+def interpreter_supported() -> bool:
+    """Whether this JAX is one the interpreter is tested on (warns once when it is not)."""
+    if _jax_minor() in TESTED_JAX:
+        return True
+    if not _warned:
+        _warned.append(True)
+        warnings.warn(
+            f"estimator.lanes: jax {jax.__version__} is not among the tested versions "
+            f"{', '.join('.'.join(map(str, v)) for v in TESTED_JAX)}; batching with jax.vmap instead",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    return False
 
 
 def to_last(tree):
@@ -48,36 +99,74 @@ def vmap_last(fun: Callable, size: int, in_batched=True, axis_name: str | None =
     argument, or one bool for all) saying which array leaves carry the batch axis; the others are
     shared by all jobs. Non-array leaves are static. Every output leaf is batched. ``axis_name``
     names the batch axis for collectives inside ``fun`` (``lax.psum`` over it sums over the jobs),
-    as in ``jax.vmap``."""
+    as in ``jax.vmap``. Differentiable: its JVP is ``jax.vmap``'s (see the module docstring)."""
 
     def mapped(*args):
-        all_leaves, tree = jax.tree_util.tree_flatten(args)
-        all_flags = tree.flatten_up_to(_flags(in_batched, args))
-        dyn = [k for k, a in enumerate(all_leaves) if eqx.is_array(a)]
-        leaves = [all_leaves[k] for k in dyn]
-        flag_leaves = [bool(all_flags[k]) for k in dyn]
-        for a, f in zip(leaves, flag_leaves, strict=True):
-            if f and (a.ndim == 0 or a.shape[-1] != size):
-                raise ValueError(f"vmap_last: a batched input of shape {a.shape} lacks a last axis of {size}")
-        avals = [
-            jax.ShapeDtypeStruct(a.shape[:-1] if f else a.shape, a.dtype)
-            for a, f in zip(leaves, flag_leaves, strict=True)
-        ]
-
-        def per_job(*flat):
-            full = list(all_leaves)
-            for k, v in zip(dyn, flat, strict=True):
-                full[k] = v
-            return fun(*jax.tree_util.tree_unflatten(tree, full))
-
-        env = [(axis_name, size)] if axis_name is not None else []
-        closed, out_shape = jax.make_jaxpr(per_job, axis_env=env, return_shape=True)(*avals)
-        interp = _Interpreter(size, axis_name)
-        outs = interp.run(closed, list(zip(leaves, flag_leaves, strict=True)))
-        outs = [interp.batched(v, b) for v, b in outs]
-        return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(out_shape), outs)
+        return _mapped(fun, size, in_batched, axis_name, args, interpreter_supported())
 
     return mapped
+
+
+def _vmap_reference(per_job, flags, size, axis_name):
+    """``jax.vmap`` of ``per_job`` over flat leaves whose batched ones have the batch axis last."""
+    return jax.vmap(
+        per_job,
+        in_axes=tuple(-1 if f else None for f in flags),
+        out_axes=-1,
+        axis_size=size,
+        axis_name=axis_name,
+    )
+
+
+def _mapped(fun, size, in_batched, axis_name, args, use_interpreter, counter=None):
+    all_leaves, tree = jax.tree_util.tree_flatten(args)
+    all_flags = tree.flatten_up_to(_flags(in_batched, args))
+    dyn = [k for k, a in enumerate(all_leaves) if eqx.is_array(a)]
+    leaves = [all_leaves[k] for k in dyn]
+    flag_leaves = [bool(all_flags[k]) for k in dyn]
+    for a, f in zip(leaves, flag_leaves, strict=True):
+        if f and (a.ndim == 0 or a.shape[-1] != size):
+            raise ValueError(f"vmap_last: a batched input of shape {a.shape} lacks a last axis of {size}")
+    avals = [
+        jax.ShapeDtypeStruct(a.shape[:-1] if f else a.shape, a.dtype)
+        for a, f in zip(leaves, flag_leaves, strict=True)
+    ]
+
+    def per_job(*flat):
+        full = list(all_leaves)
+        for k, v in zip(dyn, flat, strict=True):
+            full[k] = v
+        return fun(*jax.tree_util.tree_unflatten(tree, full))
+
+    reference = _vmap_reference(per_job, flag_leaves, size, axis_name)
+    if not use_interpreter:
+        return reference(*leaves)
+    env = [(axis_name, size)] if axis_name is not None else []
+    closed, out_shape = jax.make_jaxpr(per_job, axis_env=env, return_shape=True)(*avals)
+    out_tree = jax.tree_util.tree_structure(out_shape)
+
+    @jax.custom_jvp
+    def run(*flat):
+        interp = _Interpreter(size, axis_name, counter)
+        outs = interp.run(closed, list(zip(flat, flag_leaves, strict=True)))
+        return [interp.batched(v, b) for v, b in outs]
+
+    @run.defjvp
+    def run_jvp(primals, tangents):  # jax.vmap's derivative: custom rules inside are kept
+        flat_ref = lambda *flat: jax.tree_util.tree_leaves(reference(*flat))  # noqa: E731
+        return jax.jvp(flat_ref, primals, tangents)
+
+    return jax.tree_util.tree_unflatten(out_tree, run(*leaves))
+
+
+def fallback_counts(
+    fun: Callable, size: int, in_batched, axis_name: str | None, *args
+) -> collections.Counter:
+    """How many equations of ``fun`` (as :func:`vmap_last` would run it on ``args``) have no
+    batch-last rule and go through ``jax.vmap``'s rule instead, by primitive name."""
+    counter: collections.Counter = collections.Counter()
+    jax.eval_shape(lambda *a: _mapped(fun, size, in_batched, axis_name, a, True, counter), *args)
+    return counter
 
 
 def _flags(in_batched, args):
@@ -95,7 +184,7 @@ def _merge(prefix, tree):
 
 
 _ELEMENTWISE = frozenset(
-    """abs acos acosh add and asin asinh atan atan2 atanh cbrt ceil clamp conj convert_element_type
+    """abs acos acosh add add_any and asin asinh atan atan2 atanh cbrt ceil clamp conj convert_element_type
     copy copy_p cos cosh digamma div eq erf erf_inv erfc exp exp2 expm1 floor ge gt imag integer_pow
     is_finite le lgamma log log1p logistic lt max min mul ne neg nextafter not or population_count
     pow real reduce_precision rem round rsqrt select_n shift_left shift_right_arithmetic
@@ -110,9 +199,10 @@ _SAME_PARAMS = frozenset(
 
 
 class _Interpreter:
-    def __init__(self, size: int, axis_name):
+    def __init__(self, size: int, axis_name, counter: collections.Counter | None = None):
         self.size = size
         self.axis_name = axis_name
+        self.counter = counter
 
     # values: (array, batched); a batched array has the batch axis last
 
@@ -175,6 +265,8 @@ class _Interpreter:
 
     def _fallback(self, prim, ins, params):
         """``jax.vmap``'s own rule for this primitive, batch axis moved to the front and back."""
+        if self.counter is not None:
+            self.counter[prim.name] += 1
         vals = [v for v, _ in ins]
         axes = tuple(-1 if b else None for _, b in ins)
         fn = jax.vmap(
@@ -443,3 +535,29 @@ def _has_subjaxpr(params) -> bool:
         isinstance(p, tuple) and p and isinstance(p[0], jcore.ClosedJaxpr | jcore.Jaxpr)
         for p in params.values()
     )
+
+
+class AbstractBatching(eqx.Module):
+    """How a per-job function is mapped over jobs whose axis is the *last* of every batched leaf."""
+
+    @abc.abstractmethod
+    def map_last(self, fun: Callable, size: int, in_batched, axis_name: str | None = None) -> Callable:
+        """``fun`` mapped over a last batch axis of ``size`` (see :func:`vmap_last` for the arguments)."""
+
+
+class LanesBatching(AbstractBatching):
+    """The batch-last interpreter (:func:`vmap_last`): every op runs along the jobs; the fastest on
+    CPU for the filters' small arrays (``armtrack bench --what many``)."""
+
+    def map_last(self, fun, size, in_batched, axis_name=None):
+        return vmap_last(fun, size, in_batched, axis_name)
+
+
+class VmapBatching(AbstractBatching):
+    """``jax.vmap`` with the batch axis last (XLA's own batching rules)."""
+
+    def map_last(self, fun, size, in_batched, axis_name=None):
+        def mapped(*args):
+            return _mapped(fun, size, in_batched, axis_name, args, False)
+
+        return mapped

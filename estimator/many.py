@@ -20,12 +20,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sensors.session import Session
+from sensors.session import Session, Table
 
-from .filters import ArmFilterMode, RTSMode, arm_system, camera_frame_result, initial_state, session_events
+from .filters import ArmFilterMode, arm_system, camera_frame_result, initial_state, session_events
 from .inputs import FusionInputs, prepare
-from .kalman import Events, FilterResult, init, run_filter, step
-from .lanes import from_last, to_last, vmap_last
+from .kalman import Events, FilterCarry, FilterResult, init, run_filter, scan_outputs, step
+from .lanes import AbstractBatching, LanesBatching, from_last, to_last
 from .metrics import compute_metrics
 from .modes import FusionMode, ModeParameterError, get_mode
 from .replay import Replay
@@ -35,10 +35,13 @@ __all__ = [
     "replay_many",
     "parameter_grid",
     "stack_jobs",
+    "stack_systems",
     "shared_schedule",
     "vmapped_filter",
     "split_run",
     "cpu_workers",
+    "sweep_rows",
+    "sweep_table",
 ]
 
 
@@ -93,17 +96,20 @@ def vmapped_filter(
     t0,
     shared_kind: bool = False,
     keep_predicted: bool = True,
-    lanes: bool = False,
+    batching: AbstractBatching | None = None,
 ):
     """``run_filter`` over stacked jobs (leading job axis in and out).
 
     With ``shared_kind`` (see :func:`shared_schedule`) the kind sequence stays unbatched, so each
     step runs its own measurement update only: under vmap a ``switch`` on a batched index computes
-    every branch. ``lanes=True`` runs the same filter step with the job axis as the minor axis of
-    every array (:func:`estimator.lanes.vmap_last`): the same results, 1.4-1.6x faster for 128-job
-    slices on a 2-core CPU (``armtrack bench``); forward only (differentiate the ``jax.vmap`` one)."""
-    if lanes:
-        return _lanes_filter(filt, systems, events, x0, P0, t0, shared_kind, keep_predicted)
+    every branch. ``batching`` (an :class:`estimator.lanes.AbstractBatching`) runs the same filter
+    step with the job axis as the minor axis of every array (``LanesBatching()``: the batch-last
+    interpreter, the fastest on CPU, see ``armtrack bench --what many``); None: ``jax.vmap`` with the
+    job axis first. All give the same results and derivatives."""
+    if batching is not None:
+        return _lanes_filter(
+            filt, systems, events, x0, P0, t0, shared_kind, keep_predicted, batching=batching
+        )
     event_axes = 0
     if shared_kind:
         events = Events(events.t, events.kind[0], events.z, events.valid)
@@ -116,7 +122,7 @@ def vmapped_filter(
 
 
 def _lanes_filter(
-    filt, systems, events, x0, P0, t0, shared_kind, keep_predicted, job_last=False
+    filt, systems, events, x0, P0, t0, shared_kind, keep_predicted, job_last=False, batching=None
 ) -> FilterResult:
     """:func:`vmapped_filter` as a scan over events of one batch-last step (job axis minor). With
     ``job_last`` the results keep that layout (``[event, ..., job]``; log-likelihood ``[job]``),
@@ -125,9 +131,13 @@ def _lanes_filter(
     kind = events.kind[0] if shared_kind else to_last(events.kind)
     # [job, event, ...] -> [event, ..., job]: the scan runs over events, every array has the job last
     ev = Events(to_last(events.t), kind, to_last(events.z), to_last(events.valid))
-    _, _, t, streak = init(x0, P0, t0, len(systems.measurements))  # the carry's types
-    carry = (to_last(x0), to_last(jnp.asarray(P0)), t, jnp.zeros((*streak.shape, size), streak.dtype))
-    one_step = vmap_last(
+    types = init(x0, P0, t0, len(systems.measurements))  # the carry's types
+    streak = types.streak
+    carry = FilterCarry(
+        to_last(x0), to_last(jnp.asarray(P0)), types.time, jnp.zeros((*streak.shape, size), streak.dtype)
+    )
+    batching = LanesBatching() if batching is None else batching
+    one_step = batching.map_last(
         lambda s, c, e: step(filt, s, c, e, _JOBS),
         size,
         (True, True, Events(True, not shared_kind, True, True)),
@@ -136,12 +146,13 @@ def _lanes_filter(
     sys_last = to_last(systems)
 
     def body(carry, e):
-        carry, (xp, Pp, *rest) = one_step(sys_last, carry, e)
-        return carry, ((xp, Pp) if keep_predicted else (None, None), *rest)
+        carry, out = one_step(sys_last, carry, e)
+        if not keep_predicted:
+            out = dataclasses.replace(out, predicted_mean=None, predicted_covariance=None)
+        return carry, out
 
-    _, out = jax.lax.scan(body, carry, ev)
-    ((xp, Pp), xf, Pf, ll, nis, acc, rej) = out
-    res = FilterResult(xf, Pf, xp, Pp, jnp.sum(ll, axis=0), nis, acc, rej)
+    _, outputs = jax.lax.scan(body, carry, ev)
+    res = scan_outputs(outputs, keep_predicted)
     return res if job_last else from_last(res)
 
 
@@ -170,8 +181,8 @@ def cpu_workers() -> int:
 def split_run(fn, args, workers: int | None = None, extra: Parts | None = None, out_axis: int = 0) -> Parts:
     """``fn(*args)`` for a vmapped ``fn`` whose array leaves all lead with the job axis, run as
     ``workers`` equal slices in threads; the outputs stay per slice (:class:`Parts`). XLA:CPU runs
-    one small-op vmapped scan on about one core; slices in threads use them all (measured 1.5-2.1x on
-    2 cores for 256 jobs). The last job is repeated to make the slices equal, so that one
+    one small-op vmapped scan on about one core; slices in threads use them all (README: batched
+    replays). The last job is repeated to make the slices equal, so that one
     compilation serves them all. With ``extra`` (the :class:`Parts` of an earlier call on the same
     jobs), slice k gets extra's part k as a last argument. ``out_axis``: where ``fn``'s outputs hold
     the job axis (0, or -1 for job-last outputs, as :func:`replay_many`'s vectorised filter gives)."""
@@ -230,6 +241,16 @@ class Parts:
         return jax.tree_util.tree_map(join, *self.parts)
 
 
+def stack_systems(systems, dtype):
+    """Per-job systems stacked along a leading job axis, floating leaves in ``dtype``: the models'
+    Python-float settings would stack as float64 under jax_enable_x64 (a single run sees them as
+    weakly typed scalars)."""
+    return jax.tree_util.tree_map(
+        lambda a: a.astype(dtype) if eqx.is_array(a) and jnp.issubdtype(a.dtype, jnp.floating) else a,
+        _stack(systems),
+    )
+
+
 def stack_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
     """Per-job systems, events and initial states, padded to one length and stacked for vmap.
 
@@ -245,14 +266,7 @@ def stack_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
     n = max(e.t.shape[0] for e in events)
     ev = _stack([_pad_events(e, n) for e in events])
     x0, P0, t0 = (_stack([s[k] for s in starts]) for k in range(3))
-    # the models' Python-float settings stack as float64 under jax_enable_x64: keep the sessions'
-    # precision (a single run sees them as weakly typed scalars)
-    dtype = jobs[0][0].imu_R.dtype
-    stacked = jax.tree_util.tree_map(
-        lambda a: a.astype(dtype) if eqx.is_array(a) and jnp.issubdtype(a.dtype, jnp.floating) else a,
-        _stack(systems),
-    )
-    return systems, cam_idx, stacked, ev, x0, P0, t0
+    return systems, cam_idx, stack_systems(systems, jobs[0][0].imu_R.dtype), ev, x0, P0, t0
 
 
 def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
@@ -260,7 +274,7 @@ def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
     filt = jobs[0][1].filter_algorithm()
     systems, cam_idx, sys, ev, x0, P0, t0 = stack_jobs(jobs)
     shared = shared_schedule(ev)
-    smoothed = isinstance(jobs[0][1], RTSMode)
+    smoothed = jobs[0][1].smoothed
     res = split_run(lambda *a: _filter_many(filt, *a, shared, smoothed), (sys, ev, x0, P0, t0), out_axis=-1)
     if smoothed:
         sm = split_run(lambda *a: _smooth_many(filt, *a), (sys, ev), extra=res)
@@ -272,7 +286,7 @@ def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
             means, covs = s_b.smoothed_means, s_b.smoothed_covariances
         else:
             means, covs = r.filtered_means, r.filtered_covariances
-        out.append(camera_frame_result(system, means, covs, ci, inputs.cam_t, mode._diagnostics(r, ci)))
+        out.append(camera_frame_result(inputs, system, means, covs, ci, mode.diagnostics(r, ci)))
     return out
 
 
@@ -293,10 +307,7 @@ def replay_many(
     """
     mode = get_mode(mode) if isinstance(mode, str) else mode
     settings = [dict(p) for p in params] if params else [{}]
-    try:
-        modes = [dataclasses.replace(mode, **p) for p in settings]
-    except TypeError as exc:
-        raise ModeParameterError(f"mode {mode.name!r}: {exc}") from None
+    modes = [mode.with_params(**p) for p in settings]
     inputs = [prepare(s, dtype) for s in sessions]
     jobs = [(i, j) for i in range(len(sessions)) for j in range(len(modes))]
     results: dict[tuple[int, int], Replay] = {}
@@ -321,3 +332,29 @@ def replay_many(
         if progress is not None:
             progress(min(start + step, len(jobs)), len(jobs))
     return [[results[i, j] for j in range(len(modes))] for i in range(len(sessions))]
+
+
+def sweep_rows(names: Sequence[str], results: list[list[Replay]]) -> list[dict]:
+    """One row per session and setting of :func:`replay_many`'s results: the session's name, the
+    setting's values, elbow/wrist mean, p95 and max errors (cm; None without truth), frames,
+    camera frames rejected and the log-likelihood (filter modes)."""
+    rows = []
+    for name, per_setting in zip(names, results, strict=True):
+        for rep in per_setting:
+            m = rep.metrics
+            row = {"session": name, **m["params"]}
+            for joint in ("elbow", "wrist"):
+                for key in ("mean_cm", "p95_cm", "max_cm"):
+                    row[f"{joint}_{key}"] = m.get(joint, {}).get(key)
+            row["frames"] = m["frames"]
+            row["camera_rejected"] = m.get("camera_rejected")
+            row["log_likelihood"] = m.get("log_likelihood")
+            rows.append(row)
+    return rows
+
+
+def sweep_table(rows: list[dict]) -> Table:
+    """:func:`sweep_rows` as a table (``session`` text, the rest numbers, NaN for None)."""
+    columns = list(rows[0])
+    numeric = {c: np.array([np.nan if r[c] is None else float(r[c]) for r in rows]) for c in columns[1:]}
+    return Table(numeric, {"session": [r["session"] for r in rows]}, columns)

@@ -3,19 +3,30 @@
 A mode is a frozen dataclass with a ``name``, whether it is ``probabilistic`` (it then fills the
 ``*_std`` columns), and ``run(inputs) -> FusionResult``. Registering a new mode makes it available
 to ``armtrack replay --mode`` and to ``armtrack demo`` without touching the CLI.
+
+A mode holds model objects (a process model, measurement models with their noise objects, a
+sigma-point scheme). Its user-facing settings, in the units people type (``imu_noise_deg``,
+``pixel_noise_px``, ...), are one table, ``PARAMETERS``: name -> :class:`Parameter`, a path into
+the mode's objects with the unit conversion. That one table serves ``get_mode(name, **params)``,
+``--param``/``--params``, ``armtrack sweep`` and ``armtrack tune``.
 """
 
 from __future__ import annotations
 
 import abc
 import dataclasses
-from typing import ClassVar
+from collections.abc import Callable, Mapping
+from typing import Any, ClassVar
+
+import equinox as eqx
 
 from .inputs import FusionInputs
 from .results import FusionResult
 
 __all__ = [
     "FusionMode",
+    "Parameter",
+    "field_parameters",
     "register_mode",
     "get_mode",
     "available_modes",
@@ -35,15 +46,81 @@ class ModeParameterError(ValueError):
     """A parameter the mode does not have, or a value it refuses."""
 
 
+def _identity(v, mode=None):
+    return v
+
+
+@dataclasses.dataclass(frozen=True)
+class Parameter:
+    """One user-facing setting of a mode: ``field`` of the mode and, inside that object, the leaf
+    ``where`` picks (``equinox.tree_at`` style; None: the field itself). ``to_model(value, mode)``
+    converts the user's value (e.g. degrees to radians, a name to a model object); ``from_model``
+    converts back. ``set`` raises :class:`ModeParameterError` on a value the mode refuses."""
+
+    field: str
+    where: Callable[[Any], Any] | None = None
+    to_model: Callable[[Any, Any], Any] = _identity
+    from_model: Callable[[Any], Any] = _identity
+    doc: str = ""
+
+    def get(self, mode):
+        obj = getattr(mode, self.field)
+        return self.from_model(obj if self.where is None else self.where(obj))
+
+    def set(self, mode, value):
+        value = self.to_model(value, mode)
+        obj = getattr(mode, self.field)
+        if self.where is not None:
+            try:
+                obj = eqx.tree_at(self.where, obj, value, is_leaf=lambda v: v is None)
+            except (AttributeError, TypeError, ValueError) as exc:
+                raise ModeParameterError(f"{exc}") from None
+        else:
+            obj = value
+        return dataclasses.replace(mode, **{self.field: obj})
+
+
+def field_parameters(cls) -> dict[str, Parameter]:
+    """One :class:`Parameter` per dataclass field of ``cls`` (for modes whose fields are plain
+    settings)."""
+    return {f.name: Parameter(f.name) for f in dataclasses.fields(cls)}
+
+
 class FusionMode(abc.ABC):
-    """Abstract fusion mode."""
+    """Abstract fusion mode; concrete modes are frozen dataclasses with a ``PARAMETERS`` table."""
 
     name: ClassVar[str]
     probabilistic: ClassVar[bool] = False
+    PARAMETERS: ClassVar[Mapping[str, Parameter]]
 
     @abc.abstractmethod
     def run(self, inputs: FusionInputs) -> FusionResult:
         """Fuse a prepared session; estimates at the camera frame times."""
+
+    def with_params(self, **params) -> FusionMode:
+        """A copy with the given user-facing settings (names of ``PARAMETERS``), applied in the
+        table's order (so that e.g. ``camera_model`` is set before ``epsilon``)."""
+        table = type(self).PARAMETERS
+        unknown = sorted(set(params) - set(table))
+        if unknown:
+            raise ModeParameterError(
+                f"mode {self.name!r} has no parameter {', '.join(map(repr, unknown))}; "
+                f"it takes: {', '.join(sorted(table)) or 'none'}"
+            )
+        mode = self
+        for key, param in table.items():
+            if key in params:
+                try:
+                    mode = param.set(mode, params[key])
+                except ModeParameterError as exc:
+                    raise ModeParameterError(f"mode {self.name!r}, {key}: {exc}") from None
+                except (TypeError, ValueError) as exc:
+                    raise ModeParameterError(f"mode {self.name!r}: {exc}") from None
+        return mode
+
+    def parameter_values(self) -> dict:
+        """The user-facing settings and their values (``PARAMETERS`` order)."""
+        return {key: p.get(self) for key, p in type(self).PARAMETERS.items()}
 
 
 def register_mode(cls: type[FusionMode]) -> type[FusionMode]:
@@ -65,14 +142,8 @@ def get_mode(name: str, **params) -> FusionMode:
         cls = _REGISTRY[name]
     except KeyError:
         raise UnknownModeError(f"unknown mode {name!r}; available: {', '.join(available_modes())}") from None
-    known = {f.name for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else set()
-    unknown = sorted(set(params) - known)
-    if unknown:
-        raise ModeParameterError(
-            f"mode {name!r} has no parameter {', '.join(map(repr, unknown))}; "
-            f"it takes: {', '.join(sorted(known)) or 'none'}"
-        )
     try:
-        return cls(**params)
+        mode = cls()
     except (TypeError, ValueError) as exc:
         raise ModeParameterError(f"mode {name!r}: {exc}") from None
+    return mode.with_params(**params)

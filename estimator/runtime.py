@@ -1,4 +1,9 @@
-"""Process-wide XLA settings, applied when ``estimator`` is imported, before JAX's CPU backend starts.
+"""Process-wide XLA settings for applications: :func:`configure_xla` (``estimator.configure``).
+
+Importing the library changes no process-wide state. The ``armtrack`` command calls
+:func:`configure_xla` in its entry point; a program that uses the library should call it once,
+first, before its first JAX computation (XLA reads its flags once, when the backend starts; set
+later, they have no effect and nothing can tell).
 
 Two XLA:CPU defaults are turned off (each only if ``XLA_FLAGS`` does not set it already):
 
@@ -11,10 +16,9 @@ Two XLA:CPU defaults are turned off (each only if ``XLA_FLAGS`` does not set it 
   0.10.2 hands small dots and reductions to YNNPACK, which (a) computes a vmapped 3x3 matrix-vector
   product followed by a sum wrongly under ``jit`` (a public report; reproduced here, and
   ``tests/test_runtime.py`` checks it stays right), and (b) runs the filters' batched 3x3 and 9x9
-  products several times slower than XLA's own kernels (ekf over 128 sessions: 1.7x slower per step).
+  products slower than XLA's own kernels (measured in the README).
 
-``ARMTRACK_KEEP_XLA_FLAGS=1`` leaves ``XLA_FLAGS`` alone. The flags only take effect when no JAX
-computation ran before ``estimator`` was imported (XLA reads its flags once).
+``ARMTRACK_KEEP_XLA_FLAGS=1`` leaves ``XLA_FLAGS`` alone.
 """
 
 from __future__ import annotations
@@ -22,22 +26,33 @@ from __future__ import annotations
 import os
 from importlib import metadata
 
-__all__ = ["EIGEN_FLAG", "YNN_FLAG", "configure_xla", "wanted_flags"]
+__all__ = ["EIGEN_FLAG", "YNN_FLAG", "configure_xla", "wanted_flags", "parse_version"]
 
 EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
 YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
 
 
-def _version(package: str) -> tuple[int, ...]:
-    try:
-        text = metadata.version(package)
-    except metadata.PackageNotFoundError:
-        return ()
+def parse_version(text: str) -> tuple[int, ...]:
+    """``(major, minor, micro)`` of a version string; a piece's leading digits count
+    (``0.10.2.dev20260101`` -> ``(0, 10, 2)``, ``0.10rc1`` -> ``(0, 10)``)."""
     parts = []
     for piece in text.split(".")[:3]:
-        digits = "".join(c for c in piece if c.isdigit())
-        parts.append(int(digits) if digits else 0)
+        digits = ""
+        for c in piece:
+            if not c.isdigit():
+                break
+            digits += c
+        if not digits:
+            break
+        parts.append(int(digits))
     return tuple(parts)
+
+
+def _version(package: str) -> tuple[int, ...]:
+    try:
+        return parse_version(metadata.version(package))
+    except metadata.PackageNotFoundError:
+        return ()
 
 
 def wanted_flags() -> list[str]:
@@ -49,8 +64,9 @@ def wanted_flags() -> list[str]:
 
 
 def configure_xla() -> bool:
-    """Add the :func:`wanted_flags` missing from ``XLA_FLAGS`` if allowed and still in time. True if
-    all of them are in effect (set here or before, with these values)."""
+    """Add the :func:`wanted_flags` missing from ``XLA_FLAGS`` (unless ``ARMTRACK_KEEP_XLA_FLAGS=1``).
+    True if all of them are set, here or before, with these values. Call it before the first JAX
+    computation of the process."""
     flags = os.environ.get("XLA_FLAGS", "")
     given = flags.split()
     names = {f.split("=", 1)[0] for f in given}
@@ -60,12 +76,5 @@ def configure_xla() -> bool:
         return in_effect
     if os.environ.get("ARMTRACK_KEEP_XLA_FLAGS") == "1":
         return False
-    try:
-        from jax._src import xla_bridge
-
-        if xla_bridge.backends_are_initialized():
-            return False
-    except (ImportError, AttributeError):  # a jax without this helper: set them anyway
-        pass
     os.environ["XLA_FLAGS"] = " ".join([*given, *missing])
     return in_effect

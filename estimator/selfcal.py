@@ -6,10 +6,11 @@ pixels. The unknowns are the pose (a rotation increment ``δ`` on the initial gu
 exp(δ)``, and ``t``), one elbow flexion per camera frame (the IMU on the upper arm does not see it;
 bounded parameterisation ``α = lo + (hi - lo) sigmoid(s)`` keeps it inside the flexion limits),
 optionally the forearm length, and optionally a heading drift rate of the IMU (a rotation about the
-shoulder's vertical growing linearly in time). Pixel residuals (``σ = pixel_noise_px``) go through a
-Cauchy loss of scale ``loss_scale`` σ, applied as a residual transformation so that
-Levenberg–Marquardt (optimistix) sees a plain least-squares problem; a few outlier pixels then
-barely pull the solution.
+shoulder's vertical growing linearly in time). The pixels are the fusion modes' own measurement
+model (``models.measurements.WristPixel``) and are weighed by its noise object,
+``Robust(Cauchy(loss_scale), Isotropic(pixel_noise_px))`` applied per pixel axis, as a residual
+transformation so that Levenberg–Marquardt (optimistix) sees a plain least-squares problem; a few
+outlier pixels then barely pull the solution.
 
 What the data cannot tell, and is therefore not estimated:
 
@@ -36,11 +37,13 @@ import optimistix as optx
 from models import so3
 from models.arm import ArmGeometry, wrist_position
 from models.camera import PinholeCamera, project
-from models.robust import robust_sqrt
+from models.measurements import WristPixel
+from models.noise import Cauchy, Isotropic, Robust
+from models.state import arm_space
 
 from .inputs import FusionInputs
 
-__all__ = ["PoseCalibration", "self_calibrate"]
+__all__ = ["PoseCalibration", "self_calibrate", "calibrate_session_pose"]
 
 
 @dataclass
@@ -85,8 +88,7 @@ class _Problem(eqx.Module):
     geometry: ArmGeometry
     K: jax.Array
     dist: jax.Array
-    sigma: jax.Array
-    scale: jax.Array
+    noise: Robust  # of one pixel coordinate
     accel_sigma: jax.Array
     width: int = eqx.field(static=True)
     height: int = eqx.field(static=True)
@@ -103,23 +105,37 @@ class _Problem(eqx.Module):
         rate = y["rate"] if self.with_heading else jnp.zeros((), self.R0.dtype)
         return R, y["t"], fl, rate
 
-    def pixels(self, y):
-        R, t, fl, rate = self.unpack(y)
+    def model(self, y) -> WristPixel:
+        R, t, fl, _ = self.unpack(y)
         cam = PinholeCamera(self.K, self.dist, R, t, self.width, self.height)
         geom = ArmGeometry(
             self.geometry.upper_arm_length, fl, self.geometry.flexion_min, self.geometry.flexion_max
         )
+        return WristPixel(camera=cam, geometry=geom, noise=self.noise)
+
+    def states(self, y):
+        """The arm state at each frame (orientation with the heading drift removed, flexion)."""
+        _, _, _, rate = self.unpack(y)
         z = jnp.zeros_like(self.dt)
         R_corr = so3.exp(jnp.stack([z, z, -rate * self.dt], -1)) @ self.R_imu
-        return project(cam, wrist_position(R_corr, self.W @ self.flexion(y["s"]), geom))
+        return {"orientation": R_corr, "flexion": self.W @ self.flexion(y["s"])}
+
+    def pixels(self, y):
+        model, space = self.model(y), arm_space(None)
+        return jax.vmap(lambda x: model.predict(space, x), in_axes=({"orientation": 0, "flexion": 0},))(
+            self.states(y)
+        )
 
     def __call__(self, y, args):
-        r = (self.pixels(y) - self.uv) / self.sigma
+        model, space = self.model(y), arm_space(None)
+        r = jax.vmap(lambda x, z: model.residual(space, x, z), in_axes=({"orientation": 0, "flexion": 0}, 0))(
+            self.states(y), self.uv
+        )
         # Smooth flexion: a weak white-noise angular acceleration prior on the knots.
         a = self.flexion(y["s"])
         acc = (a[2:] - 2.0 * a[1:-1] + a[:-2]) / self.knot_h**2
-        cauchy = robust_sqrt(r[..., None], self.scale)[..., 0]  # elementwise
-        return cauchy, acc * jnp.sqrt(self.knot_h) / self.accel_sigma
+        robust = jax.vmap(jax.vmap(lambda e: model.noise.sqrt_cost(e[None])[0]))(r)  # per pixel axis
+        return robust, acc * jnp.sqrt(self.knot_h) / self.accel_sigma
 
 
 @eqx.filter_jit
@@ -189,8 +205,7 @@ def self_calibrate(
         inputs.geometry,
         jnp.asarray(cam.K, dtype),
         jnp.asarray(cam.dist, dtype),
-        jnp.asarray(pixel_noise_px, dtype),
-        jnp.asarray(loss_scale, dtype),
+        Robust(Cauchy(jnp.asarray(1e3 * loss_scale, dtype)), Isotropic(jnp.asarray(pixel_noise_px, dtype))),
         jnp.asarray(flexion_accel_rad_s2, dtype),
         cam.width,
         cam.height,
@@ -209,7 +224,7 @@ def self_calibrate(
     # Continuation: a wide loss first (a poor initial pose makes many frames look like outliers),
     # then the flexion re-seeded under the improved pose, then the requested loss.
     for scale in (1e3 * loss_scale, loss_scale):
-        problem = eqx.tree_at(lambda p: p.scale, problem, jnp.asarray(scale, dtype))
+        problem = eqx.tree_at(lambda p: p.noise.loss.threshold, problem, jnp.asarray(scale, dtype))
         frame_alpha = np.asarray(_grid_flexion(problem, y))
         knot_alpha = np.linalg.lstsq(W + 1e-6, frame_alpha, rcond=None)[0]
         u = np.clip((knot_alpha - lo) / (hi - lo), 0.02, 0.98)
@@ -235,3 +250,20 @@ def self_calibrate(
         result="successful" if converged else str(optx.RESULTS[sol.result]),
         steps=steps,
     )
+
+
+def calibrate_session_pose(session, window=None, estimate_forearm: bool = False):
+    """:func:`self_calibrate` on a session (its ``session.json`` pose as the start), and the
+    provenance block for ``session.json`` (method, fit, convergence). A session that cannot be
+    calibrated (too few tracked frames) raises ``SessionError`` naming the session."""
+    from sensors.session import SessionError
+
+    from .inputs import prepare
+
+    try:
+        res = self_calibrate(prepare(session), window=window, estimate_forearm=estimate_forearm)
+    except ValueError as exc:
+        raise SessionError(f"{session.path}: {exc}") from None
+    provenance = {"method": "self-calibration", **res.to_json()}
+    provenance.pop("R"), provenance.pop("t")
+    return res, provenance

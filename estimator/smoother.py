@@ -11,12 +11,10 @@ Pure, a reverse ``lax.scan``; the same models as the filters.
 
 from __future__ import annotations
 
-from typing import Any
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, Float, PyTree
 
 from .kalman import Events, FilterResult, System
 
@@ -24,7 +22,7 @@ __all__ = ["SmootherResult", "rts_smoother"]
 
 
 class SmootherResult(eqx.Module):
-    smoothed_means: Any
+    smoothed_means: PyTree
     smoothed_covariances: Float[Array, "N n n"]
     smoothed_cross_covariances: Float[Array, "N-1 n n"]  # Cov(x_k, x_k+1 | all data)
 

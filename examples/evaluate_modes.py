@@ -10,8 +10,10 @@ import time
 
 import numpy as np
 
-from estimator import available_modes, get_mode, replay
+from estimator import available_modes, configure, get_mode, replay
 from sensors.simulate import EXERCISES, UNMODELLED_ERRORS, simulate
+
+configure()  # the XLA settings armtrack uses, before any JAX computation
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("--seeds", type=int, default=3)

@@ -16,14 +16,17 @@ from pathlib import Path
 
 import numpy as np
 
+from estimator import configure
+from estimator.app.live import live_fusion, run_live
 from estimator.inputs import prepare
-from estimator.live import live_fusion, run_live
 from estimator.modes import get_mode
 from sensors.emulators import XbusEmulator
 from sensors.record import open_imu
 from sensors.session import read_session
 from sensors.simulate import simulate, write_simulation
 from sensors.video import VideoSource
+
+configure()  # the XLA settings armtrack uses, before any JAX computation
 
 out_dir = Path(sys.argv[1]) if len(sys.argv) > 1 else Path(tempfile.mkdtemp(prefix="armtrack-live-"))
 sim = simulate(seconds=5.0, seed=3, exercise="elbow_flexion")

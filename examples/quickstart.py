@@ -7,9 +7,11 @@ import sys
 import tempfile
 from pathlib import Path
 
-from estimator import available_modes, replay
+from estimator import available_modes, configure, replay
 from sensors.session import read_session
 from sensors.simulate import simulate, write_simulation
+
+configure()  # the XLA settings armtrack uses, before any JAX computation
 
 out = Path(sys.argv[1]) if len(sys.argv) > 1 else Path(tempfile.mkdtemp()) / "session"
 

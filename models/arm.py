@@ -26,6 +26,10 @@ __all__ = [
     "forward_kinematics",
     "flexion_from_wrist",
     "arc_distance",
+    "shoulder_of",
+    "elbow_of",
+    "wrist_of",
+    "heading_of",
 ]
 
 DEFAULT_FLEXION_LIMITS_DEG = (0.0, 149.75)
@@ -115,3 +119,31 @@ def arc_distance(
     fl = jnp.asarray(geom.forearm_length, dtype=v.dtype)
     on_arc = fl * jnp.stack([jnp.cos(a), jnp.zeros_like(a), jnp.sin(a)], -1)
     return jnp.linalg.norm(v - on_arc, axis=-1)
+
+
+# --- Kinematics of a named-block state (models.state) -------------------------------------------
+
+
+def shoulder_of(x: dict) -> Float[Array, 3]:
+    """The shoulder joint in S (m): the ``shoulder_position`` block if the state has one, else the
+    origin (the paper's fixed shoulder)."""
+    if "shoulder_position" in x:
+        return x["shoulder_position"]
+    return jnp.zeros(3, x["orientation"].dtype)
+
+
+def elbow_of(x: dict, geom: ArmGeometry) -> Float[Array, 3]:
+    """Elbow in S (m) of a state: shoulder + ``R_SM [UL, 0, 0]``."""
+    return shoulder_of(x) + elbow_position(x["orientation"], geom)
+
+
+def wrist_of(x: dict, geom: ArmGeometry) -> Float[Array, 3]:
+    """Wrist in S (m) of a state."""
+    return shoulder_of(x) + wrist_position(x["orientation"], x["flexion"], geom)
+
+
+def heading_of(x: dict) -> Float[Array, ""]:
+    """The IMU heading bias (rad) if the state has that block, else 0."""
+    if "heading_bias" in x:
+        return x["heading_bias"]
+    return jnp.zeros((), x["orientation"].dtype)

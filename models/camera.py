@@ -25,6 +25,7 @@ __all__ = [
     "pixel_to_normalized",
     "back_project",
     "camera_center",
+    "look_at",
 ]
 
 
@@ -129,3 +130,18 @@ def back_project(
     d_S = d_C @ jnp.asarray(cam.R, dtype=uv.dtype)  # Rᵀ d for row vectors
     d_S = d_S / jnp.linalg.norm(d_S, axis=-1, keepdims=True)
     return camera_center(cam).astype(uv.dtype), d_S
+
+
+def look_at(
+    position: Float[ArrayLike, 3], target: Float[ArrayLike, 3], up: Float[ArrayLike, 3] = (0.0, 0.0, 1.0)
+) -> tuple[Float[Array, "3 3"], Float[Array, 3]]:
+    """Extrinsics ``(R, t)`` of a camera at ``position`` (S, m) looking at ``target``: image x to the
+    right, image y down, optical axis z forward; ``X_C = R X_S + t``."""
+    c, target, up = (jnp.asarray(a, dtype=jnp.result_type(float)) for a in (position, target, up))
+    z = target - c
+    z = z / jnp.linalg.norm(z)
+    x = jnp.cross(z, up)
+    x = x / jnp.linalg.norm(x)
+    y = jnp.cross(z, x)
+    R = jnp.stack([x, y, z])
+    return R, -R @ c

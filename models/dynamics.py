@@ -1,18 +1,38 @@
 """Process models: how the state moves between measurements (any time step, asynchronous).
 
-A process model gives ``predict(space, x, dt)`` (the mean motion) and ``noise(space, dt)`` (the
-covariance Q of the tangent-space error it adds over ``dt`` seconds).
+A process model (:class:`AbstractProcess`) gives ``predict(space, x, dt)`` (the mean motion) and
+``noise(space, dt)`` (the covariance Q of the tangent-space error it adds over ``dt`` seconds),
+addressing the state's blocks by name; :class:`JointProcess` combines models of disjoint blocks.
 """
 
 from __future__ import annotations
 
+import abc
+
 import equinox as eqx
 import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
 
 from . import so3
-from .state import FLEXION, FLEXION_RATE, OMEGA, ArmState, ArmStateSpace, EuclideanSpace
+from .state import (
+    ANGULAR_VELOCITY,
+    FLEXION,
+    FLEXION_RATE,
+    HEADING_BIAS,
+    ORIENTATION,
+    EuclideanSpace,
+    StateSpace,
+)
 
-__all__ = ["ConstantRateArm", "ConstantVelocity", "white_acceleration_block", "damped_rate_block"]
+__all__ = [
+    "AbstractProcess",
+    "ConstantRateArm",
+    "RandomWalk",
+    "JointProcess",
+    "ConstantVelocity",
+    "white_acceleration_block",
+    "damped_rate_block",
+]
 
 
 def white_acceleration_block(q, dt):
@@ -31,51 +51,95 @@ def damped_rate_block(q, tau, dt):
     return F, jnp.array([[q11, q12], [q12, q22]])
 
 
-class ConstantRateArm(eqx.Module):
+class AbstractProcess(eqx.Module):
+    """How the state moves over ``dt`` seconds: the mean motion and the tangent-space noise."""
+
+    @abc.abstractmethod
+    def predict(self, space, x, dt):
+        """The predicted mean after ``dt`` (s); blocks the model does not know are left as they are."""
+
+    @abc.abstractmethod
+    def noise(self, space, dt) -> Float[Array, "n n"]:
+        """The covariance Q of the error added over ``dt``, in ``space``'s tangent layout (zero for
+        blocks the model does not know)."""
+
+
+class ConstantRateArm(AbstractProcess):
     """Constant angular velocity and a decaying flexion rate, driven by white acceleration.
 
     ``R' = R Exp(ω dt)``; the flexion rate relaxes to zero with time constant
     ``flexion_rate_time_constant`` (s), so that a prediction through a long camera gap stays near the
     last seen flexion instead of running to a limit (the IMU observes ω at its own rate, so ω keeps a
     constant-rate model). ``q_rotation`` (rad²/s³ per body axis) and ``q_flexion`` (rad²/s³) are the
-    acceleration spectral densities; ``q_heading`` (rad²/s) lets the heading bias random-walk.
+    acceleration spectral densities; ``q_heading`` (rad²/s) lets the heading bias random-walk (when
+    the state has that block). Blocks: orientation, angular_velocity, flexion, flexion_rate,
+    heading_bias (see ``models.state``).
     """
 
-    q_rotation: float = 5.0
-    q_flexion: float = 10.0
-    q_heading: float = 1e-5
-    flexion_rate_time_constant: float = 0.5
+    q_rotation: Float[ArrayLike, ""] = 5.0
+    q_flexion: Float[ArrayLike, ""] = 10.0
+    q_heading: Float[ArrayLike, ""] = 1e-5
+    flexion_rate_time_constant: Float[ArrayLike, ""] = 0.5
 
-    def predict(self, space: ArmStateSpace, x: ArmState, dt) -> ArmState:
-        omega = x.v[OMEGA]
-        R = so3.boxplus(x.R, omega * dt)
+    def predict(self, space: StateSpace, x: dict, dt) -> dict:
         F, _ = damped_rate_block(1.0, self.flexion_rate_time_constant, dt)
-        a, rate = x.v[FLEXION], x.v[FLEXION_RATE]
-        v = x.v.at[FLEXION].set(a + F[0, 1] * rate).at[FLEXION_RATE].set(F[1, 1] * rate)
-        return ArmState(R, v)
+        out = dict(x)
+        out[ORIENTATION] = so3.boxplus(x[ORIENTATION], x[ANGULAR_VELOCITY] * dt)
+        out[FLEXION] = x[FLEXION] + F[0, 1] * x[FLEXION_RATE]
+        out[FLEXION_RATE] = F[1, 1] * x[FLEXION_RATE]
+        return out
 
-    def noise(self, space: ArmStateSpace, dt):
+    def noise(self, space: StateSpace, dt):
         dtype = jnp.result_type(dt, float)
-        Q = jnp.zeros((space.dim, space.dim), dtype)
-        pairs = [(i, 4 + i, self.q_rotation) for i in range(3)] + [(3, 7, self.q_flexion)]
-        for a, b, q in pairs:
-            blk = white_acceleration_block(jnp.asarray(q, dtype), dt)
-            Q = (
-                Q.at[a, a]
-                .set(blk[0, 0])
-                .at[a, b]
-                .set(blk[0, 1])
-                .at[b, a]
-                .set(blk[1, 0])
-                .at[b, b]
-                .set(blk[1, 1])
-            )
-        if space.heading_bias:
-            Q = Q.at[8, 8].set(self.q_heading * dt)
-        return Q
+        rot = white_acceleration_block(jnp.asarray(self.q_rotation, dtype), dt)
+        flex = white_acceleration_block(jnp.asarray(self.q_flexion, dtype), dt)
+        eye = jnp.eye(3, dtype=dtype)
+        entries = {
+            (ORIENTATION, ORIENTATION): rot[0, 0] * eye,
+            (ORIENTATION, ANGULAR_VELOCITY): rot[0, 1] * eye,
+            (ANGULAR_VELOCITY, ANGULAR_VELOCITY): rot[1, 1] * eye,
+            (FLEXION, FLEXION): flex[0, 0],
+            (FLEXION, FLEXION_RATE): flex[0, 1],
+            (FLEXION_RATE, FLEXION_RATE): flex[1, 1],
+        }
+        if HEADING_BIAS in space:
+            entries[(HEADING_BIAS, HEADING_BIAS)] = jnp.asarray(self.q_heading, dtype) * dt
+        return space.block_matrix(entries, dtype)
 
 
-class ConstantVelocity(eqx.Module):
+class RandomWalk(AbstractProcess):
+    """A Euclidean block that random-walks: mean unchanged, variance ``q dt`` per axis (``q`` in the
+    block's unit² per second; one value for all axes or one per axis)."""
+
+    block: str = eqx.field(static=True)
+    q: Float[ArrayLike, ...] = 1e-4
+
+    def predict(self, space, x, dt):
+        return x
+
+    def noise(self, space: StateSpace, dt):
+        dtype = jnp.result_type(dt, float)
+        d = space.block(self.block).dim
+        q = jnp.broadcast_to(jnp.asarray(self.q, dtype), (d,))
+        return space.block_matrix({(self.block, self.block): jnp.diag(q) * dt}, dtype)
+
+
+class JointProcess(AbstractProcess):
+    """Several process models over disjoint blocks of one state: predictions applied in turn, noises
+    added (e.g. ``JointProcess((ConstantRateArm(), RandomWalk("shoulder_position", 1e-4)))``)."""
+
+    parts: tuple[AbstractProcess, ...]
+
+    def predict(self, space, x, dt):
+        for p in self.parts:
+            x = p.predict(space, x, dt)
+        return x
+
+    def noise(self, space, dt):
+        return sum(p.noise(space, dt) for p in self.parts)
+
+
+class ConstantVelocity(AbstractProcess):
     """Linear constant-velocity model on R^(2k): state ``[p (k), v (k)]``, white acceleration ``q``."""
 
     q: float = 1.0

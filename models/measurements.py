@@ -1,32 +1,41 @@
-"""Measurement models. Each returns the unwhitened residual ``z ⊟ h(x)`` and its noise covariance.
+"""Measurement models: the unwhitened residual ``z ⊟ h(x)``, and a noise object that weighs it.
 
-Interface: ``dim`` (residual size); ``predict(space, x)`` is ``h(x)``; ``difference(z, z_hat)`` is
-``⊟`` on the measurement's own manifold; ``residual(space, x, z) = difference(z, predict(space, x))``;
-``prepare(space, x, P, z) -> (z_eff, R, ok)`` turns the raw measurement into what the residual
-compares against, at the predicted state (identity for most models; the ray-sphere model builds its
-3-D wrist pseudo-measurement here); ``gate`` is the chi-square threshold on the innovation above
-which an update is rejected (``inf``: never). Camera models also give ``reset_after`` and
-``reinitialize`` for re-acquisition (see ``estimator.kalman.step``). The same models serve the EKF,
-the UKF, the smoothers and the batch solver.
+Contract (:class:`AbstractMeasurement`): ``dim`` (residual size); ``predict(space, x)`` is ``h(x)``;
+``difference(z, z_hat)`` is ``⊟`` on the measurement's own manifold; ``residual(space, x, z) =
+difference(z, predict(space, x))``; ``noise`` is the model's noise object (``models.noise``), and
+``prepare(space, x, P, z) -> Prepared(z, noise, ok)`` gives what the residual compares against and
+the noise of that, at a linearisation point ``(x, P)`` (the model's own noise and ``z`` itself for
+most models; the ray-sphere model builds its 3-D wrist pseudo-measurement and propagated covariance
+there). ``gate`` is the chi-square threshold on the innovation above which a filter rejects an
+update (``inf``: never). Consumers (filters, smoothers, the batch solver, the filterpy bridge, tune)
+weigh residuals only through the prepared noise object.
+
+Models that can re-seed a filter from one measurement after a run of rejections (the camera models)
+derive from :class:`AbstractReacquiring` (``reset_after``, ``reinitialize``; see
+``estimator.kalman.step``). The same models serve the EKF, the UKF, the smoothers and the batch solver.
 """
 
-from __future__ import annotations
-
+import abc
 import math
 from typing import ClassVar
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, Bool
 
 from . import so3
-from .arm import arc_distance, flexion_from_wrist
+from .arm import ArmGeometry, arc_distance, elbow_of, flexion_from_wrist, heading_of, shoulder_of, wrist_of
 from .camera import PinholeCamera, back_project, project
 from .geometry import TWO_POINTS, choose_candidate, ray_sphere
-from .state import FLEXION, FLEXION_RATE, ArmState, ArmStateSpace
+from .noise import AbstractNoise, Diagonal, Isotropic
+from .state import FLEXION, FLEXION_RATE, ORIENTATION, StateSpace
 
 __all__ = [
-    "MeasurementModel",
+    "Prepared",
+    "AbstractMeasurement",
+    "AbstractReacquiring",
+    "AbstractCameraMeasurement",
     "reacquire_flexion",
     "ImuOrientation",
     "WristPixel",
@@ -36,45 +45,100 @@ __all__ = [
 ]
 
 
+class Prepared(eqx.Module):
+    """A measurement ready for an update: what the residual compares against, its noise, and
+    whether the model could use it at all (e.g. a ray far off the forearm's sphere)."""
+
+    z: Array
+    noise: AbstractNoise
+    ok: Bool[Array, ""]
+
+
+class AbstractMeasurement(eqx.Module):
+    """A measurement model (see the module docstring)."""
+
+    noise: eqx.AbstractVar[AbstractNoise]
+    gate: eqx.AbstractVar[float]
+    dim: eqx.AbstractVar[int]
+    rotation_valued: eqx.AbstractClassVar[bool]  # measurements are rotation matrices (filterpy bridge)
+
+    @abc.abstractmethod
+    def predict(self, space, x) -> Array:
+        """``h(x)``."""
+
+    @abc.abstractmethod
+    def difference(self, z, z_hat) -> Array:
+        """``z ⊟ z_hat`` on the measurement's manifold (``dim`` entries)."""
+
+    @abc.abstractmethod
+    def prepare(self, space, x, P, z) -> Prepared:
+        """The measurement and its noise at the linearisation point ``(x, P)``."""
+
+    def residual(self, space, x, z) -> Array:
+        """The unwhitened residual ``z ⊟ h(x)``."""
+        return self.difference(z, self.predict(space, x))
+
+
+class AbstractReacquiring(AbstractMeasurement):
+    """A measurement model that can re-seed the state from one measurement: after ``reset_after``
+    consecutive valid measurements were all refused by the gate (0: never)."""
+
+    reset_after: eqx.AbstractVar[int]
+
+    @abc.abstractmethod
+    def reinitialize(self, space, x, P, z):
+        """``(x, P)`` re-seeded from the measurement ``z``."""
+
+
+class AbstractCameraMeasurement(AbstractReacquiring):
+    """A model of the tracked wrist pixel, built before a session's camera and arm are known: the
+    fusion modes hold one and :meth:`bind` it to the session."""
+
+    camera: eqx.AbstractVar[PinholeCamera | None]
+    geometry: eqx.AbstractVar[ArmGeometry | None]
+
+    def bind(self, camera: PinholeCamera, geometry: ArmGeometry, gate: float):
+        """This model for a session's camera and subject, with the given chi-square gate."""
+        return eqx.tree_at(
+            lambda m: (m.camera, m.geometry, m.gate),
+            self,
+            (camera, geometry, gate),
+            is_leaf=lambda v: v is None,
+        )
+
+
+def _euclidean(z, z_hat):
+    return z - z_hat
+
+
 def _rz(angle):
     return so3.exp(jnp.stack([jnp.zeros_like(angle), jnp.zeros_like(angle), angle]))
 
 
-class MeasurementModel(eqx.Module):
-    """Base of the measurement models: the residual from ``predict`` and ``difference``."""
-
-    rotation_valued: ClassVar[bool] = False  # measurements are rotation matrices
-
-    def residual(self, space, x, z):
-        return self.difference(z, self.predict(space, x))
-
-    def difference(self, z, z_hat):
-        return z - z_hat
-
-
-class ImuOrientation(MeasurementModel):
+class ImuOrientation(AbstractMeasurement):
     """The IMU's orientation (3x3, already mapped to S): ``h(x) = Rz(b) R``, residual
-    ``Log(h(x)ᵀ z)`` (rad, 3-D), isotropic noise ``sigma`` (rad)."""
+    ``Log(h(x)ᵀ z)`` (rad, 3-D); default noise 1° on each axis."""
 
     rotation_valued: ClassVar[bool] = True
-    sigma: float = math.radians(1.0)
+    noise: AbstractNoise = Isotropic(math.radians(1.0))
     gate: float = math.inf
     dim: int = eqx.field(static=True, default=3)
 
     def prepare(self, space, x, P, z):
-        return z, jnp.eye(3, dtype=P.dtype) * self.sigma**2, jnp.asarray(True)
+        return Prepared(z, self.noise, jnp.asarray(True))
 
-    def predict(self, space: ArmStateSpace, x: ArmState):
-        return _rz(space.heading(x)) @ x.R
+    def predict(self, space, x):
+        return _rz(heading_of(x)) @ x[ORIENTATION]
 
     def difference(self, z, z_hat):
         return so3.boxminus(z, z_hat)
 
 
 def reacquire_flexion(
-    space: ArmStateSpace,
+    space: StateSpace,
     camera: PinholeCamera,
-    x: ArmState,
+    geom: ArmGeometry,
+    x: dict,
     P,
     uv,
     arc_tolerance: float = 0.05,
@@ -84,65 +148,80 @@ def reacquire_flexion(
     """Re-seed the flexion from one pixel by the paper's geometry: the ray-sphere candidate on the
     flexion arc nearest the predicted wrist (the closest ray point if the ray misses). The flexion
     rate is set to zero; both get fresh, uncorrelated variances (rad², (rad/s)²)."""
-    geom = space.geometry
     origin, d = back_project(camera, uv)
-    rs = ray_sphere(origin, d, space.elbow(x), jnp.asarray(geom.forearm_length, P.dtype))
-    arc_n, arc_f = arc_distance(x.R, rs.near, geom), arc_distance(x.R, rs.far, geom)
+    shoulder = shoulder_of(x)
+    R = x[ORIENTATION]
+    rs = ray_sphere(
+        origin - shoulder, d, elbow_of(x, geom) - shoulder, jnp.asarray(geom.forearm_length, P.dtype)
+    )
+    arc_n, arc_f = arc_distance(R, rs.near, geom), arc_distance(R, rs.far, geom)
     ok_n = (arc_n <= arc_tolerance) & (rs.lam_near > 0)
     ok_f = (arc_f <= arc_tolerance) & (rs.lam_far > 0)
-    w = choose_candidate(space.wrist(x), True, rs.near, rs.far, ok_n, ok_f, arc_n, arc_f)
+    w = choose_candidate(wrist_of(x, geom) - shoulder, True, rs.near, rs.far, ok_n, ok_f, arc_n, arc_f)
     w = jnp.where(rs.count == TWO_POINTS, w, rs.closest)
-    a, _ = flexion_from_wrist(x.R, w, geom)
+    a, _ = flexion_from_wrist(R, w, geom)
     a = jnp.clip(a, geom.flexion_min, geom.flexion_max)
-    v = x.v.at[FLEXION].set(a).at[FLEXION_RATE].set(0.0)
-    i, j = 3 + FLEXION, 3 + FLEXION_RATE  # tangent indices
+    out = dict(x)
+    out[FLEXION] = a
+    out[FLEXION_RATE] = jnp.zeros_like(x[FLEXION_RATE])
+    i, j = space.index(FLEXION).start, space.index(FLEXION_RATE).start
     keep = jnp.ones(P.shape[0], bool).at[i].set(False).at[j].set(False)
     P = P * (keep[:, None] & keep[None, :])
     P = P.at[i, i].set(flexion_sigma**2).at[j, j].set(rate_sigma**2)
-    return ArmState(x.R, v), P
+    return out, P
 
 
-class WristPixel(MeasurementModel):
-    """Tight coupling: the wrist projected through the calibrated, distorted camera (2-D, px)."""
+class WristPixel(AbstractCameraMeasurement):
+    """Tight coupling: the wrist projected through the calibrated, distorted camera (2-D, px);
+    default noise 1.5 px on each axis."""
 
-    camera: PinholeCamera
-    sigma_px: float = 1.5
+    rotation_valued: ClassVar[bool] = False
+    camera: PinholeCamera | None = None
+    geometry: ArmGeometry | None = None
+    noise: AbstractNoise = Isotropic(1.5)
     gate: float = math.inf
     reset_after: int = eqx.field(static=True, default=3)
     dim: int = eqx.field(static=True, default=2)
 
     def prepare(self, space, x, P, z):
-        return z, jnp.eye(2, dtype=P.dtype) * self.sigma_px**2, jnp.asarray(True)
+        return Prepared(z, self.noise, jnp.asarray(True))
 
     def reinitialize(self, space, x, P, z):
-        return reacquire_flexion(space, self.camera, x, P, z)
+        return reacquire_flexion(space, self.camera, self.geometry, x, P, z)
 
-    def predict(self, space: ArmStateSpace, x: ArmState):
-        return project(self.camera, space.wrist(x))
+    def predict(self, space, x):
+        return project(self.camera, wrist_of(x, self.geometry))
+
+    def difference(self, z, z_hat):
+        return _euclidean(z, z_hat)
 
 
-class RaySphereWrist(MeasurementModel):
+class RaySphereWrist(AbstractCameraMeasurement):
     """Loose coupling: the paper's geometry as a 3-D wrist pseudo-measurement (m).
 
-    At the predicted state, the pixel's ray is intersected with the sphere of radius FL about the
-    predicted elbow; of the two candidates the one nearer the predicted wrist in Mahalanobis distance
-    is taken (a near miss within ``epsilon`` gives the closest ray point; a wider miss no update).
-    Its covariance is the pixel noise pushed through the candidate's Jacobian with respect to the
-    pixel: near-tangent rays get the large depth uncertainty they really have (the half-chord in that
-    Jacobian is floored at ``min_half_chord`` so that it stays finite at exact tangency). The
-    candidate's dependence on the predicted elbow is not modelled (loose coupling).
+    At the linearisation point, the pixel's ray is intersected with the sphere of radius FL about
+    the elbow; of the two candidates the one nearer the predicted wrist in Mahalanobis distance is
+    taken (a near miss within ``epsilon`` gives the closest ray point; a wider miss no update). Its
+    noise is the pixel ``noise`` (px) pushed through the candidate's Jacobian with respect to the
+    pixel (``noise.propagate``; a robust pixel noise stays robust): near-tangent rays get the large
+    depth uncertainty they really have (the half-chord in that Jacobian is floored at
+    ``min_half_chord`` so that it stays finite at exact tangency). The candidate's dependence on the
+    elbow is not modelled (loose coupling).
     """
 
-    camera: PinholeCamera
-    sigma_px: float = 1.5
+    rotation_valued: ClassVar[bool] = False
+    camera: PinholeCamera | None = None
+    geometry: ArmGeometry | None = None
+    noise: AbstractNoise = Isotropic(1.5)
     epsilon: float = 0.03
     min_half_chord: float = 0.01
+    covariance_floor: float = 1e-6  # m², added to the propagated covariance (rank 2 otherwise)
     gate: float = math.inf
     reset_after: int = eqx.field(static=True, default=3)
     dim: int = eqx.field(static=True, default=3)
 
     def reinitialize(self, space, x, P, z):
-        return reacquire_flexion(space, self.camera, x, P, z)
+        return reacquire_flexion(space, self.camera, self.geometry, x, P, z)
 
     def _candidates(self, uv, elbow, fl):
         origin, d = back_project(self.camera, uv)
@@ -153,64 +232,72 @@ class RaySphereWrist(MeasurementModel):
         far = origin + (lam_c + h) * d
         return jnp.stack([near, far, rs.closest]), rs
 
-    def prepare(self, space: ArmStateSpace, x, P, z):
-        fl = jnp.asarray(space.geometry.forearm_length, P.dtype)
-        elbow = space.elbow(x)
+    def prepare(self, space, x, P, z):
+        fl = jnp.asarray(self.geometry.forearm_length, P.dtype)
+        elbow = elbow_of(x, self.geometry)
         (_, rs) = self._candidates(z, elbow, fl)
         J = jax.jacfwd(lambda uv: self._candidates(uv, elbow, fl)[0])(z)  # (3 candidates, 3, 2)
-        cov = self.sigma_px**2 * jnp.einsum("kij,klj->kil", J, J) + 1e-6 * jnp.eye(3, dtype=P.dtype)
+        noises = [self.noise.propagate(J[k], self.covariance_floor) for k in range(3)]
+        covs = jnp.stack([n.covariance(3, P.dtype) for n in noises])
         points = jnp.stack([rs.near, rs.far, rs.closest])
-        Hw = jax.jacfwd(lambda d: space.wrist(space.boxplus(x, d)))(jnp.zeros(space.dim, P.dtype))
+        Hw = jax.jacfwd(lambda d: wrist_of(space.boxplus(x, d), self.geometry))(jnp.zeros(space.dim, P.dtype))
         pred_cov = Hw @ P @ Hw.T
-        diff = points - space.wrist(x)
-        maha = jnp.einsum("ki,kij,kj->k", diff, jnp.linalg.inv(pred_cov + cov), diff)
+        diff = points - wrist_of(x, self.geometry)
+        maha = jnp.einsum("ki,kij,kj->k", diff, jnp.linalg.inv(pred_cov + covs), diff)
         two = rs.count == TWO_POINTS
         k = jnp.where(two, jnp.where(maha[0] <= maha[1], 0, 1), 2)
         ok = two | (rs.distance <= fl + self.epsilon)
-        return points[k], cov[k], ok
+        chosen = jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves)[k], *noises)
+        return Prepared(points[k], chosen, ok)
 
-    def predict(self, space: ArmStateSpace, x: ArmState):
-        return space.wrist(x)
+    def predict(self, space, x):
+        return wrist_of(x, self.geometry)
+
+    def difference(self, z, z_hat):
+        return _euclidean(z, z_hat)
 
 
-class LinearGaussian(MeasurementModel):
+class LinearGaussian(AbstractMeasurement):
     """``z = H x + noise`` on a Euclidean state: for reduction tests against the Kalman filter."""
 
+    rotation_valued: ClassVar[bool] = False
     H: jax.Array
-    R: jax.Array
-    gate: float = math.inf
+    noise: AbstractNoise
+    gate: float
+    dim: int = eqx.field(static=True)
 
-    @property
-    def dim(self) -> int:
-        return self.H.shape[0]
+    def __init__(self, H, noise: AbstractNoise, gate: float = math.inf):
+        self.H = jnp.asarray(H)
+        self.noise = noise
+        self.gate = gate
+        self.dim = self.H.shape[0]
 
     def prepare(self, space, x, P, z):
-        return z, jnp.asarray(self.R, P.dtype), jnp.asarray(True)
+        return Prepared(z, self.noise, jnp.asarray(True))
 
     def predict(self, space, x):
         return self.H @ x
 
+    def difference(self, z, z_hat):
+        return _euclidean(z, z_hat)
 
-class RangeBearing(MeasurementModel):
+
+class RangeBearing(AbstractMeasurement):
     """Range (m) and bearing (rad) of a 2-D position ``x[:2]`` seen from ``origin``: a small nonlinear
-    Euclidean model for cross-checks against filterpy."""
+    Euclidean model for cross-checks against filterpy. Default noise 0.1 m and 0.02 rad."""
 
-    origin: jax.Array
-    sigma_range: float = 0.1
-    sigma_bearing: float = 0.02
+    rotation_valued: ClassVar[bool] = False
+    origin: jax.Array = (0.0, 0.0)
+    noise: AbstractNoise = Diagonal((0.1, 0.02))
     gate: float = math.inf
     dim: int = eqx.field(static=True, default=2)
 
-    def predict(self, space, x):
-        d = x[:2] - self.origin
-        return jnp.stack([jnp.linalg.norm(d), jnp.arctan2(d[1], d[0])])
-
     def prepare(self, space, x, P, z):
-        return (
-            z,
-            jnp.diag(jnp.array([self.sigma_range**2, self.sigma_bearing**2], P.dtype)),
-            jnp.asarray(True),
-        )
+        return Prepared(z, self.noise, jnp.asarray(True))
+
+    def predict(self, space, x):
+        d = x[:2] - jnp.asarray(self.origin, x.dtype)
+        return jnp.stack([jnp.linalg.norm(d), jnp.arctan2(d[1], d[0])])
 
     def difference(self, z, z_hat):
         r = z - z_hat

@@ -46,6 +46,17 @@ SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_MAX_ITER, 30, 1e-4)
 VIDEO_SUFFIXES = (".avi", ".mp4", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
 
 
+# A generic lens for a 640x480 webcam until it is calibrated: the real lens of the chessboard views
+# in tests/data/opencv-calib (OpenCV's own calibration of them). The simulator uses it too.
+DEFAULT_K = ((535.9157, 0.0, 342.2832), (0.0, 535.9157, 235.5708), (0.0, 0.0, 1.0))
+DEFAULT_DIST = (-0.26637, -0.03859, 0.00178, -0.00028, 0.23839)
+
+
+def default_camera_json(width: int = 640, height: int = 480) -> dict:
+    """The ``camera`` block of ``session.json`` for the generic lens (no pose)."""
+    return {"width": width, "height": height, "K": [list(r) for r in DEFAULT_K], "dist": list(DEFAULT_DIST)}
+
+
 class CalibrationError(SessionError):
     """Calibration cannot proceed from this input (no board found, unreadable image...)."""
 
@@ -307,6 +318,22 @@ def camera_pose_from_board(
 
 
 # --- files ------------------------------------------------------------------------------------------
+
+
+def pose_from_board_image(image, board: Board, K, dist, board_origin, board_rpy_deg):
+    """Camera pose ``(R, t, provenance)`` (``X_C = R X_S + t``) from one image of a chessboard at a
+    known pose in S: the board's first inner corner at ``board_origin`` (m) and its axes rotated by
+    ZYX roll, pitch, yaw ``board_rpy_deg`` (deg). ``provenance`` records the image, the board and
+    the reprojection RMS (px) for ``session.json``."""
+    from models import so3
+
+    _, pixels = next(load_images([image]))
+    det = detect(pixels, board, str(image))
+    R_CB, t_CB, rms = board_pose(det, board, np.asarray(K, float), np.asarray(dist, float))
+    R_SB = np.asarray(so3.euler_zyx_to_matrix(np.radians(np.asarray(board_rpy_deg, float))))
+    R, t = camera_pose_from_board(R_CB, t_CB, R_SB, np.asarray(board_origin, float))
+    provenance = {"method": "board", "image": str(image), "rms_px": rms, "board": board.to_json()}
+    return R, t, provenance
 
 
 def read_camera_json(path: Path) -> dict:

@@ -212,3 +212,17 @@ def track_session(session, roi: tuple[int, int, int, int] | None = None, config:
     else:
         t = np.asarray(stamps) + float(meta.get("video_t0", 0.0))
     return camera_table(t, uv, {"confidence": [f"{c:.3f}" for c in confidence]})
+
+
+def tracking_errors(tracked, truth) -> dict:
+    """How far tracked pixels are from true ones (two ``camera.csv``-like tables, row for row, e.g.
+    a simulation's ``truth_camera.csv``): frame count, frames lost (no position) and the median
+    and 95th percentile of the error over the others (px)."""
+    err = np.linalg.norm(tracked.stack("u", "v") - truth.stack("u", "v"), axis=1)
+    found = ~np.isnan(err)
+    return {
+        "frames": len(tracked),
+        "lost": int((~found).sum()),
+        "median_px": float(np.median(err[found])) if found.any() else None,
+        "p95_px": float(np.percentile(err[found], 95)) if found.any() else None,
+    }

@@ -32,8 +32,9 @@ import numpy as np
 
 from models import so3
 from models.arm import ArmGeometry, forward_kinematics
-from models.camera import PinholeCamera, project
+from models.camera import PinholeCamera, look_at, project
 
+from .calibration import DEFAULT_DIST, DEFAULT_K
 from .rotations import euler_to_matrix, matrix_to_euler_deg, rotvec_to_matrix
 from .session import FORMAT, Session, SessionError, Table, camera_table, write_session, write_table
 
@@ -68,27 +69,7 @@ __all__ = [
     "Simulation",
     "simulate",
     "write_simulation",
-    "look_at",
-    "DEFAULT_K",
-    "DEFAULT_DIST",
 ]
-
-# The real lens of ../shared/data/opencv-calib (OpenCV's calibration of those views).
-DEFAULT_K = ((535.9157, 0.0, 342.2832), (0.0, 535.9157, 235.5708), (0.0, 0.0, 1.0))
-DEFAULT_DIST = (-0.26637, -0.03859, 0.00178, -0.00028, 0.23839)
-
-
-def look_at(position, target, up=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
-    """Extrinsics ``(R, t)`` of a camera at ``position`` (S, m) looking at ``target``: image x to the
-    right, image y down, optical axis z forward; ``X_C = R X_S + t``."""
-    c, target, up = (np.asarray(a, float) for a in (position, target, up))
-    z = target - c
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    return R, -R @ c
 
 
 @dataclass(frozen=True)
@@ -303,9 +284,9 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
     R_true, flexion = _arm_truth(cfg, rng, imu_t)
     euler_deg, heading = _imu_measurements(cfg, rng, imu_t, R_true, flexion)
     geom = ArmGeometry.from_degrees(cfg.upper_arm_length, cfg.forearm_length, cfg.flexion_limits_deg)
-    _, elbow, wrist = _joints(cfg, R_true, flexion, geom)
+    shoulder, elbow, wrist = _joints(cfg, R_true, flexion, geom)
 
-    R_cam, t_cam = look_at(cfg.camera_position, cfg.camera_target)
+    R_cam, t_cam = (np.asarray(a) for a in look_at(cfg.camera_position, cfg.camera_target))
     cam = PinholeCamera(np.asarray(cfg.K), np.asarray(cfg.dist), R_cam, t_cam, cfg.width, cfg.height)
     # What a calibration of this camera would report: the true pose, slightly off.
     R_cal = R_cam @ _random_rotation(rng, cfg.extrinsics_error_deg)
@@ -350,6 +331,7 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
             "t": imu_t,
             **{f"elbow_{a}": elbow[:, i] for i, a in enumerate("xyz")},
             **{f"wrist_{a}": wrist[:, i] for i, a in enumerate("xyz")},
+            **{f"shoulder_{a}": shoulder[:, i] for i, a in enumerate("xyz")},
         },
         {"elbow_flexion_deg": [repr(float(x)) for x in np.degrees(flexion)]},
     )

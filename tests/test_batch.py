@@ -105,11 +105,13 @@ def test_structured_normal_equations_equal_autodiff_of_the_whole_residual_vector
     limit residual made active)."""
     sim = simulate(seconds=0.6, seed=4, exercise="elbow_flexion", video=False, outlier_fraction=0.0)
     mode = get_mode("batch")
-    _, _, _, problem = mode.problem(jax_tree_astype(prepare(sim.session), jnp.float64))
+    _, problem = mode.problem(jax_tree_astype(prepare(sim.session), jnp.float64))
     N, n = problem.events.t.shape[0], problem.system.space.dim
     rng = np.random.default_rng(0)
     delta = jnp.asarray(0.01 * rng.normal(size=(N, n)))
-    delta = delta.at[3, 3].set(-1.0)  # flexion far below its minimum: the hinge residual is active
+    delta = delta.at[3, problem.system.space.index("flexion").start].set(
+        -1.0
+    )  # flexion far below its minimum: the hinge residual is active
     flat = lambda d: jnp.concatenate([r.ravel() for r in problem.residuals(d)])  # noqa: E731
     J = np.asarray(jax.jit(jax.jacfwd(flat))(delta).reshape(-1, N * n))
     r = np.asarray(jax.jit(flat)(delta))
@@ -222,6 +224,6 @@ def test_initial_flexion_can_be_given():
     inputs = prepare(simulate(seconds=1.0, seed=2, video=False).session)
     mode = get_mode("batch", initial_flexion_deg=40.0)
     x0, _, _ = initial_state(inputs, arm_system(inputs, mode), mode)
-    assert float(x0.v[0]) == pytest.approx(np.radians(40.0))
+    assert float(x0["flexion"]) == pytest.approx(np.radians(40.0))
     x0, _, _ = initial_state(inputs, arm_system(inputs, mode), mode, flexion=0.3)
-    assert float(x0.v[0]) == pytest.approx(0.3)  # an explicit start wins
+    assert float(x0["flexion"]) == pytest.approx(0.3)  # an explicit start wins

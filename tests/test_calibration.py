@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from estimator.cli import main
+from estimator.app.cli import main
 from models import so3
 from sensors import calibration as cal
 

@@ -107,7 +107,7 @@ def test_living_room_targets(living_room):
 
 
 def test_track_without_video_is_status_2(tmp_path, capsys):
-    from estimator.cli import main
+    from estimator.app.cli import main
     from sensors.simulate import simulate
 
     folder = write_simulation(simulate(seconds=2.0, seed=0, video=False), tmp_path / "s")

@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from estimator.cli import main
+from estimator.app.cli import main
 from sensors.simulate import simulate
 
 EST_COLUMNS = [

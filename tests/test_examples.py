@@ -31,3 +31,20 @@ def test_live_example_replays_to_the_same_estimates(tmp_path):
     m = re.search(r"largest wrist difference ([\d.e+-]+) m", proc.stdout)
     assert m and float(m.group(1)) < 1e-4, proc.stdout  # float32 here: the CLI's default precision
     assert re.search(r"live: 150 estimates from 500 IMU samples and 150 frames", proc.stdout), proc.stdout
+
+
+def test_custom_measurement_example_adds_a_model_and_a_block_without_touching_the_library(tmp_path):
+    """examples/custom_measurement.py: a shoulder colour target (a new measurement model) and a
+    shoulder-position block, through ekf, rts and batch; on a session whose shoulder lifts by up
+    to 5 cm the elbow error must drop well below the 4-DOF model's in every mode."""
+    proc = _run_example("custom_measurement.py", tmp_path, "unused")
+    rows = re.findall(
+        r"(ekf|rts|batch): elbow ([\d.]+) cm, wrist ([\d.]+) cm with the shoulder target; "
+        r"4-DOF: elbow ([\d.]+) cm, wrist ([\d.]+) cm",
+        proc.stdout,
+    )
+    assert {r[0] for r in rows} == {"ekf", "rts", "batch"}, proc.stdout
+    for name, elbow, wrist, elbow_4dof, wrist_4dof in rows:
+        assert float(elbow) < 0.6 * float(elbow_4dof), (name, proc.stdout)
+        assert float(wrist) < float(wrist_4dof), (name, proc.stdout)
+        assert float(elbow) < 2.0, (name, proc.stdout)

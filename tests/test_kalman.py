@@ -11,6 +11,7 @@ from estimator.kalman import EKF, UKF, Events, System, init, run_filter, step
 from estimator.kalman import MerweScaledSigmaPoints as JaxMerwe
 from models.dynamics import ConstantVelocity
 from models.measurements import LinearGaussian, RangeBearing
+from models.noise import Full, Isotropic
 from models.state import EuclideanSpace
 
 SPACE = EuclideanSpace(4)
@@ -62,7 +63,7 @@ def test_linear_gaussian_reduces_to_the_kalman_filter(data, filt):
     t, pos, _ = data
     H = np.eye(2, 4)
     R = np.eye(2) * 0.01
-    system = System(SPACE, PROCESS, (LinearGaussian(jnp.asarray(H), jnp.asarray(R)),))
+    system = System(SPACE, PROCESS, (LinearGaussian(jnp.asarray(H), Full.from_covariance(R)),))
     res = run_filter(filt, system, _events(t, pos), jnp.asarray(X0), jnp.asarray(P0), 0.0)
     means, covs, ll = _kalman_reference(t, pos, H, R)
     np.testing.assert_allclose(res.filtered_means, means, atol=1e-9)
@@ -72,7 +73,7 @@ def test_linear_gaussian_reduces_to_the_kalman_filter(data, filt):
 
 
 def _range_bearing_system():
-    return System(SPACE, PROCESS, (RangeBearing(jnp.array([-3.0, -1.0])),))
+    return System(SPACE, PROCESS, (RangeBearing(origin=jnp.array([-3.0, -1.0])),))
 
 
 def test_ekf_agrees_with_filterpy_on_a_nonlinear_model(data):
@@ -80,7 +81,7 @@ def test_ekf_agrees_with_filterpy_on_a_nonlinear_model(data):
     system = _range_bearing_system()
     model = system.measurements[0]
     res = run_filter(EKF(), system, _events(t, rb), jnp.asarray(X0), jnp.asarray(P0), 0.0)
-    fp = filterpy_callables(system, model, np.diag([0.1**2, 0.02**2]))
+    fp = filterpy_callables(system, model)
     ekf = ExtendedKalmanFilter(4, 2)
     ekf.x, ekf.P, t_prev, ll = X0.copy(), P0.copy(), 0.0, 0.0
     for k, (tk, zk) in enumerate(zip(t, rb, strict=True)):
@@ -103,7 +104,7 @@ def test_ukf_agrees_with_filterpy_on_a_nonlinear_model(data):
     res = run_filter(
         UKF(covariance_update="standard"), system, _events(t, rb), jnp.asarray(X0), jnp.asarray(P0), 0.0
     )
-    fp = filterpy_callables(system, model, np.diag([0.1**2, 0.02**2]))
+    fp = filterpy_callables(system, model)
     points = MerweScaledSigmaPoints(4, alpha=0.5, beta=2.0, kappa=0.0)
     ukf = UnscentedKalmanFilter(4, 2, 0.1, fp.hx, fp.fx, points, residual_z=fp.residual_z)
     ukf.x, ukf.P, ukf.R, t_prev = X0.copy(), P0.copy(), fp.R, 0.0
@@ -120,14 +121,15 @@ def test_ukf_agrees_with_filterpy_on_a_nonlinear_model(data):
 
 def test_online_step_equals_the_scan_and_masks_invalid_updates(data):
     t, pos, _ = data
-    system = System(SPACE, PROCESS, (LinearGaussian(jnp.eye(2, 4), jnp.eye(2) * 0.01),))
+    system = System(SPACE, PROCESS, (LinearGaussian(jnp.eye(2, 4), Isotropic(0.1)),))
     events = _events(t, pos)
     events = Events(events.t, events.kind, events.z, events.valid.at[10:20].set(False))
     res = run_filter(EKF(), system, events, jnp.asarray(X0), jnp.asarray(P0), 0.0)
     carry = init(jnp.asarray(X0), jnp.asarray(P0), 0.0, 1)
     for k in range(len(t)):
         carry, out = step(EKF(), system, carry, events[k])
-        np.testing.assert_allclose(carry[0], res.filtered_means[k], atol=1e-12)
+        np.testing.assert_allclose(carry.mean, res.filtered_means[k], atol=1e-12)
+        np.testing.assert_allclose(out.filtered_mean, res.filtered_means[k], atol=1e-12)
     # Masked updates are pure predictions: the covariance grows through them.
     tr = np.trace(np.asarray(res.filtered_covariances), axis1=1, axis2=2)
     assert np.all(np.diff(tr[10:20]) > 0)
@@ -145,7 +147,7 @@ def test_gate_rejects_outliers_and_counts_them(data):
     bad = pos.copy()
     bad[[5, 25, 45]] += 5.0  # 50 sigma off
     gate = 13.8  # chi-square 2 dof, 0.999
-    system = System(SPACE, PROCESS, (LinearGaussian(jnp.eye(2, 4), jnp.eye(2) * 0.01, gate),))
+    system = System(SPACE, PROCESS, (LinearGaussian(jnp.eye(2, 4), Isotropic(0.1), gate),))
     res = run_filter(EKF(), system, _events(t, bad), jnp.asarray(X0), jnp.asarray(P0), 0.0)
     np.testing.assert_array_equal(np.flatnonzero(np.asarray(res.rejected)), [5, 25, 45])
     clean = run_filter(EKF(), system, _events(t, pos), jnp.asarray(X0), jnp.asarray(P0), 0.0)
@@ -169,7 +171,7 @@ def test_rts_reduces_to_the_kalman_smoother_and_agrees_with_filterpy(data, filt)
 
     t, pos, _ = data
     H, R = np.eye(2, 4), np.eye(2) * 0.01
-    system = System(SPACE, PROCESS, (LinearGaussian(jnp.asarray(H), jnp.asarray(R)),))
+    system = System(SPACE, PROCESS, (LinearGaussian(jnp.asarray(H), Full.from_covariance(R)),))
     events = _events(t, pos)
     res = run_filter(filt, system, events, jnp.asarray(X0), jnp.asarray(P0), 0.0)
     sm = rts_smoother(filt, system, events, res)
@@ -180,3 +182,32 @@ def test_rts_reduces_to_the_kalman_smoother_and_agrees_with_filterpy(data, filt)
     np.testing.assert_allclose(sm.smoothed_cross_covariances, K[:-1] @ Ps[1:], atol=1e-9)
     # Smoothing never increases the uncertainty.
     assert np.all(np.trace(Ps, axis1=1, axis2=2) <= np.trace(covs, axis1=1, axis2=2) + 1e-12)
+
+
+def test_batch_map_equals_the_rts_smoother_on_a_linear_gaussian_chain(data):
+    """On a linear-Gaussian chain the MAP trajectory is the smoother's mean, and the diagonal blocks
+    of the Gauss-Newton inverse are its covariances (the batch solver is generic over systems)."""
+    from estimator.batch import map_trajectory
+    from estimator.smoother import rts_smoother
+
+    t, pos, _ = data
+    H, R = np.eye(2, 4), np.diag([0.01, 0.02])
+    system = System(SPACE, PROCESS, (LinearGaussian(jnp.asarray(H), Full.from_covariance(R)),))
+    events = _events(t, pos)
+    events = Events(events.t, events.kind, events.z, events.valid.at[30:36].set(False))  # a gap
+    res = run_filter(EKF(), system, events, jnp.asarray(X0), jnp.asarray(P0), 0.0)
+    sm = rts_smoother(EKF(), system, events, res)
+    # start the solve away from the answer: the MAP solve must find it, not just keep the start
+    start = sm.smoothed_means + 0.3
+    from estimator.batch import map_problem, solve_map
+
+    problem = map_problem(
+        system, events, jnp.asarray(X0), jnp.asarray(P0), 0.0, start, sm.smoothed_covariances
+    )
+    sol = solve_map(problem, rtol=1e-10, atol=1e-12)
+    assert int(sol.steps) >= 1
+    np.testing.assert_allclose(sol.means, sm.smoothed_means, atol=1e-8)
+    np.testing.assert_allclose(sol.covariances, sm.smoothed_covariances, atol=1e-9)
+    # the one-call form (filter, smoother, solve) gives the same
+    again = map_trajectory(system, events, jnp.asarray(X0), jnp.asarray(P0), 0.0, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(again.means, sm.smoothed_means, atol=1e-8)

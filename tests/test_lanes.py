@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from estimator.lanes import from_last, to_last, vmap_last
+from estimator.lanes import LanesBatching, VmapBatching, fallback_counts, from_last, to_last, vmap_last
 from models import so3
 
 B = 5
@@ -164,10 +164,93 @@ def test_the_vectorised_filter_equals_its_vmap_batching(dtype):
     _, _, sy, ev, x0, P0, t0 = stack_jobs([(prepare(s, jnp.dtype(dtype)), mode) for s in sessions])
     assert not shared_schedule(ev)
     run = eqx.filter_jit(vmapped_filter)
-    fast = run(mode.filter_algorithm(), sy, ev, x0, P0, t0, False, True, True)
-    ref = run(mode.filter_algorithm(), sy, ev, x0, P0, t0, False, True, False)
+    ref = run(mode.filter_algorithm(), sy, ev, x0, P0, t0, False, True, None)
     tol = 2e-4 if dtype == "float32" else 1e-9
-    for got, want in zip(jax.tree_util.tree_leaves(fast), jax.tree_util.tree_leaves(ref), strict=True):
-        assert got.shape == want.shape and got.dtype == want.dtype
-        np.testing.assert_allclose(np.asarray(got, float), np.asarray(want, float), rtol=tol, atol=tol)
-    assert fast.filtered_covariances.dtype == jnp.dtype(dtype)
+    for batching in (LanesBatching(), VmapBatching()):
+        fast = run(mode.filter_algorithm(), sy, ev, x0, P0, t0, False, True, batching)
+        for got, want in zip(jax.tree_util.tree_leaves(fast), jax.tree_util.tree_leaves(ref), strict=True):
+            assert got.shape == want.shape and got.dtype == want.dtype
+            np.testing.assert_allclose(np.asarray(got, float), np.asarray(want, float), rtol=tol, atol=tol)
+        assert fast.filtered_covariances.dtype == jnp.dtype(dtype)
+
+
+def _straight_through(x):
+    @jax.custom_jvp
+    def rounded(x):
+        return jnp.round(x)
+
+    @rounded.defjvp
+    def _(primals, tangents):
+        return rounded(primals[0]), tangents[0]
+
+    return rounded(x) * x
+
+
+def test_derivatives_are_jax_vmaps_custom_rules_included():
+    """The interpreter inlines custom JVPs as their primal; its derivative must still be jax.vmap's
+    (here a straight-through rounding: d/dx round(x) x = round(x) + x), forward and reverse."""
+    x = jnp.array([0.2, 1.01, 1.94, 2.85])
+    want = jax.grad(lambda x: jnp.sum(jax.vmap(_straight_through)(x)))(x)
+    got = jax.grad(lambda x: jnp.sum(vmap_last(_straight_through, 4)(x)))(x)
+    np.testing.assert_allclose(got, [0.2, 2.01, 3.94, 5.85], rtol=1e-12)
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    jvp = jax.jvp(jax.jit(vmap_last(_straight_through, 4)), (x,), (jnp.ones(4),))[1]
+    np.testing.assert_allclose(jvp, want, rtol=1e-12)
+    # and the primal is still the interpreter's, equal to jax.vmap's
+    np.testing.assert_allclose(jax.jit(vmap_last(_straight_through, 4))(x), jax.vmap(_straight_through)(x))
+
+
+def test_an_untested_jax_falls_back_to_vmap_with_one_warning(monkeypatch):
+    import estimator.lanes as lanes
+
+    monkeypatch.setattr(lanes, "TESTED_JAX", ((0, 1),))
+    monkeypatch.setattr(lanes, "_warned", [])
+    counter = []
+    monkeypatch.setattr(lanes, "_Interpreter", lambda *a: counter.append(a))  # must not be used
+    x = _data((3,), 0)
+    with pytest.warns(RuntimeWarning, match="not among the tested versions"):
+        got = vmap_last(jnp.sin, B)(to_last(x))
+    got_again = vmap_last(jnp.sin, B)(to_last(x))  # no second warning (filterwarnings = error)
+    np.testing.assert_allclose(from_last(got), jnp.sin(x))
+    np.testing.assert_allclose(from_last(got_again), jnp.sin(x))
+    assert counter == []
+
+
+def test_the_filter_steps_fall_back_to_jax_vmap_no_more_than_today():
+    """Equations without a batch-last rule run through jax.vmap's (slower); the ekf step has none
+    left (add_any was the last: 34 per step), the others only their library calls."""
+    from estimator.inputs import prepare
+    from estimator.kalman import Events, FilterCarry, init, step
+    from estimator.many import stack_jobs
+    from estimator.modes import get_mode
+    from sensors.simulate import simulate
+
+    sessions = [simulate(seconds=0.6, seed=k, video=False).session for k in range(2)]
+    allowed = {
+        ("ekf", "pixel"): {},
+        ("ukf", "pixel"): {"cholesky": 3, "lu": 2, "custom_linear_solve": 2},
+        ("ekf", "ray_sphere"): {
+            "cholesky": 3,
+            "triangular_solve": 3,
+            "lu": 1,
+            "custom_linear_solve": 1,
+            "dynamic_slice": 3,
+        },
+    }
+    for (name, camera), limit in allowed.items():
+        mode = get_mode(name, camera_model=camera)
+        _, _, sy, ev, x0, P0, t0 = stack_jobs([(prepare(s), mode) for s in sessions])
+        first = jax.tree_util.tree_map(lambda a: to_last(a)[0], ev)
+        event = Events(first.t, first.kind, first.z, first.valid)
+        types = init(x0, P0, t0, 2)
+        carry = FilterCarry(to_last(x0), to_last(P0), types.time, jnp.zeros((2, 2), jnp.int32))
+        counts = fallback_counts(
+            lambda s, c, e, m=mode: step(m.filter_algorithm(), s, c, e, "jobs"),
+            2,
+            (True, True, True),
+            "jobs",
+            to_last(sy),
+            carry,
+            event,
+        )
+        assert dict(counts) == limit, (name, camera, dict(counts))

@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
+from estimator.app.live import EST_COLUMNS, live_fusion, run_live
 from estimator.inputs import prepare
-from estimator.live import EST_COLUMNS, live_fusion, run_live
 from estimator.modes import get_mode
 from sensors.emulators import XbusEmulator
 from sensors.record import open_imu
@@ -81,7 +81,7 @@ def test_preview_shows_the_estimated_arm(live_run):
 
 
 def test_cli_live_refuses_an_offline_mode(tmp_path, capsys):
-    from estimator.cli import main
+    from estimator.app.cli import main
 
     folder = write_simulation(simulate(seconds=1.0, seed=0, video=False), tmp_path / "s")
     for mode in ("rts", "batch", "geometric"):
@@ -91,7 +91,7 @@ def test_cli_live_refuses_an_offline_mode(tmp_path, capsys):
 
 
 def test_cli_live_needs_the_band_region(tmp_path, capsys):
-    from estimator.cli import main
+    from estimator.app.cli import main
 
     folder = write_simulation(simulate(seconds=1.0, seed=0, video=False), tmp_path / "s")
     assert main(["live", "--setup", str(folder), "--imu", "/dev/null", "--camera", "0"]) == 2

@@ -2,12 +2,13 @@
 
 import json
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from estimator import get_mode, replay
-from estimator.cli import main
+from estimator.app.cli import main
 from estimator.many import parameter_grid, replay_many
 from estimator.tune import tune
 from sensors.simulate import simulate, write_simulation
@@ -40,6 +41,7 @@ def test_replay_many_equals_one_at_a_time(mixed_lengths, name):
 def test_a_grid_over_one_session_shares_its_schedule_and_equals_single_runs(mixed_lengths):
     """One session x a grid of settings: every job has the same event kinds, so the vectorised
     filter runs only each event's own update (unbatched switch); results equal one-at-a-time runs."""
+
     from estimator.filters import session_events
     from estimator.inputs import prepare
     from estimator.many import shared_schedule, stack_jobs
@@ -118,6 +120,22 @@ def test_tune_recovers_the_simulated_noise_levels():
     assert res.log_likelihood_per_event > res.initial_log_likelihood_per_event + 0.1
 
 
+def test_tune_gradient_equals_finite_differences():
+    """The objective tune minimises is differentiated through the scan filter (jax.grad): its
+    gradient in all four tunable settings must match central differences."""
+    from jax.test_util import check_grads
+
+    from estimator.tune import tune_objective
+
+    sessions = [simulate(seconds=1.2, seed=50 + k, exercise="mixed", video=False).session for k in range(2)]
+    names = ("imu_noise_deg", "pixel_noise_px", "q_rotation", "q_flexion")
+    loss, y0 = tune_objective(sessions, get_mode("ekf"), names, dtype=jnp.float64)
+    loss = jax.jit(loss)
+    grad = jax.grad(loss)(y0)
+    assert np.all(np.abs(np.asarray(grad)) > 1e-6)  # every setting moves the likelihood
+    check_grads(loss, (y0,), order=1, modes=("rev",), eps=1e-4, atol=1e-6, rtol=1e-4)
+
+
 def test_tune_refuses_modes_without_a_likelihood(mixed_lengths):
     from estimator.modes import ModeParameterError
 
@@ -131,6 +149,9 @@ def test_reacquisition_in_one_job_of_a_batch_matches_its_single_run():
     """A burst of far-off pixels makes one session's filter re-seed from the camera (after
     ``reset_after`` refused frames); under vmap the re-seed runs only when some job needs it (a
     cond on "any job"), which must not change that job's result nor the others'."""
+    from scipy.stats import chi2
+
+    from estimator.filters import filter_session
     from estimator.inputs import prepare
 
     clean = simulate(seconds=4.0, seed=5, exercise="reach", video=False).session
@@ -139,11 +160,13 @@ def test_reacquisition_in_one_job_of_a_batch_matches_its_single_run():
     hit = (cam["t"] >= 2.0) & (cam["t"] < 2.3)
     cam.data["u"] = np.where(hit, cam["u"] + 120.0, cam["u"])
     mode = get_mode("ekf")
-    _, _, res, cam_index = mode.filter(prepare(burst))
+    run = filter_session(mode, prepare(burst))
+    res, cam_index = run.filtered, run.camera_index
     nis, accepted = np.asarray(res.nis)[cam_index], np.asarray(res.accepted)[cam_index]
-    gate = float(get_mode("ekf").filter(prepare(burst))[0].measurements[1].gate)
+    gate = float(chi2.ppf(mode.gate_probability, 2))
     assert (accepted & (nis > gate)).any()  # a re-seed happened (accepted past the gate)
-    _, _, res_clean, ci = mode.filter(prepare(clean))
+    clean_run = filter_session(mode, prepare(clean))
+    res_clean, ci = clean_run.filtered, clean_run.camera_index
     assert not (np.asarray(res_clean.accepted)[ci] & (np.asarray(res_clean.nis)[ci] > gate)).any()
     out = replay_many([clean, burst, clean], "ekf")
     for session, (got,) in zip([clean, burst, clean], out, strict=True):

@@ -88,7 +88,7 @@ def test_ctrl_c_finishes_cleanly(tmp_path, source_session):
 
 
 def test_record_refuses_an_existing_session(tmp_path, source_session, capsys):
-    from estimator.cli import main
+    from estimator.app.cli import main
 
     _, folder = source_session
     before = (folder / "session.json").read_text()

@@ -22,9 +22,6 @@ def test_vmapped_small_matvec_then_sum_is_right_under_jit():
 
 @pytest.fixture
 def fresh_backend(monkeypatch):
-    from jax._src import xla_bridge
-
-    monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: False)
     monkeypatch.delenv("ARMTRACK_KEEP_XLA_FLAGS", raising=False)
     monkeypatch.setattr(runtime, "_version", lambda package: (0, 10, 2))
     return monkeypatch
@@ -54,8 +51,41 @@ def test_ynn_flag_only_for_a_jaxlib_that_knows_it(fresh_backend):
     assert os.environ["XLA_FLAGS"] == runtime.EIGEN_FLAG
 
 
-def test_version_parsing():
-    assert runtime._version("no-such-package-armtrack") == ()
-    import jaxlib
+@pytest.mark.parametrize(
+    "text, parsed",
+    [
+        ("0.10.2", (0, 10, 2)),
+        ("0.10.2.dev20260101", (0, 10, 2)),
+        ("0.10rc1", (0, 10)),
+        ("0.9.0+cuda12", (0, 9, 0)),
+        ("1.2", (1, 2)),
+        ("unknown", ()),
+    ],
+)
+def test_version_strings_compare_as_releases(text, parsed):
+    assert runtime.parse_version(text) == parsed
+    # what decides the YNN flag: pre-releases and local builds of 0.10 count as 0.10
+    assert (runtime.parse_version(text) >= (0, 10)) == (parsed[:2] >= (0, 10))
 
-    assert runtime._version("jaxlib") == tuple(int(p) for p in jaxlib.__version__.split(".")[:3])
+
+def test_a_missing_package_has_no_version():
+    assert runtime._version("no-such-package-armtrack") == ()
+
+
+def test_importing_the_library_changes_no_process_state(tmp_path):
+    """A fresh interpreter: importing estimator (and its plotting) leaves XLA_FLAGS and the
+    matplotlib backend as they were; configure() is what sets the flags."""
+    import subprocess
+    import sys
+
+    code = (
+        "import os, sys; os.environ.pop('XLA_FLAGS', None); os.environ['MPLBACKEND'] = 'svg';"
+        "import estimator, estimator.app.plot, matplotlib;"
+        "assert 'XLA_FLAGS' not in os.environ, os.environ.get('XLA_FLAGS');"
+        "assert matplotlib.get_backend() == 'svg', matplotlib.get_backend();"
+        "assert estimator.configure() and 'xla_cpu_multi_thread_eigen' in os.environ['XLA_FLAGS'];"
+        "print('ok')"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "ARMTRACK_KEEP_XLA_FLAGS")}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr

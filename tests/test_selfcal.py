@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from estimator.cli import main
+from estimator.app.cli import main
 from estimator.inputs import prepare
 from estimator.selfcal import self_calibrate
 from models import so3

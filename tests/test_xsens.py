@@ -136,7 +136,7 @@ def test_decoder_resynchronises_and_loses_no_intact_frame():
 
 
 def test_import_xbus_file(tmp_path, capsys):
-    from estimator.cli import main
+    from estimator.app.cli import main
     from sensors.session import IMU_SCHEMA, read_table
 
     imu = _imu_table(120)

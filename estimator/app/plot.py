@@ -5,15 +5,13 @@ from __future__ import annotations
 from collections.abc import Mapping
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from sensors.session import Table
 
-from sensors.session import Table  # noqa: E402
-
-from .results import FusionResult  # noqa: E402
+from ..results import FusionResult
 
 __all__ = ["plot_comparison"]
 
@@ -22,7 +20,10 @@ def plot_comparison(
     results: Mapping[str, FusionResult], truth: Table | None, path: str | Path, title: str = ""
 ) -> Path:
     """Save a 3x2 grid (rows x, y, z; columns elbow, wrist) in cm, one line per mode plus truth."""
-    fig, axes = plt.subplots(3, 2, figsize=(11, 7.5), sharex=True)
+    # a Figure of its own with the Agg canvas: no pyplot, no process-wide backend
+    fig = Figure(figsize=(11, 7.5))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(3, 2, sharex=True)
     for col, joint in enumerate(("elbow", "wrist")):
         for row, axis in enumerate("xyz"):
             ax = axes[row, col]
@@ -38,5 +39,4 @@ def plot_comparison(
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path

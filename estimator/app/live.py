@@ -30,8 +30,9 @@ import numpy as np
 from models import so3
 from models.arm import ArmGeometry
 from models.camera import PinholeCamera
+from models.state import FLEXION, ORIENTATION
 
-from .filters import (
+from ..filters import (
     IMU,
     ArmFilterMode,
     _initial_flexion,
@@ -39,9 +40,9 @@ from .filters import (
     arm_system,
     initial_state,
 )
-from .geometric import GeometricMode, geometric_fusion
-from .inputs import FusionInputs, _euler_to_matrix  # the conversion replay uses
-from .kalman import Events, init, step
+from ..geometric import GeometricMode, geometric_fusion
+from ..inputs import FusionInputs, _euler_to_matrix  # the conversion replay uses
+from ..kalman import Events, init, step
 
 __all__ = ["LiveFusion", "LatencyReport"]
 
@@ -80,19 +81,19 @@ class LatencyReport:
 
 
 @eqx.filter_jit
-def _live_step(filt, system, carry, event):
+def _live_step(filt, system, geometry, carry, event):
     """One online step and the outputs of a row: elbow, wrist, R, flexion, wrist and elbow std."""
     new, _ = step(filt, system, carry, event)
-    x, P = new[0], new[1]
+    x, P = new.mean, new.covariance
     one = jax.tree_util.tree_map(lambda a: a[None], x)
-    elbow, wrist, ce, cw = _positions_and_covariances(system.space, one, P[None])
-    rpy = jnp.degrees(so3.matrix_to_euler_zyx(x.R))
+    elbow, wrist, ce, cw = _positions_and_covariances(system.space, geometry, one, P[None])
+    rpy = jnp.degrees(so3.matrix_to_euler_zyx(x[ORIENTATION]))
     row = jnp.concatenate(
         [
             elbow[0],
             wrist[0],
             rpy,
-            jnp.degrees(x.v[:1]),
+            jnp.degrees(x[FLEXION])[None],
             jnp.sqrt(jnp.trace(cw[0]))[None],
             jnp.sqrt(jnp.trace(ce[0]))[None],
         ]
@@ -295,7 +296,7 @@ class LiveFusion:
                 (np.asarray(R, d), np.asarray(K[:2, 2], d)),
                 np.asarray(True),
             )
-            jax.block_until_ready(_live_step(self.filt, system, carry, ev))
+            jax.block_until_ready(_live_step(self.filt, system, inputs.geometry, carry, ev))
         self.imu_matrix([0.0, 0.0, 0.0])
         self._buffer = []
 
@@ -312,7 +313,7 @@ class LiveFusion:
             (np.asarray(z_imu, d), np.asarray(z_cam, d)),
             np.asarray(valid),
         )
-        self.carry, row = _live_step(self.filt, self.system, self.carry, event)
+        self.carry, row = _live_step(self.filt, self.system, self.geometry, self.carry, event)
         if kind == CAMERA:
             row = np.asarray(row)
             latency = 1000.0 * (self.clock() - t)

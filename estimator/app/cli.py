@@ -7,7 +7,6 @@ internal error. Modes are looked up in the registry, so a new mode needs no chan
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -90,13 +89,12 @@ def _camera_source(args, clock):
 
 
 def _camera_meta(args, source) -> dict:
-    from sensors.calibration import read_camera_json
-    from sensors.simulate import DEFAULT_DIST, DEFAULT_K
+    from sensors.calibration import default_camera_json, read_camera_json
 
     if args.camera_json is not None:
         cam = read_camera_json(args.camera_json)
     else:
-        cam = {"width": 640, "height": 480, "K": [list(r) for r in DEFAULT_K], "dist": list(DEFAULT_DIST)}
+        cam = default_camera_json()
         print("armtrack: warning: no --camera-json; using a generic 640x480 lens", file=sys.stderr)
     # The pose is not known yet: `armtrack calibrate-pose` writes it.
     return {**cam, "R": np.eye(3).tolist(), "t": [0.0, 0.0, 2.0], "pose": "uncalibrated"}
@@ -342,9 +340,9 @@ def _cmd_track(args) -> int:
 
 
 def _cmd_replay(args) -> int:
+    from estimator.app.plot import plot_comparison
     from estimator.metrics import write_estimates
     from estimator.modes import get_mode
-    from estimator.plot import plot_comparison
     from estimator.replay import replay
     from sensors.session import read_session
 
@@ -370,13 +368,12 @@ def _cmd_replay(args) -> int:
 
 
 def _cmd_demo(args) -> int:
-    import numpy as np
 
+    from estimator.app.plot import plot_comparison
     from estimator.metrics import write_estimates
     from estimator.modes import available_modes, get_mode
-    from estimator.plot import plot_comparison
     from estimator.replay import replay
-    from sensors.camshift import track_session
+    from sensors.camshift import track_session, tracking_errors
     from sensors.session import CAMERA_SCHEMA, read_session, read_table, write_table
     from sensors.simulate import simulate, write_simulation
 
@@ -389,14 +386,7 @@ def _cmd_demo(args) -> int:
     session = read_session(folder)
     table = track_session(session)
     write_table(folder / "camera.csv", table)
-    truth_px = read_table(folder / "truth_camera.csv", CAMERA_SCHEMA)
-    err = np.linalg.norm(table.stack("u", "v") - truth_px.stack("u", "v"), axis=1)
-    tracking = {
-        "frames": len(table),
-        "lost": int(np.isnan(err).sum()),
-        "median_px": float(np.nanmedian(err)),
-        "p95_px": float(np.nanpercentile(err, 95)),
-    }
+    tracking = tracking_errors(table, read_table(folder / "truth_camera.csv", CAMERA_SCHEMA))
     print(
         f"CAMSHIFT: {tracking['frames']} frames, {tracking['lost']} lost, "
         f"median error {tracking['median_px']:.2f} px (p95 {tracking['p95_px']:.2f} px)"
@@ -405,7 +395,7 @@ def _cmd_demo(args) -> int:
     results, rows = {}, []
     params = _load_params(args.params)
     for name in available_modes():
-        accepted = {f.name for f in dataclasses.fields(get_mode(name))}
+        accepted = get_mode(name).PARAMETERS
         mode = get_mode(name, **{k: v for k, v in params.items() if k in accepted})
         rep = replay(session, mode)
         write_estimates(out / f"est_{name}.csv", rep.result, mode.probabilistic)
@@ -429,9 +419,9 @@ def _cmd_demo(args) -> int:
 def _cmd_sweep(args) -> int:
     from tqdm import tqdm
 
-    from estimator.many import parameter_grid, replay_many
+    from estimator.many import parameter_grid, replay_many, sweep_rows, sweep_table
     from estimator.modes import ModeParameterError, get_mode
-    from sensors.session import Table, read_session, write_table
+    from sensors.session import read_session, write_table
 
     mode = get_mode(args.mode, **_load_params(args.params))
     names = [n for n, _ in args.param]
@@ -443,21 +433,8 @@ def _cmd_sweep(args) -> int:
     sessions = [read_session(p) for p in args.sessions]
     with tqdm(total=len(sessions) * len(grid), desc=f"sweep {mode.name}", unit="run", disable=None) as bar:
         results = replay_many(sessions, mode, grid, progress=lambda done, total: bar.update(done - bar.n))
-    rows = []
-    for path, per_setting in zip(args.sessions, results, strict=True):
-        for rep in per_setting:
-            m = rep.metrics
-            row = {"session": str(path), **m["params"]}
-            for joint in ("elbow", "wrist"):
-                for key in ("mean_cm", "p95_cm", "max_cm"):
-                    row[f"{joint}_{key}"] = m.get(joint, {}).get(key)
-            row["frames"] = m["frames"]
-            row["camera_rejected"] = m.get("camera_rejected")
-            row["log_likelihood"] = m.get("log_likelihood")
-            rows.append(row)
-    columns = list(rows[0])
-    numeric = {c: np.array([np.nan if r[c] is None else float(r[c]) for r in rows]) for c in columns[1:]}
-    table = Table(numeric, {"session": [r["session"] for r in rows]}, columns)
+    rows = sweep_rows([str(p) for p in args.sessions], results)
+    table = sweep_table(rows)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     csv_path, json_path = args.out.with_suffix(".csv"), args.out.with_suffix(".json")
     write_table(csv_path, table)
@@ -551,8 +528,6 @@ def _cmd_calibrate(args) -> int:
 
 
 def _cmd_calibrate_pose(args) -> int:
-    from estimator.inputs import prepare
-    from models import so3
     from sensors import calibration as cal
     from sensors.session import SessionError, read_json, read_session, validate_meta
 
@@ -565,30 +540,21 @@ def _cmd_calibrate_pose(args) -> int:
         cam_meta = {**meta.get("camera", {}), **updates} if isinstance(meta, dict) else updates
         if "K" not in cam_meta or "dist" not in cam_meta:
             raise SessionError(f"{path}: field 'camera.K': missing; give --camera CAMERA.json")
-        view = next(cal.load_images([args.board_image]))
-        det = cal.detect(view[1], board, str(args.board_image))
-        K, dist = np.asarray(cam_meta["K"], float), np.asarray(cam_meta["dist"], float)
-        R_CB, t_CB, rms = cal.board_pose(det, board, K, dist)
         if len(args.board_origin) != 3 or len(args.board_rpy) != 3:
             raise UsageError("--board-origin and --board-rpy take three numbers each")
-        R_SB = np.asarray(so3.euler_zyx_to_matrix(np.radians(np.asarray(args.board_rpy, float))))
-        R, t = cal.camera_pose_from_board(R_CB, t_CB, R_SB, np.asarray(args.board_origin, float))
-        provenance = {
-            "method": "board",
-            "image": str(args.board_image),
-            "rms_px": rms,
-            "board": board.to_json(),
-        }
-        print(f"board pose from {args.board_image}: reprojection RMS {rms:.3f} px")
+        R, t, provenance = cal.pose_from_board_image(
+            args.board_image, board, cam_meta["K"], cam_meta["dist"], args.board_origin, args.board_rpy
+        )
+        print(f"board pose from {args.board_image}: reprojection RMS {provenance['rms_px']:.3f} px")
     else:
         if isinstance(meta, dict) and isinstance(meta.get("camera"), dict):
             meta = {**meta, "camera": {**meta["camera"], **updates}}
             if args.initial_position is not None:
-                from sensors.simulate import look_at
+                from models.camera import look_at
 
                 if len(args.initial_position) != 3 or len(args.look_at) != 3:
                     raise UsageError("--initial-position and --look-at take three numbers each")
-                R0, t0 = look_at(args.initial_position, args.look_at)
+                R0, t0 = (np.asarray(a) for a in look_at(args.initial_position, args.look_at))
                 meta["camera"].update(R=R0.tolist(), t=t0.tolist())
         validate_meta(meta, str(path))
         session = read_session(args.session)
@@ -598,16 +564,11 @@ def _cmd_calibrate_pose(args) -> int:
             if len(args.window) != 2 or not args.window[1] > args.window[0]:
                 raise UsageError(f"--window: expected T0,T1 with T1 > T0, got {args.window}")
             window = tuple(args.window)
-        from estimator.selfcal import self_calibrate
+        from estimator.selfcal import calibrate_session_pose
 
         start = time.perf_counter()
-        try:
-            res = self_calibrate(prepare(session), window=window, estimate_forearm=args.estimate_forearm)
-        except ValueError as exc:
-            raise SessionError(f"{args.session}: {exc}") from None
+        res, provenance = calibrate_session_pose(session, window, args.estimate_forearm)
         R, t = res.R, res.t
-        provenance = {"method": "self-calibration", **res.to_json()}
-        provenance.pop("R"), provenance.pop("t")
         print(
             f"self-calibration over {len(res.frame_t)} frames: RMS {res.rms_px:.2f} px, "
             f"{res.inliers} inliers, {res.steps} steps, {time.perf_counter() - start:.1f} s, {res.result}"
@@ -698,8 +659,8 @@ def _cmd_record(args) -> int:
 def _cmd_live(args) -> int:
     import cv2
 
-    from estimator.filters import ArmFilterMode, RTSMode
-    from estimator.live import live_fusion, run_live
+    from estimator.app.live import live_fusion, run_live
+    from estimator.filters import ArmFilterMode
     from estimator.modes import get_mode
     from sensors.record import open_imu
     from sensors.session import SessionError, read_json
@@ -707,7 +668,7 @@ def _cmd_live(args) -> int:
     setup_path = args.setup / "session.json" if args.setup.is_dir() else args.setup
     setup = read_json(setup_path)
     mode = get_mode(args.mode, **_load_params(args.params))
-    if not isinstance(mode, ArmFilterMode) or isinstance(mode, RTSMode):  # rts, batch: offline
+    if not isinstance(mode, ArmFilterMode) or not mode.online:  # rts, batch: offline
         raise UsageError(f"--mode {args.mode}: live fusion needs an online filter (ekf or ukf)")
     if args.camera is None:
         raise UsageError("--camera: live fusion needs a camera (an index or a video file)")
@@ -780,7 +741,7 @@ def _cmd_emulate_imu(args) -> int:
 
 
 def _cmd_bench(args) -> int:
-    from estimator import bench
+    from estimator.app import bench
 
     print(f"machine: {bench.machine()}")
     results = {"machine": bench.machine()}
@@ -822,6 +783,9 @@ _COMMANDS = {
 
 
 def main(argv: list[str] | None = None) -> int:
+    from estimator.runtime import configure_xla
+
+    configure_xla()  # the application's process-wide XLA settings, before any JAX computation
     from estimator.modes import ModeParameterError, UnknownModeError
     from sensors.session import SessionError
 

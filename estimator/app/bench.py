@@ -21,10 +21,10 @@ import numpy as np
 
 from sensors.simulate import simulate
 
-from .filterpy_bridge import filterpy_arm_ekf
-from .inputs import prepare
-from .many import _filter_many, cpu_workers, shared_schedule, split_run, stack_jobs, vmapped_filter
-from .modes import get_mode
+from ..filterpy_bridge import filterpy_arm_ekf
+from ..inputs import prepare
+from ..many import _filter_many, cpu_workers, shared_schedule, split_run, stack_jobs, vmapped_filter
+from ..modes import get_mode
 
 __all__ = ["bench_batch", "bench_many", "bench_tracker", "bench_live", "machine"]
 
@@ -47,7 +47,7 @@ def _timed(fn, repeats=1):
 def bench_batch(lengths=(60.0, 600.0), repeats: int = 3, log=print) -> dict:
     """Batch MAP time per session length (``mixed`` exercise, default noise), the first call (with
     compilation) apart from the median of ``repeats`` warm calls."""
-    from .replay import replay
+    from ..replay import replay
 
     mode = get_mode("batch")
     out: dict = {}
