@@ -392,7 +392,8 @@ class BatchMode(ArmFilterMode):
     def problem(self, inputs: FusionInputs) -> tuple[SmootherRun, MapProblem]:
         """The RTS start and the least-squares problem."""
         r = smooth_session(self, inputs)
-        x0, P0, t0 = initial_state(inputs, r.run.system, self)
+        start = initial_state(inputs, r.run.system, self)
+        x0, P0, t0 = start.mean, start.covariance, start.time
         sm = r.smoothed
         problem = map_problem(
             r.run.system, r.run.events, x0, P0, t0, sm.smoothed_means, sm.smoothed_covariances

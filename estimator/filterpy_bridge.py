@@ -97,7 +97,8 @@ def filterpy_arm_ekf(inputs, mode):
     kinds, ts = np.asarray(events.kind), np.asarray(events.t)
     z_imu = np.asarray(so3.log(events.z[0]))
     z_cam = np.asarray(events.z[1])
-    x0, P0, t0 = initial_state(inputs, system, mode)
+    start = initial_state(inputs, system, mode)
+    x0, P0, t0 = start.mean, start.covariance, start.time
     wrist = jax.jit(lambda x: wrist_of(system.space.from_vector(x), inputs.geometry))
 
     def run():

@@ -19,6 +19,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float, PyTree
 from scipy.stats import chi2
 
 from models.arm import elbow_of, flexion_from_wrist, wrist_of
@@ -64,6 +65,7 @@ __all__ = [
     "arm_system",
     "session_events",
     "initial_state",
+    "InitialState",
     "filter_session",
     "smooth_session",
     "camera_frame_result",
@@ -100,7 +102,8 @@ def arm_system(inputs: FusionInputs, mode: ArmFilterMode) -> System:
 
 def _initial_flexion(inputs: FusionInputs):
     """Flexion at the first frame the paper's geometric method resolves (mid-range if none)."""
-    _, wrist, R, _ = geometric_fusion(inputs, GeometricMode.epsilon, GeometricMode.arc_tolerance)
+    g = geometric_fusion(inputs, GeometricMode.epsilon, GeometricMode.arc_tolerance)
+    wrist, R = g.wrist, g.R
     geom = inputs.geometry
     has = ~jnp.isnan(wrist).any(axis=1)
     k = jnp.argmax(has)
@@ -118,7 +121,15 @@ _PRIOR_SIGMA = {
 }
 
 
-def initial_state(inputs: FusionInputs, system: System, mode: ArmFilterMode, flexion=None):
+class InitialState(eqx.Module):
+    """The filters' prior: mean, covariance (tangent layout) and time (s)."""
+
+    mean: PyTree
+    covariance: Float[Array, "n n"]
+    time: Float[Array, ""]
+
+
+def initial_state(inputs: FusionInputs, system: System, mode: ArmFilterMode, flexion=None) -> InitialState:
     """Mean, covariance and time at the first IMU sample; documented prior widths (rad, rad/s). The
     flexion is ``flexion`` (rad) if given, else the mode's ``initial_flexion_deg`` if set, else the
     geometric method's at its first resolved frame. Blocks beyond the arm's start at zero with a
@@ -133,7 +144,7 @@ def initial_state(inputs: FusionInputs, system: System, mode: ArmFilterMode, fle
     sig = {name: _PRIOR_SIGMA.get(name, 1.0) for name in space.names}
     if HEADING_BIAS in space:
         sig[HEADING_BIAS] = math.radians(mode.heading_prior_deg)
-    return x0, space.diagonal(sig, R0.dtype), inputs.imu_t[0]
+    return InitialState(x0, space.diagonal(sig, R0.dtype), inputs.imu_t[0])
 
 
 class FilterRun(eqx.Module):
@@ -245,7 +256,8 @@ def filter_session(mode: ArmFilterMode, inputs: FusionInputs) -> FilterRun:
     """Run ``mode``'s filter over a session."""
     system = arm_system(inputs, mode)
     events, cam_index = session_events(inputs)
-    x0, P0, t0 = initial_state(inputs, system, mode)
+    start = initial_state(inputs, system, mode)
+    x0, P0, t0 = start.mean, start.covariance, start.time
     return FilterRun(
         system, events, run_filter(mode.filter_algorithm(), system, events, x0, P0, t0), cam_index
     )

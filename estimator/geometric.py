@@ -24,9 +24,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float, Int
 
 from models import so3
 from models.arm import arc_distance, elbow_position, flexion_from_wrist
@@ -37,19 +39,28 @@ from .inputs import FusionInputs
 from .modes import FusionMode, field_parameters, register_mode
 from .results import FusionResult
 
-__all__ = ["GeometricMode", "geometric_fusion", "CASES"]
+__all__ = ["GeometricMode", "GeometricFrames", "geometric_fusion", "CASES"]
 
 # Per-frame decision codes, reported in the diagnostics.
 LOST, HOLD, NEAR_MISS, ONE_POINT, TWO_CHOSEN = 0, 1, 2, 3, 4
 CASES = ("lost", "hold", "near_miss", "tangent", "two_points")
 
 
+class GeometricFrames(eqx.Module):
+    """The paper's method per camera frame: elbow and wrist (m, S; the wrist NaN where no estimate
+    exists), the interpolated IMU orientation ``R`` and the decision code (:data:`CASES`)."""
+
+    elbow: Float[Array, "m 3"]
+    wrist: Float[Array, "m 3"]
+    R: Float[Array, "m 3 3"]
+    case: Int[Array, " m"]
+
+
 @jax.jit
 def geometric_fusion(inputs: FusionInputs, epsilon, arc_tolerance):
     """Run the paper's method over a session. ``epsilon`` and ``arc_tolerance`` in metres.
 
-    Returns ``(elbow, wrist, R, case)`` at the camera frame times; ``wrist`` is NaN where no
-    estimate exists and ``case`` holds the decision codes of :data:`CASES`.
+    Returns :class:`GeometricFrames` at the camera frame times.
     """
     geom = inputs.geometry
     R = so3.interpolate(inputs.cam_t, inputs.imu_t, inputs.imu_R)
@@ -99,7 +110,7 @@ def geometric_fusion(inputs: FusionInputs, epsilon, arc_tolerance):
         arc_far,
     )
     _, (wrist, case) = jax.lax.scan(step, init, xs)
-    return elbow, wrist, R, case
+    return GeometricFrames(elbow, wrist, R, case)
 
 
 @register_mode
@@ -114,9 +125,10 @@ class GeometricMode(FusionMode):
     arc_tolerance: float = 0.05
 
     def run(self, inputs: FusionInputs) -> FusionResult:
-        elbow, wrist, R, case = geometric_fusion(inputs, self.epsilon, self.arc_tolerance)
+        g = geometric_fusion(inputs, self.epsilon, self.arc_tolerance)
+        elbow, wrist, R = g.elbow, g.wrist, g.R
         flexion, _ = flexion_from_wrist(R, wrist, inputs.geometry)
-        codes = np.asarray(case)
+        codes = np.asarray(g.case)
         diagnostics = {f"frames_{name}": int((codes == k).sum()) for k, name in enumerate(CASES)}
         return FusionResult(inputs.cam_t, elbow, wrist, R, flexion, diagnostics=diagnostics)
 

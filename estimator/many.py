@@ -19,12 +19,13 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, PyTree
 
 from sensors.session import Session, Table
 
 from .filters import ArmFilterMode, arm_system, camera_frame_result, initial_state, session_events
 from .inputs import FusionInputs, prepare
-from .kalman import Events, FilterCarry, FilterResult, init, run_filter, scan_outputs, step
+from .kalman import Events, FilterCarry, FilterResult, System, init, run_filter, scan_outputs, step
 from .lanes import AbstractBatching, LanesBatching, from_last, to_last
 from .metrics import compute_metrics
 from .modes import FusionMode, ModeParameterError, get_mode
@@ -35,6 +36,7 @@ __all__ = [
     "replay_many",
     "parameter_grid",
     "stack_jobs",
+    "StackedJobs",
     "stack_systems",
     "shared_schedule",
     "vmapped_filter",
@@ -251,10 +253,22 @@ def stack_systems(systems, dtype):
     )
 
 
-def stack_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
-    """Per-job systems, events and initial states, padded to one length and stacked for vmap.
+class StackedJobs(eqx.Module):
+    """Jobs (a session with a mode's settings each) ready for one vectorised filter: the per-job
+    systems and camera-frame event indices, and the stacked system, events (padded to one length)
+    and initial states, job axis first."""
 
-    Returns ``(systems, camera_indices, stacked_system, stacked_events, x0, P0, t0)``."""
+    systems: list
+    camera_indices: list
+    system: System
+    events: Events
+    x0: PyTree
+    P0: Array
+    t0: Array
+
+
+def stack_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]) -> StackedJobs:
+    """Per-job systems, events and initial states, padded to one length and stacked for vmap."""
     systems, events, cam_idx, starts = [], [], [], []
     for inputs, mode in jobs:
         system = arm_system(inputs, mode)
@@ -265,14 +279,16 @@ def stack_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
         starts.append(initial_state(inputs, system, mode))
     n = max(e.t.shape[0] for e in events)
     ev = _stack([_pad_events(e, n) for e in events])
-    x0, P0, t0 = (_stack([s[k] for s in starts]) for k in range(3))
-    return systems, cam_idx, stack_systems(systems, jobs[0][0].imu_R.dtype), ev, x0, P0, t0
+    x0, P0, t0 = (_stack([getattr(s, k) for s in starts]) for k in ("mean", "covariance", "time"))
+    return StackedJobs(systems, cam_idx, stack_systems(systems, jobs[0][0].imu_R.dtype), ev, x0, P0, t0)
 
 
 def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
     """One vectorised filter (and smoother) run; returns per-job FusionResults."""
     filt = jobs[0][1].filter_algorithm()
-    systems, cam_idx, sys, ev, x0, P0, t0 = stack_jobs(jobs)
+    st = stack_jobs(jobs)
+    systems, cam_idx, sys, ev = st.systems, st.camera_indices, st.system, st.events
+    x0, P0, t0 = st.x0, st.P0, st.t0
     shared = shared_schedule(ev)
     smoothed = jobs[0][1].smoothed
     res = split_run(lambda *a: _filter_many(filt, *a, shared, smoothed), (sys, ev, x0, P0, t0), out_axis=-1)

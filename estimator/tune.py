@@ -52,7 +52,8 @@ def tune_objective(
     mode = dataclasses.replace(mode, gate_probability=1.0)
     filt = mode.filter_algorithm()
     inputs = [prepare(s, dtype) for s in sessions]
-    _, _, _, ev, x0, P0, t0 = stack_jobs([(inp, mode) for inp in inputs])
+    st = stack_jobs([(inp, mode) for inp in inputs])
+    _, ev, x0, P0, t0 = st.system, st.events, st.x0, st.P0, st.t0
     n_events = sum(int(inp.imu_t.shape[0] + inp.cam_t.shape[0]) for inp in inputs)
     shared = shared_schedule(ev)
     table = type(mode).PARAMETERS

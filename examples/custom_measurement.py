@@ -11,8 +11,8 @@ What it adds, all in this file:
 
 The session is simulated with a shoulder girdle that lifts by 6 cm per 90 degrees of elevation (an
 abduction exercise); the shoulder target's pixels are the projected true shoulder plus 2 px noise.
-Prints, per mode, the mean elbow and wrist errors with the shoulder target and with the plain
-4-DOF model on the same session.
+Prints, per mode, the mean elbow and wrist errors with the shoulder target and without it (the
+4-DOF model: the same system with the shoulder held at the origin) on the same session.
 
 python examples/custom_measurement.py [OUT_DIR]
 """
@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from estimator import configure, get_mode, prepare, replay
+from estimator import configure, get_mode, prepare
 from estimator.batch import map_trajectory
 from estimator.filters import arm_system, initial_state
 from estimator.kalman import EKF, Stream, System, merge_streams, run_filter
@@ -59,14 +59,31 @@ class ShoulderPixel(AbstractMeasurement):
         return Prepared(z, self.noise, jnp.asarray(True))
 
 
-def shoulder_system(inputs, mode) -> System:
-    """The mode's arm system with the shoulder block, its random walk and the shoulder target."""
+def shoulder_system(inputs, mode, q) -> System:
+    """The mode's arm system with the shoulder block, its random walk (``q``: m²/s per axis) and
+    the shoulder target."""
     arm = arm_system(inputs, mode)
     space = StateSpace((*arm.space.blocks, VectorBlock(SHOULDER_POSITION, 3)), arm.space.constraints)
-    # the shoulder girdle mostly lifts: a faster random walk along S's vertical (m²/s per axis); the
-    # camera sees the target's depth poorly, so a loose walk along the other axes would wander
-    process = JointProcess((arm.process, RandomWalk(SHOULDER_POSITION, q=(1e-5, 1e-5, 2e-3))))
+    process = JointProcess((arm.process, RandomWalk(SHOULDER_POSITION, q=q)))
     return System(space, process, (*arm.measurements, ShoulderPixel(camera=inputs.camera)))
+
+
+def fuse(system, events, x0, P0, t0):
+    """The same system through the filter, the RTS smoother and the batch MAP solver."""
+    res = run_filter(EKF(), system, events, x0, P0, t0)
+    sm = rts_smoother(EKF(), system, events, res)
+    sol = map_trajectory(system, events, x0, P0, t0)
+    return {"ekf": res.filtered_means, "rts": sm.smoothed_means, "batch": sol.means}
+
+
+def mean_errors_cm(means, index, geom, t, truth):
+    at_frames = jax.tree_util.tree_map(lambda a: a[index], means)
+    out = []
+    for joint, position in (("elbow", elbow_of), ("wrist", wrist_of)):
+        est = np.asarray(jax.vmap(lambda x, p=position: p(x, geom))(at_frames))
+        true = np.stack([np.interp(t, truth["t"], truth[f"{joint}_{a}"]) for a in "xyz"], -1)
+        out.append(100 * np.linalg.norm(est - true, axis=1).mean())
+    return tuple(out)
 
 
 def main(seconds=6.0, seed=3):
@@ -80,44 +97,38 @@ def main(seconds=6.0, seed=3):
     shoulder_uv = np.asarray(project(sim.camera_true, jnp.asarray(shoulder_true)))
     shoulder_uv = shoulder_uv + rng.normal(scale=2.0, size=shoulder_uv.shape)
 
-    errors = {}
     with jax.enable_x64(True):  # the batch solve wants float64; the filters are fine in either
         inputs = prepare(session, jnp.float64)
         mode = get_mode("rts")
-        system = shoulder_system(inputs, mode)
         K = np.asarray(inputs.camera.K)
-        streams = [
-            Stream(inputs.imu_t, inputs.imu_R, np.eye(3)),
-            Stream(inputs.cam_t, np.nan_to_num(np.asarray(inputs.cam_uv)), K[:2, 2], inputs.cam_valid),
-            Stream(cam_t, shoulder_uv, K[:2, 2]),
-        ]
-        events, (_, cam_index, _) = merge_streams(streams, jnp.float64)
-        x0, P0, t0 = initial_state(inputs, system, mode)
-        block = system.space.index(SHOULDER_POSITION)
-        P0 = P0.at[block, block].set(jnp.eye(3) * 0.03**2)  # the shoulder starts within ~3 cm
-
-        res = run_filter(EKF(), system, events, x0, P0, t0)
-        sm = rts_smoother(EKF(), system, events, res)
-        sol = map_trajectory(system, events, x0, P0, t0)
-        estimates = {"ekf": res.filtered_means, "rts": sm.smoothed_means, "batch": sol.means}
-
-        t_el = np.asarray(inputs.cam_t)
-        true_elbow = np.stack([np.interp(t_el, truth["t"], truth[f"elbow_{a}"]) for a in "xyz"], -1)
-        true_wrist = np.stack([np.interp(t_el, truth["t"], truth[f"wrist_{a}"]) for a in "xyz"], -1)
-        geom = inputs.geometry
-        for name, means in estimates.items():
-            at_frames = jax.tree_util.tree_map(lambda a: a[cam_index], means)
-            elbow = np.asarray(jax.vmap(lambda x: elbow_of(x, geom))(at_frames))
-            wrist = np.asarray(jax.vmap(lambda x: wrist_of(x, geom))(at_frames))
-            e_el = 100 * np.linalg.norm(elbow - true_elbow, axis=1).mean()
-            e_wr = 100 * np.linalg.norm(wrist - true_wrist, axis=1).mean()
-            errors[name] = (e_el, e_wr)
+        imu = Stream(inputs.imu_t, inputs.imu_R, np.eye(3))
+        wrist = Stream(inputs.cam_t, np.nan_to_num(np.asarray(inputs.cam_uv)), K[:2, 2], inputs.cam_valid)
+        errors = {}
+        # with the target: the shoulder girdle mostly lifts, so its random walk is fast along S's
+        # vertical; the camera sees the target's depth poorly, so a loose walk there would wander.
+        # without it (the 4-DOF reference): the same programs with the shoulder held at the origin
+        # (its target masked, no walk, a 0.1 mm prior), so nothing is compiled twice.
+        for label, seen, q, prior_m in (
+            ("target", True, (1e-5, 1e-5, 2e-3), 0.03),
+            ("4-DOF", False, (1e-12, 1e-12, 1e-12), 1e-4),
+        ):
+            system = shoulder_system(inputs, mode, jnp.asarray(q))
+            target = Stream(cam_t, shoulder_uv, K[:2, 2], np.full(len(cam_t), seen))
+            events, (_, cam_index, _) = merge_streams([imu, wrist, target], jnp.float64)
+            start = initial_state(inputs, system, mode)
+            x0, P0, t0 = start.mean, start.covariance, start.time
+            block = system.space.index(SHOULDER_POSITION)
+            P0 = P0.at[block, block].set(jnp.eye(3) * prior_m**2)
+            for name, means in fuse(system, events, x0, P0, t0).items():
+                errors[name, label] = mean_errors_cm(
+                    means, cam_index, inputs.geometry, np.asarray(inputs.cam_t), truth
+                )
     print(f"shoulder moves by up to {100 * np.linalg.norm(shoulder_true, axis=1).max():.1f} cm")
-    for name, (e_el, e_wr) in errors.items():
-        base = replay(session, name).metrics
+    for name in ("ekf", "rts", "batch"):
+        (e_el, e_wr), (b_el, b_wr) = errors[name, "target"], errors[name, "4-DOF"]
         print(
             f"{name:>5}: elbow {e_el:.2f} cm, wrist {e_wr:.2f} cm with the shoulder target; "
-            f"4-DOF: elbow {base['elbow']['mean_cm']:.2f} cm, wrist {base['wrist']['mean_cm']:.2f} cm"
+            f"4-DOF: elbow {b_el:.2f} cm, wrist {b_wr:.2f} cm"
         )
     return errors
 

@@ -170,6 +170,21 @@ def test_batch_reports_a_non_converged_solve(batch_runs):
     assert m["batch_status"] != "successful" and m["batch_steps"] == 2
 
 
+def test_batch_runs_the_ray_sphere_camera_model(batch_runs):
+    """Any measurement model works in the batch solver: the ray-sphere pseudo-measurement, prepared
+    at the RTS estimate, with the robust loss from its (propagated) noise object."""
+    sim, _, _ = batch_runs["elbow_flexion"]
+    mode = get_mode("batch", camera_model="ray_sphere")
+    assert type(mode.camera).__name__ == "RaySphereWrist" and type(mode.camera.noise).__name__ == "Robust"
+    ray = replay(sim.session, mode)
+    rts = replay(sim.session, get_mode("rts", camera_model="ray_sphere"))
+    m = ray.metrics
+    assert m["batch_status"] == "successful" and m["batch_steps"] >= 1
+    assert m["wrist"]["mean_cm"] <= 1.8 and m["flexion_limit_violations"] == 0
+    assert m["wrist"]["mean_cm"] <= rts.metrics["wrist"]["mean_cm"] * 1.05
+    assert not np.allclose(np.asarray(ray.result.wrist), np.asarray(rts.result.wrist), atol=1e-6)
+
+
 def test_batch_rejects_bad_settings():
     with pytest.raises(ValueError, match="robust_loss"):
         get_mode("batch", robust_loss="l1")
@@ -223,7 +238,7 @@ def test_initial_flexion_can_be_given():
 
     inputs = prepare(simulate(seconds=1.0, seed=2, video=False).session)
     mode = get_mode("batch", initial_flexion_deg=40.0)
-    x0, _, _ = initial_state(inputs, arm_system(inputs, mode), mode)
+    x0 = initial_state(inputs, arm_system(inputs, mode), mode).mean
     assert float(x0["flexion"]) == pytest.approx(np.radians(40.0))
-    x0, _, _ = initial_state(inputs, arm_system(inputs, mode), mode, flexion=0.3)
+    x0 = initial_state(inputs, arm_system(inputs, mode), mode, flexion=0.3).mean
     assert float(x0["flexion"]) == pytest.approx(0.3)  # an explicit start wins

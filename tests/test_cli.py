@@ -129,9 +129,10 @@ def test_corrupt_session_exits_2_from_the_console_entry_point(sim_folder, tmp_pa
 
 
 def test_demo_prints_the_table_and_writes_both_files(tmp_path, capsys):
-    """The default demo session (20 s reach, seed 0, rendered and tracked): the paper's accuracy."""
+    """The demo pipeline (reach, seed 0, rendered and tracked; 8 s instead of the default 20 s to
+    keep the suite short): the paper's accuracy."""
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out)]) == 0
+    assert main(["demo", "--out", str(out), "--seconds", "8"]) == 0
     text = capsys.readouterr().out
     assert "geometric" in text and "wrist mean" in text
     metrics = json.loads((out / "metrics.json").read_text())

@@ -180,7 +180,8 @@ def test_online_step_reproduces_the_batch_filter(short_session):
     mode = get_mode("ekf")
     system = arm_system(inputs, mode)
     events, _ = session_events(inputs)
-    x0, P0, t0 = initial_state(inputs, system, mode)
+    start = initial_state(inputs, system, mode)
+    x0, P0, t0 = start.mean, start.covariance, start.time
     res = run_filter(EKF(), system, events, x0, P0, t0)
     traces = []
 
@@ -207,7 +208,8 @@ def test_filterpy_ekf_on_the_arm_model_follows_the_same_trajectory(short_session
     mode = get_mode("ekf", heading_bias=False, gate_probability=1.0)
     system = arm_system(inputs, mode)
     events, cam_index = session_events(inputs)
-    x0, P0, t0 = initial_state(inputs, system, mode)
+    start = initial_state(inputs, system, mode)
+    x0, P0, t0 = start.mean, start.covariance, start.time
     ours = run_filter(EKF(), system, events, x0, P0, t0)
     wrists = filterpy_arm_ekf(inputs, mode)()
     means = jax.tree_util.tree_map(lambda a: a[cam_index], ours.filtered_means)
@@ -224,3 +226,27 @@ def test_float32_agrees_with_float64(sessions):
     assert r32.wrist.dtype == jnp.float32
     diff = np.linalg.norm(np.asarray(r32.wrist, float) - np.asarray(r64.wrist), axis=1)
     assert np.median(diff) < 5e-4 and diff.max() < 5e-3
+
+
+def test_one_parameter_table_reaches_the_model_objects():
+    """A mode's user-facing settings are paths into its model objects, in the user's units."""
+    from models.noise import Cauchy, Huber, Isotropic, Robust
+
+    mode = get_mode("ekf", imu_noise_deg=2.0, pixel_noise_px=3.0, q_rotation=7.0, camera_model="ray_sphere")
+    assert mode.imu.noise == Isotropic(pytest.approx(np.radians(2.0)))
+    assert mode.camera.noise.sigma == 3.0 and type(mode.camera).__name__ == "RaySphereWrist"
+    assert mode.process.q_rotation == 7.0
+    values = mode.parameter_values()
+    assert values["imu_noise_deg"] == pytest.approx(2.0) and values["camera_model"] == "ray_sphere"
+    assert get_mode("ekf", **values).parameter_values() == values  # the table round-trips
+    assert get_mode("ekf", camera_model="ray_sphere", epsilon=0.05).camera.epsilon == 0.05
+    with pytest.raises(ValueError, match="epsilon applies to the ray_sphere"):
+        get_mode("ekf", epsilon=0.05)
+    with pytest.raises(ValueError, match="camera_model 'fisheye'"):
+        get_mode("ekf", camera_model="fisheye")
+    with pytest.raises(ValueError, match="has no parameter 'sigma_px'"):
+        get_mode("ekf", sigma_px=2.0)
+    batch = get_mode("batch", robust_loss="huber", robust_threshold=2.0, pixel_noise_px=2.5)
+    assert batch.camera.noise == Robust(Huber(2.0), Isotropic(2.5))
+    assert get_mode("batch").camera.noise == Robust(Cauchy(3.0), Isotropic(1.5))
+    assert get_mode("ukf", sigma_alpha=0.3).points.alpha == 0.3

@@ -39,7 +39,8 @@ def _wrist(alpha_deg):
 
 
 def _run(inputs, eps=0.03, arc=0.05):
-    elbow, wrist, _, case = geometric_fusion(inputs, eps, arc)
+    g = geometric_fusion(inputs, eps, arc)
+    elbow, wrist, case = g.elbow, g.wrist, g.case
     return np.asarray(elbow), np.asarray(wrist), [CASES[c] for c in np.asarray(case)]
 
 

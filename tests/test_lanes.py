@@ -161,12 +161,14 @@ def test_the_vectorised_filter_equals_its_vmap_batching(dtype):
 
     sessions = [simulate(seconds=s, seed=k, video=False).session for k, s in enumerate([1.5, 2.0])]
     mode = get_mode("ekf")
-    _, _, sy, ev, x0, P0, t0 = stack_jobs([(prepare(s, jnp.dtype(dtype)), mode) for s in sessions])
+    st = stack_jobs([(prepare(s, jnp.dtype(dtype)), mode) for s in sessions])
+    sy, ev, x0, P0, t0 = st.system, st.events, st.x0, st.P0, st.t0
     assert not shared_schedule(ev)
     run = eqx.filter_jit(vmapped_filter)
     ref = run(mode.filter_algorithm(), sy, ev, x0, P0, t0, False, True, None)
     tol = 2e-4 if dtype == "float32" else 1e-9
-    for batching in (LanesBatching(), VmapBatching()):
+    # VmapBatching once (float64): it is jax.vmap's own batching, the reference in all but layout
+    for batching in (LanesBatching(), VmapBatching()) if dtype == "float64" else (LanesBatching(),):
         fast = run(mode.filter_algorithm(), sy, ev, x0, P0, t0, False, True, batching)
         for got, want in zip(jax.tree_util.tree_leaves(fast), jax.tree_util.tree_leaves(ref), strict=True):
             assert got.shape == want.shape and got.dtype == want.dtype
@@ -239,7 +241,8 @@ def test_the_filter_steps_fall_back_to_jax_vmap_no_more_than_today():
     }
     for (name, camera), limit in allowed.items():
         mode = get_mode(name, camera_model=camera)
-        _, _, sy, ev, x0, P0, t0 = stack_jobs([(prepare(s), mode) for s in sessions])
+        st = stack_jobs([(prepare(s), mode) for s in sessions])
+        sy, ev, x0, P0, t0 = st.system, st.events, st.x0, st.P0, st.t0
         first = jax.tree_util.tree_map(lambda a: to_last(a)[0], ev)
         event = Events(first.t, first.kind, first.z, first.valid)
         types = init(x0, P0, t0, 2)

@@ -99,7 +99,8 @@ def bench_many(n_sessions=256, repeats: int = 7, log=print) -> dict:
     ]
     mode = get_mode("ekf")
     inputs = [prepare(base[k % len(base)].session) for k in range(n_sessions)]
-    _, _, sy, ev, x0, P0, t0 = stack_jobs([(inp, mode) for inp in inputs])
+    st = stack_jobs([(inp, mode) for inp in inputs])
+    sy, ev, x0, P0, t0 = st.system, st.events, st.x0, st.P0, st.t0
     n = ev.t.shape[1]
     filt = mode.filter_algorithm()
     shared = shared_schedule(ev)

@@ -249,7 +249,7 @@ class LiveFusion:
                 return  # wait for the IMU sample after this frame
             self._tried += 1
             inputs, (t_first, R_first) = got
-            _, wrist, _, _ = _geometric(inputs, GeometricMode.epsilon, GeometricMode.arc_tolerance)
+            wrist = _geometric(inputs, GeometricMode.epsilon, GeometricMode.arc_tolerance).wrist
             if bool(jnp.isnan(wrist[0]).any()):
                 continue
             self._start(inputs, t_first, R_first)
@@ -265,7 +265,8 @@ class LiveFusion:
             lambda i: (i.imu_t, i.imu_R), inputs, (jnp.asarray(imu_t, d), jnp.asarray(imu_R, d))
         )
         system = arm_system(inputs, self.mode)
-        x0, P0, t0 = initial_state(inputs, system, self.mode, flexion)
+        start = initial_state(inputs, system, self.mode, flexion)
+        x0, P0, t0 = start.mean, start.covariance, start.time
         self.system = system
         self.carry = init(x0, P0, t0, len(system.measurements))
         buffered, self._buffer = self._buffer, []
@@ -287,7 +288,8 @@ class LiveFusion:
         inputs, first = self._frame_inputs(1)
         _geometric(inputs, GeometricMode.epsilon, GeometricMode.arc_tolerance)
         system = arm_system(inputs, self.mode)
-        x0, P0, t0 = initial_state(inputs, system, self.mode, _first_flexion(inputs))
+        start = initial_state(inputs, system, self.mode, _first_flexion(inputs))
+        x0, P0, t0 = start.mean, start.covariance, start.time
         carry = init(x0, P0, t0, len(system.measurements))
         for kind in (IMU, CAMERA):
             ev = Events(
