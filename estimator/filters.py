@@ -4,7 +4,8 @@ State: upper-arm orientation on SO(3), flexion, their rates, and (by default) th
 which the camera makes observable so that vision corrects the inertial drift. Measurements: the
 IMU orientation (``models.measurements.ImuOrientation``) and the camera through a swappable model,
 ``pixel`` (tight: the projected wrist) or ``ray_sphere`` (loose: the paper's geometry as a 3-D wrist
-pseudo-measurement). Flexion limits: estimate projection after every update (``ArmStateSpace``).
+pseudo-measurement). Flexion limits: estimate projection after every update (the state space's
+``BoxLimits`` constraint).
 Camera updates are gated at the ``gate_probability`` quantile of the chi-square distribution.
 """
 
