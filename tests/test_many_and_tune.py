@@ -121,20 +121,21 @@ def test_tune_recovers_the_simulated_noise_levels():
 
 
 def test_tune_gradient_equals_finite_differences():
-    """The objective tune minimises is differentiated through the scan filter: its derivative in all
-    four tunable settings must match central differences (what jax.test_util.check_grads does;
-    forward mode, which checks the same linearisation as tune's reverse mode at a third of the
-    compile time)."""
+    """The objective tune minimises is differentiated through the scan filter (reverse mode, as
+    tune's BFGS does): its gradient in all four tunable settings must match central differences."""
+    from jax.test_util import check_grads
+
     from estimator.tune import tune_objective
 
-    sessions = [simulate(seconds=1.0, seed=50 + k, exercise="mixed", video=False).session for k in range(2)]
+    sessions = [simulate(seconds=1.2, seed=50 + k, exercise="mixed", video=False).session for k in range(2)]
     names = ("imu_noise_deg", "pixel_noise_px", "q_rotation", "q_flexion")
     loss, y0 = tune_objective(sessions, get_mode("ekf"), names, dtype=jnp.float64)
-    grad = np.asarray(jax.jit(jax.jacfwd(loss))(y0))
     loss = jax.jit(loss)
+    grad = np.asarray(jax.grad(loss)(y0))
+    assert np.all(np.abs(grad) > 1e-3)  # every setting moves the likelihood
+    check_grads(loss, (y0,), order=1, modes=("rev",), eps=1e-4, atol=1e-7, rtol=1e-5)
     eps = 1e-4
     central = [(loss(y0.at[k].add(eps)) - loss(y0.at[k].add(-eps))) / (2 * eps) for k in range(len(names))]
-    assert np.all(np.abs(grad) > 1e-3)  # every setting moves the likelihood
     np.testing.assert_allclose(grad, np.asarray(central), rtol=1e-5, atol=1e-8)
 
 
