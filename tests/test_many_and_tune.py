@@ -61,7 +61,6 @@ def test_a_grid_over_one_session_shares_its_schedule_and_equals_single_runs(mixe
 
 
 def test_split_run_pads_slices_and_joins_them_in_order():
-    import jax
 
     from estimator.many import split_run
 
@@ -120,23 +119,44 @@ def test_tune_recovers_the_simulated_noise_levels():
     assert res.log_likelihood_per_event > res.initial_log_likelihood_per_event + 0.1
 
 
-def test_tune_gradient_equals_finite_differences():
+_GRADIENT_CHECK = """
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+from jax.test_util import check_grads
+from estimator import configure, get_mode
+configure()
+jax.config.update("jax_enable_x64", True)
+from estimator.tune import tune_objective
+from sensors.simulate import simulate
+
+sessions = [simulate(seconds=1.2, seed=50 + k, exercise="mixed", video=False).session for k in range(2)]
+names = ("imu_noise_deg", "pixel_noise_px", "q_rotation", "q_flexion")
+loss, y0 = tune_objective(sessions, get_mode("ekf"), names, dtype=jnp.float64)
+loss = jax.jit(loss)
+grad = np.asarray(jax.grad(loss)(y0))
+check_grads(loss, (y0,), order=1, modes=("rev",), eps=1e-4, atol=1e-7, rtol=1e-5)
+eps = 1e-4
+central = [float((loss(y0.at[k].add(eps)) - loss(y0.at[k].add(-eps))) / (2 * eps)) for k in range(4)]
+print(json.dumps({"grad": grad.tolist(), "central": central}))
+"""
+
+
+def test_tune_gradient_equals_finite_differences(tmp_path):
     """The objective tune minimises is differentiated through the scan filter (reverse mode, as
-    tune's BFGS does): its gradient in all four tunable settings must match central differences."""
-    from jax.test_util import check_grads
+    tune's BFGS does): its gradient in all four tunable settings must match central differences
+    (jax.test_util.check_grads, and per setting). In a fresh process: compiling this gradient late
+    in the suite's process has aborted XLA (not reproduced alone)."""
+    import subprocess
+    import sys
 
-    from estimator.tune import tune_objective
-
-    sessions = [simulate(seconds=1.2, seed=50 + k, exercise="mixed", video=False).session for k in range(2)]
-    names = ("imu_noise_deg", "pixel_noise_px", "q_rotation", "q_flexion")
-    loss, y0 = tune_objective(sessions, get_mode("ekf"), names, dtype=jnp.float64)
-    loss = jax.jit(loss)
-    grad = np.asarray(jax.grad(loss)(y0))
+    proc = subprocess.run(
+        [sys.executable, "-c", _GRADIENT_CHECK], capture_output=True, text=True, timeout=600, cwd=tmp_path
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    grad, central = np.asarray(out["grad"]), np.asarray(out["central"])
     assert np.all(np.abs(grad) > 1e-3)  # every setting moves the likelihood
-    check_grads(loss, (y0,), order=1, modes=("rev",), eps=1e-4, atol=1e-7, rtol=1e-5)
-    eps = 1e-4
-    central = [(loss(y0.at[k].add(eps)) - loss(y0.at[k].add(-eps))) / (2 * eps) for k in range(len(names))]
-    np.testing.assert_allclose(grad, np.asarray(central), rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(grad, central, rtol=1e-5, atol=1e-8)
 
 
 def test_tune_refuses_modes_without_a_likelihood(mixed_lengths):
