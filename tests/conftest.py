@@ -15,3 +15,12 @@ def short_video_sim():
     from sensors.simulate import simulate
 
     return simulate(seconds=4.0, seed=3, exercise="elbow_flexion")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop JAX's compiled executables after each test module: one process compiling the whole
+    suite's programs and keeping them all crashed XLA:CPU inside a late compilation (SIGSEGV or
+    SIGABRT, no message) once the suite grew; each module compiles its own shapes anyway."""
+    yield
+    jax.clear_caches()
