@@ -57,7 +57,7 @@ from .filters import (
 )
 from .inputs import FusionInputs, jax_tree_astype
 from .kalman import EKF, Events, System, run_filter, value_and_jacfwd
-from .modes import ModeParameterError, Parameter, register_mode
+from .modes import ModeParameterError, Parameter, choose, register_mode
 from .results import FusionResult
 from .smoother import rts_smoother
 
@@ -81,12 +81,7 @@ ROBUST_LOSSES = {"cauchy": Cauchy, "huber": Huber}
 
 
 def _robust_loss(name, mode):
-    try:
-        cls = ROBUST_LOSSES[name]
-    except KeyError:
-        raise ModeParameterError(
-            f"robust_loss {name!r}: expected one of {', '.join(ROBUST_LOSSES)}"
-        ) from None
+    cls = choose("robust_loss", name, ROBUST_LOSSES)
     old = mode.camera.noise
     if not isinstance(old, Robust):
         raise ModeParameterError("the camera noise is not robust")

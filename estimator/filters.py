@@ -50,7 +50,7 @@ from .kalman import (
     merge_streams,
     run_filter,
 )
-from .modes import FusionMode, ModeParameterError, Parameter, register_mode
+from .modes import FusionMode, ModeParameterError, Parameter, choose, register_mode
 from .results import FusionResult
 from .smoother import SmootherResult, rts_smoother
 
@@ -170,12 +170,7 @@ def _gaussian(noise):
 
 
 def _camera_model(name, mode):
-    try:
-        cls = CAMERA_MODELS[name]
-    except KeyError:
-        raise ModeParameterError(
-            f"camera_model {name!r}: expected one of {', '.join(CAMERA_MODELS)}"
-        ) from None
+    cls = choose("camera_model", name, CAMERA_MODELS)
     old = mode.camera
     return cls(noise=old.noise, reset_after=old.reset_after)
 
@@ -270,6 +265,16 @@ def smooth_session(mode: ArmFilterMode, inputs: FusionInputs) -> SmootherRun:
     return SmootherRun(run, rts_smoother(mode.filter_algorithm(), run.system, run.events, run.filtered))
 
 
+def _filtered_result(mode: ArmFilterMode, inputs: FusionInputs) -> FusionResult:
+    """A causal filter mode's result: the filtered posterior at the camera frames."""
+    r = filter_session(mode, inputs)
+    f = r.filtered
+    diag = mode.diagnostics(f, r.camera_index)
+    return camera_frame_result(
+        inputs, r.system, f.filtered_means, f.filtered_covariances, r.camera_index, diag
+    )
+
+
 @jax.jit
 def _positions_and_covariances(space, geometry, means, covs):
     def one(x, P):
@@ -319,12 +324,7 @@ class EKFMode(ArmFilterMode):
         return EKF()
 
     def run(self, inputs: FusionInputs) -> FusionResult:
-        r = filter_session(self, inputs)
-        f = r.filtered
-        diag = self.diagnostics(f, r.camera_index)
-        return camera_frame_result(
-            inputs, r.system, f.filtered_means, f.filtered_covariances, r.camera_index, diag
-        )
+        return _filtered_result(self, inputs)
 
 
 @register_mode
@@ -341,12 +341,7 @@ class UKFMode(ArmFilterMode):
         return UKF(self.points)
 
     def run(self, inputs: FusionInputs) -> FusionResult:
-        r = filter_session(self, inputs)
-        f = r.filtered
-        diag = self.diagnostics(f, r.camera_index)
-        return camera_frame_result(
-            inputs, r.system, f.filtered_means, f.filtered_covariances, r.camera_index, diag
-        )
+        return _filtered_result(self, inputs)
 
 
 @register_mode

@@ -27,6 +27,7 @@ __all__ = [
     "FusionMode",
     "Parameter",
     "field_parameters",
+    "choose",
     "register_mode",
     "get_mode",
     "available_modes",
@@ -78,6 +79,15 @@ class Parameter:
         else:
             obj = value
         return dataclasses.replace(mode, **{self.field: obj})
+
+
+def choose(setting: str, name, table: Mapping):
+    """``table[name]`` for a setting given by name, or a :class:`ModeParameterError` listing the
+    choices."""
+    try:
+        return table[name]
+    except (KeyError, TypeError):
+        raise ModeParameterError(f"{setting} {name!r}: expected one of {', '.join(table)}") from None
 
 
 def field_parameters(cls) -> dict[str, Parameter]:
