@@ -57,7 +57,8 @@ class Schema:
     name: str
     required: tuple[str, ...]
     optional_groups: tuple[tuple[str, ...], ...] = ()
-    nullable: tuple[str, ...] = ()  # columns that may be empty (together)
+    nullable: tuple[str, ...] = ()  # columns that may be empty
+    empty_together: bool = True  # the nullable columns are empty all together or not at all
 
     @property
     def known(self) -> tuple[str, ...]:
@@ -70,7 +71,11 @@ IMU_SCHEMA = Schema(
     (("gyr_x", "gyr_y", "gyr_z"), ("acc_x", "acc_y", "acc_z"), ("mag_x", "mag_y", "mag_z")),
 )
 CAMERA_SCHEMA = Schema("camera.csv", ("t", "u", "v"), nullable=("u", "v"))
-TRUTH_SCHEMA = Schema("truth.csv", ("t", "elbow_x", "elbow_y", "elbow_z", "wrist_x", "wrist_y", "wrist_z"))
+TRUTH_SCHEMA = Schema(
+    "truth.csv",
+    ("t", "elbow_x", "elbow_y", "elbow_z", "wrist_x", "wrist_y", "wrist_z"),
+    (("shoulder_x", "shoulder_y", "shoulder_z"),),  # the moving shoulder joint (m, S), optional
+)
 
 
 @dataclass
@@ -165,7 +170,7 @@ def read_table(path: Path, schema: Schema, display: str | None = None) -> Table:
             values[c][k] = _parse_float(row[index[c]], where, c, c in schema.nullable)
         for c in extra:
             extra[c].append(row[index[c]])
-        if schema.nullable:
+        if schema.nullable and schema.empty_together:
             empty = [math.isnan(values[c][k]) for c in schema.nullable]
             if any(empty) and not all(empty):
                 raise SessionError(

@@ -69,6 +69,8 @@ __all__ = [
     "Simulation",
     "simulate",
     "write_simulation",
+    "heading_drift",
+    "noisy_pixels",
 ]
 
 
@@ -246,14 +248,36 @@ def _imu_measurements(cfg: SimulationConfig, rng, t, R_true, flexion):
     muscle_axis = rng.normal(size=3)
     muscle_axis /= np.linalg.norm(muscle_axis)
     wobble += math.radians(cfg.soft_tissue_deg) * (flexion / math.radians(150.0))[:, None] * muscle_axis
-    heading = math.radians(cfg.heading_drift_deg_per_s) * (t - t[0]) * rng.choice([-1.0, 1.0])
-    heading += np.cumsum(rng.normal(size=n) * np.sqrt(dt)) * math.radians(cfg.heading_random_walk_deg)
-    heading += rng.uniform(-1.0, 1.0) * math.radians(0.5)
+    heading = heading_drift(rng, t, cfg.heading_drift_deg_per_s, cfg.heading_random_walk_deg)
     noise = rng.normal(size=(n, 3)) * math.radians(cfg.imu_noise_deg)
     Rz = rotvec_to_matrix(np.stack([np.zeros(n), np.zeros(n), heading], -1))
     mount = _random_rotation(rng, cfg.mounting_error_deg)
     R_meas = Rz @ R_true @ mount @ rotvec_to_matrix(wobble) @ rotvec_to_matrix(noise)
     return matrix_to_euler_deg(R_meas), heading
+
+
+def heading_drift(
+    rng: np.random.Generator, t: np.ndarray, deg_per_s: float, random_walk_deg: float
+) -> np.ndarray:
+    """An orientation sensor's heading error (rad) about the vertical: a linear drift of random sign,
+    a random walk (``random_walk_deg`` per sqrt(s)) and an initial offset of up to 0.5 deg."""
+    dt = np.diff(t, append=t[-1] + (t[-1] - t[-2]))
+    heading = math.radians(deg_per_s) * (t - t[0]) * rng.choice([-1.0, 1.0])
+    heading += np.cumsum(rng.normal(size=len(t)) * np.sqrt(dt)) * math.radians(random_walk_deg)
+    return heading + rng.uniform(-1.0, 1.0) * math.radians(0.5)
+
+
+def noisy_pixels(
+    rng: np.random.Generator, px: np.ndarray, noise_px: float, outlier_fraction: float, outlier_px: tuple
+) -> tuple[np.ndarray, np.ndarray]:
+    """Tracked pixels from true ones: white noise, and a fraction of frames off by an outlier
+    distance in a random direction. Returns the pixels and the outlier mask."""
+    noisy = px + rng.normal(size=px.shape) * noise_px
+    outliers = rng.random(len(noisy)) < outlier_fraction
+    angle = rng.uniform(0, 2 * np.pi, outliers.sum())
+    dist = rng.uniform(*outlier_px, outliers.sum())
+    noisy[outliers] += dist[:, None] * np.stack([np.cos(angle), np.sin(angle)], -1)
+    return noisy, outliers
 
 
 def _random_rotation(rng, angle_deg: float) -> np.ndarray:
@@ -345,11 +369,9 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
         meta["video_t0"] = float(cam_t[0])
         meta["simulation"]["band_roi"] = roi
     else:
-        noisy = wrist_px + rng.normal(size=wrist_px.shape) * cfg.pixel_noise_px
-        outliers = rng.random(len(noisy)) < cfg.outlier_fraction
-        angle = rng.uniform(0, 2 * np.pi, outliers.sum())
-        dist = rng.uniform(*cfg.outlier_px, outliers.sum())
-        noisy[outliers] += dist[:, None] * np.stack([np.cos(angle), np.sin(angle)], -1)
+        noisy, outliers = noisy_pixels(
+            rng, wrist_px, cfg.pixel_noise_px, cfg.outlier_fraction, cfg.outlier_px
+        )
         meta["simulation"]["outlier_frames"] = np.flatnonzero(outliers).tolist()
         noisy[~visible] = np.nan
         camera = camera_table(cam_t, noisy)

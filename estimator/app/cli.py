@@ -267,6 +267,43 @@ def _build_parser() -> argparse.ArgumentParser:
     em.add_argument("--kind", choices=("xbus", "text"), default="xbus")
     em.add_argument("--speed", type=float, default=1.0, help="playback speed (1: real time)")
 
+    im = sub.add_parser(
+        "import-mocap",
+        help="a lab's marker trial (Vicon CSV, TRC, C3D) as truth, optionally with virtual sensors",
+    )
+    im.add_argument("trial", type=Path, help="task trial: .csv (Vicon Nexus), .trc or .c3d")
+    im.add_argument("--static", type=Path, required=True, help="the subject's static calibration trial")
+    im.add_argument("--side", required=True, type=str.upper, choices=("R", "L"), help="arm (L is mirrored)")
+    im.add_argument("--out", type=Path, required=True, help="session folder to write (or to add truth to)")
+    im.add_argument("--markers", type=Path, help="marker map JSON (default: the UE_ADL marker set)")
+    im.add_argument("--up", default="z", choices=("x", "y", "z"), help="the lab's vertical axis (default z)")
+    im.add_argument(
+        "--virtual-sensors", action="store_true", help="also synthesise imu.csv, camera.csv, session.json"
+    )
+    im.add_argument(
+        "--flexion-axis",
+        default="epicondyles",
+        choices=("epicondyles", "functional", "fitted"),
+        help="the virtual IMU's flexion plane: from the epicondyles (default), the SARA axis, or fitted",
+    )
+    im.add_argument("--seed", type=int, default=0, help="seed of the virtual sensors' noise")
+    im.add_argument("--imu-noise", type=float, default=1.0, help="orientation noise (deg)")
+    im.add_argument("--pixel-noise", type=float, default=1.5, help="pixel noise (px)")
+    im.add_argument("--outliers", type=float, default=0.0, help="fraction of camera frames that are outliers")
+    im.add_argument("--camera-distance", type=float, default=2.0, help="camera to arm workspace (m)")
+    im.add_argument(
+        "--camera-azimuth", type=float, default=0.0, help="deg from straight ahead towards the other shoulder"
+    )
+    im.add_argument("--taped-lengths", type=float, help="segment lengths as taped: uniform error within +-CM")
+    im.add_argument("--overwrite", action="store_true", help="replace existing files in --out")
+
+    ev = sub.add_parser("evaluate", help="errors of an estimate against truth (cm, flexion in deg)")
+    ev.add_argument("estimate", type=Path, help="EST.csv from replay")
+    ev.add_argument("truth", type=Path, help="truth.csv (e.g. from import-mocap)")
+    ev.add_argument("--align", default="none", choices=("none", "rigid", "rigid+lag"))
+    ev.add_argument("--max-lag", type=float, default=2.0, help="largest clock offset searched (s)")
+    ev.add_argument("--out", type=Path, help="write the errors as JSON")
+
     b = sub.add_parser(
         "bench", help="benchmarks: batched filters against filterpy, batch MAP scale, CAMSHIFT, live latency"
     )
@@ -298,7 +335,7 @@ def _print_table(rows: list[dict], file=None) -> None:
             file=file,
         )
     print(
-        "errors in cm against the simulated truth (frame S); wrist frames = frames with an estimate",
+        "errors in cm against the truth (frame S); wrist frames = frames with an estimate",
         file=file,
     )
 
@@ -740,6 +777,69 @@ def _cmd_emulate_imu(args) -> int:
     return 0
 
 
+def _cmd_import_mocap(args) -> int:
+    from sensors.mocap import UE_ADL_MAP, MarkerMap, VirtualSensors, import_to_session
+
+    marker_map = MarkerMap.from_json(args.markers) if args.markers else UE_ADL_MAP
+    virtual = None
+    if args.virtual_sensors:
+        virtual = VirtualSensors(
+            seed=args.seed,
+            flexion_axis=args.flexion_axis,
+            imu_noise_deg=args.imu_noise,
+            pixel_noise_px=args.pixel_noise,
+            outlier_fraction=args.outliers,
+            camera_distance_m=args.camera_distance,
+            camera_azimuth_deg=args.camera_azimuth,
+            taped_lengths_cm=args.taped_lengths,
+        )
+    _, report, written = import_to_session(
+        args.trial, args.static, args.side, args.out, marker_map, virtual, args.overwrite, args.up
+    )
+    print(
+        f"{args.trial.name}: {report['frames_with_truth']}/{report['frames']} frames with truth, "
+        f"{'left arm mirrored, ' if report['mirrored'] else ''}"
+        f"upper arm {100 * report['upper_arm_length_m']:.1f} cm, "
+        f"forearm {100 * report['forearm_length_m']:.1f} cm (std {report['forearm_length_std_mm']:.1f} mm), "
+        f"glenohumeral residual {report['glenohumeral_residual_mm']:.1f} mm, "
+        f"shoulder moves {report['shoulder_displacement_mean_cm']:.1f} cm on average"
+    )
+    if "floors" in report:
+        f = report["floors"]
+        print(
+            f"model floor: true wrist {f['arc_distance_' + args.flexion_axis + '_mean_cm']:.1f} cm (mean) "
+            f"from the 4-DOF flexion arc ({args.flexion_axis} axis)"
+        )
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+def _cmd_evaluate(args) -> int:
+    from estimator.evaluate import evaluate_files
+
+    out = evaluate_files(args.estimate, args.truth, args.align, args.max_lag)
+    e, w, f = out["elbow"], out["wrist"], out["elbow_flexion"]
+    cell = lambda d, k: f"{d[k]:.2f}" if k in d else "-"  # noqa: E731
+    print(f"{'':<16}{'mean':>8}{'rmse':>8}{'p95':>8}{'max':>8}{'frames':>8}")
+    for name, d, unit in (("elbow (cm)", e, "cm"), ("wrist (cm)", w, "cm"), ("flexion (deg)", f, "deg")):
+        mean = "mean_abs_deg" if unit == "deg" else "mean_cm"
+        print(
+            f"{name:<16}{cell(d, mean):>8}{cell(d, 'rmse_' + unit):>8}{cell(d, 'p95_' + unit):>8}"
+            f"{cell(d, 'max_' + unit):>8}{d.get('frames', 0):>8}"
+        )
+    if "alignment" in out:
+        a = out["alignment"]
+        print(
+            f"aligned: rotation {a['rotation_deg']:.2f} deg, "
+            f"translation {100 * np.linalg.norm(a['t_m']):.1f} cm, "
+            f"lag {a['lag_s']:+.3f} s"
+        )
+    if args.out:
+        _write_json(args.out, out)
+        print(f"wrote {args.out}")
+    return 0
+
+
 def _cmd_bench(args) -> int:
     from estimator.app import bench
 
@@ -779,6 +879,8 @@ _COMMANDS = {
     "record": _cmd_record,
     "live": _cmd_live,
     "emulate-imu": _cmd_emulate_imu,
+    "import-mocap": _cmd_import_mocap,
+    "evaluate": _cmd_evaluate,
 }
 
 

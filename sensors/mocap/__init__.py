@@ -1,0 +1,33 @@
+"""Motion capture in: marker files, segments from markers, truth and virtual sensors for a session.
+
+- :mod:`.readers`: Vicon Nexus CSV, TRC, C3D (optional ``c3d`` package) to :class:`MarkerData` (m).
+- :mod:`.segments`: cluster poses (Kabsch), carried landmarks, SCoRE joint centre, SARA hinge axis.
+- :mod:`.convert`: a trial's joints in the shoulder frame S (left arms mirrored), the import report.
+- :mod:`.virtual`: virtual IMU and camera on the real motion: a complete session.
+- :mod:`.importer`: ``armtrack import-mocap``.
+"""
+
+from .convert import UE_ADL_MAP, MarkerMap, MocapTrial, arc_distance, flexion_angle, import_trial
+from .importer import import_to_session
+from .readers import MarkerData, MocapError, read_c3d, read_markers, read_trc, read_vicon_csv, write_trc
+from .virtual import FLEXION_AXES, VirtualSensors, virtual_session
+
+__all__ = [
+    "MarkerData",
+    "MocapError",
+    "read_markers",
+    "read_vicon_csv",
+    "read_trc",
+    "read_c3d",
+    "write_trc",
+    "MarkerMap",
+    "UE_ADL_MAP",
+    "MocapTrial",
+    "import_trial",
+    "arc_distance",
+    "flexion_angle",
+    "VirtualSensors",
+    "FLEXION_AXES",
+    "virtual_session",
+    "import_to_session",
+]

@@ -1,0 +1,280 @@
+"""A lab's marker trial as armtrack truth: joints in the shoulder frame S, segment lengths, report.
+
+The shoulder frame **S** of an imported trial: origin at the glenohumeral centre in the trial's first
+frame (the joint moves afterwards: ``truth.csv``'s ``shoulder_*`` columns), z up (the lab's
+vertical), y horizontal towards the other shoulder, x = forward. A left arm is mirrored into the
+right-arm convention (x forward, y towards the other shoulder, z up is a left-handed triple for it):
+every position is reflected, rotations stay proper, and ``mirrored: true`` is said in the report.
+
+Joints: elbow = midpoint of the epicondyles, wrist = midpoint of the styloids, both carried from the
+static trial by their segment's cluster (upper arm, forearm); glenohumeral centre = the functional
+joint centre of the acromion and upper-arm clusters (SCoRE). Which markers form which cluster and
+landmark is a :class:`MarkerMap`; the default is the UE_ADL marker set (``RSHO1-4`` acromion,
+``RUAR1-4`` upper arm, ``RLAR1-4`` forearm, ``RLEP``/``RMEP``, ``RSPR``/``RSPU``; ``L`` for the left).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..session import Table, read_json
+from .readers import MarkerData, MocapError, read_markers
+from .segments import (
+    ClusterFit,
+    HingeAxis,
+    JointCentre,
+    cluster_reference,
+    fit_cluster,
+    hinge_axis,
+    joint_centre,
+    landmarks_in_cluster,
+)
+
+__all__ = [
+    "MarkerMap",
+    "UE_ADL_MAP",
+    "MocapTrial",
+    "import_trial",
+    "shoulder_axes",
+    "arc_distance",
+    "flexion_angle",
+]
+
+CLUSTERS = ("acromion", "upper_arm", "forearm", "other_acromion")
+LANDMARKS = {  # landmark -> the cluster that carries it
+    "lateral_epicondyle": "upper_arm",
+    "medial_epicondyle": "upper_arm",
+    "radial_styloid": "forearm",
+    "ulnar_styloid": "forearm",
+}
+_UP = {"x": 0, "y": 1, "z": 2}
+
+
+@dataclass(frozen=True)
+class MarkerMap:
+    """Marker names per cluster and landmark. ``{S}`` stands for the side's letter (R or L) and
+    ``{O}`` for the other side's, so one map serves both arms."""
+
+    clusters: dict[str, tuple[str, ...]]
+    landmarks: dict[str, str]
+
+    def names(self, side: str) -> tuple[dict[str, tuple[str, ...]], dict[str, str]]:
+        other = {"R": "L", "L": "R"}[side]
+        sub = lambda n: n.replace("{S}", side).replace("{O}", other)  # noqa: E731
+        return (
+            {k: tuple(sub(n) for n in v) for k, v in self.clusters.items()},
+            {k: sub(v) for k, v in self.landmarks.items()},
+        )
+
+    @classmethod
+    def from_json(cls, path: str | os.PathLike) -> MarkerMap:
+        """A map file: ``{"clusters": {"acromion": [...], "upper_arm": [...], "forearm": [...],
+        "other_acromion": [...]}, "landmarks": {"lateral_epicondyle": "RLEP", ...}}``; clusters and
+        landmarks left out keep the UE_ADL default."""
+        path = Path(path)
+        obj = read_json(path)
+        if not isinstance(obj, dict):
+            raise MocapError(f"{path}: expected a JSON object with 'clusters' and 'landmarks'")
+        unknown = set(obj) - {"clusters", "landmarks"}
+        if unknown:
+            raise MocapError(
+                f"{path}: unknown field(s) {', '.join(sorted(unknown))}; expected clusters, landmarks"
+            )
+        clusters = dict(UE_ADL_MAP.clusters)
+        for key, names in obj.get("clusters", {}).items():
+            if key not in CLUSTERS:
+                raise MocapError(
+                    f"{path}: field 'clusters.{key}': unknown cluster; expected one of {', '.join(CLUSTERS)}"
+                )
+            if not (isinstance(names, list) and len(names) >= 3 and all(isinstance(n, str) for n in names)):
+                raise MocapError(
+                    f"{path}: field 'clusters.{key}': expected a list of at least 3 marker names"
+                )
+            clusters[key] = tuple(names)
+        landmarks = dict(UE_ADL_MAP.landmarks)
+        for key, name in obj.get("landmarks", {}).items():
+            if key not in LANDMARKS:
+                raise MocapError(
+                    f"{path}: field 'landmarks.{key}': unknown landmark; "
+                    f"expected one of {', '.join(LANDMARKS)}"
+                )
+            if not isinstance(name, str):
+                raise MocapError(f"{path}: field 'landmarks.{key}': expected a marker name")
+            landmarks[key] = name
+        return cls(clusters, landmarks)
+
+
+UE_ADL_MAP = MarkerMap(
+    clusters={
+        "acromion": tuple(f"{{S}}SHO{i}" for i in range(1, 5)),
+        "upper_arm": tuple(f"{{S}}UAR{i}" for i in range(1, 5)),
+        "forearm": tuple(f"{{S}}LAR{i}" for i in range(1, 5)),
+        "other_acromion": tuple(f"{{O}}SHO{i}" for i in range(1, 5)),
+    },
+    landmarks={
+        "lateral_epicondyle": "{S}LEP",
+        "medial_epicondyle": "{S}MEP",
+        "radial_styloid": "{S}SPR",
+        "ulnar_styloid": "{S}SPU",
+    },
+)
+
+
+def shoulder_axes(
+    markers: MarkerData, clusters: dict, side: str, up: str = "z", frames: int = 10
+) -> np.ndarray:
+    """Rows: S's x, y, z axes in lab coordinates (a reflection for a left arm). y points
+    horizontally from this shoulder's acromion cluster to the other's, over the first valid frames."""
+    if up not in _UP:
+        raise MocapError(f"up axis {up!r}: expected x, y or z")
+    z = np.eye(3)[_UP[up]]
+    here = np.nanmean(markers.take(clusters["acromion"]), axis=1)
+    there = np.nanmean(markers.take(clusters["other_acromion"]), axis=1)
+    d = there - here
+    ok = ~np.isnan(d).any(-1)
+    if not ok.any():
+        raise MocapError(
+            f"{markers.source}: no frame sees both acromion clusters "
+            f"({clusters['acromion'][0]}..., {clusters['other_acromion'][0]}...) to find the other shoulder"
+        )
+    d = d[ok][:frames].mean(0)
+    y = d - (d @ z) * z
+    if np.linalg.norm(y) < 0.05:
+        raise MocapError(f"{markers.source}: the shoulders are less than 5 cm apart horizontally; check --up")
+    y /= np.linalg.norm(y)
+    x = np.cross(y, z) if side == "R" else np.cross(z, y)
+    return np.stack([x, y, z])
+
+
+@dataclass
+class MocapTrial:
+    """One imported trial in S. Positions ``(T, 3)`` in m, NaN where a joint cannot be made."""
+
+    t: np.ndarray
+    shoulder: np.ndarray
+    elbow: np.ndarray
+    wrist: np.ndarray
+    side: str
+    fits: dict[str, ClusterFit]  # in S
+    landmarks_local: dict[str, np.ndarray]  # landmark -> coordinates in its cluster frame
+    glenohumeral: JointCentre
+    elbow_axis: HingeAxis  # functional (SARA), upper arm -> forearm
+    report: dict = field(default_factory=dict)
+
+    @property
+    def valid(self) -> np.ndarray:
+        return ~(np.isnan(self.shoulder) | np.isnan(self.elbow) | np.isnan(self.wrist)).any(-1)
+
+    def truth_table(self) -> Table:
+        """``truth.csv``: the contract's columns plus ``shoulder_x,y,z``, rows where all joints exist."""
+        ok = self.valid
+        cols = {"t": self.t[ok]}
+        for joint, X in (("elbow", self.elbow), ("wrist", self.wrist), ("shoulder", self.shoulder)):
+            cols.update({f"{joint}_{a}": X[ok, i] for i, a in enumerate("xyz")})
+        flexion = np.degrees(flexion_angle(self.shoulder[ok], self.elbow[ok], self.wrist[ok]))
+        return Table(cols, {"elbow_flexion_deg": [f"{x:.3f}" for x in flexion]})
+
+    def epicondyle_axis_local(self) -> np.ndarray:
+        """Unit vector lateral -> medial epicondyle in the upper-arm cluster frame."""
+        d = self.landmarks_local["medial_epicondyle"] - self.landmarks_local["lateral_epicondyle"]
+        return d / np.linalg.norm(d)
+
+
+def flexion_angle(shoulder, elbow, wrist) -> np.ndarray:
+    """Elbow flexion (rad): angle between the upper arm's direction and the forearm's (0 = straight)."""
+    u, f = elbow - shoulder, wrist - elbow
+    c = np.sum(u * f, -1) / (np.linalg.norm(u, axis=-1) * np.linalg.norm(f, axis=-1))
+    return np.arccos(np.clip(c, -1.0, 1.0))
+
+
+def arc_distance(R_SM, elbow, wrist, forearm_length: float) -> np.ndarray:
+    """Distance (m) of the true wrist from the 4-DOF model's flexion circle: radius ``forearm_length``
+    about the elbow in the x-z plane of M (the floor any mode that keeps that model sits on)."""
+    d = np.einsum("tji,tj->ti", R_SM, wrist - elbow)
+    in_plane = np.hypot(d[:, 0], d[:, 2])
+    return np.hypot(d[:, 1], in_plane - forearm_length)
+
+
+def import_trial(
+    trial: str | os.PathLike | MarkerData,
+    static: str | os.PathLike | MarkerData,
+    side: str,
+    marker_map: MarkerMap = UE_ADL_MAP,
+    up: str = "z",
+    outlier_m: float = 0.01,
+) -> MocapTrial:
+    """Import one task trial with its static calibration trial (paths or :class:`MarkerData`)."""
+    side = side.upper()
+    if side not in ("R", "L"):
+        raise MocapError(f"side {side!r}: expected R or L")
+    trial = trial if isinstance(trial, MarkerData) else read_markers(trial)
+    static = static if isinstance(static, MarkerData) else read_markers(static)
+    clusters, landmark_names = marker_map.names(side)
+    for data in (trial, static):
+        missing = [n for names in clusters.values() for n in names if n not in data]
+        if missing:
+            raise MocapError(f"{data.source}: marker(s) {', '.join(missing)} not in the file (see --markers)")
+    missing = [n for n in landmark_names.values() if n not in static]
+    if missing:
+        raise MocapError(f"{static.source}: landmark marker(s) {', '.join(missing)} not in the static trial")
+    A = shoulder_axes(trial, clusters, side, up)
+    trial_s, static_s = trial.transformed(A), static.transformed(A)  # lab axes -> S axes (mirror: L)
+
+    fits, fits_static = {}, {}
+    for key in ("acromion", "upper_arm", "forearm"):
+        local = cluster_reference(static_s, clusters[key])
+        fits_static[key] = fit_cluster(static_s, clusters[key], local, outlier_m)
+        fits[key] = fit_cluster(trial_s, clusters[key], local, outlier_m)
+    local_lm, static_residual = {}, {}
+    for lm, name in landmark_names.items():
+        key = LANDMARKS[lm]
+        local_lm[lm] = landmarks_in_cluster(static_s, fits_static[key], [name])[name]
+        carried = fits_static[key].to_world(local_lm[lm])
+        err = np.linalg.norm(carried - static_s[name], axis=-1)
+        static_residual[lm] = {"median": float(1000 * np.nanmedian(err)), "max": float(1000 * np.nanmax(err))}
+    try:
+        gh = joint_centre(fits["acromion"], fits["upper_arm"])
+        axis = hinge_axis(fits["upper_arm"], fits["forearm"])
+    except MocapError as exc:
+        raise MocapError(f"{trial.source}: {exc}") from None
+    shoulder = gh.world(fits["acromion"], fits["upper_arm"])
+    carry = lambda lm: fits[LANDMARKS[lm]].to_world(local_lm[lm])  # noqa: E731
+    elbow = 0.5 * (carry("lateral_epicondyle") + carry("medial_epicondyle"))
+    wrist = 0.5 * (carry("radial_styloid") + carry("ulnar_styloid"))
+    ok = ~(np.isnan(shoulder) | np.isnan(elbow) | np.isnan(wrist)).any(-1)
+    if not ok.any():
+        raise MocapError(f"{trial.source}: no frame has all three clusters (acromion, upper arm, forearm)")
+    origin = shoulder[np.flatnonzero(ok)[0]].copy()
+    shoulder, elbow, wrist = shoulder - origin, elbow - origin, wrist - origin
+    for f in fits.values():
+        f.p = f.p - origin
+    ul = np.linalg.norm(elbow - shoulder, axis=-1)[ok]
+    fl = np.linalg.norm(wrist - elbow, axis=-1)[ok]
+    move = np.linalg.norm(shoulder[ok] - shoulder[ok][0], axis=-1)
+    report = {
+        "trial": trial.source,
+        "static": static.source,
+        "format": trial.meta.get("format"),
+        "subject_prefix": trial.subject,
+        "side": side,
+        "mirrored": side == "L",
+        "lab_to_shoulder_axes": A.tolist(),
+        "lab_origin_m": (origin @ A).tolist(),  # S = A (lab - lab_origin)
+        "rate_hz": trial.rate_hz,
+        "frames": len(trial),
+        "frames_with_truth": int(ok.sum()),
+        "glenohumeral_residual_mm": 1000 * gh.rms_m,
+        "elbow_axis_residual_mm": 1000 * axis.rms_m,
+        "static_landmark_residual_mm": static_residual,
+        "rejected_markers": {k: f.rejected for k, f in fits.items() if f.rejected},
+        "upper_arm_length_m": float(np.median(ul)),
+        "forearm_length_m": float(np.median(fl)),
+        "forearm_length_std_mm": float(1000 * fl.std()),
+        "shoulder_displacement_mean_cm": float(100 * move.mean()),
+        "shoulder_displacement_max_cm": float(100 * move.max()),
+    }
+    return MocapTrial(trial.t, shoulder, elbow, wrist, side, fits, local_lm, gh, axis, report)

@@ -1,0 +1,70 @@
+"""``armtrack import-mocap``: a marker trial into a session folder (truth, report, virtual sensors).
+
+Writes ``truth.csv`` and ``mocap.json`` (the import report); with virtual sensors also ``imu.csv``,
+``camera.csv`` and ``session.json``. Into a folder that already holds a recorded session (a lab's
+own IMU and camera), only the truth and the report are added and the report is merged into its
+``session.json`` as ``mocap``. Existing files are not replaced without ``overwrite``; each file is
+written atomically, so an error leaves what was there intact.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from ..session import atomic_write_text, read_json, validate_meta, write_session, write_table
+from .convert import UE_ADL_MAP, MarkerMap, MocapTrial, import_trial
+from .readers import MocapError
+from .virtual import VirtualSensors, virtual_session
+
+__all__ = ["import_to_session"]
+
+
+def import_to_session(
+    trial: str | os.PathLike,
+    static: str | os.PathLike,
+    side: str,
+    out: str | os.PathLike,
+    marker_map: MarkerMap = UE_ADL_MAP,
+    virtual: VirtualSensors | None = None,
+    overwrite: bool = False,
+    up: str = "z",
+) -> tuple[MocapTrial, dict, list[Path]]:
+    """Import and write; returns the trial, the report (with the model's floors when virtual
+    sensors were made) and the files written."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise MocapError(f"{out}: exists and is not a folder")
+    imported = import_trial(trial, static, side, marker_map, up)
+    report = dict(imported.report)
+    recorded = (out / "session.json").exists() and virtual is None
+    targets = ["truth.csv", "mocap.json"] + (["imu.csv", "camera.csv", "session.json"] if virtual else [])
+    if not overwrite:
+        existing = [name for name in targets if (out / name).exists()]
+        if existing:
+            raise MocapError(f"{out / existing[0]}: exists; pass --overwrite to replace it")
+    session = None
+    if virtual is not None:
+        session, floors = virtual_session(imported, virtual)
+        report["floors"] = floors
+    meta = None
+    if recorded:  # a lab's recorded session: say in its session.json what the truth is
+        meta = read_json(out / "session.json")
+        validate_meta(meta, str(out / "session.json"))
+        meta["mocap"] = report
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    if session is not None:
+        write_session(session, out)
+        written += [out / "imu.csv", out / "camera.csv", out / "truth.csv", out / "session.json"]
+    else:
+        table = imported.truth_table()
+        write_table(out / "truth.csv", table)
+        written.append(out / "truth.csv")
+        if meta is not None:
+            atomic_write_text(out / "session.json", json.dumps(meta, indent=2) + "\n")
+            written.append(out / "session.json")
+    atomic_write_text(out / "mocap.json", json.dumps(report, indent=2) + "\n")
+    written.append(out / "mocap.json")
+    return imported, report, written

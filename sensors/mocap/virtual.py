@@ -1,0 +1,231 @@
+"""Virtual sensors on a real arm: a complete armtrack session from an imported marker trial.
+
+The arm's motion is real (a lab's optical recording); the sensors are synthesised from it, as
+biomechanics tools validate inertial pipelines on optical data:
+
+- **IMU** on the upper-arm cluster, one sample per mocap frame. Its axes in the cluster frame: x from
+  the glenohumeral centre to the elbow, y along the elbow's flexion axis (``"epicondyles"``: lateral
+  to medial epicondyle; ``"functional"``: the SARA axis of the upper-arm and forearm clusters;
+  ``"fitted"``: normal to the plane through x that best holds the forearm's directions over the
+  trial), z = x × y, the
+  sign chosen so that flexion is positive, as the 4-DOF model assumes. Orientation: the cluster's
+  (low-pass filtered) rotation with :mod:`sensors.simulate`'s heading drift and white noise; rate of
+  turn from its derivative; specific force from the cluster centroid's twice-differentiated,
+  low-pass filtered trajectory with gravity (9.81 m/s², -z of S), in M.
+- **Camera** with the shared real lens (``sensors.calibration.DEFAULT_K``/``DEFAULT_DIST``) at
+  ``camera_distance_m`` from the arm's workspace, in front of the subject (azimuth 0: along +x of S;
+  90: towards the other shoulder), the true wrist projected with pixel noise and outliers; frames
+  where the wrist leaves the image are gaps.
+- ``session.json`` with the measured segment lengths, or lengths as a tape measure gives them
+  (``taped_lengths_cm``: uniform error within ± that bound).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import jax
+import numpy as np
+from scipy.signal import butter, filtfilt
+
+from models import so3
+from models.camera import PinholeCamera, look_at, project
+
+from ..calibration import DEFAULT_DIST, DEFAULT_K
+from ..rotations import matrix_to_euler_deg, rotvec_to_matrix
+from ..session import FORMAT, Session, Table, camera_table
+from ..simulate import heading_drift, noisy_pixels
+from .convert import MocapTrial, arc_distance
+from .readers import MocapError
+
+__all__ = ["VirtualSensors", "virtual_session", "sensor_axes", "GRAVITY", "FLEXION_AXES"]
+
+FLEXION_AXES = ("epicondyles", "functional", "fitted")
+
+GRAVITY = 9.81  # m/s^2, along -z of S
+_project = jax.jit(project)
+_boxminus = jax.jit(so3.boxminus)
+
+
+@dataclass(frozen=True)
+class VirtualSensors:
+    """Options of the synthesised sensors. Angles in degrees, lengths in m, rates in Hz."""
+
+    seed: int = 0
+    flexion_axis: str = "epicondyles"  # or "functional" (SARA)
+    imu_noise_deg: float = 1.0
+    heading_drift_deg_per_s: float = 0.1
+    heading_random_walk_deg: float = 0.15  # per sqrt(s)
+    gyro_noise_rad_s: float = 0.01
+    acc_noise_m_s2: float = 0.05
+    lowpass_hz: float = 6.0  # of the cluster's pose before differentiation
+    camera_rate_hz: float = 30.0
+    camera_start_s: float = 0.013
+    camera_distance_m: float = 2.0
+    camera_azimuth_deg: float = 0.0
+    camera_height_m: float = 0.0
+    pixel_noise_px: float = 1.5
+    outlier_fraction: float = 0.0
+    outlier_px: tuple[float, float] = (20.0, 60.0)
+    taped_lengths_cm: float | None = None
+    width: int = 640
+    height: int = 480
+
+    def validate(self) -> VirtualSensors:
+        if self.flexion_axis not in FLEXION_AXES:
+            raise MocapError(f"flexion axis {self.flexion_axis!r}: expected one of {', '.join(FLEXION_AXES)}")
+        if not self.camera_distance_m > 0.3:
+            raise MocapError(f"camera distance {self.camera_distance_m} m: expected more than 0.3 m")
+        return self
+
+
+def sensor_axes(trial: MocapTrial, flexion_axis: str) -> np.ndarray:
+    """Columns: the virtual IMU's x, y, z axes in the upper-arm cluster frame."""
+    lm = trial.landmarks_local
+    elbow = 0.5 * (lm["lateral_epicondyle"] + lm["medial_epicondyle"])
+    x = elbow - trial.glenohumeral.local_b
+    x /= np.linalg.norm(x)
+    if flexion_axis == "epicondyles":
+        y = trial.epicondyle_axis_local()
+    elif flexion_axis == "functional":
+        y = trial.elbow_axis.direction_a
+    else:  # "fitted": the normal, about x, of the plane that best holds the forearm's directions
+        f = trial.fits["upper_arm"].to_local(trial.wrist) - elbow
+        f = f[~np.isnan(f).any(-1)]
+        f -= np.outer(f @ x, x)
+        w, V = np.linalg.eigh(f.T @ f)
+        y = V[:, 1] if abs(V[:, 0] @ x) > 0.9 else V[:, 0]  # smallest in the plane normal to x
+    y = y - (y @ x) * x
+    y /= np.linalg.norm(y)
+    M = np.stack([x, y, np.cross(x, y)], axis=1)
+    R = trial.fits["upper_arm"].R @ M
+    f = np.einsum("tji,tj->ti", R, trial.wrist - trial.elbow)
+    if np.nanmedian(np.arctan2(f[:, 2], f[:, 0])) < 0:  # flexion must be positive about y
+        M[:, 1:] *= -1.0
+    return M
+
+
+def _lowpass(x: np.ndarray, rate_hz: float, cutoff_hz: float) -> np.ndarray:
+    b, a = butter(2, cutoff_hz / (0.5 * rate_hz))
+    return filtfilt(b, a, x, axis=0, padlen=min(len(x) - 1, 3 * max(len(a), len(b))))
+
+
+def _nearest_rotation(R: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(R)
+    d = np.sign(np.linalg.det(U @ Vt))
+    U[..., :, 2] *= d[..., None]
+    return U @ Vt
+
+
+def virtual_session(trial: MocapTrial, options: VirtualSensors | None = None) -> tuple[Session, dict]:
+    """The session (meta, imu, camera, truth) and the model's floors on it (``floors``: shoulder
+    displacement, distance of the true wrist from the model's flexion arc, both axis choices)."""
+    cfg = (options or VirtualSensors()).validate()
+    rng = np.random.default_rng(cfg.seed)
+    fit = trial.fits["upper_arm"]
+    ok = fit.valid & trial.valid
+    if ok.sum() < 20:
+        raise MocapError(
+            f"{trial.report.get('trial')}: fewer than 20 frames with the upper arm and all joints"
+        )
+    first, last = np.flatnonzero(ok)[[0, -1]]
+    span = np.arange(first, last + 1)
+    rate = float(trial.report["rate_hz"])
+    t = trial.t[span] - trial.t[first]
+    fill = lambda X: np.stack(  # noqa: E731  (linear over gaps, for the filters)
+        [np.interp(t, t[ok[span]], X[span][ok[span], i]) for i in range(X.shape[-1])], -1
+    )
+    R_cluster = _nearest_rotation(
+        _lowpass(fill(fit.R.reshape(-1, 9)), rate, cfg.lowpass_hz).reshape(-1, 3, 3)
+    )
+    position = _lowpass(fill(fit.p), rate, cfg.lowpass_hz)
+    M = sensor_axes(trial, cfg.flexion_axis)
+    R_true = R_cluster @ M
+    n = len(t)
+
+    heading = heading_drift(rng, t, cfg.heading_drift_deg_per_s, cfg.heading_random_walk_deg)
+    Rz = rotvec_to_matrix(np.stack([np.zeros(n), np.zeros(n), heading], -1))
+    noise = rotvec_to_matrix(rng.normal(size=(n, 3)) * math.radians(cfg.imu_noise_deg))
+    euler = matrix_to_euler_deg(Rz @ R_true @ noise)
+    dt = 1.0 / rate
+    omega = np.asarray(_boxminus(R_true[2:], R_true[:-2])) / (2 * dt)
+    omega = np.vstack([omega[:1], omega, omega[-1:]]) + rng.normal(size=(n, 3)) * cfg.gyro_noise_rad_s
+    acc_S = np.gradient(np.gradient(position, dt, axis=0), dt, axis=0) + np.array([0.0, 0.0, GRAVITY])
+    acc = np.einsum("tji,tj->ti", R_true, acc_S) + rng.normal(size=(n, 3)) * cfg.acc_noise_m_s2
+    keep = ok[span]  # the IMU reports only where the cluster was seen
+    imu = Table(
+        {
+            "t": t[keep],
+            **{k: euler[keep, i] for i, k in enumerate(("roll", "pitch", "yaw"))},
+            **{f"gyr_{a}": omega[keep, i] for i, a in enumerate("xyz")},
+            **{f"acc_{a}": acc[keep, i] for i, a in enumerate("xyz")},
+        }
+    )
+
+    valid = trial.valid
+    tv = trial.t[valid] - trial.t[first]
+    wrist, elbow = trial.wrist[valid], trial.elbow[valid]
+    target = 0.5 * (wrist + elbow).mean(0)
+    az = math.radians(cfg.camera_azimuth_deg)
+    position_cam = target + np.array(
+        [cfg.camera_distance_m * math.cos(az), cfg.camera_distance_m * math.sin(az), cfg.camera_height_m]
+    )
+    R_cam, t_cam = (np.asarray(a, float) for a in look_at(position_cam, target))
+    cam = PinholeCamera(np.asarray(DEFAULT_K), np.asarray(DEFAULT_DIST), R_cam, t_cam, cfg.width, cfg.height)
+    cam_t = np.arange(cfg.camera_start_s, tv[-1], 1.0 / cfg.camera_rate_hz)
+    wrist_c = np.stack([np.interp(cam_t, tv, wrist[:, i]) for i in range(3)], -1)
+    px = np.asarray(_project(cam, wrist_c), float)
+    depth = (wrist_c @ R_cam.T + t_cam)[:, 2]
+    visible = (
+        (depth > 0.1)
+        & (px[:, 0] > 4)
+        & (px[:, 0] < cfg.width - 4)
+        & (px[:, 1] > 4)
+        & (px[:, 1] < cfg.height - 4)
+    )
+    noisy, outliers = noisy_pixels(rng, px, cfg.pixel_noise_px, cfg.outlier_fraction, cfg.outlier_px)
+    noisy[~visible] = np.nan
+    camera = camera_table(cam_t, noisy)
+
+    report = trial.report
+    ul, fl = report["upper_arm_length_m"], report["forearm_length_m"]
+    if cfg.taped_lengths_cm:
+        ul += rng.uniform(-1, 1) * cfg.taped_lengths_cm / 100.0
+        fl += rng.uniform(-1, 1) * cfg.taped_lengths_cm / 100.0
+    truth = trial.truth_table()
+    truth.data["t"] = truth["t"] - trial.t[first]
+    floors = {}
+    for axis in FLEXION_AXES:
+        Rm = (fit.R @ sensor_axes(trial, axis))[valid]
+        d = arc_distance(Rm, elbow, wrist, report["forearm_length_m"])
+        floors[f"arc_distance_{axis}_mean_cm"] = float(100 * d.mean())
+        floors[f"arc_distance_{axis}_p95_cm"] = float(100 * np.percentile(d, 95))
+    floors["shoulder_displacement_mean_cm"] = report["shoulder_displacement_mean_cm"]
+    floors["shoulder_displacement_max_cm"] = report["shoulder_displacement_max_cm"]
+    meta = {
+        "format": FORMAT,
+        "subject": {
+            "upper_arm_length": float(ul),
+            "forearm_length": float(fl),
+            "elbow_flexion_limits_deg": [0.0, 149.75],
+        },
+        "imu": {"euler": "zyx-deg", "reference_to_shoulder": np.eye(3).tolist(), "rate_hz": rate},
+        "camera": {
+            "width": cfg.width,
+            "height": cfg.height,
+            "K": [list(r) for r in DEFAULT_K],
+            "dist": list(DEFAULT_DIST),
+            "R": R_cam.tolist(),
+            "t": t_cam.tolist(),
+            "rate_hz": cfg.camera_rate_hz,
+        },
+        "mocap": dict(report, floors=floors),
+        "virtual_sensors": {
+            **{k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
+            "sensor_axes_in_upper_arm_cluster": M.tolist(),
+            "outlier_frames": np.flatnonzero(outliers).tolist(),
+            "camera_position_m": position_cam.tolist(),
+        },
+    }
+    return Session(meta, imu, camera, truth), floors
