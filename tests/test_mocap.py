@@ -343,6 +343,12 @@ def test_virtual_session_seeded_and_taped(right):
     np.testing.assert_array_equal(a.imu["roll"], b.imu["roll"])
     measured = right.report["forearm_length_m"]
     assert 0 < abs(a.meta["subject"]["forearm_length"] - measured) <= 0.015
+    # Resampled to 50 Hz: every other frame's orientation; camera gaps of a quarter of the frames.
+    c, _ = virtual_session(right, VirtualSensors(seed=3, imu_rate_hz=50.0, gap_fraction=0.25))
+    assert c.meta["imu"]["rate_hz"] == 50.0 and len(c.imu) == (len(a.imu) + 1) // 2
+    np.testing.assert_allclose(np.diff(c.imu["t"]), 0.02, atol=1e-9)
+    lost = np.isnan(c.camera["u"]).mean() - np.isnan(a.camera["u"]).mean()
+    assert 0.2 < lost < 0.45 and c.meta["virtual_sensors"]["gap_frames"]
     with pytest.raises(MocapError, match="flexion axis 'elbowish'"):
         virtual_session(right, VirtualSensors(flexion_axis="elbowish"))
 

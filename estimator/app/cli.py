@@ -290,6 +290,10 @@ def _build_parser() -> argparse.ArgumentParser:
     im.add_argument("--imu-noise", type=float, default=1.0, help="orientation noise (deg)")
     im.add_argument("--pixel-noise", type=float, default=1.5, help="pixel noise (px)")
     im.add_argument("--outliers", type=float, default=0.0, help="fraction of camera frames that are outliers")
+    im.add_argument("--gaps", type=float, default=0.0, help="fraction of camera frames lost in 0.2-1 s gaps")
+    im.add_argument(
+        "--imu-rate", type=float, help="resample the IMU to this rate (Hz; default: the mocap rate)"
+    )
     im.add_argument("--camera-distance", type=float, default=2.0, help="camera to arm workspace (m)")
     im.add_argument(
         "--camera-azimuth", type=float, default=0.0, help="deg from straight ahead towards the other shoulder"
@@ -789,6 +793,8 @@ def _cmd_import_mocap(args) -> int:
             imu_noise_deg=args.imu_noise,
             pixel_noise_px=args.pixel_noise,
             outlier_fraction=args.outliers,
+            gap_fraction=args.gaps,
+            imu_rate_hz=args.imu_rate,
             camera_distance_m=args.camera_distance,
             camera_azimuth_deg=args.camera_azimuth,
             taped_lengths_cm=args.taped_lengths,

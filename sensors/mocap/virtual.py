@@ -3,7 +3,8 @@
 The arm's motion is real (a lab's optical recording); the sensors are synthesised from it, as
 biomechanics tools validate inertial pipelines on optical data:
 
-- **IMU** on the upper-arm cluster, one sample per mocap frame. Its axes in the cluster frame: x from
+- **IMU** on the upper-arm cluster, one sample per mocap frame (or resampled to ``imu_rate_hz``:
+  slerp of the orientation). Its axes in the cluster frame: x from
   the glenohumeral centre to the elbow, y along the elbow's flexion axis (``"epicondyles"``: lateral
   to medial epicondyle; ``"functional"``: the SARA axis of the upper-arm and forearm clusters;
   ``"fitted"``: normal to the plane through x that best holds the forearm's directions over the
@@ -15,7 +16,8 @@ biomechanics tools validate inertial pipelines on optical data:
 - **Camera** with the shared real lens (``sensors.calibration.DEFAULT_K``/``DEFAULT_DIST``) at
   ``camera_distance_m`` from the arm's workspace, in front of the subject (azimuth 0: along +x of S;
   90: towards the other shoulder), the true wrist projected with pixel noise and outliers; frames
-  where the wrist leaves the image are gaps.
+  where the wrist leaves the image are gaps, and ``gap_fraction`` of the frames are lost in
+  0.2-1 s gaps (the band occluded).
 - ``session.json`` with the measured segment lengths, or lengths as a tape measure gives them
   (``taped_lengths_cm``: uniform error within ± that bound).
 """
@@ -46,6 +48,7 @@ FLEXION_AXES = ("epicondyles", "functional", "fitted")
 GRAVITY = 9.81  # m/s^2, along -z of S
 _project = jax.jit(project)
 _boxminus = jax.jit(so3.boxminus)
+_interpolate = jax.jit(so3.interpolate)
 
 
 @dataclass(frozen=True)
@@ -53,7 +56,8 @@ class VirtualSensors:
     """Options of the synthesised sensors. Angles in degrees, lengths in m, rates in Hz."""
 
     seed: int = 0
-    flexion_axis: str = "epicondyles"  # or "functional" (SARA)
+    flexion_axis: str = "epicondyles"  # or "functional" (SARA), "fitted"
+    imu_rate_hz: float | None = None  # None: one sample per mocap frame
     imu_noise_deg: float = 1.0
     heading_drift_deg_per_s: float = 0.1
     heading_random_walk_deg: float = 0.15  # per sqrt(s)
@@ -68,6 +72,7 @@ class VirtualSensors:
     pixel_noise_px: float = 1.5
     outlier_fraction: float = 0.0
     outlier_px: tuple[float, float] = (20.0, 60.0)
+    gap_fraction: float = 0.0  # of camera frames lost, in gaps of 0.2-1 s (the band occluded)
     taped_lengths_cm: float | None = None
     width: int = 640
     height: int = 480
@@ -75,6 +80,10 @@ class VirtualSensors:
     def validate(self) -> VirtualSensors:
         if self.flexion_axis not in FLEXION_AXES:
             raise MocapError(f"flexion axis {self.flexion_axis!r}: expected one of {', '.join(FLEXION_AXES)}")
+        if not 0.0 <= self.gap_fraction < 0.9:
+            raise MocapError(f"gap fraction {self.gap_fraction}: expected 0 <= fraction < 0.9")
+        if self.imu_rate_hz is not None and not self.imu_rate_hz > 0:
+            raise MocapError(f"IMU rate {self.imu_rate_hz}: expected a positive rate (Hz)")
         if not self.camera_distance_m > 0.3:
             raise MocapError(f"camera distance {self.camera_distance_m} m: expected more than 0.3 m")
         return self
@@ -118,6 +127,17 @@ def _nearest_rotation(R: np.ndarray) -> np.ndarray:
     return U @ Vt
 
 
+def _gaps(rng: np.random.Generator, t: np.ndarray, fraction: float) -> np.ndarray:
+    """Frames lost in whole gaps of 0.2-1 s until ``fraction`` of them is lost."""
+    lost = np.zeros(len(t), bool)
+    for _ in range(1000):
+        if lost.mean() >= fraction:
+            break
+        start, length = rng.uniform(t[0], t[-1]), rng.uniform(0.2, 1.0)
+        lost |= (t >= start) & (t < start + length)
+    return lost
+
+
 def virtual_session(trial: MocapTrial, options: VirtualSensors | None = None) -> tuple[Session, dict]:
     """The session (meta, imu, camera, truth) and the model's floors on it (``floors``: shoulder
     displacement, distance of the true wrist from the model's flexion arc, both axis choices)."""
@@ -142,18 +162,28 @@ def virtual_session(trial: MocapTrial, options: VirtualSensors | None = None) ->
     position = _lowpass(fill(fit.p), rate, cfg.lowpass_hz)
     M = sensor_axes(trial, cfg.flexion_axis)
     R_true = R_cluster @ M
+    dt = 1.0 / rate
+    omega = np.asarray(_boxminus(R_true[2:], R_true[:-2])) / (2 * dt)
+    omega = np.vstack([omega[:1], omega, omega[-1:]])
+    acc_S = np.gradient(np.gradient(position, dt, axis=0), dt, axis=0) + np.array([0.0, 0.0, GRAVITY])
+    acc = np.einsum("tji,tj->ti", R_true, acc_S)
+    seen = ok[span]  # the IMU reports only where the cluster was seen
+    if cfg.imu_rate_hz and cfg.imu_rate_hz != rate:  # resample: slerp / linear, nearest frame's visibility
+        t_imu = np.arange(0.0, t[-1] + 0.5 / cfg.imu_rate_hz, 1.0 / cfg.imu_rate_hz)
+        t_imu = t_imu[t_imu <= t[-1]]
+        R_true = np.asarray(_interpolate(t_imu, t, R_true), float)
+        omega, acc = (np.stack([np.interp(t_imu, t, X[:, i]) for i in range(3)], -1) for X in (omega, acc))
+        seen = seen[np.clip(np.rint(t_imu * rate).astype(int), 0, len(t) - 1)]
+        t = t_imu
     n = len(t)
 
     heading = heading_drift(rng, t, cfg.heading_drift_deg_per_s, cfg.heading_random_walk_deg)
     Rz = rotvec_to_matrix(np.stack([np.zeros(n), np.zeros(n), heading], -1))
     noise = rotvec_to_matrix(rng.normal(size=(n, 3)) * math.radians(cfg.imu_noise_deg))
     euler = matrix_to_euler_deg(Rz @ R_true @ noise)
-    dt = 1.0 / rate
-    omega = np.asarray(_boxminus(R_true[2:], R_true[:-2])) / (2 * dt)
-    omega = np.vstack([omega[:1], omega, omega[-1:]]) + rng.normal(size=(n, 3)) * cfg.gyro_noise_rad_s
-    acc_S = np.gradient(np.gradient(position, dt, axis=0), dt, axis=0) + np.array([0.0, 0.0, GRAVITY])
-    acc = np.einsum("tji,tj->ti", R_true, acc_S) + rng.normal(size=(n, 3)) * cfg.acc_noise_m_s2
-    keep = ok[span]  # the IMU reports only where the cluster was seen
+    omega = omega + rng.normal(size=(n, 3)) * cfg.gyro_noise_rad_s
+    acc = acc + rng.normal(size=(n, 3)) * cfg.acc_noise_m_s2
+    keep = seen
     imu = Table(
         {
             "t": t[keep],
@@ -186,6 +216,8 @@ def virtual_session(trial: MocapTrial, options: VirtualSensors | None = None) ->
     )
     noisy, outliers = noisy_pixels(rng, px, cfg.pixel_noise_px, cfg.outlier_fraction, cfg.outlier_px)
     noisy[~visible] = np.nan
+    gaps = _gaps(rng, cam_t, cfg.gap_fraction) if cfg.gap_fraction > 0 else np.zeros(len(cam_t), bool)
+    noisy[gaps] = np.nan
     camera = camera_table(cam_t, noisy)
 
     report = trial.report
@@ -210,7 +242,11 @@ def virtual_session(trial: MocapTrial, options: VirtualSensors | None = None) ->
             "forearm_length": float(fl),
             "elbow_flexion_limits_deg": [0.0, 149.75],
         },
-        "imu": {"euler": "zyx-deg", "reference_to_shoulder": np.eye(3).tolist(), "rate_hz": rate},
+        "imu": {
+            "euler": "zyx-deg",
+            "reference_to_shoulder": np.eye(3).tolist(),
+            "rate_hz": float(cfg.imu_rate_hz or rate),
+        },
         "camera": {
             "width": cfg.width,
             "height": cfg.height,
@@ -225,6 +261,7 @@ def virtual_session(trial: MocapTrial, options: VirtualSensors | None = None) ->
             **{k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
             "sensor_axes_in_upper_arm_cluster": M.tolist(),
             "outlier_frames": np.flatnonzero(outliers).tolist(),
+            "gap_frames": np.flatnonzero(gaps).tolist(),
             "camera_position_m": position_cam.tolist(),
         },
     }

@@ -1,0 +1,108 @@
+"""Validate armtrack against a lab's motion capture: every trial of a UE_ADL-style folder imported
+with virtual sensors, fused by each mode, scored against the markers, summarised per task.
+
+    python examples/mocap_validation.py ../shared/data/ue-adl --out mocap-validation
+
+The folder holds one sub-folder per subject with ``<SUBJECT>_static.csv`` and task trials named
+``<SUBJECT><TASK><SIDE><k>.csv`` (TASK: A reach across, C comb hair, D drink, F forward reach;
+SIDE: R or L). Writes each session under ``--out``, ``results.json`` (every trial, every mode) and
+prints the per-task table of the README (mean over trials of the per-trial mean and p95 errors, cm),
+beside the model's floors: how far the shoulder moves, and how far the true wrist lies from the
+4-DOF model's flexion arc.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+import estimator
+from estimator.replay import replay
+from sensors.mocap import VirtualSensors, import_to_session
+from sensors.session import read_session
+
+TASKS = {"A": "reach across", "C": "comb hair", "D": "drink", "F": "forward reach"}
+NAME = re.compile(r"^(?P<subject>.+?)(?P<task>[ACDF])(?P<side>[RL])(?P<k>\d+)$")
+
+
+def trials(root: Path):
+    for static in sorted(root.glob("*/*_static.csv")):
+        subject = static.name[: -len("_static.csv")]
+        for path in sorted(static.parent.glob(f"{subject}*.csv")):
+            m = NAME.match(path.stem)
+            if m and path != static:
+                yield path, static, m["task"], m["side"]
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("root", type=Path)
+    p.add_argument("--out", type=Path, default=Path("mocap-validation"))
+    p.add_argument("--modes", default="geometric,ekf,rts,batch")
+    p.add_argument("--flexion-axis", default="epicondyles")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    estimator.configure()
+    modes = args.modes.split(",")
+    rows = []
+    todo = list(trials(args.root))
+    if not todo:
+        raise SystemExit(f"{args.root}: no <SUBJECT>_static.csv with task trials found")
+    for path, static, task, side in tqdm(todo, desc="trials", unit="trial"):
+        folder = args.out / path.stem
+        virtual = VirtualSensors(seed=args.seed, flexion_axis=args.flexion_axis)
+        _, report, _ = import_to_session(path, static, side, folder, virtual=virtual, overwrite=True)
+        session = read_session(folder)
+        row = {"trial": path.stem, "task": task, "side": side, "floors": report["floors"], "modes": {}}
+        for name in modes:
+            start = time.perf_counter()
+            rep = replay(session, name)
+            m = rep.metrics
+            row["modes"][name] = {
+                "elbow_mean_cm": m["elbow"]["mean_cm"],
+                "elbow_p95_cm": m["elbow"]["p95_cm"],
+                "wrist_mean_cm": m["wrist"]["mean_cm"],
+                "wrist_p95_cm": m["wrist"]["p95_cm"],
+                "wrist_frames": m["wrist"]["frames"],
+                "camera_frames": m["frames"],
+                "seconds": time.perf_counter() - start,
+                **{k: m[k] for k in ("camera_updates", "camera_rejected", "camera_mean_nis") if k in m},
+            }
+        rows.append(row)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "results.json").write_text(json.dumps(rows, indent=2) + "\n")
+    print_table(rows, modes, args.flexion_axis)
+    return 0
+
+
+def print_table(rows, modes, axis: str = "epicondyles") -> None:
+    head = f"{'task':<14}{'n':>3}{'shoulder':>9}{'arc':>6}  " + "".join(f"{m:>22}" for m in modes)
+    print(head)
+    sub = "".join(f"{'elbow':>11}{'wrist':>11}" for _ in modes)
+    print(f"{'':<14}{'':>3}{'moves':>9}{'floor':>6}  " + sub)
+    for task, label in TASKS.items():
+        sel = [r for r in rows if r["task"] == task]
+        if not sel:
+            continue
+        shoulder = np.mean([r["floors"]["shoulder_displacement_mean_cm"] for r in sel])
+        arc = np.mean([r["floors"][f"arc_distance_{axis}_mean_cm"] for r in sel])
+        line = f"{label:<14}{len(sel):>3}{shoulder:>9.1f}{arc:>6.1f}  "
+        for m in modes:
+            e = np.mean([r["modes"][m]["elbow_mean_cm"] for r in sel])
+            ep = np.mean([r["modes"][m]["elbow_p95_cm"] for r in sel])
+            w = np.mean([r["modes"][m]["wrist_mean_cm"] for r in sel])
+            wp = np.mean([r["modes"][m]["wrist_p95_cm"] for r in sel])
+            line += f"{e:>5.1f}/{ep:<5.1f}{w:>5.1f}/{wp:<5.1f}"
+        print(line)
+    print("cm; mean/p95 per trial, averaged over the task's trials; floors: mean shoulder displacement,")
+    print(f"mean distance of the true wrist from the model's flexion arc ({axis} axis)")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
