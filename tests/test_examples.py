@@ -48,3 +48,28 @@ def test_custom_measurement_example_adds_a_model_and_a_block_without_touching_th
         assert float(elbow) < 0.6 * float(elbow_4dof), (name, proc.stdout)
         assert float(wrist) < float(wrist_4dof), (name, proc.stdout)
         assert float(elbow) < 2.0, (name, proc.stdout)
+
+
+def test_mocap_validation_example_scores_a_real_trial(tmp_path):
+    """examples/mocap_validation.py on a UE_ADL-style folder holding the committed excerpt."""
+    import shutil
+
+    data = ROOT / "tests" / "data" / "ue-adl"
+    (tmp_path / "root" / "ADL001").mkdir(parents=True)
+    shutil.copy(data / "ADL001_static.csv", tmp_path / "root" / "ADL001" / "ADL001_static.csv")
+    shutil.copy(data / "ADL001DR1_excerpt.csv", tmp_path / "root" / "ADL001" / "ADL001DR1.csv")
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "mocap_validation.py"), "root", "--out", "out"]
+        + ["--modes", "geometric"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 0, proc.stderr
+    m = re.search(r"drink\s+1\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)/([\d.]+)\s+([\d.]+)/([\d.]+)", proc.stdout)
+    assert m, proc.stdout
+    shoulder, arc, elbow, _, wrist, _ = (float(x) for x in m.groups())
+    assert 0.3 < shoulder < 3.0 and 1.0 < arc < 15.0  # the real arm is not the 4-DOF model
+    assert elbow < 5.0 and wrist < 8.0  # geometric on 3 s of real drinking motion
+    assert (tmp_path / "out" / "ADL001DR1" / "truth.csv").exists()
