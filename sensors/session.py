@@ -128,12 +128,14 @@ def read_table(path: Path, schema: Schema, display: str | None = None) -> Table:
     """Read and validate one CSV of the session folder (header row, then one row per sample)."""
     display = display or str(path)
     try:
-        text = Path(path).read_text(encoding="utf-8")
+        text = Path(path).read_text(encoding="utf-8-sig")  # a spreadsheet's "CSV UTF-8" starts with a BOM
     except FileNotFoundError:
         raise SessionError(f"{display}: file not found") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise SessionError(f"{display}: cannot be read ({exc})") from None
-    rows = list(csv.reader(io.StringIO(text)))
+    first = text.split("\n", 1)[0]
+    delimiter = "," if "," in first else next((d for d in ";\t" if d in first), ",")
+    rows = list(csv.reader(io.StringIO(text), delimiter=delimiter))
     if not rows or not any(c.strip() for c in rows[0]):
         raise SessionError(f"{display}:1: empty file; expected a header starting {','.join(schema.required)}")
     header = [c.strip() for c in rows[0]]
@@ -144,7 +146,7 @@ def read_table(path: Path, schema: Schema, display: str | None = None) -> Table:
     if missing:
         raise SessionError(
             f"{display}:1: missing column(s) {', '.join(missing)}; expected at least "
-            f"{','.join(schema.required)}"
+            f"{','.join(schema.required)}, read header {','.join(header)[:80]!r}"
         )
     present = list(schema.required)
     for group in schema.optional_groups:
@@ -229,9 +231,15 @@ def write_table(path: Path, table: Table) -> None:
 # --- session.json ----------------------------------------------------------------------------------
 
 
+def _describe(shape: tuple[int, ...]) -> str:
+    return "x".join(map(str, shape)) + " numbers" if len(shape) > 1 else f"{shape[0]} numbers"
+
+
 def _matrix(meta: Mapping, key: str, shape: tuple[int, ...], display: str) -> np.ndarray:
     obj = meta
     for part in key.split("."):
+        if not isinstance(obj, Mapping) or part not in obj:
+            raise SessionError(f"{display}: field '{key}' is missing; expected {_describe(shape)}")
         obj = obj[part]
     try:
         arr = np.asarray(obj, dtype=float)

@@ -66,6 +66,13 @@ def _bad_meta(path, value):
     return meta
 
 
+def _without(path):
+    meta = json.loads(json.dumps(META))
+    section, key = path.split(".")
+    del meta[section][key]
+    return meta
+
+
 @pytest.mark.parametrize(
     "kwargs, message",
     [
@@ -111,6 +118,10 @@ def _bad_meta(path, value):
             "expected [min, max] with min < max",
         ),
         ({"camera": None}, "camera.csv: file not found, and session.json names no 'video'"),
+        ({"meta": _without("camera.R")}, "field 'camera.R' is missing; expected 3x3 numbers"),
+        ({"meta": _without("camera.K")}, "field 'camera.K' is missing; expected 3x3 numbers"),
+        ({"meta": _without("camera.t")}, "field 'camera.t' is missing; expected 3 numbers"),
+        ({"imu": "time,roll,pitch,yaw\n0,1,2,3\n"}, "read header 'time,roll,pitch,yaw'"),
     ],
 )
 def test_each_bad_input_gets_its_message(tmp_path, kwargs, message):
@@ -144,3 +155,17 @@ def test_failed_write_leaves_previous_files_intact(tmp_path):
         write_session(s, folder)
     assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
     assert not [n for n in os.listdir(folder) if n.endswith(".tmp")]
+
+
+@pytest.mark.parametrize(
+    "imu",
+    [
+        "\ufefft,roll,pitch,yaw\n0.0,1.0,80.0,-3.0\n0.01,1.1,80.5,-3.1\n",  # spreadsheet "CSV UTF-8"
+        "t;roll;pitch;yaw\r\n0.0;1.0;80.0;-3.0\r\n0.01;1.1;80.5;-3.1\r\n",  # semicolons, CRLF
+        "t\troll\tpitch\tyaw\n0.0\t1.0\t80.0\t-3.0\n0.01\t1.1\t80.5\t-3.1\n",  # tabs
+    ],
+)
+def test_spreadsheet_csv_variants_read_as_the_plain_file(tmp_path, imu):
+    s = read_session(make_session(tmp_path / "s", imu=imu))
+    np.testing.assert_allclose(s.imu["pitch"], [80.0, 80.5])
+    np.testing.assert_allclose(s.imu["t"], [0.0, 0.01])
