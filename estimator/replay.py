@@ -36,6 +36,14 @@ def replay(session: Session, mode: FusionMode | str, dtype=None) -> Replay:
     runtime = time.perf_counter() - start
     # Report at the session's own frame times (exact, whatever dtype the mode computed in).
     result = eqx.tree_at(lambda r: r.t, result, np.asarray(session.require_camera()["t"]))
+    # No estimate outside the IMU's time span (one IMU period of slack): extrapolating the
+    # orientation there is a guess, not a measurement.
+    imu_t = np.asarray(session.imu["t"], float)
+    slack = float(np.median(np.diff(imu_t))) if len(imu_t) > 1 else 0.0
+    t = np.asarray(result.t, float)
+    outside = (t < imu_t[0] - slack) | (t > imu_t[-1] + slack)
+    if outside.any():
+        result = result.without_rows(outside, frames_outside_imu_span=int(outside.sum()))
     g = inputs.geometry
     metrics = compute_metrics(
         mode.name, result, session.truth, (float(g.flexion_min), float(g.flexion_max)), runtime

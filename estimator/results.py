@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
+import numpy as np
 from jaxtyping import Array, Float
 
 __all__ = ["FusionResult"]
@@ -27,3 +30,22 @@ class FusionResult(eqx.Module):
     elbow_cov: Float[Array, "m 3 3"] | None = None
     wrist_cov: Float[Array, "m 3 3"] | None = None
     diagnostics: dict = eqx.field(static=True, default_factory=dict)
+
+    def without_rows(self, rows, **diagnostics) -> FusionResult:
+        """The same result with the estimates of ``rows`` (a boolean mask) set to NaN ("no
+        estimate"), and ``diagnostics`` added."""
+        rows = np.asarray(rows, bool)
+
+        def blank(x):
+            if x is None:
+                return None
+            x = np.array(x, dtype=float, copy=True)
+            x[rows] = np.nan
+            return x
+
+        fields = ("elbow", "wrist", "R", "flexion", "elbow_std", "wrist_std", "elbow_cov", "wrist_cov")
+        return dataclasses.replace(
+            self,
+            **{f: blank(getattr(self, f)) for f in fields},
+            diagnostics={**self.diagnostics, **diagnostics},
+        )

@@ -136,3 +136,27 @@ def test_float32_agrees_with_float64(sessions):
     diff = np.linalg.norm(np.asarray(r32.wrist, float) - np.asarray(r64.wrist), axis=1)
     assert np.median(diff) < 1e-4  # 0.1 mm
     np.testing.assert_allclose(np.asarray(r32.elbow), np.asarray(r64.elbow), atol=1e-5)
+
+
+def test_no_estimate_outside_the_imu_time_span(sessions):
+    """Camera frames after the IMU stream ends (or before it starts) get empty rows, not an
+    orientation extrapolated from the last sample."""
+    import copy
+
+    from sensors.session import Table
+
+    s = copy.copy(sessions["reach"])
+    imu = s.imu
+    keep = imu["t"] <= imu["t"][-1] - 1.0  # the IMU stops one second early
+    s.imu = Table({k: v[keep] for k, v in imu.data.items()})
+    full = replay(sessions["reach"], "geometric")
+    cut = replay(s, "geometric")
+    t = np.asarray(cut.result.t)
+    late = t > s.imu["t"][-1] + 0.011
+    assert late.sum() >= 25 and cut.metrics["frames_outside_imu_span"] == late.sum()
+    assert (
+        np.isnan(np.asarray(cut.result.wrist)[late]).all() and np.isnan(np.asarray(cut.result.R)[late]).all()
+    )
+    inside = ~late & (t < s.imu["t"][-1] - 0.5)
+    np.testing.assert_allclose(np.asarray(cut.result.wrist)[inside], np.asarray(full.result.wrist)[inside])
+    assert "frames_outside_imu_span" not in full.metrics
