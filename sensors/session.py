@@ -375,6 +375,10 @@ def read_json(path: Path):
         raise SessionError(f"{path}: file not found") from None
     except json.JSONDecodeError as exc:
         raise SessionError(f"{path}:{exc.lineno}: invalid JSON ({exc.msg})") from None
+    except IsADirectoryError:
+        raise SessionError(f"{path}: is a folder; expected a JSON file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SessionError(f"{path}: cannot be read ({exc})") from None
 
 
 def read_session(folder: str | os.PathLike) -> Session:

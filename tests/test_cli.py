@@ -42,6 +42,34 @@ def test_replay_writes_the_contract_files(sim_folder, tmp_path, capsys):
     assert "geometric" in capsys.readouterr().out
 
 
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--params", "{tmp}"], "is a folder; expected a JSON file"),
+        (["--out", "{tmp}"], "--out {tmp}: is a folder; expected a file name"),
+        (["--plot", "{tmp}"], "--plot {tmp}: is a folder; expected a file name"),
+    ],
+)
+def test_bad_output_paths_exit_2_before_any_fusion(sim_folder, tmp_path, capsys, monkeypatch, extra, message):
+    import importlib
+
+    def no_fusion(*args, **kwargs):
+        raise AssertionError("the fusion ran before the paths were checked")
+
+    monkeypatch.setattr(importlib.import_module("estimator.replay"), "replay", no_fusion)
+    argv = ["replay", str(sim_folder), "--mode", "geometric"] + [a.format(tmp=tmp_path) for a in extra]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert message.format(tmp=tmp_path) in err and len(err.splitlines()) == 1
+
+
+def test_plot_into_a_missing_folder_is_created(sim_folder, tmp_path):
+    plot = tmp_path / "new" / "deeper" / "p.png"
+    argv = ["replay", str(sim_folder), "--mode", "geometric", "--out", str(tmp_path / "e.csv")]
+    assert main(argv + ["--metrics", str(tmp_path / "m.json"), "--plot", str(plot)]) == 0
+    assert plot.stat().st_size > 10_000
+
+
 def test_replay_on_a_session_this_project_did_not_write(tmp_path):
     """Columns in another order, extra columns, CRLF lines, irregular 50 Hz IMU, 15 Hz camera with
     lost frames, no truth.csv: EST.csv has one row per camera row, empty where no estimate."""

@@ -344,6 +344,19 @@ def _print_table(rows: list[dict], file=None) -> None:
     )
 
 
+def _output(path: Path | None, option: str) -> Path | None:
+    """An output file's path, checked before any work: not a folder, its folder created."""
+    if path is None:
+        return None
+    if path.is_dir():
+        raise UsageError(f"{option} {path}: is a folder; expected a file name")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"{option} {path}: cannot create its folder ({exc.strerror})") from None
+    return path
+
+
 def _write_json(path: Path, obj) -> None:
     from sensors.session import atomic_write_text
 
@@ -392,10 +405,10 @@ def _cmd_replay(args) -> int:
         params["camera_model"] = args.camera_model
     mode = get_mode(args.mode, **params)
     session = read_session(args.session)
+    est = _output(args.out or args.session / f"est_{mode.name}.csv", "--out")
+    met = _output(args.metrics or args.session / f"metrics_{mode.name}.json", "--metrics")
+    _output(args.plot, "--plot")
     rep = replay(session, mode)
-    est = args.out or args.session / f"est_{mode.name}.csv"
-    met = args.metrics or args.session / f"metrics_{mode.name}.json"
-    est.parent.mkdir(parents=True, exist_ok=True)
     write_estimates(est, rep.result, mode.probabilistic)
     _write_json(met, rep.metrics)
     if args.plot:
@@ -472,11 +485,11 @@ def _cmd_sweep(args) -> int:
     for setting in grid[:1]:
         get_mode(args.mode, **{**_load_params(args.params), **setting})  # clear error on a bad name
     sessions = [read_session(p) for p in args.sessions]
+    _output(args.out.with_suffix(".csv"), "--out")
     with tqdm(total=len(sessions) * len(grid), desc=f"sweep {mode.name}", unit="run", disable=None) as bar:
         results = replay_many(sessions, mode, grid, progress=lambda done, total: bar.update(done - bar.n))
     rows = sweep_rows([str(p) for p in args.sessions], results)
     table = sweep_table(rows)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     csv_path, json_path = args.out.with_suffix(".csv"), args.out.with_suffix(".json")
     write_table(csv_path, table)
     _write_json(json_path, {"mode": mode.name, "rows": rows})
@@ -504,6 +517,7 @@ def _cmd_tune(args) -> int:
 
     mode = get_mode(args.mode, **_load_params(args.params))
     sessions = [read_session(p) for p in args.sessions]
+    _output(args.out, "--out")
     names = [n.strip() for n in args.names.split(",") if n.strip()]
     print(f"tuning {', '.join(names)} of {mode.name} on {len(sessions)} session(s)...")
     start = time.perf_counter()
@@ -823,6 +837,7 @@ def _cmd_import_mocap(args) -> int:
 def _cmd_evaluate(args) -> int:
     from estimator.evaluate import evaluate_files
 
+    _output(args.out, "--out")
     out = evaluate_files(args.estimate, args.truth, args.align, args.max_lag)
     e, w, f = out["elbow"], out["wrist"], out["elbow_flexion"]
     cell = lambda d, k: f"{d[k]:.2f}" if k in d else "-"  # noqa: E731
