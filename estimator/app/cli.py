@@ -23,7 +23,21 @@ class UsageError(Exception):
     """Bad input from the command line: exit status 2."""
 
 
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows each option's default unless its help already says it (or it has none)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "default" in text or any(action.default is v for v in (None, False, argparse.SUPPRESS)):
+            return text
+        return super()._get_help_string(action)
+
+
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", _Help)
+        super().__init__(*args, **kwargs)
+
     def error(self, message):  # one line, status 2 (argparse prints usage too: keep it short)
         raise UsageError(message)
 
@@ -135,16 +149,20 @@ def _build_parser() -> argparse.ArgumentParser:
         "--out", type=Path, default=Path("armtrack-demo"), help="output folder (default: armtrack-demo)"
     )
     d.add_argument("--seconds", type=float, default=20.0, help="session length (s)")
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--exercise", default="reach")
+    d.add_argument("--seed", type=int, default=0, help="random seed")
+    d.add_argument(
+        "--exercise", default="reach", help="reach, elbow_flexion, abduction, mixed or calibration"
+    )
     d.add_argument("--unmodelled-errors", action="store_true", help=_UNMODELLED_HELP)
     d.add_argument("--params", type=Path, help="parameters for the filter modes from a JSON file")
 
     s = sub.add_parser("simulate", help="write a synthetic session folder")
     s.add_argument("out_dir", type=Path)
-    s.add_argument("--seconds", type=float, default=20.0)
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--exercise", default="reach", help="reach, elbow_flexion, abduction or mixed")
+    s.add_argument("--seconds", type=float, default=20.0, help="session length (s)")
+    s.add_argument("--seed", type=int, default=0, help="random seed (same seed, same session)")
+    s.add_argument(
+        "--exercise", default="reach", help="reach, elbow_flexion, abduction, mixed or calibration"
+    )
     s.add_argument(
         "--no-video", action="store_true", help="write camera.csv from the projected truth instead"
     )
@@ -191,10 +209,12 @@ def _build_parser() -> argparse.ArgumentParser:
     u.add_argument("--mode", default="ekf")
     u.add_argument("--out", type=Path, required=True, help="params JSON to write (for --params)")
     u.add_argument(
-        "--names", default="imu_noise_deg,pixel_noise_px,q_rotation,q_flexion", help="parameters to learn"
+        "--names",
+        default="imu_noise_deg,pixel_noise_px,q_rotation,q_flexion",
+        help="parameters to learn, comma-separated (no spaces)",
     )
     u.add_argument("--params", type=Path, help="starting parameters from a JSON file")
-    u.add_argument("--max-steps", type=int, default=60)
+    u.add_argument("--max-steps", type=int, default=60, help="optimiser steps at most")
 
     c = sub.add_parser("calibrate", help="camera intrinsics from chessboard images, a video or a camera")
     c.add_argument("images", nargs="+", help="image files; or one video file; or one camera index (e.g. 0)")
