@@ -140,7 +140,8 @@ def _gaps(rng: np.random.Generator, t: np.ndarray, fraction: float) -> np.ndarra
 
 def virtual_session(trial: MocapTrial, options: VirtualSensors | None = None) -> tuple[Session, dict]:
     """The session (meta, imu, camera, truth) and the model's floors on it (``floors``: shoulder
-    displacement, distance of the true wrist from the model's flexion arc, both axis choices)."""
+    displacement, distance of the true wrist from the model's flexion arc for each axis of
+    ``FLEXION_AXES``)."""
     cfg = (options or VirtualSensors()).validate()
     rng = np.random.default_rng(cfg.seed)
     fit = trial.fits["upper_arm"]
