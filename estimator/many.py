@@ -27,9 +27,8 @@ from .filters import ArmFilterMode, arm_system, camera_frame_result, initial_sta
 from .inputs import FusionInputs, prepare
 from .kalman import Events, FilterCarry, FilterResult, System, init, run_filter, scan_outputs, step
 from .lanes import AbstractBatching, LanesBatching, from_last, to_last
-from .metrics import compute_metrics
 from .modes import FusionMode, ModeParameterError, get_mode
-from .replay import Replay
+from .replay import Replay, finish
 from .smoother import rts_smoother
 
 __all__ = [
@@ -339,12 +338,9 @@ def replay_many(
             fused = [modes[j].run(inputs[i]) for i, j in chunk]
         runtime = (time.perf_counter() - t0) / len(chunk)
         for (i, j), res in zip(chunk, fused, strict=True):
-            res = eqx.tree_at(lambda r: r.t, res, np.asarray(sessions[i].require_camera()["t"]))
-            g = inputs[i].geometry
-            limits = (float(g.flexion_min), float(g.flexion_max))
-            metrics = compute_metrics(mode.name, res, sessions[i].truth, limits, runtime)
-            metrics["params"] = settings[j]
-            results[i, j] = Replay(modes[j], res, metrics)
+            rep = finish(sessions[i], modes[j], res, inputs[i], runtime)
+            rep.metrics["params"] = settings[j]
+            results[i, j] = rep
         if progress is not None:
             progress(min(start + step, len(jobs)), len(jobs))
     return [[results[i, j] for j in range(len(modes))] for i in range(len(sessions))]

@@ -14,8 +14,9 @@ from .inputs import prepare
 from .metrics import compute_metrics
 from .modes import FusionMode, get_mode
 from .results import FusionResult
+from .runtime import relieve_memory_maps
 
-__all__ = ["Replay", "replay"]
+__all__ = ["Replay", "replay", "finish"]
 
 
 @dataclass
@@ -29,15 +30,22 @@ def replay(session: Session, mode: FusionMode | str, dtype=None) -> Replay:
     """Run ``mode`` (an instance or a registered name) over ``session``; metrics per the contract
     (error statistics when the session has ``truth.csv``). ``runtime_s`` includes compilation."""
     mode = get_mode(mode) if isinstance(mode, str) else mode
+    relieve_memory_maps()  # many replays of different shapes in one process: see estimator.runtime
     inputs = prepare(session, dtype)
     start = time.perf_counter()
     result = mode.run(inputs)
     result.wrist.block_until_ready()
     runtime = time.perf_counter() - start
-    # Report at the session's own frame times (exact, whatever dtype the mode computed in).
+    return finish(session, mode, result, inputs, runtime)
+
+
+def finish(session: Session, mode: FusionMode, result: FusionResult, inputs, runtime: float) -> Replay:
+    """A mode's raw result as the session's replay: reported at the session's own frame times
+    (exact, whatever dtype the mode computed in), no estimate outside the IMU's time span, and the
+    metrics. Shared by :func:`replay` and the batched replays."""
     result = eqx.tree_at(lambda r: r.t, result, np.asarray(session.require_camera()["t"]))
-    # No estimate outside the IMU's time span (one IMU period of slack): extrapolating the
-    # orientation there is a guess, not a measurement.
+    # One IMU period of slack; beyond it, an orientation extrapolated past the last (or before the
+    # first) IMU sample is a guess, not an estimate.
     imu_t = np.asarray(session.imu["t"], float)
     slack = float(np.median(np.diff(imu_t))) if len(imu_t) > 1 else 0.0
     t = np.asarray(result.t, float)

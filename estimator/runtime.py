@@ -19,6 +19,16 @@ Two XLA:CPU defaults are turned off (each only if ``XLA_FLAGS`` does not set it 
   products slower than XLA's own kernels (measured in the README).
 
 ``ARMTRACK_KEEP_XLA_FLAGS=1`` leaves ``XLA_FLAGS`` alone.
+
+**Compiled programs and memory maps.** Each program XLA:CPU compiles keeps about 18 memory
+mappings for as long as JAX caches it; a filter mode on one session shape compiles hundreds, the
+four offline modes about 4,900 maps per session length. Linux allows a process
+``vm.max_map_count`` maps (65,530 by default), and past it XLA fails inside a compilation ("LLVM
+compilation error: Cannot allocate memory", then SIGSEGV or SIGABRT), whatever memory is free:
+measured here after 13 replays of 4 modes on sessions of different lengths.
+:func:`relieve_memory_maps` drops JAX's compiled programs when the process holds more than half
+of its allowance; :func:`estimator.replay` calls it before each replay (a later replay of the same
+shape compiles again, which costs seconds, not a crash).
 """
 
 from __future__ import annotations
@@ -26,7 +36,15 @@ from __future__ import annotations
 import os
 from importlib import metadata
 
-__all__ = ["EIGEN_FLAG", "YNN_FLAG", "configure_xla", "wanted_flags", "parse_version"]
+__all__ = [
+    "EIGEN_FLAG",
+    "YNN_FLAG",
+    "configure_xla",
+    "wanted_flags",
+    "parse_version",
+    "memory_maps",
+    "relieve_memory_maps",
+]
 
 EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
 YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
@@ -78,3 +96,27 @@ def configure_xla() -> bool:
         return False
     os.environ["XLA_FLAGS"] = " ".join([*given, *missing])
     return in_effect
+
+
+def memory_maps() -> tuple[int, int] | None:
+    """``(maps held, vm.max_map_count)`` of this process, or None where ``/proc`` cannot tell."""
+    try:
+        with open("/proc/self/maps", "rb") as handle:
+            held = sum(1 for _ in handle)
+        with open("/proc/sys/vm/max_map_count") as handle:
+            limit = int(handle.read())
+    except (OSError, ValueError):
+        return None
+    return held, limit
+
+
+def relieve_memory_maps(fraction: float = 0.5) -> bool:
+    """Drop JAX's compiled programs (``jax.clear_caches``) when this process holds more than
+    ``fraction`` of its memory-map allowance; True when it did."""
+    counts = memory_maps()
+    if counts is None or counts[0] <= fraction * counts[1]:
+        return False
+    import jax
+
+    jax.clear_caches()
+    return True

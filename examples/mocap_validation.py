@@ -19,7 +19,6 @@ import re
 import time
 from pathlib import Path
 
-import jax
 import numpy as np
 from tqdm import tqdm
 
@@ -76,9 +75,6 @@ def main(argv=None) -> int:
                 **{k: m[k] for k in ("camera_updates", "camera_rejected", "camera_mean_nis") if k in m},
             }
         rows.append(row)
-        # Each trial's length is a new shape, so every mode compiles anew; release the compiled
-        # programs, or a long run exhausts the process's memory maps (vm.max_map_count) in XLA.
-        jax.clear_caches()
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(rows, indent=2) + "\n")
     print_table(rows, modes, args.flexion_axis)

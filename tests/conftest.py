@@ -3,7 +3,7 @@
 import jax
 import pytest
 
-from estimator.runtime import configure_xla
+from estimator.runtime import configure_xla, memory_maps, relieve_memory_maps
 
 configure_xla()  # before the first computation (see estimator.runtime)
 jax.config.update("jax_enable_x64", True)
@@ -19,8 +19,12 @@ def short_video_sim():
 
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
-    """Drop JAX's compiled executables after each test module: one process compiling the whole
-    suite's programs and keeping them all crashed XLA:CPU inside a late compilation (SIGSEGV or
-    SIGABRT, no message) once the suite grew; each module compiles its own shapes anyway."""
+    """Between test modules, drop JAX's compiled programs once the process holds more than 40 % of
+    its memory-map allowance (each compiled XLA:CPU program keeps ~18 maps; past
+    vm.max_map_count a late compilation crashes with SIGSEGV or SIGABRT, see estimator.runtime).
+    Where /proc cannot tell, after every module."""
     yield
-    jax.clear_caches()
+    if memory_maps() is None:
+        jax.clear_caches()
+    else:
+        relieve_memory_maps(0.4)

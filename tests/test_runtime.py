@@ -89,3 +89,25 @@ def test_importing_the_library_changes_no_process_state(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "ARMTRACK_KEEP_XLA_FLAGS")}
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path)
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
+
+
+def test_compiled_programs_are_dropped_before_the_memory_maps_run_out():
+    """XLA:CPU keeps ~18 memory maps per compiled program; past vm.max_map_count it crashes inside
+    a compilation. relieve_memory_maps drops the compiled programs before that."""
+    import jax
+    import jax.numpy as jnp
+
+    from estimator.runtime import memory_maps, relieve_memory_maps
+
+    counts = memory_maps()
+    if counts is None:
+        pytest.skip("no /proc on this system")
+    f = jax.jit(lambda x: jnp.sin(x) * 2.0 + jnp.cumsum(x))
+    before = memory_maps()[0]
+    for n in range(1, 41):
+        f(jnp.ones(n)).block_until_ready()  # 40 shapes: 40 programs
+    grown = memory_maps()[0] - before
+    assert grown > 40 * 5  # each compiled program holds several maps
+    assert relieve_memory_maps(fraction=1.0) is False  # far from the limit: nothing dropped
+    assert relieve_memory_maps(fraction=0.0) is True  # over any share: dropped
+    assert memory_maps()[0] < before + grown / 2
