@@ -85,6 +85,9 @@ def test_ctrl_c_finishes_cleanly(tmp_path, source_session):
         read_session(tmp_path / "rec").imu
     )
     assert "recorded" in out
+    # No lengths given: the defaults are written, marked as not measured, and the user is told.
+    assert meta["subject"]["lengths_measured"] is False and meta["subject"]["forearm_length"] == 0.27
+    assert "warning: arm lengths not given" in err
 
 
 def test_record_refuses_an_existing_session(tmp_path, source_session, capsys):

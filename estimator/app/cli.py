@@ -89,8 +89,8 @@ def _sensor_arguments(p) -> None:
     p.add_argument("--baud", type=int, default=115200)
     p.add_argument("--camera", help="camera index (0, 1, ...) or a video file played in real time")
     p.add_argument("--camera-json", type=Path, help="intrinsics from `armtrack calibrate`")
-    p.add_argument("--upper-arm", type=float, default=0.30, help="upper-arm length (m)")
-    p.add_argument("--forearm", type=float, default=0.27, help="forearm length (m)")
+    p.add_argument("--upper-arm", type=float, help="upper-arm length (m; default 0.30, with a warning)")
+    p.add_argument("--forearm", type=float, help="forearm length (m; default 0.27, with a warning)")
 
 
 def _camera_source(args, clock):
@@ -704,7 +704,9 @@ def _cmd_record(args) -> int:
     clock = lambda: time.monotonic() - start  # noqa: E731  one clock for both streams
     source = _camera_source(args, clock)
     imu = open_imu(args.imu, args.imu_kind, args.text_format, args.imu_rate, args.baud)
-    subject = {"upper_arm_length": args.upper_arm, "forearm_length": args.forearm}
+    subject = {"upper_arm_length": args.upper_arm or 0.30, "forearm_length": args.forearm or 0.27}
+    if args.upper_arm is None or args.forearm is None:
+        subject["lengths_measured"] = False  # said again after the recording (below)
     frames = iter(source) if source is not None else None
     print(f"recording to {args.out_dir} (Ctrl-C to stop)", file=sys.stderr)
     imu_meta = {"kind": args.imu_kind, "port": args.imu}
@@ -728,6 +730,14 @@ def _cmd_record(args) -> int:
     )
     for e in stats.errors:
         print(f"armtrack: error: {e}", file=sys.stderr)
+    if subject.get("lengths_measured") is False:
+        print(
+            "armtrack: warning: arm lengths not given; session.json says "
+            f"{subject['upper_arm_length']:.2f} m upper arm and {subject['forearm_length']:.2f} m forearm "
+            "(typical adult values). Measure them and edit session.json (or pass --upper-arm/--forearm "
+            "next time): every position depends on them",
+            file=sys.stderr,
+        )
     return 1 if stats.errors and not stats.imu_samples else 0
 
 
