@@ -73,3 +73,19 @@ def test_mocap_validation_example_scores_a_real_trial(tmp_path):
     assert 0.3 < shoulder < 3.0 and 1.0 < arc < 15.0  # the real arm is not the 4-DOF model
     assert elbow < 5.0 and wrist < 8.0  # geometric on 3 s of real drinking motion
     assert (tmp_path / "out" / "ADL001DR1" / "truth.csv").exists()
+
+
+def test_the_minimal_hand_written_session_reads_and_fuses():
+    """examples/sessions/minimal: the smallest valid session; the elbow flexes at 45 deg/s."""
+    import numpy as np
+
+    from estimator import replay
+    from sensors.session import read_session
+
+    session = read_session(ROOT / "examples" / "sessions" / "minimal")
+    rep = replay(session, "geometric")
+    t = np.asarray(rep.result.t)
+    flexion = np.degrees(np.asarray(rep.result.flexion))
+    assert np.isnan(flexion[np.isclose(t, 0.75)]).all()  # the frame where the band was lost
+    late = (t > 0.5) & ~np.isnan(flexion)
+    np.testing.assert_allclose(flexion[late], 45.0 * t[late], atol=1.0)
