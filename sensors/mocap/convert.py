@@ -19,7 +19,11 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import jax
 import numpy as np
+
+from models.arm import ArmGeometry
+from models.arm import arc_distance as _model_arc_distance
 
 from ..session import Table, read_json
 from .readers import MarkerData, MocapError, read_markers
@@ -33,6 +37,8 @@ from .segments import (
     joint_centre,
     landmarks_in_cluster,
 )
+
+_arc_distance = jax.jit(_model_arc_distance)
 
 __all__ = [
     "MarkerMap",
@@ -191,12 +197,13 @@ def flexion_angle(shoulder, elbow, wrist) -> np.ndarray:
     return np.arccos(np.clip(c, -1.0, 1.0))
 
 
-def arc_distance(R_SM, elbow, wrist, forearm_length: float) -> np.ndarray:
-    """Distance (m) of the true wrist from the 4-DOF model's flexion circle: radius ``forearm_length``
-    about the elbow in the x-z plane of M (the floor any mode that keeps that model sits on)."""
-    d = np.einsum("tji,tj->ti", R_SM, wrist - elbow)
-    in_plane = np.hypot(d[:, 0], d[:, 2])
-    return np.hypot(d[:, 1], in_plane - forearm_length)
+def arc_distance(R_SM, elbow, wrist, geometry: ArmGeometry) -> np.ndarray:
+    """Distance (m) of the true wrist from the 4-DOF model's reachable arc (radius = forearm
+    length about the true elbow in the x-z plane of M, within the flexion limits): the floor any
+    mode that keeps that model sits on. :func:`models.arm.arc_distance` about the true elbow."""
+    R_SM = np.asarray(R_SM, float)
+    model_elbow = R_SM[..., :, 0] * float(geometry.upper_arm_length)
+    return np.asarray(_arc_distance(R_SM, np.asarray(wrist) - elbow + model_elbow, geometry), float)
 
 
 def import_trial(

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..session import SessionError
+from ..session import SessionError, _parse_float
 
 __all__ = ["MocapError", "MarkerData", "read_markers", "read_vicon_csv", "read_trc", "read_c3d", "write_trc"]
 
@@ -109,19 +109,12 @@ def _read_lines(path: Path) -> list[str]:
         raise MocapError(f"{path}: cannot be read ({exc})") from None
 
 
-def _float_cell(text: str, where: str, column: str) -> float:
-    text = text.strip()
-    if text == "":
-        return math.nan
+def _cell(text: str, where: str, column: str) -> float:
+    """A number or NaN for an empty cell (the session files' parser), as a MocapError."""
     try:
-        value = float(text)
-    except ValueError:
-        raise MocapError(f"{where}: column '{column}': expected a number, got {text!r}") from None
-    if not math.isfinite(value):
-        raise MocapError(
-            f"{where}: column '{column}': expected a finite number or an empty cell, got {text!r}"
-        )
-    return value
+        return _parse_float(text, where, column, nullable=True)
+    except SessionError as exc:
+        raise MocapError(str(exc)) from None
 
 
 def _units(text: str, where: str) -> float:
@@ -129,6 +122,39 @@ def _units(text: str, where: str) -> float:
     if key not in _UNITS:
         raise MocapError(f"{where}: unknown length unit {text.strip()!r}; expected mm, cm or m")
     return _UNITS[key]
+
+
+def _marker_rows(path, lines, start, sep, names, frame_column, blank_ends):
+    """Frame numbers ``(T,)`` and positions ``(T, markers, 3)`` (file units, NaN for empty cells)
+    from the data lines of a Vicon CSV or TRC file: frame, time or sub-frame, then X, Y, Z per
+    marker; short rows (trailing empty cells trimmed by the exporter) are padded."""
+    columns = [f"{n} {a}" for n in names for a in "XYZ"]
+    width = 2 + len(columns)
+    frames, rows, line_of = [], [], []
+    for k in range(start, len(lines)):
+        line = lines[k]
+        if not line.strip().strip(sep):
+            if rows and blank_ends:
+                break  # a blank line ends the section
+            continue
+        cells = line.split(sep)
+        where = f"{path}:{k + 1}"
+        if len(cells) > width and any(c.strip() for c in cells[width:]):
+            raise MocapError(f"{where}: {len(cells)} cells, expected at most {width}")
+        frame = _cell(cells[0], where, frame_column)
+        if math.isnan(frame):
+            raise MocapError(f"{where}: column '{frame_column}' is empty; expected the frame number")
+        cells = cells[2:width] + [""] * max(0, width - len(cells))
+        rows.append([_cell(c, where, columns[j]) for j, c in enumerate(cells)])
+        frames.append(frame)
+        line_of.append(k + 1)
+    if not rows:
+        raise MocapError(f"{path}:{start + 1}: no frames after the header")
+    frame = np.asarray(frames)
+    bad = np.flatnonzero(np.diff(frame) <= 0)
+    if bad.size:
+        raise MocapError(f"{path}:{line_of[bad[0] + 1]}: frame numbers must increase")
+    return frame, np.asarray(rows, float).reshape(len(rows), len(names), 3)
 
 
 def read_vicon_csv(path: str | os.PathLike) -> MarkerData:
@@ -145,7 +171,7 @@ def read_vicon_csv(path: str | os.PathLike) -> MarkerData:
             f"{path}:{len(lines)}: the Trajectories header ends early (rate, names, X/Y/Z, units)"
         )
     rate_cell = lines[i0 + 1].split(",")[0]
-    rate = _float_cell(rate_cell, f"{path}:{i0 + 2}", "rate")
+    rate = _cell(rate_cell, f"{path}:{i0 + 2}", "rate")
     if not rate > 0:
         raise MocapError(f"{path}:{i0 + 2}: expected the sample rate (Hz), got {rate_cell!r}")
     name_cells = lines[i0 + 2].split(",")
@@ -171,31 +197,8 @@ def read_vicon_csv(path: str | os.PathLike) -> MarkerData:
         scale = s
     if not names:
         raise MocapError(f"{path}:{i0 + 3}: no markers in the Trajectories section")
-    columns = [f"{n} {a}" for n in names for a in "XYZ"]
-    frames, rows = [], []
-    for k in range(i0 + 5, len(lines)):
-        line = lines[k]
-        if not line.strip(","):
-            if rows:
-                break  # a blank line ends the section
-            continue
-        cells = line.split(",")
-        where = f"{path}:{k + 1}"
-        if len(cells) > 2 + len(columns) and any(c.strip() for c in cells[2 + len(columns) :]):
-            raise MocapError(f"{where}: {len(cells)} cells, expected at most {2 + len(columns)}")
-        frame = _float_cell(cells[0], where, "Frame")
-        if math.isnan(frame):
-            raise MocapError(f"{where}: column 'Frame' is empty; expected the frame number")
-        cells = cells[2 : 2 + len(columns)] + [""] * max(0, 2 + len(columns) - len(cells))
-        rows.append([_float_cell(c, where, columns[j]) for j, c in enumerate(cells)])
-        frames.append(frame)
-    if not rows:
-        raise MocapError(f"{path}:{i0 + 6}: no frames after the header")
-    frame = np.asarray(frames)
-    if np.any(np.diff(frame) <= 0):
-        k = int(np.flatnonzero(np.diff(frame) <= 0)[0])
-        raise MocapError(f"{path}:{i0 + 7 + k}: frame numbers must increase")
-    xyz = _gaps_to_nan(np.asarray(rows, float).reshape(len(rows), len(names), 3) * scale)
+    frame, raw = _marker_rows(path, lines, i0 + 5, ",", names, "Frame", blank_ends=True)
+    xyz = _gaps_to_nan(raw * scale)
     subject = next(iter(subjects)) if len(subjects) == 1 else None
     return MarkerData(names, xyz, rate, frame, str(path), subject, {"format": "vicon-csv"})
 
@@ -215,7 +218,7 @@ def read_trc(path: str | os.PathLike) -> MarkerData:
     for key in ("DataRate", "NumMarkers", "Units"):
         if key not in header:
             raise MocapError(f"{path}:2: header field '{key}' missing")
-    rate = _float_cell(header["DataRate"], f"{path}:3", "DataRate")
+    rate = _cell(header["DataRate"], f"{path}:3", "DataRate")
     if not rate > 0:
         raise MocapError(
             f"{path}:3: field 'DataRate': expected a positive rate (Hz), got {header['DataRate']!r}"
@@ -235,30 +238,8 @@ def read_trc(path: str | os.PathLike) -> MarkerData:
         raise MocapError(f"{path}:4: {len(raw_names)} marker names, but NumMarkers says {n_markers}")
     parsed = [_split_name(n) for n in raw_names]
     names = [n for _, n in parsed]
-    columns = [f"{n} {a}" for n in names for a in "XYZ"]
-    frames, rows = [], []
-    for k in range(5, len(lines)):
-        line = lines[k]
-        if not line.strip():
-            continue
-        cells = line.split("\t")
-        where = f"{path}:{k + 1}"
-        if len(cells) > 2 + len(columns) and any(c.strip() for c in cells[2 + len(columns) :]):
-            raise MocapError(f"{where}: {len(cells)} cells, expected at most {2 + len(columns)}")
-        frame = _float_cell(cells[0], where, "Frame#")
-        if math.isnan(frame):
-            raise MocapError(f"{where}: column 'Frame#' is empty; expected the frame number")
-        cells = cells[2 : 2 + len(columns)] + [""] * max(0, 2 + len(columns) - len(cells))
-        rows.append([_float_cell(c, where, columns[j]) for j, c in enumerate(cells)])
-        frames.append(frame)
-    if not rows:
-        raise MocapError(f"{path}:6: no frames after the header")
-    frame = np.asarray(frames)
-    if np.any(np.diff(frame) <= 0):
-        raise MocapError(
-            f"{path}:{6 + int(np.flatnonzero(np.diff(frame) <= 0)[0]) + 1}: frame numbers must increase"
-        )
-    xyz = _gaps_to_nan(np.asarray(rows, float).reshape(len(rows), len(names), 3) * scale)
+    frame, raw = _marker_rows(path, lines, 5, "\t", names, "Frame#", blank_ends=False)
+    xyz = _gaps_to_nan(raw * scale)
     subjects = {s for s, _ in parsed}
     subject = next(iter(subjects)) if len(subjects) == 1 else None
     return MarkerData(names, xyz, rate, frame, str(path), subject, {"format": "trc"})

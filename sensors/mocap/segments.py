@@ -92,9 +92,9 @@ def fit_cluster(markers: MarkerData, names, local, outlier_m: float = 0.01) -> C
         if not bad.any():
             break
         frames = np.flatnonzero(bad)
-        for k, j in zip(frames, worst[frames], strict=True):
-            world[k, j] = np.nan
-            rejected[names[j]] += 1
+        world[frames, worst[frames]] = np.nan
+        for j, n in enumerate(np.bincount(worst[frames], minlength=len(names))):
+            rejected[names[j]] += int(n)
         R[frames], p[frames], rms[frames] = kabsch(local, world[frames])
     used = ~np.isnan(world).any(-1)
     return ClusterFit(names, local, R, p, rms, used, {k: v for k, v in rejected.items() if v})

@@ -32,6 +32,7 @@ import numpy as np
 from scipy.signal import butter, filtfilt
 
 from models import so3
+from models.arm import ArmGeometry
 from models.camera import PinholeCamera, look_at, project
 
 from ..calibration import DEFAULT_DIST, DEFAULT_K
@@ -229,9 +230,10 @@ def virtual_session(trial: MocapTrial, options: VirtualSensors | None = None) ->
     truth = trial.truth_table()
     truth.data["t"] = truth["t"] - trial.t[first]
     floors = {}
+    geometry = ArmGeometry.from_degrees(report["upper_arm_length_m"], report["forearm_length_m"])
     for axis in FLEXION_AXES:
         Rm = (fit.R @ sensor_axes(trial, axis))[valid]
-        d = arc_distance(Rm, elbow, wrist, report["forearm_length_m"])
+        d = arc_distance(Rm, elbow, wrist, geometry)
         floors[f"arc_distance_{axis}_mean_cm"] = float(100 * d.mean())
         floors[f"arc_distance_{axis}_p95_cm"] = float(100 * np.percentile(d, 95))
     floors["shoulder_displacement_mean_cm"] = report["shoulder_displacement_mean_cm"]
