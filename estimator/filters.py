@@ -31,6 +31,7 @@ from models.state import (
     ANGULAR_VELOCITY,
     FLEXION,
     FLEXION_RATE,
+    FOREARM_DEVIATION,
     HEADING_BIAS,
     ORIENTATION,
     StateSpace,
@@ -95,10 +96,15 @@ def arm_system(inputs: FusionInputs, mode: ArmFilterMode) -> System:
     process model, the IMU model and the camera model with the session's camera and the mode's
     chi-square gate."""
     geom = inputs.geometry
-    space = arm_space((geom.flexion_min, geom.flexion_max), heading_bias=mode.heading_bias)
+    space = arm_space(
+        (geom.flexion_min, geom.flexion_max),
+        heading_bias=mode.heading_bias,
+        forearm_deviation=mode.forearm_deviation,
+    )
     camera = mode.camera
     gate = float(chi2.ppf(mode.gate_probability, camera.dim))
-    return System(space, mode.process, (mode.imu, camera.bind(inputs.camera, geom, gate)))
+    camera = camera.bind(inputs.camera, geom, gate, inputs.band_offset)
+    return System(space, mode.process, (mode.imu, camera))
 
 
 def _initial_flexion(inputs: FusionInputs):
@@ -145,6 +151,8 @@ def initial_state(inputs: FusionInputs, system: System, mode: ArmFilterMode, fle
     sig = {name: _PRIOR_SIGMA.get(name, 1.0) for name in space.names}
     if HEADING_BIAS in space:
         sig[HEADING_BIAS] = math.radians(mode.heading_prior_deg)
+    if FOREARM_DEVIATION in space:
+        sig[FOREARM_DEVIATION] = mode.process.deviation_std  # its stationary spread (rad)
     return InitialState(x0, space.diagonal(sig, R0.dtype), inputs.imu_t[0])
 
 
@@ -198,6 +206,11 @@ ARM_PARAMETERS = {
     "flexion_rate_time_constant": Parameter("process", lambda p: p.flexion_rate_time_constant, doc="s"),
     "heading_bias": Parameter("heading_bias", to_model=lambda v, _: bool(v)),
     "heading_prior_deg": Parameter("heading_prior_deg"),
+    "forearm_deviation": Parameter("forearm_deviation", to_model=lambda v, _: bool(v)),
+    "deviation_std_deg": Parameter(
+        "process", lambda p: p.deviation_std, lambda v, _: v * (math.pi / 180.0), math.degrees, "deg"
+    ),
+    "deviation_time_constant": Parameter("process", lambda p: p.deviation_time_constant, doc="s"),
     "initial_flexion_deg": Parameter("initial_flexion_deg"),
     "gate_probability": Parameter("gate_probability"),
     "epsilon": Parameter("camera", _epsilon, doc="m (ray_sphere)"),
@@ -224,6 +237,7 @@ class ArmFilterMode(FusionMode):
     camera: AbstractCameraMeasurement = WristPixel()
     heading_bias: bool = True
     heading_prior_deg: float = 5.0
+    forearm_deviation: bool = False  # the forearm may leave the sensor's flexion plane (a 5th DOF)
     initial_flexion_deg: float | None = None  # start flexion; None: the geometric method picks it
     gate_probability: float = 0.999
 

@@ -3,7 +3,9 @@
 For each camera frame:
 
 1. Elbow from the IMU: ``X_E = R_SM [UL, 0, 0]`` with ``R_SM`` interpolated (slerp) to the frame time.
-2. The tracked pixel back-projects to a ray in S; the wrist lies on the sphere ``|X - X_E| = FL``.
+2. The tracked pixel back-projects to a ray in S; the wrist lies on the sphere ``|X - X_E| = FL``
+   (with a calibrated band offset b the band's centre lies on radius FL - b, and the wrist joint
+   FL / (FL - b) as far out from the elbow).
 3. The ray-sphere intersection decides (``models.geometry.ray_sphere``):
    - **miss** (distance L from the elbow to the ray > FL): if ``L <= FL + ε`` (eq. 7) take the ray
      point closest to the elbow ("near miss"), otherwise keep the previous frame's wrist ("hold");
@@ -68,8 +70,11 @@ def geometric_fusion(inputs: FusionInputs, epsilon, arc_tolerance):
     cx, cy = inputs.camera.K[0, 2], inputs.camera.K[1, 2]
     uv = jnp.where(inputs.cam_valid[:, None], inputs.cam_uv, jnp.stack([cx, cy]))
     origin, direction = back_project(inputs.camera, uv)
-    fl = jnp.asarray(geom.forearm_length, elbow.dtype)
+    fl = jnp.asarray(geom.forearm_length, elbow.dtype) - jnp.asarray(inputs.band_offset, elbow.dtype)
     rs = ray_sphere(origin, direction, elbow, fl)
+    # the band's centre lies band_offset up the forearm: the wrist joint is further out on the line
+    scale = jnp.asarray(geom.forearm_length, elbow.dtype) / fl
+    rs = rs._replace(**{k: elbow + scale * (getattr(rs, k) - elbow) for k in ("closest", "near", "far")})
     arc_near = arc_distance(R, rs.near, geom)
     arc_far = arc_distance(R, rs.far, geom)
     ok_near = (arc_near <= arc_tolerance) & (rs.lam_near > 0)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -23,6 +25,10 @@ class FusionInputs(eqx.Module):
 
     ``imu_R`` maps sensor (M) coordinates to the shoulder frame S (the device's Euler angles composed
     with ``imu.reference_to_shoulder``); ``cam_uv`` holds raw pixels, NaN where the band was lost.
+    A session's calibrated ``setup`` block is applied: the sensor's mounting taken out of ``imu_R``
+    (``R Exp(m)ᵀ``), the camera's clock offset out of ``cam_t``, its lengths in ``geometry``, and
+    ``band_offset`` (m: the band's centre up the forearm from the wrist joint) kept for the camera
+    models.
     """
 
     imu_t: Float[Array, " n"]
@@ -32,10 +38,12 @@ class FusionInputs(eqx.Module):
     cam_valid: Bool[Array, " m"]
     geometry: ArmGeometry
     camera: PinholeCamera
+    band_offset: Float[Array, ""] = 0.0
 
 
-def prepare(session: Session, dtype=None) -> FusionInputs:
-    """Convert a session (Euler degrees, CSV columns) to :class:`FusionInputs`."""
+def prepare(session: Session, dtype=None, setup: bool = True) -> FusionInputs:
+    """Convert a session (Euler degrees, CSV columns) to :class:`FusionInputs`, with its calibrated
+    set-up applied (``setup=False``: as recorded)."""
     cam = session.require_camera()
     dtype = dtype or jnp.zeros(()).dtype
     imu = session.imu
@@ -43,14 +51,26 @@ def prepare(session: Session, dtype=None) -> FusionInputs:
     R = session.reference_to_shoulder @ np.asarray(_euler_to_matrix(rpy.astype(dtype)))
     uv = cam.stack("u", "v")
     valid = ~np.isnan(uv).any(axis=1)
+    cam_t = np.asarray(cam["t"], float)
+    geometry = session.geometry
+    band_offset = 0.0
+    if setup and session.meta.get("setup"):
+        s = session.setup
+        mount = np.asarray(so3.exp(jnp.radians(jnp.asarray(s["mounting_deg"], dtype))))
+        R = R @ mount.T
+        cam_t = cam_t - s["time_offset_s"]
+        band_offset = s["band_offset_m"]
+        lengths = {k: s[k] for k in ("upper_arm_length", "forearm_length") if s[k] is not None}
+        geometry = dataclasses.replace(geometry, **lengths) if lengths else geometry
     return FusionInputs(
         jnp.asarray(imu["t"], dtype),
         jnp.asarray(R, dtype),
-        jnp.asarray(cam["t"], dtype),
+        jnp.asarray(cam_t, dtype),
         jnp.asarray(uv, dtype),
         jnp.asarray(valid),
-        jax_tree_astype(session.geometry, dtype),
+        jax_tree_astype(geometry, dtype),
         jax_tree_astype(session.camera_model, dtype),
+        jnp.asarray(band_offset, dtype),
     )
 
 

@@ -41,9 +41,12 @@ def replay(session: Session, mode: FusionMode | str, dtype=None) -> Replay:
 
 def finish(session: Session, mode: FusionMode, result: FusionResult, inputs, runtime: float) -> Replay:
     """A mode's raw result as the session's replay: reported at the session's own frame times
-    (exact, whatever dtype the mode computed in), no estimate outside the IMU's time span, and the
-    metrics. Shared by :func:`replay` and the batched replays."""
-    result = eqx.tree_at(lambda r: r.t, result, np.asarray(session.require_camera()["t"]))
+    (exact, whatever dtype the mode computed in; the capture times, i.e. the stamps less a
+    calibrated ``setup.time_offset_s``), no estimate outside the IMU's time span, and the metrics.
+    Shared by :func:`replay` and the batched replays."""
+    offset = session.setup["time_offset_s"] if session.meta.get("setup") else 0.0
+    frame_t = np.asarray(session.require_camera()["t"], float) - offset
+    result = eqx.tree_at(lambda r: r.t, result, frame_t)
     # One IMU period of slack; beyond it, an orientation extrapolated past the last (or before the
     # first) IMU sample is a guess, not an estimate.
     imu_t = np.asarray(session.imu["t"], float)

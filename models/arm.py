@@ -7,6 +7,11 @@ S. The forearm moves in the x-z plane of M at flexion angle α (α = 0: straight
     elbow  X_E = R_SM [UL, 0, 0]                                   (paper eq. 3)
     wrist  X_W = R_SM ([UL, 0, 0] + FL [cos α, 0, sin α])
 
+Real forearms leave that plane (carrying angle, skin motion under the sensor, a sensor strapped
+with a roll): a state may carry the forearm's deviation β (rad) out of it, the forearm direction
+then being ``[cos β cos α, sin β, cos β sin α]`` (spherical angles about M's y axis, the flexion
+axis; β = 0 is the paper's model).
+
 Lengths in metres, angles in radians. All functions take leading batch axes.
 """
 
@@ -25,10 +30,12 @@ __all__ = [
     "wrist_position",
     "forward_kinematics",
     "flexion_from_wrist",
+    "forearm_direction",
     "arc_distance",
     "shoulder_of",
     "elbow_of",
     "wrist_of",
+    "band_of",
     "heading_of",
 ]
 
@@ -66,14 +73,30 @@ def elbow_position(R_SM: Float[ArrayLike, "... 3 3"], geom: ArmGeometry) -> Floa
     return R_SM @ _upper_arm_vector(geom, R_SM)
 
 
+def forearm_direction(flexion, deviation=None):
+    """Unit forearm direction in M for flexion α and out-of-plane deviation β (rad; None: 0)."""
+    flexion = jnp.asarray(flexion)
+    if deviation is None:
+        return jnp.stack([jnp.cos(flexion), jnp.zeros_like(flexion), jnp.sin(flexion)], -1)
+    deviation = jnp.asarray(deviation, flexion.dtype)
+    c = jnp.cos(deviation)
+    return jnp.stack(
+        [c * jnp.cos(flexion), jnp.sin(deviation) * jnp.ones_like(flexion), c * jnp.sin(flexion)], -1
+    )
+
+
 def wrist_position(
-    R_SM: Float[ArrayLike, "... 3 3"], flexion: Float[ArrayLike, ...], geom: ArmGeometry
+    R_SM: Float[ArrayLike, "... 3 3"],
+    flexion: Float[ArrayLike, ...],
+    geom: ArmGeometry,
+    deviation: Float[ArrayLike, ...] | None = None,
 ) -> Float[Array, "... 3"]:
-    """Wrist in S (m) for upper-arm orientation ``R_SM`` and elbow flexion (rad)."""
+    """Wrist in S (m) for upper-arm orientation ``R_SM``, elbow flexion (rad) and, optionally, the
+    forearm's deviation out of the flexion plane (rad)."""
     R_SM = jnp.asarray(R_SM)
     flexion = jnp.asarray(flexion, dtype=R_SM.dtype)
     fl = jnp.asarray(geom.forearm_length, dtype=R_SM.dtype)
-    forearm_M = fl * jnp.stack([jnp.cos(flexion), jnp.zeros_like(flexion), jnp.sin(flexion)], -1)
+    forearm_M = fl * forearm_direction(flexion, deviation)
     return (R_SM @ (_upper_arm_vector(geom, R_SM) + forearm_M)[..., None])[..., 0]
 
 
@@ -139,7 +162,7 @@ def elbow_of(x: dict, geom: ArmGeometry) -> Float[Array, 3]:
 
 def wrist_of(x: dict, geom: ArmGeometry) -> Float[Array, 3]:
     """Wrist in S (m) of a state."""
-    return shoulder_of(x) + wrist_position(x["orientation"], x["flexion"], geom)
+    return shoulder_of(x) + wrist_position(x["orientation"], x["flexion"], geom, x.get("forearm_deviation"))
 
 
 def heading_of(x: dict) -> Float[Array, ""]:
@@ -147,3 +170,11 @@ def heading_of(x: dict) -> Float[Array, ""]:
     if "heading_bias" in x:
         return x["heading_bias"]
     return jnp.zeros((), x["orientation"].dtype)
+
+
+def band_of(x: dict, geom: ArmGeometry, band_offset=0.0) -> Float[Array, 3]:
+    """What the camera follows (m, S): the band's centre, ``band_offset`` (m) up the forearm from
+    the wrist joint (a set-up parameter; 0: the band sits on the joint)."""
+    elbow, wrist = elbow_of(x, geom), wrist_of(x, geom)
+    fl = jnp.asarray(geom.forearm_length, wrist.dtype)
+    return wrist - (jnp.asarray(band_offset, wrist.dtype) / fl) * (wrist - elbow)

@@ -18,6 +18,7 @@ from .state import (
     ANGULAR_VELOCITY,
     FLEXION,
     FLEXION_RATE,
+    FOREARM_DEVIATION,
     HEADING_BIAS,
     ORIENTATION,
     EuclideanSpace,
@@ -72,13 +73,19 @@ class ConstantRateArm(AbstractProcess):
     last seen flexion instead of running to a limit (the IMU observes ω at its own rate, so ω keeps a
     constant-rate model). ``q_rotation`` (rad²/s³ per body axis) and ``q_flexion`` (rad²/s³) are the
     acceleration spectral densities; ``q_heading`` (rad²/s) lets the heading bias random-walk (when
-    the state has that block). Blocks: orientation, angular_velocity, flexion, flexion_rate,
-    heading_bias (see ``models.state``).
+    the state has that block). The forearm's deviation out of the flexion plane (when the state has
+    that block) is an Ornstein-Uhlenbeck process about 0: stationary standard deviation
+    ``deviation_std`` (rad), time constant ``deviation_time_constant`` (s), so that it follows the
+    carrying angle and skin motion but cannot wander to the far branch of the ray-sphere geometry.
+    Blocks: orientation, angular_velocity, flexion, flexion_rate, heading_bias,
+    forearm_deviation (see ``models.state``).
     """
 
     q_rotation: Float[ArrayLike, ""] = 5.0
     q_flexion: Float[ArrayLike, ""] = 10.0
     q_heading: Float[ArrayLike, ""] = 1e-5
+    deviation_std: Float[ArrayLike, ""] = 0.2
+    deviation_time_constant: Float[ArrayLike, ""] = 2.0
     flexion_rate_time_constant: Float[ArrayLike, ""] = 0.5
 
     def predict(self, space: StateSpace, x: dict, dt) -> dict:
@@ -87,6 +94,8 @@ class ConstantRateArm(AbstractProcess):
         out[ORIENTATION] = so3.boxplus(x[ORIENTATION], x[ANGULAR_VELOCITY] * dt)
         out[FLEXION] = x[FLEXION] + F[0, 1] * x[FLEXION_RATE]
         out[FLEXION_RATE] = F[1, 1] * x[FLEXION_RATE]
+        if FOREARM_DEVIATION in x:
+            out[FOREARM_DEVIATION] = jnp.exp(-dt / self.deviation_time_constant) * x[FOREARM_DEVIATION]
         return out
 
     def noise(self, space: StateSpace, dt):
@@ -104,6 +113,11 @@ class ConstantRateArm(AbstractProcess):
         }
         if HEADING_BIAS in space:
             entries[(HEADING_BIAS, HEADING_BIAS)] = jnp.asarray(self.q_heading, dtype) * dt
+        if FOREARM_DEVIATION in space:
+            decay = jnp.exp(-2.0 * dt / jnp.asarray(self.deviation_time_constant, dtype))
+            entries[(FOREARM_DEVIATION, FOREARM_DEVIATION)] = jnp.asarray(self.deviation_std, dtype) ** 2 * (
+                1 - decay
+            )
         return space.block_matrix(entries, dtype)
 
 

@@ -25,11 +25,20 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool
 
 from . import so3
-from .arm import ArmGeometry, arc_distance, elbow_of, flexion_from_wrist, heading_of, shoulder_of, wrist_of
+from .arm import (
+    ArmGeometry,
+    arc_distance,
+    band_of,
+    elbow_of,
+    flexion_from_wrist,
+    heading_of,
+    shoulder_of,
+    wrist_of,
+)
 from .camera import PinholeCamera, back_project, project
 from .geometry import TWO_POINTS, choose_candidate, ray_sphere
 from .noise import AbstractNoise, Diagonal, Isotropic
-from .state import FLEXION, FLEXION_RATE, ORIENTATION, StateSpace
+from .state import ANGULAR_VELOCITY, FLEXION, FLEXION_RATE, ORIENTATION, StateSpace
 
 __all__ = [
     "Prepared",
@@ -91,20 +100,44 @@ class AbstractReacquiring(AbstractMeasurement):
 
 
 class AbstractCameraMeasurement(AbstractReacquiring):
-    """A model of the tracked wrist pixel, built before a session's camera and arm are known: the
-    fusion modes hold one and :meth:`bind` it to the session."""
+    """A model of the tracked band's pixel, built before a session's camera and arm are known: the
+    fusion modes hold one and :meth:`bind` it to the session.
+
+    Set-up parameters: ``band_offset`` (m), how far up the forearm from the wrist joint the band's
+    centre lies (:func:`models.arm.band_of`); ``time_offset`` (s), how much later the camera's
+    stamps are than the capture, to first order (the band seen at ``t - time_offset``:
+    ``p - time_offset · ṗ``, ``ṗ`` from the state's rates); a session's calibrated clock offset is
+    applied exactly to the stamps instead (``estimator.inputs.prepare``), so this stays 0 except
+    while a calibration estimates it.
+    """
 
     camera: eqx.AbstractVar[PinholeCamera | None]
     geometry: eqx.AbstractVar[ArmGeometry | None]
+    band_offset: eqx.AbstractVar[float]
+    time_offset: eqx.AbstractVar[float]
 
-    def bind(self, camera: PinholeCamera, geometry: ArmGeometry, gate: float):
-        """This model for a session's camera and subject, with the given chi-square gate."""
+    def bind(self, camera: PinholeCamera, geometry: ArmGeometry, gate: float, band_offset=0.0):
+        """This model for a session's camera, subject and band offset (m), with the given
+        chi-square gate."""
         return eqx.tree_at(
-            lambda m: (m.camera, m.geometry, m.gate),
+            lambda m: (m.camera, m.geometry, m.gate, m.band_offset),
             self,
-            (camera, geometry, gate),
+            (camera, geometry, gate, band_offset),
             is_leaf=lambda v: v is None,
         )
+
+    def seen_point(self, space, x):
+        """The band's centre (m, S) as the camera saw it (see the class docstring)."""
+        p = band_of(x, self.geometry, self.band_offset)
+        no_offset = isinstance(self.time_offset, int | float) and self.time_offset == 0
+        if no_offset or ANGULAR_VELOCITY not in space or FLEXION_RATE not in space:
+            return p
+        rate = jnp.zeros(space.dim, p.dtype)
+        rate = rate.at[space.index(ORIENTATION)].set(x[ANGULAR_VELOCITY])
+        rate = rate.at[space.index(FLEXION)].set(jnp.reshape(x[FLEXION_RATE], (1,)))
+        f = lambda d: band_of(space.boxplus(x, d), self.geometry, self.band_offset)  # noqa: E731
+        _, velocity = jax.jvp(f, (jnp.zeros(space.dim, p.dtype),), (rate,))
+        return p - jnp.asarray(self.time_offset, p.dtype) * velocity
 
 
 def _euclidean(z, z_hat):
@@ -116,19 +149,24 @@ def _rz(angle):
 
 
 class ImuOrientation(AbstractMeasurement):
-    """The IMU's orientation (3x3, already mapped to S): ``h(x) = Rz(b) R``, residual
-    ``Log(h(x)ᵀ z)`` (rad, 3-D); default noise 1° on each axis."""
+    """The IMU's orientation (3x3, already mapped to S): ``h(x) = Rz(b) R Exp(m)``, residual
+    ``Log(h(x)ᵀ z)`` (rad, 3-D); default noise 1° on each axis. ``mounting`` m (rad, rotation
+    vector) is how the sensor sits on the humerus (a set-up parameter; a session's calibrated
+    mounting is taken out of the orientations by ``estimator.inputs.prepare``, so this stays 0
+    except while a calibration estimates it)."""
 
     rotation_valued: ClassVar[bool] = True
     noise: AbstractNoise = Isotropic(math.radians(1.0))
     gate: float = math.inf
     dim: int = eqx.field(static=True, default=3)
+    mounting: Array = (0.0, 0.0, 0.0)
 
     def prepare(self, space, x, P, z):
         return Prepared(z, self.noise, jnp.asarray(True))
 
     def predict(self, space, x):
-        return _rz(heading_of(x)) @ x[ORIENTATION]
+        R = x[ORIENTATION]
+        return _rz(heading_of(x)) @ R @ so3.exp(jnp.asarray(self.mounting, R.dtype))
 
     def difference(self, z, z_hat):
         return so3.boxminus(z, z_hat)
@@ -147,7 +185,9 @@ def reacquire_flexion(
 ):
     """Re-seed the flexion from one pixel by the paper's geometry: the ray-sphere candidate on the
     flexion arc nearest the predicted wrist (the closest ray point if the ray misses). The flexion
-    rate is set to zero; both get fresh, uncorrelated variances (rad², (rad/s)²)."""
+    rate is set to zero; both get fresh, uncorrelated variances (rad², (rad/s)²). A state with a
+    forearm deviation keeps it (its variance too): the candidate's own deviation is not trusted
+    from one frame."""
     origin, d = back_project(camera, uv)
     shoulder = shoulder_of(x)
     R = x[ORIENTATION]
@@ -182,6 +222,8 @@ class WristPixel(AbstractCameraMeasurement):
     gate: float = math.inf
     reset_after: int = eqx.field(static=True, default=3)
     dim: int = eqx.field(static=True, default=2)
+    band_offset: float = 0.0
+    time_offset: float = 0.0
 
     def prepare(self, space, x, P, z):
         return Prepared(z, self.noise, jnp.asarray(True))
@@ -190,7 +232,7 @@ class WristPixel(AbstractCameraMeasurement):
         return reacquire_flexion(space, self.camera, self.geometry, x, P, z)
 
     def predict(self, space, x):
-        return project(self.camera, wrist_of(x, self.geometry))
+        return project(self.camera, self.seen_point(space, x))
 
     def difference(self, z, z_hat):
         return _euclidean(z, z_hat)
@@ -200,10 +242,11 @@ class RaySphereWrist(AbstractCameraMeasurement):
     """Loose coupling: the paper's geometry as a 3-D wrist pseudo-measurement (m).
 
     At the linearisation point, the pixel's ray is intersected with the sphere of radius FL about
-    the elbow; of the two candidates the one nearer the predicted wrist in Mahalanobis distance is
-    taken (a near miss within ``epsilon`` gives the closest ray point; a wider miss no update). Its
-    noise is the pixel ``noise`` (px) pushed through the candidate's Jacobian with respect to the
-    pixel (``noise.propagate``; a robust pixel noise stays robust): near-tangent rays get the large
+    the elbow (FL minus the band offset: the band's centre is what the camera sees); of the two
+    candidates the one nearer the predicted wrist in Mahalanobis distance is taken (a near miss
+    within ``epsilon`` gives the closest ray point; a wider miss no update). Its noise is the pixel
+    ``noise`` (px) pushed through the candidate's Jacobian with respect to the pixel
+    (``noise.propagate``; a robust pixel noise stays robust): near-tangent rays get the large
     depth uncertainty they really have (the half-chord in that Jacobian is floored at
     ``min_half_chord`` so that it stays finite at exact tangency). The candidate's dependence on the
     elbow is not modelled (loose coupling).
@@ -219,6 +262,8 @@ class RaySphereWrist(AbstractCameraMeasurement):
     gate: float = math.inf
     reset_after: int = eqx.field(static=True, default=3)
     dim: int = eqx.field(static=True, default=3)
+    band_offset: float = 0.0
+    time_offset: float = 0.0
 
     def reinitialize(self, space, x, P, z):
         return reacquire_flexion(space, self.camera, self.geometry, x, P, z)
@@ -233,16 +278,16 @@ class RaySphereWrist(AbstractCameraMeasurement):
         return jnp.stack([near, far, rs.closest]), rs
 
     def prepare(self, space, x, P, z):
-        fl = jnp.asarray(self.geometry.forearm_length, P.dtype)
+        fl = jnp.asarray(self.geometry.forearm_length, P.dtype) - jnp.asarray(self.band_offset, P.dtype)
         elbow = elbow_of(x, self.geometry)
         (_, rs) = self._candidates(z, elbow, fl)
         J = jax.jacfwd(lambda uv: self._candidates(uv, elbow, fl)[0])(z)  # (3 candidates, 3, 2)
         noises = [self.noise.propagate(J[k], self.covariance_floor) for k in range(3)]
         covs = jnp.stack([n.covariance(3, P.dtype) for n in noises])
         points = jnp.stack([rs.near, rs.far, rs.closest])
-        Hw = jax.jacfwd(lambda d: wrist_of(space.boxplus(x, d), self.geometry))(jnp.zeros(space.dim, P.dtype))
+        Hw = jax.jacfwd(lambda d: self.seen_point(space, space.boxplus(x, d)))(jnp.zeros(space.dim, P.dtype))
         pred_cov = Hw @ P @ Hw.T
-        diff = points - wrist_of(x, self.geometry)
+        diff = points - self.seen_point(space, x)
         maha = jnp.einsum("ki,kij,kj->k", diff, jnp.linalg.inv(pred_cov + covs), diff)
         two = rs.count == TWO_POINTS
         k = jnp.where(two, jnp.where(maha[0] <= maha[1], 0, 1), 2)
@@ -251,7 +296,7 @@ class RaySphereWrist(AbstractCameraMeasurement):
         return Prepared(points[k], chosen, ok)
 
     def predict(self, space, x):
-        return wrist_of(x, self.geometry)
+        return self.seen_point(space, x)
 
     def difference(self, z, z_hat):
         return _euclidean(z, z_hat)

@@ -14,6 +14,7 @@ The arm (:func:`arm_space`, tangent dimension 8, or 9 with the heading bias)::
     angular_velocity   body angular velocity ω (rad/s)    3
     flexion_rate       α̇ (rad/s)                          1
     heading_bias       IMU heading bias b (rad)           1, optional
+    forearm_deviation  forearm out of the flexion plane β 1, optional (rad; see models.arm)
 
 No Euler angles anywhere in the state: the arm hanging down (pitch 90°) is an ordinary point.
 """
@@ -43,6 +44,7 @@ __all__ = [
     "FLEXION_RATE",
     "HEADING_BIAS",
     "SHOULDER_POSITION",
+    "FOREARM_DEVIATION",
 ]
 
 ORIENTATION = "orientation"
@@ -51,6 +53,7 @@ ANGULAR_VELOCITY = "angular_velocity"
 FLEXION_RATE = "flexion_rate"
 HEADING_BIAS = "heading_bias"
 SHOULDER_POSITION = "shoulder_position"  # free-shoulder extensions: the joint centre in S (m)
+FOREARM_DEVIATION = "forearm_deviation"  # the forearm's angle out of the sensor's flexion plane (rad)
 
 
 class AbstractBlock(eqx.Module):
@@ -360,9 +363,12 @@ def arm_space(
     flexion_limits: tuple | None = (0.0, math.radians(149.75)),
     heading_bias: bool = False,
     extra_blocks: tuple[AbstractBlock, ...] = (),
+    forearm_deviation: bool = False,
 ) -> StateSpace:
     """The 4-DOF arm's state (see the module docstring), flexion limits (rad) as a constraint;
-    ``extra_blocks`` are appended (e.g. ``VectorBlock("shoulder_position", 3)``)."""
+    ``forearm_deviation`` adds the forearm's out-of-plane angle (a fifth degree of freedom that
+    lets the wrist leave the sensor's flexion plane); ``extra_blocks`` are appended (e.g.
+    ``VectorBlock("shoulder_position", 3)``)."""
     blocks = [
         SO3Block(ORIENTATION),
         VectorBlock(FLEXION),
@@ -371,5 +377,7 @@ def arm_space(
     ]
     if heading_bias:
         blocks.append(VectorBlock(HEADING_BIAS))
+    if forearm_deviation:
+        blocks.append(VectorBlock(FOREARM_DEVIATION))
     constraints = () if flexion_limits is None else (BoxLimits(*flexion_limits),)
     return StateSpace(tuple(blocks) + tuple(extra_blocks), constraints)

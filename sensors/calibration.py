@@ -359,25 +359,15 @@ def update_session_camera(folder: Path, updates: dict, provenance: dict, subject
     block), keeping the previous file as ``session.json.bak`` (or ``.bak.1``, ``.bak.2`` ... if
     backups exist). Returns the backup path. The new file is validated before it replaces the old
     one, and written atomically, once."""
-    import json
-    import shutil
+    from .session import update_session_json
 
-    from .session import atomic_write_text, read_json, validate_meta
+    def change(meta):
+        if not isinstance(meta.get("camera"), dict):
+            raise CalibrationError(f"{Path(folder) / 'session.json'}: field 'camera': expected an object")
+        new = dict(meta)
+        new["camera"] = {**meta["camera"], **updates, "calibration": provenance}
+        if subject:
+            new["subject"] = {**meta.get("subject", {}), **subject}
+        return new
 
-    path = Path(folder) / "session.json"
-    meta = read_json(path)
-    if not isinstance(meta, dict) or not isinstance(meta.get("camera"), dict):
-        raise CalibrationError(f"{path}: field 'camera': expected an object")
-    new = dict(meta)
-    new["camera"] = {**meta["camera"], **updates, "calibration": provenance}
-    if subject:
-        new["subject"] = {**meta.get("subject", {}), **subject}
-    validate_meta(new, str(path))
-    backup = path.with_name("session.json.bak")
-    n = 0
-    while backup.exists():
-        n += 1
-        backup = path.with_name(f"session.json.bak.{n}")
-    shutil.copy2(path, backup)
-    atomic_write_text(path, json.dumps(new, indent=2) + "\n")
-    return backup
+    return update_session_json(folder, change)

@@ -41,6 +41,8 @@ __all__ = [
     "atomic_write_text",
     "validate_meta",
     "camera_table",
+    "SETUP_FIELDS",
+    "update_session_json",
 ]
 
 FORMAT = "armtrack-session/1"
@@ -270,6 +272,36 @@ def _positive(meta: Mapping, section: str, key: str, display: str) -> float:
     return float(value)
 
 
+# session.json's optional ``setup`` block (written by ``armtrack calibrate-setup``): the set-up's
+# calibrated parameters, applied by every fusion mode; name -> (shape, positive, default)
+SETUP_FIELDS = {
+    "mounting_deg": ((3,), False, (0.0, 0.0, 0.0)),  # rotation vector of the sensor on the humerus
+    "band_offset_m": ((), False, 0.0),  # the band's centre, up the forearm from the wrist joint
+    "time_offset_s": ((), False, 0.0),  # camera stamps minus the capture time
+    "upper_arm_length": ((), True, None),  # m; None: subject.upper_arm_length
+    "forearm_length": ((), True, None),  # m; None: subject.forearm_length
+}
+
+
+def _validate_setup(meta: dict, display: str) -> None:
+    block = meta["setup"]
+    if not isinstance(block, dict):
+        raise SessionError(f"{display}: field 'setup': expected an object")
+    for name, (shape, positive, _) in SETUP_FIELDS.items():
+        if name not in block:
+            continue
+        value = block[name]
+        if shape == ():
+            if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value):
+                raise SessionError(f"{display}: field 'setup.{name}': expected a number, got {value!r}")
+            if positive and not value > 0:
+                raise SessionError(
+                    f"{display}: field 'setup.{name}': expected a positive number, got {value!r}"
+                )
+        else:
+            _matrix(meta, f"setup.{name}", shape, display)
+
+
 def validate_meta(meta: object, display: str = "session.json") -> dict:
     """Check ``session.json`` content; returns it unchanged (unknown fields are kept)."""
     if not isinstance(meta, dict):
@@ -309,6 +341,8 @@ def validate_meta(meta: object, display: str = "session.json") -> dict:
     _matrix(meta, "camera.dist", (len(dist),), display)
     _rotation(meta, "camera.R", display)
     _matrix(meta, "camera.t", (3,), display)
+    if "setup" in meta:
+        _validate_setup(meta, display)
     video = meta.get("video")
     if video is not None and not isinstance(video, str):
         raise SessionError(f"{display}: field 'video': expected a file name, got {video!r}")
@@ -330,6 +364,12 @@ class Session:
         s = self.meta["subject"]
         limits = s.get("elbow_flexion_limits_deg", DEFAULT_FLEXION_LIMITS_DEG)
         return ArmGeometry.from_degrees(s["upper_arm_length"], s["forearm_length"], tuple(limits))
+
+    @property
+    def setup(self) -> dict:
+        """The calibrated set-up (``SETUP_FIELDS``; defaults where the block or a field is absent)."""
+        block = self.meta.get("setup") or {}
+        return {name: block.get(name, default) for name, (_, _, default) in SETUP_FIELDS.items()}
 
     @property
     def camera_model(self) -> PinholeCamera:
@@ -422,3 +462,25 @@ def camera_table(t: Sequence[float], uv: np.ndarray, extra: dict[str, list[str]]
     """A ``camera.csv`` table from frame times (s) and pixels (NaN rows: target lost)."""
     uv = np.asarray(uv, float)
     return Table({"t": np.asarray(t, float), "u": uv[:, 0], "v": uv[:, 1]}, dict(extra or {}))
+
+
+def update_session_json(folder: str | Path, change) -> Path:
+    """Rewrite a session's ``session.json`` as ``change(meta)`` (a new dict), keeping the previous
+    file as ``session.json.bak`` (or ``.bak.1``, ``.bak.2`` ... if backups exist). The new content is
+    validated before it replaces the old one, and written atomically, once. Returns the backup."""
+    import shutil
+
+    path = Path(folder) / "session.json"
+    meta = read_json(path)
+    if not isinstance(meta, dict):
+        raise SessionError(f"{path}: expected a JSON object at the top level")
+    new = change(meta)
+    validate_meta(new, str(path))
+    backup = path.with_name("session.json.bak")
+    n = 0
+    while backup.exists():
+        n += 1
+        backup = path.with_name(f"session.json.bak.{n}")
+    shutil.copy2(path, backup)
+    atomic_write_text(path, json.dumps(new, indent=2) + "\n")
+    return backup

@@ -31,7 +31,7 @@ import jax
 import numpy as np
 
 from models import so3
-from models.arm import ArmGeometry, forward_kinematics
+from models.arm import ArmGeometry, elbow_position, wrist_position
 from models.camera import PinholeCamera, look_at, project
 
 from .calibration import DEFAULT_DIST, DEFAULT_K
@@ -39,7 +39,8 @@ from .rotations import euler_to_matrix, matrix_to_euler_deg, rotvec_to_matrix
 from .session import FORMAT, Session, SessionError, Table, camera_table, write_session, write_table
 
 # Compiled once per shape: eager JAX would compile every primitive separately.
-_fk = jax.jit(forward_kinematics)
+_elbow = jax.jit(elbow_position)
+_wrist = jax.jit(wrist_position)
 _project = jax.jit(project)
 _boxminus = jax.jit(so3.boxminus)
 _interpolate = jax.jit(so3.interpolate)
@@ -53,6 +54,22 @@ UNMODELLED_ERRORS = {
     "extrinsics_error_m": 0.01,
 }
 
+# A real set-up's systematic errors that a calibration must learn (``--realistic-setup``): arm
+# lengths from a tape measure (up to 1.5 cm off), the camera pose off by 5 mm / 0.4 deg, the IMU
+# strapped 3 deg off the humerus, the band's centroid 2 cm up the forearm from the wrist joint, the
+# camera's clock 25 ms late, and a forearm that leaves the sensor's flexion plane (a 10 deg
+# carrying angle at full extension, less when flexed), with the shoulder girdle moving.
+REALISTIC_SETUP = {
+    "length_error_m": 0.015,
+    "extrinsics_error_deg": 0.4,
+    "extrinsics_error_m": 0.005,
+    "mounting_error_deg": 3.0,
+    "band_offset_m": 0.02,
+    "camera_delay_s": 0.025,
+    "carrying_angle_deg": 10.0,
+    "shoulder_motion_m": 0.02,
+}
+
 # A living room instead of a tidy wall: an object of nearby hue moving near the band, someone's
 # hand passing in front of the wrist (0.5-1 s), a lamp switched off and on (brightness and colour).
 LIVING_ROOM = {
@@ -64,6 +81,7 @@ LIVING_ROOM = {
 __all__ = [
     "LIVING_ROOM",
     "UNMODELLED_ERRORS",
+    "REALISTIC_SETUP",
     "EXERCISES",
     "SimulationConfig",
     "Simulation",
@@ -96,6 +114,11 @@ class SimulationConfig:
     shoulder_motion_m: float = 0.0  # shoulder-girdle lift per 90 deg of arm elevation
     extrinsics_error_deg: float = 0.0  # session.json's camera pose is a calibration, not the truth
     extrinsics_error_m: float = 0.0
+    # A real set-up's systematic errors, off by default (see REALISTIC_SETUP):
+    length_error_m: float = 0.0  # session.json's lengths are off by up to this (tape measure)
+    band_offset_m: float = 0.0  # the band's centre lies this far up the forearm from the wrist joint
+    camera_delay_s: float = 0.0  # camera timestamps are this much later than the capture
+    carrying_angle_deg: float = 0.0  # the forearm's angle out of the flexion plane at full extension
     pixel_noise_px: float = 1.5  # only for camera.csv written without video
     outlier_fraction: float = 0.0  # camera.csv without video: frames off by outlier_px
     outlier_px: tuple[float, float] = (20.0, 60.0)
@@ -133,13 +156,14 @@ class Simulation:
     imu_t: np.ndarray
     R_true: np.ndarray  # (n, 3, 3) true upper-arm orientation at imu_t
     flexion_true: np.ndarray  # (n,) rad
-    cam_t: np.ndarray
-    wrist_pixel: np.ndarray  # (m, 2) true wrist pixel per frame
+    cam_t: np.ndarray  # true capture times (camera.csv's stamps are camera_delay_s later)
+    wrist_pixel: np.ndarray  # (m, 2) true pixel of the band's centre (the wrist unless band_offset_m)
     visible: np.ndarray  # (m,) bool: the band's centre is in the image
     frames: list[np.ndarray] | None = field(default=None, repr=False)
     heading_true: np.ndarray | None = None  # (n,) rad: the IMU's heading error about S's z axis
     camera_true: PinholeCamera | None = None  # the true camera (session.json may carry a calibration)
     band_fraction: np.ndarray | None = None  # (m,) visible fraction of the band's area per frame
+    mounting: np.ndarray | None = None  # (3, 3) the sensor on the humerus: it measures R_SM @ mounting
 
 
 # --- exercises --------------------------------------------------------------------------------------
@@ -253,18 +277,20 @@ def _imu_measurements(cfg: SimulationConfig, rng, t, R_true, flexion):
     Rz = rotvec_to_matrix(np.stack([np.zeros(n), np.zeros(n), heading], -1))
     mount = _random_rotation(rng, cfg.mounting_error_deg)
     R_meas = Rz @ R_true @ mount @ rotvec_to_matrix(wobble) @ rotvec_to_matrix(noise)
-    return matrix_to_euler_deg(R_meas), heading
+    return matrix_to_euler_deg(R_meas), heading, mount
 
 
 def heading_drift(
     rng: np.random.Generator, t: np.ndarray, deg_per_s: float, random_walk_deg: float
 ) -> np.ndarray:
     """An orientation sensor's heading error (rad) about the vertical: a linear drift of random sign,
-    a random walk (``random_walk_deg`` per sqrt(s)) and an initial offset of up to 0.5 deg."""
+    a random walk (``random_walk_deg`` per sqrt(s)) and an initial offset of up to 0.5 deg (none for
+    a sensor without drift)."""
     dt = np.diff(t, append=t[-1] + (t[-1] - t[-2]))
     heading = math.radians(deg_per_s) * (t - t[0]) * rng.choice([-1.0, 1.0])
     heading += np.cumsum(rng.normal(size=len(t)) * np.sqrt(dt)) * math.radians(random_walk_deg)
-    return heading + rng.uniform(-1.0, 1.0) * math.radians(0.5)
+    offset = rng.uniform(-1.0, 1.0) * math.radians(0.5)
+    return heading + (offset if deg_per_s > 0 or random_walk_deg > 0 else 0.0)
 
 
 def noisy_pixels(
@@ -285,14 +311,29 @@ def _random_rotation(rng, angle_deg: float) -> np.ndarray:
     return rotvec_to_matrix(axis / np.linalg.norm(axis) * math.radians(angle_deg))
 
 
+def carrying_angle(cfg: SimulationConfig, flexion) -> np.ndarray:
+    """The true forearm's deviation out of the flexion plane (rad): ``carrying_angle_deg`` at full
+    extension, falling to a third of it at 90 deg of flexion and beyond (as the carrying angle does)."""
+    fade = 1.0 - (2.0 / 3.0) * np.clip(np.asarray(flexion) / (np.pi / 2), 0.0, 1.0)
+    return math.radians(cfg.carrying_angle_deg) * fade
+
+
 def _joints(cfg: SimulationConfig, R, flexion, geom):
     """True shoulder, elbow and wrist in S. The shoulder joint rises (and moves slightly forward and
-    out) with arm elevation, as the shoulder girdle does; the 4-DOF model assumes it fixed."""
+    out) with arm elevation, as the shoulder girdle does; the 4-DOF model assumes it fixed. With a
+    carrying angle the forearm leaves the flexion plane (``models.arm``'s deviation)."""
     elevation = np.arccos(np.clip(-R[:, 2, 0], -1.0, 1.0))
     direction = np.array([0.3, -0.2, 0.93]) / np.linalg.norm([0.3, -0.2, 0.93])
     shoulder = cfg.shoulder_motion_m * (elevation / (np.pi / 2))[:, None] * direction
-    elbow, wrist = (np.asarray(x) for x in _fk(R, flexion, geom))
+    elbow = np.asarray(_elbow(R, geom))
+    wrist = np.asarray(_wrist(R, flexion, geom, carrying_angle(cfg, flexion)))
     return shoulder, shoulder + elbow, shoulder + wrist
+
+
+def _band_centre(cfg: SimulationConfig, elbow, wrist):
+    """Where the tracked band's centre is: ``band_offset_m`` up the forearm from the wrist joint."""
+    forearm = wrist - elbow
+    return wrist - cfg.band_offset_m * forearm / np.linalg.norm(forearm, axis=-1, keepdims=True)
 
 
 def _interp_truth(t_query, t, R, flexion):
@@ -306,7 +347,7 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
     rng = np.random.default_rng(cfg.seed)
     imu_t = np.arange(0.0, cfg.seconds, 1.0 / cfg.imu_rate_hz)
     R_true, flexion = _arm_truth(cfg, rng, imu_t)
-    euler_deg, heading = _imu_measurements(cfg, rng, imu_t, R_true, flexion)
+    euler_deg, heading, mount = _imu_measurements(cfg, rng, imu_t, R_true, flexion)
     geom = ArmGeometry.from_degrees(cfg.upper_arm_length, cfg.forearm_length, cfg.flexion_limits_deg)
     shoulder, elbow, wrist = _joints(cfg, R_true, flexion, geom)
 
@@ -318,9 +359,10 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
     t_cal = t_cam + cfg.extrinsics_error_m * offset / np.linalg.norm(offset)
     cam_t = np.arange(cfg.camera_start_s, imu_t[-1], 1.0 / cfg.camera_rate_hz)
     Rc, flex_c = _interp_truth(cam_t, imu_t, R_true, flexion)
-    _, _, wrist_c = _joints(cfg, Rc, flex_c, geom)
-    wrist_px = np.asarray(_project(cam, wrist_c))
-    depth = (wrist_c @ R_cam.T + t_cam)[:, 2]
+    _, elbow_c, wrist_c = _joints(cfg, Rc, flex_c, geom)
+    band_c = _band_centre(cfg, elbow_c, wrist_c)
+    wrist_px = np.asarray(_project(cam, band_c))  # what the tracker follows: the band's centre
+    depth = (band_c @ R_cam.T + t_cam)[:, 2]
     margin = 4.0
     visible = (
         (depth > 0.1)
@@ -330,11 +372,15 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
         & (wrist_px[:, 1] < cfg.height - margin)
     )
 
+    stated_ul, stated_fl = cfg.upper_arm_length, cfg.forearm_length
+    if cfg.length_error_m > 0:  # a tape measure: each length off by up to length_error_m
+        stated_ul, stated_fl = np.array([stated_ul, stated_fl]) + rng.uniform(-1, 1, 2) * cfg.length_error_m
+    stamps = cam_t + cfg.camera_delay_s  # the camera's clock: late by camera_delay_s
     meta = {
         "format": FORMAT,
         "subject": {
-            "upper_arm_length": cfg.upper_arm_length,
-            "forearm_length": cfg.forearm_length,
+            "upper_arm_length": float(stated_ul),
+            "forearm_length": float(stated_fl),
             "elbow_flexion_limits_deg": list(cfg.flexion_limits_deg),
         },
         "imu": {"euler": "zyx-deg", "reference_to_shoulder": np.eye(3).tolist(), "rate_hz": cfg.imu_rate_hz},
@@ -366,7 +412,7 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
         frames, roi, band_fraction = _render(cfg, rng, cam, Rc, flex_c, geom, visible, cam_t)
         meta["video"] = "video.avi"
         meta["video_fps"] = cfg.camera_rate_hz
-        meta["video_t0"] = float(cam_t[0])
+        meta["video_t0"] = float(stamps[0])
         meta["simulation"]["band_roi"] = roi
     else:
         noisy, outliers = noisy_pixels(
@@ -374,10 +420,22 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
         )
         meta["simulation"]["outlier_frames"] = np.flatnonzero(outliers).tolist()
         noisy[~visible] = np.nan
-        camera = camera_table(cam_t, noisy)
+        camera = camera_table(stamps, noisy)
     session = Session(meta, imu, camera, truth)
     return Simulation(
-        cfg, session, imu_t, R_true, flexion, cam_t, wrist_px, visible, frames, heading, cam, band_fraction
+        cfg,
+        session,
+        imu_t,
+        R_true,
+        flexion,
+        cam_t,
+        wrist_px,
+        visible,
+        frames,
+        heading,
+        cam,
+        band_fraction,
+        mount,
     )
 
 
@@ -478,7 +536,8 @@ def _render(cfg, rng, cam, Rc, flex_c, geom, visible, cam_t):
     fixed_px = np.asarray(_project(cam, np.vstack([torso, head[None]])))
     shoulder_px = np.asarray(_project(cam, shoulder_c))
     m = len(Rc)
-    band_pts = np.stack([_band_outline(wrist[k], forearm[k], cfg) for k in range(m)])
+    band = _band_centre(cfg, elbow, wrist)
+    band_pts = np.stack([_band_outline(band[k], forearm[k], cfg) for k in range(m)])
     band_px = np.asarray(_project(cam, band_pts.reshape(-1, 3))).reshape(m, -1, 2)
     arm_px = np.asarray(_project(cam, np.stack([elbow, wrist, hand_start, hand], 1).reshape(-1, 3)))
     arm_px = arm_px.reshape(m, 4, 2)
@@ -570,7 +629,11 @@ def write_simulation(sim: Simulation, folder: str | Path, overwrite: bool = Fals
     write_table(
         folder / "truth_camera.csv",
         Table(
-            {"t": sim.cam_t, "u": sim.wrist_pixel[:, 0], "v": sim.wrist_pixel[:, 1]},
+            {
+                "t": sim.cam_t + sim.config.camera_delay_s,
+                "u": sim.wrist_pixel[:, 0],
+                "v": sim.wrist_pixel[:, 1],
+            },
             {
                 "visible": [str(int(v)) for v in sim.visible],
                 "band_fraction": [f"{x:.3f}" for x in sim.band_fraction],

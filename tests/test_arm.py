@@ -61,3 +61,27 @@ def test_arc_distance_cases():
     p = np.array([0.30 + 0.27 * np.cos(a), 0, 0.27 * np.sin(a)])
     chord = 2 * 0.27 * np.sin(np.radians(170.0 - 149.75) / 2)
     assert arc_distance(I, p, GEOM) == pytest.approx(chord, abs=1e-12)
+
+
+def test_forearm_deviation_leaves_the_flexion_plane_on_the_sphere():
+    from models.arm import band_of, wrist_of, wrist_position
+    from models.state import arm_space
+
+    rng = np.random.default_rng(1)
+    R = np.asarray(so3.exp(rng.normal(size=(5, 3))))
+    a = rng.uniform(0.1, 2.4, size=5)
+    b = rng.uniform(-0.4, 0.4, size=5)
+    w = np.asarray(wrist_position(R, a, GEOM, b))
+    e = np.asarray(elbow_position(R, GEOM))
+    np.testing.assert_allclose(np.linalg.norm(w - e, axis=1), 0.27, atol=1e-12)  # still on the sphere
+    alpha, off = flexion_from_wrist(R, w, GEOM)
+    np.testing.assert_allclose(alpha, a, atol=1e-12)  # the flexion is the spherical angle
+    np.testing.assert_allclose(off, 0.27 * np.sin(b), atol=1e-12)  # FL sin β out of the plane
+    np.testing.assert_allclose(wrist_position(R, a, GEOM, 0.0 * b), wrist_position(R, a, GEOM), atol=1e-15)
+    # a state with the block: wrist_of uses it; the band's centre lies 2 cm up the forearm
+    space = arm_space(forearm_deviation=True)
+    x = space.make(np.float64, orientation=R[0], flexion=a[0], forearm_deviation=b[0])
+    np.testing.assert_allclose(wrist_of(x, GEOM), w[0], atol=1e-12)
+    band = np.asarray(band_of(x, GEOM, 0.02))
+    np.testing.assert_allclose(np.linalg.norm(w[0] - band), 0.02, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(band - e[0]), 0.25, atol=1e-12)

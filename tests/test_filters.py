@@ -250,3 +250,19 @@ def test_one_parameter_table_reaches_the_model_objects():
     assert batch.camera.noise == Robust(Huber(2.0), Isotropic(2.5))
     assert get_mode("batch").camera.noise == Robust(Cauchy(3.0), Isotropic(1.5))
     assert get_mode("ukf", sigma_alpha=0.3).points.alpha == 0.3
+
+
+def test_realistic_setup_keeps_the_filter_within_the_paper_rule():
+    """``--realistic-setup`` (taped lengths, camera pose and clock off, sensor 3 deg off the humerus,
+    band 2 cm from the wrist, a carrying angle, shoulder motion), no calibration: the ekf with the
+    forearm's deviation in the state gates no frame and has a lower wrist p95 than the paper's rule.
+    (Measured on 12 s of abduction: p95 4.7 vs 5.8 cm, mean 2.9 vs 2.7 cm: the issue's targets need
+    the set-up calibrated.)"""
+    from sensors.simulate import REALISTIC_SETUP
+
+    sim = simulate(seconds=12.0, seed=2, exercise="abduction", video=False, **REALISTIC_SETUP)
+    geo = replay(sim.session, "geometric").metrics
+    dev = replay(sim.session, get_mode("ekf", forearm_deviation=True)).metrics
+    assert dev["camera_rejected"] <= 0.05 * dev["frames"]
+    assert dev["wrist"]["p95_cm"] < 0.9 * geo["wrist"]["p95_cm"]
+    assert dev["wrist"]["mean_cm"] < 1.15 * geo["wrist"]["mean_cm"]

@@ -160,3 +160,33 @@ def test_no_estimate_outside_the_imu_time_span(sessions):
     inside = ~late & (t < s.imu["t"][-1] - 0.5)
     np.testing.assert_allclose(np.asarray(cut.result.wrist)[inside], np.asarray(full.result.wrist)[inside])
     assert "frames_outside_imu_span" not in full.metrics
+
+
+def test_a_calibrated_setup_block_is_applied_by_prepare():
+    """Noise-free sensors on a set-up with a 3 deg mounting, a band 2 cm up the forearm, a camera
+    25 ms late and taped lengths: with the true set-up in session.json the paper's geometry is
+    exact again; without it the wrist is centimetres off."""
+    clean = dict(
+        imu_noise_deg=0.0, heading_drift_deg_per_s=0.0, heading_random_walk_deg=0.0, soft_tissue_deg=0.0
+    )
+    sim = simulate(
+        seconds=4.0, seed=6, exercise="reach", video=False, pixel_noise_px=0.0, mounting_error_deg=3.0,
+        band_offset_m=0.02, camera_delay_s=0.025, length_error_m=0.015, **clean,
+    )  # fmt: skip
+    session = sim.session
+    before = replay(session, "geometric").metrics["wrist"]["mean_cm"]
+    session.meta["setup"] = {
+        "mounting_deg": np.degrees(np.asarray(so3.log(jnp.asarray(sim.mounting)))).tolist(),
+        "band_offset_m": 0.02,
+        "time_offset_s": 0.025,
+        "upper_arm_length": sim.config.upper_arm_length,
+        "forearm_length": sim.config.forearm_length,
+    }
+    inputs = prepare(session)
+    np.testing.assert_allclose(np.asarray(inputs.cam_t), sim.cam_t, atol=1e-9)  # the clock corrected
+    np.testing.assert_allclose(np.asarray(inputs.imu_R), sim.R_true, atol=1e-6)  # the mounting taken out
+    assert float(inputs.geometry.forearm_length) == sim.config.forearm_length
+    after = replay(session, "geometric").metrics["wrist"]["mean_cm"]
+    assert before > 0.8 and after < 0.05, (before, after)
+    raw = prepare(session, setup=False)  # as recorded
+    np.testing.assert_allclose(np.asarray(raw.cam_t), np.asarray(session.camera["t"]))

@@ -458,3 +458,23 @@ def test_import_truth_into_a_recorded_session(tmp_path):
     assert again.meta["mocap"]["side"] == "R" and again.truth is not None
     assert (tmp_path / "imu.csv").read_bytes() == imu_before
     assert sorted(p.name for p in written) == ["mocap.json", "session.json", "truth.csv"]
+
+
+def test_forearm_deviation_lets_the_filter_follow_a_real_forearm(right):
+    """Real drinking motion, virtual sensors: the forearm leaves the sensor's flexion plane by
+    centimetres. The 4-DOF ekf fits that plane to both sensors and loses to the paper's rule, its
+    gate refusing a third of the frames; with the forearm's deviation in the state it follows the
+    camera, gates nothing, and is no worse than the rule (measured: 6.3 -> 1.8 cm, geometric 2.0)."""
+    from estimator import get_mode, replay
+
+    session, _ = virtual_session(right, VirtualSensors(seed=0))
+    geo = replay(session, "geometric").metrics
+    plain = replay(session, "ekf").metrics
+    dev = replay(session, get_mode("ekf", forearm_deviation=True)).metrics
+    assert plain["wrist"]["mean_cm"] > 1.5 * geo["wrist"]["mean_cm"]
+    assert plain["camera_rejected"] > 0.2 * plain["frames"]
+    assert dev["wrist"]["mean_cm"] <= 1.0 * geo["wrist"]["mean_cm"]
+    assert dev["wrist"]["mean_cm"] < 0.5 * plain["wrist"]["mean_cm"]
+    assert dev["elbow"]["mean_cm"] < 0.5 * plain["elbow"]["mean_cm"]
+    assert dev["camera_rejected"] <= 0.05 * dev["frames"]
+    assert 0.5 <= dev["camera_mean_nis"] / 2 <= 2.0  # per degree of freedom

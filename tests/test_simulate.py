@@ -71,3 +71,32 @@ def test_written_session_reads_back_and_is_not_overwritten(tmp_path):
 def test_unknown_exercise_is_rejected():
     with pytest.raises(SessionError, match="exercise 'yoga' unknown"):
         simulate(exercise="yoga")
+
+
+def test_realistic_setup_has_the_systematic_errors_it_states():
+    from models.arm import ArmGeometry, flexion_from_wrist
+    from sensors.simulate import REALISTIC_SETUP, carrying_angle
+
+    sim = simulate(seconds=3.0, seed=4, exercise="elbow_flexion", video=False, **REALISTIC_SETUP)
+    cfg, meta = sim.config, sim.session.meta
+    # taped lengths: off, by at most 1.5 cm
+    for key in ("upper_arm_length", "forearm_length"):
+        off = abs(meta["subject"][key] - getattr(cfg, key))
+        assert 0 < off <= 0.015, key
+    # the camera's clock is 25 ms late
+    np.testing.assert_allclose(sim.session.camera["t"] - sim.cam_t, 0.025, atol=1e-12)
+    # the sensor sits 3 deg off the humerus
+    np.testing.assert_allclose(np.degrees(float(so3.rotation_angle(sim.mounting))), 3.0, atol=1e-9)
+    # the forearm leaves the flexion plane by the carrying angle (10 deg straight, 3.3 deg at 90 deg)
+    truth = sim.session.truth
+    geom = ArmGeometry(cfg.upper_arm_length, cfg.forearm_length)
+    # the shoulder girdle moves: the kinematics are about the moving shoulder
+    shoulder = truth.stack("shoulder_x", "shoulder_y", "shoulder_z")
+    wrist = truth.stack("wrist_x", "wrist_y", "wrist_z") - shoulder
+    alpha, off = flexion_from_wrist(sim.R_true, wrist, geom)
+    np.testing.assert_allclose(alpha, sim.flexion_true, atol=1e-9)
+    beta = carrying_angle(cfg, sim.flexion_true)
+    np.testing.assert_allclose(off, cfg.forearm_length * np.sin(beta), atol=1e-9)
+    assert np.degrees(beta).max() > 8.0 and np.degrees(carrying_angle(cfg, np.pi / 2)) == pytest.approx(
+        10 / 3
+    )
