@@ -182,3 +182,15 @@ def test_replay_filter_modes_write_std_columns(sim_folder, tmp_path, camera_mode
     assert np.all(std > 0) and np.all(std < 0.05)  # metres
     m = json.loads((tmp_path / "m.json").read_text())
     assert m["mode"] == "ukf" and m["camera_rejected"] >= 0
+
+
+def test_simulate_realistic_setup_writes_its_errors(tmp_path):
+    from sensors.simulate import REALISTIC_SETUP
+
+    folder = tmp_path / "real"
+    argv = ["simulate", str(folder), "--seconds", "2", "--no-video", "--realistic-setup"]
+    assert main(argv) == 0
+    meta = json.loads((folder / "session.json").read_text())
+    for key, value in REALISTIC_SETUP.items():
+        assert meta["simulation"][key] == pytest.approx(value), key
+    assert meta["subject"]["forearm_length"] != 0.27  # taped, not the truth

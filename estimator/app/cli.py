@@ -58,10 +58,18 @@ _UNMODELLED_HELP = (
 )
 
 
+_REALISTIC_HELP = (
+    "a real set-up's systematic errors: taped lengths, camera pose and clock off, IMU strapped 3 deg "
+    "off, band 2 cm from the wrist joint, a carrying angle, shoulder motion"
+)
+
+
 def _sim_overrides(args) -> dict:
-    from sensors.simulate import LIVING_ROOM, UNMODELLED_ERRORS
+    from sensors.simulate import LIVING_ROOM, REALISTIC_SETUP, UNMODELLED_ERRORS
 
     out = dict(UNMODELLED_ERRORS) if args.unmodelled_errors else {}
+    if getattr(args, "realistic_setup", False):
+        out.update(REALISTIC_SETUP)
     if getattr(args, "living_room", False):
         out.update(LIVING_ROOM)
     return out
@@ -154,6 +162,7 @@ def _build_parser() -> argparse.ArgumentParser:
         "--exercise", default="reach", help="reach, elbow_flexion, abduction, mixed or calibration"
     )
     d.add_argument("--unmodelled-errors", action="store_true", help=_UNMODELLED_HELP)
+    d.add_argument("--realistic-setup", action="store_true", help=_REALISTIC_HELP)
     d.add_argument("--params", type=Path, help="parameters for the filter modes from a JSON file")
 
     s = sub.add_parser("simulate", help="write a synthetic session folder")
@@ -167,6 +176,7 @@ def _build_parser() -> argparse.ArgumentParser:
         "--no-video", action="store_true", help="write camera.csv from the projected truth instead"
     )
     s.add_argument("--unmodelled-errors", action="store_true", help=_UNMODELLED_HELP)
+    s.add_argument("--realistic-setup", action="store_true", help=_REALISTIC_HELP)
     s.add_argument(
         "--living-room",
         action="store_true",
