@@ -194,3 +194,21 @@ def test_simulate_realistic_setup_writes_its_errors(tmp_path):
     for key, value in REALISTIC_SETUP.items():
         assert meta["simulation"][key] == pytest.approx(value), key
     assert meta["subject"]["forearm_length"] != 0.27  # taped, not the truth
+
+
+def test_the_real_arms_parameter_file_switches_the_forearm_deviation_on():
+    from pathlib import Path
+
+    from estimator.app.cli import _load_params
+    from estimator.modes import get_mode
+    from models.state import FOREARM_DEVIATION
+
+    params = _load_params(Path(__file__).parents[1] / "examples" / "params" / "real_arms.json")
+    for name in ("ekf", "ukf", "rts", "batch"):
+        mode = get_mode(name, **params)
+        assert mode.forearm_deviation and not get_mode(name).forearm_deviation
+    from estimator.filters import arm_system
+    from estimator.inputs import prepare
+
+    inputs = prepare(simulate(seconds=1.0, seed=1, video=False).session)
+    assert FOREARM_DEVIATION in arm_system(inputs, get_mode("ekf", **params)).space

@@ -66,6 +66,12 @@ def _bad_meta(path, value):
     return meta
 
 
+def _with_setup(block):
+    meta = json.loads(json.dumps(META))
+    meta["setup"] = block
+    return meta
+
+
 def _without(path):
     meta = json.loads(json.dumps(META))
     section, key = path.split(".")
@@ -122,6 +128,10 @@ def _without(path):
         ({"meta": _without("camera.K")}, "field 'camera.K' is missing; expected 3x3 numbers"),
         ({"meta": _without("camera.t")}, "field 'camera.t' is missing; expected 3 numbers"),
         ({"imu": "time,roll,pitch,yaw\n0,1,2,3\n"}, "read header 'time,roll,pitch,yaw'"),
+        ({"meta": _with_setup([1, 2])}, "field 'setup': expected an object"),
+        ({"meta": _with_setup({"mounting_deg": [1, 2]})}, "field 'setup.mounting_deg': expected 3 numbers"),
+        ({"meta": _with_setup({"time_offset_s": "25ms"})}, "field 'setup.time_offset_s': expected a number"),
+        ({"meta": _with_setup({"forearm_length": 0})}, "field 'setup.forearm_length': expected a positive"),
     ],
 )
 def test_each_bad_input_gets_its_message(tmp_path, kwargs, message):
