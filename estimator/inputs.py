@@ -15,7 +15,7 @@ from models.arm import ArmGeometry
 from models.camera import PinholeCamera
 from sensors.session import Session
 
-__all__ = ["FusionInputs", "prepare"]
+__all__ = ["FusionInputs", "prepare", "setup_parts"]
 
 _euler_to_matrix = jax.jit(so3.euler_zyx_to_matrix)
 
@@ -52,16 +52,11 @@ def prepare(session: Session, dtype=None, setup: bool = True) -> FusionInputs:
     uv = cam.stack("u", "v")
     valid = ~np.isnan(uv).any(axis=1)
     cam_t = np.asarray(cam["t"], float)
-    geometry = session.geometry
-    band_offset = 0.0
-    if setup and session.meta.get("setup"):
-        s = session.setup
-        mount = np.asarray(so3.exp(jnp.radians(jnp.asarray(s["mounting_deg"], dtype))))
+    geometry, band_offset = session.geometry, 0.0
+    if setup:
+        geometry, mount, time_offset, band_offset = setup_parts(session)
         R = R @ mount.T
-        cam_t = cam_t - s["time_offset_s"]
-        band_offset = s["band_offset_m"]
-        lengths = {k: s[k] for k in ("upper_arm_length", "forearm_length") if s[k] is not None}
-        geometry = dataclasses.replace(geometry, **lengths) if lengths else geometry
+        cam_t = cam_t - time_offset
     return FusionInputs(
         jnp.asarray(imu["t"], dtype),
         jnp.asarray(R, dtype),
@@ -72,6 +67,21 @@ def prepare(session: Session, dtype=None, setup: bool = True) -> FusionInputs:
         jax_tree_astype(session.camera_model, dtype),
         jnp.asarray(band_offset, dtype),
     )
+
+
+def setup_parts(session: Session):
+    """A session's calibrated set-up as ``(geometry, mounting, time_offset, band_offset)``: the
+    geometry with the set-up's lengths, the mounting as a rotation matrix ``Exp(m)`` (orientations
+    are corrected as ``R Exp(m)ᵀ``), the clock offset (s) and the band offset (m). Without a
+    ``setup`` block: the subject's geometry, the identity, 0 and 0."""
+    geometry = session.geometry
+    if not session.meta.get("setup"):
+        return geometry, np.eye(3), 0.0, 0.0
+    s = session.setup
+    mount = np.asarray(so3.exp(np.radians(np.asarray(s["mounting_deg"], float))))
+    lengths = {k: s[k] for k in ("upper_arm_length", "forearm_length") if s[k] is not None}
+    geometry = dataclasses.replace(geometry, **lengths) if lengths else geometry
+    return geometry, mount, float(s["time_offset_s"]), float(s["band_offset_m"])
 
 
 def jax_tree_astype(tree, dtype):

@@ -148,6 +148,7 @@ def record(
     on_sample: Callable[[str, float, object], None] | None = None,
     on_read: Callable[[str, float], None] | None = None,
     write: bool = True,
+    extra_meta: dict | None = None,
 ) -> RecordStats:
     """Record until ``seconds`` have passed, ``stop`` is set, or a stream ends.
 
@@ -155,7 +156,8 @@ def record(
     :class:`sensors.video.Frame` stamped on ``clock`` (the same session clock). ``on_sample(kind,
     t, value)`` is called for each sample as it is written (live fusion taps the stream there),
     ``on_read(kind, t)`` as soon as a camera frame is read (before it is encoded). ``write=False``
-    runs the same acquisition without writing anything (``out_dir`` may be None).
+    runs the same acquisition without writing anything (``out_dir`` may be None). ``extra_meta``:
+    further ``session.json`` blocks to write (live fusion's calibrated ``setup``).
     """
     if write:
         out_dir = Path(out_dir)
@@ -167,6 +169,7 @@ def record(
         start = time.monotonic()
         clock = lambda: time.monotonic() - start  # noqa: E731
     meta = _session_meta(camera_meta, subject, imu_meta or {}, frames is not None)
+    meta.update(extra_meta or {})
     if write:
         atomic_write_text(out_dir / "session.json", json.dumps(meta, indent=2) + "\n")
     stats = RecordStats()

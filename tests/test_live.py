@@ -24,6 +24,13 @@ def live_run(tmp_path_factory):
     sim = simulate(seconds=4.0, seed=3, exercise="elbow_flexion")
     folder = write_simulation(sim, tmp / "src")
     setup = json.loads((folder / "session.json").read_text())
+    # a calibrated set-up block (small values: this simulation has none), applied live as in replay
+    setup["setup"] = {
+        "mounting_deg": [0.4, -0.3, 0.2],
+        "band_offset_m": 0.005,
+        "time_offset_s": 0.004,
+        "forearm_length": 0.27,
+    }
     mode = get_mode("ekf")
     out = io.StringIO()
     start = time.monotonic()
@@ -53,8 +60,12 @@ def test_live_rows_and_recording(live_run):
 def test_replay_of_the_recording_equals_the_live_run(live_run):
     _, _, _, text, rec, mode = live_run
     rows = np.array([[float(x) for x in line.split(",")] for line in text.splitlines()[1:]])
-    res = mode.run(prepare(read_session(rec)))
+    session = read_session(rec)
+    assert session.meta["setup"]["time_offset_s"] == 0.004  # the recording keeps the set-up
+    res = mode.run(prepare(session))
     np.testing.assert_array_equal(np.asarray(res.t), rows[:, 0])
+    # the rows are at the capture times: the camera's stamps less the calibrated clock offset
+    np.testing.assert_allclose(rows[:, 0], session.camera["t"] - 0.004, atol=1e-6)
     np.testing.assert_allclose(np.asarray(res.wrist), rows[:, 4:7], atol=1e-9)
     np.testing.assert_allclose(np.asarray(res.elbow), rows[:, 1:4], atol=1e-9)
     np.testing.assert_allclose(np.degrees(np.asarray(res.flexion)), rows[:, 10], atol=1e-6)

@@ -117,9 +117,16 @@ class LiveFusion:
         out: io.TextIOBase,
         clock: Callable[[], float],
         dtype=None,
+        mounting: np.ndarray | None = None,
+        time_offset: float = 0.0,
+        band_offset: float = 0.0,
     ):
         self.mode, self.geometry, self.camera = mode, geometry, camera
         self.ref = np.asarray(reference_to_shoulder, float)
+        # a calibrated set-up (session.json's setup block, as prepare applies it): the sensor's
+        # mounting out of the orientations, the camera's clock offset out of its stamps
+        self.unmount = np.eye(3) if mounting is None else np.asarray(mounting, float).T
+        self.time_offset, self.band_offset = float(time_offset), float(band_offset)
         self.out = out
         self.clock = clock
         self.dtype = dtype or jnp.zeros(()).dtype  # float64 with jax_enable_x64, else float32
@@ -146,9 +153,11 @@ class LiveFusion:
 
     def camera_started(self, t: float) -> None:
         with self._cond:
-            self._cam_busy = t
+            self._cam_busy = t - self.time_offset
 
     def push(self, kind: int, t: float, z, valid: bool = True) -> None:
+        if kind != IMU:
+            t = t - self.time_offset  # the capture time
         with self._cond:
             heapq.heappush(self._heap, (t, kind, self._seq, z, valid))
             self._seq += 1
@@ -179,7 +188,9 @@ class LiveFusion:
         if kind == IMU:
             if self._cam_ended:
                 return heapq.heappop(self._heap)
-            mark = self._cam_busy if self._cam_busy is not None else self.clock() - 0.002
+            # a late camera (time_offset > 0) delivers frames captured that long ago: hold the IMU
+            hold = 0.002 + max(self.time_offset, 0.0)
+            mark = self._cam_busy if self._cam_busy is not None else self.clock() - hold
             return heapq.heappop(self._heap) if t <= mark else None
         if self._imu_ended or t <= self._imu_mark:
             return heapq.heappop(self._heap)
@@ -235,6 +246,7 @@ class LiveFusion:
             jnp.asarray(valid),
             self.geometry,
             self.camera,
+            jnp.asarray(self.band_offset, d),
         )
         return inputs, (first[0], first[3])
 
@@ -334,7 +346,7 @@ class LiveFusion:
     def imu_matrix(self, rpy_deg) -> np.ndarray:
         """The IMU orientation exactly as a replay builds it from ``imu.csv``'s degrees."""
         R = np.asarray(_euler_to_matrix(np.radians(np.asarray(rpy_deg, self.dtype))))
-        return self.ref @ R
+        return self.ref @ R @ self.unmount
 
 
 def live_fusion(
@@ -342,12 +354,22 @@ def live_fusion(
 ) -> LiveFusion:
     """A :class:`LiveFusion` for a ``session.json`` set-up, compiled and ready. Create it before
     starting the sensors: a device streaming while the filter compiles fills the port's buffer."""
+    from estimator.inputs import setup_parts
     from sensors.session import Session, validate_meta
 
     validate_meta(setup, "setup")
     session = Session(setup, None, None, None, None)
+    geometry, mounting, time_offset, band_offset = setup_parts(session)
     fusion = LiveFusion(
-        mode, session.geometry, session.camera_model, session.reference_to_shoulder, out, clock
+        mode,
+        geometry,
+        session.camera_model,
+        session.reference_to_shoulder,
+        out,
+        clock,
+        mounting=mounting,
+        time_offset=time_offset,
+        band_offset=band_offset,
     )
     fusion.warm_up()
     return fusion
@@ -406,7 +428,7 @@ def run_live(
                 cam_csv = AppendCsv(Path(record_dir) / "camera.csv", ["t", "u", "v", "confidence"])
             cam_csv.write([t, p.u, p.v, p.confidence])
         if preview is not None:
-            frames_for_preview[t] = image
+            frames_for_preview[t - fusion.time_offset] = image  # keyed by the estimate's time
         fusion.push(CAMERA, t, (p.u, p.v) if p.tracked else (math.nan, math.nan), p.tracked)
 
     if preview is not None:
@@ -444,6 +466,7 @@ def run_live(
                 on_sample=on_sample,
                 on_read=on_read,
                 write=record_dir is not None,
+                extra_meta={"setup": setup["setup"]} if setup.get("setup") else None,
             )
         except BaseException as exc:
             result["error"] = exc
