@@ -187,6 +187,14 @@ def _build_parser() -> argparse.ArgumentParser:
     t.add_argument("session", type=Path)
     t.add_argument("--roi", type=_roi, help="X,Y,W,H of the band in the first frame (px)")
 
+    k = sub.add_parser(
+        "check",
+        help="plausibility warnings of a session: units, camera pose, time overlap, rates",
+        epilog="example: armtrack check examples/sessions/minimal --strict",
+    )
+    k.add_argument("session", type=Path)
+    k.add_argument("--strict", action="store_true", help="exit with status 2 when there is a warning")
+
     r = sub.add_parser("replay", help="fuse a session")
     r.add_argument("session", type=Path)
     r.add_argument("--mode", required=True, help=f"one of: {', '.join(available_modes())}")
@@ -423,6 +431,29 @@ def _cmd_track(args) -> int:
     return 0
 
 
+def _warn(session, metrics=None) -> list:
+    """The session's plausibility warnings (before a fusion) or the fusion's (with ``metrics``),
+    printed on stderr."""
+    from estimator.check import check_result, check_session
+
+    found = check_session(session) if metrics is None else check_result(session, metrics)
+    for f in found:
+        print(f"warning: {f}", file=sys.stderr)
+    return found
+
+
+def _cmd_check(args) -> int:
+    from sensors.session import read_session
+
+    session = read_session(args.session)
+    found = _warn(session)
+    if not found:
+        print(f"{args.session}: no warnings")
+        return 0
+    print(f"{args.session}: {len(found)} warning(s)")
+    return 2 if args.strict else 0
+
+
 def _cmd_replay(args) -> int:
     from estimator.app.plot import plot_comparison
     from estimator.metrics import write_estimates
@@ -438,7 +469,11 @@ def _cmd_replay(args) -> int:
     est = _output(args.out or args.session / f"est_{mode.name}.csv", "--out")
     met = _output(args.metrics or args.session / f"metrics_{mode.name}.json", "--metrics")
     _output(args.plot, "--plot")
+    warnings = _warn(session)
     rep = replay(session, mode)
+    warnings += _warn(session, rep.metrics)
+    if warnings:
+        rep.metrics["warnings"] = [str(w) for w in warnings]
     write_estimates(est, rep.result, mode.probabilistic)
     _write_json(met, rep.metrics)
     if args.plot:
@@ -931,6 +966,7 @@ _COMMANDS = {
     "simulate": _cmd_simulate,
     "track": _cmd_track,
     "replay": _cmd_replay,
+    "check": _cmd_check,
     "sweep": _cmd_sweep,
     "tune": _cmd_tune,
     "bench": _cmd_bench,

@@ -1,0 +1,94 @@
+"""Plausibility warnings: each mistake the format cannot reject is named with its number."""
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from estimator.app.cli import main
+from estimator.check import check_result, check_session
+from sensors.session import read_session
+from sensors.simulate import simulate
+
+MINIMAL = Path(__file__).parents[1] / "examples" / "sessions" / "minimal"
+
+
+@pytest.fixture()
+def sim():
+    return simulate(seconds=3.0, seed=1, video=False)
+
+
+def _codes(session):
+    return [f.code for f in check_session(session)]
+
+
+def test_valid_sessions_have_no_warnings(sim):
+    assert check_session(read_session(MINIMAL)) == []
+    assert check_session(sim.session) == []
+
+
+def test_lengths_in_centimetres_and_millimetres(sim):
+    s = sim.session
+    s.meta["subject"]["forearm_length"] = 27.0
+    s.meta["subject"]["upper_arm_length"] = 300.0
+    found = check_session(s)
+    text = " | ".join(map(str, found))
+    assert [f.code for f in found][:2] == ["length_units", "length_units"]  # (the rays miss too)
+    assert "'subject.upper_arm_length' = 300 m" in text and "millimetres? expected metres (0.3 m)" in text
+    assert "'subject.forearm_length' = 27 m" in text and "centimetres? expected metres (0.27 m)" in text
+
+
+def test_imu_angles_in_radians(sim):
+    s = sim.session
+    for c in ("roll", "pitch", "yaw"):
+        s.imu.data[c] = np.radians(s.imu.data[c])
+    found = check_session(s)
+    assert found[0].code == "imu_radians" and "radians? expected degrees" in found[0].message
+
+
+def test_a_wrong_camera_pose_is_named(sim):
+    s = sim.session
+    s.meta["camera"]["t"] = [0.3, 0.2, 2.0]  # 30 cm off sideways
+    found = check_session(s)
+    assert [f.code for f in found] == ["camera_pose"]
+    assert "100 % of the tracked rays miss" in found[0].message
+    s.meta["camera"]["pose"] = "uncalibrated"
+    assert "camera_uncalibrated" in _codes(s)
+
+
+def test_rates_overlap_and_pixels_outside_the_image(sim):
+    s = sim.session
+    s.meta["imu"]["rate_hz"] = 50.0
+    s.camera.data["t"] = s.camera.data["t"] + 2.0
+    s.camera.data["u"][:5] = 700.0  # beyond the 640 px width
+    found = {f.code: f.message for f in check_session(s)}
+    assert "measured rate 100 Hz" in found["rate"] and "says 50 Hz" in found["rate"]
+    assert "60 of 90 camera frames lie outside the IMU's time span" in found["streams_overlap"]
+    assert "5 of 90 tracked pixels lie outside the 640x480 image" in found["pixels_outside_image"]
+
+
+def test_a_high_gated_fraction_after_fusion(sim):
+    assert check_result(sim.session, {"mode": "ekf", "frames": 90, "camera_rejected": 10}) == []
+    found = check_result(sim.session, {"mode": "ekf", "frames": 90, "camera_rejected": 40})
+    assert found[0].code == "camera_gated" and "refused 40 of 90" in found[0].message
+    assert check_result(sim.session, {"mode": "geometric", "frames": 90}) == []
+
+
+def test_cli_check_and_replay_report_warnings(tmp_path, capsys):
+    folder = tmp_path / "s"
+    shutil.copytree(MINIMAL, folder)
+    assert main(["check", str(folder), "--strict"]) == 0
+    assert "no warnings" in capsys.readouterr().out
+    meta = json.loads((folder / "session.json").read_text())
+    meta["subject"]["forearm_length"] = 26.0
+    (folder / "session.json").write_text(json.dumps(meta))
+    assert main(["check", str(folder)]) == 0
+    assert main(["check", str(folder), "--strict"]) == 2
+    err = capsys.readouterr().err
+    assert "warning:" in err and "'subject.forearm_length' = 26 m" in err
+    assert main(["replay", str(folder), "--mode", "geometric"]) == 0
+    assert "centimetres?" in capsys.readouterr().err
+    metrics = json.loads((folder / "metrics_geometric.json").read_text())
+    assert any("subject.forearm_length" in w for w in metrics["warnings"])
