@@ -92,3 +92,33 @@ def test_cli_check_and_replay_report_warnings(tmp_path, capsys):
     assert "centimetres?" in capsys.readouterr().err
     metrics = json.loads((folder / "metrics_geometric.json").read_text())
     assert any("subject.forearm_length" in w for w in metrics["warnings"])
+
+
+def test_new_user_path_from_a_skeleton_to_a_plot(tmp_path, capsys):
+    """new-session -> fill the CSVs -> check (the placeholder pose is named) -> write the pose ->
+    check (clean) -> replay with a plot."""
+    minimal = json.loads((MINIMAL / "session.json").read_text())
+    cam_json = tmp_path / "camera.json"
+    cam_json.write_text(json.dumps({k: minimal["camera"][k] for k in ("width", "height", "K", "dist")}))
+    folder = tmp_path / "mine"
+    argv = ["new-session", str(folder), "--upper-arm", "0.30", "--forearm", "0.26"]
+    argv += ["--camera-json", str(cam_json)]
+    assert main(argv) == 0
+    assert "calibrate-pose" in capsys.readouterr().out
+    assert (folder / "imu.csv").read_text() == "t,roll,pitch,yaw\n"
+    assert main(argv) == 2  # never over an existing session
+    assert "already holds a session" in capsys.readouterr().err
+    assert main(["new-session", str(tmp_path / "cm"), "--upper-arm", "30", "--forearm", "26"]) == 2
+    assert "--upper-arm: 30 m is outside human ranges" in capsys.readouterr().err
+    for name in ("imu.csv", "camera.csv"):
+        shutil.copy(MINIMAL / name, folder / name)
+    assert main(["check", str(folder), "--strict"]) == 2
+    assert "'camera.pose' is 'uncalibrated'" in capsys.readouterr().err
+    meta = json.loads((folder / "session.json").read_text())
+    meta["camera"].update(R=minimal["camera"]["R"], t=minimal["camera"]["t"])
+    del meta["camera"]["pose"]
+    (folder / "session.json").write_text(json.dumps(meta))
+    assert main(["check", str(folder), "--strict"]) == 0
+    plot = tmp_path / "plot.png"
+    assert main(["replay", str(folder), "--mode", "geometric", "--plot", str(plot)]) == 0
+    assert plot.stat().st_size > 10_000 and "warning" not in capsys.readouterr().err

@@ -282,6 +282,21 @@ def _build_parser() -> argparse.ArgumentParser:
         help="legacy MTData layout as MODE,SETTINGS in hex (e.g. 0x6,0x5) when the log lacks the config",
     )
 
+    ns = sub.add_parser(
+        "new-session",
+        help="write a session skeleton to fill in: session.json, imu.csv and camera.csv headers",
+        epilog="example: armtrack new-session my-session --upper-arm 0.30 --forearm 0.26 "
+        "--camera-json camera.json",
+    )
+    ns.add_argument("out_dir", type=Path)
+    ns.add_argument("--upper-arm", type=float, required=True, help="upper-arm length (m)")
+    ns.add_argument("--forearm", type=float, required=True, help="forearm length (m)")
+    ns.add_argument(
+        "--camera-json", type=Path, help="CAMERA.json from `armtrack calibrate` (else a generic lens)"
+    )
+    ns.add_argument("--imu-rate", type=float, help="the IMU's rate (Hz), if known")
+    ns.add_argument("--camera-rate", type=float, help="the camera's frame rate (Hz), if known")
+
     rec = sub.add_parser("record", help="record a session from an IMU on a serial port and a camera")
     _sensor_arguments(rec)
     rec.add_argument("out_dir", type=Path)
@@ -440,6 +455,43 @@ def _warn(session, metrics=None) -> list:
     for f in found:
         print(f"warning: {f}", file=sys.stderr)
     return found
+
+
+def _cmd_new_session(args) -> int:
+    from estimator.check import HUMAN_LENGTHS_M
+    from sensors.session import FORMAT, IMU_SCHEMA, SessionError, atomic_write_text, validate_meta
+
+    out: Path = args.out_dir
+    if (out / "session.json").exists():
+        raise SessionError(f"{out}: already holds a session (session.json); choose a new folder")
+    for key, value in (("upper_arm_length", args.upper_arm), ("forearm_length", args.forearm)):
+        lo, hi = HUMAN_LENGTHS_M[key]
+        if not lo <= value <= hi:
+            flag = "--upper-arm" if key == "upper_arm_length" else "--forearm"
+            raise SessionError(f"{flag}: {value:g} m is outside human ranges ({lo:g}-{hi:g} m); give metres")
+    camera = _camera_meta(args, None)
+    if args.camera_rate:
+        camera["rate_hz"] = args.camera_rate
+    imu = {"euler": "zyx-deg", "reference_to_shoulder": np.eye(3).tolist()}
+    if args.imu_rate:
+        imu["rate_hz"] = args.imu_rate
+    meta = {
+        "format": FORMAT,
+        "subject": {"upper_arm_length": args.upper_arm, "forearm_length": args.forearm},
+        "imu": imu,
+        "camera": camera,
+    }
+    validate_meta(meta, str(out / "session.json"))
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "imu.csv", ",".join(IMU_SCHEMA.required) + "\n")
+    atomic_write_text(out / "camera.csv", "t,u,v\n")
+    atomic_write_text(out / "session.json", json.dumps(meta, indent=2) + "\n")
+    print(f"wrote a session skeleton in {out}. Next:")
+    print(f"  1. fill {out / 'imu.csv'}: t (s), roll, pitch, yaw (degrees, ZYX) of the upper-arm sensor")
+    print(f"  2. fill {out / 'camera.csv'} (t, u, v in px), or add a video and run `armtrack track {out}`")
+    print(f"  3. the camera pose is a placeholder ('pose': 'uncalibrated'): `armtrack calibrate-pose {out}`")
+    print(f"  4. `armtrack check {out}`, then `armtrack replay {out} --mode ekf`")
+    return 0
 
 
 def _cmd_check(args) -> int:
@@ -967,6 +1019,7 @@ _COMMANDS = {
     "track": _cmd_track,
     "replay": _cmd_replay,
     "check": _cmd_check,
+    "new-session": _cmd_new_session,
     "sweep": _cmd_sweep,
     "tune": _cmd_tune,
     "bench": _cmd_bench,
