@@ -21,7 +21,63 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-__all__ = ["TrackerConfig", "CamShiftTracker", "TrackPoint", "read_video", "track_frames"]
+__all__ = [
+    "TrackerConfig",
+    "CamShiftTracker",
+    "TrackPoint",
+    "read_video",
+    "track_frames",
+    "find_band",
+    "parse_hue",
+    "HUES",
+]
+
+# OpenCV hue (0-180) of common band colours, for ``find_band`` / ``armtrack track --auto-roi``
+HUES = {
+    "red": 0,
+    "orange": 15,
+    "yellow": 30,
+    "green": 60,
+    "cyan": 90,
+    "blue": 115,
+    "magenta": 150,
+    "pink": 165,
+}
+
+
+def parse_hue(text: str) -> int:
+    """A colour name of :data:`HUES` or an OpenCV hue number (0-179)."""
+    from .session import SessionError
+
+    name = text.strip().lower()
+    if name in HUES:
+        return HUES[name]
+    try:
+        hue = int(name)
+    except ValueError:
+        hue = -1
+    if not 0 <= hue < 180:
+        raise SessionError(f"--auto-roi: expected a colour ({', '.join(HUES)}) or a hue 0-179, got {text!r}")
+    return hue
+
+
+def find_band(image: np.ndarray, hue: int, tolerance: int = 12, min_saturation: int = 80, min_value: int = 50,
+              min_area_px: int = 30) -> tuple[int, int, int, int] | None:  # fmt: skip
+    """The bounding box ``(x, y, w, h)`` (px) of the largest saturated blob of ``hue`` (OpenCV units,
+    within ``tolerance``, circular) in a BGR image, or None when no blob reaches ``min_area_px``."""
+    hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+    gap = np.abs(hsv[..., 0].astype(int) - int(hue))
+    gap = np.minimum(gap, 180 - gap)
+    mask = ((gap <= tolerance) & (hsv[..., 1] >= min_saturation) & (hsv[..., 2] >= min_value)).astype(
+        np.uint8
+    )
+    mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    n, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    if n <= 1:
+        return None
+    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    x, y, w, h, area = (int(v) for v in stats[k])
+    return (x, y, w, h) if area >= min_area_px else None
 
 
 @dataclass(frozen=True)
@@ -160,7 +216,8 @@ def track_frames(
 def track_session(session, roi: tuple[int, int, int, int] | None = None, config: TrackerConfig | None = None):
     """CAMSHIFT over a session's video; returns the ``camera.csv`` table (with a ``confidence``
     column). Frame times come from ``video_t0``/``video_fps`` in ``session.json`` when given, else
-    from the container's timestamps. ``roi`` defaults to the simulator's ``simulation.band_roi``."""
+    from the container's timestamps. ``roi`` defaults to the simulator's ``simulation.band_roi``,
+    else to the box a previous ``armtrack track`` stored (``tracking.band_roi``)."""
     from .session import SessionError, camera_table
 
     video = session.video_path
@@ -171,10 +228,13 @@ def track_session(session, roi: tuple[int, int, int, int] | None = None, config:
     if not video.exists():
         raise SessionError(f"{video}: video named in session.json not found")
     if roi is None:
-        roi = session.meta.get("simulation", {}).get("band_roi")
+        roi = session.meta.get("simulation", {}).get("band_roi") or session.meta.get("tracking", {}).get(
+            "band_roi"
+        )
         if roi is None:
             raise SessionError(
-                f"{session.path}: no default region for the band; give --roi X,Y,W,H (px, first frame)"
+                f"{session.path}: no default region for the band; give --roi X,Y,W,H (px, first frame) "
+                "or --auto-roi COLOUR"
             )
     from .video import VideoSource
 

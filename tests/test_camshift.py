@@ -114,3 +114,36 @@ def test_track_without_video_is_status_2(tmp_path, capsys):
     assert main(["track", str(folder)]) == 2
     err = capsys.readouterr().err
     assert "no video to track" in err and len(err.strip().splitlines()) == 1
+
+
+def test_auto_roi_finds_the_band_and_track_stores_the_box(tmp_path, short_video_sim, capsys):
+    import json
+
+    from estimator.app.cli import main
+    from sensors.camshift import find_band, parse_hue
+
+    first = short_video_sim.frames[0]
+    x, y, w, h = find_band(first, parse_hue("green"))
+    rx, ry, rw, rh = short_video_sim.session.meta["simulation"]["band_roi"]
+    # the found box overlaps the simulator's own box by most of its area
+    ix = max(0, min(x + w, rx + rw) - max(x, rx))
+    iy = max(0, min(y + h, ry + rh) - max(y, ry))
+    assert ix * iy > 0.5 * min(w * h, rw * rh)
+    assert find_band(np.full_like(first, 128), parse_hue("green")) is None  # grey: no band
+    with pytest.raises(SessionError, match="expected a colour"):
+        parse_hue("teal-ish")
+    folder = write_simulation(short_video_sim, tmp_path / "s")
+    meta = json.loads((folder / "session.json").read_text())
+    meta["simulation"].pop("band_roi")  # as a real video: no box known
+    (folder / "session.json").write_text(json.dumps(meta))
+    assert main(["track", str(folder), "--auto-roi", "green"]) == 0
+    stored = json.loads((folder / "session.json").read_text())["tracking"]
+    assert f"band found at {','.join(map(str, stored['band_roi']))}" in capsys.readouterr().out
+    assert stored["found_by"] == "--auto-roi green"
+    np.testing.assert_allclose(stored["band_roi"], [x, y, w, h], atol=2)  # the video is MJPG-compressed
+    assert (folder / "session.json.bak").exists()
+    table = read_session(folder).camera
+    assert np.isnan(table["u"]).mean() < 0.05  # tracked
+    assert main(["track", str(folder)]) == 0  # the stored box is the default now
+    assert main(["track", str(folder), "--auto-roi", "teal-ish"]) == 2
+    assert "--auto-roi: expected a colour" in capsys.readouterr().err

@@ -185,7 +185,14 @@ def _build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("track", help="CAMSHIFT over the session's video, writes SESSION/camera.csv")
     t.add_argument("session", type=Path)
-    t.add_argument("--roi", type=_roi, help="X,Y,W,H of the band in the first frame (px)")
+    roi = t.add_mutually_exclusive_group()
+    roi.add_argument("--roi", type=_roi, help="X,Y,W,H of the band in the first frame (px)")
+    roi.add_argument(
+        "--auto-roi",
+        metavar="COLOUR",
+        help="find the band in the first frame: the largest saturated blob of this colour "
+        "(red, orange, yellow, green, cyan, blue, magenta, pink, or an OpenCV hue 0-179)",
+    )
 
     k = sub.add_parser(
         "check",
@@ -434,12 +441,41 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
+def _auto_roi(session, colour: str) -> tuple[int, int, int, int]:
+    from sensors.camshift import find_band, parse_hue
+    from sensors.session import SessionError
+    from sensors.video import VideoSource
+
+    hue = parse_hue(colour)
+    video = session.video_path
+    if video is None or not video.exists():
+        raise SessionError(f"{session.path / 'session.json'}: --auto-roi needs the session's video")
+    with VideoSource.open(video) as source:
+        first = next(iter(source), None)
+    if first is None:
+        raise SessionError(f"{video}: no frame could be read")
+    roi = find_band(first.image, hue)
+    if roi is None:
+        raise SessionError(
+            f"{video}: no saturated blob of hue {hue} ({colour}) in the first frame; give --roi X,Y,W,H"
+        )
+    return roi
+
+
 def _cmd_track(args) -> int:
     from sensors.camshift import track_session
-    from sensors.session import read_session, write_table
+    from sensors.session import read_session, update_session_json, write_table
 
     session = read_session(args.session)
-    table = track_session(session, args.roi)
+    roi, how = args.roi, "--roi"
+    if args.auto_roi is not None:
+        roi, how = _auto_roi(session, args.auto_roi), f"--auto-roi {args.auto_roi}"
+        print(f"band found at {','.join(map(str, roi))} (x,y,w,h px in the first frame)")
+    table = track_session(session, roi)
+    if roi is not None:  # stored, so that the next `track` (and `live`) can start from it
+        update_session_json(
+            args.session, lambda meta: {**meta, "tracking": {"band_roi": list(roi), "found_by": how}}
+        )
     write_table(args.session / "camera.csv", table)
     lost = int(sum(1 for u in table["u"] if u != u))
     print(f"tracked {len(table)} frames ({lost} lost) -> {args.session / 'camera.csv'}")
