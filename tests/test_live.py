@@ -108,3 +108,18 @@ def test_cli_live_needs_the_band_region(tmp_path, capsys):
     assert main(["live", "--setup", str(folder), "--imu", "/dev/null", "--camera", "0"]) == 2
     err = capsys.readouterr().err
     assert "--roi" in err and len(err.strip().splitlines()) == 1
+
+
+def test_latency_summary_separates_the_start_up_transient(live_run):
+    from estimator.app.live import LatencyReport
+
+    r = LatencyReport()
+    r.latencies_ms = [700.0, 400.0, 90.0] + [5.0] * 20 + [9.0]
+    r.latency_t = [0.0, 0.1, 0.5] + [1.0 + 0.01 * k for k in range(21)]
+    s = r.summary()
+    assert s["events"] == 24 and s["steady_events"] == 21  # the first second left out
+    assert s["steady_median_latency_ms"] == 5.0 and s["steady_max_latency_ms"] == 9.0
+    assert s["mean_latency_ms"] > 50.0  # the whole run carries the transient
+    live = live_run[1].report.summary()  # the emulated live run: both parts are there
+    assert 0 < live["steady_events"] < live["events"]
+    assert live["steady_median_latency_ms"] <= live["p95_latency_ms"]

@@ -229,6 +229,8 @@ def bench_live(seconds: float = 20.0, record: bool = False, log=print) -> dict:
     out = {"seconds": seconds, "record": record, **fusion.report.summary()}
     log(
         f"live ekf{' + recording' if record else ''}, 100 Hz IMU + 30 Hz camera for {seconds:g} s: "
+        f"steady-state latency median {out['steady_median_latency_ms']:.2f} ms, mean "
+        f"{out['steady_mean_latency_ms']:.2f} ms, p95 {out['steady_p95_latency_ms']:.2f} ms; whole run "
         f"latency mean {out['mean_latency_ms']:.2f} ms, p95 {out['p95_latency_ms']:.2f} ms, "
         f"max {out['max_latency_ms']:.1f} ms (camera frames {out['camera_mean_latency_ms']:.2f} ms); "
         f"backlog {out['backlog_first_half_mean']:.2f} -> "

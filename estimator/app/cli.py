@@ -927,11 +927,15 @@ def _cmd_live(args) -> int:
         if preview is not None:
             preview.release()
     s = fusion.report.summary()
+    fmt = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
     print(
-        f"live {args.mode}: {fusion.rows} estimates, {s['events']} events; "
-        f"latency mean {s['mean_latency_ms']:.2f} ms, "
-        f"p95 {s['p95_latency_ms']:.2f} ms; backlog {s['backlog_first_half_mean']:.2f} -> "
-        f"{s['backlog_second_half_mean']:.2f} events",
+        f"live {args.mode}: {fusion.rows} estimates, {s['events']} events; steady-state latency "
+        f"(after the first {fusion.report.settle_s:g} s, {s['steady_events']} events) median "
+        f"{fmt(s['steady_median_latency_ms'])} ms, mean {fmt(s['steady_mean_latency_ms'])} ms, p95 "
+        f"{fmt(s['steady_p95_latency_ms'])} ms; whole run with the start-up "
+        f"({fmt(s['startup_s'])} s to compile, {s['buffered_events']} events buffered) mean "
+        f"{fmt(s['mean_latency_ms'])} ms, p95 {fmt(s['p95_latency_ms'])} ms; backlog "
+        f"{s['backlog_first_half_mean']:.2f} -> {s['backlog_second_half_mean']:.2f} events",
         file=sys.stderr,
     )
     return 0

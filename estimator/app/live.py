@@ -55,7 +55,14 @@ EST_COLUMNS = ",".join(
 
 @dataclass
 class LatencyReport:
+    """Latency (sensor stamp to estimate, ms) per event once the filter runs. ``summary()`` gives
+    the whole run and, separately, the steady state: events stamped ``settle_s`` (1 s) or more
+    after the first filtered one, once the start-up backlog (events buffered while the filter
+    compiled) has drained."""
+
     latencies_ms: list[float] = field(default_factory=list)  # per event, once the filter runs
+    latency_t: list[float] = field(default_factory=list)  # the events' stamps (s)
+    settle_s: float = 1.0
     camera_latencies_ms: list[float] = field(default_factory=list)
     startup_s: float | None = None  # first event to the filter's start (buffered meanwhile)
     buffered: int = 0
@@ -66,6 +73,9 @@ class LatencyReport:
         cam = np.asarray(self.camera_latencies_ms)
         b = np.asarray([q for _, q in self.backlog]) if self.backlog else np.zeros(1)
         half = len(b) // 2
+        t = np.asarray(self.latency_t)
+        steady = lat[t >= t[0] + self.settle_s] if t.size == lat.size and t.size else lat[:0]
+        stat = lambda f: float(f(steady)) if steady.size else None  # noqa: E731
         return {
             "startup_s": self.startup_s,
             "buffered_events": self.buffered,
@@ -73,6 +83,11 @@ class LatencyReport:
             "mean_latency_ms": float(lat.mean()) if lat.size else None,
             "p95_latency_ms": float(np.percentile(lat, 95)) if lat.size else None,
             "max_latency_ms": float(lat.max()) if lat.size else None,
+            "steady_events": int(steady.size),
+            "steady_mean_latency_ms": stat(np.mean),
+            "steady_median_latency_ms": stat(np.median),
+            "steady_p95_latency_ms": stat(lambda a: np.percentile(a, 95)),
+            "steady_max_latency_ms": stat(np.max),
             "camera_mean_latency_ms": float(cam.mean()) if cam.size else None,
             "backlog_first_half_mean": float(b[:half].mean()) if half else 0.0,
             "backlog_second_half_mean": float(b[half:].mean()) if half else 0.0,
@@ -339,9 +354,11 @@ class LiveFusion:
             if record_latency:
                 self.report.camera_latencies_ms.append(latency)
                 self.report.latencies_ms.append(latency)
+                self.report.latency_t.append(float(t))
         elif record_latency:
             jax.block_until_ready(self.carry)
             self.report.latencies_ms.append(1000.0 * (self.clock() - t))
+            self.report.latency_t.append(float(t))
 
     def imu_matrix(self, rpy_deg) -> np.ndarray:
         """The IMU orientation exactly as a replay builds it from ``imu.csv``'s degrees."""
