@@ -212,3 +212,17 @@ def test_the_real_arms_parameter_file_switches_the_forearm_deviation_on():
 
     inputs = prepare(simulate(seconds=1.0, seed=1, video=False).session)
     assert FOREARM_DEVIATION in arm_system(inputs, get_mode("ekf", **params)).space
+
+
+def test_every_subcommand_help_shows_an_example():
+    import shlex
+
+    from estimator.app.cli import EXAMPLES, _build_parser
+
+    parser = _build_parser()
+    for example in EXAMPLES.values():  # each example parses
+        parser.parse_args(shlex.split(example)[1:])
+    sub = next(a for a in parser._actions if isinstance(a, __import__("argparse")._SubParsersAction))
+    for name, p in sub.choices.items():
+        text = p.format_help()
+        assert "example: armtrack " + name in text.replace("\n", " ").replace("  ", " "), name

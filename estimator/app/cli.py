@@ -379,7 +379,32 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--sessions", type=int, default=256, help="sessions for the batched filter benchmark")
     b.add_argument("--out", type=Path, help="write the numbers as JSON")
+    for name, parser in sub.choices.items():
+        if not parser.epilog:
+            parser.epilog = f"example: {EXAMPLES[name]}"
     return p
+
+
+# one example per subcommand, shown at the end of its --help
+EXAMPLES = {
+    "demo": "armtrack demo --out armtrack-demo --seconds 20",
+    "simulate": "armtrack simulate my-sim --exercise abduction --no-video --realistic-setup",
+    "track": "armtrack track my-session --auto-roi green",
+    "replay": "armtrack replay my-session --mode ekf --params examples/params/real_arms.json --plot ekf.png",
+    "sweep": "armtrack sweep s1 s2 --mode ekf --param pixel_noise_px=1,2,4 --out sweep",
+    "tune": "armtrack tune s1 s2 --mode ekf --out params.json --names pixel_noise_px,q_flexion",
+    "calibrate": "armtrack calibrate board/*.png --board 9x6 --square 0.025 --out camera.json",
+    "calibrate-pose": "armtrack calibrate-pose my-session --camera camera.json",
+    "import-xbus": "armtrack import-xbus capture.bin --out my-session/imu.csv",
+    "record": "armtrack record my-session --imu /dev/ttyUSB0 --camera 0 --camera-json camera.json "
+    "--upper-arm 0.30 --forearm 0.26 --seconds 60",
+    "live": "armtrack live --setup my-session --imu /dev/ttyUSB0 --camera 0 --roi 300,200,40,30",
+    "emulate-imu": "armtrack emulate-imu my-sim --kind xbus",
+    "import-mocap": "armtrack import-mocap ADL001DR1.csv --static ADL001_static.csv --side R --out drink "
+    "--virtual-sensors",
+    "evaluate": "armtrack evaluate drink/est_ekf.csv drink/truth.csv --align rigid+lag",
+    "bench": "armtrack bench --what live --out bench.json",
+}
 
 
 def _print_table(rows: list[dict], file=None) -> None:
