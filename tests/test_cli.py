@@ -226,3 +226,29 @@ def test_every_subcommand_help_shows_an_example():
     for name, p in sub.choices.items():
         text = p.format_help()
         assert "example: armtrack " + name in text.replace("\n", " ").replace("  ", " "), name
+
+
+def test_comparison_plot_panels_bands_and_lost_frames():
+    from estimator import replay
+    from estimator.app.plot import comparison_figure
+
+    sim = simulate(seconds=2.0, seed=3, video=False)
+    s = sim.session
+    s.camera.data["u"][20:30] = np.nan
+    s.camera.data["v"][20:30] = np.nan
+    res = {m: replay(s, m).result for m in ("geometric", "ekf")}
+    fig = comparison_figure(res, s.truth, camera=s.camera)
+    axes = fig.axes
+    labels = [a.get_ylabel() for a in axes]
+    panels = ("elbow x (cm)", "wrist z (cm)", "elbow error (cm)", "wrist error (cm)", "elbow flexion (deg)")
+    for want in panels:
+        assert want in labels, want
+    wrist_x = axes[labels.index("wrist x (cm)")]
+    styles = {line.get_label(): line.get_linestyle() for line in wrist_x.get_lines()}
+    assert set(styles) == {"truth", "geometric", "ekf"} and styles["geometric"] != styles["ekf"]
+    assert len(wrist_x.collections) == 1  # the ekf's ±2σ band; geometric has none
+    assert sum(p.get_width() > 0 for p in wrist_x.patches) == 1  # one lost span, shaded
+    legend = next(a for a in axes if a.get_legend() is not None).get_legend()
+    assert "band lost by the tracker" in [t.get_text() for t in legend.get_texts()]
+    no_truth = comparison_figure(res, None)
+    assert "wrist error (cm)" not in [a.get_ylabel() for a in no_truth.axes]

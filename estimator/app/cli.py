@@ -207,7 +207,11 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument("--mode", required=True, help=f"one of: {', '.join(available_modes())}")
     r.add_argument("--out", type=Path, help="EST.csv path (default: SESSION/est_MODE.csv)")
     r.add_argument("--metrics", type=Path, help="metrics JSON path (default: SESSION/metrics_MODE.json)")
-    r.add_argument("--plot", type=Path, help="write the Fig. 11 comparison plot here")
+    r.add_argument(
+        "--plot",
+        type=Path,
+        help="write a plot here: positions against the truth with ±2σ bands, errors, flexion, lost frames",
+    )
     r.add_argument(
         "--camera-model", choices=("pixel", "ray_sphere"), help="camera measurement model of a filter mode"
     )
@@ -590,12 +594,11 @@ def _cmd_replay(args) -> int:
     write_estimates(est, rep.result, mode.probabilistic)
     _write_json(met, rep.metrics)
     if args.plot:
-        plot_comparison(
-            {mode.name: rep.result}, session.truth, args.plot, title=f"{args.session.name}: {mode.name}"
-        )
+        title = f"{args.session.name}: the {mode.name} mode's elbow and wrist"
+        plot_comparison({mode.name: rep.result}, session.truth, args.plot, title=title, camera=session.camera)
     if session.truth is not None:
         _print_table([rep.metrics])
-    print(f"wrote {est} and {met}")
+    print(f"wrote {est}, {met}" + (f" and the plot {args.plot}" if args.plot else ""))
     return 0
 
 
@@ -640,7 +643,8 @@ def _cmd_demo(args) -> int:
         results,
         session.truth,
         out / "comparison.png",
-        title=f"armtrack demo: {args.exercise}, seed {args.seed}",
+        title=f"armtrack demo: simulated {args.exercise} (seed {args.seed}), every mode against the truth",
+        camera=table,
     )
     print(
         f"\nwrote {out / 'metrics.json'} and {out / 'comparison.png'} in {time.perf_counter() - start:.1f} s"
