@@ -106,9 +106,9 @@ class AbstractCameraMeasurement(AbstractReacquiring):
     Set-up parameters: ``band_offset`` (m), how far up the forearm from the wrist joint the band's
     centre lies (:func:`models.arm.band_of`); ``time_offset`` (s), how much later the camera's
     stamps are than the capture, to first order (the band seen at ``t - time_offset``:
-    ``p - time_offset · ṗ``, ``ṗ`` from the state's rates); a session's calibrated clock offset is
-    applied exactly to the stamps instead (``estimator.inputs.prepare``), so this stays 0 except
-    while a calibration estimates it.
+    ``p - time_offset · ṗ``, ``ṗ`` from the state's rates; static, so that the default 0 compiles to
+    nothing); a session's calibrated clock offset is applied exactly to the stamps instead
+    (``estimator.inputs.prepare``), so this stays 0.
     """
 
     camera: eqx.AbstractVar[PinholeCamera | None]
@@ -129,8 +129,7 @@ class AbstractCameraMeasurement(AbstractReacquiring):
     def seen_point(self, space, x):
         """The band's centre (m, S) as the camera saw it (see the class docstring)."""
         p = band_of(x, self.geometry, self.band_offset)
-        no_offset = isinstance(self.time_offset, int | float) and self.time_offset == 0
-        if no_offset or ANGULAR_VELOCITY not in space or FLEXION_RATE not in space:
+        if self.time_offset == 0 or ANGULAR_VELOCITY not in space or FLEXION_RATE not in space:
             return p
         rate = jnp.zeros(space.dim, p.dtype)
         rate = rate.at[space.index(ORIENTATION)].set(x[ANGULAR_VELOCITY])
@@ -151,22 +150,24 @@ def _rz(angle):
 class ImuOrientation(AbstractMeasurement):
     """The IMU's orientation (3x3, already mapped to S): ``h(x) = Rz(b) R Exp(m)``, residual
     ``Log(h(x)ᵀ z)`` (rad, 3-D); default noise 1° on each axis. ``mounting`` m (rad, rotation
-    vector) is how the sensor sits on the humerus (a set-up parameter; a session's calibrated
-    mounting is taken out of the orientations by ``estimator.inputs.prepare``, so this stays 0
-    except while a calibration estimates it)."""
+    vector, a static tuple) is how the sensor sits on the humerus (a set-up parameter; a session's
+    calibrated mounting is taken out of the orientations by ``estimator.inputs.prepare``, so this
+    stays 0)."""
 
     rotation_valued: ClassVar[bool] = True
     noise: AbstractNoise = Isotropic(math.radians(1.0))
     gate: float = math.inf
     dim: int = eqx.field(static=True, default=3)
-    mounting: Array = (0.0, 0.0, 0.0)
+    mounting: tuple = eqx.field(static=True, default=(0.0, 0.0, 0.0))
 
     def prepare(self, space, x, P, z):
         return Prepared(z, self.noise, jnp.asarray(True))
 
     def predict(self, space, x):
         R = x[ORIENTATION]
-        return _rz(heading_of(x)) @ R @ so3.exp(jnp.asarray(self.mounting, R.dtype))
+        if any(self.mounting):  # static: the identity costs nothing when compiled
+            R = R @ so3.exp(jnp.asarray(self.mounting, R.dtype))
+        return _rz(heading_of(x)) @ R
 
     def difference(self, z, z_hat):
         return so3.boxminus(z, z_hat)
@@ -223,7 +224,7 @@ class WristPixel(AbstractCameraMeasurement):
     reset_after: int = eqx.field(static=True, default=3)
     dim: int = eqx.field(static=True, default=2)
     band_offset: float = 0.0
-    time_offset: float = 0.0
+    time_offset: float = eqx.field(static=True, default=0.0)  # static: 0 costs nothing when compiled
 
     def prepare(self, space, x, P, z):
         return Prepared(z, self.noise, jnp.asarray(True))
@@ -263,7 +264,7 @@ class RaySphereWrist(AbstractCameraMeasurement):
     reset_after: int = eqx.field(static=True, default=3)
     dim: int = eqx.field(static=True, default=3)
     band_offset: float = 0.0
-    time_offset: float = 0.0
+    time_offset: float = eqx.field(static=True, default=0.0)  # static: 0 costs nothing when compiled
 
     def reinitialize(self, space, x, P, z):
         return reacquire_flexion(space, self.camera, self.geometry, x, P, z)
