@@ -300,6 +300,13 @@ def _validate_setup(meta: dict, display: str) -> None:
                 )
         else:
             _matrix(meta, f"setup.{name}", shape, display)
+    band = block.get("band_offset_m", 0.0)
+    forearm = block.get("forearm_length", meta["subject"].get("forearm_length"))
+    if isinstance(forearm, int | float) and not abs(band) < 0.5 * forearm:
+        raise SessionError(
+            f"{display}: field 'setup.band_offset_m': expected less than half the forearm "
+            f"({0.5 * forearm:g} m), got {band!r}"
+        )
 
 
 def validate_meta(meta: object, display: str = "session.json") -> dict:

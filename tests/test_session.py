@@ -132,6 +132,7 @@ def _without(path):
         ({"meta": _with_setup({"mounting_deg": [1, 2]})}, "field 'setup.mounting_deg': expected 3 numbers"),
         ({"meta": _with_setup({"time_offset_s": "25ms"})}, "field 'setup.time_offset_s': expected a number"),
         ({"meta": _with_setup({"forearm_length": 0})}, "field 'setup.forearm_length': expected a positive"),
+        ({"meta": _with_setup({"band_offset_m": 0.2})}, "'setup.band_offset_m': expected less than half"),
     ],
 )
 def test_each_bad_input_gets_its_message(tmp_path, kwargs, message):
