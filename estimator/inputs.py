@@ -75,8 +75,6 @@ def setup_parts(session: Session):
     are corrected as ``R Exp(m)ᵀ``), the clock offset (s) and the band offset (m). Without a
     ``setup`` block: the subject's geometry, the identity, 0 and 0."""
     geometry = session.geometry
-    if not session.meta.get("setup"):
-        return geometry, np.eye(3), 0.0, 0.0
     s = session.setup
     mount = np.asarray(so3.exp(np.radians(np.asarray(s["mounting_deg"], float))))
     lengths = {k: s[k] for k in ("upper_arm_length", "forearm_length") if s[k] is not None}

@@ -44,8 +44,7 @@ def finish(session: Session, mode: FusionMode, result: FusionResult, inputs, run
     (exact, whatever dtype the mode computed in; the capture times, i.e. the stamps less a
     calibrated ``setup.time_offset_s``), no estimate outside the IMU's time span, and the metrics.
     Shared by :func:`replay` and the batched replays."""
-    offset = session.setup["time_offset_s"] if session.meta.get("setup") else 0.0
-    frame_t = np.asarray(session.require_camera()["t"], float) - offset
+    frame_t = np.asarray(session.require_camera()["t"], float) - session.setup["time_offset_s"]
     result = eqx.tree_at(lambda r: r.t, result, frame_t)
     # One IMU period of slack; beyond it, an orientation extrapolated past the last (or before the
     # first) IMU sample is a guess, not an estimate.

@@ -38,7 +38,7 @@ from .arm import (
 from .camera import PinholeCamera, back_project, project
 from .geometry import TWO_POINTS, choose_candidate, ray_sphere
 from .noise import AbstractNoise, Diagonal, Isotropic
-from .state import ANGULAR_VELOCITY, FLEXION, FLEXION_RATE, ORIENTATION, StateSpace
+from .state import FLEXION, FLEXION_RATE, ORIENTATION, StateSpace
 
 __all__ = [
     "Prepared",
@@ -103,18 +103,15 @@ class AbstractCameraMeasurement(AbstractReacquiring):
     """A model of the tracked band's pixel, built before a session's camera and arm are known: the
     fusion modes hold one and :meth:`bind` it to the session.
 
-    Set-up parameters: ``band_offset`` (m), how far up the forearm from the wrist joint the band's
-    centre lies (:func:`models.arm.band_of`); ``time_offset`` (s), how much later the camera's
-    stamps are than the capture, to first order (the band seen at ``t - time_offset``:
-    ``p - time_offset · ṗ``, ``ṗ`` from the state's rates; static, so that the default 0 compiles to
-    nothing); a session's calibrated clock offset is applied exactly to the stamps instead
-    (``estimator.inputs.prepare``), so this stays 0.
+    ``band_offset`` (m, a set-up parameter bound from the session): how far up the forearm from
+    the wrist joint the band's centre lies (:func:`models.arm.band_of`). The set-up's other
+    parameters (sensor mounting, camera clock offset, lengths) are applied to the inputs by
+    ``estimator.inputs.prepare``.
     """
 
     camera: eqx.AbstractVar[PinholeCamera | None]
     geometry: eqx.AbstractVar[ArmGeometry | None]
     band_offset: eqx.AbstractVar[float]
-    time_offset: eqx.AbstractVar[float]
 
     def bind(self, camera: PinholeCamera, geometry: ArmGeometry, gate: float, band_offset=0.0):
         """This model for a session's camera, subject and band offset (m), with the given
@@ -127,16 +124,8 @@ class AbstractCameraMeasurement(AbstractReacquiring):
         )
 
     def seen_point(self, space, x):
-        """The band's centre (m, S) as the camera saw it (see the class docstring)."""
-        p = band_of(x, self.geometry, self.band_offset)
-        if self.time_offset == 0 or ANGULAR_VELOCITY not in space or FLEXION_RATE not in space:
-            return p
-        rate = jnp.zeros(space.dim, p.dtype)
-        rate = rate.at[space.index(ORIENTATION)].set(x[ANGULAR_VELOCITY])
-        rate = rate.at[space.index(FLEXION)].set(jnp.reshape(x[FLEXION_RATE], (1,)))
-        f = lambda d: band_of(space.boxplus(x, d), self.geometry, self.band_offset)  # noqa: E731
-        _, velocity = jax.jvp(f, (jnp.zeros(space.dim, p.dtype),), (rate,))
-        return p - jnp.asarray(self.time_offset, p.dtype) * velocity
+        """What the camera sees (m, S): the band's centre."""
+        return band_of(x, self.geometry, self.band_offset)
 
 
 def _euclidean(z, z_hat):
@@ -148,26 +137,19 @@ def _rz(angle):
 
 
 class ImuOrientation(AbstractMeasurement):
-    """The IMU's orientation (3x3, already mapped to S): ``h(x) = Rz(b) R Exp(m)``, residual
-    ``Log(h(x)ᵀ z)`` (rad, 3-D); default noise 1° on each axis. ``mounting`` m (rad, rotation
-    vector, a static tuple) is how the sensor sits on the humerus (a set-up parameter; a session's
-    calibrated mounting is taken out of the orientations by ``estimator.inputs.prepare``, so this
-    stays 0)."""
+    """The IMU's orientation (3x3, already mapped to S): ``h(x) = Rz(b) R``, residual
+    ``Log(h(x)ᵀ z)`` (rad, 3-D); default noise 1° on each axis."""
 
     rotation_valued: ClassVar[bool] = True
     noise: AbstractNoise = Isotropic(math.radians(1.0))
     gate: float = math.inf
     dim: int = eqx.field(static=True, default=3)
-    mounting: tuple = eqx.field(static=True, default=(0.0, 0.0, 0.0))
 
     def prepare(self, space, x, P, z):
         return Prepared(z, self.noise, jnp.asarray(True))
 
     def predict(self, space, x):
-        R = x[ORIENTATION]
-        if any(self.mounting):  # static: the identity costs nothing when compiled
-            R = R @ so3.exp(jnp.asarray(self.mounting, R.dtype))
-        return _rz(heading_of(x)) @ R
+        return _rz(heading_of(x)) @ x[ORIENTATION]
 
     def difference(self, z, z_hat):
         return so3.boxminus(z, z_hat)
@@ -224,7 +206,6 @@ class WristPixel(AbstractCameraMeasurement):
     reset_after: int = eqx.field(static=True, default=3)
     dim: int = eqx.field(static=True, default=2)
     band_offset: float = 0.0
-    time_offset: float = eqx.field(static=True, default=0.0)  # static: 0 costs nothing when compiled
 
     def prepare(self, space, x, P, z):
         return Prepared(z, self.noise, jnp.asarray(True))
@@ -264,7 +245,6 @@ class RaySphereWrist(AbstractCameraMeasurement):
     reset_after: int = eqx.field(static=True, default=3)
     dim: int = eqx.field(static=True, default=3)
     band_offset: float = 0.0
-    time_offset: float = eqx.field(static=True, default=0.0)  # static: 0 costs nothing when compiled
 
     def reinitialize(self, space, x, P, z):
         return reacquire_flexion(space, self.camera, self.geometry, x, P, z)
