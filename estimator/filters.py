@@ -53,7 +53,7 @@ from .kalman import (
 )
 from .modes import FusionMode, ModeParameterError, Parameter, choose, register_mode
 from .results import FusionResult
-from .smoother import SmootherResult, rts_smoother
+from .smoother import SmootherResult, rts_smoother, sample_smoothed
 
 __all__ = [
     "ArmFilterMode",
@@ -70,6 +70,7 @@ __all__ = [
     "InitialState",
     "filter_session",
     "smooth_session",
+    "posterior_samples",
     "camera_frame_result",
     "IMU",
     "CAMERA",
@@ -277,6 +278,22 @@ def smooth_session(mode: ArmFilterMode, inputs: FusionInputs) -> SmootherRun:
     """``mode``'s filter followed by the RTS smoother of the same filter object."""
     run = filter_session(mode, inputs)
     return SmootherRun(run, rts_smoother(mode.filter_algorithm(), run.system, run.events, run.filtered))
+
+
+def posterior_samples(mode: ArmFilterMode, inputs: FusionInputs, n: int = 100, seed: int = 0):
+    """``n`` draws of the elbow and wrist trajectories (m, S) at the camera frame times from the
+    RTS smoother's posterior of ``mode``'s filter (:func:`estimator.smoother.sample_smoothed`):
+    arrays ``(n, frames, 3)``. What the clinical measures' intervals are computed from."""
+    if not isinstance(mode, ArmFilterMode):
+        raise TypeError(f"posterior samples need a filter mode (ekf, ukf, rts), not {mode.name!r}")
+    r = smooth_session(mode, inputs)
+    states = sample_smoothed(r.run.system.space, r.smoothed, jax.random.PRNGKey(seed), int(n))
+    idx = jnp.asarray(r.run.camera_index)
+    states = jax.tree_util.tree_map(lambda a: a[:, idx], states)
+    geom = inputs.geometry
+    joints = jax.jit(jax.vmap(jax.vmap(lambda x: (elbow_of(x, geom), wrist_of(x, geom)))))
+    elbow, wrist = joints(states)
+    return np.asarray(elbow), np.asarray(wrist)
 
 
 def _filtered_result(mode: ArmFilterMode, inputs: FusionInputs) -> FusionResult:

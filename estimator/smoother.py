@@ -18,7 +18,7 @@ from jaxtyping import Array, Float, PyTree
 
 from .kalman import Events, FilterResult, System
 
-__all__ = ["SmootherResult", "rts_smoother"]
+__all__ = ["SmootherResult", "rts_smoother", "sample_smoothed"]
 
 
 class SmootherResult(eqx.Module):
@@ -53,3 +53,39 @@ def rts_smoother(filt, system: System, events: Events, filtered: FilterResult) -
     means = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), means, last)
     covs = jnp.concatenate([covs, filtered.filtered_covariances[-1:]])
     return SmootherResult(means, covs, cross)
+
+
+@eqx.filter_jit
+def sample_smoothed(space, smoothed: SmootherResult, key, n: int):
+    """``n`` joint draws of the whole trajectory from the smoother's Gaussian posterior (the
+    error-state linearisation about the smoothed means), by backward sampling:
+
+        δ_N ~ N(0, P_N|N),   δ_k | δ_k+1 ~ N(C_k P_k+1|N⁻¹ δ_k+1,  P_k|N − C_k P_k+1|N⁻¹ C_kᵀ)
+
+    with ``C_k = P_k,k+1|N``; each draw is ``x_k = m_k ⊞ δ_k``, constrained as the filters constrain.
+    Returns the states stacked as ``(n, N, ...)``."""
+    P, C = smoothed.smoothed_covariances, smoothed.smoothed_cross_covariances
+    dim = P.shape[-1]
+    eye = jnp.eye(dim, dtype=P.dtype)
+
+    def sqrtm(S):  # a square root that tolerates the round-off of a nearly singular covariance
+        w, V = jnp.linalg.eigh(0.5 * (S + S.T))
+        return V * jnp.sqrt(jnp.clip(w, 0.0))
+
+    def one(key):
+        k_last, k_rest = jax.random.split(key)
+        z = jax.random.normal(k_rest, (P.shape[0] - 1, dim), P.dtype)
+        d_last = sqrtm(P[-1]) @ jax.random.normal(k_last, (dim,), P.dtype)
+
+        def body(d_next, x):
+            P_k, P_next, C_k, z_k = x
+            jitter = (1e-9 * jnp.trace(P_next) / dim + jnp.finfo(P.dtype).tiny) * eye
+            G = jnp.linalg.solve(P_next + jitter, C_k.T).T  # C_k P_k+1⁻¹
+            d = G @ d_next + sqrtm(P_k - G @ C_k.T) @ z_k
+            return d, d
+
+        _, ds = jax.lax.scan(body, d_last, (P[:-1], P[1:], C, z), reverse=True)
+        ds = jnp.concatenate([ds, d_last[None]])
+        return jax.vmap(lambda m, d: space.constrain(space.boxplus(m, d)))(smoothed.smoothed_means, ds)
+
+    return jax.vmap(one)(jax.random.split(key, n))

@@ -164,6 +164,21 @@ class Simulation:
     camera_true: PinholeCamera | None = None  # the true camera (session.json may carry a calibration)
     band_fraction: np.ndarray | None = None  # (m,) visible fraction of the band's area per frame
     mounting: np.ndarray | None = None  # (3, 3) the sensor on the humerus: it measures R_SM @ mounting
+    repetition_profile: np.ndarray | None = None  # (n,) at imu_t: 0 at rest, ~1 at the movement's end
+
+    def repetition_count(self) -> int | None:
+        """Completed repetitions of the exercise: the profile rose past 1/2, fell back and reached
+        rest (below 0.05) before the session ended. None for an exercise without a profile."""
+        c = self.repetition_profile
+        if c is None:
+            return None
+        count, out = 0, False
+        for x in c:
+            if x > 0.5:
+                out = True
+            elif out and x < 0.05:
+                count, out = count + 1, False
+        return count
 
 
 # --- exercises --------------------------------------------------------------------------------------
@@ -194,7 +209,7 @@ def _reach(rng, t):
     p = -15.0 + _smooth_noise(rng, t, 8.0, 0.1)
     r = -25.0 + 10.0 * c + _smooth_noise(rng, t, 3.0)
     a = 95.0 - 75.0 * c + _smooth_noise(rng, t, 3.0)
-    return e, p, r, a
+    return e, p, r, a, c
 
 
 def _elbow_flexion(rng, t):
@@ -203,7 +218,7 @@ def _elbow_flexion(rng, t):
     p = -20.0 + _smooth_noise(rng, t, 5.0, 0.1)
     r = -30.0 + _smooth_noise(rng, t, 3.0)
     a = 15.0 + 110.0 * c + _smooth_noise(rng, t, 3.0)
-    return e, p, r, a
+    return e, p, r, a, c
 
 
 def _abduction(rng, t):
@@ -212,7 +227,7 @@ def _abduction(rng, t):
     p = -80.0 + 10.0 * c + _smooth_noise(rng, t, 4.0, 0.1)
     r = -80.0 + _smooth_noise(rng, t, 4.0)
     a = 35.0 + 15.0 * c + _smooth_noise(rng, t, 3.0)
-    return e, p, r, a
+    return e, p, r, a, c
 
 
 def _mixed(rng, t):
@@ -222,7 +237,7 @@ def _mixed(rng, t):
     centres = t[0] + span * np.array([1 / 6, 1 / 2, 5 / 6])
     w = np.exp(-0.5 * ((t[None, :] - centres[:, None]) / (span / 6.0)) ** 2)
     w /= w.sum(axis=0, keepdims=True)
-    return tuple(sum(w[k] * parts[k][j] for k in range(3)) for j in range(4))
+    return tuple(sum(w[k] * parts[k][j] for k in range(3)) for j in range(5))
 
 
 def _calibration(rng, t):
@@ -235,6 +250,8 @@ def _calibration(rng, t):
     return e, p, r, a
 
 
+# name -> f(rng, t) -> (elevation, plane, rotation, flexion) in degrees at times t, optionally with
+# a 5th item: the repetition profile (0 at rest, ~1 at the end of the movement)
 EXERCISES: dict[str, Callable] = {
     "calibration": _calibration,
     "reach": _reach,
@@ -245,11 +262,12 @@ EXERCISES: dict[str, Callable] = {
 
 
 def _arm_truth(cfg: SimulationConfig, rng, t):
-    e, p, r, a = EXERCISES[cfg.exercise](rng, t)
+    """True orientation, flexion (rad) and repetition profile (None for an exercise without one)."""
+    e, p, r, a, *profile = EXERCISES[cfg.exercise](rng, t)
     lo, hi = cfg.flexion_limits_deg
     a = np.clip(a, lo + 1.0, hi - 1.0)
     rpy = np.radians(np.stack([r, 90.0 - e, p], -1))
-    return euler_to_matrix(rpy), np.radians(a)
+    return euler_to_matrix(rpy), np.radians(a), (np.asarray(profile[0]) if profile else None)
 
 
 def _imu_measurements(cfg: SimulationConfig, rng, t, R_true, flexion):
@@ -346,7 +364,7 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
     cfg = replace(config or SimulationConfig(), **overrides).validate()
     rng = np.random.default_rng(cfg.seed)
     imu_t = np.arange(0.0, cfg.seconds, 1.0 / cfg.imu_rate_hz)
-    R_true, flexion = _arm_truth(cfg, rng, imu_t)
+    R_true, flexion, profile = _arm_truth(cfg, rng, imu_t)
     euler_deg, heading, mount = _imu_measurements(cfg, rng, imu_t, R_true, flexion)
     geom = ArmGeometry.from_degrees(cfg.upper_arm_length, cfg.forearm_length, cfg.flexion_limits_deg)
     shoulder, elbow, wrist = _joints(cfg, R_true, flexion, geom)
@@ -436,6 +454,7 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
         cam,
         band_fraction,
         mount,
+        profile,
     )
 
 
