@@ -182,6 +182,7 @@ def _build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="tracker challenges in the video: a ball of nearby hue, occlusions, lamp changes",
     )
+    s.add_argument("--date", help="the session's date in session.json (ISO 8601, e.g. 2026-03-02)")
 
     t = sub.add_parser("track", help="CAMSHIFT over the session's video, writes SESSION/camera.csv")
     t.add_argument("session", type=Path)
@@ -383,6 +384,47 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--sessions", type=int, default=256, help="sessions for the batched filter benchmark")
     b.add_argument("--out", type=Path, help="write the numbers as JSON")
+    rp = sub.add_parser(
+        "report", help="a session's clinical measures and report page (HTML, opens with no network)"
+    )
+    rp.add_argument("session", type=Path)
+    rp.add_argument("--mode", default="rts", help=f"one of: {', '.join(available_modes())}")
+    rp.add_argument("--out", type=Path, help="report page (default: SESSION/report.html)")
+    rp.add_argument(
+        "--measures", type=Path, help="measures per repetition as CSV (default: SESSION/measures_MODE.csv)"
+    )
+    rp.add_argument(
+        "--samples", type=int, default=100, help="posterior draws for the 95 %% intervals (0: none)"
+    )
+    rp.add_argument("--static", action="store_true", help="PNG figures instead of interactive ones")
+    rp.add_argument("--params", type=Path, help="mode parameters from a JSON file")
+
+    pg = sub.add_parser("progress", help="the measures across sessions over days and weeks (HTML)")
+    pg.add_argument("sessions", type=Path, nargs="+")
+    pg.add_argument("--out", type=Path, required=True, help="progress page (HTML)")
+    pg.add_argument("--mode", default="rts", help=f"one of: {', '.join(available_modes())}")
+    pg.add_argument("--csv", type=Path, help="also write the per-session means as CSV")
+    pg.add_argument("--static", action="store_true", help="a PNG figure instead of an interactive one")
+    pg.add_argument("--params", type=Path, help="mode parameters from a JSON file")
+
+    ex = sub.add_parser(
+        "export", help="elbow, wrist and shoulder as virtual markers for biomechanics software"
+    )
+    ex.add_argument("session", type=Path)
+    ex.add_argument("--format", required=True, choices=("trc", "c3d", "csv"))
+    ex.add_argument("--mode", default="rts", help="the mode to fuse with (unless --estimate)")
+    ex.add_argument("--estimate", type=Path, help="an EST.csv to export instead of fusing")
+    ex.add_argument("--out", type=Path, help="output file (default: SESSION/markers_MODE.FORMAT)")
+    ex.add_argument(
+        "--origin",
+        type=_vector,
+        default=(0.0, 0.0, 0.0),
+        help="X,Y,Z (m): where the shoulder (S's origin) lies in the exported frame; software that reads "
+        "an all-zero marker as missing (Vicon's convention) needs it away from 0,0,0 "
+        "(default: 0,0,0, frame S)",
+    )
+    ex.add_argument("--params", type=Path, help="mode parameters from a JSON file")
+
     for name, parser in sub.choices.items():
         if not parser.epilog:
             parser.epilog = f"example: {EXAMPLES[name]}"
@@ -408,6 +450,9 @@ EXAMPLES = {
     "--virtual-sensors",
     "evaluate": "armtrack evaluate drink/est_ekf.csv drink/truth.csv --align rigid+lag",
     "bench": "armtrack bench --what live --out bench.json",
+    "report": "armtrack report armtrack-demo/session --mode rts --out report.html",
+    "progress": "armtrack progress week1 week2 week3 --out progress.html",
+    "export": "armtrack export my-session --format trc --mode rts --out arm.trc",
 }
 
 
@@ -453,6 +498,129 @@ def _write_json(path: Path, obj) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2) + "\n")
 
 
+def _iso_date(text: str, option: str):
+    import datetime as dt
+
+    try:
+        return dt.datetime.fromisoformat(text)
+    except ValueError:
+        raise UsageError(f"{option}: expected an ISO 8601 date such as 2026-03-02, got {text!r}") from None
+
+
+def _say(text: str) -> None:
+    print(text, file=sys.stderr)
+
+
+def _cmd_report(args) -> int:
+    from estimator.app.report import assess, measures_table, report_html
+    from estimator.modes import get_mode
+    from sensors.session import atomic_write_text, read_session, write_table
+
+    mode = get_mode(args.mode, **_load_params(args.params))
+    if args.samples < 0:
+        raise UsageError(f"--samples: expected 0 or more, got {args.samples}")
+    session = read_session(args.session)
+    out = _output(args.out or args.session / "report.html", "--out")
+    csv = _output(args.measures or args.session / f"measures_{mode.name}.csv", "--measures")
+    start = time.perf_counter()
+    a = assess(session, mode, samples=args.samples, progress=_say)
+    page = report_html(a, session, interactive=False if args.static else None)
+    write_table(csv, measures_table(a))
+    atomic_write_text(out, page)
+    s = a.summary
+    print(
+        f"{a.measures.count} repetitions; movement time {s['movement_time_s']['mean']:.2f} s, "
+        f"peak speed {s['peak_speed_m_s']['mean']:.2f} m/s, elbow range {s['elbow_rom_deg']['mean']:.1f} deg "
+        f"(means)"
+        if a.measures.count
+        else "no complete repetition found"
+    )
+    print(f"wrote {out} and {csv} in {time.perf_counter() - start:.1f} s")
+    return 0
+
+
+def _cmd_progress(args) -> int:
+    from estimator.app.report import PROGRESS_MEASURES, assess, progress_html, progress_rows
+    from estimator.modes import get_mode
+    from sensors.session import SessionError, Table, atomic_write_text, read_session, write_table
+
+    mode = get_mode(args.mode, **_load_params(args.params))
+    out = _output(args.out, "--out")
+    csv = _output(args.csv, "--csv")
+    assessments = []
+    for folder in args.sessions:
+        session = read_session(folder)
+        a = assess(session, mode, samples=0)
+        if a.date is None:
+            raise SessionError(
+                f'{folder / "session.json"}: no date: add a field "date": "YYYY-MM-DD" (or record with '
+                "`armtrack record`, which writes recording.started)"
+            )
+        _say(f"{folder}: {a.date:%Y-%m-%d}, {a.measures.count} repetitions")
+        assessments.append(a)
+    atomic_write_text(out, progress_html(assessments, interactive=False if args.static else None))
+    if csv:
+        rows = progress_rows(assessments)
+        data = {"repetitions": np.array([r["repetitions"] for r in rows], float)}
+        for n in PROGRESS_MEASURES:
+            for k, suffix in enumerate(("", "_lo", "_hi")):
+                data[n + suffix] = np.array([r[n][k] for r in rows], float)
+        extra = {"date": [r["date"] for r in rows], "session": [r["session"] for r in rows]}
+        write_table(csv, Table(data, extra, ["date", "session", *data]))
+    print(f"wrote {out}" + (f" and {csv}" if csv else ""))
+    return 0
+
+
+def _cmd_export(args) -> int:
+    from estimator.evaluate import EST_SCHEMA
+    from estimator.measures import trajectory_from_result, trajectory_from_table
+    from estimator.modes import get_mode
+    from estimator.replay import replay
+    from sensors.mocap.readers import MarkerData, write_c3d, write_trc
+    from sensors.session import Table, read_session, read_table, write_table
+
+    if args.estimate is not None:
+        traj = trajectory_from_table(read_table(args.estimate, EST_SCHEMA))
+        label = args.estimate.stem
+    else:
+        mode = get_mode(args.mode, **_load_params(args.params))
+        traj = trajectory_from_result(replay(read_session(args.session), mode).result)
+        label = mode.name
+    out = _output(args.out or args.session / f"markers_{label}.{args.format}", "--out")
+    if len(args.origin) != 3:
+        raise UsageError(f"--origin: expected X,Y,Z, got {len(args.origin)} numbers")
+    shift = np.asarray(args.origin, float)
+    traj = type(traj)(
+        traj.t, traj.shoulder + shift, traj.elbow + shift, traj.wrist + shift, traj.moving_shoulder
+    )
+    if args.format == "csv":
+        data = {"t": traj.t}
+        for joint in ("shoulder", "elbow", "wrist"):
+            for i, axis in enumerate("xyz"):
+                data[f"{joint}_{axis}"] = getattr(traj, joint)[:, i]
+        write_table(out, Table(data))
+    else:
+        dt_ = np.diff(traj.t)
+        rate = 1.0 / float(np.median(dt_))
+        frames = np.round((traj.t - traj.t[0]) * rate).astype(int)
+        misplaced = np.abs(traj.t - traj.t[0] - frames / rate).max()  # s, against a regular clock
+        if args.format == "c3d" and (np.any(np.diff(frames) != 1) or misplaced > 0.25 / rate):
+            raise UsageError(
+                f"--format c3d: the frames of {args.estimate or args.session} are not regular at "
+                f"{rate:.2f} Hz (C3D has no time column); export as trc or csv"
+            )
+        markers = MarkerData(
+            ["shoulder", "elbow", "wrist"],
+            np.stack([traj.shoulder, traj.elbow, traj.wrist], axis=1),
+            rate,
+            frames + 1,
+            str(out),
+        )
+        (write_trc if args.format == "trc" else write_c3d)(markers, out)
+    print(f"wrote {out}: shoulder, elbow, wrist markers, {len(traj.t)} frames (TRC and C3D in mm, CSV in m)")
+    return 0
+
+
 def _cmd_simulate(args) -> int:
     from sensors.simulate import simulate, write_simulation
 
@@ -464,6 +632,9 @@ def _cmd_simulate(args) -> int:
         video=not args.no_video,
         **_sim_overrides(args),
     )
+    if args.date:
+        _iso_date(args.date, "--date")
+        sim.session.meta["date"] = args.date
     folder = write_simulation(sim, args.out_dir)
     took = time.perf_counter() - start
     print(f"wrote {folder} ({args.exercise}, {args.seconds:g} s, seed {args.seed}) in {took:.1f} s")
@@ -1100,6 +1271,9 @@ _COMMANDS = {
     "emulate-imu": _cmd_emulate_imu,
     "import-mocap": _cmd_import_mocap,
     "evaluate": _cmd_evaluate,
+    "report": _cmd_report,
+    "progress": _cmd_progress,
+    "export": _cmd_export,
 }
 
 

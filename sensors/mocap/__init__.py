@@ -9,7 +9,16 @@
 
 from .convert import UE_ADL_MAP, MarkerMap, MocapTrial, arc_distance, flexion_angle, import_trial
 from .importer import import_to_session
-from .readers import MarkerData, MocapError, read_c3d, read_markers, read_trc, read_vicon_csv, write_trc
+from .readers import (
+    MarkerData,
+    MocapError,
+    read_c3d,
+    read_markers,
+    read_trc,
+    read_vicon_csv,
+    write_c3d,
+    write_trc,
+)
 from .virtual import FLEXION_AXES, VirtualSensors, virtual_session
 
 __all__ = [
@@ -20,6 +29,7 @@ __all__ = [
     "read_trc",
     "read_c3d",
     "write_trc",
+    "write_c3d",
     "MarkerMap",
     "UE_ADL_MAP",
     "MocapTrial",

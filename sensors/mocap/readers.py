@@ -23,7 +23,16 @@ import numpy as np
 
 from ..session import SessionError, _parse_float
 
-__all__ = ["MocapError", "MarkerData", "read_markers", "read_vicon_csv", "read_trc", "read_c3d", "write_trc"]
+__all__ = [
+    "MocapError",
+    "MarkerData",
+    "read_markers",
+    "read_vicon_csv",
+    "read_trc",
+    "read_c3d",
+    "write_trc",
+    "write_c3d",
+]
 
 _UNITS = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
 
@@ -265,6 +274,35 @@ def write_trc(markers: MarkerData, path: str | os.PathLike, units: str = "mm") -
         cells = ["" if np.isnan(v) else f"{v * scale:.5f}" for v in markers.xyz[k].ravel()]
         lines.append(f"{int(markers.frame[k])}\t{t[k]:.5f}\t" + "\t".join(cells))
     atomic_write_text(path, "\n".join(lines) + "\n")
+    return path
+
+
+def write_c3d(markers: MarkerData, path: str | os.PathLike) -> Path:
+    """Write markers as a C3D file (mm, gaps as points with a negative residual, the C3D way of
+    saying "not seen") through the optional ``c3d`` package, atomically. The frames must be regular
+    at ``markers.rate_hz`` (C3D has no time column)."""
+    path = Path(path)
+    try:
+        import c3d
+    except ImportError:
+        raise MocapError(
+            f"{path}: writing C3D needs the optional package 'c3d' (pip install 'armtrack[mocap]')"
+        ) from None
+    writer = c3d.Writer(point_rate=float(markers.rate_hz), point_units="mm  ")
+    frames = []
+    for xyz in markers.xyz:
+        pts = np.zeros((len(markers.names), 5), np.float32)
+        seen = ~np.isnan(xyz).any(axis=1)
+        pts[:, :3] = np.where(seen[:, None], xyz * 1000.0, 0.0)
+        pts[:, 3] = np.where(seen, 0.0, -1.0)
+        frames.append((pts, np.zeros((0, 0), np.float32)))
+    writer.add_frames(frames)
+    writer.set_point_labels(list(markers.names))
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as handle, warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the package warns that there is no analog data
+        writer.write(handle)
+    os.replace(tmp, path)
     return path
 
 
