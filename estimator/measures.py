@@ -21,9 +21,12 @@ How a trajectory becomes repetitions (each step has a keyword of :func:`measure_
    offset are the threshold crossings.
 4. Between movements the wrist *dwells*. The rest position is the lowest dwell (the hand in the lap
    or on the table), unless ``rest`` is given; a dwell within ``rest_radius`` of it (the larger of
-   5 cm and 40 % of the wrist's largest excursion from rest) is *at rest*. A *repetition* runs
-   from the onset of the first movement after a rest to the offset of the last movement before the
-   next rest: the wrist leaves rest and comes back (a reach and its return are one repetition).
+   5 cm and 40 % of the wrist's largest excursion from rest) and lasting ``min_rest_s`` (0.25 s)
+   or touching the session's start or end is *at rest*. A *repetition* runs from the onset of the
+   first movement after a rest to the offset of the last movement before the next rest: the wrist
+   leaves rest and comes back (a reach and its return are one repetition). A session that ends with
+   the wrist still away from rest (a trial that stops at the target) ends with a repetition whose
+   ``returned`` is False.
 
 Per repetition (:data:`MEASURES` lists names and units): movement time; peak wrist speed and its
 time from onset; path length; straightness of the outward part (straight distance from the onset
@@ -222,14 +225,15 @@ class Repetition:
     movements: tuple[tuple[int, int], ...]
     onset_s: float
     offset_s: float
+    returned: bool = True  # False: the session ended with the wrist still away from rest
 
 
 @dataclass
 class Measures:
     """A session's repetitions and measures. ``rows`` has one dict per repetition (keys of
-    :data:`MEASURES` plus ``repetition``, ``onset_s``, ``offset_s``); ``settings`` the segmentation
-    parameters used, ``threshold_m_s`` the speed threshold, ``skipped`` the repetitions not measured
-    for a gap in the estimate."""
+    :data:`MEASURES` plus ``repetition``, ``onset_s``, ``offset_s``, ``returned``); ``settings``
+    the segmentation parameters used, ``threshold_m_s`` the speed threshold, ``skipped`` the
+    repetitions not measured for a gap in the estimate."""
 
     rows: list[dict]
     repetitions: list[Repetition]
@@ -257,6 +261,7 @@ DEFAULTS = dict(
     min_speed=0.05,
     merge_s=0.1,
     min_movement_s=0.15,
+    min_rest_s=0.25,
     peak_prominence=0.1,
     rest_radius=None,
 )
@@ -354,7 +359,12 @@ def segment(grid: dict, fs: float, settings: Mapping, rest=None):
     rest = np.asarray(rest, float)
     excursion = float(np.max(np.linalg.norm(wrist - rest, axis=1)))
     radius = s["rest_radius"] if s["rest_radius"] is not None else max(0.05, 0.4 * excursion)
-    at_rest = [bool(np.linalg.norm(wrist[a : b + 1].mean(0) - rest) < radius) for a, b in dwells]
+    n = len(speed)
+    at_rest = [
+        bool(np.linalg.norm(wrist[a : b + 1].mean(0) - rest) < radius)
+        and ((b - a) / fs >= s["min_rest_s"] or a == 0 or b == n - 1)
+        for a, b in dwells
+    ]
     # a repetition: the movements between a dwell at rest and the next dwell at rest
     reps, current, started = [], [], False
     order = sorted(
@@ -368,10 +378,14 @@ def segment(grid: dict, fs: float, settings: Mapping, rest=None):
                 current, started = [], True
         elif started:
             current.append(movements[i])
+    returned = [True] * len(reps)
+    if started and current and dwells and dwells[-1][1] == n - 1 and dwells[-1][0] > current[-1][1]:
+        reps.append(tuple(current))  # the session ends with the wrist still away from rest: a reach
+        returned.append(False)
     t = grid["t"]
     repetitions = [
-        Repetition(k, ms[0][0], ms[-1][1], ms, float(t[ms[0][0]]), float(t[ms[-1][1]]))
-        for k, ms in enumerate(reps)
+        Repetition(k, ms[0][0], ms[-1][1], ms, float(t[ms[0][0]]), float(t[ms[-1][1]]), back)
+        for k, (ms, back) in enumerate(zip(reps, returned, strict=True))
     ]
     return threshold, movements, repetitions, rest
 
@@ -394,6 +408,7 @@ def _measure_one(grid, fs, rep: Repetition, threshold, s, moving_shoulder):
         "repetition": rep.index + 1,
         "onset_s": rep.onset_s,
         "offset_s": rep.offset_s,
+        "returned": rep.returned,
         "movement_time_s": rep.offset_s - rep.onset_s,
         "peak_speed_m_s": float(speed[k_peak]),
         "peak_speed_time_s": float(t[k_peak] - t[0]),
@@ -447,7 +462,9 @@ def _measures_on(traj: Trajectory, base: Measures, window_s: float = 0.5) -> lis
         if stop <= start:
             start, stop = rep.start, rep.stop
         t = grid["t"]
-        moved = Repetition(rep.index, int(start), int(stop), rep.movements, float(t[start]), float(t[stop]))
+        moved = Repetition(
+            rep.index, int(start), int(stop), rep.movements, float(t[start]), float(t[stop]), rep.returned
+        )
         rows.append(_measure_one(grid, fs, moved, base.threshold_m_s, base.settings, traj.moving_shoulder))
     return rows
 

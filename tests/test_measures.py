@@ -167,6 +167,32 @@ def test_a_long_gap_leaves_its_repetition_out_a_short_one_is_bridged():
         assert (m.count, m.skipped) == (3 - skipped, skipped)
 
 
+def test_a_session_that_ends_at_the_target_ends_with_a_reach():
+    traj, p = _elbow_exercise(reps=2)
+    t = traj.t
+    # a third movement out, and the recording stops 1 s after it, the hand still at the target
+    t0 = p["rest"] + 2 * p["period"]
+    t_end = np.arange(t[-1] + 1 / 30, t0 + p["move"] + 1.0, 1 / 30)
+    alpha = A0 + (A1 - A0) * min_jerk((t_end - t0) / p["move"])[0]
+    elbow = np.tile([0.0, 0.0, -UL], (len(t_end), 1))
+    wrist = elbow + FL * np.stack([np.sin(alpha), 0 * alpha, -np.cos(alpha)], -1)
+    joined = M.Trajectory(
+        np.concatenate([t, t_end]),
+        np.zeros((len(t) + len(t_end), 3)),
+        np.concatenate([traj.elbow, elbow]),
+        np.concatenate([traj.wrist, wrist]),
+    )
+    m = M.measure_session(joined)
+    assert m.count == 3 and [r["returned"] for r in m.rows] == [True, True, False]
+    tau = _onset_fraction(M.DEFAULTS["fraction"])
+    assert m.rows[2]["movement_time_s"] == pytest.approx((1 - 2 * tau) * p["move"], abs=0.08)
+    assert m.rows[2]["speed_peaks"] == 1
+    # cut in the middle of the movement instead: an unfinished movement is not measured
+    cut = joined.t < t0 + 0.5 * p["move"]
+    part = M.Trajectory(joined.t[cut], joined.shoulder[cut], joined.elbow[cut], joined.wrist[cut])
+    assert M.measure_session(part).count == 2
+
+
 def test_noise_at_rest_is_not_a_movement():
     rng = np.random.default_rng(0)
     noise = rng.normal(0, 0.004, (2000, 3))
@@ -229,39 +255,40 @@ class _Euclidean:
 def test_backward_sampling_reproduces_the_smoothed_joint_covariance():
     """On a Gauss-Markov chain x_k+1 = a x_k + w (2 states), the draws' covariances equal P_k|N,
     the cross-covariances C_k, and the lag-2 covariance C_0 P_1⁻¹ C_1 (Markov)."""
-    import jax
+    import jax  # float64 (tests/conftest.py)
 
-    jax.config.update("jax_enable_x64", True)
-    try:
-        A = np.array([[0.9, 0.2], [-0.1, 0.8]])
-        Q = np.array([[0.05, 0.01], [0.01, 0.03]])
-        n = 6
-        # the joint prior covariance of the chain, conditioned on a noisy observation of x_3
-        P0 = np.eye(2)
-        blocks = [[None] * n for _ in range(n)]
-        cov = [P0]
-        for _ in range(n - 1):
-            cov.append(A @ cov[-1] @ A.T + Q)
-        for i in range(n):
-            for j in range(n):
-                lo, hi = min(i, j), max(i, j)
-                B = np.linalg.matrix_power(A, hi - lo) @ cov[lo]
-                blocks[i][j] = B if i >= j else B.T
-        S = np.block(blocks)
-        H = np.zeros((2, 2 * n))
-        H[:, 6:8] = np.eye(2)
-        R = 0.01 * np.eye(2)
-        K = S @ H.T @ np.linalg.inv(H @ S @ H.T + R)
-        post = S - K @ H @ S
-        Pk = np.stack([post[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] for i in range(n)])
-        Ck = np.stack([post[2 * i : 2 * i + 2, 2 * i + 2 : 2 * i + 4] for i in range(n - 1)])
-        sm = SmootherResult(np.zeros((n, 2)), Pk, Ck)
-        draws = np.asarray(sample_smoothed(_Euclidean(), sm, jax.random.PRNGKey(0), 20000))
-        emp = np.cov(draws.reshape(len(draws), -1).T)
-        np.testing.assert_allclose(emp, post, atol=0.03 * np.abs(post).max())
-        assert np.abs(draws.mean(0)).max() < 0.03
-    finally:
-        jax.config.update("jax_enable_x64", False)
+    A = np.array([[0.9, 0.2], [-0.1, 0.8]])
+    Q = np.array([[0.05, 0.01], [0.01, 0.03]])
+    n = 6
+    # the joint prior covariance of the chain, conditioned on a noisy observation of x_3
+    P0 = np.eye(2)
+    blocks = [[None] * n for _ in range(n)]
+    cov = [P0]
+    for _ in range(n - 1):
+        cov.append(A @ cov[-1] @ A.T + Q)
+    for i in range(n):
+        for j in range(n):
+            lo, hi = min(i, j), max(i, j)
+            B = np.linalg.matrix_power(A, hi - lo) @ cov[lo]
+            blocks[i][j] = B if i >= j else B.T
+    S = np.block(blocks)
+    H = np.zeros((2, 2 * n))
+    H[:, 6:8] = np.eye(2)
+    R = 0.01 * np.eye(2)
+    K = S @ H.T @ np.linalg.inv(H @ S @ H.T + R)
+    post = S - K @ H @ S
+    Pk = np.stack([post[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] for i in range(n)])
+    Ck = np.stack([post[2 * i : 2 * i + 2, 2 * i + 2 : 2 * i + 4] for i in range(n - 1)])
+    sm = SmootherResult(np.zeros((n, 2)), Pk, Ck)
+    draws = np.asarray(sample_smoothed(_Euclidean(), sm, jax.random.PRNGKey(0), 20000))
+    emp = np.cov(draws.reshape(len(draws), -1).T)
+    np.testing.assert_allclose(emp, post, atol=0.03 * np.abs(post).max())
+    assert np.abs(draws.mean(0)).max() < 0.03
+    # float32, as the command line computes
+    sm32 = SmootherResult(np.zeros((n, 2), np.float32), Pk.astype(np.float32), Ck.astype(np.float32))
+    d32 = np.asarray(sample_smoothed(_Euclidean(), sm32, jax.random.PRNGKey(1), 20000))
+    assert d32.dtype == np.float32 and np.isfinite(d32).all()
+    np.testing.assert_allclose(np.cov(d32.reshape(len(d32), -1).T), post, atol=0.04 * np.abs(post).max())
 
 
 def test_bad_input_is_a_clear_error():

@@ -325,3 +325,24 @@ def test_measures_json_is_plain_json(reported):
     back = json.loads(text)
     assert back["mode"] == "geometric" and len(back["repetitions"]) == a.measures.count
     assert back["date"].startswith("2026-03-02")
+
+
+def test_measures_from_the_smoothed_estimate_match_the_truths_on_seeded_sessions():
+    """The issue's validation targets on the simulator, for rts: the repetition count exact, and on
+    the session's repetitions mean |elbow range error| < 3 deg, |SPARC error| < 5 %, |movement
+    time error| < 50 ms (examples/measures_validation.py measures 12 sessions and every mode)."""
+    from estimator.replay import replay
+    from sensors.simulate import simulate
+
+    rom, sparc, mt = [], [], []
+    for exercise, seed in (("reach", 0), ("abduction", 1)):
+        sim = simulate(seconds=20, exercise=exercise, seed=seed, video=False)
+        truth = M.measure_session(M.trajectory_from_table(sim.session.truth))
+        est = M.measure_session(M.trajectory_from_result(replay(sim.session, "rts").result))
+        assert est.count == truth.count == sim.repetition_count() >= 3
+        for t, e in zip(truth.rows, est.rows, strict=True):
+            assert abs(t["onset_s"] - e["onset_s"]) < 0.3
+            rom.append(abs(e["elbow_rom_deg"] - t["elbow_rom_deg"]))
+            sparc.append(abs(e["sparc"] / t["sparc"] - 1))
+            mt.append(abs(e["movement_time_s"] - t["movement_time_s"]))
+    assert np.mean(rom) < 3.0 and np.mean(sparc) < 0.05 and np.mean(mt) < 0.05, (rom, sparc, mt)

@@ -189,6 +189,7 @@ def measures_table(a: Assessment) -> Table:
         "repetition": np.array([r["repetition"] for r in rows], float),
         "onset_s": np.array([r["onset_s"] for r in rows], float),
         "offset_s": np.array([r["offset_s"] for r in rows], float),
+        "returned": np.array([r["returned"] for r in rows], float),  # 1: back at rest, 0: ended away
     }
     for name in M.MEASURES:
         data[name] = np.array([r[name] for r in rows], float)
@@ -255,7 +256,12 @@ def _measures_html(a: Assessment) -> str:
                 lo, hi = a.intervals[k][n]
                 v += f"<br><small>{_fmt(lo, unit)} – {_fmt(hi, unit)}</small>"
             cells.append(f"<td>{v}</td>")
-        body.append(f"<tr><td>{row['repetition']}</td><td>{row['onset_s']:.2f}</td>{''.join(cells)}</tr>")
+        mark = (
+            "" if row["returned"] else " <small title='the session ended away from rest'>(no return)</small>"
+        )
+        body.append(
+            f"<tr><td>{row['repetition']}{mark}</td><td>{row['onset_s']:.2f}</td>{''.join(cells)}</tr>"
+        )
     summary = []
     for stat in ("mean", "sd", "trend"):
         cells = "".join(f"<td>{_fmt(a.summary[n][stat], M.MEASURES[n][0])}</td>" for n in names)
