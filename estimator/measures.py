@@ -246,7 +246,13 @@ class Measures:
 
     @property
     def count(self) -> int:
+        """Repetitions measured, a last one that did not return to rest included."""
         return len(self.rows)
+
+    @property
+    def completed(self) -> int:
+        """Repetitions that returned to rest."""
+        return sum(bool(r["returned"]) for r in self.rows)
 
     def column(self, name: str) -> np.ndarray:
         return np.array([r[name] for r in self.rows], float)
@@ -501,14 +507,17 @@ def measure_intervals(
 
 def summarise(measures: Measures) -> dict[str, dict[str, float]]:
     """Per measure over the repetitions: ``mean``, ``sd`` (sample standard deviation, NaN for one
-    repetition) and ``trend`` (least-squares slope per repetition, NaN for fewer than 3)."""
+    repetition), ``trend`` (least-squares slope per repetition, NaN for fewer than 3) and ``n``.
+    Over the completed repetitions when there are any (a last one cut short by the end of the
+    recording would bias them), else over all (a recording of one reach to a target)."""
+    rows = [r for r in measures.rows if r["returned"]] or measures.rows
     out = {}
     for name in MEASURES:
-        x = measures.column(name) if measures.rows else np.array([])
+        x = np.array([r[name] for r in rows], float)
         ok = np.isfinite(x)
         x = x[ok]
         n = x.size
-        idx = np.arange(measures.count)[ok] if measures.rows else np.array([])
+        idx = np.array([r["repetition"] for r in rows], float)[ok]
         out[name] = {
             "mean": float(x.mean()) if n else math.nan,
             "sd": float(x.std(ddof=1)) if n > 1 else math.nan,

@@ -10,7 +10,8 @@ folder (``examples/mocap_validation.py`` describes it) imported with virtual sen
 run with ``examples/params/real_arms.json`` there (the forearm-deviation state).
 
 A truth repetition is matched to the estimate's repetition with the nearest onset (within 1 s).
-Per mode the script prints: sessions where the repetition count is exact; and, over matched
+Per mode the script prints: sessions where the count of completed repetitions (back at rest) is
+exact; and, over matched
 repetitions, the mean (and 90th percentile) of |elbow range error| (deg), |SPARC error| (% of the
 truth's), |movement time error| (ms), |peak speed error| (%), |largest elevation error| (deg).
 Writes ``results.json`` with every repetition's pair of values.
@@ -53,14 +54,14 @@ def match(truth: M.Measures, est: M.Measures, within: float = 1.0):
 
 def compare(session, modes, params) -> dict:
     truth = M.measure_session(M.trajectory_from_table(session.truth))
-    out = {"truth_count": truth.count, "modes": {}}
+    out = {"truth_count": truth.completed, "truth_reps": truth.count, "modes": {}}
     for name in modes:
         mode = get_mode(name, **(params if name != "geometric" else {}))
         start = time.perf_counter()
         est = M.measure_session(M.trajectory_from_result(replay(session, mode).result))
         pairs = match(truth, est)
         out["modes"][name] = {
-            "count": est.count,
+            "count": est.completed,
             "seconds": time.perf_counter() - start,
             "pairs": [{k: (truth.rows[i][k], est.rows[j][k]) for k in M.MEASURES} for i, j in pairs],
         }
@@ -92,7 +93,7 @@ def table(results, modes, title):
             cell = f"{errs.mean():.1f} (p90 {np.percentile(errs, 90):.1f})" if errs.size else "-"
             line += f"{cell:>22}"
         print(line)
-    reps = sum(r["truth_count"] for r in results)
+    reps = sum(r["truth_reps"] for r in results)
     matched = {m: sum(len(r["modes"][m]["pairs"]) for r in results) for m in modes}
     print(f"truth repetitions {reps}; matched per mode: {matched}; mean (p90) over matched repetitions")
 

@@ -167,8 +167,9 @@ class Simulation:
     repetition_profile: np.ndarray | None = None  # (n,) at imu_t: 0 at rest, ~1 at the movement's end
 
     def repetition_count(self) -> int | None:
-        """Completed repetitions of the exercise: the profile rose past 1/2, fell back and reached
-        rest (below 0.05) before the session ended. None for an exercise without a profile."""
+        """Completed repetitions of the exercise (``Measures.completed`` of the measures): the profile
+        rose past 1/2, fell back and reached rest (below 0.05) before the session ended. None for an
+        exercise without a profile."""
         c = self.repetition_profile
         if c is None:
             return None

@@ -81,7 +81,7 @@ def test_report_page_is_self_contained_and_holds_the_measures(reported):
     table = _csv(reported / "measures_rts.csv")
     n = len(table["repetition"])
     true_count = simulate(seconds=12, exercise="elbow_flexion", video=False, seed=2).repetition_count()
-    assert n == true_count >= 2
+    assert table["returned"].sum() == true_count >= 2  # repetitions back at rest
     assert page.count("<tr><td>") == n  # one table row per repetition
     for name in ("movement_time_s", "sparc", "elbow_rom_deg"):
         v, lo, hi = (table[name + s] for s in ("", "_lo", "_hi"))
@@ -192,8 +192,14 @@ def _fake(date, rows):
 def test_progress_trend_is_the_change_per_week():
     def rows(mt):
         return [
-            {**{n: np.nan for n in M.MEASURES}, "repetition": 1, "onset_s": 0.0, "movement_time_s": x}
-            for x in mt
+            {
+                **{n: np.nan for n in M.MEASURES},
+                "repetition": k + 1,
+                "onset_s": 0.0,
+                "returned": True,
+                "movement_time_s": x,
+            }
+            for k, x in enumerate(mt)
         ]
 
     d0 = dt.datetime(2026, 3, 2)
@@ -339,8 +345,10 @@ def test_measures_from_the_smoothed_estimate_match_the_truths_on_seeded_sessions
         sim = simulate(seconds=20, exercise=exercise, seed=seed, video=False)
         truth = M.measure_session(M.trajectory_from_table(sim.session.truth))
         est = M.measure_session(M.trajectory_from_result(replay(sim.session, "rts").result))
-        assert est.count == truth.count == sim.repetition_count() >= 3
-        for t, e in zip(truth.rows, est.rows, strict=True):
+        assert est.completed == truth.completed == sim.repetition_count() >= 3
+        done = [(t, e) for t, e in zip(truth.rows, est.rows, strict=False) if t["returned"]]
+        assert len(done) == truth.completed
+        for t, e in done:
             assert abs(t["onset_s"] - e["onset_s"]) < 0.3
             rom.append(abs(e["elbow_rom_deg"] - t["elbow_rom_deg"]))
             sparc.append(abs(e["sparc"] / t["sparc"] - 1))

@@ -278,8 +278,8 @@ def _measures_html(a: Assessment) -> str:
         "<div style='overflow-x:auto'><table class='measures'><thead><tr><th>rep.</th><th>onset s</th>"
         f"{head}</tr></thead>"
         f"<tbody>{''.join(body)}{''.join(summary)}</tbody></table></div>"
-        f"<p class='note'>Lengths in cm{ci}; trend: change per repetition. Hover a heading for its "
-        "definition.</p>"
+        f"<p class='note'>Lengths in cm{ci}; trend: change per repetition; mean, sd and trend over the "
+        "repetitions that returned to rest (when there are any). Hover a heading for its definition.</p>"
     )
 
 
@@ -681,7 +681,8 @@ def report_html(a: Assessment, session: Session, interactive: bool | None = None
 
 
 def _session_stats(a: Assessment, name: str):
-    x = a.measures.column(name) if a.measures.rows else np.array([])
+    rows = [r for r in a.measures.rows if r["returned"]] or a.measures.rows  # as measures.summarise
+    x = np.array([r[name] for r in rows], float)
     x = x[np.isfinite(x)]
     if not x.size:
         return math.nan, math.nan, math.nan
