@@ -93,22 +93,28 @@ UL, FL = 0.30, 0.27
 A0, A1 = math.radians(20), math.radians(110)  # flexion at rest and at the target
 
 
-def _elbow_exercise(reps=3, move=1.5, hold=0.8, rest=1.0, fs=30.0, jitter=None):
-    """A still upper arm hanging down and a flexion sweep A0 -> A1 -> A0 per repetition (minimum-jerk
-    out and back, a hold at the target and a rest): every measure known by hand."""
-    period = 2 * move + hold + rest
+def _elbow_exercise(
+    reps=3, move=1.5, hold=0.8, rest=1.0, fs=30.0, jitter=None, elevation=0.0, plane=0.0, back=1.0
+):
+    """A still upper arm (hanging down, or at ``elevation`` deg in ``plane`` deg) and a flexion sweep
+    A0 -> A1 -> A0 per repetition (minimum-jerk out in ``move`` s, a hold at the target, back in
+    ``back`` x ``move`` s, a rest): every measure known by hand."""
+    period = (1 + back) * move + hold + rest
     t = np.arange(0, rest + reps * period + 1e-9, 1 / fs)
     phase = np.zeros_like(t)
     for k in range(reps):
         t0 = rest + k * period
         up = min_jerk((t - t0) / move)[0]
-        down = min_jerk((t - t0 - move - hold) / move)[0]
+        down = min_jerk((t - t0 - move - hold) / (back * move))[0]
         inside = (t >= t0) & (t < t0 + period)
         phase = np.where(inside, up - down, phase)
     alpha = A0 + (A1 - A0) * phase
-    elbow = np.tile([0.0, 0.0, -UL], (len(t), 1))
-    # the forearm flexes forward (+x) from hanging down
-    wrist = elbow + FL * np.stack([np.sin(alpha), 0 * alpha, -np.cos(alpha)], -1)
+    e, p = math.radians(elevation), math.radians(plane)
+    u = np.array([math.sin(e) * math.cos(p), math.sin(e) * math.sin(p), -math.cos(e)])  # upper arm
+    v = np.array([1.0, 0.0, 0.0]) - u[0] * u  # the forearm flexes forward, in the plane of u and x
+    v /= np.linalg.norm(v)
+    elbow = np.tile(UL * u, (len(t), 1))
+    wrist = elbow + FL * (np.cos(alpha)[:, None] * u + np.sin(alpha)[:, None] * v)
     if jitter is not None:
         wrist = wrist + jitter(t)
     return M.Trajectory(t, np.zeros_like(elbow), elbow, wrist), dict(
@@ -155,6 +161,21 @@ def test_repetitions_and_their_measures_on_a_hand_built_exercise():
     assert s["movement_time_s"]["mean"] == pytest.approx(mt.mean())
     assert s["movement_time_s"]["sd"] == pytest.approx(mt.std(ddof=1))
     assert abs(s["elbow_rom_deg"]["trend"]) < 0.1  # the same sweep every time
+
+
+def test_elevation_plane_and_time_to_peak_with_a_raised_arm_and_a_slower_return():
+    traj, p = _elbow_exercise(elevation=30.0, plane=-45.0, back=1.25)
+    m = M.measure_session(traj)
+    assert m.completed == 3
+    tau = _onset_fraction(M.DEFAULTS["fraction"])
+    for row in m.rows:
+        assert row["elevation_max_deg"] == pytest.approx(30.0, abs=1e-6)
+        assert row["elevation_range_deg"] == pytest.approx(0.0, abs=1e-6)
+        assert row["elevation_plane_deg"] == pytest.approx(-45.0, abs=1e-6)
+        assert row["elbow_max_deg"] == pytest.approx(math.degrees(A1), abs=0.5)
+        # the faster outward movement holds the peak, at the middle of its own duration
+        assert row["peak_speed_time_s"] == pytest.approx((0.5 - tau) * p["move"], abs=0.05)
+        assert row["peak_speed_m_s"] == pytest.approx(FL * (A1 - A0) * 1.875 / p["move"], rel=0.05)
 
 
 def test_a_long_gap_leaves_its_repetition_out_a_short_one_is_bridged():
