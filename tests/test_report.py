@@ -173,7 +173,7 @@ def test_posterior_draws_spread_like_the_smoother_covariance(reported):
     session = read_session(reported)
     mode = get_mode("rts")
     res = replay(session, mode).result
-    _, W = posterior_samples(mode, prepare(session, setup=True), 40, seed=1)
+    _, W = posterior_samples(mode, prepare(session, setup=True), 30, seed=1)  # the report's 30: compiled once
     spread = np.sqrt(W.var(0).sum(-1))
     ratio = np.median(spread / np.asarray(res.wrist_std))
     assert 0.8 < ratio < 1.2
@@ -354,3 +354,20 @@ def test_measures_from_the_smoothed_estimate_match_the_truths_on_seeded_sessions
             sparc.append(abs(e["sparc"] / t["sparc"] - 1))
             mt.append(abs(e["movement_time_s"] - t["movement_time_s"]))
     assert np.mean(rom) < 3.0 and np.mean(sparc) < 0.05 and np.mean(mt) < 0.05, (rom, sparc, mt)
+
+
+def test_a_session_with_no_estimate_to_measure_exits_2(reported, tmp_path, capsys):
+    from sensors.session import CAMERA_SCHEMA, read_table
+
+    folder = tmp_path / "lost"
+    shutil.copytree(reported, folder)
+    cam = read_table(folder / "camera.csv", CAMERA_SCHEMA)
+    cam.data["u"][:] = np.nan  # the band lost on every frame
+    cam.data["v"][:] = np.nan
+    write_table(folder / "camera.csv", cam)
+    before = sorted(p.name for p in folder.iterdir())
+    capsys.readouterr()
+    assert main(["report", str(folder), "--mode", "geometric"]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("armtrack:")]
+    assert len(err) == 1 and str(folder) in err[0] and "cannot be measured" in err[0]  # no traceback
+    assert sorted(p.name for p in folder.iterdir()) == before  # nothing half-written

@@ -155,7 +155,11 @@ def assess(
     say(f"fusing with {mode.name}")
     rep = replay(session, mode)
     traj = M.trajectory_from_result(rep.result)
-    measures = M.measure_session(traj, **settings)
+    where = session.path if session.path else "session"
+    try:
+        measures = M.measure_session(traj, **settings)
+    except ValueError as exc:  # e.g. no frame with an estimate: bad input, not an internal error
+        raise SessionError(f"{where}: the {mode.name} estimate cannot be measured: {exc}") from None
     intervals = None
     if samples and isinstance(mode, ArmFilterMode) and measures.count:
         say(f"drawing {samples} trajectories from the posterior")
