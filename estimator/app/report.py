@@ -1,8 +1,9 @@
 """What a therapist reads: a session's clinical measures, its report page, progress over sessions.
 
 - :func:`assess` fuses a session with one mode, measures its repetitions
-  (:mod:`estimator.measures`) and, for the filter modes, puts a confidence interval on every measure
-  from draws of the RTS smoother's posterior (:func:`estimator.filters.posterior_samples`).
+  (:mod:`estimator.measures`) and, for the filter modes (``ekf``, ``ukf``, ``rts``, and ``batch``
+  through the smoother it starts from), puts a confidence interval on every measure from draws of
+  the RTS smoother's posterior (:func:`estimator.filters.posterior_samples`).
 - :func:`report_html` writes one self-contained page (it opens with no network): the arm in 3D,
   playable over time with the wrist's 2σ sphere; the elbow and wrist traces (x, y, z against time,
   ±2σ, the truth when the session has it); the wrist speed with the repetitions shaded; the measures
