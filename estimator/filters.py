@@ -290,10 +290,15 @@ def posterior_samples(mode: ArmFilterMode, inputs: FusionInputs, n: int = 100, s
     states = sample_smoothed(r.run.system.space, r.smoothed, jax.random.PRNGKey(seed), int(n))
     idx = jnp.asarray(r.run.camera_index)
     states = jax.tree_util.tree_map(lambda a: a[:, idx], states)
-    geom = inputs.geometry
-    joints = jax.jit(jax.vmap(jax.vmap(lambda x: (elbow_of(x, geom), wrist_of(x, geom)))))
-    elbow, wrist = joints(states)
+    elbow, wrist = _sampled_joints(states, inputs.geometry)
     return np.asarray(elbow), np.asarray(wrist)
+
+
+@jax.jit
+def _sampled_joints(states, geometry):
+    """Elbow and wrist of states stacked ``(draws, frames, ...)``; compiled once per shape."""
+    one = lambda x: (elbow_of(x, geometry), wrist_of(x, geometry))  # noqa: E731
+    return jax.vmap(jax.vmap(one))(states)
 
 
 def _filtered_result(mode: ArmFilterMode, inputs: FusionInputs) -> FusionResult:

@@ -56,6 +56,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.signal import butter, find_peaks, sosfiltfilt
 
+from sensors.mocap.convert import flexion_angle
+
 __all__ = [
     "MEASURES",
     "Trajectory",
@@ -151,12 +153,6 @@ def plane_of_elevation_deg(shoulder, elbow) -> np.ndarray:
     -90 towards -y (the side of a right arm), +90 towards +y."""
     u = np.asarray(elbow) - np.asarray(shoulder)
     return np.degrees(np.arctan2(u[..., 1], u[..., 0]))
-
-
-def _flexion_deg(shoulder, elbow, wrist):
-    a = _unit(np.asarray(elbow) - np.asarray(shoulder))
-    b = _unit(np.asarray(wrist) - np.asarray(elbow))
-    return np.degrees(np.arccos(np.clip(np.sum(a * b, -1), -1.0, 1.0)))
 
 
 # ---------------------------------------------------------------- smoothness
@@ -256,6 +252,13 @@ class Measures:
 
     def column(self, name: str) -> np.ndarray:
         return np.array([r[name] for r in self.rows], float)
+
+    @property
+    def summary_rows(self) -> list[dict]:
+        """The repetitions a session summary is over: the completed ones when there are any (a
+        last one cut short by the end of the recording would bias them), else all (a recording of
+        one reach to a target)."""
+        return [r for r in self.rows if r["returned"]] or self.rows
 
 
 DEFAULTS = dict(
@@ -406,7 +409,7 @@ def _measure_one(grid, fs, rep: Repetition, threshold, s, moving_shoulder):
     far = int(np.argmax(np.linalg.norm(wr - wr[0], axis=1)))
     out_path = float(steps[:far].sum())
     straight = float(np.linalg.norm(wr[far] - wr[0]) / out_path) if out_path > 0 else math.nan
-    flex = _flexion_deg(sh, el, wr)
+    flex = np.degrees(flexion_angle(sh, el, wr))
     elev = elevation_deg(sh, el)
     k_elev = int(np.argmax(elev))
     reach = np.linalg.norm(wr - sh, axis=1)
@@ -507,10 +510,9 @@ def measure_intervals(
 
 def summarise(measures: Measures) -> dict[str, dict[str, float]]:
     """Per measure over the repetitions: ``mean``, ``sd`` (sample standard deviation, NaN for one
-    repetition), ``trend`` (least-squares slope per repetition, NaN for fewer than 3) and ``n``.
-    Over the completed repetitions when there are any (a last one cut short by the end of the
-    recording would bias them), else over all (a recording of one reach to a target)."""
-    rows = [r for r in measures.rows if r["returned"]] or measures.rows
+    repetition), ``trend`` (least-squares slope per repetition, NaN for fewer than 3) and ``n``,
+    over ``measures.summary_rows``."""
+    rows = measures.summary_rows
     out = {}
     for name in MEASURES:
         x = np.array([r[name] for r in rows], float)

@@ -7,6 +7,7 @@ internal error. Modes are looked up in the registry, so a new mode needs no chan
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -590,8 +591,8 @@ def _cmd_export(args) -> int:
     if len(args.origin) != 3:
         raise UsageError(f"--origin: expected X,Y,Z, got {len(args.origin)} numbers")
     shift = np.asarray(args.origin, float)
-    traj = type(traj)(
-        traj.t, traj.shoulder + shift, traj.elbow + shift, traj.wrist + shift, traj.moving_shoulder
+    traj = dataclasses.replace(
+        traj, shoulder=traj.shoulder + shift, elbow=traj.elbow + shift, wrist=traj.wrist + shift
     )
     if args.format == "csv":
         data = {"t": traj.t}

@@ -686,8 +686,7 @@ def report_html(a: Assessment, session: Session, interactive: bool | None = None
 
 
 def _session_stats(a: Assessment, name: str):
-    rows = [r for r in a.measures.rows if r["returned"]] or a.measures.rows  # as measures.summarise
-    x = np.array([r[name] for r in rows], float)
+    x = np.array([r[name] for r in a.measures.summary_rows], float)
     x = x[np.isfinite(x)]
     if not x.size:
         return math.nan, math.nan, math.nan
