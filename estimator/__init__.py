@@ -2,22 +2,58 @@
 registry), replays, metrics; the applications (command line, live fusion, benchmarks, plots) are
 in ``estimator.app``.
 
-Importing it changes no process-wide state. Programs call :func:`configure` once, before their
-first JAX computation, for the XLA settings the command line uses (``estimator.runtime``: on
-jaxlib 0.10 they avoid a miscompiled small batched product and a slower kernel path)."""
+Importing it changes no process-wide state, and imports no JAX: the modes' modules load when a
+mode is first asked for (``get_mode``, ``replay``) or a name below is first used, so the command
+line answers ``--help`` and bad input without the JAX start-up. Programs call :func:`configure`
+once, before their first JAX computation, for the XLA settings the command line uses
+(``estimator.runtime``: on jaxlib 0.10 they avoid a miscompiled small batched product and a slower
+kernel path), and may opt in to the persistent compilation cache
+(:func:`estimator.runtime.enable_compilation_cache`)."""
 
-from . import batch as batch  # registers "batch"
-from . import filters as filters  # registers "ekf", "ukf", "rts"
-from . import geometric as geometric  # registers the "geometric" mode
-from .inputs import FusionInputs as FusionInputs
-from .inputs import prepare as prepare
+import importlib
+
 from .modes import FusionMode as FusionMode
 from .modes import available_modes as available_modes
 from .modes import get_mode as get_mode
 from .modes import register_mode as register_mode
 from .replay import Replay as Replay
 from .replay import replay as replay
-from .results import FusionResult as FusionResult
 from .runtime import configure_xla
+from .runtime import enable_compilation_cache as enable_compilation_cache
 
 configure = configure_xla  # the application entry points' XLA settings (estimator.runtime)
+
+# name -> (module, attribute or None for the module itself), loaded on first use (PEP 562)
+_LAZY = {
+    "batch": ("estimator.batch", None),  # registers "batch"
+    "filters": ("estimator.filters", None),  # registers "ekf", "ukf", "rts"
+    "geometric": ("estimator.geometric", None),  # registers "geometric"
+    "FusionInputs": ("estimator.inputs", "FusionInputs"),
+    "prepare": ("estimator.inputs", "prepare"),
+    "FusionResult": ("estimator.results", "FusionResult"),
+}
+
+__all__ = [
+    "FusionMode",
+    "available_modes",
+    "get_mode",
+    "register_mode",
+    "Replay",
+    "replay",
+    "configure",
+    "enable_compilation_cache",
+    *_LAZY,
+]
+
+
+def __getattr__(name: str):
+    try:
+        module, attribute = _LAZY[name]
+    except KeyError:
+        raise AttributeError(f"module 'estimator' has no attribute {name!r}") from None
+    value = importlib.import_module(module)
+    return value if attribute is None else getattr(value, attribute)
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))

@@ -386,7 +386,7 @@ class BatchMode(ArmFilterMode):
 
     def problem(self, inputs: FusionInputs) -> tuple[SmootherRun, MapProblem]:
         """The RTS start and the least-squares problem."""
-        r = smooth_session(self, inputs)
+        r = smooth_session(self, inputs, bucket=False)  # the MAP problem has a state per real event
         start = initial_state(inputs, r.run.system, self)
         x0, P0, t0 = start.mean, start.covariance, start.time
         sm = r.smoothed

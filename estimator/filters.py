@@ -21,7 +21,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PyTree
-from scipy.stats import chi2
 
 from models.arm import elbow_of, flexion_from_wrist, wrist_of
 from models.dynamics import ConstantRateArm
@@ -38,8 +37,8 @@ from models.state import (
     arm_space,
 )
 
-from .geometric import GeometricMode, geometric_fusion
-from .inputs import FusionInputs
+from .geometric import GeometricMode, cut_rows, geometric_fusion
+from .inputs import FusionInputs, is_traced
 from .kalman import (
     EKF,
     UKF,
@@ -48,7 +47,9 @@ from .kalman import (
     MerweScaledSigmaPoints,
     Stream,
     System,
+    bucket_length,
     merge_streams,
+    pad_events,
     run_filter,
 )
 from .modes import FusionMode, ModeParameterError, Parameter, choose, register_mode
@@ -92,6 +93,21 @@ def session_events(inputs: FusionInputs) -> tuple[Events, np.ndarray]:
     return events, cam_index
 
 
+def chi2_quantile(p: float, dof: int) -> float:
+    """The ``p`` quantile of the chi-square distribution with ``dof`` degrees of freedom. Two, the
+    pixel camera's, in closed form (``-2 ln(1 - p)``); others through scipy (whose stats module
+    costs a second of start-up, so it is imported only then). ``p = 1`` gives infinity: no gate."""
+    if not 0.0 <= p <= 1.0:
+        raise ValueError(f"gate probability must lie in [0, 1], got {p}")
+    if p == 1.0:
+        return math.inf
+    if dof == 2:
+        return float(-2.0 * math.log1p(-p))
+    from scipy.special import chdtri
+
+    return float(chdtri(dof, 1.0 - p))
+
+
 def arm_system(inputs: FusionInputs, mode: ArmFilterMode) -> System:
     """The mode's models bound to a session: the arm state (flexion limits from the subject), the
     process model, the IMU model and the camera model with the session's camera and the mode's
@@ -103,7 +119,7 @@ def arm_system(inputs: FusionInputs, mode: ArmFilterMode) -> System:
         forearm_deviation=mode.forearm_deviation,
     )
     camera = mode.camera
-    gate = float(chi2.ppf(mode.gate_probability, camera.dim))
+    gate = chi2_quantile(mode.gate_probability, camera.dim)
     camera = camera.bind(inputs.camera, geom, gate, inputs.band_offset)
     return System(space, mode.process, (mode.imu, camera))
 
@@ -111,12 +127,19 @@ def arm_system(inputs: FusionInputs, mode: ArmFilterMode) -> System:
 def _initial_flexion(inputs: FusionInputs):
     """Flexion at the first frame the paper's geometric method resolves (mid-range if none)."""
     g = geometric_fusion(inputs, GeometricMode.epsilon, GeometricMode.arc_tolerance)
-    wrist, R = g.wrist, g.R
     geom = inputs.geometry
-    has = ~jnp.isnan(wrist).any(axis=1)
-    k = jnp.argmax(has)
-    a, _ = flexion_from_wrist(R[k], wrist[k], geom)
-    a = jnp.where(has[k], a, 0.5 * (geom.flexion_min + geom.flexion_max))
+    if is_traced(g):  # under jit (the live pipeline compiles this)
+        has = ~jnp.isnan(g.wrist).any(axis=1)
+        k = jnp.argmax(has)
+        a, _ = flexion_from_wrist(g.R[k], g.wrist[k], geom)
+        a = jnp.where(has[k], a, 0.5 * (geom.flexion_min + geom.flexion_max))
+        return jnp.clip(a, geom.flexion_min, geom.flexion_max)
+    wrist, R = np.asarray(g.wrist), np.asarray(g.R)  # the frame is picked on the host
+    has = ~np.isnan(wrist).any(axis=1)
+    if not has.any():
+        return jnp.asarray(0.5 * (geom.flexion_min + geom.flexion_max), R.dtype)
+    k = int(np.argmax(has))
+    a, _ = flexion_from_wrist(jax.device_put(R[k]), jax.device_put(wrist[k]), geom)
     return jnp.clip(a, geom.flexion_min, geom.flexion_max)
 
 
@@ -143,7 +166,9 @@ def initial_state(inputs: FusionInputs, system: System, mode: ArmFilterMode, fle
     geometric method's at its first resolved frame. Blocks beyond the arm's start at zero with a
     unit standard deviation (a model that adds one sets its own prior through ``system``)."""
     space: StateSpace = system.space
-    R0 = inputs.imu_R[0]
+    traced = is_traced(inputs)
+    # the first sample taken on the host: no program per session length
+    R0 = inputs.imu_R[0] if traced else jax.device_put(np.asarray(inputs.imu_R)[0])
     if flexion is None and mode.initial_flexion_deg is not None:
         flexion = jnp.asarray(math.radians(mode.initial_flexion_deg), R0.dtype)
     x0 = space.make(
@@ -154,7 +179,8 @@ def initial_state(inputs: FusionInputs, system: System, mode: ArmFilterMode, fle
         sig[HEADING_BIAS] = math.radians(mode.heading_prior_deg)
     if FOREARM_DEVIATION in space:
         sig[FOREARM_DEVIATION] = mode.process.deviation_std  # its stationary spread (rad)
-    return InitialState(x0, space.diagonal(sig, R0.dtype), inputs.imu_t[0])
+    t0 = inputs.imu_t[0] if traced else jax.device_put(np.asarray(inputs.imu_t)[0])
+    return InitialState(x0, space.diagonal(sig, R0.dtype), t0)
 
 
 class FilterRun(eqx.Module):
@@ -263,10 +289,14 @@ class ArmFilterMode(FusionMode):
         }
 
 
-def filter_session(mode: ArmFilterMode, inputs: FusionInputs) -> FilterRun:
-    """Run ``mode``'s filter over a session."""
+def filter_session(mode: ArmFilterMode, inputs: FusionInputs, bucket: bool = True) -> FilterRun:
+    """Run ``mode``'s filter over a session. With ``bucket`` the events are padded to
+    :func:`estimator.kalman.bucket_length` with masked events (the results at the real events are
+    the same), so that sessions of different lengths share one compiled filter."""
     system = arm_system(inputs, mode)
     events, cam_index = session_events(inputs)
+    if bucket:
+        events = pad_events(events, bucket_length(int(events.t.shape[0])))
     start = initial_state(inputs, system, mode)
     x0, P0, t0 = start.mean, start.covariance, start.time
     return FilterRun(
@@ -274,9 +304,11 @@ def filter_session(mode: ArmFilterMode, inputs: FusionInputs) -> FilterRun:
     )
 
 
-def smooth_session(mode: ArmFilterMode, inputs: FusionInputs) -> SmootherRun:
-    """``mode``'s filter followed by the RTS smoother of the same filter object."""
-    run = filter_session(mode, inputs)
+def smooth_session(mode: ArmFilterMode, inputs: FusionInputs, bucket: bool = True) -> SmootherRun:
+    """``mode``'s filter followed by the RTS smoother of the same filter object (``bucket``: see
+    :func:`filter_session`; a masked event after the last real one leaves the smoothed states
+    unchanged)."""
+    run = filter_session(mode, inputs, bucket)
     return SmootherRun(run, rts_smoother(mode.filter_algorithm(), run.system, run.events, run.filtered))
 
 
@@ -317,7 +349,15 @@ def _positions_and_covariances(space, geometry, means, covs):
         zero = jnp.zeros(space.dim, P.dtype)
         Je = jax.jacfwd(lambda d: elbow_of(space.boxplus(x, d), geometry))(zero)
         Jw = jax.jacfwd(lambda d: wrist_of(space.boxplus(x, d), geometry))(zero)
-        return elbow_of(x, geometry), wrist_of(x, geometry), Je @ P @ Je.T, Jw @ P @ Jw.T
+        Ce, Cw = Je @ P @ Je.T, Jw @ P @ Jw.T
+        return (
+            elbow_of(x, geometry),
+            wrist_of(x, geometry),
+            Ce,
+            Cw,
+            jnp.sqrt(jnp.trace(Ce)),
+            jnp.sqrt(jnp.trace(Cw)),
+        )
 
     return jax.vmap(one)(means, covs)
 
@@ -325,22 +365,28 @@ def _positions_and_covariances(space, geometry, means, covs):
 def camera_frame_result(
     inputs: FusionInputs, system: System, means, covs, cam_index, diagnostics
 ) -> FusionResult:
-    """A posterior (filtered or smoothed, one row per event) at the camera frame times."""
-    idx = jnp.asarray(cam_index)
+    """A posterior (filtered or smoothed, one row per event) at the camera frame times. The frames
+    are padded to :func:`estimator.kalman.bucket_length` for the compiled joint positions (one
+    program serves sessions of different lengths) and cut back."""
+    m = len(cam_index)
+    idx = np.asarray(cam_index)
+    if m:
+        idx = np.concatenate([idx, np.full(bucket_length(m) - m, idx[-1])])
+    idx = jax.device_put(idx)
     means = jax.tree_util.tree_map(lambda a: a[idx], means)
     covs = covs[idx]
-    elbow, wrist, elbow_cov, wrist_cov = _positions_and_covariances(
-        system.space, inputs.geometry, means, covs
+    elbow, wrist, elbow_cov, wrist_cov, elbow_std, wrist_std = cut_rows(
+        _positions_and_covariances(system.space, inputs.geometry, means, covs), m
     )
-    std = lambda c: jnp.sqrt(jnp.trace(c, axis1=1, axis2=2))  # noqa: E731
+    means = cut_rows(means, m)
     return FusionResult(
         inputs.cam_t,
         elbow,
         wrist,
         means[ORIENTATION],
         means[FLEXION],
-        std(elbow_cov),
-        std(wrist_cov),
+        elbow_std,
+        wrist_std,
         elbow_cov,
         wrist_cov,
         diagnostics,

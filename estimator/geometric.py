@@ -23,6 +23,7 @@ The per-frame geometry is vectorised; only the choice that depends on the previo
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -37,7 +38,8 @@ from models.arm import arc_distance, elbow_position, flexion_from_wrist
 from models.camera import back_project
 from models.geometry import TANGENT, TWO_POINTS, choose_candidate, ray_sphere
 
-from .inputs import FusionInputs
+from .inputs import FusionInputs, is_traced
+from .kalman import bucket_length
 from .modes import FusionMode, field_parameters, register_mode
 from .results import FusionResult
 
@@ -56,14 +58,55 @@ class GeometricFrames(eqx.Module):
     wrist: Float[Array, "m 3"]
     R: Float[Array, "m 3 3"]
     case: Int[Array, " m"]
+    flexion: Float[Array, " m"] | None = None  # rad, of the wrist estimate (NaN without one)
+
+
+def geometric_fusion(inputs: FusionInputs, epsilon, arc_tolerance) -> GeometricFrames:
+    """Run the paper's method over a session. ``epsilon`` and ``arc_tolerance`` in metres.
+
+    Returns :class:`GeometricFrames` at the camera frame times. The IMU samples and camera frames
+    are padded to :func:`estimator.kalman.bucket_length` (the last orientation held at later
+    times, where the interpolation holds it anyway; lost frames after the last, which the causal
+    frame-by-frame choice never looks back on), so that one compiled program serves sessions of
+    different lengths; the padding is cut off again."""
+    n, m = int(inputs.imu_t.shape[0]), int(inputs.cam_t.shape[0])
+    if n == 0 or m == 0 or is_traced(inputs):  # under jit: traced as it is
+        return _geometric_fusion(inputs, epsilon, arc_tolerance)
+    padded = pad_inputs(inputs, bucket_length(n), bucket_length(m))
+    return cut_rows(_geometric_fusion(padded, epsilon, arc_tolerance), m)
+
+
+def pad_inputs(inputs: FusionInputs, n_imu: int, n_frames: int) -> FusionInputs:
+    """``inputs`` with ``n_imu`` IMU samples and ``n_frames`` camera frames: added samples repeat
+    the last orientation one median period apart after the last, added frames are lost and repeat
+    the last frame's time. (Padded on the host: nothing here compiles per length.)"""
+    t, R = np.asarray(inputs.imu_t), np.asarray(inputs.imu_R)
+    ct, uv, ok = np.asarray(inputs.cam_t), np.asarray(inputs.cam_uv), np.asarray(inputs.cam_valid)
+    n, m = len(t), len(ct)
+    if n_imu < n or n_frames < m or n == 0 or m == 0:
+        raise ValueError(f"cannot pad {n} IMU samples and {m} frames to {n_imu} and {n_frames}")
+    step = float(np.median(np.diff(t))) if n > 1 else 1.0
+    t = np.concatenate([t, t[-1] + step * np.arange(1, n_imu - n + 1, dtype=t.dtype)])
+    R = np.concatenate([R, np.repeat(R[-1:], n_imu - n, axis=0)])
+    extra = n_frames - m
+    put = jax.device_put
+    return dataclasses.replace(
+        inputs,
+        imu_t=put(t),
+        imu_R=put(R),
+        cam_t=put(np.concatenate([ct, np.repeat(ct[-1:], extra)])),
+        cam_uv=put(np.concatenate([uv, np.repeat(uv[-1:], extra, axis=0)])),
+        cam_valid=put(np.concatenate([ok, np.zeros(extra, bool)])),
+    )
+
+
+def cut_rows(tree, m: int):
+    """Every array of ``tree`` cut to its first ``m`` rows (on the host: no per-length program)."""
+    return jax.tree_util.tree_map(lambda a: jax.device_put(np.asarray(a)[:m]), tree)
 
 
 @jax.jit
-def geometric_fusion(inputs: FusionInputs, epsilon, arc_tolerance):
-    """Run the paper's method over a session. ``epsilon`` and ``arc_tolerance`` in metres.
-
-    Returns :class:`GeometricFrames` at the camera frame times.
-    """
+def _geometric_fusion(inputs: FusionInputs, epsilon, arc_tolerance):
     geom = inputs.geometry
     R = so3.interpolate(inputs.cam_t, inputs.imu_t, inputs.imu_R)
     elbow = elbow_position(R, geom)
@@ -115,7 +158,8 @@ def geometric_fusion(inputs: FusionInputs, epsilon, arc_tolerance):
         arc_far,
     )
     _, (wrist, case) = jax.lax.scan(step, init, xs)
-    return GeometricFrames(elbow, wrist, R, case)
+    flexion, _ = flexion_from_wrist(R, wrist, geom)
+    return GeometricFrames(elbow, wrist, R, case, flexion)
 
 
 @register_mode
@@ -131,8 +175,7 @@ class GeometricMode(FusionMode):
 
     def run(self, inputs: FusionInputs) -> FusionResult:
         g = geometric_fusion(inputs, self.epsilon, self.arc_tolerance)
-        elbow, wrist, R = g.elbow, g.wrist, g.R
-        flexion, _ = flexion_from_wrist(R, wrist, inputs.geometry)
+        elbow, wrist, R, flexion = g.elbow, g.wrist, g.R, g.flexion
         codes = np.asarray(g.case)
         diagnostics = {f"frames_{name}": int((codes == k).sum()) for k, name in enumerate(CASES)}
         return FusionResult(inputs.cam_t, elbow, wrist, R, flexion, diagnostics=diagnostics)

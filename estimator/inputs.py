@@ -15,9 +15,22 @@ from models.arm import ArmGeometry
 from models.camera import PinholeCamera
 from sensors.session import Session
 
-__all__ = ["FusionInputs", "prepare", "setup_parts"]
+__all__ = ["FusionInputs", "prepare", "setup_parts", "device_array", "is_traced"]
 
 _euler_to_matrix = jax.jit(so3.euler_zyx_to_matrix)
+
+
+def is_traced(tree) -> bool:
+    """Whether any leaf of ``tree`` is a tracer (the caller is being traced by ``jit``, ``vmap``,
+    ...): host-side shortcuts such as :func:`device_array` padding do not apply then."""
+    return any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves(tree))
+
+
+def device_array(x, dtype=None) -> jax.Array:
+    """A host array as a JAX array of ``dtype``, converted on the host. (``jnp.asarray`` of a NumPy
+    array compiles a small program per shape and dtype on jaxlib 0.10, a few hundredths of a second
+    each, which every session of a new length paid a few dozen times.)"""
+    return jax.device_put(np.asarray(x, dtype))
 
 
 class FusionInputs(eqx.Module):
@@ -44,11 +57,15 @@ class FusionInputs(eqx.Module):
 def prepare(session: Session, dtype=None, setup: bool = True) -> FusionInputs:
     """Convert a session (Euler degrees, CSV columns) to :class:`FusionInputs`, with its calibrated
     set-up applied (``setup=False``: as recorded)."""
+    from .kalman import bucket_length
+
     cam = session.require_camera()
     dtype = dtype or jnp.zeros(()).dtype
     imu = session.imu
-    rpy = np.radians(imu.stack("roll", "pitch", "yaw"))
-    R = session.reference_to_shoulder @ np.asarray(_euler_to_matrix(rpy.astype(dtype)))
+    rpy = np.radians(imu.stack("roll", "pitch", "yaw")).astype(dtype)
+    n = len(rpy)
+    padded = np.concatenate([rpy, np.zeros((bucket_length(n) - n, 3), dtype)])  # one program per bucket
+    R = session.reference_to_shoulder @ np.asarray(_euler_to_matrix(device_array(padded)))[:n]
     uv = cam.stack("u", "v")
     valid = ~np.isnan(uv).any(axis=1)
     cam_t = np.asarray(cam["t"], float)
@@ -58,11 +75,11 @@ def prepare(session: Session, dtype=None, setup: bool = True) -> FusionInputs:
         R = R @ mount.T
         cam_t = cam_t - time_offset
     return FusionInputs(
-        jnp.asarray(imu["t"], dtype),
-        jnp.asarray(R, dtype),
-        jnp.asarray(cam_t, dtype),
-        jnp.asarray(uv, dtype),
-        jnp.asarray(valid),
+        device_array(imu["t"], dtype),
+        device_array(R, dtype),
+        device_array(cam_t, dtype),
+        device_array(uv, dtype),
+        device_array(valid),
         jax_tree_astype(geometry, dtype),
         jax_tree_astype(session.camera_model, dtype),
         jnp.asarray(band_offset, dtype),

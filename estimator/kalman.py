@@ -73,6 +73,47 @@ class Events(eqx.Module):
         return jax.tree_util.tree_map(lambda a: a[i], self)
 
 
+def bucket_length(n: int, smallest: int = 64) -> int:
+    """The padded length for ``n`` events or frames: the smallest ``2^k`` or ``1.5 * 2^k`` (at least
+    ``smallest``) that holds them. Sessions of different lengths then share compiled programs (in
+    memory and in the persistent compilation cache) at the cost of at most 50 % padding, 20 % on
+    average."""
+    power = 1 << max(int(smallest) - 1, 0).bit_length()  # the smallest power of two >= smallest
+    while True:
+        for size in (power, power + power // 2):
+            if size >= max(n, smallest):
+                return size
+        power *= 2
+
+
+def pad_events(events: Events, n: int) -> Events:
+    """``events`` followed by masked events up to length ``n``: each repeats the last event's time
+    and kind with no valid measurement, so it predicts over ``dt = 0`` and updates nothing (the
+    filter's and smoother's results at the real events are unchanged)."""
+    pad = n - events.t.shape[0]
+    if pad < 0:
+        raise ValueError(f"cannot pad {events.t.shape[0]} events to {n}")
+    if pad == 0:
+        return events
+
+    from .inputs import is_traced
+
+    traced = is_traced(events)
+    xp = jnp if traced else np  # concrete events are padded on the host (no program per length)
+    put = (lambda a: a) if traced else jax.device_put  # noqa: E731
+
+    def extend(a):
+        a = xp.asarray(a)
+        return put(xp.concatenate([a, xp.repeat(a[-1:], pad, axis=0)]))
+
+    return Events(
+        extend(events.t),
+        extend(events.kind),
+        tuple(extend(z) for z in events.z),
+        put(xp.concatenate([xp.asarray(events.valid), xp.zeros(pad, bool)])),
+    )
+
+
 class Stream(eqx.Module):
     """One sensor's measurements for :func:`merge_streams`: times (s), values ``z`` (leading axis
     per sample), which samples are valid (default: all), and a ``filler`` value that stands in for
@@ -102,7 +143,7 @@ def merge_streams(streams, dtype=None) -> tuple[Events, list[np.ndarray]]:
         full = np.broadcast_to(filler, (n_total, *filler.shape)).copy()
         v = np.ones(len(tk), bool) if s.valid is None else np.asarray(s.valid, bool)
         full[offset : offset + len(tk)] = np.where(v.reshape(-1, *[1] * filler.ndim), z_k, filler)
-        zs.append(jnp.asarray(full[order], dtype))
+        zs.append(jax.device_put(np.asarray(full[order], dtype)))
         valid.append(v)
         offset += len(tk)
     inverse = np.argsort(order)
@@ -110,11 +151,11 @@ def merge_streams(streams, dtype=None) -> tuple[Events, list[np.ndarray]]:
     for tk in ts:
         indices.append(inverse[offset : offset + len(tk)])
         offset += len(tk)
-    events = Events(
-        jnp.asarray(t[order], dtype),
-        jnp.asarray(kind[order]),
+    events = Events(  # converted on the host: no small program per session length
+        jax.device_put(np.asarray(t[order], dtype)),
+        jax.device_put(np.asarray(kind[order], np.int32)),
         tuple(zs),
-        jnp.asarray(np.concatenate(valid)[order]),
+        jax.device_put(np.concatenate(valid)[order]),
     )
     return events, indices
 

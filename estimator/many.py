@@ -25,7 +25,18 @@ from sensors.session import Session, Table
 
 from .filters import ArmFilterMode, arm_system, camera_frame_result, initial_state, session_events
 from .inputs import FusionInputs, prepare
-from .kalman import Events, FilterCarry, FilterResult, System, init, run_filter, scan_outputs, step
+from .kalman import (
+    Events,
+    FilterCarry,
+    FilterResult,
+    System,
+    bucket_length,
+    init,
+    pad_events,
+    run_filter,
+    scan_outputs,
+    step,
+)
 from .lanes import AbstractBatching, LanesBatching, from_last, to_last
 from .modes import FusionMode, ModeParameterError, get_mode
 from .replay import Replay, finish
@@ -60,22 +71,6 @@ def _stack(trees):
             "these sessions or settings change the model's structure (e.g. image size, heading_bias) "
             f"and cannot be batched together: {exc}"
         ) from None
-
-
-def _pad_events(events: Events, n: int) -> Events:
-    pad = n - events.t.shape[0]
-    if pad == 0:
-        return events
-
-    def extend(a):
-        return jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])
-
-    return Events(
-        extend(events.t),
-        extend(events.kind),
-        tuple(extend(z) for z in events.z),
-        jnp.concatenate([events.valid, jnp.zeros(pad, bool)]),
-    )
 
 
 _JOBS = "jobs"  # the vmapped job axis (the filter's re-acquisition asks "does any job need it")
@@ -276,8 +271,8 @@ def stack_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]) -> StackedJobs:
         events.append(ev)
         cam_idx.append(ci)
         starts.append(initial_state(inputs, system, mode))
-    n = max(e.t.shape[0] for e in events)
-    ev = _stack([_pad_events(e, n) for e in events])
+    n = bucket_length(max(e.t.shape[0] for e in events))  # a few lengths: programs are shared
+    ev = _stack([pad_events(e, n) for e in events])
     x0, P0, t0 = (_stack([getattr(s, k) for s in starts]) for k in ("mean", "covariance", "time"))
     return StackedJobs(systems, cam_idx, stack_systems(systems, jobs[0][0].imu_R.dtype), ev, x0, P0, t0)
 
@@ -312,6 +307,7 @@ def replay_many(
     dtype=None,
     chunk_size: int = 64,
     progress=None,
+    fill_chunks: bool = False,
 ) -> list[list[Replay]]:
     """Run ``mode`` over every session and every setting in ``params`` (a list of parameter dicts;
     default: the mode as given). Returns ``results[session][setting]`` as :class:`Replay` objects.
@@ -319,6 +315,9 @@ def replay_many(
     Filter modes (``ekf``, ``ukf``, ``rts``) run vectorised with ``jax.vmap``, ``chunk_size`` jobs
     at a time (each chunk padded to the same shape, so one compilation serves them all); other modes
     run one session at a time. ``progress`` is an optional callable ``progress(done, total)``.
+    ``fill_chunks`` pads every chunk to ``chunk_size`` jobs (repeating its last), also a single
+    short one: then every call with that chunk size runs the same compiled program (what an
+    archive's chunks want); by default a batch smaller than one chunk runs as it is.
     """
     mode = get_mode(mode) if isinstance(mode, str) else mode
     settings = [dict(p) for p in params] if params else [{}]
@@ -332,7 +331,8 @@ def replay_many(
         chunk = jobs[start : start + step]
         t0 = time.perf_counter()
         if batched:
-            padded = chunk + [chunk[-1]] * (step - len(chunk)) if len(jobs) > step else chunk
+            fill = len(jobs) > step or fill_chunks
+            padded = chunk + [chunk[-1]] * (step - len(chunk)) if fill else chunk
             fused = _run_filter_jobs([(inputs[i], modes[j]) for i, j in padded])[: len(chunk)]
         else:
             fused = [modes[j].run(inputs[i]) for i, j in chunk]

@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import importlib
 from collections.abc import Callable, Mapping
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
-import equinox as eqx
-
-from .inputs import FusionInputs
-from .results import FusionResult
+if TYPE_CHECKING:  # this module stays free of JAX: the command line lists modes before importing it
+    from .inputs import FusionInputs
+    from .results import FusionResult
 
 __all__ = [
     "FusionMode",
@@ -31,11 +31,23 @@ __all__ = [
     "register_mode",
     "get_mode",
     "available_modes",
+    "mode_class",
+    "BUILTIN_MODES",
     "UnknownModeError",
     "ModeParameterError",
 ]
 
 _REGISTRY: dict[str, type[FusionMode]] = {}
+
+# The built-in modes and the modules that register them, imported on first use (listing the names,
+# e.g. for ``armtrack --help``, imports no JAX).
+BUILTIN_MODES: dict[str, str] = {
+    "geometric": "estimator.geometric",
+    "ekf": "estimator.filters",
+    "ukf": "estimator.filters",
+    "rts": "estimator.filters",
+    "batch": "estimator.batch",
+}
 
 
 class UnknownModeError(KeyError):
@@ -72,6 +84,8 @@ class Parameter:
         value = self.to_model(value, mode)
         obj = getattr(mode, self.field)
         if self.where is not None:
+            import equinox as eqx
+
             try:
                 obj = eqx.tree_at(self.where, obj, value, is_leaf=lambda v: v is None)
             except (AttributeError, TypeError, ValueError) as exc:
@@ -142,14 +156,22 @@ def register_mode(cls: type[FusionMode]) -> type[FusionMode]:
 
 
 def available_modes() -> list[str]:
-    """Names of the registered modes, in registration order."""
-    return list(_REGISTRY)
+    """Names of the built-in modes, then the other registered ones in registration order (without
+    importing the built-in modes' modules)."""
+    return list(dict.fromkeys([*BUILTIN_MODES, *_REGISTRY]))
+
+
+def mode_class(name: str) -> type[FusionMode]:
+    """The class registered as ``name`` (a built-in mode's module is imported on first use)."""
+    if name not in _REGISTRY and name in BUILTIN_MODES:
+        importlib.import_module(BUILTIN_MODES[name])
+    return _REGISTRY[name]
 
 
 def get_mode(name: str, **params) -> FusionMode:
     """An instance of the mode registered as ``name`` with the given parameters."""
     try:
-        cls = _REGISTRY[name]
+        cls = mode_class(name)
     except KeyError:
         raise UnknownModeError(f"unknown mode {name!r}; available: {', '.join(available_modes())}") from None
     try:

@@ -4,17 +4,17 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import equinox as eqx
 import numpy as np
 
-from sensors.session import Session
-
-from .inputs import prepare
-from .metrics import compute_metrics
 from .modes import FusionMode, get_mode
-from .results import FusionResult
 from .runtime import relieve_memory_maps
+
+if TYPE_CHECKING:  # JAX is imported when a replay runs, not when the package is (fast start-up)
+    from sensors.session import Session
+
+    from .results import FusionResult
 
 __all__ = ["Replay", "replay", "finish"]
 
@@ -29,6 +29,8 @@ class Replay:
 def replay(session: Session, mode: FusionMode | str, dtype=None) -> Replay:
     """Run ``mode`` (an instance or a registered name) over ``session``; metrics per the contract
     (error statistics when the session has ``truth.csv``). ``runtime_s`` includes compilation."""
+    from .inputs import prepare
+
     mode = get_mode(mode) if isinstance(mode, str) else mode
     relieve_memory_maps()  # many replays of different shapes in one process: see estimator.runtime
     inputs = prepare(session, dtype)
@@ -44,6 +46,10 @@ def finish(session: Session, mode: FusionMode, result: FusionResult, inputs, run
     (exact, whatever dtype the mode computed in; the capture times, i.e. the stamps less a
     calibrated ``setup.time_offset_s``), no estimate outside the IMU's time span, and the metrics.
     Shared by :func:`replay` and the batched replays."""
+    import equinox as eqx
+
+    from .metrics import compute_metrics
+
     frame_t = np.asarray(session.require_camera()["t"], float) - session.setup["time_offset_s"]
     result = eqx.tree_at(lambda r: r.t, result, frame_t)
     # One IMU period of slack; beyond it, an orientation extrapolated past the last (or before the

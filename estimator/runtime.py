@@ -20,6 +20,17 @@ Two XLA:CPU defaults are turned off (each only if ``XLA_FLAGS`` does not set it 
 
 ``ARMTRACK_KEEP_XLA_FLAGS=1`` leaves ``XLA_FLAGS`` alone.
 
+**Persistent compilation cache.** A process compiles every filter, smoother and solver it runs
+(seconds to tens of seconds); :func:`enable_compilation_cache` keeps the compiled programs on disk
+(JAX's persistent compilation cache) so that the next process with the same shapes, the same
+jax/jaxlib and the same XLA flags loads them instead. The command line turns it on (``armtrack
+--no-cache`` or ``ARMTRACK_CACHE_DIR=off`` turns it off); library users opt in. The folder is
+``$ARMTRACK_CACHE_DIR``, else ``$XDG_CACHE_HOME/armtrack/jax``, else ``~/.cache/armtrack/jax``;
+it holds at most ``ARMTRACK_CACHE_MAX_MB`` (default 2048) MB, least recently used entries going
+first; ``armtrack cache`` shows it and ``armtrack cache --clear`` empties it. Sessions of different
+lengths share programs because the filters pad their event sequences to a few bucket lengths
+(``estimator.filters.bucket_length``).
+
 **Compiled programs and memory maps.** Each program XLA:CPU compiles keeps about 18 memory
 mappings for as long as JAX caches it; a filter mode on one session shape compiles hundreds, the
 four offline modes about 4,900 maps per session length. Linux allows a process
@@ -34,9 +45,15 @@ shape compiles again, which costs seconds, not a crash).
 from __future__ import annotations
 
 import os
+import sys
 from importlib import metadata
+from pathlib import Path
 
 __all__ = [
+    "cache_dir",
+    "cache_usage",
+    "clear_cache",
+    "enable_compilation_cache",
     "EIGEN_FLAG",
     "YNN_FLAG",
     "configure_xla",
@@ -120,3 +137,77 @@ def relieve_memory_maps(fraction: float = 0.5) -> bool:
 
     jax.clear_caches()
     return True
+
+
+_OFF = ("", "0", "off", "no", "none", "false")
+
+
+def cache_dir() -> Path | None:
+    """The persistent compilation cache's folder (see the module's notes); None when
+    ``ARMTRACK_CACHE_DIR`` turns it off (``off``, ``0``, ``none`` or empty)."""
+    given = os.environ.get("ARMTRACK_CACHE_DIR")
+    if given is not None:
+        return None if given.strip().lower() in _OFF else Path(given).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "armtrack" / "jax"
+
+
+def _max_bytes() -> int:
+    text = os.environ.get("ARMTRACK_CACHE_MAX_MB", "2048")
+    try:
+        return int(float(text) * 2**20)
+    except ValueError:
+        raise ValueError(f"ARMTRACK_CACHE_MAX_MB: expected a number of megabytes, got {text!r}") from None
+
+
+def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
+    """Keep compiled programs in ``path`` (default :func:`cache_dir`) for later processes; returns
+    the folder, or None when the cache is turned off. Every program is kept, however fast it
+    compiled (a replay runs about a hundred small ones besides the filter).
+
+    Before JAX is imported this sets JAX's own environment variables (so that importing JAX stays
+    lazy); afterwards it updates ``jax.config``, which works until the first compilation of the
+    process (JAX opens its cache once)."""
+    folder = Path(path).expanduser() if path is not None else cache_dir()
+    if folder is None:
+        return None
+    settings = {
+        "jax_compilation_cache_dir": str(folder),
+        "jax_persistent_cache_min_compile_time_secs": 0.0,
+        "jax_persistent_cache_min_entry_size_bytes": 0,
+        "jax_compilation_cache_max_size": _max_bytes(),
+    }
+    if "jax" in sys.modules:
+        import jax
+
+        for key, value in settings.items():
+            jax.config.update(key, value)
+    else:
+        for key, value in settings.items():
+            os.environ[key.upper()] = str(value)
+    return folder
+
+
+def _entries(folder: Path | None) -> list[Path]:
+    """The cache entries in ``folder``: JAX's ``NAME-KEY-cache`` files and their ``-atime``
+    companions (nothing else in the folder is counted or deleted)."""
+    if folder is None or not folder.is_dir():
+        return []
+    return [f for f in folder.iterdir() if f.is_file() and f.name.endswith(("-cache", "-atime"))]
+
+
+def cache_usage(path: str | os.PathLike | None = None) -> tuple[int, int]:
+    """``(programs, bytes)`` held by the compilation cache (0, 0 when there is none)."""
+    entries = _entries(Path(path) if path is not None else cache_dir())
+    return sum(f.name.endswith("-cache") for f in entries), sum(f.stat().st_size for f in entries)
+
+
+def clear_cache(path: str | os.PathLike | None = None) -> int:
+    """Delete the compilation cache's entries (only those: a folder given by mistake keeps its other
+    files); returns the bytes freed."""
+    freed = 0
+    for f in _entries(Path(path) if path is not None else cache_dir()):
+        size = f.stat().st_size
+        f.unlink(missing_ok=True)
+        freed += size
+    return freed

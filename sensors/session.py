@@ -19,11 +19,13 @@ import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from models.arm import DEFAULT_FLEXION_LIMITS_DEG, ArmGeometry
-from models.camera import PinholeCamera
+if TYPE_CHECKING:  # the models (JAX) load when a session's geometry or camera model is asked for
+    from models.arm import ArmGeometry
+    from models.camera import PinholeCamera
 
 __all__ = [
     "FORMAT",
@@ -369,6 +371,8 @@ class Session:
     @property
     def geometry(self) -> ArmGeometry:
         s = self.meta["subject"]
+        from models.arm import DEFAULT_FLEXION_LIMITS_DEG, ArmGeometry
+
         limits = s.get("elbow_flexion_limits_deg", DEFAULT_FLEXION_LIMITS_DEG)
         return ArmGeometry.from_degrees(s["upper_arm_length"], s["forearm_length"], tuple(limits))
 
@@ -380,6 +384,8 @@ class Session:
 
     @property
     def camera_model(self) -> PinholeCamera:
+        from models.camera import PinholeCamera
+
         c = self.meta["camera"]
         return PinholeCamera(
             np.asarray(c["K"], float),

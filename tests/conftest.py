@@ -1,11 +1,16 @@
 """Test configuration: float64 by default (precision checks); float32 tests cast explicitly."""
 
+import os
+
 import jax
 import pytest
 
 from estimator.runtime import configure_xla, memory_maps, relieve_memory_maps
 
 configure_xla()  # before the first computation (see estimator.runtime)
+# The command line's persistent compilation cache stays off in the suite (the CLI tests run main()
+# in this process); tests of the cache give their subprocesses a folder of their own.
+os.environ.setdefault("ARMTRACK_CACHE_DIR", "off")
 jax.config.update("jax_enable_x64", True)
 
 

@@ -6,6 +6,10 @@
   slice of the sessions per CPU core, in threads), in filter steps (events) per second, against
   filterpy's ExtendedKalmanFilter on the same models run one session after another.
 
+- ``startup``: what a user waits for, in fresh processes as a user runs them: ``armtrack --help``,
+  and ``armtrack replay`` of a 30 s session per mode with an empty compilation cache (cold) and
+  again with the cache it left (warm).
+
 Numbers depend on the machine: quote them with its description (``platform.processor()``, cores).
 """
 
@@ -26,7 +30,7 @@ from ..inputs import prepare
 from ..many import _filter_many, cpu_workers, shared_schedule, split_run, stack_jobs, vmapped_filter
 from ..modes import get_mode
 
-__all__ = ["bench_batch", "bench_many", "bench_tracker", "bench_live", "machine"]
+__all__ = ["bench_batch", "bench_many", "bench_tracker", "bench_live", "bench_startup", "machine"]
 
 
 def machine() -> str:
@@ -236,4 +240,52 @@ def bench_live(seconds: float = 20.0, record: bool = False, log=print) -> dict:
         f"backlog {out['backlog_first_half_mean']:.2f} -> "
         f"{out['backlog_second_half_mean']:.2f} events (first/second half), start-up {out['startup_s']:.2f} s"
     )
+    return out
+
+
+def _wall(argv: list[str], env: dict, cwd) -> float:
+    """Wall time (s) of ``python -m estimator ARGV`` in a fresh process; raises if it fails."""
+    import subprocess
+    import sys
+
+    start = time.perf_counter()
+    proc = subprocess.run(
+        [sys.executable, "-m", "estimator", *argv], capture_output=True, text=True, env=env, cwd=cwd
+    )
+    wall = time.perf_counter() - start
+    if proc.returncode != 0:
+        tail = (proc.stderr.strip().splitlines() or [""])[-1]
+        raise RuntimeError(f"armtrack {' '.join(argv)} exited {proc.returncode}: {tail}")
+    return wall
+
+
+def bench_startup(
+    seconds: float = 30.0, modes=("geometric", "ekf", "ukf", "rts", "batch"), help_repeats: int = 3, log=print
+) -> dict:
+    """Fresh-process wall times: ``armtrack --help`` (median of ``help_repeats``), and per mode
+    ``armtrack replay`` of a simulated ``seconds`` s session (no video) with an empty compilation
+    cache (cold: everything compiles) and then with the cache that run left (warm). Each mode has a
+    cache of its own, so no mode's cold run profits from another's."""
+    import tempfile
+    from pathlib import Path
+
+    from sensors.simulate import write_simulation
+
+    out: dict = {"seconds": seconds, "help_s": None, "replay": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        session = write_simulation(simulate(seconds=seconds, seed=0, video=False), root / "session")
+        env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION")}
+        env["ARMTRACK_CACHE_DIR"] = str(root / "unused")
+        helps = [_wall(["--help"], env, root) for _ in range(help_repeats)]
+        out["help_s"] = float(np.median(helps))
+        log(f"armtrack --help: {out['help_s']:.2f} s (median of {help_repeats})")
+        for name in modes:
+            env["ARMTRACK_CACHE_DIR"] = str(root / f"cache-{name}")
+            argv = ["replay", str(session), "--mode", name, "--out", str(root / f"est_{name}.csv")]
+            argv += ["--metrics", str(root / f"metrics_{name}.json")]
+            cold = _wall(argv, env, root)
+            warm = _wall(argv, env, root)
+            out["replay"][name] = {"cold_s": cold, "warm_s": warm}
+            log(f"armtrack replay ({seconds:g} s) --mode {name}: cold {cold:.1f} s, warm cache {warm:.1f} s")
     return out

@@ -151,6 +151,12 @@ def _build_parser() -> argparse.ArgumentParser:
     from estimator.modes import available_modes
 
     p = _Parser(prog="armtrack", description="3D arm tracking from one upper-arm IMU and one camera.")
+    p.add_argument(
+        "--no-cache",
+        action="store_true",
+        help="compile afresh instead of loading compiled programs from the cache "
+        "(`armtrack cache` shows where it is)",
+    )
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     d = sub.add_parser("demo", help="simulate the default session, track, fuse with every mode, report")
@@ -381,10 +387,47 @@ def _build_parser() -> argparse.ArgumentParser:
         "--what",
         default="many,batch,tracker,live",
         help="comma-separated: many (batched filters), batch (MAP mode at 60 s and 600 s), "
-        "tracker (CAMSHIFT), live (latency against emulators)",
+        "tracker (CAMSHIFT), live (latency against emulators), startup (--help and replay wall times "
+        "in fresh processes, cold and with a warm compilation cache)",
+    )
+    b.add_argument(
+        "--quick",
+        action="store_true",
+        help="a short run of the figures users wait for: startup for geometric, ekf and rts, and the "
+        "batched filters over 32 sessions (overrides --what and --sessions)",
     )
     b.add_argument("--sessions", type=int, default=256, help="sessions for the batched filter benchmark")
     b.add_argument("--out", type=Path, help="write the numbers as JSON")
+    ra = sub.add_parser(
+        "replay-all", help="fuse every session under a folder (an archive), here or on a Dask cluster"
+    )
+    ra.add_argument("root", type=Path, help="folder searched for session folders (with session.json)")
+    ra.add_argument("--mode", required=True, help=f"one of: {', '.join(available_modes())}")
+    ra.add_argument("--params", type=Path, help="mode parameters from a JSON file")
+    ra.add_argument(
+        "--out",
+        type=Path,
+        help="write each session's est_MODE.csv and metrics_MODE.json under this folder, at the "
+        "session's path relative to ROOT (default: in the session folders, as replay does)",
+    )
+    ra.add_argument(
+        "--summary", type=Path, help="summary table, one row per session (default: ROOT/replay-all_MODE.csv)"
+    )
+    ra.add_argument("--chunk", type=int, default=16, help="sessions per vectorised run (and per Dask task)")
+    ra.add_argument(
+        "--workers",
+        type=int,
+        help="run on a local Dask cluster of this many processes (needs armtrack[archive])",
+    )
+    ra.add_argument(
+        "--scheduler", help="run on the Dask cluster whose scheduler is at this address (tcp://HOST:PORT)"
+    )
+
+    ca = sub.add_parser(
+        "cache", help="where the compiled-program cache is and what it holds; --clear empties it"
+    )
+    ca.add_argument("--clear", action="store_true", help="delete the cached programs")
+
     rp = sub.add_parser(
         "report", help="a session's clinical measures and report page (HTML, opens with no network)"
     )
@@ -454,6 +497,8 @@ EXAMPLES = {
     "report": "armtrack report armtrack-demo/session --mode rts --out report.html",
     "progress": "armtrack progress week1 week2 week3 --out progress.html",
     "export": "armtrack export my-session --format trc --mode rts --out arm.trc",
+    "cache": "armtrack cache --clear",
+    "replay-all": "armtrack replay-all clinic-archive --mode ekf --workers 2 --summary ekf-summary.csv",
 }
 
 
@@ -512,17 +557,29 @@ def _say(text: str) -> None:
     print(text, file=sys.stderr)
 
 
+def _known_mode(name: str) -> str:
+    """``name`` if it is a mode; else the unknown-mode error, without importing any mode."""
+    from estimator.modes import available_modes, get_mode
+
+    if name not in available_modes():
+        get_mode(name)  # raises, naming the modes there are
+    return name
+
+
 def _cmd_report(args) -> int:
-    from estimator.app.report import assess, measures_table, report_html
     from estimator.modes import get_mode
     from sensors.session import atomic_write_text, read_session, write_table
 
-    mode = get_mode(args.mode, **_load_params(args.params))
+    params = _load_params(args.params)
+    name = _known_mode(args.mode)
     if args.samples < 0:
         raise UsageError(f"--samples: expected 0 or more, got {args.samples}")
-    session = read_session(args.session)
+    session = read_session(args.session)  # bad input is refused before the JAX start-up
     out = _output(args.out or args.session / "report.html", "--out")
-    csv = _output(args.measures or args.session / f"measures_{mode.name}.csv", "--measures")
+    csv = _output(args.measures or args.session / f"measures_{name}.csv", "--measures")
+    mode = get_mode(name, **params)
+    from estimator.app.report import assess, measures_table, report_html
+
     start = time.perf_counter()
     a = assess(session, mode, samples=args.samples, progress=_say)
     page = report_html(a, session, interactive=False if args.static else None)
@@ -541,16 +598,19 @@ def _cmd_report(args) -> int:
 
 
 def _cmd_progress(args) -> int:
-    from estimator.app.report import PROGRESS_MEASURES, assess, progress_html, progress_rows
     from estimator.modes import get_mode
     from sensors.session import SessionError, Table, atomic_write_text, read_session, write_table
 
-    mode = get_mode(args.mode, **_load_params(args.params))
+    params = _load_params(args.params)
+    _known_mode(args.mode)
     out = _output(args.out, "--out")
     csv = _output(args.csv, "--csv")
+    sessions = [read_session(folder) for folder in args.sessions]  # every one, before any fusion
+    mode = get_mode(args.mode, **params)
+    from estimator.app.report import PROGRESS_MEASURES, assess, progress_html, progress_rows
+
     assessments = []
-    for folder in args.sessions:
-        session = read_session(folder)
+    for folder, session in zip(args.sessions, sessions, strict=True):
         a = assess(session, mode, samples=0)
         if a.date is None:
             raise SessionError(
@@ -584,8 +644,10 @@ def _cmd_export(args) -> int:
         traj = trajectory_from_table(read_table(args.estimate, EST_SCHEMA))
         label = args.estimate.stem
     else:
-        mode = get_mode(args.mode, **_load_params(args.params))
-        traj = trajectory_from_result(replay(read_session(args.session), mode).result)
+        params = _load_params(args.params)
+        session = read_session(args.session)
+        mode = get_mode(_known_mode(args.mode), **params)
+        traj = trajectory_from_result(replay(session, mode).result)
         label = mode.name
     out = _output(args.out or args.session / f"markers_{label}.{args.format}", "--out")
     if len(args.origin) != 3:
@@ -744,20 +806,21 @@ def _cmd_check(args) -> int:
 
 
 def _cmd_replay(args) -> int:
-    from estimator.app.plot import plot_comparison
-    from estimator.metrics import write_estimates
     from estimator.modes import get_mode
-    from estimator.replay import replay
     from sensors.session import read_session
 
     params = _load_params(args.params)
     if args.camera_model:
         params["camera_model"] = args.camera_model
-    mode = get_mode(args.mode, **params)
-    session = read_session(args.session)
-    est = _output(args.out or args.session / f"est_{mode.name}.csv", "--out")
-    met = _output(args.metrics or args.session / f"metrics_{mode.name}.json", "--metrics")
+    _known_mode(args.mode)
+    session = read_session(args.session)  # bad input is refused before the mode's JAX start-up
+    est = _output(args.out or args.session / f"est_{args.mode}.csv", "--out")
+    met = _output(args.metrics or args.session / f"metrics_{args.mode}.json", "--metrics")
     _output(args.plot, "--plot")
+    mode = get_mode(args.mode, **params)
+    from estimator.metrics import write_estimates
+    from estimator.replay import replay
+
     warnings = _warn(session)
     rep = replay(session, mode)
     warnings += _warn(session, rep.metrics)
@@ -766,6 +829,8 @@ def _cmd_replay(args) -> int:
     write_estimates(est, rep.result, mode.probabilistic)
     _write_json(met, rep.metrics)
     if args.plot:
+        from estimator.app.plot import plot_comparison
+
         title = f"{args.session.name}: the {mode.name} mode's elbow and wrist"
         plot_comparison({mode.name: rep.result}, session.truth, args.plot, title=title, camera=session.camera)
     if session.truth is not None:
@@ -1235,11 +1300,16 @@ def _cmd_bench(args) -> int:
     print(f"machine: {bench.machine()}")
     results = {"machine": bench.machine()}
     what = {w.strip() for w in args.what.split(",") if w.strip()}
-    unknown = what - {"many", "batch", "tracker", "live"}
+    known = ("many", "batch", "tracker", "live", "startup")
+    unknown = what - set(known)
     if unknown:
-        raise UsageError(
-            f"--what: unknown benchmark(s) {', '.join(sorted(unknown))}; expected many, batch, tracker, live"
-        )
+        names = ", ".join(sorted(unknown))
+        raise UsageError(f"--what: unknown benchmark(s) {names}; expected {', '.join(known)}")
+    sessions, modes = args.sessions, ("geometric", "ekf", "ukf", "rts", "batch")
+    if args.quick:
+        what, sessions, modes = {"startup", "many"}, 32, ("geometric", "ekf", "rts")
+    if "startup" in what:
+        results["startup"] = bench.bench_startup(modes=modes)
     if "batch" in what:
         results["batch"] = bench.bench_batch()
     if "tracker" in what:
@@ -1248,9 +1318,78 @@ def _cmd_bench(args) -> int:
         results["live"] = bench.bench_live()
         results["live_recording"] = bench.bench_live(record=True)
     if "many" in what:
-        results["many"] = bench.bench_many(args.sessions)
+        results["many"] = bench.bench_many(sessions, repeats=3 if args.quick else 7)
     if args.out:
         _write_json(args.out, results)
+    return 0
+
+
+def _cmd_replay_all(args) -> int:
+    from tqdm import tqdm
+
+    from estimator.archive import find_sessions, replay_archive, summary_table
+    from sensors.session import write_table
+
+    params = _load_params(args.params)
+    _known_mode(args.mode)
+    if args.chunk < 1:
+        raise UsageError(f"--chunk: expected 1 or more, got {args.chunk}")
+    if args.workers is not None and args.workers < 1:
+        raise UsageError(f"--workers: expected 1 or more, got {args.workers}")
+    if args.workers is not None and args.scheduler is not None:
+        raise UsageError("--workers and --scheduler: give one (a local cluster, or an existing one)")
+    if args.workers is not None or args.scheduler is not None:
+        import importlib.util
+
+        if importlib.util.find_spec("distributed") is None:
+            raise UsageError("--workers/--scheduler need dask.distributed: pip install 'armtrack[archive]'")
+    total = len(find_sessions(args.root))
+    summary = _output(args.summary or args.root / f"replay-all_{args.mode}.csv", "--summary")
+    bar = tqdm(total=total, unit="session", file=sys.stderr, disable=None)
+
+    def progress(done, _total):
+        bar.update(done - bar.n)
+
+    start = time.perf_counter()
+    try:
+        rows = replay_archive(
+            args.root,
+            args.mode,
+            params,
+            out=args.out,
+            chunk_size=args.chunk,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            cache=not args.no_cache,
+            progress=progress,
+        )
+    finally:
+        bar.close()
+    wall = time.perf_counter() - start
+    write_table(summary, summary_table(rows))
+    failed = [r for r in rows if r["status"] != "ok"]
+    for r in failed:
+        print(f"warning: {r['session']}: {r['error']}", file=sys.stderr)
+    print(
+        f"{len(rows) - len(failed)} of {len(rows)} sessions fused with {args.mode} in {wall:.1f} s "
+        f"({60 * len(rows) / wall:.1f} sessions/min); wrote {summary}"
+    )
+    return 0
+
+
+def _cmd_cache(args) -> int:
+    from estimator.runtime import cache_dir, cache_usage, clear_cache
+
+    folder = cache_dir()
+    if folder is None:
+        print("the compilation cache is off (ARMTRACK_CACHE_DIR is set to turn it off)")
+        return 0
+    programs, size = cache_usage(folder)
+    if args.clear:
+        freed = clear_cache(folder)
+        print(f"{folder}: deleted {programs} compiled programs ({freed / 2**20:.1f} MB)")
+    else:
+        print(f"{folder}: {programs} compiled programs, {size / 2**20:.1f} MB")
     return 0
 
 
@@ -1275,18 +1414,25 @@ _COMMANDS = {
     "report": _cmd_report,
     "progress": _cmd_progress,
     "export": _cmd_export,
+    "cache": _cmd_cache,
+    "replay-all": _cmd_replay_all,
 }
 
 
 def main(argv: list[str] | None = None) -> int:
-    from estimator.runtime import configure_xla
-
-    configure_xla()  # the application's process-wide XLA settings, before any JAX computation
+    """The command line. Arguments are parsed, and bad ones refused, before JAX is imported."""
     from estimator.modes import ModeParameterError, UnknownModeError
+    from estimator.runtime import configure_xla, enable_compilation_cache
     from sensors.session import SessionError
 
     try:
         args = _build_parser().parse_args(argv)
+        configure_xla()  # the application's process-wide XLA settings, before any JAX computation
+        if not args.no_cache:
+            try:
+                enable_compilation_cache()
+            except ValueError as exc:  # a bad ARMTRACK_CACHE_MAX_MB
+                raise UsageError(str(exc)) from None
         return _COMMANDS[args.command](args)
     except (UsageError, SessionError, UnknownModeError, ModeParameterError) as exc:
         print(f"armtrack: error: {exc}", file=sys.stderr)

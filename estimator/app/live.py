@@ -101,7 +101,9 @@ def _live_step(filt, system, geometry, carry, event):
     new, _ = step(filt, system, carry, event)
     x, P = new.mean, new.covariance
     one = jax.tree_util.tree_map(lambda a: a[None], x)
-    elbow, wrist, ce, cw = _positions_and_covariances(system.space, geometry, one, P[None])
+    elbow, wrist, _, _, elbow_std, wrist_std = _positions_and_covariances(
+        system.space, geometry, one, P[None]
+    )
     rpy = jnp.degrees(so3.matrix_to_euler_zyx(x[ORIENTATION]))
     row = jnp.concatenate(
         [
@@ -109,8 +111,8 @@ def _live_step(filt, system, geometry, carry, event):
             wrist[0],
             rpy,
             jnp.degrees(x[FLEXION])[None],
-            jnp.sqrt(jnp.trace(cw[0]))[None],
-            jnp.sqrt(jnp.trace(ce[0]))[None],
+            wrist_std[:1],
+            elbow_std[:1],
         ]
     )
     return new, row
