@@ -87,18 +87,21 @@ def replay_chunk(
     out: str | None = None,
     cache: bool = True,
     chunk_size: int | None = None,
+    worker: bool = False,
 ) -> list[dict]:
     """Replay a chunk of session folders with ``mode`` and write each one's outputs; one summary
-    row per folder. What a Dask worker runs (it sets up XLA and the compilation cache first, as the
-    command line does; in a process that already computed with JAX that changes nothing).
+    row per folder. What a Dask worker runs: with ``worker`` it first sets up XLA and, with
+    ``cache``, the compilation cache, as the command line does (in this process nothing
+    process-wide is touched).
     Sessions that read are fused together (vectorised for the filter modes); if that fails, one at
     a time, so that one bad session costs only its own row. Every chunk is filled to
     ``chunk_size`` jobs (default: its length), so that all chunks share one compiled program."""
-    from .runtime import configure_xla, enable_compilation_cache
+    if worker:
+        from .runtime import configure_xla, enable_compilation_cache
 
-    configure_xla()
-    if cache:
-        enable_compilation_cache()
+        configure_xla()
+        if cache:
+            enable_compilation_cache()
     from sensors.session import atomic_write_text, read_session
 
     from .many import replay_many
@@ -117,7 +120,7 @@ def replay_chunk(
             rows[name] = _row(name, error=_message(exc))
     fusion_mode = get_mode(mode, **dict(params or {}))
 
-    def save(name, session, rep):
+    def save(name, rep):
         est, met = _outputs(root_p / name, root_p, out_p, mode)
         est.parent.mkdir(parents=True, exist_ok=True)
         write_estimates(est, rep.result, fusion_mode.probabilistic)
@@ -127,14 +130,14 @@ def replay_chunk(
     try:
         size = max(chunk_size or len(sessions), len(sessions), 1)
         fused = replay_many(sessions, fusion_mode, chunk_size=size, fill_chunks=True) if sessions else []
-        for name, session, reps in zip(names, sessions, fused, strict=True):
-            save(name, session, reps[0])
+        for name, reps in zip(names, fused, strict=True):
+            save(name, reps[0])
     except Exception:  # noqa: BLE001 (retried one at a time below)
         for name, session in zip(names, sessions, strict=True):
             if name in rows:
                 continue
             try:
-                save(name, session, replay_many([session], fusion_mode)[0][0])
+                save(name, replay_many([session], fusion_mode)[0][0])
             except Exception as exc:  # noqa: BLE001
                 rows[name] = _row(name, error=_message(exc))
     return [rows[str(Path(f).relative_to(root_p))] for f in folders]
@@ -153,7 +156,9 @@ def replay_archive(
 ) -> list[dict]:
     """Replay every session under ``root`` (see the module docstring); the summary rows in session
     order. ``workers``: a local Dask cluster of that many processes (one thread each);
-    ``scheduler``: the address of a running Dask scheduler; neither: this process.
+    ``scheduler``: the address of a running Dask scheduler; neither: this process (whose XLA and
+    cache settings are left as they are). ``cache``: whether the Dask workers keep compiled
+    programs in their compilation cache.
     ``progress(done, total)`` is called as sessions finish."""
     from .modes import get_mode
 
@@ -171,14 +176,14 @@ def replay_archive(
     results: dict[int, list[dict]] = {}
     if workers is None and scheduler is None:
         for k, chunk in enumerate(chunks):
-            results[k] = replay_chunk(chunk, cache=cache, **args)
+            results[k] = replay_chunk(chunk, **args)
             done += len(chunk)
             if progress is not None:
                 progress(done, total)
     else:
         with _client(workers, scheduler) as client:
             futures = {
-                client.submit(replay_chunk, c, cache=cache, pure=False, **args): k
+                client.submit(replay_chunk, c, cache=cache, worker=True, pure=False, **args): k
                 for k, c in enumerate(chunks)
             }
             from distributed import as_completed

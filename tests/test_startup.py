@@ -209,7 +209,7 @@ class Listen(logging.Handler):
                      record.getMessage())
         if m:
             found["hits" if m.group(1).startswith("Persistent") else "misses"].append(m.group(2))
-log = logging.getLogger("jax._src.compiler")
+log = logging.getLogger("jax")
 log.addHandler(Listen()); log.setLevel(logging.DEBUG)
 rc = main(sys.argv[1:])
 print(json.dumps({"rc": rc, **found}))

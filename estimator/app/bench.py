@@ -105,11 +105,12 @@ def bench_many(n_sessions=256, repeats: int = 7, log=print) -> dict:
     inputs = [prepare(base[k % len(base)].session) for k in range(n_sessions)]
     st = stack_jobs([(inp, mode) for inp in inputs])
     sy, ev, x0, P0, t0 = st.system, st.events, st.x0, st.P0, st.t0
-    n = ev.t.shape[1]
     filt = mode.filter_algorithm()
     shared = shared_schedule(ev)
     workers = cpu_workers()
-    steps = n_sessions * n
+    # the sessions' real events (the stacked events are padded to a bucket length, which is computed
+    # but not counted)
+    steps = sum(int(i.imu_t.shape[0]) + int(i.cam_t.shape[0]) for i in inputs)
     variants = {
         "lanes": lambda *a: _filter_many(filt, *a, shared, False),
         "vmap": lambda *a: _vmap_filter_many(filt, *a, shared),
