@@ -128,12 +128,6 @@ def _initial_flexion(inputs: FusionInputs):
     """Flexion at the first frame the paper's geometric method resolves (mid-range if none)."""
     g = geometric_fusion(inputs, GeometricMode.epsilon, GeometricMode.arc_tolerance)
     geom = inputs.geometry
-    if is_traced(g):  # under jit (the live pipeline compiles this)
-        has = ~jnp.isnan(g.wrist).any(axis=1)
-        k = jnp.argmax(has)
-        a, _ = flexion_from_wrist(g.R[k], g.wrist[k], geom)
-        a = jnp.where(has[k], a, 0.5 * (geom.flexion_min + geom.flexion_max))
-        return jnp.clip(a, geom.flexion_min, geom.flexion_max)
     wrist, R = np.asarray(g.wrist), np.asarray(g.R)  # the frame is picked on the host
     has = ~np.isnan(wrist).any(axis=1)
     if not has.any():

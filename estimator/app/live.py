@@ -118,10 +118,6 @@ def _live_step(filt, system, geometry, carry, event):
     return new, row
 
 
-_geometric = eqx.filter_jit(geometric_fusion)
-_first_flexion = eqx.filter_jit(_initial_flexion)
-
-
 class LiveFusion:
     """Consumes ``(kind, t, value)`` samples from the sensor threads, writes estimate rows."""
 
@@ -278,7 +274,7 @@ class LiveFusion:
                 return  # wait for the IMU sample after this frame
             self._tried += 1
             inputs, (t_first, R_first) = got
-            wrist = _geometric(inputs, GeometricMode.epsilon, GeometricMode.arc_tolerance).wrist
+            wrist = geometric_fusion(inputs, GeometricMode.epsilon, GeometricMode.arc_tolerance).wrist
             if bool(jnp.isnan(wrist[0]).any()):
                 continue
             self._start(inputs, t_first, R_first)
@@ -287,7 +283,7 @@ class LiveFusion:
     def _start(self, inputs: FusionInputs, t_first: float, R_first) -> None:
         """The same start as a replay: this frame's flexion, the state at the first IMU sample."""
         d = self.dtype
-        flexion = _first_flexion(inputs)
+        flexion = _initial_flexion(inputs)
         imu_t, imu_R = np.array(inputs.imu_t), np.array(inputs.imu_R)  # numpy: nothing to compile
         imu_t[0], imu_R[0] = t_first, R_first
         inputs = eqx.tree_at(
@@ -315,9 +311,8 @@ class LiveFusion:
             (0.02, IMU, -1, R, True),
         ]
         inputs, first = self._frame_inputs(1)
-        _geometric(inputs, GeometricMode.epsilon, GeometricMode.arc_tolerance)
         system = arm_system(inputs, self.mode)
-        start = initial_state(inputs, system, self.mode, _first_flexion(inputs))
+        start = initial_state(inputs, system, self.mode, _initial_flexion(inputs))
         x0, P0, t0 = start.mean, start.covariance, start.time
         carry = init(x0, P0, t0, len(system.measurements))
         for kind in (IMU, CAMERA):
