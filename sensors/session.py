@@ -74,6 +74,11 @@ IMU_SCHEMA = Schema(
     ("t", "roll", "pitch", "yaw"),
     (("gyr_x", "gyr_y", "gyr_z"), ("acc_x", "acc_y", "acc_z"), ("mag_x", "mag_y", "mag_z")),
 )
+RAW_IMU_SCHEMA = Schema(  # `armtrack orient`: raw inertial samples (a session's imu.csv qualifies too)
+    "IMU.csv",
+    ("t", "gyr_x", "gyr_y", "gyr_z", "acc_x", "acc_y", "acc_z"),
+    (("mag_x", "mag_y", "mag_z"),),
+)
 CAMERA_SCHEMA = Schema("camera.csv", ("t", "u", "v"), nullable=("u", "v"))
 TRUTH_SCHEMA = Schema(
     "truth.csv",

@@ -373,6 +373,27 @@ def _build_parser() -> argparse.ArgumentParser:
     im.add_argument("--taped-lengths", type=float, help="segment lengths as taped: uniform error within +-CM")
     im.add_argument("--overwrite", action="store_true", help="replace existing files in --out")
 
+    o = sub.add_parser(
+        "orient", help="orientation from raw gyroscope and accelerometer (and magnetometer) samples"
+    )
+    o.add_argument(
+        "imu",
+        type=Path,
+        help="CSV: t,gyr_x,gyr_y,gyr_z,acc_x,acc_y,acc_z[,mag_x,mag_y,mag_z] (s, rad/s, m/s^2, any unit; "
+        "sensor frame)",
+    )
+    o.add_argument(
+        "--out", type=Path, required=True, help="ORIENT.csv: t,qw,qx,qy,qz (sensor to reference, z up)"
+    )
+    o.add_argument(
+        "--mag",
+        action="store_true",
+        help="use the mag_* columns: heading in east-north-up (without: free heading, starting at 0)",
+    )
+    o.add_argument("--smooth", action="store_true", help="RTS-smooth over the whole recording (not causal)")
+    o.add_argument("--params", type=Path, help="JSON object of orientation parameters (README: orientation)")
+    o.add_argument("--gyro-delay", type=float, help="s the gyroscope is stamped late (overrides --params)")
+
     ev = sub.add_parser("evaluate", help="errors of an estimate against truth (cm, flexion in deg)")
     ev.add_argument("estimate", type=Path, help="EST.csv from replay")
     ev.add_argument("truth", type=Path, help="truth.csv (e.g. from import-mocap)")
@@ -493,6 +514,7 @@ EXAMPLES = {
     "import-mocap": "armtrack import-mocap ADL001DR1.csv --static ADL001_static.csv --side R --out drink "
     "--virtual-sensors",
     "evaluate": "armtrack evaluate drink/est_ekf.csv drink/truth.csv --align rigid+lag",
+    "orient": "armtrack orient imu.csv --mag --smooth --out orient.csv",
     "bench": "armtrack bench --what live --out bench.json",
     "report": "armtrack report armtrack-demo/session --mode rts --out report.html",
     "progress": "armtrack progress week1 week2 week3 --out progress.html",
@@ -1377,6 +1399,57 @@ def _cmd_replay_all(args) -> int:
     return 0
 
 
+def _cmd_orient(args) -> int:
+    from sensors.session import RAW_IMU_SCHEMA, SessionError, Table, read_json, read_table, write_table
+
+    _output(args.out, "--out")
+    table = read_table(args.imu, RAW_IMU_SCHEMA)
+    if args.mag and "mag_x" not in table:
+        raise SessionError(f"{args.imu}:1: --mag needs the columns mag_x,mag_y,mag_z")
+    if len(table) < 2:
+        raise SessionError(f"{args.imu}: needs at least 2 samples, got {len(table)}")
+    changes = {}
+    if args.params is not None:
+        changes = read_json(args.params)
+        if not isinstance(changes, dict):
+            raise SessionError(f"{args.params}: expected a JSON object of parameter names to values")
+    if args.gyro_delay is not None:
+        changes["gyro_delay"] = args.gyro_delay
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # long recordings integrate many small rotations
+    from estimator.orientation import OrientationParams, estimate_orientation
+
+    try:
+        params = OrientationParams().replace(**changes)
+    except ValueError as exc:
+        raise SessionError(f"{args.params or '--gyro-delay'}: {exc}") from None
+    gyr, acc = table.stack("gyr_x", "gyr_y", "gyr_z"), table.stack("acc_x", "acc_y", "acc_z")
+    mag = table.stack("mag_x", "mag_y", "mag_z") if args.mag else None
+    for name, a in (("gyr", gyr), ("acc", acc), ("mag", mag)):
+        if a is not None and not np.all(np.isfinite(a)):
+            row = int(np.argmax(~np.all(np.isfinite(a), axis=1)))
+            raise SessionError(f"{args.imu}:{row + 2}: {name}_* cells must be finite numbers")
+    start = time.perf_counter()
+    try:
+        res = estimate_orientation(table["t"], gyr, acc, mag, smooth=args.smooth, params=params)
+    except ValueError as exc:
+        raise SessionError(f"{args.imu}: {exc}") from None
+    elapsed = time.perf_counter() - start
+    q = res.quat
+    write_table(args.out, Table({"t": res.t, "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3]}))
+    kind = ("9D" if args.mag else "6D") + (", smoothed" if args.smooth else ", filtered")
+    refused = f"{res.acc_refused} accelerometer"
+    if args.mag:
+        refused += f", {res.mag_refused} magnetometer (disturbed field)"
+    print(
+        f"{args.imu}: {len(res.t)} samples, {res.t[-1] - res.t[0]:.1f} s ({kind}); "
+        f"refused {refused} samples; {elapsed:.1f} s -> {args.out}"
+    )
+    return 0
+
+
 def _cmd_cache(args) -> int:
     from estimator.runtime import cache_dir, cache_usage, clear_cache
 
@@ -1410,6 +1483,7 @@ _COMMANDS = {
     "live": _cmd_live,
     "emulate-imu": _cmd_emulate_imu,
     "import-mocap": _cmd_import_mocap,
+    "orient": _cmd_orient,
     "evaluate": _cmd_evaluate,
     "report": _cmd_report,
     "progress": _cmd_progress,

@@ -1,0 +1,314 @@
+"""Orientation on its own from raw inertial data: gyroscope, accelerometer, optional magnetometer.
+
+:func:`estimate_orientation` runs the library's error-state EKF (``estimator.kalman``), and with
+``smooth=True`` its RTS smoother, on the state of ``models.inertial.orientation_space``
+(orientation, angular velocity, gyroscope bias) with the gyroscope, accelerometer and magnetometer
+models of ``models.inertial``: no filter code of its own. Each IMU sample is up to three events at
+the same time (gyroscope, accelerometer, magnetometer, in that order).
+
+Frames: the result ``R`` (and the quaternion ``[w, x, y, z]``) maps sensor coordinates to the
+reference frame, z up. With the magnetometer the reference is east-north-up (magnetic north along
++y, rotated by ``declination``); without it the heading is free and starts at 0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+__all__ = [
+    "OrientationParams",
+    "OrientationResult",
+    "estimate_orientation",
+    "initial_orientation",
+    "orientation_errors",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class OrientationParams:
+    """Noise, motion and start-up settings of :func:`estimate_orientation` (SI units, radians).
+
+    Sensors: ``gyro_noise`` (rad/s) and ``acc_noise`` (m/s²) are per-sample standard deviations;
+    ``acceleration_gain`` grows the accelerometer's by that times ``| |f| - g |`` (motion the state
+    cannot follow; the quasi-static model's main defence, ``linear=False``); ``acc_gate`` is the
+    chi-square threshold on its 3-D innovation (a tap or a knock is refused instead of tilting the
+    estimate), lifted for one sample after ``acc_reset_after`` refusals in a row (motion harder
+    than the model's, not a knock). ``mag_noise`` (rad) is the heading noise of one magnetometer
+    sample; a sample is refused when the field's norm is off the undisturbed one by more than
+    ``mag_norm_tolerance`` (a fraction) or its dip by more than ``mag_dip_tolerance`` (rad).
+    ``declination`` (rad, east) turns magnetic north into the reference's +y. ``gyro_delay`` (s):
+    how late the gyroscope's samples are stamped against the accelerometer's (an IMU's internal
+    filter delay).
+
+    Motion: ``q_rotation`` (rad²/s³) is the angular acceleration density, ``q_bias``
+    ((rad/s)²/s) the bias random walk. With ``linear`` the sensor's position, velocity and
+    acceleration are in the state, held near one place (``models.inertial.MeanRevertingTranslation``:
+    ``position_std`` m, ``hold_time_constant`` s, ``acceleration_time_constant`` s), so that the
+    accelerometer's motion part is told from gravity instead of being noise.
+
+    Start: the first ``init_window`` seconds (mean specific force, mean field), with standard
+    deviations ``init_orientation_std`` (rad) and ``init_bias_std`` (rad/s).
+
+    The defaults were chosen on the BROAD trials (README: orientation), so they are not a held-out
+    result there."""
+
+    gyro_noise: float = 0.005
+    acc_noise: float = 0.1
+    acceleration_gain: float = 0.0
+    acc_gate: float = 100.0
+    acc_reset_after: int = 5
+    mag_noise: float = math.radians(10.0)
+    mag_norm_tolerance: float = 0.05
+    mag_dip_tolerance: float = math.radians(3.0)
+    mag_gate: float = math.inf
+    declination: float = 0.0
+    gyro_delay: float = 0.0
+    q_rotation: float = 1.0
+    q_bias: float = 1e-9
+    linear: bool = True
+    position_std: float = 0.15
+    hold_time_constant: float = 0.4
+    acceleration_time_constant: float = 0.05
+    init_window: float = 0.5
+    init_orientation_std: float = math.radians(5.0)
+    init_bias_std: float = 0.01
+
+    def replace(self, **changes) -> OrientationParams:
+        """A copy with some parameters changed (a clear error naming an unknown one)."""
+        fields = {f.name: f for f in dataclasses.fields(self)}
+        unknown = sorted(set(changes) - set(fields))
+        if unknown:
+            raise ValueError(
+                f"unknown orientation parameter(s) {', '.join(unknown)}; known: {', '.join(fields)}"
+            )
+        out = {}
+        for k, v in changes.items():
+            if fields[k].type in ("bool", bool):
+                if not isinstance(v, bool):
+                    raise ValueError(f"orientation parameter {k}: expected true or false, got {v!r}")
+                out[k] = v
+            elif fields[k].type in ("int", int):
+                if isinstance(v, bool) or not isinstance(v, int | float) or v != int(v) or v < 0:
+                    raise ValueError(f"orientation parameter {k}: expected a whole number >= 0, got {v!r}")
+                out[k] = int(v)
+            else:
+                if (
+                    isinstance(v, bool)
+                    or not isinstance(v, int | float)
+                    or not math.isfinite(v)
+                    and v != math.inf
+                ):
+                    raise ValueError(f"orientation parameter {k}: expected a number, got {v!r}")
+                out[k] = float(v)
+        return dataclasses.replace(self, **out)
+
+
+@dataclasses.dataclass(frozen=True)
+class OrientationResult:
+    """Per IMU sample: time (s), ``R`` (N, 3, 3) sensor to reference, ``quat`` (N, 4) ``[w, x, y, z]``,
+    gyroscope bias (N, 3, rad/s), orientation standard deviation (N, 3, rad, body axes); how many
+    accelerometer and magnetometer samples the filter refused."""
+
+    t: np.ndarray
+    R: np.ndarray
+    quat: np.ndarray
+    gyro_bias: np.ndarray
+    orientation_std: np.ndarray
+    acc_refused: int
+    mag_refused: int
+    mag_used: bool
+    smoothed: bool
+
+
+def _rotation_between(a, b):
+    """The smallest rotation taking unit vector ``a`` to unit vector ``b`` (NumPy)."""
+    v = np.cross(a, b)
+    c = float(np.dot(a, b))
+    if c < -1 + 1e-12:  # opposite: half a turn about any axis perpendicular to a
+        axis = np.cross(a, [1.0, 0.0, 0.0])
+        if np.linalg.norm(axis) < 1e-6:
+            axis = np.cross(a, [0.0, 1.0, 0.0])
+        axis /= np.linalg.norm(axis)
+        return 2 * np.outer(axis, axis) - np.eye(3)
+    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + K + K @ K / (1 + c)
+
+
+def initial_orientation(acc, mag=None, declination: float = 0.0) -> np.ndarray:
+    """The orientation (sensor to reference) from a mean specific force (m/s², sensor frame) and,
+    optionally, a mean field: tilt from the first, heading from the second (else heading 0)."""
+    acc = np.asarray(acc, float)
+    if not np.all(np.isfinite(acc)) or np.linalg.norm(acc) < 1e-6:
+        raise ValueError("the accelerometer's first samples are zero or not finite: no tilt to start from")
+    R = _rotation_between(acc / np.linalg.norm(acc), np.array([0.0, 0.0, 1.0]))
+    if mag is not None:
+        m = R @ np.asarray(mag, float)
+        psi = math.atan2(m[0], m[1]) + declination
+        c, s = math.cos(psi), math.sin(psi)
+        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ R
+    return R
+
+
+def _check(name, a, n):
+    a = np.asarray(a, float)
+    if a.shape != (n, 3):
+        raise ValueError(f"{name}: expected shape ({n}, 3), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        row = int(np.argmax(~np.all(np.isfinite(a), axis=1)))
+        raise ValueError(f"{name}: sample {row} is not finite")
+    return a
+
+
+def estimate_orientation(
+    t,
+    gyr,
+    acc,
+    mag=None,
+    *,
+    smooth: bool = False,
+    params: OrientationParams | None = None,
+    dtype=None,
+) -> OrientationResult:
+    """The sensor's orientation at every sample from gyroscope (rad/s), accelerometer (m/s²) and
+    optionally magnetometer (any unit) samples in the sensor frame, times ``t`` (s, increasing).
+
+    Forward filtered (causal) by default; ``smooth=True`` adds the RTS smoother (uses the whole
+    recording). ``dtype``: float64 unless given (long recordings integrate many small rotations)."""
+    import jax
+    import jax.numpy as jnp
+
+    from models import so3
+    from models.dynamics import JointProcess
+    from models.inertial import (
+        Accelerometer,
+        ConstantRateRotation,
+        Gyroscope,
+        MagnetometerHeading,
+        MeanRevertingTranslation,
+        field_dip,
+        orientation_space,
+    )
+    from models.noise import Isotropic
+
+    from .kalman import EKF, Stream, System, merge_streams, run_filter
+    from .smoother import rts_smoother
+
+    p = params or OrientationParams()
+    t = np.asarray(t, float)
+    n = t.shape[0]
+    if t.ndim != 1 or n < 2:
+        raise ValueError(f"t: expected at least 2 sample times, got shape {t.shape}")
+    if not np.all(np.diff(t) > 0):
+        row = int(np.argmax(~(np.diff(t) > 0))) + 1
+        raise ValueError(f"t: times must increase; sample {row} ({t[row]:g} s) is not after {t[row - 1]:g} s")
+    gyr, acc = _check("gyr", gyr, n), _check("acc", acc, n)
+    mag = None if mag is None else _check("mag", mag, n)
+    if dtype is None:
+        dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+
+    start = t <= t[0] + p.init_window
+    R0 = initial_orientation(acc[start].mean(0), None if mag is None else mag[start].mean(0), p.declination)
+    space = orientation_space(bool(p.linear))
+    models = [
+        Gyroscope(Isotropic(p.gyro_noise)),
+        Accelerometer(
+            Isotropic(p.acc_noise), p.acceleration_gain, gate=p.acc_gate, reset_after=int(p.acc_reset_after)
+        ),
+    ]
+    streams = [Stream(t - p.gyro_delay, gyr, np.zeros(3)), Stream(t, acc, np.array([0.0, 0.0, 9.81]))]
+    if mag is not None:
+        norm = float(np.median(np.linalg.norm(mag[start], axis=1)))
+        dip = float(field_dip(jnp.asarray(R0), jnp.asarray(mag[start].mean(0))))
+        models.append(
+            MagnetometerHeading(
+                Isotropic(p.mag_noise),
+                field_norm=norm,
+                dip=dip,
+                norm_tolerance=p.mag_norm_tolerance,
+                dip_tolerance=p.mag_dip_tolerance,
+                declination=p.declination,
+                gate=p.mag_gate,
+            )
+        )
+        streams.append(Stream(t, mag, np.array([0.0, 1.0, 0.0])))
+    process = ConstantRateRotation(p.q_rotation, p.q_bias)
+    if p.linear:
+        held = MeanRevertingTranslation(p.position_std, p.hold_time_constant, p.acceleration_time_constant)
+        process = JointProcess((process, held))
+    system = System(space, process, tuple(models))
+    events, index = merge_streams(streams, np.dtype(dtype))
+    x0 = space.make(dtype, orientation=jnp.asarray(R0, dtype), angular_velocity=jnp.asarray(gyr[0], dtype))
+    sig = {"orientation": p.init_orientation_std, "angular_velocity": 0.1, "gyro_bias": p.init_bias_std}
+    if p.linear:
+        std = np.asarray(held.stationary_std(np.dtype(dtype)))
+        sig.update(position=std[0], velocity=std[1], acceleration=std[2])
+    P0 = space.diagonal(sig, dtype)
+    filt = EKF()
+    result = run_filter(filt, system, events, x0, P0, jnp.asarray(t[0], dtype), keep_predicted=smooth)
+    means, covs = result.filtered_means, result.filtered_covariances
+    if smooth:
+        sm = rts_smoother(filt, system, events, result)
+        means, covs = sm.smoothed_means, sm.smoothed_covariances
+    last = np.max(np.stack(index), axis=0)  # each sample's last event: the estimate after all of it
+    R = np.asarray(means["orientation"])[last].astype(float)
+    bias = np.asarray(means["gyro_bias"])[last].astype(float)
+    std = np.sqrt(np.clip(np.diagonal(np.asarray(covs)[last][:, :3, :3], axis1=1, axis2=2), 0, None))
+    quat = np.asarray(so3.matrix_to_quat(jnp.asarray(R)))
+    rejected = np.asarray(result.rejected)
+    return OrientationResult(
+        t=t,
+        R=R,
+        quat=quat,
+        gyro_bias=bias,
+        orientation_std=std,
+        acc_refused=int(rejected[index[1]].sum()),
+        mag_refused=int(rejected[index[2]].sum()) if mag is not None else 0,
+        mag_used=mag is not None,
+        smoothed=smooth,
+    )
+
+
+def _quat_multiply(a, b):
+    w1, x1, y1, z1 = np.moveaxis(a, -1, 0)
+    w2, x2, y2, z2 = np.moveaxis(b, -1, 0)
+    return np.stack(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ],
+        -1,
+    )
+
+
+def orientation_errors(q_est, q_ref, mask=None) -> dict:
+    """RMSE (degrees) of estimated against reference orientations, quaternions ``[w, x, y, z]`` of
+    the sensor in the reference frame, by the BROAD benchmark's definitions: with
+    ``q_err = q_est conj(q_ref)`` (the error in the reference frame), total ``2 acos|w|``, heading
+    ``2 atan|z / w|`` and inclination ``2 acos sqrt(w² + z²)``. Samples where ``mask`` is false or
+    the reference is not finite are left out. A 6D estimate (no magnetometer) has no absolute
+    heading: compare its inclination only."""
+    q_est, q_ref = np.asarray(q_est, float), np.asarray(q_ref, float)
+    keep = np.all(np.isfinite(q_ref), axis=1) & np.all(np.isfinite(q_est), axis=1)
+    if mask is not None:
+        keep &= np.asarray(mask, bool)
+    if not keep.any():
+        raise ValueError("no sample with both an estimate and a reference to compare")
+    q_est = q_est[keep] / np.linalg.norm(q_est[keep], axis=1, keepdims=True)
+    q_ref = q_ref[keep] / np.linalg.norm(q_ref[keep], axis=1, keepdims=True)
+    e = _quat_multiply(q_est, q_ref * np.array([1.0, -1.0, -1.0, -1.0]))
+    w, z = np.abs(e[:, 0]), e[:, 3]
+    total = 2 * np.arccos(np.clip(w, 0.0, 1.0))
+    heading = 2 * np.arctan(np.abs(z) / np.maximum(w, 1e-12))
+    inclination = 2 * np.arccos(np.clip(np.sqrt(e[:, 0] ** 2 + z**2), 0.0, 1.0))
+    rmse = lambda a: float(np.degrees(np.sqrt(np.mean(a**2))))  # noqa: E731
+    return {
+        "total_deg": rmse(total),
+        "heading_deg": rmse(heading),
+        "inclination_deg": rmse(inclination),
+        "samples": int(keep.sum()),
+    }

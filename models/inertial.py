@@ -1,0 +1,290 @@
+"""Raw inertial measurement models: gyroscope, accelerometer and magnetometer, on any state with an
+``orientation`` block (a rotation ``R`` from the sensor frame to the reference frame, z up).
+
+They follow the measurement contract of ``models.measurements`` (residual + noise object), so the
+filters, smoothers and solvers use them like any other model. Units: rad/s, m/s², and any unit for
+the magnetometer (only its direction is used, its norm for disturbance checks).
+
+- :class:`Gyroscope`: ``z = ω + b`` in the sensor frame: the state's ``angular_velocity`` plus its
+  ``gyro_bias`` (a slowly varying bias block; zero when the state has none).
+- :class:`Accelerometer`: specific force ``f = Rᵀ (a - g)`` in the sensor frame, ``g = [0, 0, -9.81]``
+  in the reference frame. The sensor's own acceleration ``a`` is not in the state here (the
+  quasi-static model of orientation filters): it is noise, and ``prepare`` inflates the noise by how
+  far ``|f|`` is from ``|g|``, so that a strong acceleration weighs little.
+- :class:`MagnetometerHeading`: the heading of the field's horizontal part, a 1-D residual about the
+  reference's vertical axis only (the field's dip and any disturbance cannot tilt the estimate).
+  ``prepare`` refuses samples whose norm or dip are off the undisturbed field's
+  (``field_norm``, ``dip``) by more than the tolerances: a magnet or steel nearby.
+
+:func:`orientation_space` is the state of an orientation filter (orientation, angular velocity,
+gyroscope bias) and :class:`ConstantRateRotation` its process model; ``estimator.orientation``
+runs them over recorded IMU data.
+"""
+
+import math
+from typing import ClassVar
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg
+from jaxtyping import ArrayLike, Float
+
+from . import so3
+from .dynamics import AbstractProcess, white_acceleration_block
+from .measurements import AbstractMeasurement, AbstractReacquiring, Prepared
+from .noise import AbstractNoise, Isotropic
+from .state import ANGULAR_VELOCITY, ORIENTATION, SO3Block, StateSpace, VectorBlock
+
+__all__ = [
+    "GRAVITY",
+    "GYRO_BIAS",
+    "orientation_space",
+    "ConstantRateRotation",
+    "MeanRevertingTranslation",
+    "POSITION",
+    "VELOCITY",
+    "ACCELERATION",
+    "Gyroscope",
+    "Accelerometer",
+    "MagnetometerHeading",
+    "heading_correction",
+    "field_dip",
+]
+
+GRAVITY = 9.81  # m/s², the magnitude of g
+GYRO_BIAS = "gyro_bias"  # rad/s, sensor frame
+POSITION = "position"  # m, reference frame: the sensor's displacement from where it is held
+VELOCITY = "velocity"  # m/s, reference frame: the sensor's linear velocity
+ACCELERATION = "acceleration"  # m/s², reference frame: the sensor's linear acceleration
+
+
+def orientation_space(linear: bool = True) -> StateSpace:
+    """Orientation ``R`` (sensor to reference, z up; tangent: body-frame rotation vector, rad),
+    body angular velocity ``ω`` (rad/s), gyroscope bias ``b`` (rad/s) and, with ``linear``, the
+    sensor's linear velocity (m/s) and acceleration (m/s²) in the reference frame: tangent
+    dimension 15 (9 without)."""
+    blocks = [SO3Block(ORIENTATION), VectorBlock(ANGULAR_VELOCITY, 3), VectorBlock(GYRO_BIAS, 3)]
+    if linear:
+        blocks += [VectorBlock(POSITION, 3), VectorBlock(VELOCITY, 3), VectorBlock(ACCELERATION, 3)]
+    return StateSpace(tuple(blocks))
+
+
+class ConstantRateRotation(AbstractProcess):
+    """``R' = R Exp(ω dt)``, ``ω`` driven by white angular acceleration of density ``q_rotation``
+    (rad²/s³ per body axis); the gyroscope bias (when the state has it) random-walks with density
+    ``q_bias`` ((rad/s)²/s)."""
+
+    q_rotation: Float[ArrayLike, ""] = 100.0
+    q_bias: Float[ArrayLike, ""] = 1e-9
+
+    def predict(self, space, x, dt):
+        out = dict(x)
+        out[ORIENTATION] = so3.boxplus(x[ORIENTATION], x[ANGULAR_VELOCITY] * dt)
+        return out
+
+    def noise(self, space, dt):
+        dtype = jnp.result_type(dt, float)
+        rot = white_acceleration_block(jnp.asarray(self.q_rotation, dtype), dt)
+        eye = jnp.eye(3, dtype=dtype)
+        entries = {
+            (ORIENTATION, ORIENTATION): rot[0, 0] * eye,
+            (ORIENTATION, ANGULAR_VELOCITY): rot[0, 1] * eye,
+            (ANGULAR_VELOCITY, ANGULAR_VELOCITY): rot[1, 1] * eye,
+        }
+        if GYRO_BIAS in space:
+            entries[(GYRO_BIAS, GYRO_BIAS)] = jnp.asarray(self.q_bias, dtype) * dt * eye
+        return space.block_matrix(entries, dtype)
+
+
+class MeanRevertingTranslation(AbstractProcess):
+    """The sensor's linear motion when it is held near one place (a limb, a hand-held sensor), per
+    axis of the reference frame: position ``p``, velocity ``v`` and acceleration ``a`` with
+    ``p' = v``, ``v' = a`` and ``a' = -(a + ω0² p + 2 ω0 v) / τa + w``: the acceleration follows,
+    with lag ``τa = acceleration_time_constant`` (s), a critically damped spring of natural period
+    ``hold_time_constant = 1 / ω0`` (s) that pulls the sensor back, driven by white noise scaled so
+    that the position's stationary standard deviation is ``position_std`` (m).
+
+    The spring is what lets an accelerometer tell tilt from acceleration: a tilt error read as an
+    acceleration that lasts would carry the sensor away. Exact discretisation: ``F = exp(A dt)``
+    and ``Q = P∞ - F P∞ Fᵀ``, ``P∞`` the stationary covariance (a Lyapunov equation). Blocks:
+    position, velocity, acceleration."""
+
+    position_std: Float[ArrayLike, ""] = 0.1
+    hold_time_constant: Float[ArrayLike, ""] = 0.5
+    acceleration_time_constant: Float[ArrayLike, ""] = 0.05
+
+    def _blocks(self, dt):
+        dtype = jnp.result_type(dt, float)
+        w0 = 1.0 / jnp.asarray(self.hold_time_constant, dtype)
+        la = 1.0 / jnp.asarray(self.acceleration_time_constant, dtype)
+        zero, one = jnp.zeros((), dtype), jnp.ones((), dtype)
+        A = jnp.stack(
+            [
+                jnp.stack([zero, one, zero]),
+                jnp.stack([zero, zero, one]),
+                jnp.stack([-w0 * w0 * la, -2 * w0 * la, -la]),
+            ]
+        )
+        F = jax.scipy.linalg.expm(A * dt)
+        q = jnp.zeros((3, 3), dtype).at[2, 2].set(1.0)
+        eye = jnp.eye(3, dtype=dtype)
+        lyap = jnp.kron(A, eye) + jnp.kron(eye, A)  # A P + P Aᵀ = -q (row-major vec)
+        P_unit = jnp.linalg.solve(lyap, -q.reshape(-1)).reshape(3, 3)
+        P_inf = P_unit * (jnp.asarray(self.position_std, dtype) ** 2 / P_unit[0, 0])
+        P_inf = 0.5 * (P_inf + P_inf.T)
+        Q = P_inf - F @ P_inf @ F.T
+        return F, 0.5 * (Q + Q.T)
+
+    def stationary_std(self, dtype=float):
+        """Stationary standard deviations of position (m), velocity (m/s), acceleration (m/s²)."""
+        dt = jnp.asarray(1e3, dtype) * jnp.asarray(self.hold_time_constant, dtype)  # Q -> P∞ as F -> 0
+        _, Q = self._blocks(dt)
+        return jnp.sqrt(jnp.diag(Q))
+
+    def predict(self, space, x, dt):
+        F, _ = self._blocks(dt)
+        p, v, a = x[POSITION], x[VELOCITY], x[ACCELERATION]
+        out = dict(x)
+        out[POSITION] = F[0, 0] * p + F[0, 1] * v + F[0, 2] * a
+        out[VELOCITY] = F[1, 0] * p + F[1, 1] * v + F[1, 2] * a
+        out[ACCELERATION] = F[2, 0] * p + F[2, 1] * v + F[2, 2] * a
+        return out
+
+    def noise(self, space, dt):
+        dtype = jnp.result_type(dt, float)
+        _, Q = self._blocks(dt)
+        eye = jnp.eye(3, dtype=dtype)
+        names = [POSITION, VELOCITY, ACCELERATION]
+        entries = {}
+        for i, a in enumerate(names):
+            for j, b in enumerate(names[i:], start=i):
+                entries[(a, b)] = Q[i, j] * eye
+        return space.block_matrix(entries, dtype)
+
+
+def _euclidean(z, z_hat):
+    return z - z_hat
+
+
+class Gyroscope(AbstractMeasurement):
+    """Angular rate in the sensor frame (rad/s): ``h(x) = ω + b``; default noise 0.01 rad/s."""
+
+    rotation_valued: ClassVar[bool] = False
+    noise: AbstractNoise = Isotropic(0.01)
+    gate: float = math.inf
+    dim: int = eqx.field(static=True, default=3)
+
+    def prepare(self, space, x, P, z):
+        return Prepared(z, self.noise, jnp.asarray(True))
+
+    def predict(self, space, x):
+        w = x[ANGULAR_VELOCITY]
+        return w + x[GYRO_BIAS] if GYRO_BIAS in space else w
+
+    def difference(self, z, z_hat):
+        return _euclidean(z, z_hat)
+
+
+class Accelerometer(AbstractReacquiring):
+    """Specific force in the sensor frame (m/s²): ``h(x) = Rᵀ (a - g)`` with ``g = [0, 0, -g]``,
+    ``a`` the state's ``acceleration`` block (reference frame) or zero (quasi-static) without one.
+
+    The noise is ``noise`` (the sensor's, plus motion the state does not follow) on each axis, its
+    standard deviation grown by ``acceleration_gain`` times ``| |z| - g |`` (m/s²): a sample taken
+    while the sensor accelerates hard counts for less. ``gate``: the chi-square threshold on the
+    3-D innovation (a tap is refused). After ``reset_after`` consecutive refused samples (0: never)
+    the sensor is taken to move harder than its model: the next sample is used without the gate and
+    the acceleration block's variance grows by ``reacquire_acceleration_std²`` (the filter cannot
+    lock itself out of its tilt reference).
+    """
+
+    rotation_valued: ClassVar[bool] = False
+    noise: Isotropic = Isotropic(0.5)
+    acceleration_gain: float = 3.0
+    gravity: float = GRAVITY
+    gate: float = math.inf
+    reset_after: int = eqx.field(static=True, default=0)
+    reacquire_acceleration_std: float = 2.0
+    dim: int = eqx.field(static=True, default=3)
+
+    def reinitialize(self, space, x, P, z):
+        if ACCELERATION not in space:
+            return x, P
+        i = space.index(ACCELERATION)
+        grow = (
+            jnp.zeros(space.dim, P.dtype)
+            .at[i]
+            .set(jnp.asarray(self.reacquire_acceleration_std, P.dtype) ** 2)
+        )
+        return x, P + jnp.diag(grow)
+
+    def prepare(self, space, x, P, z):
+        excess = jnp.abs(jnp.linalg.norm(z) - jnp.asarray(self.gravity, z.dtype))
+        sigma = jnp.sqrt(jnp.asarray(self.noise.sigma, z.dtype) ** 2 + (self.acceleration_gain * excess) ** 2)
+        return Prepared(z, Isotropic(sigma), jnp.asarray(True))
+
+    def predict(self, space, x):
+        R = x[ORIENTATION]
+        g = jnp.asarray(self.gravity, R.dtype)
+        if ACCELERATION in space:  # f = Rᵀ (a - g), g = -g e_z
+            return R.T @ (x[ACCELERATION] + jnp.array([0.0, 0.0, 1.0], R.dtype) * g)
+        return R[2, :] * g  # Rᵀ e_z g
+
+    def difference(self, z, z_hat):
+        return _euclidean(z, z_hat)
+
+
+def field_dip(R, m):
+    """The dip (rad, positive downwards) of the field ``m`` (sensor frame) seen with orientation
+    ``R``."""
+    m_ref = R @ m
+    return jnp.arctan2(-m_ref[2], jnp.linalg.norm(m_ref[:2]))
+
+
+def heading_correction(R, m, declination=0.0):
+    """The heading error (rad) of ``R`` by the field ``m`` (sensor frame): the rotation about the
+    reference's z axis that turns the field's horizontal part to magnetic north (+y rotated by the
+    ``declination``, rad east)."""
+    m_ref = R @ m
+    return jnp.arctan2(m_ref[0], m_ref[1]) + declination
+
+
+class MagnetometerHeading(AbstractMeasurement):
+    """The heading from the magnetic field (1-D residual, rad, about the reference's vertical).
+
+    ``prepare`` turns the field sample into a heading target at the linearisation point: the
+    estimate rotated about the vertical by :func:`heading_correction`; the residual is the vertical
+    part of ``Log(target h(x)ᵀ)``, so the update turns the estimate about the vertical only.
+    Samples are refused (``ok`` false) when the field's norm is off ``field_norm`` by more than
+    ``norm_tolerance`` (a fraction) or its dip off ``dip`` by more than ``dip_tolerance`` (rad);
+    ``field_norm = 0`` turns the checks off. Default noise: 3°.
+    """
+
+    rotation_valued: ClassVar[bool] = False
+    noise: AbstractNoise = Isotropic(math.radians(3.0))
+    field_norm: float = 0.0
+    dip: float = 0.0
+    norm_tolerance: float = 0.05
+    dip_tolerance: float = math.radians(3.0)
+    declination: float = 0.0
+    gate: float = math.inf
+    dim: int = eqx.field(static=True, default=1)
+
+    def prepare(self, space, x, P, z):
+        R = x[ORIENTATION]
+        psi = heading_correction(R, z, self.declination)
+        target = so3.exp(jnp.stack([jnp.zeros_like(psi), jnp.zeros_like(psi), psi])) @ R
+        norm = jnp.linalg.norm(z)
+        ref = jnp.asarray(self.field_norm, z.dtype)
+        ok = (ref <= 0) | (
+            (jnp.abs(norm - ref) <= self.norm_tolerance * ref)
+            & (jnp.abs(field_dip(R, z) - self.dip) <= self.dip_tolerance)
+        )
+        return Prepared(target, self.noise, ok & (norm > 0))
+
+    def predict(self, space, x):
+        return x[ORIENTATION]
+
+    def difference(self, z, z_hat):
+        return so3.log(z @ z_hat.T)[2:3]  # the world-frame rotation's vertical part

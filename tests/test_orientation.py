@@ -1,0 +1,259 @@
+"""Orientation from raw inertial data: the models, the estimator, a real BROAD excerpt, the CLI."""
+
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.integrate
+import scipy.linalg
+
+from estimator.app.cli import main
+from estimator.kalman import EKF, System
+from estimator.orientation import (
+    OrientationParams,
+    estimate_orientation,
+    initial_orientation,
+    orientation_errors,
+)
+from models import so3
+from models.inertial import (
+    Accelerometer,
+    ConstantRateRotation,
+    Gyroscope,
+    MagnetometerHeading,
+    MeanRevertingTranslation,
+    orientation_space,
+)
+
+jax.config.update("jax_enable_x64", True)
+
+EXCERPT = Path(__file__).parent / "data" / "broad" / "07_fast_rotation_excerpt.csv"
+
+
+def _rot(rpy_deg):
+    return np.asarray(so3.euler_to_matrix(jnp.radians(jnp.asarray(rpy_deg, float))))
+
+
+# --- models ----------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dt", [0.0035, 0.1, 2.0])
+def test_held_translation_matches_van_loan_discretisation(dt):
+    """F and Q of the held sensor's linear motion equal a numerical discretisation of the same
+    continuous system (``expm`` and the integral of the noise through it); the position's
+    stationary deviation is the one asked for."""
+    m = MeanRevertingTranslation(position_std=0.08, hold_time_constant=0.4, acceleration_time_constant=0.05)
+    F, Q = (np.asarray(a) for a in m._blocks(jnp.asarray(dt)))
+    w0, la = 1 / 0.4, 1 / 0.05
+    A = np.array([[0, 1, 0], [0, 0, 1], [-w0 * w0 * la, -2 * w0 * la, -la]])
+    std = np.asarray(m.stationary_std())
+    # the white noise density that gives that stationary covariance: scale the unit-density one
+    P_unit = scipy.linalg.solve_continuous_lyapunov(A, -np.diag([0.0, 0.0, 1.0]))
+    q = 0.08**2 / P_unit[0, 0]
+    F_ref = scipy.linalg.expm(A * dt)
+
+    def spread(s):
+        E = scipy.linalg.expm(A * s)
+        return E @ np.diag([0.0, 0.0, q]) @ E.T
+
+    Q_ref = scipy.integrate.quad_vec(spread, 0.0, dt, epsabs=1e-14, epsrel=1e-10)[0]
+    np.testing.assert_allclose(F, F_ref, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(Q, Q_ref, rtol=1e-6, atol=1e-12 * np.abs(Q_ref).max())
+    assert np.linalg.eigvalsh(Q).min() > -1e-12 * np.abs(Q).max()
+    assert std[0] == pytest.approx(0.08, rel=1e-9)
+
+
+def test_gyroscope_and_accelerometer_predictions():
+    space = orientation_space()
+    R = _rot([20.0, -35.0, 110.0])
+    x = space.make(
+        float,
+        orientation=R,
+        angular_velocity=[0.1, -0.2, 0.3],
+        gyro_bias=[0.01, 0.02, -0.03],
+        acceleration=[1.0, 0.0, -2.0],
+    )
+    np.testing.assert_allclose(Gyroscope().predict(space, x), [0.11, -0.18, 0.27])
+    f = np.asarray(Accelerometer().predict(space, x))
+    np.testing.assert_allclose(f, R.T @ (np.array([1.0, 0.0, -2.0]) + [0.0, 0.0, 9.81]), atol=1e-12)
+    still = orientation_space(linear=False)
+    x0 = still.make(float, orientation=R)
+    np.testing.assert_allclose(Accelerometer().predict(still, x0), R.T @ [0.0, 0.0, 9.81], atol=1e-12)
+    # a sample far from |g| counts for less
+    noisy = Accelerometer(acceleration_gain=3.0).prepare(still, x0, None, jnp.array([0.0, 0.0, 14.81]))
+    assert float(noisy.noise.sigma) == pytest.approx(math.hypot(0.5, 15.0))
+
+
+def test_magnetometer_turns_about_the_vertical_only_and_refuses_disturbances():
+    space = orientation_space(linear=False)
+    R_true = _rot([10.0, 25.0, 40.0])
+    field = np.array([0.0, 20.0, -40.0])  # north and down, µT
+    m = R_true.T @ field
+    R_est = _rot([0.0, 0.0, 6.0]) @ R_true  # 6 degrees of heading error
+    x = space.make(float, orientation=R_est)
+    P = jnp.eye(space.dim) * 0.01
+    model = MagnetometerHeading(field_norm=float(np.linalg.norm(field)), dip=math.atan2(40.0, 20.0))
+    prep = model.prepare(space, x, P, jnp.asarray(m))
+    assert bool(prep.ok)
+    r = float(model.residual(space, x, prep.z)[0])
+    assert math.degrees(r) == pytest.approx(-6.0, abs=1e-9)
+    H = jax.jacfwd(lambda d: model.residual(space, space.boxplus(x, d), prep.z))(jnp.zeros(space.dim))
+    up = R_est.T @ [0.0, 0.0, 1.0]  # the vertical in the body frame: the only direction H sees
+    np.testing.assert_allclose(H[0, :3], -up, atol=1e-9)
+    np.testing.assert_allclose(H[0, 3:], 0.0)
+    system = System(space, ConstantRateRotation(), (model,))
+    new = EKF().update(system, model, x, P, jnp.asarray(m)).mean["orientation"]
+    tilt_before = np.degrees(np.arccos(np.clip(R_est[2] @ R_true[2], -1, 1)))
+    tilt_after = np.degrees(np.arccos(np.clip(np.asarray(new)[2] @ R_true[2], -1, 1)))
+    assert tilt_after == pytest.approx(tilt_before, abs=1e-6)  # the update did not tilt
+    assert (
+        orientation_errors(
+            np.asarray(so3.matrix_to_quat(new))[None], np.asarray(so3.matrix_to_quat(R_true))[None]
+        )["heading_deg"]
+        < 6.0 * 0.5
+    )
+    for bad in (1.2 * m, _rot([0.0, 30.0, 0.0]).T @ field):  # a magnet near (norm), steel (dip)
+        assert not bool(model.prepare(space, space.make(float, orientation=R_true), P, jnp.asarray(bad)).ok)
+
+
+def test_initial_orientation_from_gravity_and_field():
+    R = _rot([15.0, -20.0, 70.0])
+    R0 = initial_orientation(R.T @ [0.0, 0.0, 9.81], R.T @ [0.0, 22.0, -41.0])
+    np.testing.assert_allclose(R0, R, atol=1e-9)
+    tilt_only = initial_orientation(R.T @ [0.0, 0.0, 9.81])
+    np.testing.assert_allclose(tilt_only[2], R[2], atol=1e-9)  # same vertical, heading free
+    with pytest.raises(ValueError, match="accelerometer"):
+        initial_orientation([0.0, 0.0, 0.0])
+
+
+# --- the estimator on simulated and real data --------------------------------------------------------
+
+
+def _simulated(seconds=20.0, rate=100.0, seed=0):
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(seconds * rate)) / rate
+    w = np.stack([0.8 * np.sin(0.9 * t), 0.6 * np.cos(0.7 * t), 0.5 * np.sin(0.4 * t + 1.0)], 1)
+    w[t < 1.0] = 0.0  # a second at rest, as recordings start
+    R = [_rot([10.0, 20.0, 30.0])]
+    for k in range(1, len(t)):
+        R.append(R[-1] @ np.asarray(so3.exp(0.5 * (w[k - 1] + w[k]) / rate)))
+    R = np.stack(R)
+    bias = np.array([0.01, -0.008, 0.012])
+    gyr = w + bias + 0.003 * rng.standard_normal(w.shape)
+    acc = np.einsum("nji,j->ni", R, [0.0, 0.0, 9.81]) + 0.05 * rng.standard_normal(w.shape)
+    mag = np.einsum("nji,j->ni", R, [0.0, 20.0, -40.0]) + 0.2 * rng.standard_normal(w.shape)
+    return t, gyr, acc, mag, R, bias
+
+
+def test_estimator_recovers_a_simulated_rotation_and_gyro_bias():
+    """Pure rotation, no linear acceleration: both accelerometer models converge, the quasi-static
+    one faster (it has no motion to tell gravity from); the gyroscope bias is found."""
+    t, gyr, acc, mag, R, bias = _simulated()
+    q_true = np.asarray(so3.matrix_to_quat(jnp.asarray(R)))
+    res = estimate_orientation(t, gyr, acc, mag)
+    e = orientation_errors(res.quat, q_true, t > 10.0)
+    assert e["total_deg"] < 0.4 and e["inclination_deg"] < 0.25, e
+    assert np.abs(res.gyro_bias[-1] - bias).max() < 1e-3
+    assert res.mag_refused < 0.05 * len(t)
+    assert np.all(np.isfinite(res.orientation_std)) and res.orientation_std[-1].max() < math.radians(2.0)
+    still = OrientationParams(linear=False, acc_noise=0.5, acceleration_gain=3.0)
+    quasi = estimate_orientation(t, gyr, acc, mag, params=still)
+    assert orientation_errors(quasi.quat, q_true, t > 2.0)["total_deg"] < 0.25
+    six = estimate_orientation(t, gyr, acc)
+    assert orientation_errors(six.quat, q_true, t > 10.0)["inclination_deg"] < 0.3
+
+
+def _excerpt():
+    from sensors.session import RAW_IMU_SCHEMA, read_table
+
+    table = read_table(EXCERPT, RAW_IMU_SCHEMA)
+    truth = np.array([[float(c) if c else np.nan for c in table.extra[f"true_q{a}"]] for a in "wxyz"]).T
+    moving = np.array([c == "1" for c in table.extra["movement"]])
+    return table, truth, moving
+
+
+@pytest.fixture(scope="module")
+def broad():
+    table, truth, moving = _excerpt()
+    gyr, acc, mag = (table.stack(f"{s}_x", f"{s}_y", f"{s}_z") for s in ("gyr", "acc", "mag"))
+    params = OrientationParams(gyro_delay=0.0035)  # this IMU's (see the README's BROAD table)
+    runs = {
+        "9D": estimate_orientation(table["t"], gyr, acc, mag, params=params),
+        "9D smoothed": estimate_orientation(table["t"], gyr, acc, mag, smooth=True, params=params),
+        "6D": estimate_orientation(table["t"], gyr, acc, params=params),
+        "9D float32": estimate_orientation(table["t"], gyr, acc, mag, params=params, dtype=jnp.float32),
+    }
+    return {k: orientation_errors(r.quat, truth, moving) for k, r in runs.items()}, runs
+
+
+def test_real_fast_rotation_excerpt_is_tracked_within_a_degree(broad):
+    """The first seven seconds of BROAD's fast rotation (up to 25 rad/s), the filter started from
+    one second of rest: about a degree, as the published VQF filter over the whole trial (0.96 deg
+    inclination, 1.71 deg total; armtrack's whole-trial figures are in the README)."""
+    errors, _ = broad
+    assert errors["9D"]["samples"] > 1500
+    assert errors["9D"]["inclination_deg"] < 1.25, errors
+    assert errors["9D"]["total_deg"] < 2.0, errors
+    assert errors["6D"]["inclination_deg"] < 1.25, errors
+    assert errors["9D smoothed"]["inclination_deg"] <= errors["9D"]["inclination_deg"], errors
+    assert errors["9D smoothed"]["total_deg"] <= errors["9D"]["total_deg"], errors
+
+
+def test_float32_agrees_with_float64_on_the_excerpt(broad):
+    errors, runs = broad
+    a, b = runs["9D"].quat, runs["9D float32"].quat
+    diff = orientation_errors(b, a)["total_deg"]
+    assert diff < 0.05, diff  # the README's documented tolerance
+    assert abs(errors["9D float32"]["total_deg"] - errors["9D"]["total_deg"]) < 0.05
+
+
+def test_estimator_refuses_bad_input_with_the_sample_named():
+    t, gyr, acc, mag, _, _ = _simulated(seconds=1.0)
+    with pytest.raises(ValueError, match="sample 3 .* is not after"):
+        estimate_orientation(np.r_[t[:3], t[2], t[4:]], gyr, acc)
+    bad = gyr.copy()
+    bad[5, 1] = np.nan
+    with pytest.raises(ValueError, match="gyr: sample 5 is not finite"):
+        estimate_orientation(t, bad, acc)
+    with pytest.raises(ValueError, match=r"mag: expected shape \(100, 3\)"):
+        estimate_orientation(t, gyr, acc, mag[:50])
+    with pytest.raises(ValueError, match="unknown orientation parameter.*acc_nois"):
+        OrientationParams().replace(acc_nois=1.0)
+
+
+# --- the command line ----------------------------------------------------------------------------------
+
+
+def test_orient_command_writes_unit_quaternions_and_refuses_bad_files(tmp_path, capsys):
+    table, truth, moving = _excerpt()
+    out = tmp_path / "orient.csv"
+    argv = ["--no-cache", "orient", str(EXCERPT), "--mag", "--gyro-delay", "0.0035", "--out", str(out)]
+    assert main(argv) == 0
+    lines = out.read_text().splitlines()
+    assert lines[0] == "t,qw,qx,qy,qz" and len(lines) == len(table) + 1
+    q = np.array([[float(c) for c in line.split(",")[1:]] for line in lines[1:]])
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)
+    assert orientation_errors(q, truth, moving)["total_deg"] < 2.0
+    assert "refused" in capsys.readouterr().out
+
+    six = tmp_path / "six.csv"
+    six.write_text("t,gyr_x,gyr_y,gyr_z,acc_x,acc_y,acc_z\n0,0,0,0,0,0,9.8\n0.01,0,0,0,0,0,9.8\n")
+    before = out.read_bytes()
+    for argv, message in (
+        ([str(six), "--mag"], "six.csv:1: --mag needs the columns mag_x,mag_y,mag_z"),
+        ([str(tmp_path / "none.csv")], "none.csv: file not found"),
+    ):
+        assert main(["orient", *argv, "--out", str(out)]) == 2
+        assert message in capsys.readouterr().err
+    back = tmp_path / "back.csv"
+    back.write_text("t,gyr_x,gyr_y,gyr_z,acc_x,acc_y,acc_z\n0,0,0,0,0,0,9.8\n0,0,0,0,0,0,9.8\n")
+    assert main(["orient", str(back), "--out", str(out)]) == 2
+    assert "back.csv:3: column 't': time must increase" in capsys.readouterr().err
+    params = tmp_path / "p.json"
+    params.write_text('{"acc_nois": 1}')
+    assert main(["orient", str(EXCERPT), "--params", str(params), "--out", str(out)]) == 2
+    assert "unknown orientation parameter(s) acc_nois" in capsys.readouterr().err
+    assert out.read_bytes() == before  # nothing already written was touched
