@@ -1,0 +1,149 @@
+"""Orientation from raw IMU data on the BROAD benchmark, beside the published VQF filter.
+
+    pip install -e '.[broad]'          # h5py, to read the benchmark's HDF5 files
+    python examples/orientation_broad.py --broad ../shared/data/broad [--trials 02,07] [--json out.json]
+
+For every trial (HDF5 file) in the folder: armtrack's orientation estimator (``estimator.orientation``;
+9D with the magnetometer, 6D without; forward-filtered, which is causal, and RTS-smoothed) and its
+total / heading / inclination RMSE (degrees, on the trial's ``movement`` samples, BROAD's
+definitions) beside VQF's from the folder's SOURCES.md, with the ratios the project's targets are
+stated in: inclination <= 1.25x VQF's on every trial, 9D total <= 1.5x, smoothed better than VQF on
+the mean. A 6D estimate has no absolute heading: only its inclination is compared.
+
+``--gyro-delay`` (s, default 0.0035: one sample) is this IMU's: its gyroscope samples lag its
+accelerometer's and the optical reference. It was measured on trial 07 (fast rotation, where timing
+dominates the error: 0 / 1.75 / 3.5 / 5.25 ms gave a filtered 9D inclination RMSE of
+1.63 / 1.02 / 0.53 / 0.64 deg with the default parameters) and is held for every trial.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def vqf_reference(folder: Path) -> dict[str, dict[str, float]]:
+    """VQF's RMSE per trial from the table in SOURCES.md (degrees)."""
+    text = (folder / "SOURCES.md").read_text(encoding="utf-8")
+    out = {}
+    for m in re.finditer(r"^\|\s*(\d\d_[\w]+)\s*\|([^\n]+)\|\s*$", text, re.M):
+        values = [float(v) for v in m.group(2).split("|")]
+        out[m.group(1)] = dict(
+            zip(("total", "heading", "inclination", "inclination_6d"), values, strict=True)
+        )
+    if not out:
+        raise SystemExit(f"{folder / 'SOURCES.md'}: no table of VQF results found")
+    return out
+
+
+def read_trial(path: Path):
+    try:
+        import h5py
+    except ImportError:
+        raise SystemExit("reading BROAD's HDF5 files needs h5py: pip install -e '.[broad]'") from None
+    with h5py.File(path, "r") as f:
+        rate = float(f.attrs["sampling_rate"])
+        data = {k: np.asarray(f[k]) for k in ("imu_gyr", "imu_acc", "imu_mag", "opt_quat", "movement")}
+    t = np.arange(len(data["imu_gyr"])) / rate
+    return t, data
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--broad", type=Path, default=ROOT.parent / "shared" / "data" / "broad")
+    ap.add_argument("--trials", help="comma-separated trial numbers (e.g. 02,07); default: all in the folder")
+    ap.add_argument("--gyro-delay", type=float, default=0.0035, help="s (this IMU's; see above)")
+    ap.add_argument("--json", type=Path, help="write the numbers as JSON")
+    args = ap.parse_args(argv)
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from estimator.orientation import OrientationParams, estimate_orientation, orientation_errors
+
+    ref = vqf_reference(args.broad)
+    wanted = None if args.trials is None else {t.strip() for t in args.trials.split(",")}
+    files = sorted(p for p in args.broad.glob("*.hdf5") if wanted is None or p.name[:2] in wanted)
+    if not files:
+        raise SystemExit(f"{args.broad}: no BROAD trial (*.hdf5) found")
+    params = OrientationParams(gyro_delay=args.gyro_delay)
+    rows = []
+    head = (
+        f"{'trial':<34}{'VQF 9D tot/head/incl':>22}{'9D filtered':>20}{'9D smoothed':>20}"
+        f"{'VQF 6D':>8}{'6D filt/smooth':>16}{'incl x':>8}{'total x':>8}{'s':>6}"
+    )
+    print(head)
+    for path in files:
+        name = path.stem
+        t, d = read_trial(path)
+        start = time.perf_counter()
+        runs = {}
+        for key, mag, smooth in (
+            ("9f", True, False),
+            ("9s", True, True),
+            ("6f", False, False),
+            ("6s", False, True),
+        ):
+            res = estimate_orientation(
+                t, d["imu_gyr"], d["imu_acc"], d["imu_mag"] if mag else None, smooth=smooth, params=params
+            )
+            runs[key] = orientation_errors(res.quat, d["opt_quat"], d["movement"])
+            runs[key]["mag_refused"] = res.mag_refused
+        seconds = time.perf_counter() - start
+        v = ref.get(name, {})
+        e = {k: (r["total_deg"], r["heading_deg"], r["inclination_deg"]) for k, r in runs.items()}
+        incl_ratio = (
+            max(e["9f"][2] / v["inclination"], e["6f"][2] / v["inclination_6d"]) if v else float("nan")
+        )
+        total_ratio = e["9f"][0] / v["total"] if v else float("nan")
+        fmt = lambda a: "/".join(f"{x:.2f}" for x in a)  # noqa: E731
+        vqf = fmt((v["total"], v["heading"], v["inclination"])) if v else "-"
+        print(
+            f"{name:<34}{vqf:>22}{fmt(e['9f']):>20}{fmt(e['9s']):>20}"
+            f"{v.get('inclination_6d', float('nan')):>8.2f}"
+            f"{fmt((e['6f'][2], e['6s'][2])):>16}{incl_ratio:>8.2f}{total_ratio:>8.2f}{seconds:>6.0f}"
+        )
+        rows.append(
+            {
+                "trial": name,
+                "vqf": v,
+                "armtrack": runs,
+                "inclination_ratio": incl_ratio,
+                "total_ratio": total_ratio,
+                "seconds": seconds,
+                "samples": len(t),
+            }
+        )
+    scored = [r for r in rows if r["vqf"]]
+    if scored:
+        mean = lambda key, field: float(np.mean([r["armtrack"][key][field] for r in scored]))  # noqa: E731
+        vqf_total = float(np.mean([r["vqf"]["total"] for r in scored]))
+        vqf_incl = float(np.mean([r["vqf"]["inclination"] for r in scored]))
+        print(
+            f"mean over {len(scored)} trials: VQF 9D total {vqf_total:.2f}, inclination {vqf_incl:.2f}; "
+            f"armtrack filtered {mean('9f', 'total_deg'):.2f} / {mean('9f', 'inclination_deg'):.2f}, "
+            f"smoothed {mean('9s', 'total_deg'):.2f} / {mean('9s', 'inclination_deg'):.2f}"
+        )
+        incl_ok = sum(r["inclination_ratio"] <= 1.25 for r in scored)
+        total_ok = sum(r["total_ratio"] <= 1.5 for r in scored)
+        side = "below" if mean("9s", "total_deg") < vqf_total else "above"
+        print(
+            f"targets: inclination <= 1.25x VQF on {incl_ok}/{len(scored)} trials, 9D total <= 1.5x on "
+            f"{total_ok}/{len(scored)}; smoothed mean total {side} VQF's"
+        )
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
