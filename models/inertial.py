@@ -8,17 +8,18 @@ the magnetometer (only its direction is used, its norm for disturbance checks).
 - :class:`Gyroscope`: ``z = ω + b`` in the sensor frame: the state's ``angular_velocity`` plus its
   ``gyro_bias`` (a slowly varying bias block; zero when the state has none).
 - :class:`Accelerometer`: specific force ``f = Rᵀ (a - g)`` in the sensor frame, ``g = [0, 0, -9.81]``
-  in the reference frame. The sensor's own acceleration ``a`` is not in the state here (the
-  quasi-static model of orientation filters): it is noise, and ``prepare`` inflates the noise by how
-  far ``|f|`` is from ``|g|``, so that a strong acceleration weighs little.
+  in the reference frame, ``a`` the sensor's acceleration from the state's ``acceleration`` block
+  (:class:`MeanRevertingTranslation` moves it) or, without one, zero (the quasi-static model of
+  classic orientation filters, where motion is noise that ``prepare`` can inflate).
 - :class:`MagnetometerHeading`: the heading of the field's horizontal part, a 1-D residual about the
   reference's vertical axis only (the field's dip and any disturbance cannot tilt the estimate).
   ``prepare`` refuses samples whose norm or dip are off the undisturbed field's
   (``field_norm``, ``dip``) by more than the tolerances: a magnet or steel nearby.
 
 :func:`orientation_space` is the state of an orientation filter (orientation, angular velocity,
-gyroscope bias) and :class:`ConstantRateRotation` its process model; ``estimator.orientation``
-runs them over recorded IMU data.
+gyroscope bias, optionally the held sensor's linear motion), :class:`ConstantRateRotation` and
+:class:`MeanRevertingTranslation` its process models; ``estimator.orientation`` runs them over
+recorded IMU data.
 """
 
 import math
@@ -62,8 +63,8 @@ ACCELERATION = "acceleration"  # m/s², reference frame: the sensor's linear acc
 def orientation_space(linear: bool = True) -> StateSpace:
     """Orientation ``R`` (sensor to reference, z up; tangent: body-frame rotation vector, rad),
     body angular velocity ``ω`` (rad/s), gyroscope bias ``b`` (rad/s) and, with ``linear``, the
-    sensor's linear velocity (m/s) and acceleration (m/s²) in the reference frame: tangent
-    dimension 15 (9 without)."""
+    sensor's position (m), linear velocity (m/s) and acceleration (m/s²) in the reference frame:
+    tangent dimension 18 (9 without)."""
     blocks = [SO3Block(ORIENTATION), VectorBlock(ANGULAR_VELOCITY, 3), VectorBlock(GYRO_BIAS, 3)]
     if linear:
         blocks += [VectorBlock(POSITION, 3), VectorBlock(VELOCITY, 3), VectorBlock(ACCELERATION, 3)]
@@ -75,7 +76,7 @@ class ConstantRateRotation(AbstractProcess):
     (rad²/s³ per body axis); the gyroscope bias (when the state has it) random-walks with density
     ``q_bias`` ((rad/s)²/s)."""
 
-    q_rotation: Float[ArrayLike, ""] = 100.0
+    q_rotation: Float[ArrayLike, ""] = 1.0
     q_bias: Float[ArrayLike, ""] = 1e-9
 
     def predict(self, space, x, dt):
@@ -101,7 +102,7 @@ class MeanRevertingTranslation(AbstractProcess):
     """The sensor's linear motion when it is held near one place (a limb, a hand-held sensor), per
     axis of the reference frame: position ``p``, velocity ``v`` and acceleration ``a`` with
     ``p' = v``, ``v' = a`` and ``a' = -(a + ω0² p + 2 ω0 v) / τa + w``: the acceleration follows,
-    with lag ``τa = acceleration_time_constant`` (s), a critically damped spring of natural period
+    with lag ``τa = acceleration_time_constant`` (s), a critically damped spring of time constant
     ``hold_time_constant = 1 / ω0`` (s) that pulls the sensor back, driven by white noise scaled so
     that the position's stationary standard deviation is ``position_std`` (m).
 
@@ -110,8 +111,8 @@ class MeanRevertingTranslation(AbstractProcess):
     and ``Q = P∞ - F P∞ Fᵀ``, ``P∞`` the stationary covariance (a Lyapunov equation). Blocks:
     position, velocity, acceleration."""
 
-    position_std: Float[ArrayLike, ""] = 0.1
-    hold_time_constant: Float[ArrayLike, ""] = 0.5
+    position_std: Float[ArrayLike, ""] = 0.15
+    hold_time_constant: Float[ArrayLike, ""] = 0.4
     acceleration_time_constant: Float[ArrayLike, ""] = 0.05
 
     def _blocks(self, dt):
