@@ -210,8 +210,9 @@ def read_table(path: Path, schema: Schema, display: str | None = None) -> Table:
     bad = np.flatnonzero(np.diff(t) <= 0)
     if bad.size:
         k = int(bad[0]) + 1
+        now, before = float(t[k]), float(t[k - 1])  # plain numbers in the message, not NumPy reprs
         raise SessionError(
-            f"{display}:{body[k][0]}: column 't': time must increase, got {t[k]!r} after {t[k - 1]!r}"
+            f"{display}:{body[k][0]}: column 't': time must increase, got {now!r} after {before!r}"
         )
     return Table(values, extra, header)
 

@@ -92,7 +92,10 @@ def _without(path):
             {"imu": "t,roll,pitch,yaw\n0,1,2,3\n0.1,1,2,\n"},
             "imu.csv:3: column 'yaw' is empty; expected a number",
         ),
-        ({"imu": "t,roll,pitch,yaw\n0,1,2,3\n0,1,2,3\n"}, "imu.csv:3: column 't': time must increase"),
+        (
+            {"imu": "t,roll,pitch,yaw\n0,1,2,3\n0,1,2,3\n"},
+            "imu.csv:3: column 't': time must increase, got 0.0 after 0.0",
+        ),
         ({"imu": "t,roll,pitch,yaw\n0,1,2,3\n0.1,1,2\n"}, "imu.csv:3: 3 cells; expected 4"),
         (
             {"imu": "t,roll,pitch,yaw,gyr_x\n0,1,2,3,4\n"},
