@@ -33,6 +33,7 @@ __all__ = [
     "ConstantVelocity",
     "white_acceleration_block",
     "damped_rate_block",
+    "rotation_noise_entries",
 ]
 
 
@@ -50,6 +51,19 @@ def damped_rate_block(q, tau, dt):
     q12 = 0.5 * q * tau**2 * (1.0 - e) ** 2
     q22 = 0.5 * q * tau * (1.0 - e * e)
     return F, jnp.array([[q11, q12], [q12, q22]])
+
+
+def rotation_noise_entries(q_rotation, dt, dtype) -> dict:
+    """The (orientation, angular velocity) blocks of Q over ``dt`` for a constant-rate rotation
+    driven by white angular acceleration of density ``q_rotation`` (rad²/s³ per body axis), as
+    ``StateSpace.block_matrix`` entries."""
+    rot = white_acceleration_block(jnp.asarray(q_rotation, dtype), dt)
+    eye = jnp.eye(3, dtype=dtype)
+    return {
+        (ORIENTATION, ORIENTATION): rot[0, 0] * eye,
+        (ORIENTATION, ANGULAR_VELOCITY): rot[0, 1] * eye,
+        (ANGULAR_VELOCITY, ANGULAR_VELOCITY): rot[1, 1] * eye,
+    }
 
 
 class AbstractProcess(eqx.Module):
@@ -100,13 +114,9 @@ class ConstantRateArm(AbstractProcess):
 
     def noise(self, space: StateSpace, dt):
         dtype = jnp.result_type(dt, float)
-        rot = white_acceleration_block(jnp.asarray(self.q_rotation, dtype), dt)
         flex = white_acceleration_block(jnp.asarray(self.q_flexion, dtype), dt)
-        eye = jnp.eye(3, dtype=dtype)
         entries = {
-            (ORIENTATION, ORIENTATION): rot[0, 0] * eye,
-            (ORIENTATION, ANGULAR_VELOCITY): rot[0, 1] * eye,
-            (ANGULAR_VELOCITY, ANGULAR_VELOCITY): rot[1, 1] * eye,
+            **rotation_noise_entries(self.q_rotation, dt, dtype),
             (FLEXION, FLEXION): flex[0, 0],
             (FLEXION, FLEXION_RATE): flex[0, 1],
             (FLEXION_RATE, FLEXION_RATE): flex[1, 1],

@@ -32,8 +32,8 @@ import jax.scipy.linalg
 from jaxtyping import ArrayLike, Float
 
 from . import so3
-from .dynamics import AbstractProcess, white_acceleration_block
-from .measurements import AbstractMeasurement, AbstractReacquiring, Prepared
+from .dynamics import AbstractProcess, rotation_noise_entries
+from .measurements import AbstractMeasurement, AbstractReacquiring, Prepared, _euclidean
 from .noise import AbstractNoise, Isotropic
 from .state import ANGULAR_VELOCITY, ORIENTATION, SO3Block, StateSpace, VectorBlock
 
@@ -86,15 +86,9 @@ class ConstantRateRotation(AbstractProcess):
 
     def noise(self, space, dt):
         dtype = jnp.result_type(dt, float)
-        rot = white_acceleration_block(jnp.asarray(self.q_rotation, dtype), dt)
-        eye = jnp.eye(3, dtype=dtype)
-        entries = {
-            (ORIENTATION, ORIENTATION): rot[0, 0] * eye,
-            (ORIENTATION, ANGULAR_VELOCITY): rot[0, 1] * eye,
-            (ANGULAR_VELOCITY, ANGULAR_VELOCITY): rot[1, 1] * eye,
-        }
+        entries = rotation_noise_entries(self.q_rotation, dt, dtype)
         if GYRO_BIAS in space:
-            entries[(GYRO_BIAS, GYRO_BIAS)] = jnp.asarray(self.q_bias, dtype) * dt * eye
+            entries[(GYRO_BIAS, GYRO_BIAS)] = jnp.asarray(self.q_bias, dtype) * dt * jnp.eye(3, dtype=dtype)
         return space.block_matrix(entries, dtype)
 
 
@@ -162,10 +156,6 @@ class MeanRevertingTranslation(AbstractProcess):
             for j, b in enumerate(names[i:], start=i):
                 entries[(a, b)] = Q[i, j] * eye
         return space.block_matrix(entries, dtype)
-
-
-def _euclidean(z, z_hat):
-    return z - z_hat
 
 
 class Gyroscope(AbstractMeasurement):
