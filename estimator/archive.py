@@ -35,6 +35,7 @@ SUMMARY_COLUMNS = (
     "wrist_mean_cm",
     "wrist_p95_cm",
     "camera_rejected",
+    "dropped_rows",  # rows skipped under on_bad_rows="drop", all files together
 )
 
 
@@ -70,6 +71,7 @@ def _row(name: str, metrics: Mapping | None = None, error: str | None = None) ->
             wrist_mean_cm=w.get("mean_cm"),
             wrist_p95_cm=w.get("p95_cm"),
             camera_rejected=metrics.get("camera_rejected"),
+            dropped_rows=sum(d["dropped"] for d in metrics.get("dropped_rows", {}).values()),
         )
     return row
 
@@ -88,6 +90,7 @@ def replay_chunk(
     cache: bool = True,
     chunk_size: int | None = None,
     worker: bool = False,
+    on_bad_rows: str = "error",
 ) -> list[dict]:
     """Replay a chunk of session folders with ``mode`` and write each one's outputs; one summary
     row per folder. What a Dask worker runs: with ``worker`` it first sets up XLA and, with
@@ -95,7 +98,8 @@ def replay_chunk(
     process-wide is touched).
     Sessions that read are fused together (vectorised for the filter modes); if that fails, one at
     a time, so that one bad session costs only its own row. Every chunk is filled to
-    ``chunk_size`` jobs (default: its length), so that all chunks share one compiled program."""
+    ``chunk_size`` jobs (default: its length), so that all chunks share one compiled program.
+    ``on_bad_rows``: how each session's CSVs are read (:func:`sensors.session.read_table`)."""
     if worker:
         from .runtime import configure_xla, enable_compilation_cache
 
@@ -114,7 +118,7 @@ def replay_chunk(
     for folder in map(Path, folders):
         name = str(folder.relative_to(root_p))
         try:
-            sessions.append(read_session(folder))
+            sessions.append(read_session(folder, on_bad_rows=on_bad_rows))
             names.append(name)
         except Exception as exc:  # noqa: BLE001 (a bad session is reported, the others go on)
             rows[name] = _row(name, error=_message(exc))
@@ -153,13 +157,15 @@ def replay_archive(
     scheduler: str | None = None,
     cache: bool = True,
     progress: Callable[[int, int], None] | None = None,
+    on_bad_rows: str = "error",
 ) -> list[dict]:
     """Replay every session under ``root`` (see the module docstring); the summary rows in session
     order. ``workers``: a local Dask cluster of that many processes (one thread each);
     ``scheduler``: the address of a running Dask scheduler; neither: this process (whose XLA and
     cache settings are left as they are). ``cache``: whether the Dask workers keep compiled
     programs in their compilation cache.
-    ``progress(done, total)`` is called as sessions finish."""
+    ``progress(done, total)`` is called as sessions finish. ``on_bad_rows``: as in
+    :func:`replay_chunk`."""
     from .modes import get_mode
 
     if chunk_size < 1:
@@ -171,7 +177,14 @@ def replay_archive(
     folders = [str(f) for f in find_sessions(root)]
     chunks = [folders[i : i + chunk_size] for i in range(0, len(folders), chunk_size)]
     out = None if out is None else str(out)
-    args = dict(root=str(root), mode=mode, params=dict(params or {}), out=out, chunk_size=chunk_size)
+    args = dict(
+        root=str(root),
+        mode=mode,
+        params=dict(params or {}),
+        out=out,
+        chunk_size=chunk_size,
+        on_bad_rows=on_bad_rows,
+    )
     done, total = 0, len(folders)
     results: dict[int, list[dict]] = {}
     if workers is None and scheduler is None:

@@ -164,9 +164,16 @@ def evaluate(est: Table, truth: Table, align: str = "none", max_lag_s: float = 2
     return out
 
 
-def evaluate_files(est_path, truth_path, align: str = "none", max_lag_s: float = 2.0) -> dict:
-    """:func:`evaluate` on an ``EST.csv`` and a ``truth.csv`` (bad files: a one-line SessionError)."""
-    est = read_table(est_path, EST_SCHEMA)
-    truth = read_table(truth_path, TRUTH_SCHEMA)
+def evaluate_files(
+    est_path, truth_path, align: str = "none", max_lag_s: float = 2.0, on_bad_rows: str = "error"
+) -> dict:
+    """:func:`evaluate` on an ``EST.csv`` and a ``truth.csv`` (bad files: a one-line SessionError;
+    ``on_bad_rows`` as in :func:`sensors.session.read_table`, what was skipped under
+    ``dropped_rows``)."""
+    est = read_table(est_path, EST_SCHEMA, on_bad_rows=on_bad_rows)
+    truth = read_table(truth_path, TRUTH_SCHEMA, on_bad_rows=on_bad_rows)
     out = evaluate(est, truth, align, max_lag_s)
+    dropped = {str(p): t.dropped_summary() for p, t in ((est_path, est), (truth_path, truth)) if t.dropped}
+    if dropped:
+        out["dropped_rows"] = dropped
     return {"estimate": str(est_path), "truth": str(truth_path), **out}

@@ -64,4 +64,7 @@ def finish(session: Session, mode: FusionMode, result: FusionResult, inputs, run
     metrics = compute_metrics(
         mode.name, result, session.truth, (float(g.flexion_min), float(g.flexion_max)), runtime
     )
+    dropped = session.dropped_rows()
+    if dropped:  # read with on_bad_rows="drop": what was skipped, per file
+        metrics["dropped_rows"] = dropped
     return Replay(mode, result, metrics)

@@ -30,6 +30,8 @@ if TYPE_CHECKING:  # the models (JAX) load when a session's geometry or camera m
 __all__ = [
     "FORMAT",
     "SessionError",
+    "BadRowError",
+    "BAD_ROW_POLICIES",
     "Table",
     "Session",
     "IMU_SCHEMA",
@@ -45,6 +47,7 @@ __all__ = [
     "camera_table",
     "SETUP_FIELDS",
     "update_session_json",
+    "describe_dropped",
 ]
 
 FORMAT = "armtrack-session/1"
@@ -52,6 +55,14 @@ FORMAT = "armtrack-session/1"
 
 class SessionError(ValueError):
     """Malformed session input. The message is one line: file, line or field, what was expected."""
+
+
+class BadRowError(SessionError):
+    """A defect of one data row (a cell that is empty, not a number or not finite, a wrong cell
+    count, a repeated or backward time, a duplicated row): what ``on_bad_rows="drop"`` skips."""
+
+
+BAD_ROW_POLICIES = ("error", "drop")
 
 
 @dataclass(frozen=True)
@@ -95,6 +106,8 @@ class Table:
     data: dict[str, np.ndarray]
     extra: dict[str, list[str]] = field(default_factory=dict)
     columns: list[str] = field(default_factory=list)
+    lines: list[int] | None = None  # the file line of each row, when read from a file
+    dropped: list[tuple[int, str]] = field(default_factory=list)  # (line, reason) of skipped rows
 
     def __post_init__(self):
         if not self.columns:
@@ -114,46 +127,127 @@ class Table:
         """Columns side by side, shape ``(rows, len(names))``."""
         return np.stack([self.data[n] for n in names], axis=-1)
 
+    def dropped_summary(self) -> dict | None:
+        """What ``on_bad_rows="drop"`` skipped: ``{"dropped": n, "rows": rows read, "reasons":
+        {reason: count}, "lines": [first 20 file lines]}``; None when nothing was."""
+        if not self.dropped:
+            return None
+        reasons: dict[str, int] = {}
+        for _, why in self.dropped:
+            reasons[why] = reasons.get(why, 0) + 1
+        return {
+            "dropped": len(self.dropped),
+            "rows": len(self) + len(self.dropped),
+            "reasons": reasons,
+            "lines": [line for line, _ in self.dropped[:20]],
+        }
 
-def _parse_float(cell: str, where: str, column: str, nullable: bool) -> float:
+
+def describe_dropped(display: str, table: Table) -> str | None:
+    """One line for stderr: ``imu.csv: dropped 3 of 1203 rows (2 non-finite number, 1 repeated
+    time; lines 17, 230, 231)``; None when nothing was dropped."""
+    summary = table.dropped_summary()
+    if summary is None:
+        return None
+    why = ", ".join(f"{n} {reason}" for reason, n in summary["reasons"].items())
+    lines = ", ".join(map(str, summary["lines"][:8])) + (", ..." if summary["dropped"] > 8 else "")
+    return f"{display}: dropped {summary['dropped']} of {summary['rows']} rows ({why}; line(s) {lines})"
+
+
+_EMPTY, _NOT_A_NUMBER, _NOT_FINITE = "empty cell", "not a number", "non-finite number"
+
+
+def _cell(cell: str, nullable: bool) -> tuple[float, str | None]:
+    """A cell's value, and what is wrong with it (one of the reasons above) or None."""
     text = cell.strip()
     if text == "":
-        if nullable:
-            return math.nan
-        raise SessionError(f"{where}: column '{column}' is empty; expected a number")
+        return math.nan, (None if nullable else _EMPTY)
     try:
         value = float(text)
     except ValueError:
-        raise SessionError(f"{where}: column '{column}': expected a number, got {text!r}") from None
-    if not math.isfinite(value):
-        raise SessionError(
-            f"{where}: column '{column}': expected a finite number, got {text!r}"
-            + (" (leave the cell empty where there is no value)" if nullable else "")
-        )
-    return value
+        return math.nan, _NOT_A_NUMBER
+    return (value, None) if math.isfinite(value) else (math.nan, _NOT_FINITE)
 
 
-def _column(cells: list[str], lines: list[int], display: str, column: str, nullable: bool) -> np.ndarray:
-    """One column's cells as floats: all at once by NumPy when every cell is a finite number (the
-    common case, 10x faster), else cell by cell, which gives NaN for an empty nullable cell and the
-    error naming the first bad cell's line."""
-    try:
-        values = np.array(cells, dtype=float)
-        if np.isfinite(values).all():
-            return values
-    except ValueError:
-        pass
-    return np.array(
-        [
-            _parse_float(c, f"{display}:{line}", column, nullable)
-            for c, line in zip(cells, lines, strict=True)
-        ],
-        dtype=float,
+def _cell_message(where: str, column: str, text: str, reason: str, nullable: bool) -> str:
+    text = text.strip()
+    if reason == _EMPTY:
+        return f"{where}: column '{column}' is empty; expected a number"
+    if reason == _NOT_A_NUMBER:
+        return f"{where}: column '{column}': expected a number, got {text!r}"
+    return f"{where}: column '{column}': expected a finite number, got {text!r}" + (
+        " (leave the cell empty where there is no value)" if nullable else ""
     )
 
 
-def read_table(path: Path, schema: Schema, display: str | None = None) -> Table:
-    """Read and validate one CSV of the session folder (header row, then one row per sample)."""
+def _parse_float(cell: str, where: str, column: str, nullable: bool) -> float:
+    """One cell's number (NaN for an empty nullable cell), or a BadRowError naming ``where``."""
+    value, why = _cell(cell, nullable)
+    if why is not None:
+        raise BadRowError(_cell_message(where, column, cell, why, nullable))
+    return value
+
+
+def _column(
+    cells: list[str], lines: list[int], display: str, column: str, nullable: bool, drop: bool
+) -> tuple[np.ndarray, list[str | None] | None]:
+    """One column's cells as floats, and per row what is wrong with its cell (None: nothing is
+    wrong anywhere). All at once by NumPy when every cell is a finite number (the common case, 10x
+    faster), else cell by cell: NaN for an empty nullable cell; unless ``drop``, a BadRowError
+    naming the first bad cell's line."""
+    try:
+        values = np.array(cells, dtype=float)
+        if np.isfinite(values).all():
+            return values, None
+    except ValueError:
+        pass
+    parsed = [_cell(c, nullable) for c in cells]
+    reasons = [why for _, why in parsed]
+    if not drop:
+        for c, line, why in zip(cells, lines, reasons, strict=True):
+            if why is not None:
+                raise BadRowError(_cell_message(f"{display}:{line}", column, c, why, nullable))
+    return np.array([v for v, _ in parsed], dtype=float), reasons
+
+
+def _increasing(t: np.ndarray) -> np.ndarray:
+    """Indices of a longest strictly increasing subsequence of ``t`` (ties keep the earlier row):
+    the fewest rows to drop so that time increases. One stray time (a clock glitch forward or
+    backward) costs one row, not the rest of the file."""
+    import bisect
+
+    tails: list[float] = []  # tails[k]: the smallest last time of an increasing run of length k+1
+    tail_index: list[int] = []
+    previous = np.full(len(t), -1)
+    for i, v in enumerate(t.tolist()):
+        k = bisect.bisect_left(tails, v)
+        if k < len(tails) and tails[k] == v:
+            continue  # a repeated time: the earlier row stays
+        if k == len(tails):
+            tails.append(v)
+            tail_index.append(i)
+        else:
+            tails[k], tail_index[k] = v, i
+        previous[i] = tail_index[k - 1] if k > 0 else -1
+    keep, i = [], tail_index[-1] if tail_index else -1
+    while i >= 0:
+        keep.append(i)
+        i = previous[i]
+    return np.array(keep[::-1], dtype=int)
+
+
+def read_table(path: Path, schema: Schema, display: str | None = None, on_bad_rows: str = "error") -> Table:
+    """Read and validate one CSV of the session folder (header row, then one row per sample).
+
+    ``on_bad_rows``: ``"error"`` (default) refuses the file at its first bad row with a
+    :class:`BadRowError` naming the line; ``"drop"`` skips rows with an empty, non-numeric or
+    non-finite cell, a wrong cell count, a partly empty target, and the fewest rows that make time
+    strictly increase (repeated times, duplicated rows, times out of order; the earlier of two rows
+    at the same time stays). The table's ``dropped`` lists each skipped row's line and reason.
+    Defects of the file itself (header, no rows) are errors under either policy."""
+    if on_bad_rows not in BAD_ROW_POLICIES:
+        raise ValueError(f"on_bad_rows: expected one of {', '.join(BAD_ROW_POLICIES)}, got {on_bad_rows!r}")
+    drop = on_bad_rows == "drop"
     display = display or str(path)
     try:
         text = Path(path).read_text(encoding="utf-8-sig")  # a spreadsheet's "CSV UTF-8" starts with a BOM
@@ -190,31 +284,82 @@ def read_table(path: Path, schema: Schema, display: str | None = None) -> Table:
     body = [(n, r) for n, r in enumerate(rows[1:], start=2) if any(c.strip() for c in r)]
     if not body:
         raise SessionError(f"{display}: no data rows after the header")
+    dropped: list[tuple[int, str]] = []
+    rows_read = len(body)
     for line, row in body:
         if len(row) != len(header):
-            raise SessionError(f"{display}:{line}: {len(row)} cells; expected {len(header)} as in the header")
+            if not drop:
+                raise BadRowError(
+                    f"{display}:{line}: {len(row)} cells; expected {len(header)} as in the header"
+                )
+            dropped.append((line, "wrong cell count"))
+    if dropped:
+        body = [(n, r) for n, r in body if len(r) == len(header)]
     lines = [line for line, _ in body]
-    values = {
-        c: _column([r[index[c]] for _, r in body], lines, display, c, c in schema.nullable) for c in present
-    }
+    values, reasons = {}, {}
+    for c in present:
+        values[c], why = _column(
+            [r[index[c]] for _, r in body], lines, display, c, c in schema.nullable, drop
+        )
+        if why is not None:
+            reasons[c] = why
     extra = {c: [r[index[c]] for _, r in body] for c in header if c not in present}
+    bad: list[str | None] = [None] * len(body)
+    for why in reasons.values():
+        bad = [b or w for b, w in zip(bad, why, strict=True)]
     if schema.nullable and schema.empty_together:
-        empty = np.stack([np.isnan(values[c]) for c in schema.nullable], axis=1)
+        empty = np.stack(
+            [
+                np.isnan(values[c]) & np.array([w is None for w in reasons.get(c, [None] * len(body))])
+                for c in schema.nullable
+            ],
+            axis=1,
+        )
         mixed = np.flatnonzero(empty.any(axis=1) & ~empty.all(axis=1))
-        if mixed.size:
-            raise SessionError(
+        if mixed.size and not drop:
+            raise BadRowError(
                 f"{display}:{lines[int(mixed[0])]}: columns {', '.join(schema.nullable)} must be empty "
                 "together (lost target) or all hold numbers"
             )
+        for k in mixed.tolist():
+            bad[k] = bad[k] or f"partly empty {'/'.join(schema.nullable)}"
+    keep = np.array([b is None for b in bad])
+    if drop:
+        dropped += [(line, b) for line, b in zip(lines, bad, strict=True) if b is not None]
+        t = values["t"][keep]
+        order = np.flatnonzero(keep)
+        if np.any(np.diff(t) <= 0):
+            kept = order[_increasing(t)]
+            for k in np.setdiff1d(order, kept).tolist():
+                j = int(np.searchsorted(kept, k)) - 1  # the row kept before it
+                twin = int(kept[j]) if j >= 0 and values["t"][kept[j]] == values["t"][k] else None
+                if twin is None:
+                    why = "time out of order"
+                elif all(body[k][1][index[c]].strip() == body[twin][1][index[c]].strip() for c in header):
+                    why = "duplicate row"
+                else:
+                    why = "repeated time"
+                dropped.append((lines[k], why))
+            keep[:] = False
+            keep[kept] = True
+        if not keep.any():
+            why = ", ".join(sorted({w for _, w in dropped}))
+            raise SessionError(f"{display}: no valid data rows ({rows_read} read, all dropped: {why})")
+        if not keep.all():
+            values = {c: v[keep] for c, v in values.items()}
+            extra = {c: [x for x, k in zip(v, keep, strict=True) if k] for c, v in extra.items()}
+            body = [b for b, k in zip(body, keep, strict=True) if k]
+            lines = [line for line, _ in body]
+        dropped.sort()
     t = values["t"]
-    bad = np.flatnonzero(np.diff(t) <= 0)
-    if bad.size:
-        k = int(bad[0]) + 1
+    bad_t = np.flatnonzero(np.diff(t) <= 0)
+    if bad_t.size:
+        k = int(bad_t[0]) + 1
         now, before = float(t[k]), float(t[k - 1])  # plain numbers in the message, not NumPy reprs
-        raise SessionError(
+        raise BadRowError(
             f"{display}:{body[k][0]}: column 't': time must increase, got {now!r} after {before!r}"
         )
-    return Table(values, extra, header)
+    return Table(values, extra, header, lines, dropped)
 
 
 def _format_cell(x: float) -> str:
@@ -431,6 +576,12 @@ class Session:
             return None
         return self.path / name
 
+    def dropped_rows(self) -> dict[str, dict]:
+        """Per file (``imu.csv``, ``camera.csv``, ``truth.csv``), what reading with
+        ``on_bad_rows="drop"`` skipped (:meth:`Table.dropped_summary`); empty when nothing was."""
+        tables = (("imu.csv", self.imu), ("camera.csv", self.camera), ("truth.csv", self.truth))
+        return {name: t.dropped_summary() for name, t in tables if t is not None and t.dropped}
+
     def require_camera(self) -> Table:
         """The camera track, or a SessionError that says how to make one."""
         if self.camera is not None:
@@ -458,23 +609,32 @@ def read_json(path: Path):
         raise SessionError(f"{path}: cannot be read ({exc})") from None
 
 
-def read_session(folder: str | os.PathLike) -> Session:
-    """Read and validate a session folder."""
+def read_session(folder: str | os.PathLike, on_bad_rows: str = "error") -> Session:
+    """Read and validate a session folder. ``on_bad_rows`` applies to each CSV (see
+    :func:`read_table`); :meth:`Session.dropped_rows` says what was skipped."""
     folder = Path(folder)
     if not folder.is_dir():
         raise SessionError(f"{folder}: not a session folder (no such directory)")
     meta_path = folder / "session.json"
     meta = read_json(meta_path)
     validate_meta(meta, str(meta_path))
-    imu = read_table(folder / "imu.csv", IMU_SCHEMA)
-    camera = read_table(folder / "camera.csv", CAMERA_SCHEMA) if (folder / "camera.csv").exists() else None
+    imu = read_table(folder / "imu.csv", IMU_SCHEMA, on_bad_rows=on_bad_rows)
+    camera = (
+        read_table(folder / "camera.csv", CAMERA_SCHEMA, on_bad_rows=on_bad_rows)
+        if (folder / "camera.csv").exists()
+        else None
+    )
     if camera is None:
         video = meta.get("video")
         if not video:
             raise SessionError(f"{folder / 'camera.csv'}: file not found, and session.json names no 'video'")
         if not (folder / video).exists():
             raise SessionError(f"{folder / video}: video named in session.json not found, and no camera.csv")
-    truth = read_table(folder / "truth.csv", TRUTH_SCHEMA) if (folder / "truth.csv").exists() else None
+    truth = (
+        read_table(folder / "truth.csv", TRUTH_SCHEMA, on_bad_rows=on_bad_rows)
+        if (folder / "truth.csv").exists()
+        else None
+    )
     return Session(meta, imu, camera, truth, folder)
 
 

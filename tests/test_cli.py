@@ -151,7 +151,8 @@ def test_corrupt_session_exits_2_from_the_console_entry_point(sim_folder, tmp_pa
     assert proc.returncode == 2
     assert (
         proc.stderr.strip()
-        == f"armtrack: error: {bad / 'imu.csv'}:3: column 'pitch': expected a number, got 'two'"
+        == f"armtrack: error: {bad / 'imu.csv'}:3: column 'pitch': expected a number, got 'two' "
+        "(--on-bad-rows drop skips such rows and reports them)"
     )
     assert not (bad / "est_geometric.csv").exists()
 
@@ -252,3 +253,57 @@ def test_comparison_plot_panels_bands_and_lost_frames():
     assert "band lost by the tracker" in [t.get_text() for t in legend.get_texts()]
     no_truth = comparison_figure(res, None)
     assert "wrist error (cm)" not in [a.get_ylabel() for a in no_truth.axes]
+
+
+def test_on_bad_rows_drop_fuses_what_is_left_and_reports_what_was_dropped(sim_folder, tmp_path, capsys):
+    """A NaN cell, a duplicated row, a repeated time and a truncated last row in imu.csv, a
+    backward time in camera.csv: `error` exits 2 at the first file's first row check and writes
+    nothing; `drop` fuses the rest, names
+    each file's dropped rows on stderr and in the metrics, and the estimate is the clean one's
+    within a millimetre (the dropped IMU rows are interpolated over)."""
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for name in ("session.json", "truth.csv"):
+        (bad / name).write_bytes((sim_folder / name).read_bytes())
+    imu = (sim_folder / "imu.csv").read_text().splitlines()
+    cells = imu[40].split(",")
+    imu[40] = ",".join([cells[0], "nan"] + cells[2:])  # line 41
+    imu.insert(80, imu[80])  # line 82 repeats line 81
+    cells = imu[120].split(",")
+    imu.insert(121, ",".join([cells[0], str(float(cells[1]) + 30.0)] + cells[2:]))  # line 122: time of 121
+    imu.append(imu[-1].rsplit(",", 1)[0])  # a truncated last row
+    (bad / "imu.csv").write_text("\n".join(imu) + "\n")
+    cam = (sim_folder / "camera.csv").read_text().splitlines()
+    cam.insert(31, "0.5" + cam[31][cam[31].index(",") :])  # line 32: back in time
+    (bad / "camera.csv").write_text("\n".join(cam) + "\n")
+
+    argv = ["replay", str(bad), "--mode", "geometric"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(
+        f"armtrack: error: {bad / 'imu.csv'}:{len(imu)}: 3 cells; expected 4 as in the header"
+    )
+    assert err.endswith("(--on-bad-rows drop skips such rows and reports them)") and "np." not in err
+    assert sorted(p.name for p in bad.iterdir()) == ["camera.csv", "imu.csv", "session.json", "truth.csv"]
+
+    assert main(argv + ["--on-bad-rows", "drop"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    n_imu = len(imu) - 1
+    assert err == [
+        f"armtrack: warning: {bad / 'imu.csv'}: dropped 4 of {n_imu} rows (1 non-finite number, "
+        f"1 duplicate row, 1 repeated time, 1 wrong cell count; line(s) 41, 82, 122, {n_imu + 1})",
+        f"armtrack: warning: {bad / 'camera.csv'}: dropped 1 of {len(cam) - 1} rows "
+        "(1 time out of order; line(s) 32)",
+    ]
+    m = json.loads((bad / "metrics_geometric.json").read_text())
+    assert m["dropped_rows"]["imu.csv"]["dropped"] == 4
+    assert m["dropped_rows"]["camera.csv"] == {
+        "dropped": 1, "rows": len(cam) - 1, "reasons": {"time out of order": 1}, "lines": [32]
+    }  # fmt: skip
+    assert len(_rows(bad / "est_geometric.csv")) == len(cam) - 1  # one estimate row per kept frame
+    assert main(["replay", str(sim_folder), "--mode", "geometric", "--out", str(tmp_path / "clean.csv"),
+                 "--metrics", str(tmp_path / "clean.json")]) == 0  # fmt: skip
+    clean = json.loads((tmp_path / "clean.json").read_text())
+    assert "dropped_rows" not in clean
+    assert abs(m["wrist"]["mean_cm"] - clean["wrist"]["mean_cm"]) < 0.1
+    assert abs(m["elbow"]["mean_cm"] - clean["elbow"]["mean_cm"]) < 0.1

@@ -183,3 +183,115 @@ def test_spreadsheet_csv_variants_read_as_the_plain_file(tmp_path, imu):
     s = read_session(make_session(tmp_path / "s", imu=imu))
     np.testing.assert_allclose(s.imu["pitch"], [80.0, 80.5])
     np.testing.assert_allclose(s.imu["t"], [0.0, 0.01])
+
+
+# --- the bad-row policy (issue 17, part 2) --------------------------------------------------------
+
+HOSTILE_IMU = (
+    "t,roll,pitch,yaw,note\n"
+    "0.00,1,80,3,a\n"  # 2
+    "0.01,1,80,3,b\n"  # 3
+    "0.01,1,80,3,b\n"  # 4: the row above again (an exporter writing a row twice)
+    "0.02,1,nan,3,c\n"  # 5: NaN cell
+    "0.03,1,80\n"  # 6: truncated (a crash mid-write)
+    "0.025,1,80,3,d\n"  # 7
+    "0.04,1,80,3,e\n"  # 8
+    "0.04,5,80,3,f\n"  # 9: same time, other values (rounded time stamps)
+    "99,1,80,3,g\n"  # 10: a clock glitch forward
+    "0.05,,80,3,h\n"  # 11: empty cell
+    "0.055,1,80,inf,i\n"  # 12: inf
+    "0.015,1,80,3,j\n"  # 13: backward
+    "0.06,1,80,3,k\n"  # 14
+)
+
+
+def test_drop_skips_each_kind_of_bad_row_and_says_which_and_why(tmp_path):
+    from sensors.session import IMU_SCHEMA, describe_dropped, read_table
+
+    path = tmp_path / "imu.csv"
+    path.write_text(HOSTILE_IMU)
+    table = read_table(path, IMU_SCHEMA, on_bad_rows="drop")
+    np.testing.assert_array_equal(table["t"], [0.0, 0.01, 0.025, 0.04, 0.06])
+    assert table.lines == [2, 3, 7, 8, 14]
+    assert table.extra["note"] == ["a", "b", "d", "e", "k"]  # extra columns follow their rows
+    assert table.dropped == [
+        (4, "duplicate row"),
+        (5, "non-finite number"),
+        (6, "wrong cell count"),
+        (9, "repeated time"),
+        (10, "time out of order"),
+        (11, "empty cell"),
+        (12, "non-finite number"),
+        (13, "time out of order"),
+    ]
+    summary = table.dropped_summary()
+    assert summary["dropped"] == 8 and summary["rows"] == 13
+    assert summary["reasons"]["non-finite number"] == 2 and summary["reasons"]["time out of order"] == 2
+    line = describe_dropped("imu.csv", table)
+    assert line.startswith("imu.csv: dropped 8 of 13 rows (1 duplicate row, 2 non-finite number")
+    assert "\n" not in line and "np." not in line
+
+
+def test_error_policy_refuses_at_the_first_bad_row_with_plain_numbers(tmp_path):
+    from sensors.session import IMU_SCHEMA, BadRowError, read_table
+
+    path = tmp_path / "imu.csv"
+    path.write_text("t,roll,pitch,yaw\n0.0,1,2,3\n0.38,1,2,3\n0.38,1,2,3\n")
+    with pytest.raises(BadRowError, match=r"imu.csv:4: column 't': time must increase, got 0.38 after 0.38$"):
+        read_table(path, IMU_SCHEMA)
+    path.write_text(HOSTILE_IMU)
+    with pytest.raises(BadRowError, match=r"imu.csv:6: 3 cells; expected 5 as in the header$"):
+        read_table(path, IMU_SCHEMA)
+    with pytest.raises(ValueError, match="on_bad_rows: expected one of error, drop, got 'skip'"):
+        read_table(path, IMU_SCHEMA, on_bad_rows="skip")
+
+
+def test_drop_keeps_camera_losses_and_refuses_a_file_with_nothing_left(tmp_path):
+    from sensors.session import CAMERA_SCHEMA, read_table
+
+    path = tmp_path / "camera.csv"
+    path.write_text("t,u,v\n0,1,2\n0.1,,\n0.2,3,\n0.3,nan,2\n0.4,5,6\n")
+    table = read_table(path, CAMERA_SCHEMA, on_bad_rows="drop")
+    np.testing.assert_array_equal(table["t"], [0.0, 0.1, 0.4])
+    assert np.isnan(table["u"][1]) and np.isnan(table["v"][1])  # an empty pair is a loss, kept
+    assert table.dropped == [(4, "partly empty u/v"), (5, "non-finite number")]
+    path.write_text("t,u,v\nx,1,2\n,3,4\n")
+    with pytest.raises(SessionError, match=r"camera.csv: no valid data rows \(2 read, all dropped: "):
+        read_table(path, CAMERA_SCHEMA, on_bad_rows="drop")
+    # a header defect is never a row to skip
+    path.write_text("t,u\n0,1\n")
+    with pytest.raises(SessionError, match=r"camera.csv:1: missing column\(s\) v"):
+        read_table(path, CAMERA_SCHEMA, on_bad_rows="drop")
+
+
+def test_the_fewest_rows_are_dropped_to_make_time_increase():
+    """Against brute force on small random time columns: the kept rows increase strictly, no
+    larger increasing subset exists, and of two rows at one time the earlier stays."""
+    import itertools
+
+    from sensors.session import _increasing
+
+    rng = np.random.default_rng(17)
+    for _ in range(300):
+        t = rng.integers(0, 6, rng.integers(1, 10)).astype(float)
+        keep = _increasing(t)
+        assert np.all(np.diff(t[keep]) > 0)
+        best = max(
+            (len(c) for r in range(1, len(t) + 1) for c in itertools.combinations(range(len(t)), r)
+             if np.all(np.diff(t[list(c)]) > 0)),
+        )  # fmt: skip
+        assert len(keep) == best
+    np.testing.assert_array_equal(_increasing(np.array([0.0, 1.0, 1.0, 2.0])), [0, 1, 3])
+
+
+def test_read_session_drop_reports_per_file(tmp_path):
+    imu = IMU.replace("0.01,1.1,80.5,-3.1,21.5\n", "0.01,1.1,80.5,-3.1,21.5\n0.01,1.1,80.5,-3.1,21.5\n")
+    folder = make_session(tmp_path / "s", imu=imu)
+    with pytest.raises(SessionError, match="imu.csv:4: column 't': time must increase"):
+        read_session(folder)
+    s = read_session(folder, on_bad_rows="drop")
+    assert len(s.imu) == 3
+    assert s.dropped_rows() == {
+        "imu.csv": {"dropped": 1, "rows": 4, "reasons": {"duplicate row": 1}, "lines": [4]}
+    }
+    assert read_session(make_session(tmp_path / "clean")).dropped_rows() == {}

@@ -147,6 +147,40 @@ def _load_params(path: Path | None) -> dict:
     return obj
 
 
+_BAD_ROWS_HELP = (
+    "error (default): refuse a CSV at its first bad row; drop: skip rows with an empty, non-numeric "
+    "or non-finite cell, a wrong cell count, a repeated or backward time or a duplicated row, and "
+    "say how many of which file and why (stderr, and the metrics' dropped_rows)"
+)
+
+
+def _add_bad_rows(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--on-bad-rows", choices=("error", "drop"), default="error", help=_BAD_ROWS_HELP)
+
+
+def _report_dropped(table, display) -> None:
+    from sensors.session import describe_dropped
+
+    line = describe_dropped(str(display), table)
+    if line:
+        print(f"armtrack: warning: {line}", file=sys.stderr)
+
+
+def _read_session(args, folder: Path):
+    """The session at ``folder`` read under ``--on-bad-rows``; skipped rows are reported on stderr."""
+    from sensors.session import read_session
+
+    session = read_session(folder, on_bad_rows=getattr(args, "on_bad_rows", "error"))
+    for name, table in (
+        ("imu.csv", session.imu),
+        ("camera.csv", session.camera),
+        ("truth.csv", session.truth),
+    ):
+        if table is not None:
+            _report_dropped(table, Path(folder) / name)
+    return session
+
+
 def _build_parser() -> argparse.ArgumentParser:
     from estimator.modes import available_modes
 
@@ -490,6 +524,9 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     ex.add_argument("--params", type=Path, help="mode parameters from a JSON file")
 
+    # commands that read session CSVs (or an IMU log, or an estimate) take the bad-row policy
+    for parser in (t, k, r, w, u, q, em, o, ev, ra, rp, pg, ex):
+        _add_bad_rows(parser)
     for name, parser in sub.choices.items():
         if not parser.epilog:
             parser.epilog = f"example: {EXAMPLES[name]}"
@@ -590,13 +627,13 @@ def _known_mode(name: str) -> str:
 
 def _cmd_report(args) -> int:
     from estimator.modes import get_mode
-    from sensors.session import atomic_write_text, read_session, write_table
+    from sensors.session import atomic_write_text, write_table
 
     params = _load_params(args.params)
     name = _known_mode(args.mode)
     if args.samples < 0:
         raise UsageError(f"--samples: expected 0 or more, got {args.samples}")
-    session = read_session(args.session)  # bad input is refused before the JAX start-up
+    session = _read_session(args, args.session)  # bad input is refused before the JAX start-up
     out = _output(args.out or args.session / "report.html", "--out")
     csv = _output(args.measures or args.session / f"measures_{name}.csv", "--measures")
     mode = get_mode(name, **params)
@@ -621,13 +658,13 @@ def _cmd_report(args) -> int:
 
 def _cmd_progress(args) -> int:
     from estimator.modes import get_mode
-    from sensors.session import SessionError, Table, atomic_write_text, read_session, write_table
+    from sensors.session import SessionError, Table, atomic_write_text, write_table
 
     params = _load_params(args.params)
     _known_mode(args.mode)
     out = _output(args.out, "--out")
     csv = _output(args.csv, "--csv")
-    sessions = [read_session(folder) for folder in args.sessions]  # every one, before any fusion
+    sessions = [_read_session(args, folder) for folder in args.sessions]  # every one, before any fusion
     mode = get_mode(args.mode, **params)
     from estimator.app.report import PROGRESS_MEASURES, assess, progress_html, progress_rows
 
@@ -660,14 +697,14 @@ def _cmd_export(args) -> int:
     from estimator.modes import get_mode
     from estimator.replay import replay
     from sensors.mocap.readers import MarkerData, write_c3d, write_trc
-    from sensors.session import Table, read_session, read_table, write_table
+    from sensors.session import Table, read_table, write_table
 
     if args.estimate is not None:
-        traj = trajectory_from_table(read_table(args.estimate, EST_SCHEMA))
+        traj = trajectory_from_table(read_table(args.estimate, EST_SCHEMA, on_bad_rows=args.on_bad_rows))
         label = args.estimate.stem
     else:
         params = _load_params(args.params)
-        session = read_session(args.session)
+        session = _read_session(args, args.session)
         mode = get_mode(_known_mode(args.mode), **params)
         traj = trajectory_from_result(replay(session, mode).result)
         label = mode.name
@@ -749,9 +786,9 @@ def _auto_roi(session, colour: str) -> tuple[int, int, int, int]:
 
 def _cmd_track(args) -> int:
     from sensors.camshift import track_session
-    from sensors.session import read_session, update_session_json, write_table
+    from sensors.session import update_session_json, write_table
 
-    session = read_session(args.session)
+    session = _read_session(args, args.session)
     roi, how = args.roi, "--roi"
     if args.auto_roi is not None:
         roi, how = _auto_roi(session, args.auto_roi), f"--auto-roi {args.auto_roi}"
@@ -816,9 +853,8 @@ def _cmd_new_session(args) -> int:
 
 
 def _cmd_check(args) -> int:
-    from sensors.session import read_session
 
-    session = read_session(args.session)
+    session = _read_session(args, args.session)
     found = _warn(session)
     if not found:
         print(f"{args.session}: no warnings")
@@ -829,13 +865,12 @@ def _cmd_check(args) -> int:
 
 def _cmd_replay(args) -> int:
     from estimator.modes import get_mode
-    from sensors.session import read_session
 
     params = _load_params(args.params)
     if args.camera_model:
         params["camera_model"] = args.camera_model
     _known_mode(args.mode)
-    session = read_session(args.session)  # bad input is refused before the mode's JAX start-up
+    session = _read_session(args, args.session)  # bad input is refused before the mode's JAX start-up
     est = _output(args.out or args.session / f"est_{args.mode}.csv", "--out")
     met = _output(args.metrics or args.session / f"metrics_{args.mode}.json", "--metrics")
     _output(args.plot, "--plot")
@@ -916,7 +951,7 @@ def _cmd_sweep(args) -> int:
 
     from estimator.many import parameter_grid, replay_many, sweep_rows, sweep_table
     from estimator.modes import ModeParameterError, get_mode
-    from sensors.session import read_session, write_table
+    from sensors.session import write_table
 
     mode = get_mode(args.mode, **_load_params(args.params))
     names = [n for n, _ in args.param]
@@ -925,7 +960,7 @@ def _cmd_sweep(args) -> int:
     grid = parameter_grid(dict(args.param)) if args.param else [{}]
     for setting in grid[:1]:
         get_mode(args.mode, **{**_load_params(args.params), **setting})  # clear error on a bad name
-    sessions = [read_session(p) for p in args.sessions]
+    sessions = [_read_session(args, p) for p in args.sessions]
     _output(args.out.with_suffix(".csv"), "--out")
     with tqdm(total=len(sessions) * len(grid), desc=f"sweep {mode.name}", unit="run", disable=None) as bar:
         results = replay_many(sessions, mode, grid, progress=lambda done, total: bar.update(done - bar.n))
@@ -954,10 +989,9 @@ def _cmd_sweep(args) -> int:
 def _cmd_tune(args) -> int:
     from estimator.modes import get_mode
     from estimator.tune import tune
-    from sensors.session import read_session
 
     mode = get_mode(args.mode, **_load_params(args.params))
-    sessions = [read_session(p) for p in args.sessions]
+    sessions = [_read_session(args, p) for p in args.sessions]
     _output(args.out, "--out")
     names = [n.strip() for n in args.names.split(",") if n.strip()]
     print(f"tuning {', '.join(names)} of {mode.name} on {len(sessions)} session(s)...")
@@ -1025,7 +1059,7 @@ def _cmd_calibrate(args) -> int:
 
 def _cmd_calibrate_pose(args) -> int:
     from sensors import calibration as cal
-    from sensors.session import SessionError, read_json, read_session, validate_meta
+    from sensors.session import SessionError, read_json, validate_meta
 
     path = args.session / "session.json"
     meta = read_json(path)
@@ -1053,7 +1087,7 @@ def _cmd_calibrate_pose(args) -> int:
                 R0, t0 = (np.asarray(a) for a in look_at(args.initial_position, args.look_at))
                 meta["camera"].update(R=R0.tolist(), t=t0.tolist())
         validate_meta(meta, str(path))
-        session = read_session(args.session)
+        session = _read_session(args, args.session)
         session.meta = meta
         window = None
         if args.window is not None:
@@ -1231,9 +1265,8 @@ def _cmd_live(args) -> int:
 
 def _cmd_emulate_imu(args) -> int:
     from sensors.emulators import TextImuEmulator, XbusEmulator
-    from sensors.session import read_session
 
-    imu = read_session(args.session).imu
+    imu = _read_session(args, args.session).imu
     emu = (XbusEmulator if args.kind == "xbus" else TextImuEmulator)(imu, speed=args.speed)
     with emu:
         print(f"{args.kind} IMU on {emu.path} ({len(imu)} samples); Ctrl-C to stop", flush=True)
@@ -1293,7 +1326,13 @@ def _cmd_evaluate(args) -> int:
     from estimator.evaluate import evaluate_files
 
     _output(args.out, "--out")
-    out = evaluate_files(args.estimate, args.truth, args.align, args.max_lag)
+    out = evaluate_files(args.estimate, args.truth, args.align, args.max_lag, args.on_bad_rows)
+    for path, summary in out.get("dropped_rows", {}).items():
+        why = ", ".join(f"{n} {reason}" for reason, n in summary["reasons"].items())
+        print(
+            f"armtrack: warning: {path}: dropped {summary['dropped']} of {summary['rows']} rows ({why})",
+            file=sys.stderr,
+        )
     e, w, f = out["elbow"], out["wrist"], out["elbow_flexion"]
     cell = lambda d, k: f"{d[k]:.2f}" if k in d else "-"  # noqa: E731
     print(f"{'':<16}{'mean':>8}{'rmse':>8}{'p95':>8}{'max':>8}{'frames':>8}")
@@ -1384,6 +1423,7 @@ def _cmd_replay_all(args) -> int:
             scheduler=args.scheduler,
             cache=not args.no_cache,
             progress=progress,
+            on_bad_rows=args.on_bad_rows,
         )
     finally:
         bar.close()
@@ -1392,6 +1432,15 @@ def _cmd_replay_all(args) -> int:
     failed = [r for r in rows if r["status"] != "ok"]
     for r in failed:
         print(f"warning: {r['session']}: {r['error']}", file=sys.stderr)
+    skipped = [r for r in rows if r.get("dropped_rows")]
+    if skipped:
+        print(
+            f"warning: rows dropped (--on-bad-rows drop) in {len(skipped)} session(s): "
+            + ", ".join(f"{r['session']} ({r['dropped_rows']})" for r in skipped[:5])
+            + (", ..." if len(skipped) > 5 else "")
+            + f"; see their metrics_{args.mode}.json",
+            file=sys.stderr,
+        )
     print(
         f"{len(rows) - len(failed)} of {len(rows)} sessions fused with {args.mode} in {wall:.1f} s "
         f"({60 * len(rows) / wall:.1f} sessions/min); wrote {summary}"
@@ -1403,7 +1452,8 @@ def _cmd_orient(args) -> int:
     from sensors.session import RAW_IMU_SCHEMA, SessionError, Table, read_json, read_table, write_table
 
     _output(args.out, "--out")
-    table = read_table(args.imu, RAW_IMU_SCHEMA)
+    table = read_table(args.imu, RAW_IMU_SCHEMA, on_bad_rows=args.on_bad_rows)
+    _report_dropped(table, args.imu)
     if args.mag and "mag_x" not in table:
         raise SessionError(f"{args.imu}:1: --mag needs the columns mag_x,mag_y,mag_z")
     if len(table) < 2:
@@ -1427,10 +1477,6 @@ def _cmd_orient(args) -> int:
         raise SessionError(f"{args.params or '--gyro-delay'}: {exc}") from None
     gyr, acc = table.stack("gyr_x", "gyr_y", "gyr_z"), table.stack("acc_x", "acc_y", "acc_z")
     mag = table.stack("mag_x", "mag_y", "mag_z") if args.mag else None
-    for name, a in (("gyr", gyr), ("acc", acc), ("mag", mag)):
-        if a is not None and not np.all(np.isfinite(a)):
-            row = int(np.argmax(~np.all(np.isfinite(a), axis=1)))
-            raise SessionError(f"{args.imu}:{row + 2}: {name}_* cells must be finite numbers")
     start = time.perf_counter()
     try:
         res = estimate_orientation(table["t"], gyr, acc, mag, smooth=args.smooth, params=params)
@@ -1497,8 +1543,9 @@ def main(argv: list[str] | None = None) -> int:
     """The command line. Arguments are parsed, and bad ones refused, before JAX is imported."""
     from estimator.modes import ModeParameterError, UnknownModeError
     from estimator.runtime import configure_xla, enable_compilation_cache
-    from sensors.session import SessionError
+    from sensors.session import BadRowError, SessionError
 
+    args = None
     try:
         args = _build_parser().parse_args(argv)
         configure_xla()  # the application's process-wide XLA settings, before any JAX computation
@@ -1509,7 +1556,10 @@ def main(argv: list[str] | None = None) -> int:
                 raise UsageError(str(exc)) from None
         return _COMMANDS[args.command](args)
     except (UsageError, SessionError, UnknownModeError, ModeParameterError) as exc:
-        print(f"armtrack: error: {exc}", file=sys.stderr)
+        hint = ""
+        if isinstance(exc, BadRowError) and getattr(args, "on_bad_rows", None) == "error":
+            hint = " (--on-bad-rows drop skips such rows and reports them)"
+        print(f"armtrack: error: {exc}{hint}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("armtrack: interrupted", file=sys.stderr)
