@@ -257,7 +257,10 @@ def read_table(path: Path, schema: Schema, display: str | None = None, on_bad_ro
         raise SessionError(f"{display}: cannot be read ({exc})") from None
     first = text.split("\n", 1)[0]
     delimiter = "," if "," in first else next((d for d in ";\t" if d in first), ",")
-    rows = list(csv.reader(io.StringIO(text), delimiter=delimiter))
+    try:
+        rows = list(csv.reader(io.StringIO(text), delimiter=delimiter))
+    except csv.Error as exc:  # e.g. a field over the csv module's size limit: not a session file
+        raise SessionError(f"{display}: not a readable CSV file ({exc})") from None
     if not rows or not any(c.strip() for c in rows[0]):
         raise SessionError(f"{display}:1: empty file; expected a header starting {','.join(schema.required)}")
     header = [c.strip() for c in rows[0]]
@@ -295,6 +298,10 @@ def read_table(path: Path, schema: Schema, display: str | None = None, on_bad_ro
             dropped.append((line, "wrong cell count"))
     if dropped:
         body = [(n, r) for n, r in body if len(r) == len(header)]
+        if not body:
+            raise SessionError(
+                f"{display}: no valid data rows ({rows_read} read, all dropped: wrong cell count)"
+            )
     lines = [line for line, _ in body]
     values, reasons = {}, {}
     for c in present:
@@ -310,7 +317,7 @@ def read_table(path: Path, schema: Schema, display: str | None = None, on_bad_ro
     if schema.nullable and schema.empty_together:
         empty = np.stack(
             [
-                np.isnan(values[c]) & np.array([w is None for w in reasons.get(c, [None] * len(body))])
+                np.isnan(values[c]) & np.array([w is None for w in reasons.get(c, [None] * len(body))], bool)
                 for c in schema.nullable
             ],
             axis=1,

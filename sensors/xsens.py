@@ -182,6 +182,17 @@ class StreamDecoder:
             del buf[:total]
         return out
 
+    def flush(self) -> list[Frame]:
+        """At the end of the stream: the frames still held behind an incomplete header (a last
+        frame cut short, or a garbage preamble whose announced length runs past the end), found
+        by dropping that header byte by byte. The buffer is empty afterwards."""
+        out = self.feed(b"")
+        while self.buffer:
+            self.skipped_bytes += 1
+            del self.buffer[:1]
+            out += self.feed(b"")
+        return out
+
 
 # --- MTData2 ----------------------------------------------------------------------------------------
 
@@ -442,21 +453,26 @@ def decode_stream(
     ``layout`` or from SetOutputMode/Settings messages in the stream."""
     dec = decoder if decoder is not None else StreamDecoder()
     mode = settings = None
-    for chunk in chunks:
-        for fr in dec.feed(chunk):
-            sample, error = None, None
-            try:
-                sample = decode_data(fr, layout)
-            except XbusError as exc:
-                error = str(exc)
-            if fr.mid == MID.SetOutputMode and len(fr.data) == 2:
-                mode = fr.data
-            elif fr.mid == MID.SetOutputSettings and len(fr.data) == 4:
-                settings = fr.data
-            if mode is not None and settings is not None:
-                layout = LegacyLayout.from_messages(mode, settings)
-                mode = settings = None
-            yield sample, fr, error
+
+    def frames():
+        for chunk in chunks:
+            yield from dec.feed(chunk)
+        yield from dec.flush()  # the end of the stream: nothing held back is lost
+
+    for fr in frames():
+        sample, error = None, None
+        try:
+            sample = decode_data(fr, layout)
+        except XbusError as exc:
+            error = str(exc)
+        if fr.mid == MID.SetOutputMode and len(fr.data) == 2:
+            mode = fr.data
+        elif fr.mid == MID.SetOutputSettings and len(fr.data) == 4:
+            settings = fr.data
+        if mode is not None and settings is not None:
+            layout = LegacyLayout.from_messages(mode, settings)
+            mode = settings = None
+        yield sample, fr, error
 
 
 def counter_gap(previous: int | None, current: int | None, modulo: int = 1 << 16) -> int:
@@ -484,7 +500,6 @@ def read_xbus_file(path, layout: LegacyLayout | None = None) -> DecodeReport:
         samples.append(sample)
         dropped += counter_gap(prev, sample.counter)
         prev = sample.counter if sample.counter is not None else prev
-    dec.skipped_bytes += len(dec.buffer)  # a truncated last frame
     return DecodeReport(
         samples, dec.frames, dec.bad_checksums, dec.skipped_bytes, len(errors), dropped, errors
     )

@@ -153,7 +153,7 @@ def _marker_rows(path, lines, start, sep, names, frame_column, blank_ends):
         frame = _cell(cells[0], where, frame_column)
         if math.isnan(frame):
             raise MocapError(f"{where}: column '{frame_column}' is empty; expected the frame number")
-        cells = cells[2:width] + [""] * max(0, width - len(cells))
+        cells = (cells + [""] * width)[2:width]  # short rows padded (a frame number alone included)
         rows.append([_cell(c, where, columns[j]) for j, c in enumerate(cells)])
         frames.append(frame)
         line_of.append(k + 1)
@@ -340,7 +340,16 @@ def read_c3d(path: str | os.PathLike) -> MarkerData:
     pts = np.stack(points)  # (frames, markers, 5): x, y, z, residual, cameras
     xyz = pts[..., :3] * _units(units or "mm", f"{path}: field 'POINT:UNITS'")
     xyz[pts[..., 3] < 0] = np.nan
-    parsed = [_split_name(n) for n in labels[: xyz.shape[1]]]
+    labels = labels[: xyz.shape[1]]
+    unnamed = [k for k in range(xyz.shape[1]) if k >= len(labels) or not labels[k]]
+    if unnamed:  # POINT:LABELS shorter than the points, or blank: name them by their index
+        labels = [
+            labels[k] if k < len(labels) and labels[k] else f"point{k + 1}" for k in range(xyz.shape[1])
+        ]
+        notes = [f"{len(unnamed)} point(s) without a label, named point<k>"]
+    else:
+        notes = []
+    parsed = [_split_name(n) for n in labels]
     subjects = {s for s, _ in parsed}
     data = MarkerData(
         [n for _, n in parsed],
@@ -349,7 +358,7 @@ def read_c3d(path: str | os.PathLike) -> MarkerData:
         np.asarray(frames, float) if frames else np.arange(first, first + len(points), dtype=float),
         str(path),
         next(iter(subjects)) if len(subjects) == 1 else None,
-        {"format": "c3d", "warnings": sorted({str(w.message) for w in caught})},
+        {"format": "c3d", "warnings": sorted({str(w.message) for w in caught} | set(notes))},
     )
     return data
 
