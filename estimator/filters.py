@@ -225,6 +225,7 @@ ARM_PARAMETERS = {
     "q_flexion": Parameter("process", lambda p: p.q_flexion, doc="rad²/s³"),
     "q_heading": Parameter("process", lambda p: p.q_heading, doc="rad²/s"),
     "flexion_rate_time_constant": Parameter("process", lambda p: p.flexion_rate_time_constant, doc="s"),
+    "max_prediction_s": Parameter("process", lambda p: p.max_prediction_s, doc="s"),
     "heading_bias": Parameter("heading_bias", to_model=lambda v, _: bool(v)),
     "heading_prior_deg": Parameter("heading_prior_deg"),
     "forearm_deviation": Parameter("forearm_deviation", to_model=lambda v, _: bool(v)),
@@ -273,14 +274,38 @@ class ArmFilterMode(FusionMode):
         """The filter object (``EKF()`` or ``UKF(points)``)."""
 
     def diagnostics(self, res: FilterResult, cam_index) -> dict:
-        """Camera update counts, the log-likelihood and the mean camera NIS of a filter run."""
+        """Camera update counts, the log-likelihood and the mean camera NIS of a filter run, and
+        the re-initialisations: where ``camera.reset_after`` frames in a row failed the gate (the
+        innovations said the state had diverged from what the camera sees), the filter re-seeded
+        its state from the frame's geometric solution (:func:`estimator.kalman.step`).
+        ``camera_reinitialized`` counts them, ``camera_reinitialized_frames`` gives the first 20
+        frame indices (a replay adds their times, ``camera_reinitialized_t``)."""
         nis = np.asarray(res.nis)[cam_index]
+        accepted = np.asarray(res.accepted)[cam_index]
+        valid = accepted | np.asarray(res.rejected)[cam_index]
+        resets = _reinitializations(accepted, valid, self.camera.reset_after)
         return {
-            "camera_updates": int(np.asarray(res.accepted)[cam_index].sum()),
-            "camera_rejected": int(np.asarray(res.rejected)[cam_index].sum()),
+            "camera_updates": int(accepted.sum()),
+            "camera_rejected": int((valid & ~accepted).sum()),
+            "camera_reinitialized": int(resets.size),
+            "camera_reinitialized_frames": resets[:20].tolist(),
             "log_likelihood": float(res.log_likelihood),
             "camera_mean_nis": float(np.nanmean(nis[np.isfinite(nis)])) if np.isfinite(nis).any() else None,
         }
+
+
+def _reinitializations(accepted: np.ndarray, valid: np.ndarray, reset_after: int) -> np.ndarray:
+    """Indices of the measurements at which the filter re-seeded from them: the rule of
+    :func:`estimator.kalman.step` (a valid measurement after ``reset_after`` valid ones in a row
+    that the gate refused) replayed on its accepted/valid flags."""
+    if reset_after <= 0:
+        return np.zeros(0, int)
+    out, streak = [], 0
+    for i in np.flatnonzero(valid):
+        if streak >= reset_after:
+            out.append(i)
+        streak = 0 if accepted[i] else streak + 1
+    return np.asarray(out, int)
 
 
 def filter_session(mode: ArmFilterMode, inputs: FusionInputs, bucket: bool = True) -> FilterRun:

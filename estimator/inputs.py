@@ -15,7 +15,7 @@ from models.arm import ArmGeometry
 from models.camera import PinholeCamera
 from sensors.session import Session
 
-__all__ = ["FusionInputs", "prepare", "setup_parts", "device_array", "is_traced"]
+__all__ = ["FusionInputs", "prepare", "time_origin", "setup_parts", "device_array", "is_traced"]
 
 _euler_to_matrix = jax.jit(so3.euler_zyx_to_matrix)
 
@@ -44,7 +44,7 @@ class FusionInputs(eqx.Module):
     models.
     """
 
-    imu_t: Float[Array, " n"]
+    imu_t: Float[Array, " n"]  # s since the session's time origin (time_origin): see prepare
     imu_R: Float[Array, "n 3 3"]
     cam_t: Float[Array, " m"]
     cam_uv: Float[Array, "m 2"]
@@ -54,9 +54,18 @@ class FusionInputs(eqx.Module):
     band_offset: Float[Array, ""] = 0.0
 
 
+def time_origin(session: Session) -> float:
+    """The instant (s, the session's clock) that :func:`prepare` counts the inputs' times from:
+    the first IMU sample. Recordings stamped with a wall clock (Unix times near 1.7e9 s) keep
+    their resolution in float32, which holds only 7 digits: 1.7e9 s would be rounded to 128 s."""
+    return float(session.imu["t"][0])
+
+
 def prepare(session: Session, dtype=None, setup: bool = True) -> FusionInputs:
     """Convert a session (Euler degrees, CSV columns) to :class:`FusionInputs`, with its calibrated
-    set-up applied (``setup=False``: as recorded)."""
+    set-up applied (``setup=False``: as recorded). Times are counted from :func:`time_origin`
+    (in float64, before the cast to ``dtype``); :func:`estimator.replay.finish` reports results at
+    the session's own times."""
     from .kalman import bucket_length
 
     cam = session.require_camera()
@@ -68,14 +77,15 @@ def prepare(session: Session, dtype=None, setup: bool = True) -> FusionInputs:
     R = session.reference_to_shoulder @ np.asarray(_euler_to_matrix(device_array(padded)))[:n]
     uv = cam.stack("u", "v")
     valid = ~np.isnan(uv).any(axis=1)
-    cam_t = np.asarray(cam["t"], float)
+    origin = time_origin(session)
+    cam_t = np.asarray(cam["t"], float) - origin
     geometry, band_offset = session.geometry, 0.0
     if setup:
         geometry, mount, time_offset, band_offset = setup_parts(session)
         R = R @ mount.T
         cam_t = cam_t - time_offset
     return FusionInputs(
-        device_array(imu["t"], dtype),
+        device_array(np.asarray(imu["t"], float) - origin, dtype),
         device_array(R, dtype),
         device_array(cam_t, dtype),
         device_array(uv, dtype),

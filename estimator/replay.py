@@ -64,6 +64,9 @@ def finish(session: Session, mode: FusionMode, result: FusionResult, inputs, run
     metrics = compute_metrics(
         mode.name, result, session.truth, (float(g.flexion_min), float(g.flexion_max)), runtime
     )
+    frames = metrics.get("camera_reinitialized_frames")
+    if frames is not None:  # the frames' times on the session's clock
+        metrics["camera_reinitialized_t"] = [round(float(frame_t[k]), 4) for k in frames]
     dropped = session.dropped_rows()
     if dropped:  # read with on_bad_rows="drop": what was skipped, per file
         metrics["dropped_rows"] = dropped

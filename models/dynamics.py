@@ -93,6 +93,13 @@ class ConstantRateArm(AbstractProcess):
     carrying angle and skin motion but cannot wander to the far branch of the ray-sphere geometry.
     Blocks: orientation, angular_velocity, flexion, flexion_rate, heading_bias,
     forearm_deviation (see ``models.state``).
+
+    The arm's motion is predicted over at most ``max_prediction_s`` (s): across a longer pause of
+    both streams the motion blocks end as uncertain as one such step makes them (1 s: the
+    orientation's standard deviation 1.3 rad with the default ``q_rotation``), not more. Extending
+    a constant rate over minutes adds nothing but round-off: after a 240 s pause the covariance
+    reached 1e6 rad² and lost positive definiteness in float32. The heading bias and the forearm's
+    deviation (bounded, mean-reverting) evolve over the whole pause.
     """
 
     q_rotation: Float[ArrayLike, ""] = 5.0
@@ -101,11 +108,13 @@ class ConstantRateArm(AbstractProcess):
     deviation_std: Float[ArrayLike, ""] = 0.2
     deviation_time_constant: Float[ArrayLike, ""] = 2.0
     flexion_rate_time_constant: Float[ArrayLike, ""] = 0.5
+    max_prediction_s: Float[ArrayLike, ""] = 1.0
 
     def predict(self, space: StateSpace, x: dict, dt) -> dict:
-        F, _ = damped_rate_block(1.0, self.flexion_rate_time_constant, dt)
+        step = jnp.minimum(dt, self.max_prediction_s)  # the motion blocks (see the class docstring)
+        F, _ = damped_rate_block(1.0, self.flexion_rate_time_constant, step)
         out = dict(x)
-        out[ORIENTATION] = so3.boxplus(x[ORIENTATION], x[ANGULAR_VELOCITY] * dt)
+        out[ORIENTATION] = so3.boxplus(x[ORIENTATION], x[ANGULAR_VELOCITY] * step)
         out[FLEXION] = x[FLEXION] + F[0, 1] * x[FLEXION_RATE]
         out[FLEXION_RATE] = F[1, 1] * x[FLEXION_RATE]
         if FOREARM_DEVIATION in x:
@@ -114,9 +123,10 @@ class ConstantRateArm(AbstractProcess):
 
     def noise(self, space: StateSpace, dt):
         dtype = jnp.result_type(dt, float)
-        flex = white_acceleration_block(jnp.asarray(self.q_flexion, dtype), dt)
+        step = jnp.minimum(dt, jnp.asarray(self.max_prediction_s, dtype))  # the motion blocks
+        flex = white_acceleration_block(jnp.asarray(self.q_flexion, dtype), step)
         entries = {
-            **rotation_noise_entries(self.q_rotation, dt, dtype),
+            **rotation_noise_entries(self.q_rotation, step, dtype),
             (FLEXION, FLEXION): flex[0, 0],
             (FLEXION, FLEXION_RATE): flex[0, 1],
             (FLEXION_RATE, FLEXION_RATE): flex[1, 1],

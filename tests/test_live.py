@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from estimator.app.live import EST_COLUMNS, live_fusion, run_live
-from estimator.inputs import prepare
+from estimator.inputs import prepare, time_origin
 from estimator.modes import get_mode
+from estimator.replay import replay
 from sensors.emulators import XbusEmulator
 from sensors.record import open_imu
 from sensors.session import read_session
@@ -63,7 +64,9 @@ def test_replay_of_the_recording_equals_the_live_run(live_run):
     session = read_session(rec)
     assert session.meta["setup"]["time_offset_s"] == 0.004  # the recording keeps the set-up
     res = mode.run(prepare(session))
-    np.testing.assert_array_equal(np.asarray(res.t), rows[:, 0])
+    # a mode counts time from the session's time origin (float32 keeps wall-clock stamps' resolution)
+    np.testing.assert_allclose(np.asarray(res.t) + time_origin(session), rows[:, 0], rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(np.asarray(replay(session, mode).result.t), rows[:, 0])
     # the rows are at the capture times: the camera's stamps less the calibrated clock offset
     np.testing.assert_allclose(rows[:, 0], session.camera["t"] - 0.004, atol=1e-6)
     np.testing.assert_allclose(np.asarray(res.wrist), rows[:, 4:7], atol=1e-9)

@@ -195,3 +195,26 @@ def test_reacquisition_in_one_job_of_a_batch_matches_its_single_run():
     for session, (got,) in zip([clean, burst, clean], out, strict=True):
         single = replay(session, "ekf")
         np.testing.assert_allclose(np.asarray(got.result.wrist), np.asarray(single.result.wrist), atol=1e-8)
+        assert got.metrics["camera_reinitialized"] == single.metrics["camera_reinitialized"]
+    # the re-seeds are reported: where, and only there (a frame accepted past the gate is one)
+    reported = out[1][0].metrics
+    past_gate = np.flatnonzero(accepted & (nis > gate))
+    assert reported["camera_reinitialized"] >= len(past_gate) >= 1
+    times = np.asarray(reported["camera_reinitialized_t"])
+    assert set(np.round(cam["t"][past_gate], 4)) <= set(times)
+    # during the burst (onto the far-off pixels) and after it (back onto the band), nowhere else
+    assert np.all((times >= 2.0) & (times < 3.0)) and (times > 2.3).any()
+    assert (
+        out[0][0].metrics["camera_reinitialized"] == 0 and out[0][0].metrics["camera_reinitialized_t"] == []
+    )
+
+
+def test_reinitializations_follow_the_filters_rule():
+    """A re-seed at a valid frame after reset_after valid frames in a row that the gate refused;
+    invalid (lost) frames neither count nor break the streak."""
+    from estimator.filters import _reinitializations
+
+    acc = np.array([1, 0, 0, 0, 1, 0, 0, 1, 0, 0, 0, 0, 1], bool)
+    valid = np.array([1, 1, 1, 1, 1, 1, 1, 1, 1, 0, 1, 1, 1], bool)
+    np.testing.assert_array_equal(_reinitializations(acc, valid, 3), [4, 12])
+    np.testing.assert_array_equal(_reinitializations(acc, valid, 0), [])

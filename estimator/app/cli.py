@@ -200,7 +200,9 @@ def _build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seconds", type=float, default=20.0, help="session length (s)")
     d.add_argument("--seed", type=int, default=0, help="random seed")
     d.add_argument(
-        "--exercise", default="reach", help="reach, elbow_flexion, abduction, mixed or calibration"
+        "--exercise",
+        default="reach",
+        help="reach, elbow_flexion, abduction, mixed, calibration or extremes (robustness tests)",
     )
     d.add_argument("--unmodelled-errors", action="store_true", help=_UNMODELLED_HELP)
     d.add_argument("--realistic-setup", action="store_true", help=_REALISTIC_HELP)
@@ -211,7 +213,9 @@ def _build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seconds", type=float, default=20.0, help="session length (s)")
     s.add_argument("--seed", type=int, default=0, help="random seed (same seed, same session)")
     s.add_argument(
-        "--exercise", default="reach", help="reach, elbow_flexion, abduction, mixed or calibration"
+        "--exercise",
+        default="reach",
+        help="reach, elbow_flexion, abduction, mixed, calibration or extremes (robustness tests)",
     )
     s.add_argument(
         "--no-video", action="store_true", help="write camera.csv from the projected truth instead"

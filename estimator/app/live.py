@@ -155,6 +155,9 @@ class LiveFusion:
         self.report = LatencyReport()
         self._buffer: list = []  # released events before the filter starts
         self._tried = 0
+        # the filter counts time from the first event: host clocks (seconds since boot, Unix
+        # time) would lose their resolution in float32 (a week of uptime: 0.06 s)
+        self._origin: float | None = None
         self.carry = None
         self.system = None
         self.rows = 0
@@ -226,6 +229,8 @@ class LiveFusion:
             self._process(ev)
 
     def _process(self, ev) -> None:
+        if self._origin is None:
+            self._origin = float(ev[0])
         if self.carry is None:
             self._buffer.append(ev)
             self._try_start()
@@ -251,10 +256,11 @@ class LiveFusion:
         valid = np.array([True] + [False] * (n - 1))
         d = self.dtype
         first = imu[0]
+        origin = self._origin or 0.0
         inputs = FusionInputs(
-            jnp.asarray(imu_t, d),
+            jnp.asarray(imu_t - origin, d),
             jnp.asarray(imu_R, d),
-            jnp.asarray(cam_t, d),
+            jnp.asarray(cam_t - origin, d),
             jnp.asarray(uv, d),
             jnp.asarray(valid),
             self.geometry,
@@ -285,7 +291,7 @@ class LiveFusion:
         d = self.dtype
         flexion = _initial_flexion(inputs)
         imu_t, imu_R = np.array(inputs.imu_t), np.array(inputs.imu_R)  # numpy: nothing to compile
-        imu_t[0], imu_R[0] = t_first, R_first
+        imu_t[0], imu_R[0] = t_first - (self._origin or 0.0), R_first
         inputs = eqx.tree_at(
             lambda i: (i.imu_t, i.imu_R), inputs, (jnp.asarray(imu_t, d), jnp.asarray(imu_R, d))
         )
@@ -334,7 +340,7 @@ class LiveFusion:
         z_cam = np.asarray(z, float) if (kind == CAMERA and valid) else np.array([cx, cy])
         # numpy leaves: equinox passes them as traced arrays (no per-call device conversion).
         event = Events(
-            np.asarray(t, d),
+            np.asarray(t - (self._origin or 0.0), d),
             np.asarray(kind, np.int32),
             (np.asarray(z_imu, d), np.asarray(z_cam, d)),
             np.asarray(valid),
