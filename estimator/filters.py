@@ -369,6 +369,7 @@ def _positions_and_covariances(space, geometry, means, covs):
         Je = jax.jacfwd(lambda d: elbow_of(space.boxplus(x, d), geometry))(zero)
         Jw = jax.jacfwd(lambda d: wrist_of(space.boxplus(x, d), geometry))(zero)
         Ce, Cw = Je @ P @ Je.T, Jw @ P @ Jw.T
+        Ce, Cw = 0.5 * (Ce + Ce.T), 0.5 * (Cw + Cw.T)  # symmetric to the last bit (float32: 5e-5)
         return (
             elbow_of(x, geometry),
             wrist_of(x, geometry),

@@ -857,7 +857,6 @@ def _cmd_new_session(args) -> int:
 
 
 def _cmd_check(args) -> int:
-
     session = _read_session(args, args.session)
     found = _warn(session)
     if not found:
