@@ -30,8 +30,8 @@ def _psd_problems(name: str, C: np.ndarray, rows: np.ndarray, strict: bool) -> l
         out.append(f"{name}: not symmetric (relative {asym.max():.1e})")
     eig = np.linalg.eigvalsh(0.5 * (C + np.swapaxes(C, 1, 2)))
     low = eig.min(axis=1) / scale
-    bound = 0.0 if strict else -1e-5  # semi-definite: rounding may take a zero eigenvalue below 0
-    if (low <= bound if strict else low < bound).any():
+    # semi-definite: rounding may take a zero eigenvalue a little below 0
+    if (low <= 0.0 if strict else low < -1e-5).any():
         k = int(np.argmin(low))
         out.append(
             f"{name}: not positive {'definite' if strict else 'semi-definite'} (row {k}: {low[k]:.1e})"

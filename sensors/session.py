@@ -143,10 +143,9 @@ class Table:
         }
 
 
-def describe_dropped(display: str, table: Table) -> str | None:
-    """One line for stderr: ``imu.csv: dropped 3 of 1203 rows (2 non-finite number, 1 repeated
-    time; lines 17, 230, 231)``; None when nothing was dropped."""
-    summary = table.dropped_summary()
+def describe_dropped(display: str, summary: dict | None) -> str | None:
+    """One line for stderr from a :meth:`Table.dropped_summary`: ``imu.csv: dropped 3 of 1203 rows
+    (2 non-finite number, 1 repeated time; line(s) 17, 230, 231)``; None when nothing was dropped."""
     if summary is None:
         return None
     why = ", ".join(f"{n} {reason}" for reason, n in summary["reasons"].items())
@@ -315,21 +314,16 @@ def read_table(path: Path, schema: Schema, display: str | None = None, on_bad_ro
     for why in reasons.values():
         bad = [b or w for b, w in zip(bad, why, strict=True)]
     if schema.nullable and schema.empty_together:
-        empty = np.stack(
-            [
-                np.isnan(values[c]) & np.array([w is None for w in reasons.get(c, [None] * len(body))], bool)
-                for c in schema.nullable
-            ],
-            axis=1,
-        )
-        mixed = np.flatnonzero(empty.any(axis=1) & ~empty.all(axis=1))
+        empty = np.stack([np.isnan(values[c]) for c in schema.nullable], axis=1)  # bad cells too
+        fine = np.array([b is None for b in bad], bool)
+        mixed = np.flatnonzero(empty.any(axis=1) & ~empty.all(axis=1) & fine)
         if mixed.size and not drop:
             raise BadRowError(
                 f"{display}:{lines[int(mixed[0])]}: columns {', '.join(schema.nullable)} must be empty "
                 "together (lost target) or all hold numbers"
             )
         for k in mixed.tolist():
-            bad[k] = bad[k] or f"partly empty {'/'.join(schema.nullable)}"
+            bad[k] = f"partly empty {'/'.join(schema.nullable)}"
     keep = np.array([b is None for b in bad])
     if drop:
         dropped += [(line, b) for line, b in zip(lines, bad, strict=True) if b is not None]

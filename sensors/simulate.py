@@ -708,9 +708,14 @@ def _shift_after(table: Table, tau: float, gap: float) -> None:
     table.data["t"] = np.where(t > tau, t + gap, t)
 
 
-def _keep_rows(table: Table, keep: np.ndarray) -> None:
-    table.data = {k: v[keep] for k, v in table.data.items()}
-    table.extra = {k: [x for x, m in zip(v, keep, strict=True) if m] for k, v in table.extra.items()}
+def _take(table: Table, rows: np.ndarray) -> Table:
+    """A new table of ``rows`` (a boolean mask or indices, repeats allowed) of ``table``."""
+    idx = np.flatnonzero(rows) if np.asarray(rows).dtype == bool else np.asarray(rows, int)
+    return Table(
+        {k: np.array(v[idx]) for k, v in table.data.items()},
+        {k: [v[i] for i in idx] for k, v in table.extra.items()},
+        list(table.columns),
+    )
 
 
 @functools.lru_cache(maxsize=128)
@@ -726,15 +731,6 @@ def _hostile_base(
         video=False,
         imu_rate_hz=imu_rate_hz,
         camera_rate_hz=camera_rate_hz,
-    )
-
-
-def _window(table: Table, a: float, b: float) -> Table:
-    keep = (table["t"] >= a) & (table["t"] <= b)
-    return Table(
-        {k: np.array(v[keep]) for k, v in table.data.items()},
-        {k: [x for x, m in zip(v, keep, strict=True) if m] for k, v in table.extra.items()},
-        list(table.columns),
     )
 
 
@@ -767,7 +763,10 @@ def hostile_session(
     sim = _hostile_base(exercise, imu_hz, cam_hz, base_len, int(rng.integers(2)))
     start = float(rng.uniform(0.0, base_len - length)) if base_len > length else 0.0
     base = sim.session
-    imu, cam, truth = (_window(tb, start, start + length) for tb in (base.imu, base.camera, base.truth))
+    imu, cam, truth = (
+        _take(tb, (tb["t"] >= start) & (tb["t"] <= start + length))
+        for tb in (base.imu, base.camera, base.truth)
+    )
     pixel0 = sim.wrist_pixel[np.searchsorted(sim.cam_t, start).clip(0, len(sim.cam_t) - 1)]
     session = Session(copy.deepcopy(base.meta), imu, cam, truth)
     if still:  # every sample of the first pose, with the sensors' noise
@@ -800,20 +799,17 @@ def hostile_session(
     if "rate_drop" in kinds:
         half = cam["t"] > 0.5 * (t0 + t1)
         keep = ~half | (np.cumsum(half) % max(1, round(session.meta["camera"]["rate_hz"] / 5.0)) == 0)
-        _keep_rows(cam, keep)
+        cam = _take(cam, keep)
     if "imu_stop" in kinds:
         a = rng.uniform(t0, t0 + 0.7 * (t1 - t0))
         gone = (imu["t"] > a) & (imu["t"] < a + rng.uniform(0.5, 0.6 * max(t1 - t0, 1.0)))
         gone[0] = gone[-1] = False
-        _keep_rows(imu, ~gone)
+        imu = _take(imu, ~gone)
     if "tiny_steps" in kinds:
         k = np.flatnonzero(rng.random(len(imu) - 1) < 0.2)
         rows = np.sort(np.concatenate([np.arange(len(imu)), np.repeat(k, 3)]))
-        offsets = np.zeros(len(rows))
-        for j in range(1, len(rows)):
-            offsets[j] = offsets[j - 1] + 1e-6 if rows[j] == rows[j - 1] else 0.0
-        imu.data = {c: v[rows] for c, v in imu.data.items()}
-        imu.data["t"] = imu.data["t"] + offsets
+        imu = _take(imu, rows)  # each repeat 1 µs after the one before it
+        imu.data["t"] = imu.data["t"] + 1e-6 * (np.arange(len(rows)) - np.searchsorted(rows, rows))
         # camera frames at exactly the IMU's (original) times: a zero step between the streams
         idx = np.searchsorted(imu["t"], cam["t"]).clip(0, len(imu) - 1)
         snapped = imu["t"][idx]
@@ -821,18 +817,19 @@ def hostile_session(
         keep = np.zeros(len(cam), bool)
         keep[first] = True
         cam.data["t"] = snapped
-        _keep_rows(cam, keep)
+        cam = _take(cam, keep)
     if "time_gap" in kinds:
         tau, gap = rng.uniform(t0, t1), float(10.0 ** rng.uniform(1, 3))
         for table in (imu, cam, truth):
             _shift_after(table, tau, gap)
     if "camera_early" in kinds:
         lead = float(rng.uniform(5.0, 100.0))
-        cam.data = {c: np.concatenate([[v[0]], v]) for c, v in cam.data.items()}
+        cam = _take(cam, np.r_[0, np.arange(len(cam))])  # the first frame again, `lead` s earlier
         cam.data["t"][0] = cam.data["t"][1] - lead
     if "wall_clock" in kinds:
         epoch = 1.7e9 + float(rng.uniform(0.0, 1e8))
         for table in (imu, cam, truth):
             table.data["t"] = table.data["t"] + epoch
     session.meta["hostile"] = list(kinds)
+    session.imu, session.camera, session.truth = imu, cam, truth
     return session

@@ -227,7 +227,7 @@ def test_drop_skips_each_kind_of_bad_row_and_says_which_and_why(tmp_path):
     summary = table.dropped_summary()
     assert summary["dropped"] == 8 and summary["rows"] == 13
     assert summary["reasons"]["non-finite number"] == 2 and summary["reasons"]["time out of order"] == 2
-    line = describe_dropped("imu.csv", table)
+    line = describe_dropped("imu.csv", table.dropped_summary())
     assert line.startswith("imu.csv: dropped 8 of 13 rows (1 duplicate row, 2 non-finite number")
     assert "\n" not in line and "np." not in line
 

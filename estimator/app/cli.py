@@ -158,10 +158,11 @@ def _add_bad_rows(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--on-bad-rows", choices=("error", "drop"), default="error", help=_BAD_ROWS_HELP)
 
 
-def _report_dropped(table, display) -> None:
+def _report_dropped(display, summary: dict | None) -> None:
+    """One stderr line for the rows that ``--on-bad-rows drop`` skipped in a file (if any)."""
     from sensors.session import describe_dropped
 
-    line = describe_dropped(str(display), table)
+    line = describe_dropped(str(display), summary)
     if line:
         print(f"armtrack: warning: {line}", file=sys.stderr)
 
@@ -171,13 +172,8 @@ def _read_session(args, folder: Path):
     from sensors.session import read_session
 
     session = read_session(folder, on_bad_rows=getattr(args, "on_bad_rows", "error"))
-    for name, table in (
-        ("imu.csv", session.imu),
-        ("camera.csv", session.camera),
-        ("truth.csv", session.truth),
-    ):
-        if table is not None:
-            _report_dropped(table, Path(folder) / name)
+    for name, summary in session.dropped_rows().items():
+        _report_dropped(Path(folder) / name, summary)
     return session
 
 
@@ -1331,11 +1327,7 @@ def _cmd_evaluate(args) -> int:
     _output(args.out, "--out")
     out = evaluate_files(args.estimate, args.truth, args.align, args.max_lag, args.on_bad_rows)
     for path, summary in out.get("dropped_rows", {}).items():
-        why = ", ".join(f"{n} {reason}" for reason, n in summary["reasons"].items())
-        print(
-            f"armtrack: warning: {path}: dropped {summary['dropped']} of {summary['rows']} rows ({why})",
-            file=sys.stderr,
-        )
+        _report_dropped(path, summary)
     e, w, f = out["elbow"], out["wrist"], out["elbow_flexion"]
     cell = lambda d, k: f"{d[k]:.2f}" if k in d else "-"  # noqa: E731
     print(f"{'':<16}{'mean':>8}{'rmse':>8}{'p95':>8}{'max':>8}{'frames':>8}")
@@ -1456,7 +1448,7 @@ def _cmd_orient(args) -> int:
 
     _output(args.out, "--out")
     table = read_table(args.imu, RAW_IMU_SCHEMA, on_bad_rows=args.on_bad_rows)
-    _report_dropped(table, args.imu)
+    _report_dropped(args.imu, table.dropped_summary())
     if args.mag and "mag_x" not in table:
         raise SessionError(f"{args.imu}:1: --mag needs the columns mag_x,mag_y,mag_z")
     if len(table) < 2:
