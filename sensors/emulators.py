@@ -22,7 +22,34 @@ import numpy as np
 from . import xsens
 from .rotations import euler_to_matrix, matrix_to_euler_deg, matrix_to_quat
 
-__all__ = ["Corruption", "XbusEmulator", "TextImuEmulator"]
+__all__ = ["Corruption", "Playback", "XbusEmulator", "TextImuEmulator", "LoopedVideo"]
+
+
+@dataclass(frozen=True)
+class Playback:
+    """Which of a table's rows is played at step ``k`` and when (s after the first row).
+
+    ``seconds=None`` plays the table once. Otherwise it is played forwards, backwards, forwards ...
+    (a ping-pong: the motion stays continuous, only its direction reverses at the ends) until
+    ``seconds`` of play time, so that a short recording stands in for hours of data (soak runs)."""
+
+    t: np.ndarray
+    seconds: float | None = None
+
+    def step(self, k: int) -> tuple[int, float, bool] | None:
+        """``(row, play time, backwards)`` of step ``k``, or None once the playback is over."""
+        t, n = self.t, len(self.t)
+        if self.seconds is None or n < 2:
+            return (k, float(t[k] - t[0]), False) if k < n else None
+        per, span = 2 * (n - 1), float(t[-1] - t[0])
+        cycle, m = divmod(k, per)
+        if m < n:
+            row, offset, back = m, float(t[m] - t[0]), False
+        else:
+            row = per - m
+            offset, back = span + float(t[-1] - t[row]), True
+        at = 2 * span * cycle + offset
+        return (row, at, back) if at <= self.seconds else None
 
 
 @dataclass
@@ -144,9 +171,11 @@ class XbusEmulator(_PtyDevice):
         precision: int = xsens.XDI.FLOAT32,
         frame: int = xsens.XDI.ENU,
         skip_counter: tuple[int, ...] = (),
+        seconds: float | None = None,
     ):
         super().__init__(speed)
         self.t, self.R, self.gyr, self.acc = _imu_arrays(imu)
+        self.playback = Playback(self.t, seconds)  # seconds: ping-pong for that long (soak runs)
         self.corruption = corruption
         self.precision, self.frame = precision, frame
         self.skip_counter = set(skip_counter)  # samples the "device" drops (counter still advances)
@@ -155,23 +184,26 @@ class XbusEmulator(_PtyDevice):
         self._mode = self._settings = None
         self.configured: list[int] = []  # message ids received, in order
 
-    def _payload(self, k: int) -> tuple[int, bytes]:
-        R = self.R[k]
+    def _payload(self, k: int, row: int, at: float, back: bool) -> tuple[int, bytes]:
+        """Step ``k`` of the stream: table row ``row`` at play time ``at`` (s); played backwards,
+        the rate of turn changes sign."""
+        R = self.R[row]
         if self.frame != xsens.XDI.ENU:
             R = np.linalg.inv(xsens._TO_ENU[{4: "NED", 8: "NWU"}[self.frame]]) @ R
         q = matrix_to_quat(R)
-        ticks = int(round((self.t[k] - self.t[0]) * 10000)) & 0xFFFFFFFF
+        ticks = int(round(at * 10000)) & 0xFFFFFFFF
+        gyr = None if self.gyr is None else (-self.gyr[row] if back else self.gyr[row])
         if self.layout is not None:
             s = xsens.Sample(counter=k & 0xFFFF, R=R, quaternion=q, euler_deg=matrix_to_euler_deg(R))
-            s.acc = self.acc[k] if self.acc is not None else np.zeros(3)
-            s.gyr = self.gyr[k] if self.gyr is not None else np.zeros(3)
+            s.acc = self.acc[row] if self.acc is not None else np.zeros(3)
+            s.gyr = gyr if gyr is not None else np.zeros(3)
             s.mag = np.array([0.3, 0.0, -0.4])
             return xsens.MID.MTData, xsens.encode_mtdata(s, self.layout)
         packets = [(xsens.XDI.PacketCounter, k), (xsens.XDI.SampleTimeFine, ticks), (xsens.XDI.Quaternion, q)]
-        if self.gyr is not None:
-            packets.append((xsens.XDI.RateOfTurn, self.gyr[k]))
+        if gyr is not None:
+            packets.append((xsens.XDI.RateOfTurn, gyr))
         if self.acc is not None:
-            packets.append((xsens.XDI.Acceleration, self.acc[k]))
+            packets.append((xsens.XDI.Acceleration, self.acc[row]))
         packets.append((xsens.XDI.StatusWord, 0))
         return xsens.MID.MTData2, xsens.encode_mtdata2(packets, self.precision, self.frame)
 
@@ -206,28 +238,30 @@ class XbusEmulator(_PtyDevice):
     def _serve(self):
         dec = xsens.StreamDecoder(known_mids=None)  # a device answers unknown messages with an error
         k, start = 0, None
+        now = self.playback.step(0)
         while not self._stop.is_set():
-            if self.measuring and k < len(self.t) and not self.paused.is_set():
+            if self.measuring and now is not None and not self.paused.is_set():
                 if start is None:
-                    start = time.monotonic() - (self.t[k] - self.t[0]) / (self.speed or 1.0)
-                due = start + (self.t[k] - self.t[0]) / self.speed if self.speed else time.monotonic()
+                    start = time.monotonic() - now[1] / (self.speed or 1.0)
+                due = start + now[1] / self.speed if self.speed else time.monotonic()
                 wait = due - time.monotonic()
                 incoming = self._read(wait) if wait > 0 else self._read(0.0)
             else:
-                if k >= len(self.t):
+                if now is None:
                     self.done.set()
                 incoming = self._read(0.05)
                 wait = 1.0
             for fr in dec.feed(incoming):
                 self._handle(fr)
-            if self.measuring and k < len(self.t) and wait <= 0 and not self.paused.is_set():
+            if self.measuring and now is not None and wait <= 0 and not self.paused.is_set():
                 if k not in self.skip_counter:
-                    msg = xsens.encode_frame(*self._payload(k))
+                    msg = xsens.encode_frame(*self._payload(k, *now))
                     if self.corruption is not None:
                         msg = self.corruption.apply(k, msg)
                     self._write(msg)
                     self.sent += 1
                 k += 1
+                now = self.playback.step(k)
 
 
 class TextImuEmulator(_PtyDevice):
@@ -269,3 +303,52 @@ class TextImuEmulator(_PtyDevice):
             self._write(line + b"\n")
             self.sent += 1
         self.done.set()
+
+
+class LoopedVideo:
+    """A ``cv2.VideoCapture``-like clip played forwards, backwards, forwards ... for ``seconds``
+    (:class:`Playback`), e.g. a 30 s rendered clip standing in for an hour of camera (soak runs).
+    The clip's frames are kept JPEG-encoded (as an MJPG webcam delivers them) and decoded on
+    each ``read()``; ``CAP_PROP_POS_MSEC`` is the play time."""
+
+    def __init__(self, path, seconds: float, fps: float | None = None):
+        import cv2
+
+        cap = cv2.VideoCapture(str(path))
+        self.fps = float(fps or cap.get(cv2.CAP_PROP_FPS) or 30.0)
+        self._jpeg = []
+        while True:
+            ok, image = cap.read()
+            if not ok:
+                break
+            self._jpeg.append(cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes())
+        cap.release()
+        if not self._jpeg:
+            raise OSError(f"{path}: no frames")
+        self.playback = Playback(np.arange(len(self._jpeg)) / self.fps, seconds)
+        self._k, self._at = 0, 0.0
+
+    def isOpened(self) -> bool:  # noqa: N802 (cv2's name)
+        return True
+
+    def read(self):
+        import cv2
+
+        now = self.playback.step(self._k)
+        if now is None:
+            return False, None
+        self._k += 1
+        row, self._at, _ = now
+        return True, cv2.imdecode(np.frombuffer(self._jpeg[row], np.uint8), cv2.IMREAD_COLOR)
+
+    def get(self, prop: int) -> float:
+        import cv2
+
+        if prop == cv2.CAP_PROP_POS_MSEC:
+            return 1000.0 * self._at
+        if prop == cv2.CAP_PROP_FPS:
+            return self.fps
+        return 0.0
+
+    def release(self) -> None:
+        self._jpeg = []

@@ -6,6 +6,12 @@
   slice of the sessions per CPU core, in threads), in filter steps (events) per second, against
   filterpy's ExtendedKalmanFilter on the same models run one session after another.
 
+- ``live``: live ``ekf`` against the emulators in real time (20 s), latency per event;
+- ``soak``: the same for an hour (``seconds``): a 30 s simulated clip and its IMU log played
+  forwards and backwards without a break, with the process's memory sampled every 10 s; the
+  latency of the last 5 minutes against the first 5 and the memory's growth tell whether a long
+  session degrades.
+
 - ``startup``: what a user waits for, in fresh processes as a user runs them: ``armtrack --help``,
   and ``armtrack replay`` of a 30 s session per mode with an empty compilation cache (cold) and
   again with the cache it left (warm).
@@ -30,7 +36,15 @@ from ..inputs import prepare
 from ..many import _filter_many, cpu_workers, shared_schedule, split_run, stack_jobs, vmapped_filter
 from ..modes import get_mode
 
-__all__ = ["bench_batch", "bench_many", "bench_tracker", "bench_live", "bench_startup", "machine"]
+__all__ = [
+    "bench_batch",
+    "bench_many",
+    "bench_tracker",
+    "bench_live",
+    "bench_soak",
+    "bench_startup",
+    "machine",
+]
 
 
 def machine() -> str:
@@ -242,6 +256,154 @@ def bench_live(seconds: float = 20.0, record: bool = False, log=print) -> dict:
         f"{out['backlog_second_half_mean']:.2f} events (first/second half), start-up {out['startup_s']:.2f} s"
     )
     return out
+
+
+def _rss_mb() -> float:
+    """The process's resident memory now (MB), from /proc on Linux, else the peak so far."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, AttributeError):
+        return _peak_rss_mb()
+
+
+def _peak_rss_mb() -> float:
+    import resource
+    import sys
+
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KB on Linux, bytes on macOS
+    return peak / (2**20 if sys.platform == "darwin" else 2**10)
+
+
+def _window(lat: np.ndarray) -> dict:
+    return {
+        "events": int(lat.size),
+        "median_ms": float(np.median(lat)) if lat.size else None,
+        "mean_ms": float(lat.mean()) if lat.size else None,
+        "p95_ms": float(np.percentile(lat, 95)) if lat.size else None,
+        "max_ms": float(lat.max()) if lat.size else None,
+    }
+
+
+def bench_soak(
+    seconds: float = 3600.0,
+    clip_seconds: float = 30.0,
+    window_s: float = 300.0,
+    plot=None,
+    log=print,
+) -> dict:
+    """Live ekf for ``seconds`` against the emulators (100 Hz Xbus device, 30 Hz camera), from a
+    ``clip_seconds`` simulation played forwards and backwards (:class:`sensors.emulators.Playback`).
+    Reports latency in the first and the last ``window_s`` (after the 1 s start-up), their ratio,
+    the resident memory every 10 s (at the end of the first window, at the end, peak), and writes
+    a figure of both over time to ``plot`` when given."""
+    import json
+    import tempfile
+    import threading
+    import time as _time
+    from pathlib import Path
+
+    from sensors.emulators import LoopedVideo, XbusEmulator
+    from sensors.record import open_imu
+    from sensors.simulate import write_simulation
+    from sensors.video import VideoSource
+
+    from .live import live_fusion, run_live
+
+    sim = simulate(seconds=clip_seconds, seed=3, exercise="elbow_flexion")
+    memory: list[tuple[float, float]] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = write_simulation(sim, Path(tmp) / "src")
+        setup = json.loads((folder / "session.json").read_text())
+        start = _time.monotonic()
+        clock = lambda: _time.monotonic() - start  # noqa: E731
+        with open(Path(tmp) / "est.csv", "w", encoding="utf-8") as out:  # as `live --out` writes
+            fusion = live_fusion(setup, get_mode("ekf"), out, clock)
+            stop = threading.Event()
+
+            def sample_memory():
+                while not stop.wait(10.0):
+                    memory.append((clock(), _rss_mb()))
+
+            sampler = threading.Thread(target=sample_memory, name="memory", daemon=True)
+            with XbusEmulator(sim.session.imu, seconds=seconds + 5.0) as emu:
+                capture = LoopedVideo(folder / "video.avi", seconds + 5.0)
+                source = VideoSource(capture, "looped clip", fps=capture.fps, clock=clock, realtime=True)
+                imu = open_imu(emu.path)
+                memory.append((clock(), _rss_mb()))
+                sampler.start()
+                roi = tuple(setup["simulation"]["band_roi"])
+                run_live(fusion, setup, imu, iter(source), roi, None, seconds)
+                stop.set()
+                sampler.join()
+                source.close()
+    r = fusion.report
+    lat, t = np.asarray(r.latencies_ms, float), np.asarray(r.latency_t, float)
+    t0 = t[0] + r.settle_s
+    first = _window(lat[(t >= t0) & (t < t0 + window_s)])
+    last = _window(lat[t >= t[-1] - window_s])
+    mem_t, mem = (np.asarray(v) for v in zip(*memory, strict=True))
+    at_first = float(mem[np.searchsorted(mem_t, min(t0 + window_s, mem_t[-1]))])
+    out = {
+        "seconds": seconds,
+        "clip_seconds": clip_seconds,
+        "window_s": window_s,
+        "rows": fusion.rows,
+        "events": int(lat.size),
+        "first_window": first,
+        "last_window": last,
+        "median_ratio_last_first": last["median_ms"] / first["median_ms"],
+        "mean_ratio_last_first": last["mean_ms"] / first["mean_ms"],
+        "p95_ratio_last_first": last["p95_ms"] / first["p95_ms"],
+        "rss_start_mb": float(mem[0]),
+        "rss_after_first_window_mb": at_first,
+        "rss_end_mb": float(mem[-1]),
+        "rss_growth_after_first_window_mb": float(mem[-1]) - at_first,
+        "peak_rss_mb": max(_peak_rss_mb(), float(mem.max())),
+        "backlog_max": int(max(r.backlog)) if len(r.backlog) else 0,
+        "memory": [[float(a), float(b)] for a, b in memory],
+    }
+    log(
+        f"soak: live ekf for {seconds:g} s ({out['events']} events, {out['rows']} estimates): latency "
+        f"median {first['median_ms']:.2f} -> {last['median_ms']:.2f} ms, mean {first['mean_ms']:.2f} -> "
+        f"{last['mean_ms']:.2f} ms, p95 {first['p95_ms']:.2f} -> {last['p95_ms']:.2f} ms (first/last "
+        f"{window_s:g} s; ratio of medians {out['median_ratio_last_first']:.3f}); resident memory "
+        f"{out['rss_after_first_window_mb']:.0f} MB after the first window, {out['rss_end_mb']:.0f} MB at "
+        f"the end, peak {out['peak_rss_mb']:.0f} MB"
+    )
+    if plot is not None:
+        _soak_figure(lat, t, mem_t, mem, window_s, plot)
+        log(f"wrote {plot}")
+    return out
+
+
+def _soak_figure(lat, t, mem_t, mem, window_s, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    width = max(1.0, min(60.0, (t[-1] - t[0]) / 30))  # a minute per point on an hour's run
+    slot = np.floor((t - t[0]) / width)
+    bins = np.unique(slot)
+    med = [np.median(lat[slot == b]) for b in bins]
+    p95 = [np.percentile(lat[slot == b], 95) for b in bins]
+    x = (bins + 0.5) * width / 60.0
+    fig, (a, b) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    a.plot(x, med, ".-", label="median")
+    a.plot(x, p95, ".-", label="95th percentile")
+    for x in (window_s / 60, (t[-1] - t[0] - window_s) / 60):
+        a.axvline(x, color="grey", lw=0.8, ls=":")
+    a.set_ylabel(f"latency per {width:g} s (ms)")
+    a.set_ylim(bottom=0)
+    a.legend()
+    b.plot((mem_t - t[0]) / 60.0, mem, ".-")
+    b.set_ylabel("resident memory (MB)")
+    b.set_xlabel("minutes")
+    fig.suptitle("armtrack live (ekf) against the emulators: soak run")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def _wall(argv: list[str], env: dict, cwd) -> float:

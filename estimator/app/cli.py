@@ -442,9 +442,14 @@ def _build_parser() -> argparse.ArgumentParser:
         "--what",
         default="many,batch,tracker,live",
         help="comma-separated: many (batched filters), batch (MAP mode at 60 s and 600 s), "
-        "tracker (CAMSHIFT), live (latency against emulators), startup (--help and replay wall times "
+        "tracker (CAMSHIFT), live (latency against emulators), soak (live for an hour: latency of the "
+        "last 5 minutes against the first 5, memory), startup (--help and replay wall times "
         "in fresh processes, cold and with a warm compilation cache)",
     )
+    b.add_argument(
+        "--soak-seconds", type=float, default=3600.0, help="how long the soak run lasts (s, real time)"
+    )
+    b.add_argument("--soak-plot", type=Path, help="write the soak run's latency and memory figure here")
     b.add_argument(
         "--quick",
         action="store_true",
@@ -1356,7 +1361,7 @@ def _cmd_bench(args) -> int:
     print(f"machine: {bench.machine()}")
     results = {"machine": bench.machine()}
     what = {w.strip() for w in args.what.split(",") if w.strip()}
-    known = ("many", "batch", "tracker", "live", "startup")
+    known = ("many", "batch", "tracker", "live", "soak", "startup")
     unknown = what - set(known)
     if unknown:
         names = ", ".join(sorted(unknown))
@@ -1373,6 +1378,11 @@ def _cmd_bench(args) -> int:
     if "live" in what:
         results["live"] = bench.bench_live()
         results["live_recording"] = bench.bench_live(record=True)
+    if "soak" in what:
+        if args.soak_seconds < 60:
+            raise UsageError(f"--soak-seconds: expected 60 or more, got {args.soak_seconds:g}")
+        window = min(300.0, args.soak_seconds / 4)
+        results["soak"] = bench.bench_soak(args.soak_seconds, window_s=window, plot=args.soak_plot)
     if "many" in what:
         results["many"] = bench.bench_many(sessions, repeats=3 if args.quick else 7)
     if args.out:

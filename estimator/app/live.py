@@ -19,6 +19,7 @@ import heapq
 import io
 import math
 import threading
+from array import array
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -53,27 +54,32 @@ EST_COLUMNS = ",".join(
 )
 
 
+def _floats() -> array:
+    return array("d")
+
+
 @dataclass
 class LatencyReport:
     """Latency (sensor stamp to estimate, ms) per event once the filter runs. ``summary()`` gives
     the whole run and, separately, the steady state: events stamped ``settle_s`` (1 s) or more
     after the first filtered one, once the start-up backlog (events buffered while the filter
-    compiled) has drained."""
+    compiled) has drained. Stored as packed float64 arrays (8 bytes per value: an hour at 130
+    events/s is 11 MB), so that a long run does not grow by Python objects."""
 
-    latencies_ms: list[float] = field(default_factory=list)  # per event, once the filter runs
-    latency_t: list[float] = field(default_factory=list)  # the events' stamps (s)
+    latencies_ms: array = field(default_factory=_floats)  # per event, once the filter runs
+    latency_t: array = field(default_factory=_floats)  # the events' stamps (s)
     settle_s: float = 1.0
-    camera_latencies_ms: list[float] = field(default_factory=list)
+    camera_latencies_ms: array = field(default_factory=_floats)
     startup_s: float | None = None  # first event to the filter's start (buffered meanwhile)
     buffered: int = 0
-    backlog: list[tuple[float, int]] = field(default_factory=list)  # (t, queued events) per release
+    backlog: array = field(default_factory=_floats)  # queued events at each release
 
     def summary(self) -> dict:
-        lat = np.asarray(self.latencies_ms)
-        cam = np.asarray(self.camera_latencies_ms)
-        b = np.asarray([q for _, q in self.backlog]) if self.backlog else np.zeros(1)
+        lat = np.asarray(self.latencies_ms, float)
+        cam = np.asarray(self.camera_latencies_ms, float)
+        b = np.asarray(self.backlog, float) if len(self.backlog) else np.zeros(1)
         half = len(b) // 2
-        t = np.asarray(self.latency_t)
+        t = np.asarray(self.latency_t, float)
         steady = lat[t >= t[0] + self.settle_s] if t.size == lat.size and t.size else lat[:0]
         stat = lambda f: float(f(steady)) if steady.size else None  # noqa: E731
         return {
@@ -225,7 +231,7 @@ class LiveFusion:
                     self._cond.wait(timeout=0.002)
                     ev = self._releasable()
                 queued = len(self._heap)
-            self.report.backlog.append((ev[0], queued))
+            self.report.backlog.append(queued)
             self._process(ev)
 
     def _process(self, ev) -> None:
