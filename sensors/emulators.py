@@ -22,7 +22,7 @@ import numpy as np
 from . import xsens
 from .rotations import euler_to_matrix, matrix_to_euler_deg, matrix_to_quat
 
-__all__ = ["Corruption", "Playback", "XbusEmulator", "TextImuEmulator", "LoopedVideo"]
+__all__ = ["Corruption", "Playback", "XbusEmulator", "TextImuEmulator", "LoopedVideo", "FaultyCamera"]
 
 
 @dataclass(frozen=True)
@@ -61,12 +61,15 @@ class Corruption:
     truncate: float = 0.0
     garbage: float = 0.0  # random bytes inserted before a message (never damages the message)
     seed: int = 0
+    steps: tuple[int, int] | None = None  # only messages a <= index < b (a burst); None: all
     touched: list[int] = field(default_factory=list)
 
     def __post_init__(self):
         self._rng = np.random.default_rng(self.seed)
 
     def apply(self, index: int, data: bytes) -> bytes:
+        if self.steps is not None and not self.steps[0] <= index < self.steps[1]:
+            return data
         rng = self._rng
         out = bytearray(data)
         damaged = False
@@ -88,19 +91,78 @@ class Corruption:
 
 
 class _PtyDevice:
-    def __init__(self, speed: float | None = 1.0):
-        self.master, self._slave = os.openpty()
-        import tty
+    """The device side of a pseudo-terminal. ``stable_path``: ``path`` is a symlink (in a
+    temporary folder) to the current terminal, which :meth:`disconnect` takes away and brings back
+    as a new terminal behind the same name, like a replugged adapter under ``/dev/serial/by-id``."""
 
-        tty.setraw(self._slave)
-        tty.setraw(self.master)
-        self.path = os.ttyname(self._slave)
+    def __init__(self, speed: float | None = 1.0, stable_path: bool = False):
+        import tempfile
+
+        self._lock = threading.RLock()
+        self._link = None
+        if stable_path:
+            self._link_dir = tempfile.mkdtemp(prefix="armtrack-emu-")
+            self._link = os.path.join(self._link_dir, "ttyEMU0")
+        self.master = self._slave = None
+        self._open_pty()
         self.speed = speed
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.sent = 0  # samples sent
         self.done = threading.Event()  # the whole stream has been sent
         self.paused = threading.Event()  # set: the device goes quiet (tests: "everything sent arrived")
+        # (monotonic time, seconds away, samples sent until then)
+        self.disconnections: list[tuple[float, float, int]] = []
+
+    def _open_pty(self) -> None:
+        import tty
+
+        master, slave = os.openpty()
+        tty.setraw(slave)
+        tty.setraw(master)
+        real = os.ttyname(slave)
+        if self._link is not None:
+            tmp = self._link + ".new"
+            os.symlink(real, tmp)
+            os.replace(tmp, self._link)
+        with self._lock:
+            self.master, self._slave = master, slave
+        self.path = self._link or real
+
+    def _close_pty(self) -> None:
+        with self._lock:
+            fds, self.master, self._slave = (self.master, self._slave), None, None
+        for fd in fds:
+            if fd is not None:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+
+    @property
+    def connected(self) -> bool:
+        return self.master is not None
+
+    def disconnect(self, seconds: float) -> None:
+        """Pull the cable for ``seconds``: the terminal goes away (the driver's read fails, what
+        was in flight is lost), then a new one appears behind ``path`` (``stable_path=True``) and
+        the device powers up again (:meth:`_power_on`)."""
+        if self._link is None:
+            raise ValueError("disconnect needs stable_path=True (the device comes back under its name)")
+        self._close_pty()
+        self.disconnections.append((time.monotonic(), seconds, self.sent))
+
+        def back():
+            if not self._stop.is_set():
+                self._open_pty()
+                self._power_on()
+
+        timer = threading.Timer(seconds, back)
+        timer.daemon = True
+        timer.start()
+
+    def _power_on(self) -> None:
+        """What the device does when it comes back after :meth:`disconnect`."""
 
     def start(self):
         self._thread = threading.Thread(target=self._serve, daemon=True, name=type(self).__name__)
@@ -111,11 +173,11 @@ class _PtyDevice:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
-        for fd in (self.master, self._slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
+        self._close_pty()
+        if self._link is not None:
+            import shutil
+
+            shutil.rmtree(self._link_dir, ignore_errors=True)
 
     def __enter__(self):
         return self.start()
@@ -123,21 +185,33 @@ class _PtyDevice:
     def __exit__(self, *exc):
         self.stop()
 
-    def _write(self, data: bytes):
+    def _write(self, data: bytes) -> bool:
+        """Write all of ``data``; False when the terminal is away (the data is lost)."""
         view = memoryview(data)
         while view and not self._stop.is_set():
-            _, w, _ = select.select([], [self.master], [], 0.05)
-            if w:
-                n = os.write(self.master, view)
-                view = view[n:]
+            fd = self.master
+            if fd is None:
+                return False
+            try:
+                _, w, _ = select.select([], [fd], [], 0.05)
+                if w:
+                    n = os.write(fd, view)
+                    view = view[n:]
+            except (OSError, ValueError):  # closed under us by disconnect()
+                return False
+        return True
 
     def _read(self, timeout: float) -> bytes:
-        r, _, _ = select.select([self.master], [], [], max(timeout, 0.0))
-        if not r:
+        fd = self.master
+        if fd is None:
+            time.sleep(max(min(timeout, 0.05), 0.0))
             return b""
         try:
-            return os.read(self.master, 4096)
-        except OSError:
+            r, _, _ = select.select([fd], [], [], max(timeout, 0.0))
+            if not r:
+                return b""
+            return os.read(fd, 4096)
+        except (OSError, ValueError):
             return b""
 
     def _serve(self):
@@ -172,8 +246,10 @@ class XbusEmulator(_PtyDevice):
         frame: int = xsens.XDI.ENU,
         skip_counter: tuple[int, ...] = (),
         seconds: float | None = None,
+        stable_path: bool = False,
+        keep_sent: bool = False,
     ):
-        super().__init__(speed)
+        super().__init__(speed, stable_path)
         self.t, self.R, self.gyr, self.acc = _imu_arrays(imu)
         self.playback = Playback(self.t, seconds)  # seconds: ping-pong for that long (soak runs)
         self.corruption = corruption
@@ -183,14 +259,21 @@ class XbusEmulator(_PtyDevice):
         self.layout: xsens.LegacyLayout | None = None
         self._mode = self._settings = None
         self.configured: list[int] = []  # message ids received, in order
+        # keep_sent: the stream's steps written to the terminal (tests: what reached the driver)
+        self.sent_rows: list[int] | None = [] if keep_sent else None
+        self._k = 0  # the stream's step now
+        self._k_on, self._at_on = 0, 0.0  # step and play time when the device last powered up
 
-    def _payload(self, k: int, row: int, at: float, back: bool) -> tuple[int, bytes]:
-        """Step ``k`` of the stream: table row ``row`` at play time ``at`` (s); played backwards,
-        the rate of turn changes sign."""
+    def _payload(self, k: int, row: int | None = None, at: float = 0.0, back: bool = False):
+        """``(mid, data)`` of step ``k`` of the stream: table row ``row`` at play time ``at`` (s,
+        by default those of :attr:`playback`); played backwards, the rate of turn changes sign."""
+        if row is None:
+            row, at, back = self.playback.step(k)
         R = self.R[row]
         if self.frame != xsens.XDI.ENU:
             R = np.linalg.inv(xsens._TO_ENU[{4: "NED", 8: "NWU"}[self.frame]]) @ R
         q = matrix_to_quat(R)
+        k, at = k - self._k_on, at - self._at_on  # the device counts from its power-up
         ticks = int(round(at * 10000)) & 0xFFFFFFFF
         gyr = None if self.gyr is None else (-self.gyr[row] if back else self.gyr[row])
         if self.layout is not None:
@@ -235,12 +318,20 @@ class XbusEmulator(_PtyDevice):
             reply = (M.Error, bytes([0x04]))
         self._write(xsens.encode_frame(*reply))
 
+    def _power_on(self) -> None:
+        """Back from a disconnection: it measures with its stored configuration (as an MTi does at
+        power-up), its packet counter and sample time starting from zero."""
+        now = self.playback.step(self._k)
+        self._k_on, self._at_on = self._k, (now[1] if now else 0.0)
+        self.measuring = True
+
     def _serve(self):
         dec = xsens.StreamDecoder(known_mids=None)  # a device answers unknown messages with an error
-        k, start = 0, None
+        start = None
         now = self.playback.step(0)
         while not self._stop.is_set():
-            if self.measuring and now is not None and not self.paused.is_set():
+            streaming = (self.measuring or not self.connected) and now is not None
+            if streaming and not self.paused.is_set():
                 if start is None:
                     start = time.monotonic() - now[1] / (self.speed or 1.0)
                 due = start + now[1] / self.speed if self.speed else time.monotonic()
@@ -253,15 +344,18 @@ class XbusEmulator(_PtyDevice):
                 wait = 1.0
             for fr in dec.feed(incoming):
                 self._handle(fr)
-            if self.measuring and now is not None and wait <= 0 and not self.paused.is_set():
-                if k not in self.skip_counter:
+            if streaming and wait <= 0 and not self.paused.is_set():
+                k = self._k
+                if k not in self.skip_counter and self.connected:  # unplugged: the motion goes on
                     msg = xsens.encode_frame(*self._payload(k, *now))
                     if self.corruption is not None:
                         msg = self.corruption.apply(k, msg)
-                    self._write(msg)
-                    self.sent += 1
-                k += 1
-                now = self.playback.step(k)
+                    if self._write(msg):
+                        self.sent += 1
+                        if self.sent_rows is not None:
+                            self.sent_rows.append(k)
+                self._k = k + 1
+                now = self.playback.step(self._k)
 
 
 class TextImuEmulator(_PtyDevice):
@@ -269,8 +363,15 @@ class TextImuEmulator(_PtyDevice):
     ``bad_lines`` is the fraction of lines replaced by junk (their indices in ``touched``).
     It starts printing on :meth:`play` (opening a serial port flushes what was sent before)."""
 
-    def __init__(self, imu, speed: float | None = 1.0, bad_lines: float = 0.0, seed: int = 0):
-        super().__init__(speed)
+    def __init__(
+        self,
+        imu,
+        speed: float | None = 1.0,
+        bad_lines: float = 0.0,
+        seed: int = 0,
+        stable_path: bool = False,
+    ):
+        super().__init__(speed, stable_path)
         self.imu = imu
         self.bad_lines = bad_lines
         self.rng = np.random.default_rng(seed)
@@ -352,3 +453,47 @@ class LoopedVideo:
 
     def release(self) -> None:
         self._jpeg = []
+
+
+class FaultyCamera:
+    """A ``cv2.VideoCapture``-like wrapper that fails the way webcams do, at given times of the
+    video (s): ``stalls`` ``[(a, b)]``: no frame from a to b (a camera that stops delivering);
+    ``slow`` ``[(a, b, fps)]``: only ``fps`` frames per second (dim light); ``freezes``
+    ``[(a, b)]``: the picture at a delivered again until b (a camera stuck on its last image)."""
+
+    def __init__(self, capture, stalls=(), slow=(), freezes=()):
+        self.capture = capture
+        self.stalls, self.slow, self.freezes = list(stalls), list(slow), list(freezes)
+        self._kept: float | None = None
+        self._frozen = None
+
+    def isOpened(self) -> bool:  # noqa: N802 (cv2's name)
+        return self.capture.isOpened()
+
+    def read(self):
+        import cv2
+
+        while True:
+            ok, image = self.capture.read()
+            if not ok:
+                return ok, image
+            at = self.capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+            if any(a <= at < b for a, b in self.stalls):
+                continue
+            rate = next((f for a, b, f in self.slow if a <= at < b), None)
+            if rate is not None and self._kept is not None and at - self._kept < 1.0 / rate - 1e-6:
+                continue
+            if any(a <= at < b for a, b in self.freezes):
+                if self._frozen is None:
+                    self._frozen = image.copy()
+                image = self._frozen.copy()
+            else:
+                self._frozen = None
+            self._kept = at
+            return ok, image
+
+    def get(self, prop: int) -> float:
+        return self.capture.get(prop)
+
+    def release(self) -> None:
+        self.capture.release()

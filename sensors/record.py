@@ -30,21 +30,38 @@ from .rotations import matrix_to_euler_deg
 from .serial_imu import ImuReading
 from .session import FORMAT, SessionError, _format_cell, atomic_write_text
 
-__all__ = ["ClockMapper", "AppendCsv", "RecordStats", "record", "imu_row", "open_imu"]
+__all__ = [
+    "ClockMapper",
+    "AppendCsv",
+    "RecordStats",
+    "ReconnectingImu",
+    "record",
+    "imu_row",
+    "open_imu",
+]
 
 
 @dataclass
 class ClockMapper:
     """Device time to session time: ``device + min(host - device)``; host times only when the
-    device sends none. The result is made strictly increasing (ties by 1 µs)."""
+    device sends none. The result is made strictly increasing (ties by 1 µs). A device clock that
+    goes backwards (the device was reset or power-cycled) and :meth:`reanchor` (the port was
+    reopened) start the offset afresh."""
 
     offset: float | None = None
     last: float = -math.inf
+    last_device: float | None = None
+
+    def reanchor(self) -> None:
+        self.offset = None
 
     def __call__(self, reading: ImuReading, host_t: float) -> float:
         if reading.device_time is None:
             t = host_t
         else:
+            if self.last_device is not None and reading.device_time < self.last_device:
+                self.offset = None  # the device's clock restarted
+            self.last_device = reading.device_time
             gap = host_t - reading.device_time
             self.offset = gap if self.offset is None else min(self.offset, gap)
             t = reading.device_time + self.offset
@@ -95,31 +112,106 @@ class RecordStats:
 
 
 def open_imu(
-    url: str, kind: str = "xbus", text_format: str | None = None, rate_hz: int = 100, baudrate=115200
+    url: str,
+    kind: str = "xbus",
+    text_format: str | None = None,
+    rate_hz: int = 100,
+    baudrate=115200,
+    reconnect: bool = True,
 ):
     """A reader for ``url``: ``kind`` ``xbus`` (configured for MTData2 at ``rate_hz``) or ``text``
-    (``text_format`` as :meth:`sensors.serial_imu.TextFormat.parse`)."""
+    (``text_format`` as :meth:`sensors.serial_imu.TextFormat.parse`). With ``reconnect`` (the
+    default) a :class:`ReconnectingImu`: the port is reopened (and the device configured again)
+    when it goes away. Use a stable device name for that (``/dev/serial/by-id/...`` on Linux):
+    a replugged adapter may come back as another ``/dev/ttyUSB*``."""
     from .serial_imu import TextFormat, TextImu, XsensImu, open_port
     from .xsens import LegacyLayout, XbusError
 
-    port = open_port(url, baudrate)
-    if kind in ("xbus", "xbus-legacy"):
-        dev = XsensImu(port)
-        # Legacy (MT9 / early MTi): calibrated data and orientation quaternion, with sample counter.
-        legacy = LegacyLayout(mode=0x0006, settings=0x0001) if kind == "xbus-legacy" else None
-        try:
-            dev.configure(rate_hz=rate_hz, legacy=legacy)
-        except XbusError as exc:
-            port.close()
-            raise SessionError(f"{url}: {exc}") from None
-        return dev
+    if kind not in ("xbus", "xbus-legacy", "text"):
+        raise SessionError(f"imu kind {kind!r}: expected xbus, xbus-legacy or text")
     if kind == "text":
         try:
             fmt = TextFormat.parse(text_format or "euler")
         except ValueError as exc:
             raise SessionError(str(exc)) from None
-        return TextImu(port, fmt)
-    raise SessionError(f"imu kind {kind!r}: expected xbus, xbus-legacy or text")
+
+    def opener():
+        port = open_port(url, baudrate)
+        if kind == "text":
+            return TextImu(port, fmt)
+        dev = XsensImu(port)
+        # Legacy (MT9 / early MTi): calibrated data and orientation quaternion, with sample counter.
+        legacy = LegacyLayout(mode=0x0006, settings=0x0001) if kind == "xbus-legacy" else None
+        try:
+            dev.configure(rate_hz=rate_hz, legacy=legacy)
+        except (XbusError, OSError) as exc:
+            port.close()
+            raise SessionError(f"{url}: {exc}") from None
+        return dev
+
+    return ReconnectingImu(opener, url) if reconnect else opener()
+
+
+class ReconnectingImu:
+    """A serial IMU that survives its port going away (a USB cable pulled, a device reset): on a
+    read error it reports ``imu_disconnected`` (to ``monitor``, a
+    :class:`sensors.faults.StreamMonitor`), reopens the port every ``retry_s`` with ``opener``
+    (for an Xsens device: configured again) and goes on; the episode ends with the first sample
+    after it. Samples sent while the port was away are lost; the damage counts add up over all
+    connections. ``connection`` counts the openings (record re-anchors its clock on a new one)."""
+
+    def __init__(self, opener: Callable[[], object], name: str, retry_s: float = 0.25, clock=time.monotonic):
+        self.opener, self.name, self.retry_s = opener, name, retry_s
+        self.clock = clock
+        self.monitor = None
+        self.reader = opener()  # errors opening the port the first time are the caller's
+        self.connection = 1
+        self.disconnections = 0
+        self._retired: dict[str, int] = {}
+
+    def damage_counts(self) -> dict[str, int]:
+        from .faults import imu_damage
+
+        now = imu_damage(self.reader) if self.reader is not None else {}
+        return {k: now.get(k, 0) + self._retired.get(k, 0) for k in {**self._retired, **now}}
+
+    @property
+    def dropped(self) -> int:
+        return self.damage_counts().get("samples missing", 0)
+
+    @property
+    def malformed(self) -> int:
+        c = self.damage_counts()
+        return c.get("bad lines", 0) + c.get("bad messages", 0)
+
+    def _close(self) -> None:
+        self._retired = self.damage_counts()
+        port = getattr(self.reader, "port", None)
+        self.reader = None
+        try:
+            port.close()
+        except Exception:  # noqa: BLE001 - a port that is gone may fail to close; it is dropped
+            pass
+
+    def readings(self, stop: Callable[[], bool] = lambda: False):
+        import serial
+
+        while not stop():
+            try:
+                yield from self.reader.readings(stop)
+                return
+            except (serial.SerialException, OSError) as exc:
+                self.disconnections += 1
+                self._close()
+                if self.monitor is not None:
+                    self.monitor.begin("imu_disconnected", self.clock(), f"{self.name}: {exc}")
+            while self.reader is None and not stop():
+                time.sleep(self.retry_s)
+                try:
+                    self.reader = self.opener()
+                except (SessionError, OSError):
+                    continue
+                self.connection += 1
 
 
 def _session_meta(camera_meta: dict, subject: dict, imu_meta: dict, video: bool) -> dict:
@@ -149,6 +241,7 @@ def record(
     on_read: Callable[[str, float], None] | None = None,
     write: bool = True,
     extra_meta: dict | None = None,
+    monitor=None,
 ) -> RecordStats:
     """Record until ``seconds`` have passed, ``stop`` is set, or a stream ends.
 
@@ -157,7 +250,9 @@ def record(
     t, value)`` is called for each sample as it is written (live fusion taps the stream there),
     ``on_read(kind, t)`` as soon as a camera frame is read (before it is encoded). ``write=False``
     runs the same acquisition without writing anything (``out_dir`` may be None). ``extra_meta``:
-    further ``session.json`` blocks to write (live fusion's calibrated ``setup``).
+    further ``session.json`` blocks to write (live fusion's calibrated ``setup``). ``monitor``
+    (a :class:`sensors.faults.StreamMonitor`) is told of every sample and polled every 0.1 s; its
+    faults go into ``session.json``'s ``recording.faults`` at the end.
     """
     if write:
         out_dir = Path(out_dir)
@@ -174,6 +269,8 @@ def record(
         atomic_write_text(out_dir / "session.json", json.dumps(meta, indent=2) + "\n")
     stats = RecordStats()
     lock = threading.Lock()
+    if isinstance(imu_reader, ReconnectingImu):
+        imu_reader.monitor, imu_reader.clock = monitor, clock
     deadline = None if seconds is None else clock() + seconds
 
     def done() -> bool:
@@ -183,9 +280,15 @@ def record(
         mapper = ClockMapper()
         table = None
         last = None
+        connection = getattr(imu_reader, "connection", 1)
         try:
             for reading in imu_reader.readings(stop=done):
+                if getattr(imu_reader, "connection", 1) != connection:  # the port was reopened
+                    connection = imu_reader.connection
+                    mapper.reanchor()
                 t = mapper(reading, clock())
+                if monitor is not None:
+                    monitor.imu(t)
                 row = imu_row(t, reading)
                 if table is None and write:
                     header = ["t", "roll", "pitch", "yaw"]
@@ -218,6 +321,8 @@ def record(
                     on_read("camera", frame.t)
                 if done():
                     break
+                if monitor is not None:
+                    monitor.frame(frame.t, frame.repeated)
                 if write:
                     ok, jpg = cv2.imencode(".jpg", frame.image, [cv2.IMWRITE_JPEG_QUALITY, 90])
                     if not ok:
@@ -247,12 +352,18 @@ def record(
     try:
         while any(th.is_alive() for th in threads):
             for th in threads:
-                th.join(timeout=0.1)
+                th.join(timeout=0.1 / len(threads))
+            if monitor is not None and not done():
+                camera = len(threads) > 1 and threads[1].is_alive()
+                monitor.poll(clock(), imu_reader, camera=camera)
     except KeyboardInterrupt:
         stop.set()
         for th in threads:
             th.join(timeout=5.0)
     stats.seconds = clock() - t_start
+    if monitor is not None:
+        monitor.close(clock())
+        meta["recording"]["faults"] = monitor.summary()
     stats.imu_dropped = getattr(imu_reader, "dropped", 0)
     stats.malformed = getattr(imu_reader, "malformed", 0) + getattr(imu_reader, "bad_messages", 0)
     meta["recording"].update(

@@ -195,6 +195,9 @@ class TextImu:
     lines: int = 0
     raw: RawOrientation = field(default_factory=RawOrientation)
 
+    def damage_counts(self) -> dict[str, int]:
+        return {"bad lines": self.malformed}
+
     def readings(self, stop: Callable[[], bool] = lambda: False) -> Iterator[ImuReading]:
         pending = b""
         while not stop():
@@ -240,6 +243,15 @@ class XsensImu:
     device_errors: list[str] = field(default_factory=list)
     _pending: list = field(default_factory=list)
     _last_counter: int | None = None
+
+    def damage_counts(self) -> dict[str, int]:
+        d = self.decoder
+        return {
+            "bytes skipped": d.skipped_bytes,
+            "bad checksums": d.bad_checksums,
+            "bad messages": self.bad_messages,
+            "samples missing": self.dropped,
+        }
 
     def send(self, mid: int, data: bytes = b"") -> None:
         self.port.write(xsens.encode_frame(mid, data))

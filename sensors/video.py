@@ -11,6 +11,10 @@ Timestamps (s):
 - files played as a camera (``realtime=True``, for demos and emulated set-ups): each frame is held
   back until its container time has passed on ``clock()``, then stamped like a live frame.
 
+A frame whose picture is exactly the previous one (every 4th pixel of every 4th row compared: a
+camera's sensor noise makes two real frames differ there) is marked ``repeated``: a frozen camera
+delivering its last image again; it holds no new position.
+
 A frame interval longer than 1.5 nominal periods (``CAP_PROP_FPS``, or the median interval of the
 first frames) is counted as ``round(dt / period) - 1`` dropped frames; each gap is kept in ``gaps``
 and the frames keep their true times.
@@ -41,6 +45,7 @@ class Frame:
     t: float  # s
     image: np.ndarray
     dropped_before: int = 0  # frames missing between the previous frame and this one
+    repeated: bool = False  # the same picture as the previous frame (a frozen camera)
 
 
 @dataclass(frozen=True)
@@ -112,6 +117,7 @@ class VideoSource:
     def __iter__(self) -> Iterator[Frame]:
         t0_clock = self.clock() if self.realtime and not self.live else 0.0
         prev_t, intervals, period = None, [], self.fps and 1.0 / self.fps
+        prev_image = None
         container = True  # a file whose container gives no times (all 0) falls back to index / fps
         file_t0 = 0.0
         k = 0
@@ -145,10 +151,15 @@ class VideoSource:
                     if missing > 0:
                         self.gaps.append(Gap(k, t, missing))
             self.frames_read = k + 1
-            yield Frame(k, t, image, missing)
-            prev_t = t_source
+            repeated = prev_image is not None and _same_picture(image, prev_image)
+            yield Frame(k, t, image, missing, repeated)
+            prev_t, prev_image = t_source, image
             k += 1
             if self.max_seconds is not None and t >= self.max_seconds:
                 break
         if k == 0:
             raise VideoError(f"{self.name}: no frames could be read (empty or corrupt video)")
+
+
+def _same_picture(a: np.ndarray, b: np.ndarray) -> bool:
+    return a.shape == b.shape and bool(np.array_equal(a[::4, ::4], b[::4, ::4]))

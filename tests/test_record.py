@@ -98,3 +98,25 @@ def test_record_refuses_an_existing_session(tmp_path, source_session, capsys):
     assert main(["record", str(folder), "--imu", "/dev/does-not-exist"]) == 2
     assert (folder / "session.json").read_text() == before
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_record_survives_a_pulled_cable_and_says_so(tmp_path, source_session):
+    # The adapter is unplugged for 0.8 s and comes back under the same name (a /dev/serial/by-id
+    # link): the recording goes on, stderr has the fault once with its time, session.json keeps it.
+    sim, folder = source_session
+    with XbusEmulator(sim.session.imu, stable_path=True) as emu:
+        proc = _start(emu.path, folder / "video.avi", tmp_path / "rec", seconds=4)
+        _wait_rows(tmp_path / "rec" / "imu.csv", 100)
+        emu.disconnect(0.8)
+        out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    lines = [line for line in err.splitlines() if "IMU disconnected" in line]
+    assert len(lines) == 2 and "over after" in lines[1], err  # when it began, when it was over
+    meta = json.loads((tmp_path / "rec" / "session.json").read_text())
+    (fault,) = meta["recording"]["faults"]
+    assert fault["kind"] == "imu_disconnected" and 0.8 <= fault["until"] - fault["t"] < 1.6
+    t = np.asarray(read_session(tmp_path / "rec").imu["t"])
+    assert t[-1] > fault["until"] + 0.5 and np.diff(t).max() == pytest.approx(
+        fault["until"] - fault["t"], abs=0.1
+    )
+    assert "1 sensor fault(s) during the run (imu_disconnected)" in err

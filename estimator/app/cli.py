@@ -111,6 +111,24 @@ def _camera_source(args, clock):
     return VideoSource.open(src, clock=clock, realtime=not isinstance(src, int))
 
 
+def _fault_monitor(source):
+    """Faults of the sensors, each said on stderr when it begins and when it is over."""
+    from sensors.faults import StreamMonitor
+
+    say = lambda line: print(f"armtrack: {line}", file=sys.stderr, flush=True)  # noqa: E731
+    return StreamMonitor(say=say, camera_fps=getattr(source, "fps", None))
+
+
+def _say_faults(monitor) -> None:
+    if monitor.faults:
+        kinds = sorted({f.kind for f in monitor.faults})
+        print(
+            f"armtrack: {len(monitor.faults)} sensor fault(s) during the run ({', '.join(kinds)}); "
+            "each is listed above with its times",
+            file=sys.stderr,
+        )
+
+
 def _camera_meta(args, source) -> dict:
     from sensors.calibration import default_camera_json, read_camera_json
 
@@ -1169,6 +1187,7 @@ def _cmd_record(args) -> int:
     frames = iter(source) if source is not None else None
     print(f"recording to {args.out_dir} (Ctrl-C to stop)", file=sys.stderr)
     imu_meta = {"kind": args.imu_kind, "port": args.imu}
+    monitor = _fault_monitor(source)
     stats = record(
         args.out_dir,
         imu,
@@ -1178,9 +1197,11 @@ def _cmd_record(args) -> int:
         args.seconds,
         clock=clock,
         imu_meta=imu_meta,
+        monitor=monitor,
     )
     if source is not None:
         source.close()
+    _say_faults(monitor)
     print(
         f"recorded {stats.seconds:.1f} s: {stats.imu_samples} IMU samples "
         f"({stats.imu_dropped} dropped by the "
@@ -1233,6 +1254,7 @@ def _cmd_live(args) -> int:
         preview = cv2.VideoWriter(
             str(args.preview), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (cam["width"], cam["height"])
         )
+    monitor = _fault_monitor(source)
     try:
         run_live(
             fusion,
@@ -1243,6 +1265,7 @@ def _cmd_live(args) -> int:
             args.record,
             args.seconds,
             preview=preview,
+            monitor=monitor,
         )
     except ValueError as exc:
         raise SessionError(str(exc)) from None
@@ -1261,9 +1284,11 @@ def _cmd_live(args) -> int:
         f"{fmt(s['steady_p95_latency_ms'])} ms; whole run with the start-up "
         f"({fmt(s['startup_s'])} s to compile, {s['buffered_events']} events buffered) mean "
         f"{fmt(s['mean_latency_ms'])} ms, p95 {fmt(s['p95_latency_ms'])} ms; backlog "
-        f"{s['backlog_first_half_mean']:.2f} -> {s['backlog_second_half_mean']:.2f} events",
+        f"{s['backlog_first_half_mean']:.2f} -> {s['backlog_second_half_mean']:.2f} events"
+        + (f"; {fusion.late_events} late events left out" if fusion.late_events else ""),
         file=sys.stderr,
     )
+    _say_faults(monitor)
     return 0
 
 

@@ -158,6 +158,12 @@ class LiveFusion:
         self._cam_ended = False
         self._imu_ended = False
         self._has_camera = True
+        # a camera frame waits for the IMU sample after it (the replay's order), but not for an
+        # IMU that has gone quiet (a pulled cable): after imu_wait_s it is fused without it, and
+        # IMU samples that then arrive older than what the filter has run are left out (counted)
+        self.imu_wait_s = 0.25
+        self._released = -math.inf
+        self.late_events = 0
         self.report = LatencyReport()
         self._buffer: list = []  # released events before the filter starts
         self._tried = 0
@@ -181,6 +187,9 @@ class LiveFusion:
         if kind != IMU:
             t = t - self.time_offset  # the capture time
         with self._cond:
+            if t < self._released:
+                self.late_events += 1
+                return
             heapq.heappush(self._heap, (t, kind, self._seq, z, valid))
             self._seq += 1
             if kind == IMU:
@@ -214,7 +223,7 @@ class LiveFusion:
             hold = 0.002 + max(self.time_offset, 0.0)
             mark = self._cam_busy if self._cam_busy is not None else self.clock() - hold
             return heapq.heappop(self._heap) if t <= mark else None
-        if self._imu_ended or t <= self._imu_mark:
+        if self._imu_ended or t <= self._imu_mark or self.clock() - t > self.imu_wait_s:
             return heapq.heappop(self._heap)
         return None
 
@@ -231,6 +240,7 @@ class LiveFusion:
                     self._cond.wait(timeout=0.002)
                     ev = self._releasable()
                 queued = len(self._heap)
+                self._released = ev[0]
             self.report.backlog.append(queued)
             self._process(ev)
 
@@ -411,13 +421,18 @@ def run_live(
     seconds: float | None = None,
     stop: threading.Event | None = None,
     preview=None,
+    monitor=None,
 ) -> tuple[LiveFusion, object]:
     """Acquire (and record, when ``record_dir`` is given), track and fuse until the streams end,
     ``seconds`` pass or ``stop`` is set. ``setup`` is the ``session.json`` object the fusion was
     made from (:func:`live_fusion`); its camera, subject and imu blocks go into the recording.
     With ``record_dir`` the folder also gets the live ``camera.csv`` (the pixels the
     filter used), so that ``armtrack replay`` on it reproduces this run. ``preview`` is a
-    ``cv2.VideoWriter`` that receives each frame with the estimated arm drawn on it."""
+    ``cv2.VideoWriter`` that receives each frame with the estimated arm drawn on it. ``monitor``
+    (a :class:`sensors.faults.StreamMonitor`) reports the sensors' faults as they happen; the run
+    goes on through them: a frozen camera's repeated pictures are not tracked (the filter
+    predicts), frames are fused without an IMU that has gone quiet, a disconnected IMU is
+    reopened (:class:`sensors.record.ReconnectingImu`)."""
     import cv2
 
     from models.camera import project
@@ -448,14 +463,19 @@ def run_live(
             if roi is None:
                 raise ValueError("live fusion with a camera needs the band's region (--roi X,Y,W,H)")
             tracker = CamShiftTracker(image, roi)
-        p = tracker.update(image)
+        if value.repeated:  # a frozen camera's old picture: no position at this time
+            u = v = math.nan
+            confidence, tracked = 0.0, False
+        else:
+            p = tracker.update(image)
+            u, v, confidence, tracked = p.u, p.v, p.confidence, p.tracked
         if record_dir is not None:
             if cam_csv is None:
                 cam_csv = AppendCsv(Path(record_dir) / "camera.csv", ["t", "u", "v", "confidence"])
-            cam_csv.write([t, p.u, p.v, p.confidence])
+            cam_csv.write([t, u, v, confidence])
         if preview is not None:
             frames_for_preview[t - fusion.time_offset] = image  # keyed by the estimate's time
-        fusion.push(CAMERA, t, (p.u, p.v) if p.tracked else (math.nan, math.nan), p.tracked)
+        fusion.push(CAMERA, t, (u, v) if tracked else (math.nan, math.nan), tracked)
 
     if preview is not None:
         sh = np.asarray(project(camera, jnp.zeros(3)))
@@ -493,6 +513,7 @@ def run_live(
                 on_read=on_read,
                 write=record_dir is not None,
                 extra_meta={"setup": setup["setup"]} if setup.get("setup") else None,
+                monitor=monitor,
             )
         except BaseException as exc:
             result["error"] = exc
