@@ -10,10 +10,25 @@ Lost target: when the back-projection mass in the window falls below ``lost_frac
 seen at initialisation, or the window collapses, the frame is reported lost (empty ``u, v``) and the
 tracker searches the whole frame for the largest blob of the stored histogram, re-acquiring when
 one holds enough mass.
+
+Honesty: a position is reported only when what the window holds looks like the band did in the
+last frames. CAMSHIFT alone follows whatever of the band's colour is nearest: an object of a similar
+hue passing over a hidden band, a hand covering part of it. Each frame's window is checked for
+*size* (its back-projection mass against the band's recent mass: more than ``max_growth`` times
+means something else of its colour is in it), *motion* (its centroid against the band's predicted
+position: the constant-velocity extrapolation of the last accepted positions, or the arm's
+prediction when the caller gives one, within ``jump_px`` or ``jump_sizes`` band sizes) and
+*colour* (the Bhattacharyya coefficient of its hue histogram against the band's, at least
+``min_colour``). A window that fails is not reported (empty ``u, v``, confidence 0); the tracker
+then looks for a blob of the band's size near the predicted position (the band beside the
+distractor), and otherwise restarts from the prediction next frame instead of following the
+distractor away. ``confidence`` is the product of the four scores (mass against the first frame's,
+size, motion, colour), each in [0, 1].
 """
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -93,6 +108,13 @@ class TrackerConfig:
     reacquire_fraction: float = 0.4  # blob mass / initial mass needed to re-acquire
     max_iterations: int = 10
     epsilon_px: float = 0.5
+    max_growth: float = 1.6  # window mass / the band's recent mass above this: not the band alone
+    jump_px: float = 12.0  # motion gate: at least this far (px) from the predicted position ...
+    jump_sizes: float = 1.5  # ... or this many band sizes (the window's recent sqrt(w h))
+    min_colour: float = 0.6  # Bhattacharyya coefficient of the window's hue histogram to the band's
+    recent_frames: int = 30  # the band's recent mass: the largest of the last accepted frames
+    recent_rate: float = 0.2  # how fast the band's recent size follows accepted frames
+    max_doubt_frames: int = 15  # refused this many frames in a row: start afresh from CAMSHIFT
 
 
 @dataclass(frozen=True)
@@ -136,6 +158,16 @@ class CamShiftTracker:
         self.window = (x, y, w, h)
         self.reference_mass = max(float(self._backproject(hsv, mask)[y : y + h, x : x + w].sum()), 1.0)
         self.lost = False
+        ref = hist.ravel().astype(float)
+        self._ref_hue = ref / ref.sum()  # the band's hue distribution (the colour score's reference)
+        # the band's recent appearance: from the first frame CAMSHIFT converges on (the region a
+        # user draws is a part of the band, or more than it)
+        self._masses: deque = deque(maxlen=self.config.recent_frames)
+        self.recent_size = float(np.sqrt(w * h))
+        self._doubts = 0  # frames refused in a row
+        self._last: np.ndarray | None = None  # last accepted position (px) ...
+        self._velocity = np.zeros(2)  # ... and its motion per frame
+        self._gap = 0  # frames since it
 
     def _mask(self, hsv: np.ndarray) -> np.ndarray:
         c = self.config
@@ -146,26 +178,76 @@ class CamShiftTracker:
         prob &= mask
         return prob
 
-    def _reacquire(self, prob: np.ndarray) -> tuple[int, int, int, int] | None:
+    def _blobs(self, prob: np.ndarray):
+        """Connected blobs of the back-projection: ``(box, mass, centroid)`` each."""
         _, binary = cv2.threshold(prob, 64, 255, cv2.THRESH_BINARY)
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
-        if n <= 1:
-            return None
-        best, best_mass = None, 0.0
+        n, labels, stats, centroids = cv2.connectedComponentsWithStats(binary, connectivity=8)
+        out = []
         for k in range(1, n):
-            x, y, w, h, _area = stats[k]
+            x, y, w, h, _area = (int(v) for v in stats[k])
             mass = float(prob[y : y + h, x : x + w][labels[y : y + h, x : x + w] == k].sum())
-            if mass > best_mass:
-                best, best_mass = (int(x), int(y), int(w), int(h)), mass
-        if best_mass < self.config.reacquire_fraction * self.reference_mass:
-            return None
-        return best
+            out.append(((x, y, w, h), mass, centroids[k]))
+        return out
 
-    def update(self, frame: np.ndarray) -> TrackPoint:
-        """Track one BGR frame."""
+    def _reacquire(self, prob: np.ndarray) -> tuple[int, int, int, int] | None:
+        """The heaviest blob of the band's size (from ``reacquire_fraction`` of the first frame's
+        mass to ``max_growth`` times the recent mass), or None."""
+        c = self.config
+        lo = c.reacquire_fraction * self.reference_mass
+        hi = c.max_growth * self.recent_mass if self.recent_mass else np.inf
+        fits = [(mass, box) for box, mass, _ in self._blobs(prob) if lo <= mass <= hi]
+        return max(fits)[1] if fits else None
+
+    def _near(self, prob: np.ndarray, at: np.ndarray, gate: float):
+        """The blob of the band's size nearest to ``at`` within ``gate`` px, or None."""
+        c = self.config
+        lo, hi = c.lost_fraction * self.reference_mass, c.max_growth * self.recent_mass
+        fits = [
+            (float(np.hypot(*(centre - at))), box)
+            for box, mass, centre in self._blobs(prob)
+            if lo <= mass <= hi and np.hypot(*(centre - at)) <= gate
+        ]
+        return min(fits)[1] if fits else None
+
+    def _colour(self, hsv: np.ndarray, mask: np.ndarray, window) -> float:
+        x, y, w, h = window
+        hist = cv2.calcHist(
+            [hsv[y : y + h, x : x + w]], [0], mask[y : y + h, x : x + w], [self.config.hue_bins], [0, 180]
+        )
+        total = float(hist.sum())
+        if total <= 0:
+            return 0.0
+        return float(np.sum(np.sqrt(hist.ravel() / total * self._ref_hue)))
+
+    def _measure(self, prob, hsv, mask, window):
+        """Mass, centroid (px) and colour score of the back-projection in ``window``."""
+        x, y, w, h = window
+        sub = prob[y : y + h, x : x + w]
+        m = cv2.moments(sub)
+        if m["m00"] <= 0:
+            return float(sub.sum()), None, 0.0
+        # Pixel centres: column index i covers [i - 0.5, i + 0.5] in OpenCV's sub-pixel convention.
+        centre = np.array([x + m["m10"] / m["m00"], y + m["m01"] / m["m00"]])
+        return float(sub.sum()), centre, self._colour(hsv, mask, window)
+
+    @property
+    def recent_mass(self) -> float | None:
+        """The band's recent back-projection mass: the largest of the last accepted frames (a hand
+        or an object covering part of it for a moment does not lower it)."""
+        return max(self._masses) if self._masses else None
+
+    def _lose(self, confidence: float = 0.0) -> TrackPoint:
+        self.lost = True
+        self._last = None
+        return TrackPoint(np.nan, np.nan, confidence)
+
+    def update(self, frame: np.ndarray, predicted: tuple[float, float] | None = None) -> TrackPoint:
+        """Track one BGR frame. ``predicted``: where the arm's model expects the band (px), when
+        the caller has a prediction; else the band's own constant-velocity extrapolation."""
         c = self.config
         hsv = cv2.cvtColor(frame, cv2.COLOR_BGR2HSV)
-        prob = self._backproject(hsv, self._mask(hsv))
+        mask = self._mask(hsv)
+        prob = self._backproject(hsv, mask)
         if self.lost:
             found = self._reacquire(prob)
             if found is None:
@@ -175,17 +257,77 @@ class CamShiftTracker:
         _, window = cv2.CamShift(prob, self.window, criteria)
         x, y, w, h = window
         if w < c.min_window_px or h < c.min_window_px:
-            self.lost = True
-            return TrackPoint(np.nan, np.nan, 0.0)
-        sub = prob[y : y + h, x : x + w]
-        m = cv2.moments(sub)
-        confidence = float(sub.sum()) / self.reference_mass
-        if m["m00"] <= 0 or confidence < c.lost_fraction:
-            self.lost = True
-            return TrackPoint(np.nan, np.nan, confidence)
+            return self._lose()
+        mass, centre, colour = self._measure(prob, hsv, mask, window)
+        self._gap += 1
+        at = None
+        if predicted is not None:
+            at = np.asarray(predicted, float)
+        elif self._last is not None:
+            at = self._last + self._velocity * self._gap
+        gate = max(c.jump_px, c.jump_sizes * self.recent_size) * (1.0 + 0.5 * (self._gap - 1))
+        if centre is None or mass < c.lost_fraction * self.reference_mass:
+            near = self._near(prob, at, gate) if at is not None else None  # the band moved on
+            if near is None:
+                return self._lose(mass / self.reference_mass)
+            window = near
+            mass, centre, colour = self._measure(prob, hsv, mask, window)
+            if centre is None:
+                return self._lose()
+        jump = float(np.hypot(*(centre - at))) if at is not None else 0.0
+        if self._doubts >= c.max_doubt_frames:  # refused for long: the band may have changed
+            self._masses.clear()
+            self._last, self._doubts = None, 0
+            at, jump = None, 0.0
+        if not self._masses:
+            self._masses.append(mass)
+            self.recent_size = float(np.sqrt(w * h))
+        growth = mass / self.recent_mass
+        if growth > c.max_growth or jump > gate or colour < c.min_colour:
+            # Not the band alone (something of its colour over or beside it, or the window ran off
+            # its path): the band's size of blob near where it should be, if there is one.
+            near = self._near(prob, at if at is not None else centre, gate)
+            if near is None:
+                self._doubts += 1
+                if at is not None:  # restart from the prediction, not from the distractor
+                    half = 0.5 * self.recent_size
+                    self.window = (
+                        int(at[0] - half),
+                        int(at[1] - half),
+                        max(int(2 * half), 2),
+                        max(int(2 * half), 2),
+                    )
+                    self.window = self._clip(self.window, prob.shape)
+                return TrackPoint(np.nan, np.nan, 0.0)
+            window = near
+            mass, centre, colour = self._measure(prob, hsv, mask, window)
+            if centre is None:
+                self._doubts += 1
+                return TrackPoint(np.nan, np.nan, 0.0)
+            jump = float(np.hypot(*(centre - at))) if at is not None else 0.0
+            growth = mass / self.recent_mass
         self.window = window
-        # Pixel centres: column index i covers [i - 0.5, i + 0.5] in OpenCV's sub-pixel convention.
-        return TrackPoint(x + m["m10"] / m["m00"], y + m["m01"] / m["m00"], min(confidence, 1.0))
+        self._doubts = 0
+        self._masses.append(mass)
+        r = c.recent_rate
+        self.recent_size += r * (np.sqrt(window[2] * window[3]) - self.recent_size)
+        if self._last is not None:
+            self._velocity = (centre - self._last) / self._gap
+        self._last, self._gap = centre, 0
+        scores = (
+            min(mass / self.reference_mass, 1.0),
+            min(growth, 1.0 / growth),
+            max(0.0, 1.0 - jump / gate) if at is not None else 1.0,
+            colour,
+        )
+        return TrackPoint(float(centre[0]), float(centre[1]), float(np.prod(scores)))
+
+    @staticmethod
+    def _clip(window, shape):
+        x, y, w, h = window
+        x = min(max(x, 0), shape[1] - w)
+        y = min(max(y, 0), shape[0] - h)
+        return (x, y, w, h)
 
 
 def read_video(path: str | Path) -> Iterator[tuple[float, np.ndarray]]:

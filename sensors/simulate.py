@@ -73,11 +73,15 @@ REALISTIC_SETUP = {
 }
 
 # A living room instead of a tidy wall: an object of nearby hue moving near the band, someone's
-# hand passing in front of the wrist (0.5-1 s), a lamp switched off and on (brightness and colour).
+# hand passing in front of the wrist (0.5-1 s), a lamp switched off and on (brightness and colour),
+# someone walking past in front of the camera, and an object of the band's own colour family (4
+# hue units off) carried slowly straight across the band.
 LIVING_ROOM = {
     "distractor_hue_offset": 15,
     "occlusions": ((2.0, 0.6), (5.0, 1.0)),
     "lighting_changes": ((3.5, 0.6, 0.05), (6.5, 1.25, -0.05)),
+    "crossings": ((3.0, 1.0),),
+    "passes": ((7.0, 1.0),),
 }
 
 __all__ = [
@@ -139,6 +143,13 @@ class SimulationConfig:
     # Scene challenges for the tracker (see LIVING_ROOM); times in s of the session clock.
     distractor_hue_offset: float | None = None  # OpenCV hue units (0-180) from the band's hue
     occlusions: tuple = ()  # ((start_s, duration_s), ...): an occluder covers the band
+    # ((start_s, duration_s), ...): someone walks past in front of the camera, from the left edge
+    # at start_s to the right edge at start_s + duration_s (a 0.25-image-wide figure)
+    crossings: tuple = ()
+    # ((t_s, duration_s), ...): an object of pass_hue_offset hue (a green mug) carried straight
+    # across the image in front of the arm, over the band's position at t_s
+    passes: tuple = ()
+    pass_hue_offset: float = 4.0
     lighting_changes: tuple = ()  # ((time_s, gain, warmth), ...): brightness gain, colour cast
 
     def validate(self) -> SimulationConfig:
@@ -638,6 +649,26 @@ def _render(cfg, rng, cam, Rc, flex_c, geom, visible, cam_t):
             y0, y1 = int(centre[1] - size), int(centre[1] + size)
             cv2.rectangle(img, (x0, y0), (x1, y1), (95, 130, 180), -1)
             cv2.rectangle(label, (x0, y0), (x1, y1), 0, -1)
+        for t0, d in cfg.crossings:
+            # Someone walking past: a dark figure crossing the whole image in front of the arm.
+            u = (cam_t[k] - t0) / d
+            if 0.0 <= u <= 1.0:
+                wide = int(0.25 * cfg.width)
+                x0 = int(-wide + u * (cfg.width + wide))
+                cv2.rectangle(img, (x0, 0), (x0 + wide, cfg.height), (60, 62, 70), -1)
+                cv2.rectangle(label, (x0, 0), (x0 + wide, cfg.height), 0, -1)
+        for t0, d in cfg.passes:
+            # An object of the band's colour family carried across, over the band at t0.
+            if abs(cam_t[k] - t0) <= d / 2:
+                k0 = int(np.argmin(np.abs(cam_t - t0)))
+                bx0, by0, bw0, bh0 = cv2.boundingRect(np.round(band_px[k0]).astype(np.int32))
+                at = np.array([bx0 + bw0 / 2, by0 + bh0 / 2])
+                speed = np.array([0.12, -0.06]) * cfg.width / d  # carried: ~85 px/s at 640 px
+                c = at + speed * (cam_t[k] - t0)
+                r_px = int(0.9 * max(bw0, bh0, 12))
+                pass_bgr = _bgr_from_hsv(band_hue + cfg.pass_hue_offset, 190, 180)
+                cv2.circle(img, (int(c[0]), int(c[1])), r_px, pass_bgr, -1, lineType=cv2.LINE_AA)
+                cv2.circle(label, (int(c[0]), int(c[1])), r_px, 0, -1)
         fractions[k] = cv2.countNonZero(label) / band_area if band_area else 0.0
         gain = 1.0 + 0.06 * math.sin(2 * math.pi * 0.07 * k / cfg.camera_rate_hz + light_phase)
         lamp, warmth = _lighting(cfg, cam_t[k])

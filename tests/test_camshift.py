@@ -64,13 +64,18 @@ def test_track_session_writes_frame_times_and_confidence(tmp_path, short_video_s
 @pytest.fixture(scope="module", params=[(3, "elbow_flexion"), (2, "abduction")], ids=lambda p: p[1])
 def living_room(request):
     """8 s clips with a ball of nearby hue (15 hue units off) circling the wrist, a hand passing in
-    front of the band for 0.6 s and 1.0 s, and a lamp going down to 60 % and up to 125 %."""
+    front of the band for 0.6 s and 1.0 s, a lamp going down to 60 % and up to 125 %, someone
+    walking past in front of the camera, and an object 4 hue units off the band's colour carried
+    slowly across the band (it hides the band for ~8 frames and stays beside it before and after)."""
     from sensors.simulate import LIVING_ROOM, simulate
 
     seed, exercise = request.param
     sim = simulate(seconds=8.0, seed=seed, exercise=exercise, **LIVING_ROOM)
     uv, conf = track_frames(sim.frames, sim.session.meta["simulation"]["band_roi"])
     return sim, uv, conf
+
+
+LIVING_ROOM_PASS = (7.0, 1.0)  # sensors.simulate.LIVING_ROOM["passes"][0]
 
 
 def _runs(mask):
@@ -92,18 +97,46 @@ def test_living_room_targets(living_room):
     visible, hidden = sim.band_fraction >= 0.5, sim.band_fraction < 0.05
     tracked = ~np.isnan(uv[:, 0])
     err = np.linalg.norm(uv - sim.wrist_pixel, axis=1)
-    assert visible.sum() > 150 and hidden.sum() > 40
-    assert tracked[visible].mean() >= 0.95
+    assert visible.sum() > 150 and hidden.sum() > 60
+    assert (tracked & (err < 5.0))[visible].mean() >= 0.95  # the issue's target
     assert np.median(err[visible & tracked]) < 2.0
     runs = _runs(hidden)
-    assert len(runs) == 2
+    assert len(runs) == 4  # two hands, someone walking past, the object of the band's colour
     for a, b in runs:
-        assert not tracked[a + 2 : b].any()  # never "tracked" while hidden for more than 2 frames
+        assert tracked[a:b].sum() <= 2  # at most 2 frames reported while hidden, per occlusion
         back = b + np.flatnonzero(visible[b:])[0]
         assert tracked[back : back + 5].any()  # re-acquired within 5 frames of reappearing
-        # On the band, not on the ball (which circles at 1.5 band sizes or more, >= 18 px away).
+        # On the band, not on the ball (which circles at 1.5 band sizes or more, >= 18 px away)
+        # nor on the object of its colour (still beside it when the band reappears).
         assert np.median(err[back : back + 10][tracked[back : back + 10]]) < 6.0
     assert (conf[hidden] < 0.25).all() and np.median(conf[visible]) > 0.5
+
+
+def test_an_object_of_the_band_colour_over_the_band_is_not_reported(living_room):
+    # The pass: without the size, motion and colour checks CAMSHIFT followed the object and
+    # reported it on 7-12 frames while the band was hidden under it (measured on these clips).
+    sim, uv, _ = living_room
+    t0, d = LIVING_ROOM_PASS
+    near = np.abs(sim.cam_t - t0) < d / 2
+    hidden = near & (sim.band_fraction < 0.05)
+    assert hidden.sum() >= 6 and np.isnan(uv[hidden, 0]).all()
+    err = np.linalg.norm(uv - sim.wrist_pixel, axis=1)
+    beside = near & (sim.band_fraction >= 0.5) & ~np.isnan(uv[:, 0])
+    assert beside.sum() >= 6 and np.percentile(err[beside], 90) < 5.0  # the band, not the object
+
+
+def test_a_prediction_far_from_the_window_refuses_the_frame(short_video_sim):
+    from sensors.camshift import CamShiftTracker
+
+    sim = short_video_sim
+    tracker = CamShiftTracker(sim.frames[0], sim.session.meta["simulation"]["band_roi"])
+    for k in range(5):
+        assert tracker.update(sim.frames[k]).tracked
+    u, v = sim.wrist_pixel[5]
+    assert not tracker.update(sim.frames[5], predicted=(u + 60.0, v)).tracked  # the arm says: not there
+    p = tracker.update(sim.frames[6], predicted=tuple(sim.wrist_pixel[6]))  # found near it again
+    assert p.tracked and np.hypot(p.u - sim.wrist_pixel[6][0], p.v - sim.wrist_pixel[6][1]) < 2.0
+    assert 0.5 < p.confidence <= 1.0
 
 
 def test_track_without_video_is_status_2(tmp_path, capsys):
