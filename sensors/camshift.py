@@ -15,15 +15,16 @@ Honesty: a position is reported only when what the window holds looks like the b
 last frames. CAMSHIFT alone follows whatever of the band's colour is nearest: an object of a similar
 hue passing over a hidden band, a hand covering part of it. Each frame's window is checked for
 *size* (its back-projection mass against the band's recent mass: more than ``max_growth`` times
-means something else of its colour is in it), *motion* (its centroid against the band's predicted
+means something else of its colour is in it), *shape* (its aspect ratio against the band's recent
+one, within a factor ``1 / min_shape``), *motion* (its centroid against the band's predicted
 position: the constant-velocity extrapolation of the last accepted positions, or the arm's
 prediction when the caller gives one, within ``jump_px`` or ``jump_sizes`` band sizes) and
 *colour* (the Bhattacharyya coefficient of its hue histogram against the band's, at least
 ``min_colour``). A window that fails is not reported (empty ``u, v``, confidence 0); the tracker
 then looks for a blob of the band's size near the predicted position (the band beside the
 distractor), and otherwise restarts from the prediction next frame instead of following the
-distractor away. ``confidence`` is the product of the four scores (mass against the first frame's,
-size, motion, colour), each in [0, 1].
+distractor away. ``confidence`` is the product of the five scores (mass against the first frame's,
+size, shape, motion, colour), each in [0, 1].
 """
 
 from __future__ import annotations
@@ -112,6 +113,7 @@ class TrackerConfig:
     jump_px: float = 12.0  # motion gate: at least this far (px) from the predicted position ...
     jump_sizes: float = 1.5  # ... or this many band sizes (the window's recent sqrt(w h))
     min_colour: float = 0.6  # Bhattacharyya coefficient of the window's hue histogram to the band's
+    min_shape: float = 0.4  # the window's aspect ratio against the band's recent one (min of ratios)
     recent_frames: int = 30  # the band's recent mass: the largest of the last accepted frames
     recent_rate: float = 0.2  # how fast the band's recent size follows accepted frames
     max_doubt_frames: int = 15  # refused this many frames in a row: start afresh from CAMSHIFT
@@ -164,6 +166,7 @@ class CamShiftTracker:
         # user draws is a part of the band, or more than it)
         self._masses: deque = deque(maxlen=self.config.recent_frames)
         self.recent_size = float(np.sqrt(w * h))
+        self.recent_aspect = w / h  # the window's width / height
         self._doubts = 0  # frames refused in a row
         self._last: np.ndarray | None = None  # last accepted position (px) ...
         self._velocity = np.zeros(2)  # ... and its motion per frame
@@ -281,9 +284,10 @@ class CamShiftTracker:
             at, jump = None, 0.0
         if not self._masses:
             self._masses.append(mass)
-            self.recent_size = float(np.sqrt(w * h))
+            self.recent_size, self.recent_aspect = float(np.sqrt(w * h)), w / h
         growth = mass / self.recent_mass
-        if growth > c.max_growth or jump > gate or colour < c.min_colour:
+        shape = self._shape(window)
+        if growth > c.max_growth or jump > gate or colour < c.min_colour or shape < c.min_shape:
             # Not the band alone (something of its colour over or beside it, or the window ran off
             # its path): the band's size of blob near where it should be, if there is one.
             near = self._near(prob, at if at is not None else centre, gate)
@@ -305,22 +309,28 @@ class CamShiftTracker:
                 self._doubts += 1
                 return TrackPoint(np.nan, np.nan, 0.0)
             jump = float(np.hypot(*(centre - at))) if at is not None else 0.0
-            growth = mass / self.recent_mass
+            growth, shape = mass / self.recent_mass, self._shape(window)
         self.window = window
         self._doubts = 0
         self._masses.append(mass)
         r = c.recent_rate
         self.recent_size += r * (np.sqrt(window[2] * window[3]) - self.recent_size)
+        self.recent_aspect += r * (window[2] / window[3] - self.recent_aspect)
         if self._last is not None:
             self._velocity = (centre - self._last) / self._gap
         self._last, self._gap = centre, 0
         scores = (
             min(mass / self.reference_mass, 1.0),
             min(growth, 1.0 / growth),
+            shape,
             max(0.0, 1.0 - jump / gate) if at is not None else 1.0,
             colour,
         )
         return TrackPoint(float(centre[0]), float(centre[1]), float(np.prod(scores)))
+
+    def _shape(self, window) -> float:
+        a = window[2] / max(window[3], 1)
+        return float(min(a / self.recent_aspect, self.recent_aspect / a))
 
     @staticmethod
     def _clip(window, shape):

@@ -97,6 +97,7 @@ class StreamMonitor:
     _intervals: deque = field(default_factory=lambda: deque(maxlen=5))
     _first_intervals: list = field(default_factory=list)
     _repeats: int = 0
+    _repeat_t: float = 0.0
     _damage: int = 0
     _damage_t: float = -math.inf
     _counts: dict = field(default_factory=dict)
@@ -158,9 +159,11 @@ class StreamMonitor:
         last, self._last_frame = self._last_frame, t
         if self.active("camera_stalled"):
             self.end("camera_stalled", t, f"next frame {t - (last or t):.2f} s after the last")
+        if repeated and not self._repeats:
+            self._repeat_t = t  # the first frame with the last one's picture
         self._repeats = self._repeats + 1 if repeated else 0
         if self._repeats >= self.limits.frozen_frames:
-            self.begin("camera_frozen", t, f"{self._repeats} frames with the same picture")
+            self.begin("camera_frozen", self._repeat_t, f"{self._repeats} frames with the same picture")
         elif not repeated and self.active("camera_frozen"):
             self.end("camera_frozen", t)
         if last is None:

@@ -83,7 +83,7 @@ def test_each_fault_is_reported_at_its_time(faulty_run):
     assert at["imu_corrupted"].t - imu_start == pytest.approx(CORRUPT_STEPS[0] / 100, abs=0.35)
     assert at["camera_slow"].t - video_start == pytest.approx(SLOW[0], abs=0.4)
     assert at["camera_slow"].until - video_start == pytest.approx(SLOW[1], abs=0.4)
-    assert at["camera_frozen"].t - video_start == pytest.approx(FREEZE[0] + 0.1, abs=0.1)
+    assert at["camera_frozen"].t - video_start == pytest.approx(FREEZE[0] + 1 / 30, abs=0.1)
     assert at["camera_frozen"].until - video_start == pytest.approx(FREEZE[1], abs=0.1)
 
 
@@ -172,7 +172,7 @@ def test_monitor_reports_each_episode_once_with_its_time():
     stall, slow, frozen = m.faults
     assert stall.t == pytest.approx(2.0 - 1 / 30, abs=1e-9) and stall.until == pytest.approx(3.0, abs=0.04)
     assert slow.t == pytest.approx(5.0, abs=0.25) and slow.until == pytest.approx(7.1, abs=0.2)
-    assert frozen.t == pytest.approx(8.0 + 3 / 30, abs=0.04) and frozen.until == pytest.approx(8.5, abs=0.04)
+    assert frozen.t == pytest.approx(8.0 + 1 / 30, abs=0.01) and frozen.until == pytest.approx(8.5, abs=0.04)
     assert len(said) == 6
     m.poll(t + 1.0, camera=False)  # the IMU quiet for a second
     assert m.faults[-1].kind == "imu_silent" and m.faults[-1].t == pytest.approx(t)

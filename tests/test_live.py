@@ -126,3 +126,21 @@ def test_latency_summary_separates_the_start_up_transient(live_run):
     live = live_run[1].report.summary()  # the emulated live run: both parts are there
     assert 0 < live["steady_events"] < live["events"]
     assert live["steady_median_latency_ms"] <= live["p95_latency_ms"]
+
+
+def test_soak_benchmark_reports_both_windows_and_memory(tmp_path):
+    # A few seconds of the hour-long benchmark: the clip plays forwards and backwards past its end,
+    # the two windows and the memory samples are where they should be, the figure is written.
+    from estimator.app.bench import bench_soak
+
+    plot = tmp_path / "soak.png"
+    out = bench_soak(7.0, clip_seconds=3.0, window_s=2.0, plot=plot, log=lambda m: None, memory_every_s=0.5)
+    assert out["rows"] == pytest.approx(7.0 * 30, abs=8)  # the 3 s clip played past its end
+    assert out["events"] == pytest.approx(7.0 * 130, rel=0.1)
+    for w in ("first_window", "last_window"):
+        assert out[w]["events"] == pytest.approx(2.0 * 130, rel=0.15)
+        assert 0 < out[w]["median_ms"] <= out[w]["p95_ms"] <= out[w]["max_ms"]
+    first, last = out["first_window"], out["last_window"]
+    assert out["median_ratio_last_first"] == last["median_ms"] / first["median_ms"]
+    assert len(out["memory"]) >= 10 and out["peak_rss_mb"] >= max(m for _, m in out["memory"])
+    assert plot.stat().st_size > 10_000

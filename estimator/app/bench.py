@@ -291,11 +291,13 @@ def bench_soak(
     window_s: float = 300.0,
     plot=None,
     log=print,
+    memory_every_s: float = 10.0,
 ) -> dict:
     """Live ekf for ``seconds`` against the emulators (100 Hz Xbus device, 30 Hz camera), from a
     ``clip_seconds`` simulation played forwards and backwards (:class:`sensors.emulators.Playback`).
     Reports latency in the first and the last ``window_s`` (after the 1 s start-up), their ratio,
-    the resident memory every 10 s (at the end of the first window, at the end, peak), and writes
+    the resident memory every ``memory_every_s`` (at the end of the first window, at the end,
+    peak), and writes
     a figure of both over time to ``plot`` when given."""
     import json
     import tempfile
@@ -322,7 +324,7 @@ def bench_soak(
             stop = threading.Event()
 
             def sample_memory():
-                while not stop.wait(10.0):
+                while not stop.wait(memory_every_s):
                     memory.append((clock(), _rss_mb()))
 
             sampler = threading.Thread(target=sample_memory, name="memory", daemon=True)

@@ -239,7 +239,8 @@ def _build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--living-room",
         action="store_true",
-        help="tracker challenges in the video: a ball of nearby hue, occlusions, lamp changes",
+        help="tracker challenges in the video: a ball of nearby hue, occlusions, lamp changes, someone "
+        "walking past, an object of the band's colour carried across it",
     )
     s.add_argument("--date", help="the session's date in session.json (ISO 8601, e.g. 2026-03-02)")
 

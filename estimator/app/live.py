@@ -223,7 +223,8 @@ class LiveFusion:
             hold = 0.002 + max(self.time_offset, 0.0)
             mark = self._cam_busy if self._cam_busy is not None else self.clock() - hold
             return heapq.heappop(self._heap) if t <= mark else None
-        if self._imu_ended or t <= self._imu_mark or self.clock() - t > self.imu_wait_s:
+        waited = self.clock() - t - max(self.time_offset, 0.0)  # since the frame reached us
+        if self._imu_ended or t <= self._imu_mark or waited > self.imu_wait_s:
             return heapq.heappop(self._heap)
         return None
 
