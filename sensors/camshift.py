@@ -367,9 +367,10 @@ def track_frames(
 
 def track_session(session, roi: tuple[int, int, int, int] | None = None, config: TrackerConfig | None = None):
     """CAMSHIFT over a session's video; returns the ``camera.csv`` table (with a ``confidence``
-    column). Frame times come from ``video_t0``/``video_fps`` in ``session.json`` when given, else
-    from the container's timestamps. ``roi`` defaults to the simulator's ``simulation.band_roi``,
-    else to the box a previous ``armtrack track`` stored (``tracking.band_roi``)."""
+    column; a frame whose picture repeats the previous one, a frozen camera, gets no position).
+    Frame times come from ``video_t0``/``video_fps`` in ``session.json`` when given, else from the
+    container's timestamps. ``roi`` defaults to the simulator's ``simulation.band_roi``, else to
+    the box a previous ``armtrack track`` stored (``tracking.band_roi``)."""
     from .session import SessionError, camera_table
 
     video = session.video_path
@@ -390,12 +391,13 @@ def track_session(session, roi: tuple[int, int, int, int] | None = None, config:
             )
     from .video import VideoSource
 
-    stamps = []
+    stamps, repeated = [], []
     with VideoSource.open(video) as source:
 
         def frames_of():
             for f in source:
                 stamps.append(f.t)
+                repeated.append(f.repeated)
                 yield f.image
 
         try:
@@ -404,6 +406,9 @@ def track_session(session, roi: tuple[int, int, int, int] | None = None, config:
             raise
         except ValueError as exc:
             raise SessionError(f"{video}: {exc}") from None
+    # a frozen camera's repeated pictures hold no position at their times (sensors.video)
+    again = np.asarray(repeated[: len(uv)], bool)
+    uv[again], confidence[again] = np.nan, 0.0
     meta = session.meta
     if source.dropped:
         import warnings
