@@ -170,7 +170,7 @@ class CamShiftTracker:
         self._doubts = 0  # frames refused in a row
         self._last: np.ndarray | None = None  # last accepted position (px) ...
         self._velocity = np.zeros(2)  # ... and its motion per frame
-        self._gap = 0  # frames since it
+        self._gap = 0  # frames since then
 
     def _mask(self, hsv: np.ndarray) -> np.ndarray:
         c = self.config
@@ -204,7 +204,8 @@ class CamShiftTracker:
     def _near(self, prob: np.ndarray, at: np.ndarray, gate: float):
         """The blob of the band's size nearest to ``at`` within ``gate`` px, or None."""
         c = self.config
-        lo, hi = c.lost_fraction * self.reference_mass, c.max_growth * self.recent_mass
+        lo = c.lost_fraction * self.reference_mass
+        hi = c.max_growth * self.recent_mass if self.recent_mass else np.inf
         fits = [
             (float(np.hypot(*(centre - at))), box)
             for box, mass, centre in self._blobs(prob)
@@ -284,7 +285,8 @@ class CamShiftTracker:
             at, jump = None, 0.0
         if not self._masses:
             self._masses.append(mass)
-            self.recent_size, self.recent_aspect = float(np.sqrt(w * h)), w / h
+            self.recent_size = float(np.sqrt(window[2] * window[3]))
+            self.recent_aspect = window[2] / window[3]
         growth = mass / self.recent_mass
         shape = self._shape(window)
         if growth > c.max_growth or jump > gate or colour < c.min_colour or shape < c.min_shape:

@@ -195,3 +195,15 @@ def test_auto_roi_finds_the_band_and_track_stores_the_box(tmp_path, short_video_
     assert main(["track", str(folder)]) == 0  # the stored box is the default now
     assert main(["track", str(folder), "--auto-roi", "teal-ish"]) == 2
     assert "--auto-roi: expected a colour" in capsys.readouterr().err
+
+
+def test_a_prediction_on_the_first_frame_is_taken(short_video_sim):
+    # No appearance learnt yet: a caller's prediction next to the band is used, a far one refuses.
+    from sensors.camshift import CamShiftTracker
+
+    sim = short_video_sim
+    roi = sim.session.meta["simulation"]["band_roi"]
+    p = CamShiftTracker(sim.frames[0], roi).update(sim.frames[0], predicted=tuple(sim.wrist_pixel[0]))
+    assert p.tracked and np.hypot(*(np.array([p.u, p.v]) - sim.wrist_pixel[0])) < 2.0
+    far = sim.wrist_pixel[0] + [80.0, 0.0]
+    assert not CamShiftTracker(sim.frames[0], roi).update(sim.frames[0], predicted=tuple(far)).tracked
