@@ -360,7 +360,8 @@ class XbusEmulator(_PtyDevice):
 
 class TextImuEmulator(_PtyDevice):
     """A microcontroller printing ``t,roll,pitch,yaw`` (s, deg, ZYX) per line from the table;
-    ``bad_lines`` is the fraction of lines replaced by junk (their indices in ``touched``).
+    ``bad_lines`` is the fraction of lines replaced by junk (their steps in ``touched``);
+    ``seconds`` plays the table forwards and backwards that long (:class:`Playback`).
     It starts printing on :meth:`play` (opening a serial port flushes what was sent before)."""
 
     def __init__(
@@ -370,9 +371,11 @@ class TextImuEmulator(_PtyDevice):
         bad_lines: float = 0.0,
         seed: int = 0,
         stable_path: bool = False,
+        seconds: float | None = None,
     ):
         super().__init__(speed, stable_path)
         self.imu = imu
+        self.playback = Playback(np.asarray(imu["t"], float), seconds)  # seconds: ping-pong
         self.bad_lines = bad_lines
         self.rng = np.random.default_rng(seed)
         self.touched: list[int] = []
@@ -385,24 +388,28 @@ class TextImuEmulator(_PtyDevice):
         while not self._play.wait(0.05):
             if self._stop.is_set():
                 return
-        t = np.asarray(self.imu["t"], float)
+        t0 = float(self.playback.t[0])
         rpy = self.imu.stack("roll", "pitch", "yaw")
         start = time.monotonic()
         junk = [b"ERR sensor timeout", b"1.0,2.0", b"nan,nan,nan,nan", b"\xff\xfe\x00garbage", b"12,ab,3,4"]
-        for k in range(len(t)):
+        k = 0
+        while (now := self.playback.step(k)) is not None:
+            row, at, _ = now
             if self._stop.is_set():
                 return
             if self.speed:
-                wait = start + (t[k] - t[0]) / self.speed - time.monotonic()
+                wait = start + at / self.speed - time.monotonic()
                 if wait > 0:
                     self._stop.wait(wait)
             if self.rng.random() < self.bad_lines:
                 line = junk[int(self.rng.integers(len(junk)))]
                 self.touched.append(k)
             else:
-                line = f"{t[k]:.4f},{rpy[k, 0]:.4f},{rpy[k, 1]:.4f},{rpy[k, 2]:.4f}".encode()
-            self._write(line + b"\n")
-            self.sent += 1
+                r = rpy[row]
+                line = f"{t0 + at:.4f},{r[0]:.4f},{r[1]:.4f},{r[2]:.4f}".encode()
+            if self._write(line + b"\n"):
+                self.sent += 1
+            k += 1
         self.done.set()
 
 

@@ -210,41 +210,63 @@ def bench_tracker(seconds: float = 10.0, repeats: int = 3, log=print) -> dict:
     return out
 
 
-def bench_live(seconds: float = 20.0, record: bool = False, log=print) -> dict:
-    """Live ekf against the emulators in real time: an Xbus device at 100 Hz on a pseudo-terminal
-    and a 30 Hz video played as a camera. Latency is sensor timestamp to estimate."""
+def _emulated_live(clip_seconds: float, seconds: float | None = None, record: bool = False, on_start=None):
+    """Live ekf in real time against the emulators, an Xbus device at 100 Hz on a pseudo-terminal
+    and a 30 Hz video as the camera, from a simulated clip of ``clip_seconds``; with ``seconds``,
+    both play forwards and backwards that long (:class:`sensors.emulators.Playback`) and the
+    estimates go to a file, as ``live --out`` writes them. ``on_start(clock)`` is called as the
+    streams start. Returns the :class:`LiveFusion` (its latency report)."""
+    import contextlib
     import io
     import json
     import tempfile
     import time as _time
     from pathlib import Path
 
-    from sensors.emulators import XbusEmulator
+    from sensors.emulators import LoopedVideo, XbusEmulator
     from sensors.record import open_imu
     from sensors.simulate import write_simulation
     from sensors.video import VideoSource
 
     from .live import live_fusion, run_live
 
-    sim = simulate(seconds=seconds, seed=3, exercise="elbow_flexion")
+    sim = simulate(seconds=clip_seconds, seed=3, exercise="elbow_flexion")
+    loop = None if seconds is None else seconds + 5.0
     with tempfile.TemporaryDirectory() as tmp:
         folder = write_simulation(sim, Path(tmp) / "src")
         setup = json.loads((folder / "session.json").read_text())
         start = _time.monotonic()
         clock = lambda: _time.monotonic() - start  # noqa: E731
-        fusion = live_fusion(setup, get_mode("ekf"), io.StringIO(), clock)
-        with XbusEmulator(sim.session.imu) as emu:
-            source = VideoSource.open(folder / "video.avi", clock=clock, realtime=True)
-            imu = open_imu(emu.path)
-            run_live(
-                fusion,
-                setup,
-                imu,
-                iter(source),
-                tuple(setup["simulation"]["band_roi"]),
-                Path(tmp) / "rec" if record else None,
-            )
-            source.close()
+        est = (
+            open(Path(tmp) / "est.csv", "w", encoding="utf-8")
+            if loop
+            else contextlib.nullcontext(io.StringIO())
+        )
+        with est as out:
+            fusion = live_fusion(setup, get_mode("ekf"), out, clock)
+            with XbusEmulator(sim.session.imu, seconds=loop) as emu:
+                if loop is None:
+                    source = VideoSource.open(folder / "video.avi", clock=clock, realtime=True)
+                else:
+                    capture = LoopedVideo(folder / "video.avi", loop)
+                    source = VideoSource(capture, "looped clip", fps=capture.fps, clock=clock, realtime=True)
+                imu = open_imu(emu.path)
+                if on_start is not None:
+                    on_start(clock)
+                roi = tuple(setup["simulation"]["band_roi"])
+                try:
+                    run_live(
+                        fusion, setup, imu, iter(source), roi, Path(tmp) / "rec" if record else None, seconds
+                    )
+                finally:
+                    source.close()
+    return fusion
+
+
+def bench_live(seconds: float = 20.0, record: bool = False, log=print) -> dict:
+    """Live ekf against the emulators in real time: an Xbus device at 100 Hz on a pseudo-terminal
+    and a 30 Hz video played as a camera. Latency is sensor timestamp to estimate."""
+    fusion = _emulated_live(seconds, record=record)
     out = {"seconds": seconds, "record": record, **fusion.report.summary()}
     log(
         f"live ekf{' + recording' if record else ''}, 100 Hz IMU + 30 Hz camera for {seconds:g} s: "
@@ -297,48 +319,24 @@ def bench_soak(
     ``clip_seconds`` simulation played forwards and backwards (:class:`sensors.emulators.Playback`).
     Reports latency in the first and the last ``window_s`` (after the 1 s start-up), their ratio,
     the resident memory every ``memory_every_s`` (at the end of the first window, at the end,
-    peak), and writes
-    a figure of both over time to ``plot`` when given."""
-    import json
-    import tempfile
+    peak), and writes a figure of both over time to ``plot`` when given."""
     import threading
-    import time as _time
-    from pathlib import Path
 
-    from sensors.emulators import LoopedVideo, XbusEmulator
-    from sensors.record import open_imu
-    from sensors.simulate import write_simulation
-    from sensors.video import VideoSource
-
-    from .live import live_fusion, run_live
-
-    sim = simulate(seconds=clip_seconds, seed=3, exercise="elbow_flexion")
     memory: list[tuple[float, float]] = []
-    with tempfile.TemporaryDirectory() as tmp:
-        folder = write_simulation(sim, Path(tmp) / "src")
-        setup = json.loads((folder / "session.json").read_text())
-        start = _time.monotonic()
-        clock = lambda: _time.monotonic() - start  # noqa: E731
-        with open(Path(tmp) / "est.csv", "w", encoding="utf-8") as out:  # as `live --out` writes
-            fusion = live_fusion(setup, get_mode("ekf"), out, clock)
-            stop = threading.Event()
+    stop = threading.Event()
 
-            def sample_memory():
-                while not stop.wait(memory_every_s):
-                    memory.append((clock(), _rss_mb()))
-
-            sampler = threading.Thread(target=sample_memory, name="memory", daemon=True)
-            with XbusEmulator(sim.session.imu, seconds=seconds + 5.0) as emu:
-                capture = LoopedVideo(folder / "video.avi", seconds + 5.0)
-                source = VideoSource(capture, "looped clip", fps=capture.fps, clock=clock, realtime=True)
-                imu = open_imu(emu.path)
+    def on_start(clock):
+        def sample_memory():
+            while not stop.wait(memory_every_s):
                 memory.append((clock(), _rss_mb()))
-                sampler.start()
-                roi = tuple(setup["simulation"]["band_roi"])
-                run_live(fusion, setup, imu, iter(source), roi, None, seconds)
-                stop.set()
-                sampler.join()
-                source.close()
+
+        memory.append((clock(), _rss_mb()))
+        threading.Thread(target=sample_memory, name="memory", daemon=True).start()
+
+    try:
+        fusion = _emulated_live(clip_seconds, seconds, on_start=on_start)
+    finally:
+        stop.set()
     r = fusion.report
     lat, t = np.asarray(r.latencies_ms, float), np.asarray(r.latency_t, float)
     t0 = t[0] + r.settle_s
