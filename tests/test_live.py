@@ -144,3 +144,85 @@ def test_soak_benchmark_reports_both_windows_and_memory(tmp_path):
     assert out["median_ratio_last_first"] == last["median_ms"] / first["median_ms"]
     assert len(out["memory"]) >= 10 and out["peak_rss_mb"] >= max(m for _, m in out["memory"])
     assert plot.stat().st_size > 10_000
+
+
+def _fed(fusion, batches):
+    """Feed ``batches`` of (kind, t, z) to ``fusion``, letting the filter run everything it can
+    after each batch (what a loaded machine does between the camera's stamp and its push)."""
+    import threading
+
+    from estimator.app.live import CAMERA
+
+    drained = threading.Event()
+    drained.set()
+    for batch in batches:
+        for kind, t, z in batch:
+            fusion.push(kind, t, z, bool(np.isfinite(z).all()) if kind == CAMERA else True)
+        fusion.run(drained)
+    fusion.end(0)
+    fusion.end(CAMERA)
+    fusion.run(drained)
+    return np.array([[float(x) for x in line.split(",")] for line in fusion.out.getvalue().splitlines()[1:]])
+
+
+def test_a_frame_announced_after_later_imu_samples_is_fused_in_its_place(tmp_path):
+    # The camera thread stamps a frame, then hands it over; on a loaded machine the filter can run
+    # IMU samples stamped after the frame in between. The frame is still fused in its time order
+    # (the filter goes back over those samples), so the rows are the in-order ones; only a frame
+    # older than the last frame fused is left out, and counted.
+    from estimator.app.live import CAMERA, IMU
+
+    sim = simulate(seconds=2.0, seed=5, exercise="elbow_flexion", video=False)
+    folder = write_simulation(sim, tmp_path / "s")
+    setup = json.loads((folder / "session.json").read_text())
+    imu = read_session(folder).imu
+    rng = np.random.default_rng(0)
+    uv = np.asarray(sim.wrist_pixel, float) + rng.normal(0.0, 1.0, (len(sim.cam_t), 2))
+
+    def fusion():
+        return live_fusion(setup, get_mode("ekf"), io.StringIO(), lambda: 1e6)
+
+    f0 = fusion()
+    events = [
+        (IMU, t, f0.imu_matrix([r, p, y]))
+        for t, r, p, y in zip(imu["t"], imu["roll"], imu["pitch"], imu["yaw"], strict=True)
+    ]
+    events += [(CAMERA, float(t), uv[k]) for k, t in enumerate(sim.cam_t)]
+    events.sort(key=lambda e: (e[1], e[0]))
+    in_order = _fed(f0, [events])
+    assert len(in_order) == len(sim.cam_t) and f0.rewinds == 0
+
+    # one event at a time, as the sensors deliver them, except that frames 20, 35 and 47 reach the
+    # filter only after the next two IMU samples have run
+    batches, held, frame = [], None, 0
+    for e in events:
+        if e[0] == CAMERA:
+            if held is not None:
+                batches.append([held[0]])
+                held = None
+            if frame in (20, 35, 47):
+                held = [e, 2]
+                frame += 1
+                continue
+            frame += 1
+        batches.append([e])
+        if held is not None and e[0] == IMU:
+            held[1] -= 1
+            if held[1] == 0:
+                batches.append([held[0]])
+                held = None
+    f1 = fusion()
+    rows = _fed(f1, batches)
+    assert f1.rewinds == 3 and f1.late_events == 0
+    np.testing.assert_array_equal(rows[:, :-1], in_order[:, :-1])  # all but the latency column
+
+    # a frame that reaches the filter after the next frame: left out, counted, the rest unchanged
+    cams = [k for k, e in enumerate(events) if e[0] == CAMERA]
+    swapped = (
+        events[: cams[30]] + events[cams[30] + 1 : cams[31] + 1] + [events[cams[30]]] + events[cams[31] + 1 :]
+    )
+    f2 = fusion()
+    rows = _fed(f2, [[e] for e in swapped])
+    assert f2.late_events == 1 and len(rows) == len(in_order) - 1
+    np.testing.assert_array_equal(rows[:30, :-1], in_order[:30, :-1])
+    assert not np.isin(in_order[30, 0], rows[:, 0])

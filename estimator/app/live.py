@@ -164,6 +164,16 @@ class LiveFusion:
         self.imu_wait_s = 0.25
         self._released = -math.inf
         self.late_events = 0
+        # a frame stamped just before IMU samples the filter has already run (the camera thread
+        # stamps a frame, then announces it: a loaded machine can release IMU samples in between)
+        # is fused in its place: the filter rewinds to its state before those samples and runs
+        # them again after the frame, so the rows equal a replay's. _since_camera holds the IMU
+        # events run since the last frame with the state before each; _floor is the time before
+        # which no rewind is possible (the last frame's)
+        self._since_camera: list = []
+        self._floor = -math.inf
+        self._last_t = -math.inf
+        self.rewinds = 0
         self.report = LatencyReport()
         self._buffer: list = []  # released events before the filter starts
         self._tried = 0
@@ -187,7 +197,7 @@ class LiveFusion:
         if kind != IMU:
             t = t - self.time_offset  # the capture time
         with self._cond:
-            if t < self._released:
+            if kind == IMU and t < self._released:  # older than a frame already fused without it
                 self.late_events += 1
                 return
             heapq.heappush(self._heap, (t, kind, self._seq, z, valid))
@@ -241,7 +251,7 @@ class LiveFusion:
                     self._cond.wait(timeout=0.002)
                     ev = self._releasable()
                 queued = len(self._heap)
-                self._released = ev[0]
+                self._released = max(self._released, ev[0])
             self.report.backlog.append(queued)
             self._process(ev)
 
@@ -349,8 +359,31 @@ class LiveFusion:
         self.imu_matrix([0.0, 0.0, 0.0])
         self._buffer = []
 
+    def _rewind(self, t: float) -> list | None:
+        """Put the filter back to its state before the IMU events after ``t``; those events, to
+        run again, or None when the filter cannot go back that far (a frame older than the last)."""
+        if t < self._floor:
+            return None
+        k = next(i for i, (e, _) in enumerate(self._since_camera) if e[0] > t)
+        self.carry = self._since_camera[k][1]
+        redo = [e for e, _ in self._since_camera[k:]]
+        del self._since_camera[k:]
+        self._last_t = self._since_camera[-1][0][0] if self._since_camera else self._floor
+        self.rewinds += 1
+        return redo
+
     def _run_event(self, ev, record_latency: bool = True) -> None:
         t, kind, _, z, valid = ev
+        redo = []
+        if t < self._last_t:
+            if kind == IMU:  # cannot happen: IMU samples come in order, older ones are refused
+                self.late_events += 1
+                return
+            redo = self._rewind(t)
+            if redo is None:
+                self.late_events += 1
+                return
+        before = self.carry
         d = self.dtype
         cx, cy = np.asarray(self.camera.K)[:2, 2]
         z_imu = z if kind == IMU else np.eye(3)
@@ -379,6 +412,16 @@ class LiveFusion:
             jax.block_until_ready(self.carry)
             self.report.latencies_ms.append(1000.0 * (self.clock() - t))
             self.report.latency_t.append(float(t))
+        if kind == CAMERA:
+            self._since_camera.clear()
+            self._floor = t
+        else:
+            self._since_camera.append((ev, before))
+            if len(self._since_camera) > 512:  # no camera for seconds: keep the last few seconds
+                self._floor = self._since_camera.pop(0)[0][0]
+        self._last_t = t
+        for e in redo:
+            self._run_event(e, record_latency=False)
 
     def imu_matrix(self, rpy_deg) -> np.ndarray:
         """The IMU orientation exactly as a replay builds it from ``imu.csv``'s degrees."""
