@@ -74,6 +74,8 @@ class Schema:
     optional_groups: tuple[tuple[str, ...], ...] = ()
     nullable: tuple[str, ...] = ()  # columns that may be empty
     empty_together: bool = True  # the nullable columns are empty all together or not at all
+    # with empty_together: the groups of nullable columns that are empty together (default: all)
+    together: tuple[tuple[str, ...], ...] = ()
 
     @property
     def known(self) -> tuple[str, ...]:
@@ -90,7 +92,13 @@ RAW_IMU_SCHEMA = Schema(  # `armtrack orient`: raw inertial samples (a session's
     ("t", "gyr_x", "gyr_y", "gyr_z", "acc_x", "acc_y", "acc_z"),
     (("mag_x", "mag_y", "mag_z"),),
 )
-CAMERA_SCHEMA = Schema("camera.csv", ("t", "u", "v"), nullable=("u", "v"))
+CAMERA_SCHEMA = Schema(  # optional: a second target, on the shoulder (px; free-shoulder modes)
+    "camera.csv",
+    ("t", "u", "v"),
+    (("shoulder_u", "shoulder_v"),),
+    nullable=("u", "v", "shoulder_u", "shoulder_v"),
+    together=(("u", "v"), ("shoulder_u", "shoulder_v")),
+)
 TRUTH_SCHEMA = Schema(
     "truth.csv",
     ("t", "elbow_x", "elbow_y", "elbow_z", "wrist_x", "wrist_y", "wrist_z"),
@@ -313,17 +321,20 @@ def read_table(path: Path, schema: Schema, display: str | None = None, on_bad_ro
     bad: list[str | None] = [None] * len(body)
     for why in reasons.values():
         bad = [b or w for b, w in zip(bad, why, strict=True)]
-    if schema.nullable and schema.empty_together:
-        empty = np.stack([np.isnan(values[c]) for c in schema.nullable], axis=1)  # bad cells too
+    for group in (schema.together or (schema.nullable,)) if schema.empty_together else ():
+        group = tuple(c for c in group if c in values)
+        if not group:
+            continue
+        empty = np.stack([np.isnan(values[c]) for c in group], axis=1)  # bad cells too
         fine = np.array([b is None for b in bad], bool)
         mixed = np.flatnonzero(empty.any(axis=1) & ~empty.all(axis=1) & fine)
         if mixed.size and not drop:
             raise BadRowError(
-                f"{display}:{lines[int(mixed[0])]}: columns {', '.join(schema.nullable)} must be empty "
+                f"{display}:{lines[int(mixed[0])]}: columns {', '.join(group)} must be empty "
                 "together (lost target) or all hold numbers"
             )
         for k in mixed.tolist():
-            bad[k] = f"partly empty {'/'.join(schema.nullable)}"
+            bad[k] = f"partly empty {'/'.join(group)}"
     keep = np.array([b is None for b in bad])
     if drop:
         dropped += [(line, b) for line, b in zip(lines, bad, strict=True) if b is not None]
@@ -504,6 +515,13 @@ def validate_meta(meta: object, display: str = "session.json") -> dict:
         raise SessionError(f"{display}: field 'imu.euler': expected 'zyx-deg', got {euler!r}")
     if "reference_to_shoulder" in meta["imu"]:
         _rotation(meta, "imu.reference_to_shoulder", display)
+    if "lever_arm_m" in meta["imu"]:
+        r = _matrix(meta, "imu.lever_arm_m", (3,), display)
+        if not np.linalg.norm(r) < 1.0:
+            raise SessionError(
+                f"{display}: field 'imu.lever_arm_m': expected the sensor's offset from the shoulder"
+                " joint in m (under 1 m)"
+            )
     cam = meta["camera"]
     for key in ("width", "height"):
         v = cam.get(key)

@@ -94,6 +94,7 @@ __all__ = [
     "simulate",
     "write_simulation",
     "heading_drift",
+    "inertial_signals",
     "noisy_pixels",
     "HOSTILE_KINDS",
     "hostile_session",
@@ -151,6 +152,25 @@ class SimulationConfig:
     passes: tuple = ()
     pass_hue_offset: float = 4.0
     lighting_changes: tuple = ()  # ((time_s, gain, warmth), ...): brightness gain, colour cast
+    # The shoulder's sway with the trunk (a seated patient leaning, breathing): a slow random
+    # displacement in S's horizontal plane, this large at most (m), beside shoulder_motion_m's lift
+    shoulder_sway_m: float = 0.0
+    # Raw inertial signals in imu.csv (gyr_*, acc_*, mag_* with magnetometer), in the sensor's frame
+    # (the device orientation's, without its heading drift and noise): the rate of turn with a
+    # constant bias, the specific force of the sensor at sensor_offset_m (m, the humerus frame,
+    # from the shoulder joint: on the upper arm's lateral side) with gravity and the shoulder's
+    # motion, a unit magnetic field of 60 deg dip (north along S's +y)
+    raw_imu: bool = False
+    gyro_noise_rad_s: float = 0.01
+    gyro_bias_rad_s: float = 0.005  # per axis, at most
+    acc_noise_m_s2: float = 0.05
+    sensor_offset_m: tuple[float, float, float] = (0.15, 0.0, -0.04)
+    magnetometer: bool = False
+    mag_noise: float = 0.01  # of the unit field
+    # a second target on the shoulder joint (camera.csv's shoulder_u, shoulder_v: the projected
+    # joint with shoulder_pixel_noise_px; without video only: the renderer draws no such target)
+    shoulder_target: bool = False
+    shoulder_pixel_noise_px: float = 2.0
 
     def validate(self) -> SimulationConfig:
         if self.exercise not in EXERCISES:
@@ -329,8 +349,43 @@ def _imu_measurements(cfg: SimulationConfig, rng, t, R_true, flexion):
     noise = rng.normal(size=(n, 3)) * math.radians(cfg.imu_noise_deg)
     Rz = rotvec_to_matrix(np.stack([np.zeros(n), np.zeros(n), heading], -1))
     mount = _random_rotation(rng, cfg.mounting_error_deg)
-    R_meas = Rz @ R_true @ mount @ rotvec_to_matrix(wobble) @ rotvec_to_matrix(noise)
-    return matrix_to_euler_deg(R_meas), heading, mount
+    R_sensor = R_true @ mount @ rotvec_to_matrix(wobble)  # the sensor itself, on the skin
+    R_meas = Rz @ R_sensor @ rotvec_to_matrix(noise)  # what its orientation filter reports
+    return matrix_to_euler_deg(R_meas), heading, mount, R_sensor
+
+
+def inertial_signals(t, R, position, gravity: float = 9.81) -> tuple[np.ndarray, np.ndarray]:
+    """What an ideal IMU with orientation ``R`` (n, 3, 3: sensor to S, z up) at ``position`` (n, 3,
+    m, S) measures at times ``t`` (s): the body angular velocity (rad/s) and the specific force
+    ``Rᵀ (a + g e_z)`` (m/s²), both in the sensor frame, by central differences (one-sided at the
+    ends). The simulator's raw signals and the virtual sensors on motion capture both use it."""
+    t = np.asarray(t, float)
+    R = np.asarray(R, float)
+    span = (t[2:] - t[:-2])[:, None]
+    omega = np.asarray(_boxminus(R[2:], R[:-2]), float) / span
+    omega = np.vstack([omega[:1], omega, omega[-1:]])
+    acc = np.gradient(np.gradient(np.asarray(position, float), t, axis=0), t, axis=0)
+    force = np.einsum("tji,tj->ti", R, acc + np.array([0.0, 0.0, gravity]))
+    return omega, force
+
+
+def _raw_imu(cfg: SimulationConfig, t, R_sensor, position) -> dict:
+    """The ``gyr_*``, ``acc_*`` (and ``mag_*``) columns: :func:`inertial_signals` with the gyroscope's
+    constant bias and white noise on all (their own random stream: seed, 17)."""
+    rng = np.random.default_rng([cfg.seed, 17])
+    omega, force = inertial_signals(t, R_sensor, position)
+    n = len(t)
+    bias = rng.uniform(-1.0, 1.0, 3) * cfg.gyro_bias_rad_s
+    omega = omega + bias + rng.normal(size=(n, 3)) * cfg.gyro_noise_rad_s
+    force = force + rng.normal(size=(n, 3)) * cfg.acc_noise_m_s2
+    out = {f"gyr_{a}": omega[:, i] for i, a in enumerate("xyz")}
+    out.update({f"acc_{a}": force[:, i] for i, a in enumerate("xyz")})
+    if cfg.magnetometer:
+        dip = math.radians(60.0)
+        field_S = np.array([0.0, math.cos(dip), -math.sin(dip)])
+        mag = np.einsum("tji,j->ti", R_sensor, field_S) + rng.normal(size=(n, 3)) * cfg.mag_noise
+        out.update({f"mag_{a}": mag[:, i] for i, a in enumerate("xyz")})
+    return out
 
 
 def heading_drift(
@@ -371,13 +426,32 @@ def carrying_angle(cfg: SimulationConfig, flexion) -> np.ndarray:
     return math.radians(cfg.carrying_angle_deg) * fade
 
 
-def _joints(cfg: SimulationConfig, R, flexion, geom):
+def _sway(cfg: SimulationConfig, t) -> np.ndarray:
+    """The shoulder's sway with the trunk at times ``t`` (m, S): smooth, below 0.4 Hz, at most
+    ``shoulder_sway_m`` from the rest point, mostly forwards and back (x) with some sideways (y).
+    Its own random stream (seed, 16): sessions without sway are unchanged by it."""
+    t = np.asarray(t, float)
+    if cfg.shoulder_sway_m <= 0:
+        return np.zeros((len(t), 3))
+    rng = np.random.default_rng([cfg.seed, 16])
+    out = np.zeros((len(t), 3))
+    for axis, share in ((0, 1.0), (1, 0.5)):
+        for _ in range(3):
+            f, phase = rng.uniform(0.08, 0.4), rng.uniform(0, 2 * np.pi)
+            out[:, axis] += share * np.sin(2 * np.pi * f * t + phase) / 3.0
+    return cfg.shoulder_sway_m * out
+
+
+def _joints(cfg: SimulationConfig, R, flexion, geom, t=None):
     """True shoulder, elbow and wrist in S. The shoulder joint rises (and moves slightly forward and
-    out) with arm elevation, as the shoulder girdle does; the 4-DOF model assumes it fixed. With a
-    carrying angle the forearm leaves the flexion plane (``models.arm``'s deviation)."""
+    out) with arm elevation, as the shoulder girdle does, and sways with the trunk (at times ``t``);
+    the 4-DOF model assumes it fixed. With a carrying angle the forearm leaves the flexion plane
+    (``models.arm``'s deviation)."""
     elevation = np.arccos(np.clip(-R[:, 2, 0], -1.0, 1.0))
     direction = np.array([0.3, -0.2, 0.93]) / np.linalg.norm([0.3, -0.2, 0.93])
     shoulder = cfg.shoulder_motion_m * (elevation / (np.pi / 2))[:, None] * direction
+    if t is not None:
+        shoulder = shoulder + _sway(cfg, t)
     elbow = np.asarray(_elbow(R, geom))
     wrist = np.asarray(_wrist(R, flexion, geom, carrying_angle(cfg, flexion)))
     return shoulder, shoulder + elbow, shoulder + wrist
@@ -400,9 +474,9 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
     rng = np.random.default_rng(cfg.seed)
     imu_t = np.arange(0.0, cfg.seconds, 1.0 / cfg.imu_rate_hz)
     R_true, flexion, profile = _arm_truth(cfg, rng, imu_t)
-    euler_deg, heading, mount = _imu_measurements(cfg, rng, imu_t, R_true, flexion)
+    euler_deg, heading, mount, R_sensor = _imu_measurements(cfg, rng, imu_t, R_true, flexion)
     geom = ArmGeometry.from_degrees(cfg.upper_arm_length, cfg.forearm_length, cfg.flexion_limits_deg)
-    shoulder, elbow, wrist = _joints(cfg, R_true, flexion, geom)
+    shoulder, elbow, wrist = _joints(cfg, R_true, flexion, geom, imu_t)
 
     R_cam, t_cam = (np.asarray(a) for a in look_at(cfg.camera_position, cfg.camera_target))
     cam = PinholeCamera(np.asarray(cfg.K), np.asarray(cfg.dist), R_cam, t_cam, cfg.width, cfg.height)
@@ -412,7 +486,7 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
     t_cal = t_cam + cfg.extrinsics_error_m * offset / np.linalg.norm(offset)
     cam_t = np.arange(cfg.camera_start_s, imu_t[-1], 1.0 / cfg.camera_rate_hz)
     Rc, flex_c = _interp_truth(cam_t, imu_t, R_true, flexion)
-    _, elbow_c, wrist_c = _joints(cfg, Rc, flex_c, geom)
+    _, elbow_c, wrist_c = _joints(cfg, Rc, flex_c, geom, cam_t)
     band_c = _band_centre(cfg, elbow_c, wrist_c)
     wrist_px = np.asarray(_project(cam, band_c))  # what the tracker follows: the band's centre
     depth = (band_c @ R_cam.T + t_cam)[:, 2]
@@ -448,7 +522,12 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
         },
         "simulation": {"generator": "armtrack.sensors.simulate", **_jsonable(asdict(cfg))},
     }
-    imu = Table({"t": imu_t, "roll": euler_deg[:, 0], "pitch": euler_deg[:, 1], "yaw": euler_deg[:, 2]})
+    imu_columns = {"t": imu_t, "roll": euler_deg[:, 0], "pitch": euler_deg[:, 1], "yaw": euler_deg[:, 2]}
+    if cfg.raw_imu:
+        offset = np.asarray(cfg.sensor_offset_m, float)
+        imu_columns.update(_raw_imu(cfg, imu_t, R_sensor, shoulder + R_true @ offset))
+        meta["imu"]["lever_arm_m"] = (mount.T @ offset).tolist()
+    imu = Table(imu_columns)
     truth = Table(
         {
             "t": imu_t,
@@ -474,6 +553,11 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
         meta["simulation"]["outlier_frames"] = np.flatnonzero(outliers).tolist()
         noisy[~visible] = np.nan
         camera = camera_table(stamps, noisy)
+        if cfg.shoulder_target:
+            shoulder_c = _joints(cfg, Rc, flex_c, geom, cam_t)[0]
+            spx = np.array(_project(cam, shoulder_c), float)  # writable
+            spx += np.random.default_rng([cfg.seed, 18]).normal(size=spx.shape) * cfg.shoulder_pixel_noise_px
+            camera = Table({**camera.data, "shoulder_u": spx[:, 0], "shoulder_v": spx[:, 1]})
     session = Session(meta, imu, camera, truth)
     return Simulation(
         cfg,
@@ -579,7 +663,7 @@ def _render(cfg, rng, cam, Rc, flex_c, geom, visible, cam_t):
     """Render the video frames; returns the frames, the band's bounding box in the first frame, and
     the visible fraction of the band per frame."""
     background = _background(cfg, rng)
-    shoulder_c, elbow, wrist = _joints(cfg, Rc, flex_c, geom)
+    shoulder_c, elbow, wrist = _joints(cfg, Rc, flex_c, geom, cam_t)
     forearm = wrist - elbow
     unit = forearm / np.linalg.norm(forearm, axis=-1, keepdims=True)
     hand_start = wrist + (0.5 * cfg.band_width + 0.035) * unit

@@ -12,7 +12,8 @@ biomechanics tools validate inertial pipelines on optical data:
   sign chosen so that flexion is positive, as the 4-DOF model assumes. Orientation: the cluster's
   (low-pass filtered) rotation with :mod:`sensors.simulate`'s heading drift and white noise; rate of
   turn from its derivative; specific force from the cluster centroid's twice-differentiated,
-  low-pass filtered trajectory with gravity (9.81 m/s², -z of S), in M.
+  low-pass filtered trajectory with gravity (9.81 m/s², -z of S), in M; the centroid's mean place
+  in M from the glenohumeral centre is session.json's ``imu.lever_arm_m``.
 - **Camera** with the shared real lens (``sensors.calibration.DEFAULT_K``/``DEFAULT_DIST``) at
   ``camera_distance_m`` from the arm's workspace, in front of the subject (azimuth 0: along +x of S;
   90: towards the other shoulder), the true wrist projected with pixel noise and outliers; frames
@@ -38,7 +39,7 @@ from models.camera import PinholeCamera, look_at, project
 from ..calibration import DEFAULT_DIST, DEFAULT_K
 from ..rotations import matrix_to_euler_deg, rotvec_to_matrix
 from ..session import FORMAT, Session, Table, camera_table
-from ..simulate import heading_drift, noisy_pixels
+from ..simulate import heading_drift, inertial_signals, noisy_pixels
 from .convert import MocapTrial, arc_distance
 from .readers import MocapError
 
@@ -48,7 +49,6 @@ FLEXION_AXES = ("epicondyles", "functional", "fitted")
 
 GRAVITY = 9.81  # m/s^2, along -z of S
 _project = jax.jit(project)
-_boxminus = jax.jit(so3.boxminus)
 _interpolate = jax.jit(so3.interpolate)
 
 
@@ -74,6 +74,9 @@ class VirtualSensors:
     outlier_fraction: float = 0.0
     outlier_px: tuple[float, float] = (20.0, 60.0)
     gap_fraction: float = 0.0  # of camera frames lost, in gaps of 0.2-1 s (the band occluded)
+    # a second target on the shoulder: the glenohumeral centre projected with pixel_noise_px
+    # (camera.csv's shoulder_u, shoulder_v), an ideal sticker that sits on the joint centre
+    shoulder_target: bool = False
     taped_lengths_cm: float | None = None
     width: int = 640
     height: int = 480
@@ -164,11 +167,10 @@ def virtual_session(trial: MocapTrial, options: VirtualSensors | None = None) ->
     position = _lowpass(fill(fit.p), rate, cfg.lowpass_hz)
     M = sensor_axes(trial, cfg.flexion_axis)
     R_true = R_cluster @ M
-    dt = 1.0 / rate
-    omega = np.asarray(_boxminus(R_true[2:], R_true[:-2])) / (2 * dt)
-    omega = np.vstack([omega[:1], omega, omega[-1:]])
-    acc_S = np.gradient(np.gradient(position, dt, axis=0), dt, axis=0) + np.array([0.0, 0.0, GRAVITY])
-    acc = np.einsum("tji,tj->ti", R_true, acc_S)
+    # the accelerometer's place on the arm: the cluster centroid from the glenohumeral centre, in
+    # the sensor frame (its mean over the trial; skin motion moves it by millimetres)
+    lever_arm = np.einsum("tji,tj->ti", R_true, position - fill(trial.shoulder)).mean(0)
+    omega, acc = inertial_signals(t, R_true, position, GRAVITY)
     seen = ok[span]  # the IMU reports only where the cluster was seen
     if cfg.imu_rate_hz and cfg.imu_rate_hz != rate:  # resample: slerp / linear, nearest frame's visibility
         t_imu = np.arange(0.0, t[-1] + 0.5 / cfg.imu_rate_hz, 1.0 / cfg.imu_rate_hz)
@@ -221,6 +223,15 @@ def virtual_session(trial: MocapTrial, options: VirtualSensors | None = None) ->
     gaps = _gaps(rng, cam_t, cfg.gap_fraction) if cfg.gap_fraction > 0 else np.zeros(len(cam_t), bool)
     noisy[gaps] = np.nan
     camera = camera_table(cam_t, noisy)
+    if cfg.shoulder_target:
+        shoulder = trial.shoulder[valid]
+        shoulder_c = np.stack([np.interp(cam_t, tv, shoulder[:, i]) for i in range(3)], -1)
+        spx = (
+            np.asarray(_project(cam, shoulder_c), float)
+            + rng.normal(size=(len(cam_t), 2)) * cfg.pixel_noise_px
+        )
+        camera.data.update(shoulder_u=spx[:, 0], shoulder_v=spx[:, 1])
+        camera.columns = list(camera.data)
 
     report = trial.report
     ul, fl = report["upper_arm_length_m"], report["forearm_length_m"]
@@ -249,6 +260,7 @@ def virtual_session(trial: MocapTrial, options: VirtualSensors | None = None) ->
             "euler": "zyx-deg",
             "reference_to_shoulder": np.eye(3).tolist(),
             "rate_hz": float(cfg.imu_rate_hz or rate),
+            "lever_arm_m": lever_arm.tolist(),
         },
         "camera": {
             "width": cfg.width,
