@@ -23,9 +23,16 @@ import numpy as np
 from jaxtyping import Array, Float, PyTree
 
 from models.arm import elbow_of, flexion_from_wrist, wrist_of
-from models.dynamics import ConstantRateArm
-from models.measurements import AbstractCameraMeasurement, ImuOrientation, RaySphereWrist, WristPixel
-from models.noise import AbstractGaussian, Robust
+from models.dynamics import ConstantRateArm, JointProcess
+from models.inertial import Accelerometer, MeanRevertingTranslation
+from models.measurements import (
+    AbstractCameraMeasurement,
+    ImuOrientation,
+    RaySphereWrist,
+    ShoulderPixel,
+    WristPixel,
+)
+from models.noise import AbstractGaussian, Isotropic, Robust
 from models.state import (
     ANGULAR_VELOCITY,
     FLEXION,
@@ -33,6 +40,9 @@ from models.state import (
     FOREARM_DEVIATION,
     HEADING_BIAS,
     ORIENTATION,
+    SHOULDER_ACCELERATION,
+    SHOULDER_POSITION,
+    SHOULDER_VELOCITY,
     StateSpace,
     arm_space,
 )
@@ -75,22 +85,44 @@ __all__ = [
     "camera_frame_result",
     "IMU",
     "CAMERA",
+    "ACCELEROMETER",
+    "SHOULDERS",
 ]
 
-IMU, CAMERA = 0, 1
+IMU, CAMERA, ACCELEROMETER = 0, 1, 2
+SHOULDERS = ("fixed", "free")
 CAMERA_MODELS = {"pixel": WristPixel, "ray_sphere": RaySphereWrist}
 
 
-def session_events(inputs: FusionInputs) -> tuple[Events, np.ndarray]:
-    """Merge the IMU and camera streams into one time-ordered event sequence (IMU first at equal
-    times). Returns the events and the event index of every camera frame."""
+def session_events(inputs: FusionInputs, mode: ArmFilterMode | None = None) -> tuple[Events, np.ndarray]:
+    """Merge the IMU and camera streams (and, for a ``mode`` with a free shoulder, the
+    accelerometer's) into one time-ordered event sequence (IMU first at equal times). Returns the
+    events and the event index of every camera frame."""
     dtype = inputs.imu_R.dtype
     K = np.asarray(inputs.camera.K)
     imu = Stream(inputs.imu_t, inputs.imu_R, np.eye(3))
     # filler: the principal point keeps masked camera maths finite
     cam = Stream(inputs.cam_t, np.nan_to_num(np.asarray(inputs.cam_uv)), K[:2, 2], inputs.cam_valid)
-    events, (_, cam_index) = merge_streams([imu, cam], dtype)
-    return events, cam_index
+    streams = [imu, cam]
+    if mode is not None and mode.shoulder == "free":
+        _require_shoulder_sensors(inputs)
+        if inputs.acc_t is not None:
+            g = np.asarray([0.0, 0.0, 9.81], np.asarray(inputs.acc_f).dtype)  # filler
+            streams.append(Stream(inputs.acc_t, inputs.acc_f, g))
+        if inputs.shoulder_uv is not None:
+            uv = np.asarray(inputs.shoulder_uv)
+            seen = ~np.isnan(uv).any(axis=1)
+            streams.append(Stream(inputs.cam_t, np.nan_to_num(uv), K[:2, 2], seen))
+    events, indices = merge_streams(streams, dtype)
+    return events, indices[1]
+
+
+def _require_shoulder_sensors(inputs: FusionInputs) -> None:
+    if inputs.acc_t is None and inputs.shoulder_uv is None:
+        raise ModeParameterError(
+            "shoulder=free needs the accelerometer (imu.csv columns acc_x,acc_y,acc_z in m/s² and"
+            " gyr_x,gyr_y,gyr_z in rad/s) or a shoulder target (camera.csv columns shoulder_u,shoulder_v)"
+        )
 
 
 def chi2_quantile(p: float, dof: int) -> float:
@@ -113,15 +145,42 @@ def arm_system(inputs: FusionInputs, mode: ArmFilterMode) -> System:
     process model, the IMU model and the camera model with the session's camera and the mode's
     chi-square gate."""
     geom = inputs.geometry
+    free = mode.shoulder == "free"
     space = arm_space(
         (geom.flexion_min, geom.flexion_max),
         heading_bias=mode.heading_bias,
         forearm_deviation=mode.forearm_deviation,
+        free_shoulder=free,
     )
     camera = mode.camera
     gate = chi2_quantile(mode.gate_probability, camera.dim)
     camera = camera.bind(inputs.camera, geom, gate, inputs.band_offset)
-    return System(space, mode.process, (mode.imu, camera))
+    if not free:
+        return System(space, mode.process, (mode.imu, camera))
+    _require_shoulder_sensors(inputs)
+    measurements = [mode.imu, camera]
+    if inputs.acc_t is not None:  # the measurements in the order of session_events' streams
+        up = inputs.acc_up if is_traced(inputs) else tuple(float(u) for u in np.asarray(inputs.acc_up))
+        acc = eqx.tree_at(lambda a: a.up, mode.accelerometer, up)
+        measurements.append(eqx.tree_at(lambda a: a.gate, acc, chi2_quantile(mode.gate_probability, 3)))
+    if inputs.shoulder_uv is not None:
+        target = eqx.tree_at(
+            lambda m: m.camera, mode.shoulder_target, inputs.camera, is_leaf=lambda v: v is None
+        )
+        measurements.append(eqx.tree_at(lambda m: m.gate, target, chi2_quantile(mode.gate_probability, 2)))
+    process = JointProcess((mode.process, _shoulder_process(mode, inputs)))
+    return System(space, process, tuple(measurements))
+
+
+def _shoulder_process(mode: ArmFilterMode, inputs: FusionInputs) -> MeanRevertingTranslation:
+    """The mode's shoulder motion with its spread along the camera's optical axis held to
+    ``shoulder_depth_std_m``: one camera sees the shoulder's depth only through the arm's apparent
+    size, which a heading error changes as well (see the README's free-shoulder section)."""
+    p = mode.shoulder_process
+    n = jnp.asarray(inputs.camera.R)[2]  # the optical axis in S
+    k2 = (jnp.asarray(mode.shoulder_depth_std_m) / jnp.asarray(p.position_std)) ** 2
+    shape = jnp.eye(3, dtype=n.dtype) - (1.0 - k2) * jnp.outer(n, n)
+    return eqx.tree_at(lambda q: q.shape, p, shape.astype(n.dtype), is_leaf=lambda v: v is None)
 
 
 def _initial_flexion(inputs: FusionInputs):
@@ -173,8 +232,18 @@ def initial_state(inputs: FusionInputs, system: System, mode: ArmFilterMode, fle
         sig[HEADING_BIAS] = math.radians(mode.heading_prior_deg)
     if FOREARM_DEVIATION in space:
         sig[FOREARM_DEVIATION] = mode.process.deviation_std  # its stationary spread (rad)
+    P0 = space.diagonal(sig, R0.dtype)
+    if mode.shoulder == "free":  # the shoulder's stationary spread about its rest point
+        shape = _shoulder_process(mode, inputs).shape
+        for block, std in zip(
+            (SHOULDER_POSITION, SHOULDER_VELOCITY, SHOULDER_ACCELERATION),
+            mode.shoulder_process.stationary_std(R0.dtype),
+            strict=True,
+        ):
+            i = space.index(block)
+            P0 = P0.at[i, i].set(std**2 * shape)
     t0 = inputs.imu_t[0] if traced else jax.device_put(np.asarray(inputs.imu_t)[0])
-    return InitialState(x0, space.diagonal(sig, R0.dtype), t0)
+    return InitialState(x0, P0, t0)
 
 
 class FilterRun(eqx.Module):
@@ -234,6 +303,12 @@ ARM_PARAMETERS = {
     ),
     "deviation_time_constant": Parameter("process", lambda p: p.deviation_time_constant, doc="s"),
     "initial_flexion_deg": Parameter("initial_flexion_deg"),
+    "shoulder": Parameter("shoulder", to_model=lambda v, _: choose("shoulder", v, {k: k for k in SHOULDERS})),
+    "shoulder_std_m": Parameter("shoulder_process", lambda p: p.position_std, doc="m"),
+    "shoulder_hold_s": Parameter("shoulder_process", lambda p: p.hold_time_constant, doc="s"),
+    "shoulder_depth_std_m": Parameter("shoulder_depth_std_m", doc="m"),
+    "acc_noise_m_s2": Parameter("accelerometer", lambda m: m.noise.sigma, doc="m/s²"),
+    "shoulder_pixel_noise_px": Parameter("shoulder_target", lambda m: m.noise.sigma, doc="px"),
     "gate_probability": Parameter("gate_probability"),
     "epsilon": Parameter("camera", _epsilon, doc="m (ray_sphere)"),
 }
@@ -262,12 +337,28 @@ class ArmFilterMode(FusionMode):
     forearm_deviation: bool = False  # the forearm may leave the sensor's flexion plane (a 5th DOF)
     initial_flexion_deg: float | None = None  # start flexion; None: the geometric method picks it
     gate_probability: float = 0.999
+    # "free": the shoulder joint moves (position, velocity, acceleration in the state), held near
+    # its rest point by shoulder_process and driven by the accelerometer moved to the joint
+    shoulder: str = "fixed"
+    shoulder_process: MeanRevertingTranslation = MeanRevertingTranslation(
+        position_std=0.03,
+        hold_time_constant=1.5,
+        acceleration_time_constant=0.1,
+        blocks=(SHOULDER_POSITION, SHOULDER_VELOCITY, SHOULDER_ACCELERATION),
+    )
+    accelerometer: Accelerometer = Accelerometer(
+        noise=Isotropic(0.1), acceleration_gain=0.0, acceleration_block=SHOULDER_ACCELERATION
+    )
+    shoulder_target: ShoulderPixel = ShoulderPixel()
+    shoulder_depth_std_m: float = 0.01  # the shoulder's spread along the camera's optical axis
 
     def __post_init__(self):
         if not isinstance(self.camera, AbstractCameraMeasurement):
             raise ValueError(f"camera must be a camera measurement model, got {type(self.camera).__name__}")
         if not isinstance(_gaussian(self.camera.noise), AbstractGaussian):
             raise ValueError("the camera noise must be Gaussian or Robust(loss, Gaussian)")
+        if self.shoulder not in SHOULDERS:
+            raise ValueError(f"shoulder must be one of {', '.join(SHOULDERS)}, got {self.shoulder!r}")
 
     @abc.abstractmethod
     def filter_algorithm(self):
@@ -313,7 +404,7 @@ def filter_session(mode: ArmFilterMode, inputs: FusionInputs, bucket: bool = Tru
     :func:`estimator.kalman.bucket_length` with masked events (the results at the real events are
     the same), so that sessions of different lengths share one compiled filter."""
     system = arm_system(inputs, mode)
-    events, cam_index = session_events(inputs)
+    events, cam_index = session_events(inputs, mode)
     if bucket:
         events = pad_events(events, bucket_length(int(events.t.shape[0])))
     start = initial_state(inputs, system, mode)
@@ -410,6 +501,7 @@ def camera_frame_result(
         elbow_cov,
         wrist_cov,
         diagnostics,
+        means.get(SHOULDER_POSITION),
     )
 
 

@@ -52,6 +52,52 @@ class FusionInputs(eqx.Module):
     geometry: ArmGeometry
     camera: PinholeCamera
     band_offset: Float[Array, ""] = 0.0
+    # the accelerometer moved to the shoulder joint (free-shoulder modes), where imu.csv has the
+    # acc_* and gyr_* columns: sample times (s), specific force at the joint (m/s², sensor frame)
+    # and S's vertical (gravity is -9.81 acc_up); None without those columns
+    acc_t: Float[Array, " k"] | None = None
+    acc_f: Float[Array, "k 3"] | None = None
+    acc_up: Float[Array, " d"] | None = None
+    # the shoulder target's pixels at cam_t (camera.csv's shoulder_u, shoulder_v; NaN: not seen)
+    shoulder_uv: Float[Array, "m 2"] | None = None
+
+
+ACC_COLUMNS = ("acc_x", "acc_y", "acc_z")
+GYR_COLUMNS = ("gyr_x", "gyr_y", "gyr_z")
+
+
+def shoulder_specific_force(t, gyr, acc, lever_arm, smooth: int = 5) -> np.ndarray:
+    """Accelerometer samples (m/s², sensor frame) moved to the shoulder joint: less the centripetal
+    and tangential terms of a sensor ``lever_arm`` (m, sensor frame) from it
+    (:func:`models.inertial.lever_arm_force`), with the gyroscope's rate (rad/s) for ω and its
+    central difference, averaged over ``smooth`` samples, for α."""
+    from models.inertial import lever_arm_force
+
+    t, gyr = np.asarray(t, float), np.asarray(gyr, float)
+    alpha = np.gradient(gyr, t, axis=0) if len(t) > 2 else np.zeros_like(gyr)
+    if smooth > 1 and len(t) > smooth:
+        kernel = np.ones(smooth) / smooth
+        alpha = np.stack([np.convolve(alpha[:, i], kernel, mode="same") for i in range(3)], -1)
+    r = np.asarray(lever_arm, float)
+    return np.asarray(acc, float) - np.asarray(lever_arm_force(gyr, alpha, r[None, :]), float)
+
+
+def _accelerometer(session: Session, mount: np.ndarray):
+    """``(t, specific force at the shoulder, S's vertical)`` from imu.csv's raw columns (rotated by
+    the set-up's mounting like the orientations), or None without them. The sensor's lever arm is
+    ``imu.lever_arm_m`` of session.json (m, sensor frame), by default half the upper arm along its
+    x axis."""
+    imu = session.imu
+    if not all(c in imu for c in ACC_COLUMNS + GYR_COLUMNS):
+        return None
+    acc, gyr = imu.stack(*ACC_COLUMNS), imu.stack(*GYR_COLUMNS)
+    ok = np.isfinite(acc).all(axis=1) & np.isfinite(gyr).all(axis=1)
+    t = np.asarray(imu["t"], float)[ok]
+    default = [0.5 * float(session.geometry.upper_arm_length), 0.0, 0.0]
+    lever = np.asarray(session.meta["imu"].get("lever_arm_m", default), float)
+    force = shoulder_specific_force(t, gyr[ok] @ mount.T, acc[ok] @ mount.T, mount @ lever)
+    up = session.reference_to_shoulder @ np.array([0.0, 0.0, 1.0])
+    return t, force, up
 
 
 def time_origin(session: Session) -> float:
@@ -79,11 +125,21 @@ def prepare(session: Session, dtype=None, setup: bool = True) -> FusionInputs:
     valid = ~np.isnan(uv).any(axis=1)
     origin = time_origin(session)
     cam_t = np.asarray(cam["t"], float) - origin
-    geometry, band_offset = session.geometry, 0.0
+    geometry, band_offset, mount = session.geometry, 0.0, np.eye(3)
     if setup:
         geometry, mount, time_offset, band_offset = setup_parts(session)
         R = R @ mount.T
         cam_t = cam_t - time_offset
+    extra = {}
+    acc = _accelerometer(session, mount)
+    if acc is not None:
+        extra.update(
+            acc_t=device_array(acc[0] - origin, dtype),
+            acc_f=device_array(acc[1], dtype),
+            acc_up=device_array(acc[2], dtype),
+        )
+    if "shoulder_u" in cam:
+        extra["shoulder_uv"] = device_array(cam.stack("shoulder_u", "shoulder_v"), dtype)
     return FusionInputs(
         device_array(np.asarray(imu["t"], float) - origin, dtype),
         device_array(R, dtype),
@@ -93,6 +149,7 @@ def prepare(session: Session, dtype=None, setup: bool = True) -> FusionInputs:
         jax_tree_astype(geometry, dtype),
         jax_tree_astype(session.camera_model, dtype),
         jnp.asarray(band_offset, dtype),
+        **extra,
     )
 
 

@@ -266,7 +266,7 @@ def stack_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]) -> StackedJobs:
     systems, events, cam_idx, starts = [], [], [], []
     for inputs, mode in jobs:
         system = arm_system(inputs, mode)
-        ev, ci = session_events(inputs)
+        ev, ci = session_events(inputs, mode)
         systems.append(system)
         events.append(ev)
         cam_idx.append(ci)

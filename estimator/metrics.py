@@ -67,6 +67,13 @@ def compute_metrics(
             t, np.asarray(result.elbow, float), tt, truth.stack("elbow_x", "elbow_y", "elbow_z")
         )
         out["wrist"] = joint_errors(t, wrist, tt, truth.stack("wrist_x", "wrist_y", "wrist_z"))
+        if result.shoulder is not None and all(f"shoulder_{a}" in truth for a in "xyz"):
+            out["shoulder"] = joint_errors(
+                t,
+                np.asarray(result.shoulder, float),
+                tt,
+                truth.stack("shoulder_x", "shoulder_y", "shoulder_z"),
+            )
     out["flexion_limit_violations"] = flexion_limit_violations(
         np.asarray(result.flexion, float), flexion_limits
     )
@@ -87,6 +94,9 @@ def estimate_table(result: FusionResult, probabilistic: bool) -> Table:
     if probabilistic:
         data["wrist_std"] = np.asarray(result.wrist_std, float)
         data["elbow_std"] = np.asarray(result.elbow_std, float)
+    if result.shoulder is not None:
+        shoulder = np.asarray(result.shoulder, float)
+        data.update({f"shoulder_{a}": shoulder[:, i] for i, a in enumerate("xyz")})
     return Table(data)
 
 

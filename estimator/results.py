@@ -19,7 +19,9 @@ class FusionResult(eqx.Module):
     Rows without an estimate hold NaN (empty cells in ``EST.csv``). ``flexion`` is in rad;
     ``elbow_std``/``wrist_std`` (m, root of the trace of the position covariance) and the
     covariances themselves, ``elbow_cov``/``wrist_cov`` (m²), are None for deterministic
-    modes. ``diagnostics`` holds per-mode counts (e.g. the geometric cases).
+    modes. ``diagnostics`` holds per-mode counts (e.g. the geometric cases). ``shoulder`` (m, S) is
+    the estimated shoulder joint of a free-shoulder mode, None where the shoulder is fixed at the
+    origin.
     """
 
     t: Float[Array, " m"]
@@ -32,6 +34,7 @@ class FusionResult(eqx.Module):
     elbow_cov: Float[Array, "m 3 3"] | None = None
     wrist_cov: Float[Array, "m 3 3"] | None = None
     diagnostics: dict = eqx.field(static=True, default_factory=dict)
+    shoulder: Float[Array, "m 3"] | None = None  # the shoulder joint (free-shoulder modes; else None)
 
     def without_rows(self, rows, **diagnostics) -> FusionResult:
         """The same result with the estimates of ``rows`` (a boolean mask) set to NaN ("no
@@ -45,7 +48,17 @@ class FusionResult(eqx.Module):
             x[rows] = np.nan
             return x
 
-        fields = ("elbow", "wrist", "R", "flexion", "elbow_std", "wrist_std", "elbow_cov", "wrist_cov")
+        fields = (
+            "elbow",
+            "wrist",
+            "R",
+            "flexion",
+            "elbow_std",
+            "wrist_std",
+            "elbow_cov",
+            "wrist_cov",
+            "shoulder",
+        )
         return dataclasses.replace(
             self,
             **{f: blank(getattr(self, f)) for f in fields},

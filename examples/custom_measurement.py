@@ -14,6 +14,10 @@ abduction exercise); the shoulder target's pixels are the projected true shoulde
 Prints, per mode, the mean elbow and wrist errors with the shoulder target and without it (the
 4-DOF model: the same system with the shoulder held at the origin) on the same session.
 
+The library itself now has the free shoulder built the same way (``shoulder=free``:
+``models.measurements.ShoulderPixel``, a held shoulder motion and the accelerometer; the README's
+"A moving shoulder"); this file stays what it was written for: a model added from outside.
+
 python examples/custom_measurement.py [OUT_DIR]
 """
 

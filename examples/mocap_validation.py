@@ -8,7 +8,9 @@ The folder holds one sub-folder per subject with ``<SUBJECT>_static.csv`` and ta
 SIDE: R or L). Writes each session under ``--out``, ``results.json`` (every trial, every mode) and
 prints the per-task table of the README (mean over trials of the per-trial mean and p95 errors, cm),
 beside the model's floors: how far the shoulder moves, and how far the true wrist lies from the
-4-DOF model's flexion arc.
+4-DOF model's flexion arc. A mode named ``NAME+free`` runs with a free shoulder
+(``shoulder=free``); with ``--shoulder-target`` the virtual camera also sees a target on the
+shoulder.
 """
 
 from __future__ import annotations
@@ -47,22 +49,39 @@ def main(argv=None) -> int:
     p.add_argument("--modes", default="geometric,ekf,rts,batch")
     p.add_argument("--flexion-axis", default="epicondyles")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--params", type=Path, help="parameters (JSON) for the filter modes, e.g. params/real_arms.json"
+    )
+    p.add_argument(
+        "--shoulder-target",
+        action="store_true",
+        help="the virtual camera also sees a target on the shoulder (camera.csv's shoulder_u, shoulder_v)",
+    )
     args = p.parse_args(argv)
     estimator.configure()
     modes = args.modes.split(",")
+    params = json.loads(args.params.read_text()) if args.params else {}
     rows = []
     todo = list(trials(args.root))
     if not todo:
         raise SystemExit(f"{args.root}: no <SUBJECT>_static.csv with task trials found")
     for path, static, task, side in tqdm(todo, desc="trials", unit="trial"):
         folder = args.out / path.stem
-        virtual = VirtualSensors(seed=args.seed, flexion_axis=args.flexion_axis)
+        virtual = VirtualSensors(
+            seed=args.seed, flexion_axis=args.flexion_axis, shoulder_target=args.shoulder_target
+        )
         _, report, _ = import_to_session(path, static, side, folder, virtual=virtual, overwrite=True)
         session = read_session(folder)
         row = {"trial": path.stem, "task": task, "side": side, "floors": report["floors"], "modes": {}}
         for name in modes:
             start = time.perf_counter()
-            rep = replay(session, name)
+            base, _, variant = name.partition("+")  # NAME+free: the mode with a free shoulder
+            mode = estimator.get_mode(base)
+            if params and mode.probabilistic:
+                mode = mode.with_params(**params)
+            if variant:
+                mode = mode.with_params(shoulder=variant)
+            rep = replay(session, mode)
             m = rep.metrics
             row["modes"][name] = {
                 "elbow_mean_cm": m["elbow"]["mean_cm"],
@@ -73,6 +92,7 @@ def main(argv=None) -> int:
                 "camera_frames": m["frames"],
                 "seconds": time.perf_counter() - start,
                 **{k: m[k] for k in ("camera_updates", "camera_rejected", "camera_mean_nis") if k in m},
+                **({"shoulder_mean_cm": m["shoulder"]["mean_cm"]} if "shoulder" in m else {}),
             }
         rows.append(row)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -99,6 +119,8 @@ def print_table(rows, modes, axis: str = "epicondyles") -> None:
             w = np.mean([r["modes"][m]["wrist_mean_cm"] for r in sel])
             wp = np.mean([r["modes"][m]["wrist_p95_cm"] for r in sel])
             line += f"{e:>5.1f}/{ep:<5.1f}{w:>5.1f}/{wp:<5.1f}"
+            sh = [r["modes"][m]["shoulder_mean_cm"] for r in sel if "shoulder_mean_cm" in r["modes"][m]]
+            line += f" (shoulder {np.mean(sh):.1f})" if sh else ""
         print(line)
     print("cm; mean/p95 per trial, averaged over the task's trials; floors: mean shoulder displacement,")
     print(f"mean distance of the true wrist from the model's flexion arc ({axis} axis)")

@@ -50,6 +50,7 @@ __all__ = [
     "Accelerometer",
     "MagnetometerHeading",
     "heading_correction",
+    "lever_arm_force",
     "field_dip",
 ]
 
@@ -103,11 +104,17 @@ class MeanRevertingTranslation(AbstractProcess):
     The spring is what lets an accelerometer tell tilt from acceleration: a tilt error read as an
     acceleration that lasts would carry the sensor away. Exact discretisation: ``F = exp(A dt)``
     and ``Q = P∞ - F P∞ Fᵀ``, ``P∞`` the stationary covariance (a Lyapunov equation). Blocks:
-    position, velocity, acceleration."""
+    position, velocity, acceleration (``blocks``: their names in the state; the arm's free shoulder
+    uses ``shoulder_position``, ``shoulder_velocity``, ``shoulder_acceleration``)."""
 
     position_std: Float[ArrayLike, ""] = 0.15
     hold_time_constant: Float[ArrayLike, ""] = 0.4
     acceleration_time_constant: Float[ArrayLike, ""] = 0.05
+    blocks: tuple[str, str, str] = eqx.field(static=True, default=(POSITION, VELOCITY, ACCELERATION))
+    # the spread's shape across the reference frame's axes: the stationary covariance of the
+    # position is position_std² shape (None: the identity, the same on every axis); e.g.
+    # I - (1 - k²) n nᵀ holds the motion along n to k times position_std
+    shape: Float[ArrayLike, "3 3"] | None = None
 
     def _blocks(self, dt):
         dtype = jnp.result_type(dt, float)
@@ -139,18 +146,19 @@ class MeanRevertingTranslation(AbstractProcess):
 
     def predict(self, space, x, dt):
         F, _ = self._blocks(dt)
-        p, v, a = x[POSITION], x[VELOCITY], x[ACCELERATION]
+        P_, V_, A_ = self.blocks
+        p, v, a = x[P_], x[V_], x[A_]
         out = dict(x)
-        out[POSITION] = F[0, 0] * p + F[0, 1] * v + F[0, 2] * a
-        out[VELOCITY] = F[1, 0] * p + F[1, 1] * v + F[1, 2] * a
-        out[ACCELERATION] = F[2, 0] * p + F[2, 1] * v + F[2, 2] * a
+        out[P_] = F[0, 0] * p + F[0, 1] * v + F[0, 2] * a
+        out[V_] = F[1, 0] * p + F[1, 1] * v + F[1, 2] * a
+        out[A_] = F[2, 0] * p + F[2, 1] * v + F[2, 2] * a
         return out
 
     def noise(self, space, dt):
         dtype = jnp.result_type(dt, float)
         _, Q = self._blocks(dt)
-        eye = jnp.eye(3, dtype=dtype)
-        names = [POSITION, VELOCITY, ACCELERATION]
+        eye = jnp.eye(3, dtype=dtype) if self.shape is None else jnp.asarray(self.shape, dtype)
+        names = list(self.blocks)
         entries = {}
         for i, a in enumerate(names):
             for j, b in enumerate(names[i:], start=i):
@@ -180,6 +188,9 @@ class Gyroscope(AbstractMeasurement):
 class Accelerometer(AbstractReacquiring):
     """Specific force in the sensor frame (m/s²): ``h(x) = Rᵀ (a - g)`` with ``g = [0, 0, -g]``,
     ``a`` the state's ``acceleration`` block (reference frame) or zero (quasi-static) without one.
+    ``acceleration_block`` names that block (the arm's free shoulder: ``shoulder_acceleration``,
+    with samples moved from the sensor to the shoulder joint by :func:`lever_arm_force`); ``up`` is
+    the reference frame's vertical (gravity is ``-g up``; a shoulder frame S need not have z up).
 
     The noise is ``noise`` (the sensor's, plus motion the state does not follow) on each axis, its
     standard deviation grown by ``acceleration_gain`` times ``| |z| - g |`` (m/s²): a sample taken
@@ -197,12 +208,14 @@ class Accelerometer(AbstractReacquiring):
     gate: float = math.inf
     reset_after: int = eqx.field(static=True, default=0)
     reacquire_acceleration_std: float = 2.0
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    acceleration_block: str = eqx.field(static=True, default=ACCELERATION)
     dim: int = eqx.field(static=True, default=3)
 
     def reinitialize(self, space, x, P, z):
-        if ACCELERATION not in space:
+        if self.acceleration_block not in space:
             return x, P
-        i = space.index(ACCELERATION)
+        i = space.index(self.acceleration_block)
         grow = (
             jnp.zeros(space.dim, P.dtype)
             .at[i]
@@ -217,13 +230,22 @@ class Accelerometer(AbstractReacquiring):
 
     def predict(self, space, x):
         R = x[ORIENTATION]
-        g = jnp.asarray(self.gravity, R.dtype)
-        if ACCELERATION in space:  # f = Rᵀ (a - g), g = -g e_z
-            return R.T @ (x[ACCELERATION] + jnp.array([0.0, 0.0, 1.0], R.dtype) * g)
-        return R[2, :] * g  # Rᵀ e_z g
+        g = jnp.asarray(self.gravity, R.dtype) * jnp.asarray(self.up, R.dtype)  # f = Rᵀ (a - g_vec)
+        if self.acceleration_block in space:
+            return R.T @ (x[self.acceleration_block] + g)
+        return R.T @ g
 
     def difference(self, z, z_hat):
         return _euclidean(z, z_hat)
+
+
+def lever_arm_force(omega, alpha, r):
+    """What a sensor at ``r`` (m, sensor frame) from a point of the same rigid body feels beyond
+    that point's specific force, in the sensor frame (m/s²): ``ω × (ω × r) + α × r`` (centripetal
+    and tangential), for body angular velocity ``ω`` (rad/s) and acceleration ``α`` (rad/s²).
+    Subtracting it from an accelerometer's samples gives the specific force at the point (the
+    shoulder joint, for a sensor on the upper arm)."""
+    return jnp.cross(omega, jnp.cross(omega, r)) + jnp.cross(alpha, r)
 
 
 def field_dip(R, m):

@@ -49,6 +49,7 @@ __all__ = [
     "ImuOrientation",
     "WristPixel",
     "RaySphereWrist",
+    "ShoulderPixel",
     "LinearGaussian",
     "RangeBearing",
 ]
@@ -215,6 +216,28 @@ class WristPixel(AbstractCameraMeasurement):
 
     def predict(self, space, x):
         return project(self.camera, self.seen_point(space, x))
+
+    def difference(self, z, z_hat):
+        return _euclidean(z, z_hat)
+
+
+class ShoulderPixel(AbstractMeasurement):
+    """A second colour target, on the shoulder, seen by the same camera (2-D, px): the shoulder
+    joint (``models.arm.shoulder_of``: the state's ``shoulder_position``) projected; default
+    noise 2 px. It places the shoulder across the camera's ray; the ray's depth stays with the
+    shoulder's motion model and the accelerometer."""
+
+    rotation_valued: ClassVar[bool] = False
+    camera: PinholeCamera | None = None
+    noise: AbstractNoise = Isotropic(2.0)
+    gate: float = math.inf
+    dim: int = eqx.field(static=True, default=2)
+
+    def prepare(self, space, x, P, z):
+        return Prepared(z, self.noise, jnp.asarray(True))
+
+    def predict(self, space, x):
+        return project(self.camera, shoulder_of(x))
 
     def difference(self, z, z_hat):
         return _euclidean(z, z_hat)

@@ -44,6 +44,8 @@ __all__ = [
     "FLEXION_RATE",
     "HEADING_BIAS",
     "SHOULDER_POSITION",
+    "SHOULDER_VELOCITY",
+    "SHOULDER_ACCELERATION",
     "FOREARM_DEVIATION",
 ]
 
@@ -53,6 +55,8 @@ ANGULAR_VELOCITY = "angular_velocity"
 FLEXION_RATE = "flexion_rate"
 HEADING_BIAS = "heading_bias"
 SHOULDER_POSITION = "shoulder_position"  # free-shoulder extensions: the joint centre in S (m)
+SHOULDER_VELOCITY = "shoulder_velocity"  # its velocity in S (m/s)
+SHOULDER_ACCELERATION = "shoulder_acceleration"  # its acceleration in S (m/s²)
 FOREARM_DEVIATION = "forearm_deviation"  # the forearm's angle out of the sensor's flexion plane (rad)
 
 
@@ -364,11 +368,13 @@ def arm_space(
     heading_bias: bool = False,
     extra_blocks: tuple[AbstractBlock, ...] = (),
     forearm_deviation: bool = False,
+    free_shoulder: bool = False,
 ) -> StateSpace:
     """The 4-DOF arm's state (see the module docstring), flexion limits (rad) as a constraint;
     ``forearm_deviation`` adds the forearm's out-of-plane angle (a fifth degree of freedom that
-    lets the wrist leave the sensor's flexion plane); ``extra_blocks`` are appended (e.g.
-    ``VectorBlock("shoulder_position", 3)``)."""
+    lets the wrist leave the sensor's flexion plane); ``free_shoulder`` adds the shoulder joint's
+    position, velocity and acceleration in S (m, m/s, m/s²; ``models.arm.shoulder_of`` puts the
+    arm on it); ``extra_blocks`` are appended (e.g. ``VectorBlock("shoulder_position", 3)``)."""
     blocks = [
         SO3Block(ORIENTATION),
         VectorBlock(FLEXION),
@@ -379,5 +385,11 @@ def arm_space(
         blocks.append(VectorBlock(HEADING_BIAS))
     if forearm_deviation:
         blocks.append(VectorBlock(FOREARM_DEVIATION))
+    if free_shoulder:
+        blocks += [
+            VectorBlock(SHOULDER_POSITION, 3),
+            VectorBlock(SHOULDER_VELOCITY, 3),
+            VectorBlock(SHOULDER_ACCELERATION, 3),
+        ]
     constraints = () if flexion_limits is None else (BoxLimits(*flexion_limits),)
     return StateSpace(tuple(blocks) + tuple(extra_blocks), constraints)

@@ -73,6 +73,15 @@ def _sim_overrides(args) -> dict:
         out.update(REALISTIC_SETUP)
     if getattr(args, "living_room", False):
         out.update(LIVING_ROOM)
+    for flag, key in (
+        ("raw_imu", "raw_imu"),
+        ("magnetometer", "magnetometer"),
+        ("shoulder_target", "shoulder_target"),
+    ):
+        if getattr(args, flag, False):
+            out[key] = True
+    if getattr(args, "shoulder_sway", 0.0):
+        out["shoulder_sway_m"] = args.shoulder_sway
     return out
 
 
@@ -242,6 +251,25 @@ def _build_parser() -> argparse.ArgumentParser:
         help="tracker challenges in the video: a ball of nearby hue, occlusions, lamp changes, someone "
         "walking past, an object of the band's colour carried across it",
     )
+    s.add_argument(
+        "--raw-imu",
+        action="store_true",
+        help="imu.csv gains the raw signals: gyr_* (rad/s, with a bias), acc_* (m/s², gravity and the "
+        "arm's motion at the sensor) and mag_* (with --magnetometer)",
+    )
+    s.add_argument("--magnetometer", action="store_true", help="with --raw-imu: mag_* columns too")
+    s.add_argument(
+        "--shoulder-sway",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="the shoulder sways with the trunk, up to M m",
+    )
+    s.add_argument(
+        "--shoulder-target",
+        action="store_true",
+        help="with --no-video: camera.csv gains shoulder_u,shoulder_v (a second target, on the shoulder)",
+    )
     s.add_argument("--date", help="the session's date in session.json (ISO 8601, e.g. 2026-03-02)")
 
     t = sub.add_parser("track", help="CAMSHIFT over the session's video, writes SESSION/camera.csv")
@@ -277,6 +305,12 @@ def _build_parser() -> argparse.ArgumentParser:
         "--camera-model", choices=("pixel", "ray_sphere"), help="camera measurement model of a filter mode"
     )
     r.add_argument("--params", type=Path, help="mode parameters from a JSON file (e.g. from `armtrack tune`)")
+    r.add_argument(
+        "--shoulder",
+        choices=("fixed", "free"),
+        help="a filter mode's shoulder: fixed at S's origin (default) or free (needs imu.csv's acc_*/gyr_* "
+        "or camera.csv's shoulder_u/v; EST.csv gains shoulder_x,y,z)",
+    )
 
     w = sub.add_parser("sweep", help="one mode over many sessions and parameter settings (batched)")
     w.add_argument("sessions", type=Path, nargs="+")
@@ -416,6 +450,11 @@ def _build_parser() -> argparse.ArgumentParser:
     im.add_argument("--pixel-noise", type=float, default=1.5, help="pixel noise (px)")
     im.add_argument("--outliers", type=float, default=0.0, help="fraction of camera frames that are outliers")
     im.add_argument("--gaps", type=float, default=0.0, help="fraction of camera frames lost in 0.2-1 s gaps")
+    im.add_argument(
+        "--shoulder-target",
+        action="store_true",
+        help="a second target on the shoulder (camera.csv gains shoulder_u,shoulder_v: the joint, projected)",
+    )
     im.add_argument(
         "--imu-rate", type=float, help="resample the IMU to this rate (Hz; default: the mocap rate)"
     )
@@ -892,6 +931,8 @@ def _cmd_replay(args) -> int:
     params = _load_params(args.params)
     if args.camera_model:
         params["camera_model"] = args.camera_model
+    if args.shoulder:
+        params["shoulder"] = args.shoulder
     _known_mode(args.mode)
     session = _read_session(args, args.session)  # bad input is refused before the mode's JAX start-up
     est = _output(args.out or args.session / f"est_{args.mode}.csv", "--out")
@@ -1326,6 +1367,7 @@ def _cmd_import_mocap(args) -> int:
             pixel_noise_px=args.pixel_noise,
             outlier_fraction=args.outliers,
             gap_fraction=args.gaps,
+            shoulder_target=args.shoulder_target,
             imu_rate_hz=args.imu_rate,
             camera_distance_m=args.camera_distance,
             camera_azimuth_deg=args.camera_azimuth,

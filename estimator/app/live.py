@@ -438,6 +438,12 @@ def live_fusion(
     from sensors.session import Session, validate_meta
 
     validate_meta(setup, "setup")
+    if getattr(mode, "shoulder", "fixed") != "fixed":
+        from estimator.modes import ModeParameterError
+
+        raise ModeParameterError(
+            "shoulder=free: live fusion keeps the shoulder fixed; replay a recorded session for a free one"
+        )
     session = Session(setup, None, None, None, None)
     geometry, mounting, time_offset, band_offset = setup_parts(session)
     fusion = LiveFusion(

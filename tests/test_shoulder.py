@@ -1,0 +1,149 @@
+"""The free shoulder: raw inertial signals in the simulator, the accelerometer moved to the shoulder
+joint, a second target on the shoulder, and the filters, smoother and batch solver on the extended
+state (`shoulder=free`)."""
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from estimator import get_mode
+from estimator.app.cli import main
+from estimator.inputs import prepare, shoulder_specific_force
+from estimator.metrics import estimate_table
+from estimator.modes import ModeParameterError
+from estimator.replay import replay
+from models import so3
+from sensors.rotations import rotvec_to_matrix
+from sensors.session import read_session
+from sensors.simulate import inertial_signals, simulate, write_simulation
+
+
+def _rigid_body(n=1001, rate=200.0):
+    """A body turning with a varying rate about a point that itself moves (m, rad, s)."""
+    t = np.arange(n) / rate
+    rotvec = np.stack([0.8 * np.sin(2.1 * t), 0.5 * np.sin(3.3 * t + 1.0), 1.2 * np.sin(1.7 * t)], -1)
+    R = rotvec_to_matrix(rotvec)
+    point = np.stack([0.03 * np.sin(1.3 * t), 0.02 * np.cos(0.9 * t), 0.01 * np.sin(2.0 * t)], -1)
+    return t, R, point
+
+
+def test_the_lever_arm_correction_moves_the_accelerometer_to_the_joint():
+    # A sensor 15 cm from the joint on a body turning at up to ~4 rad/s feels a few m/s² more
+    # than the joint; less the centripetal and tangential terms (from the gyro's rate and its
+    # derivative), its samples are the joint's specific force.
+    t, R, joint = _rigid_body()
+    r = np.array([0.15, -0.03, 0.02])
+    sensor = joint + np.einsum("tij,j->ti", R, r)
+    gyr, f_sensor = inertial_signals(t, R, sensor)
+    _, f_joint = inertial_signals(t, R, joint)
+    inner = slice(10, -10)  # the one-sided differences at the ends
+    before = np.abs(f_sensor - f_joint)[inner].max()
+    moved = shoulder_specific_force(t, gyr, f_sensor, r, smooth=1)
+    after = np.abs(moved - f_joint)[inner].max()
+    assert before > 1.0
+    assert after < 0.01 * before
+    # the rate is the body rate: integrated, it turns R[0] into R[-1]
+    Rk = R[0]
+    for k in range(len(t) - 1):
+        Rk = Rk @ np.asarray(so3.exp(0.5 * (gyr[k] + gyr[k + 1]) * (t[k + 1] - t[k])))
+    assert np.degrees(np.linalg.norm(np.asarray(so3.log(Rk.T @ R[-1])))) < 0.5
+
+
+def test_the_simulators_raw_signals_agree_with_its_orientation_and_leave_other_sessions_alone():
+    plain = simulate(seconds=6.0, seed=1, exercise="reach", video=False)
+    sim = simulate(seconds=6.0, seed=1, exercise="reach", video=False, raw_imu=True, magnetometer=True)
+    imu = sim.session.imu
+    assert imu.columns[4:] == [f"{k}_{a}" for k in ("gyr", "acc", "mag") for a in "xyz"]
+    np.testing.assert_array_equal(imu["roll"], plain.session.imu["roll"])  # the same session otherwise
+    np.testing.assert_array_equal(sim.session.camera["u"], plain.session.camera["u"])
+    lever = np.asarray(sim.session.meta["imu"]["lever_arm_m"])
+    np.testing.assert_allclose(lever, sim.mounting.T @ np.asarray(sim.config.sensor_offset_m))
+    # the device's orientation turns the specific force into gravity plus the sensor's small
+    # acceleration (its 1 deg noise and drift about the vertical aside): mean 9.81 up
+    R_meas = prepare(sim.session).imu_R
+    up = np.einsum("tij,tj->ti", np.asarray(R_meas), imu.stack("acc_x", "acc_y", "acc_z"))
+    np.testing.assert_allclose(up.mean(0), [0.0, 0.0, 9.81], atol=0.08)
+    # a unit field of 60 deg dip, north along S's +y
+    m = np.einsum("tij,tj->ti", np.asarray(R_meas), imu.stack("mag_x", "mag_y", "mag_z")).mean(0)
+    assert np.degrees(np.arctan2(-m[2], np.hypot(m[0], m[1]))) == pytest.approx(60.0, abs=1.0)
+    # the shoulder's sway: within its bound, and the wrist moves with it
+    swayed = simulate(seconds=6.0, seed=1, exercise="reach", video=False, shoulder_sway_m=0.04)
+    sh = swayed.session.truth.stack("shoulder_x", "shoulder_y", "shoulder_z")
+    assert 0.015 < np.abs(sh).max() <= 0.04 and np.abs(sh[:, 2]).max() == 0.0
+    dw = swayed.session.truth.stack("wrist_x", "wrist_y", "wrist_z") - plain.session.truth.stack(
+        "wrist_x", "wrist_y", "wrist_z"
+    )
+    np.testing.assert_allclose(dw, sh, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def moving():
+    """An 8 s reach with the shoulder swaying (up to 4 cm) and lifting (2 cm per 90 deg), raw IMU
+    signals and a shoulder target; and the same arm with a still shoulder."""
+    kw = dict(seconds=8.0, seed=2, exercise="reach", video=False, raw_imu=True, shoulder_target=True)
+    return (
+        simulate(shoulder_sway_m=0.04, shoulder_motion_m=0.02, **kw).session,
+        simulate(**kw).session,
+    )
+
+
+@pytest.mark.parametrize("name", ["ekf", "rts"])
+def test_a_free_shoulder_follows_a_moving_shoulder(moving, name):
+    session, still = moving
+    shoulder = session.truth.stack("shoulder_x", "shoulder_y", "shoulder_z")
+    displacement = 100 * np.linalg.norm(shoulder, axis=1).mean()
+    fixed = replay(session, get_mode(name)).metrics
+    rep = replay(session, get_mode(name).with_params(shoulder="free"))
+    free = rep.metrics
+    assert free["shoulder"]["mean_cm"] < 0.75 * displacement
+    assert free["elbow"]["mean_cm"] < 0.8 * fixed["elbow"]["mean_cm"]
+    assert free["wrist"]["mean_cm"] < fixed["wrist"]["mean_cm"]
+    table = estimate_table(rep.result, True)
+    assert table.columns[-3:] == ["shoulder_x", "shoulder_y", "shoulder_z"]
+    if name == "ekf":  # float32 follows the same track (the tests run in float64)
+        single = get_mode(name).with_params(shoulder="free").run(prepare(session, jnp.float32))
+        assert single.shoulder.dtype == jnp.float32
+        np.testing.assert_allclose(np.asarray(single.shoulder), np.asarray(rep.result.shoulder), atol=2e-3)
+    # a still shoulder: the free one stays near its rest point and costs a few millimetres
+    fixed = replay(still, get_mode(name)).metrics
+    free = replay(still, get_mode(name).with_params(shoulder="free")).metrics
+    assert free["shoulder"]["mean_cm"] < 0.8
+    assert free["elbow"]["mean_cm"] < fixed["elbow"]["mean_cm"] + 0.4
+    assert free["wrist"]["mean_cm"] < fixed["wrist"]["mean_cm"] + 0.4
+
+
+def test_the_unscented_filter_and_the_batch_solver_run_the_free_shoulder():
+    kw = dict(seconds=3.0, seed=2, exercise="reach", video=False, raw_imu=True, shoulder_target=True)
+    session = simulate(shoulder_sway_m=0.04, shoulder_motion_m=0.02, **kw).session
+    shoulder = session.truth.stack("shoulder_x", "shoulder_y", "shoulder_z")
+    displacement = 100 * np.linalg.norm(shoulder, axis=1).mean()  # 2.5 cm
+    for name in ("ukf", "batch"):  # measured: 0.70 and 0.54 of the displacement
+        m = replay(session, get_mode(name).with_params(shoulder="free")).metrics
+        assert m["shoulder"]["frames"] == len(session.camera)
+        assert m["shoulder"]["mean_cm"] < 0.8 * displacement, name
+
+
+def test_a_free_shoulder_needs_its_sensors(tmp_path, capsys):
+    session = simulate(seconds=2.0, seed=0, video=False).session  # no raw signals, no target
+    with pytest.raises(ModeParameterError, match="acc_x,acc_y,acc_z"):
+        get_mode("ekf").with_params(shoulder="free").run(prepare(session))
+    folder = write_simulation(simulate(seconds=2.0, seed=0, video=False), tmp_path / "s")
+    assert main(["replay", str(folder), "--mode", "ekf", "--shoulder", "free"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "shoulder_u,shoulder_v" in err and len(err.splitlines()) == 1
+    assert not (folder / "est_ekf.csv").exists()
+    with pytest.raises(ModeParameterError, match="shoulder"):
+        get_mode("ekf").with_params(shoulder="loose")
+    # the shoulder target and the accelerometer's lever arm go through session.json and camera.csv
+    folder = write_simulation(
+        simulate(seconds=2.0, seed=0, video=False, raw_imu=True, shoulder_target=True), tmp_path / "t"
+    )
+    back = read_session(folder)
+    assert (
+        "shoulder_u" in back.camera
+        and "lever_arm_m" in json.loads((folder / "session.json").read_text())["imu"]
+    )
+    inputs = prepare(back)
+    assert inputs.shoulder_uv.shape == (len(back.camera), 2) and inputs.acc_f.shape == (len(back.imu), 3)
