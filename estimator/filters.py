@@ -23,8 +23,8 @@ import numpy as np
 from jaxtyping import Array, Float, PyTree
 
 from models.arm import elbow_of, flexion_from_wrist, wrist_of
-from models.dynamics import ConstantRateArm, JointProcess
-from models.inertial import Accelerometer, MeanRevertingTranslation
+from models.dynamics import ConstantRateArm, JointProcess, RandomWalk
+from models.inertial import GYRO_BIAS, Accelerometer, Gyroscope, MeanRevertingTranslation
 from models.measurements import (
     AbstractCameraMeasurement,
     ImuOrientation,
@@ -44,6 +44,7 @@ from models.state import (
     SHOULDER_POSITION,
     SHOULDER_VELOCITY,
     StateSpace,
+    VectorBlock,
     arm_space,
 )
 
@@ -87,42 +88,63 @@ __all__ = [
     "CAMERA",
     "ACCELEROMETER",
     "SHOULDERS",
+    "IMU_MODELS",
 ]
 
 IMU, CAMERA, ACCELEROMETER = 0, 1, 2
 SHOULDERS = ("fixed", "free")
+IMU_MODELS = ("euler", "both")
 CAMERA_MODELS = {"pixel": WristPixel, "ray_sphere": RaySphereWrist}
 
 
 def session_events(inputs: FusionInputs, mode: ArmFilterMode | None = None) -> tuple[Events, np.ndarray]:
-    """Merge the IMU and camera streams (and, for a ``mode`` with a free shoulder, the
-    accelerometer's) into one time-ordered event sequence (IMU first at equal times). Returns the
-    events and the event index of every camera frame."""
+    """Merge the IMU and camera streams (and the raw inertial and shoulder-target streams a
+    ``mode`` uses: a free shoulder, ``imu_model="both"``) into one time-ordered event sequence (IMU
+    first at equal times). Returns the events and the event index of every camera frame."""
     dtype = inputs.imu_R.dtype
     K = np.asarray(inputs.camera.K)
     imu = Stream(inputs.imu_t, inputs.imu_R, np.eye(3))
     # filler: the principal point keeps masked camera maths finite
     cam = Stream(inputs.cam_t, np.nan_to_num(np.asarray(inputs.cam_uv)), K[:2, 2], inputs.cam_valid)
-    streams = [imu, cam]
-    if mode is not None and mode.shoulder == "free":
-        _require_shoulder_sensors(inputs)
-        if inputs.acc_t is not None:
-            g = np.asarray([0.0, 0.0, 9.81], np.asarray(inputs.acc_f).dtype)  # filler
-            streams.append(Stream(inputs.acc_t, inputs.acc_f, g))
-        if inputs.shoulder_uv is not None:
-            uv = np.asarray(inputs.shoulder_uv)
-            seen = ~np.isnan(uv).any(axis=1)
-            streams.append(Stream(inputs.cam_t, np.nan_to_num(uv), K[:2, 2], seen))
-    events, indices = merge_streams(streams, dtype)
+    extra = [stream for stream, _ in _extra_sensors(inputs, mode)] if mode is not None else []
+    events, indices = merge_streams([imu, cam, *extra], dtype)
     return events, indices[1]
 
 
-def _require_shoulder_sensors(inputs: FusionInputs) -> None:
-    if inputs.acc_t is None and inputs.shoulder_uv is None:
+def _extra_sensors(inputs: FusionInputs, mode: ArmFilterMode) -> list:
+    """The ``(stream, measurement model)`` pairs beyond the IMU orientation and the wrist pixel, in
+    the order of the system's measurements: the accelerometer moved to the shoulder joint (a free
+    shoulder, or ``imu_model="both"``), the shoulder target (a free shoulder), the gyroscope
+    (``imu_model="both"``)."""
+    free, raw = mode.shoulder == "free", mode.imu_model == "both"
+    if free and inputs.acc_t is None and inputs.shoulder_uv is None:
         raise ModeParameterError(
             "shoulder=free needs the accelerometer (imu.csv columns acc_x,acc_y,acc_z in m/s² and"
             " gyr_x,gyr_y,gyr_z in rad/s) or a shoulder target (camera.csv columns shoulder_u,shoulder_v)"
         )
+    if raw and inputs.acc_t is None:
+        raise ModeParameterError(
+            "imu_model=both needs imu.csv's columns gyr_x,gyr_y,gyr_z (rad/s) and acc_x,acc_y,acc_z (m/s²)"
+        )
+    out = []
+    K = np.asarray(inputs.camera.K)
+    if inputs.acc_t is not None and (free or raw):
+        f = np.asarray(inputs.acc_f)
+        up = inputs.acc_up if is_traced(inputs) else tuple(float(u) for u in np.asarray(inputs.acc_up))
+        acc = eqx.tree_at(lambda a: a.up, mode.accelerometer, up)
+        acc = eqx.tree_at(lambda a: a.gate, acc, chi2_quantile(mode.gate_probability, 3))
+        out.append((Stream(inputs.acc_t, inputs.acc_f, np.asarray([0.0, 0.0, 9.81], f.dtype)), acc))
+    if inputs.shoulder_uv is not None and free:
+        uv = np.asarray(inputs.shoulder_uv)
+        target = eqx.tree_at(
+            lambda m: m.camera, mode.shoulder_target, inputs.camera, is_leaf=lambda v: v is None
+        )
+        target = eqx.tree_at(lambda m: m.gate, target, chi2_quantile(mode.gate_probability, 2))
+        out.append((Stream(inputs.cam_t, np.nan_to_num(uv), K[:2, 2], ~np.isnan(uv).any(axis=1)), target))
+    if raw:
+        w = np.asarray(inputs.acc_w)
+        out.append((Stream(inputs.acc_t, inputs.acc_w, np.zeros(3, w.dtype)), mode.gyroscope))
+    return out
 
 
 def chi2_quantile(p: float, dof: int) -> float:
@@ -151,25 +173,18 @@ def arm_system(inputs: FusionInputs, mode: ArmFilterMode) -> System:
         heading_bias=mode.heading_bias,
         forearm_deviation=mode.forearm_deviation,
         free_shoulder=free,
+        extra_blocks=(VectorBlock(GYRO_BIAS, 3),) if mode.imu_model == "both" else (),
     )
     camera = mode.camera
     gate = chi2_quantile(mode.gate_probability, camera.dim)
     camera = camera.bind(inputs.camera, geom, gate, inputs.band_offset)
-    if not free:
-        return System(space, mode.process, (mode.imu, camera))
-    _require_shoulder_sensors(inputs)
-    measurements = [mode.imu, camera]
-    if inputs.acc_t is not None:  # the measurements in the order of session_events' streams
-        up = inputs.acc_up if is_traced(inputs) else tuple(float(u) for u in np.asarray(inputs.acc_up))
-        acc = eqx.tree_at(lambda a: a.up, mode.accelerometer, up)
-        measurements.append(eqx.tree_at(lambda a: a.gate, acc, chi2_quantile(mode.gate_probability, 3)))
-    if inputs.shoulder_uv is not None:
-        target = eqx.tree_at(
-            lambda m: m.camera, mode.shoulder_target, inputs.camera, is_leaf=lambda v: v is None
-        )
-        measurements.append(eqx.tree_at(lambda m: m.gate, target, chi2_quantile(mode.gate_probability, 2)))
-    process = JointProcess((mode.process, _shoulder_process(mode, inputs)))
-    return System(space, process, tuple(measurements))
+    extra = [model for _, model in _extra_sensors(inputs, mode)]
+    process = mode.process
+    if free:
+        process = JointProcess((process, _shoulder_process(mode, inputs)))
+    if mode.imu_model == "both":
+        process = JointProcess((process, RandomWalk(GYRO_BIAS, q=mode.q_gyro_bias)))
+    return System(space, process, (mode.imu, camera, *extra))
 
 
 def _shoulder_process(mode: ArmFilterMode, inputs: FusionInputs) -> MeanRevertingTranslation:
@@ -232,6 +247,8 @@ def initial_state(inputs: FusionInputs, system: System, mode: ArmFilterMode, fle
         sig[HEADING_BIAS] = math.radians(mode.heading_prior_deg)
     if FOREARM_DEVIATION in space:
         sig[FOREARM_DEVIATION] = mode.process.deviation_std  # its stationary spread (rad)
+    if GYRO_BIAS in space:
+        sig[GYRO_BIAS] = 0.01  # rad/s
     P0 = space.diagonal(sig, R0.dtype)
     if mode.shoulder == "free":  # the shoulder's stationary spread about its rest point
         shape = _shoulder_process(mode, inputs).shape
@@ -309,6 +326,11 @@ ARM_PARAMETERS = {
     "shoulder_depth_std_m": Parameter("shoulder_depth_std_m", doc="m"),
     "acc_noise_m_s2": Parameter("accelerometer", lambda m: m.noise.sigma, doc="m/s²"),
     "shoulder_pixel_noise_px": Parameter("shoulder_target", lambda m: m.noise.sigma, doc="px"),
+    "imu_model": Parameter(
+        "imu_model", to_model=lambda v, _: choose("imu_model", v, {k: k for k in IMU_MODELS})
+    ),
+    "gyro_noise_rad_s": Parameter("gyroscope", lambda m: m.noise.sigma, doc="rad/s"),
+    "q_gyro_bias": Parameter("q_gyro_bias", doc="(rad/s)²/s"),
     "gate_probability": Parameter("gate_probability"),
     "epsilon": Parameter("camera", _epsilon, doc="m (ray_sphere)"),
 }
@@ -351,6 +373,11 @@ class ArmFilterMode(FusionMode):
     )
     shoulder_target: ShoulderPixel = ShoulderPixel()
     shoulder_depth_std_m: float = 0.01  # the shoulder's spread along the camera's optical axis
+    # "both": the device's orientation and the raw gyroscope (with a bias in the state) and
+    # accelerometer (moved to the shoulder joint: the tilt, and a free shoulder's acceleration)
+    imu_model: str = "euler"
+    gyroscope: Gyroscope = Gyroscope()
+    q_gyro_bias: float = 1e-8  # (rad/s)²/s: the gyroscope bias's random walk
 
     def __post_init__(self):
         if not isinstance(self.camera, AbstractCameraMeasurement):
@@ -359,6 +386,8 @@ class ArmFilterMode(FusionMode):
             raise ValueError("the camera noise must be Gaussian or Robust(loss, Gaussian)")
         if self.shoulder not in SHOULDERS:
             raise ValueError(f"shoulder must be one of {', '.join(SHOULDERS)}, got {self.shoulder!r}")
+        if self.imu_model not in IMU_MODELS:
+            raise ValueError(f"imu_model must be one of {', '.join(IMU_MODELS)}, got {self.imu_model!r}")
 
     @abc.abstractmethod
     def filter_algorithm(self):

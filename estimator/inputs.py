@@ -58,6 +58,7 @@ class FusionInputs(eqx.Module):
     acc_t: Float[Array, " k"] | None = None
     acc_f: Float[Array, "k 3"] | None = None
     acc_up: Float[Array, " d"] | None = None
+    acc_w: Float[Array, "k 3"] | None = None  # the gyroscope's rate at acc_t (rad/s, sensor frame)
     # the shoulder target's pixels at cam_t (camera.csv's shoulder_u, shoulder_v; NaN: not seen)
     shoulder_uv: Float[Array, "m 2"] | None = None
 
@@ -83,10 +84,10 @@ def shoulder_specific_force(t, gyr, acc, lever_arm, smooth: int = 5) -> np.ndarr
 
 
 def _accelerometer(session: Session, mount: np.ndarray):
-    """``(t, specific force at the shoulder, S's vertical)`` from imu.csv's raw columns (rotated by
-    the set-up's mounting like the orientations), or None without them. The sensor's lever arm is
-    ``imu.lever_arm_m`` of session.json (m, sensor frame), by default half the upper arm along its
-    x axis."""
+    """``(t, specific force at the shoulder, S's vertical, rate of turn)`` from imu.csv's raw
+    columns (rotated by the set-up's mounting like the orientations), or None without them. The
+    sensor's lever arm is ``imu.lever_arm_m`` of session.json (m, sensor frame), by default half the
+    upper arm along its x axis."""
     imu = session.imu
     if not all(c in imu for c in ACC_COLUMNS + GYR_COLUMNS):
         return None
@@ -95,9 +96,10 @@ def _accelerometer(session: Session, mount: np.ndarray):
     t = np.asarray(imu["t"], float)[ok]
     default = [0.5 * float(session.geometry.upper_arm_length), 0.0, 0.0]
     lever = np.asarray(session.meta["imu"].get("lever_arm_m", default), float)
-    force = shoulder_specific_force(t, gyr[ok] @ mount.T, acc[ok] @ mount.T, mount @ lever)
+    rate = gyr[ok] @ mount.T
+    force = shoulder_specific_force(t, rate, acc[ok] @ mount.T, mount @ lever)
     up = session.reference_to_shoulder @ np.array([0.0, 0.0, 1.0])
-    return t, force, up
+    return t, force, up, rate
 
 
 def time_origin(session: Session) -> float:
@@ -137,6 +139,7 @@ def prepare(session: Session, dtype=None, setup: bool = True) -> FusionInputs:
             acc_t=device_array(acc[0] - origin, dtype),
             acc_f=device_array(acc[1], dtype),
             acc_up=device_array(acc[2], dtype),
+            acc_w=device_array(acc[3], dtype),
         )
     if "shoulder_u" in cam:
         extra["shoulder_uv"] = device_array(cam.stack("shoulder_u", "shoulder_v"), dtype)

@@ -9,8 +9,9 @@ SIDE: R or L). Writes each session under ``--out``, ``results.json`` (every tria
 prints the per-task table of the README (mean over trials of the per-trial mean and p95 errors, cm),
 beside the model's floors: how far the shoulder moves, and how far the true wrist lies from the
 4-DOF model's flexion arc. A mode named ``NAME+free`` runs with a free shoulder
-(``shoulder=free``); with ``--shoulder-target`` the virtual camera also sees a target on the
-shoulder.
+(``shoulder=free``), ``NAME+raw`` with the raw gyroscope and accelerometer as well
+(``imu_model=both``; ``NAME+free+raw`` both); with ``--shoulder-target`` the virtual camera also
+sees a target on the shoulder.
 """
 
 from __future__ import annotations
@@ -75,12 +76,14 @@ def main(argv=None) -> int:
         row = {"trial": path.stem, "task": task, "side": side, "floors": report["floors"], "modes": {}}
         for name in modes:
             start = time.perf_counter()
-            base, _, variant = name.partition("+")  # NAME+free: the mode with a free shoulder
+            base, *variants = name.split("+")  # NAME+free, NAME+raw, NAME+free+raw
             mode = estimator.get_mode(base)
             if params and mode.probabilistic:
                 mode = mode.with_params(**params)
-            if variant:
-                mode = mode.with_params(shoulder=variant)
+            if "free" in variants:
+                mode = mode.with_params(shoulder="free")
+            if "raw" in variants:
+                mode = mode.with_params(imu_model="both")
             rep = replay(session, mode)
             m = rep.metrics
             row["modes"][name] = {

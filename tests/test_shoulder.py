@@ -1,6 +1,7 @@
-"""The free shoulder: raw inertial signals in the simulator, the accelerometer moved to the shoulder
-joint, a second target on the shoulder, and the filters, smoother and batch solver on the extended
-state (`shoulder=free`)."""
+"""The free shoulder and the raw IMU: raw inertial signals in the simulator, the accelerometer moved
+to the shoulder joint, a second target on the shoulder, the filters, smoother and batch solver on
+the extended state (`shoulder=free`), the gyroscope and accelerometer beside the device's
+orientation (`imu_model=both`)."""
 
 import json
 
@@ -147,3 +148,26 @@ def test_a_free_shoulder_needs_its_sensors(tmp_path, capsys):
     )
     inputs = prepare(back)
     assert inputs.shoulder_uv.shape == (len(back.camera), 2) and inputs.acc_f.shape == (len(back.imu), 3)
+
+
+def test_the_raw_gyroscope_and_accelerometer_sharpen_the_arms_orientation(moving):
+    # imu_model="both": the device's orientation (1 deg noise) and the raw rate of turn (0.01
+    # rad/s, a bias the state learns) and specific force (moved to the shoulder joint: the tilt).
+    from estimator.filters import filter_session
+    from models.inertial import GYRO_BIAS
+
+    still = moving[1]
+    euler = replay(still, get_mode("ekf")).metrics
+    mode = get_mode("ekf").with_params(imu_model="both")
+    both = replay(still, mode).metrics
+    assert both["elbow"]["mean_cm"] < 0.6 * euler["elbow"]["mean_cm"]
+    assert both["wrist"]["mean_cm"] < 0.85 * euler["wrist"]["mean_cm"]
+    # the gyroscope's bias (drawn within 5 mrad/s per axis) is learnt to 1.5 mrad/s
+    run = filter_session(mode, prepare(still), bucket=False)
+    learnt = np.asarray(run.filtered.filtered_means[GYRO_BIAS])[-1]
+    rng = np.random.default_rng([2, 17])
+    true_bias = rng.uniform(-1.0, 1.0, 3) * 0.005
+    np.testing.assert_allclose(learnt, true_bias, atol=1.5e-3)
+    plain = simulate(seconds=2.0, seed=0, video=False).session
+    with pytest.raises(ModeParameterError, match="gyr_x"):
+        mode.run(prepare(plain))

@@ -311,6 +311,12 @@ def _build_parser() -> argparse.ArgumentParser:
         help="a filter mode's shoulder: fixed at S's origin (default) or free (needs imu.csv's acc_*/gyr_* "
         "or camera.csv's shoulder_u/v; EST.csv gains shoulder_x,y,z)",
     )
+    r.add_argument(
+        "--imu-model",
+        choices=("euler", "both"),
+        help="a filter mode's IMU: the device's orientation (euler, default) or with imu.csv's raw gyr_* "
+        "and acc_* as well (both)",
+    )
 
     w = sub.add_parser("sweep", help="one mode over many sessions and parameter settings (batched)")
     w.add_argument("sessions", type=Path, nargs="+")
@@ -933,6 +939,8 @@ def _cmd_replay(args) -> int:
         params["camera_model"] = args.camera_model
     if args.shoulder:
         params["shoulder"] = args.shoulder
+    if args.imu_model:
+        params["imu_model"] = args.imu_model
     _known_mode(args.mode)
     session = _read_session(args, args.session)  # bad input is refused before the mode's JAX start-up
     est = _output(args.out or args.session / f"est_{args.mode}.csv", "--out")
