@@ -7,6 +7,9 @@ IMU orientation (``models.measurements.ImuOrientation``) and the camera through 
 pseudo-measurement). Flexion limits: estimate projection after every update (the state space's
 ``BoxLimits`` constraint).
 Camera updates are gated at the ``gate_probability`` quantile of the chi-square distribution.
+Options: ``shoulder="free"`` adds the shoulder joint's motion to the state (the accelerometer moved
+to the joint and a shoulder target drive it); ``imu_model="both"`` adds the raw gyroscope (with a
+bias block) and the accelerometer (the tilt) to the device's orientation.
 """
 
 from __future__ import annotations
@@ -86,12 +89,11 @@ __all__ = [
     "camera_frame_result",
     "IMU",
     "CAMERA",
-    "ACCELEROMETER",
     "SHOULDERS",
     "IMU_MODELS",
 ]
 
-IMU, CAMERA, ACCELEROMETER = 0, 1, 2
+IMU, CAMERA = 0, 1  # the event kinds of the orientation and the wrist; the others follow (_extra_sensors)
 SHOULDERS = ("fixed", "free")
 IMU_MODELS = ("euler", "both")
 CAMERA_MODELS = {"pixel": WristPixel, "ray_sphere": RaySphereWrist}

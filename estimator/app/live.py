@@ -438,11 +438,12 @@ def live_fusion(
     from sensors.session import Session, validate_meta
 
     validate_meta(setup, "setup")
-    if getattr(mode, "shoulder", "fixed") != "fixed":
+    if getattr(mode, "shoulder", "fixed") != "fixed" or getattr(mode, "imu_model", "euler") != "euler":
         from estimator.modes import ModeParameterError
 
         raise ModeParameterError(
-            "shoulder=free: live fusion keeps the shoulder fixed; replay a recorded session for a free one"
+            "live fusion uses the device's orientation with a fixed shoulder (shoulder=fixed,"
+            " imu_model=euler); replay a recorded session for the others"
         )
     session = Session(setup, None, None, None, None)
     geometry, mounting, time_offset, band_offset = setup_parts(session)
