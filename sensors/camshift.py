@@ -29,8 +29,9 @@ size, shape, motion, colour), each in [0, 1].
 
 from __future__ import annotations
 
+import itertools
 from collections import deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -360,19 +361,46 @@ def track_frames(
         first = next(it)
     except StopIteration:
         raise ValueError("no frames to track") from None
-    tracker = CamShiftTracker(first, roi, config)
-    points = [tracker.update(first)]
-    points += [tracker.update(f) for f in it]
-    uv = np.array([[p.u, p.v] for p in points], float)
-    return uv, np.array([p.confidence for p in points], float)
+    ((uv, confidence),) = track_targets(itertools.chain([first], it), [roi], config)
+    return uv, confidence
 
 
-def track_session(session, roi: tuple[int, int, int, int] | None = None, config: TrackerConfig | None = None):
+def track_targets(
+    frames: Iterable[np.ndarray],
+    rois: Sequence[tuple[int, int, int, int]],
+    config: TrackerConfig | None = None,
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """One tracker per region of the first frame (the band, a shoulder target), all in one pass
+    over the frames; ``(uv, confidence)`` per region, ``uv`` NaN where that target was lost."""
+    it = iter(frames)
+    try:
+        first = next(it)
+    except StopIteration:
+        raise ValueError("no frames to track") from None
+    trackers = [CamShiftTracker(first, tuple(roi), config) for roi in rois]
+    points = [[t.update(first)] for t in trackers]
+    for frame in it:
+        for t, out in zip(trackers, points, strict=True):
+            out.append(t.update(frame))
+    return [
+        (np.array([[p.u, p.v] for p in pts], float), np.array([p.confidence for p in pts], float))
+        for pts in points
+    ]
+
+
+def track_session(
+    session,
+    roi: tuple[int, int, int, int] | None = None,
+    config: TrackerConfig | None = None,
+    shoulder_roi: tuple[int, int, int, int] | None = None,
+):
     """CAMSHIFT over a session's video; returns the ``camera.csv`` table (with a ``confidence``
     column; a frame whose picture repeats the previous one, a frozen camera, gets no position).
     Frame times come from ``video_t0``/``video_fps`` in ``session.json`` when given, else from the
     container's timestamps. ``roi`` defaults to the simulator's ``simulation.band_roi``, else to
-    the box a previous ``armtrack track`` stored (``tracking.band_roi``)."""
+    the box a previous ``armtrack track`` stored (``tracking.band_roi``). ``shoulder_roi`` (default:
+    ``simulation.shoulder_roi`` or ``tracking.shoulder_roi`` where given) is a second target's
+    region, on the shoulder: the table gains ``shoulder_u, shoulder_v``."""
     from .session import SessionError, camera_table
 
     video = session.video_path
@@ -391,8 +419,13 @@ def track_session(session, roi: tuple[int, int, int, int] | None = None, config:
                 f"{session.path}: no default region for the band; give --roi X,Y,W,H (px, first frame) "
                 "or --auto-roi COLOUR"
             )
+    if shoulder_roi is None:
+        shoulder_roi = session.meta.get("simulation", {}).get("shoulder_roi") or session.meta.get(
+            "tracking", {}
+        ).get("shoulder_roi")
     from .video import VideoSource
 
+    rois = [tuple(roi)] + ([tuple(shoulder_roi)] if shoulder_roi is not None else [])
     stamps, repeated = [], []
     with VideoSource.open(video) as source:
 
@@ -403,7 +436,8 @@ def track_session(session, roi: tuple[int, int, int, int] | None = None, config:
                 yield f.image
 
         try:
-            uv, confidence = track_frames(frames_of(), tuple(roi), config)
+            tracked = track_targets(frames_of(), rois, config)
+            (uv, confidence), shoulder = tracked[0], tracked[1:]
         except SessionError:
             raise
         except ValueError as exc:
@@ -411,6 +445,9 @@ def track_session(session, roi: tuple[int, int, int, int] | None = None, config:
     # a frozen camera's repeated pictures hold no position at their times (sensors.video)
     again = np.asarray(repeated[: len(uv)], bool)
     uv[again], confidence[again] = np.nan, 0.0
+    shoulder_uv = shoulder[0][0] if shoulder else None
+    if shoulder_uv is not None:
+        shoulder_uv[again] = np.nan
     meta = session.meta
     if source.dropped:
         import warnings
@@ -426,11 +463,18 @@ def track_session(session, roi: tuple[int, int, int, int] | None = None, config:
         ]
         n = min(len(ts), len(uv))  # a killed recording may hold one more time than frames, or fewer
         uv, confidence, t = uv[:n], confidence[:n], ts[:n]
+        shoulder_uv = None if shoulder_uv is None else shoulder_uv[:n]
     elif "video_fps" in meta and not source.dropped:
         t = float(meta.get("video_t0", 0.0)) + np.arange(len(uv)) / float(meta["video_fps"])
     else:
         t = np.asarray(stamps) + float(meta.get("video_t0", 0.0))
-    return camera_table(t, uv, {"confidence": [f"{c:.3f}" for c in confidence]})
+    table = camera_table(t, uv, {"confidence": [f"{c:.3f}" for c in confidence]})
+    if shoulder_uv is not None:
+        from .session import Table
+
+        data = {**table.data, "shoulder_u": shoulder_uv[:, 0], "shoulder_v": shoulder_uv[:, 1]}
+        table = Table(data, table.extra)
+    return table
 
 
 def tracking_errors(tracked, truth) -> dict:

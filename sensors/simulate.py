@@ -45,6 +45,7 @@ _elbow = jax.jit(elbow_position)
 _wrist = jax.jit(wrist_position)
 _project = jax.jit(project)
 _boxminus = jax.jit(so3.boxminus)
+SHOULDER_TARGET_BGR = (200, 40, 200)  # magenta (OpenCV hue ~150), far from the band's green
 _interpolate = jax.jit(so3.interpolate)
 
 # What a real set-up adds on top of the sensor noise: a 2 deg sensor mounting error, 2 cm of
@@ -167,8 +168,9 @@ class SimulationConfig:
     sensor_offset_m: tuple[float, float, float] = (0.15, 0.0, -0.04)
     magnetometer: bool = False
     mag_noise: float = 0.01  # of the unit field
-    # a second target on the shoulder joint (camera.csv's shoulder_u, shoulder_v: the projected
-    # joint with shoulder_pixel_noise_px; without video only: the renderer draws no such target)
+    # a second target on the shoulder joint: in the video a magenta disc 5 cm across (`armtrack
+    # track` follows it from simulation.shoulder_roi); without video camera.csv's shoulder_u,
+    # shoulder_v, the projected joint with shoulder_pixel_noise_px
     shoulder_target: bool = False
     shoulder_pixel_noise_px: float = 2.0
 
@@ -541,11 +543,13 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
     camera = None
     band_fraction = visible.astype(float)
     if cfg.video:
-        frames, roi, band_fraction = _render(cfg, rng, cam, Rc, flex_c, geom, visible, cam_t)
+        frames, roi, band_fraction, shoulder_roi = _render(cfg, rng, cam, Rc, flex_c, geom, visible, cam_t)
         meta["video"] = "video.avi"
         meta["video_fps"] = cfg.camera_rate_hz
         meta["video_t0"] = float(stamps[0])
         meta["simulation"]["band_roi"] = roi
+        if shoulder_roi is not None:
+            meta["simulation"]["shoulder_roi"] = shoulder_roi
     else:
         noisy, outliers = noisy_pixels(
             rng, wrist_px, cfg.pixel_noise_px, cfg.outlier_fraction, cfg.outlier_px
@@ -691,6 +695,7 @@ def _render(cfg, rng, cam, Rc, flex_c, geom, visible, cam_t):
     if cfg.distractor_hue_offset is not None:
         distractor_bgr = _bgr_from_hsv(band_hue + cfg.distractor_hue_offset, 200, 190)
     label = np.zeros((cfg.height, cfg.width), np.uint8)
+    shoulder_roi = None
     for k in range(m):
         img = background.copy()
         label[:] = 0
@@ -700,6 +705,11 @@ def _render(cfg, rng, cam, Rc, flex_c, geom, visible, cam_t):
         el, wr, hs, ha = (tuple(int(round(c)) for c in arm_px[k, j]) for j in range(4))
         cv2.line(img, sh, el, shirt, max(2, int(f * 0.09 / depth(elbow[k]))))
         cv2.line(img, el, wr, skin, max(2, int(f * 0.065 / depth(wrist[k]))))
+        if cfg.shoulder_target:  # a magenta sticker on the shoulder joint, 5 cm across
+            r_px = max(3, int(round(f * 0.025 / depth(shoulder_c[k]))))
+            cv2.circle(img, sh, r_px, SHOULDER_TARGET_BGR, -1, lineType=cv2.LINE_AA)
+            if shoulder_roi is None:  # the inner half of its box in the first frame
+                shoulder_roi = [sh[0] - r_px // 2, sh[1] - r_px // 2, max(2, r_px), max(2, r_px)]
         hull = cv2.convexHull(np.round(band_px[k] * 16).astype(np.int32))
         hand_in_front = depth(hand[k]) < depth(wrist[k])
         if not hand_in_front:
@@ -760,7 +770,7 @@ def _render(cfg, rng, cam, Rc, flex_c, geom, visible, cam_t):
             img = cv2.multiply(img, np.array([lamp * (1 - warmth), lamp, lamp * (1 + warmth), 0.0]))
         cv2.randn(noise, (128, 128, 128), (3, 3, 3))
         frames.append(cv2.addWeighted(img, gain, noise, 1.0, -128.0))
-    return frames, roi, fractions
+    return frames, roi, fractions, shoulder_roi
 
 
 def write_simulation(sim: Simulation, folder: str | Path, overwrite: bool = False) -> Path:

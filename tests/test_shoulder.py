@@ -177,3 +177,42 @@ def test_the_raw_gyroscope_and_accelerometer_sharpen_the_arms_orientation(moving
     plain = simulate(seconds=2.0, seed=0, video=False).session
     with pytest.raises(ModeParameterError, match="gyr_x"):
         mode.run(prepare(plain))
+
+
+def test_track_follows_the_shoulder_target_in_the_video(tmp_path):
+    # The simulator draws the shoulder target (a magenta disc) in the video; `track` follows it
+    # beside the band from simulation.shoulder_roi, and the free shoulder runs on what it tracked.
+    from models.camera import project
+    from sensors.camshift import track_session
+
+    sim = simulate(seconds=4.0, seed=3, exercise="abduction", shoulder_target=True, shoulder_sway_m=0.04)
+    folder = write_simulation(sim, tmp_path / "v")
+    session = read_session(folder)
+    assert "shoulder_roi" in session.meta["simulation"]
+    table = track_session(session)
+    assert table.columns[:5] == ["t", "u", "v", "shoulder_u", "shoulder_v"]
+    truth = sim.session.truth
+    joint = np.stack([np.interp(sim.cam_t, truth["t"], truth[f"shoulder_{a}"]) for a in "xyz"], -1)
+    true_px = np.asarray(project(sim.camera_true, jnp.asarray(joint)))
+    tracked = table.stack("shoulder_u", "shoulder_v")
+    seen = ~np.isnan(tracked).any(axis=1)
+    assert seen.mean() > 0.95
+    err = np.linalg.norm(tracked[seen] - true_px[seen], axis=1)
+    assert np.median(err) < 2.0 and np.percentile(err, 95) < 4.0
+    # through the command line: camera.csv gains the columns, session.json keeps the region
+    assert (
+        main(
+            [
+                "track",
+                str(folder),
+                "--shoulder-roi",
+                ",".join(map(str, session.meta["simulation"]["shoulder_roi"])),
+            ]
+        )
+        == 0
+    )
+    back = read_session(folder)
+    assert "shoulder_u" in back.camera and back.meta["tracking"]["shoulder_roi"]
+    m = replay(back, get_mode("ekf").with_params(shoulder="free")).metrics
+    moved = 100 * np.linalg.norm(truth.stack("shoulder_x", "shoulder_y", "shoulder_z"), axis=1).mean()
+    assert m["shoulder"]["mean_cm"] < moved

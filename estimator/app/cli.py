@@ -282,6 +282,12 @@ def _build_parser() -> argparse.ArgumentParser:
         help="find the band in the first frame: the largest saturated blob of this colour "
         "(red, orange, yellow, green, cyan, blue, magenta, pink, or an OpenCV hue 0-179)",
     )
+    t.add_argument(
+        "--shoulder-roi",
+        type=_roi,
+        help="X,Y,W,H of a second target, on the shoulder, in the first frame (px): camera.csv gains "
+        "shoulder_u,shoulder_v (for --shoulder free)",
+    )
 
     k = sub.add_parser(
         "check",
@@ -862,14 +868,20 @@ def _cmd_track(args) -> int:
     if args.auto_roi is not None:
         roi, how = _auto_roi(session, args.auto_roi), f"--auto-roi {args.auto_roi}"
         print(f"band found at {','.join(map(str, roi))} (x,y,w,h px in the first frame)")
-    table = track_session(session, roi)
-    if roi is not None:  # stored, so that the next `track` (and `live`) can start from it
-        update_session_json(
-            args.session, lambda meta: {**meta, "tracking": {"band_roi": list(roi), "found_by": how}}
-        )
+    table = track_session(session, roi, shoulder_roi=args.shoulder_roi)
+    if roi is not None or args.shoulder_roi is not None:  # stored: the next `track` starts from them
+        tracking = dict(session.meta.get("tracking", {}))
+        if roi is not None:
+            tracking.update(band_roi=list(roi), found_by=how)
+        if args.shoulder_roi is not None:
+            tracking["shoulder_roi"] = list(args.shoulder_roi)
+        update_session_json(args.session, lambda meta: {**meta, "tracking": tracking})
     write_table(args.session / "camera.csv", table)
     lost = int(sum(1 for u in table["u"] if u != u))
-    print(f"tracked {len(table)} frames ({lost} lost) -> {args.session / 'camera.csv'}")
+    also = ""
+    if "shoulder_u" in table:
+        also = f", the shoulder target lost in {int(np.isnan(table['shoulder_u']).sum())}"
+    print(f"tracked {len(table)} frames ({lost} lost{also}) -> {args.session / 'camera.csv'}")
     return 0
 
 
