@@ -52,9 +52,9 @@ class FusionInputs(eqx.Module):
     geometry: ArmGeometry
     camera: PinholeCamera
     band_offset: Float[Array, ""] = 0.0
-    # the accelerometer moved to the shoulder joint (free-shoulder modes), where imu.csv has the
-    # acc_* and gyr_* columns: sample times (s), specific force at the joint (m/s², sensor frame)
-    # and S's vertical (gravity is -9.81 acc_up); None without those columns
+    # the accelerometer moved to the shoulder joint (shoulder=free, imu_model=both), where imu.csv
+    # has the acc_* and gyr_* columns: sample times (s), specific force at the joint (m/s², sensor
+    # frame) and S's vertical (gravity is -9.81 acc_up); None without those columns
     acc_t: Float[Array, " k"] | None = None
     acc_f: Float[Array, "k 3"] | None = None
     acc_up: Float[Array, " d"] | None = None
