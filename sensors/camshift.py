@@ -468,13 +468,7 @@ def track_session(
         t = float(meta.get("video_t0", 0.0)) + np.arange(len(uv)) / float(meta["video_fps"])
     else:
         t = np.asarray(stamps) + float(meta.get("video_t0", 0.0))
-    table = camera_table(t, uv, {"confidence": [f"{c:.3f}" for c in confidence]})
-    if shoulder_uv is not None:
-        from .session import Table
-
-        data = {**table.data, "shoulder_u": shoulder_uv[:, 0], "shoulder_v": shoulder_uv[:, 1]}
-        table = Table(data, table.extra)
-    return table
+    return camera_table(t, uv, {"confidence": [f"{c:.3f}" for c in confidence]}, shoulder_uv)
 
 
 def tracking_errors(tracked, truth) -> dict:

@@ -674,10 +674,20 @@ def write_session(session: Session, folder: str | os.PathLike) -> Path:
     return folder
 
 
-def camera_table(t: Sequence[float], uv: np.ndarray, extra: dict[str, list[str]] | None = None) -> Table:
-    """A ``camera.csv`` table from frame times (s) and pixels (NaN rows: target lost)."""
+def camera_table(
+    t: Sequence[float],
+    uv: np.ndarray,
+    extra: dict[str, list[str]] | None = None,
+    shoulder_uv: np.ndarray | None = None,
+) -> Table:
+    """A ``camera.csv`` table from frame times (s) and pixels (NaN rows: target lost), with the
+    shoulder target's pixels (``shoulder_u, shoulder_v``) when given."""
     uv = np.asarray(uv, float)
-    return Table({"t": np.asarray(t, float), "u": uv[:, 0], "v": uv[:, 1]}, dict(extra or {}))
+    data = {"t": np.asarray(t, float), "u": uv[:, 0], "v": uv[:, 1]}
+    if shoulder_uv is not None:
+        shoulder_uv = np.asarray(shoulder_uv, float)
+        data.update(shoulder_u=shoulder_uv[:, 0], shoulder_v=shoulder_uv[:, 1])
+    return Table(data, dict(extra or {}))
 
 
 def update_session_json(folder: str | Path, change) -> Path:

@@ -45,8 +45,8 @@ _elbow = jax.jit(elbow_position)
 _wrist = jax.jit(wrist_position)
 _project = jax.jit(project)
 _boxminus = jax.jit(so3.boxminus)
-SHOULDER_TARGET_BGR = (200, 40, 200)  # magenta (OpenCV hue ~150), far from the band's green
 _interpolate = jax.jit(so3.interpolate)
+SHOULDER_TARGET_BGR = (200, 40, 200)  # magenta (OpenCV hue ~150), far from the band's green
 
 # What a real set-up adds on top of the sensor noise: a 2 deg sensor mounting error, 2 cm of
 # shoulder-girdle motion per 90 deg of elevation, and a camera pose calibrated to 0.5 deg / 1 cm.
@@ -488,7 +488,7 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
     t_cal = t_cam + cfg.extrinsics_error_m * offset / np.linalg.norm(offset)
     cam_t = np.arange(cfg.camera_start_s, imu_t[-1], 1.0 / cfg.camera_rate_hz)
     Rc, flex_c = _interp_truth(cam_t, imu_t, R_true, flexion)
-    _, elbow_c, wrist_c = _joints(cfg, Rc, flex_c, geom, cam_t)
+    shoulder_c, elbow_c, wrist_c = _joints(cfg, Rc, flex_c, geom, cam_t)
     band_c = _band_centre(cfg, elbow_c, wrist_c)
     wrist_px = np.asarray(_project(cam, band_c))  # what the tracker follows: the band's centre
     depth = (band_c @ R_cam.T + t_cam)[:, 2]
@@ -556,12 +556,12 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
         )
         meta["simulation"]["outlier_frames"] = np.flatnonzero(outliers).tolist()
         noisy[~visible] = np.nan
-        camera = camera_table(stamps, noisy)
-        if cfg.shoulder_target:
-            shoulder_c = _joints(cfg, Rc, flex_c, geom, cam_t)[0]
-            spx = np.array(_project(cam, shoulder_c), float)  # writable
-            spx += np.random.default_rng([cfg.seed, 18]).normal(size=spx.shape) * cfg.shoulder_pixel_noise_px
-            camera = Table({**camera.data, "shoulder_u": spx[:, 0], "shoulder_v": spx[:, 1]})
+        shoulder_px = None
+        if cfg.shoulder_target:  # its own random stream (seed, 18)
+            shoulder_px = np.asarray(_project(cam, shoulder_c), float)
+            noise = np.random.default_rng([cfg.seed, 18]).normal(size=shoulder_px.shape)
+            shoulder_px = shoulder_px + noise * cfg.shoulder_pixel_noise_px
+        camera = camera_table(stamps, noisy, shoulder_uv=shoulder_px)
     session = Session(meta, imu, camera, truth)
     return Simulation(
         cfg,

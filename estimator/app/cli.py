@@ -73,12 +73,8 @@ def _sim_overrides(args) -> dict:
         out.update(REALISTIC_SETUP)
     if getattr(args, "living_room", False):
         out.update(LIVING_ROOM)
-    for flag, key in (
-        ("raw_imu", "raw_imu"),
-        ("magnetometer", "magnetometer"),
-        ("shoulder_target", "shoulder_target"),
-    ):
-        if getattr(args, flag, False):
+    for key in ("raw_imu", "magnetometer", "shoulder_target"):
+        if getattr(args, key, False):
             out[key] = True
     if getattr(args, "shoulder_sway", 0.0):
         out["shoulder_sway_m"] = args.shoulder_sway
@@ -268,7 +264,8 @@ def _build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--shoulder-target",
         action="store_true",
-        help="with --no-video: camera.csv gains shoulder_u,shoulder_v (a second target, on the shoulder)",
+        help="a second target on the shoulder: a magenta disc in the video (track follows it), or "
+        "camera.csv's shoulder_u,shoulder_v with --no-video",
     )
     s.add_argument("--date", help="the session's date in session.json (ISO 8601, e.g. 2026-03-02)")
 

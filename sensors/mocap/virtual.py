@@ -222,16 +222,13 @@ def virtual_session(trial: MocapTrial, options: VirtualSensors | None = None) ->
     noisy[~visible] = np.nan
     gaps = _gaps(rng, cam_t, cfg.gap_fraction) if cfg.gap_fraction > 0 else np.zeros(len(cam_t), bool)
     noisy[gaps] = np.nan
-    camera = camera_table(cam_t, noisy)
+    shoulder_px = None
     if cfg.shoulder_target:
         shoulder = trial.shoulder[valid]
         shoulder_c = np.stack([np.interp(cam_t, tv, shoulder[:, i]) for i in range(3)], -1)
-        spx = (
-            np.asarray(_project(cam, shoulder_c), float)
-            + rng.normal(size=(len(cam_t), 2)) * cfg.pixel_noise_px
-        )
-        camera.data.update(shoulder_u=spx[:, 0], shoulder_v=spx[:, 1])
-        camera.columns = list(camera.data)
+        shoulder_px = np.asarray(_project(cam, shoulder_c), float)
+        shoulder_px = shoulder_px + rng.normal(size=shoulder_px.shape) * cfg.pixel_noise_px
+    camera = camera_table(cam_t, noisy, shoulder_uv=shoulder_px)
 
     report = trial.report
     ul, fl = report["upper_arm_length_m"], report["forearm_length_m"]
