@@ -11,7 +11,6 @@ import io
 import json
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -34,11 +33,10 @@ source_folder = write_simulation(sim, out_dir / "source")
 setup = json.loads((source_folder / "session.json").read_text())  # subject, camera pose
 
 estimates = io.StringIO()
-start = time.monotonic()
-clock = lambda: time.monotonic() - start  # noqa: E731  one clock for both streams
-fusion = live_fusion(setup, get_mode("ekf"), estimates, clock)  # compile before streaming
+fusion = live_fusion(setup, get_mode("ekf"), estimates)  # compile before streaming
 with XbusEmulator(sim.session.imu) as device:  # an MTi on a pseudo-terminal, in real time
-    camera = VideoSource.open(source_folder / "video.avi", clock=clock, realtime=True)
+    # one clock for both streams (the fusion's, counting from the end of its compilation)
+    camera = VideoSource.open(source_folder / "video.avi", clock=fusion.clock, realtime=True)
     imu = open_imu(device.path)  # GoToConfig, output configuration, GoToMeasurement
     roi = tuple(setup["simulation"]["band_roi"])
     _, stats = run_live(fusion, setup, imu, iter(camera), roi, record_dir=out_dir / "recorded")

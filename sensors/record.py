@@ -28,7 +28,7 @@ import numpy as np
 
 from .rotations import matrix_to_euler_deg
 from .serial_imu import ImuReading
-from .session import FORMAT, SessionError, _format_cell, atomic_write_text
+from .session import FORMAT, SessionClock, SessionError, _format_cell, atomic_write_text
 
 __all__ = [
     "ClockMapper",
@@ -260,9 +260,7 @@ def record(
             raise SessionError(f"{out_dir}: already holds a session; choose another folder")
         out_dir.mkdir(parents=True, exist_ok=True)
     stop = stop or threading.Event()
-    if clock is None:
-        start = time.monotonic()
-        clock = lambda: time.monotonic() - start  # noqa: E731
+    clock = clock or SessionClock()
     meta = _session_meta(camera_meta, subject, imu_meta or {}, frames is not None)
     meta.update(extra_meta or {})
     if write:

@@ -16,6 +16,7 @@ import json
 import math
 import os
 import tempfile
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,9 +49,26 @@ __all__ = [
     "SETUP_FIELDS",
     "update_session_json",
     "describe_dropped",
+    "SessionClock",
 ]
 
 FORMAT = "armtrack-session/1"
+
+
+class SessionClock:
+    """The session clock: seconds since it was started, on ``time.monotonic()`` (which a change of
+    the wall clock does not move). One clock serves every stream of a recording; ``restart()`` sets
+    its zero again, as ``armtrack live`` does once its filter is compiled, so that live output counts
+    from the moment the sensors start, as ``armtrack record``'s files do."""
+
+    def __init__(self) -> None:
+        self.restart()
+
+    def restart(self) -> None:
+        self._start = time.monotonic()
+
+    def __call__(self) -> float:
+        return time.monotonic() - self._start
 
 
 class SessionError(ValueError):

@@ -30,7 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .session import SessionError
+from .session import SessionClock, SessionError
 
 __all__ = ["Frame", "VideoSource", "VideoError", "Gap"]
 
@@ -71,8 +71,7 @@ class VideoSource:
 
     def __post_init__(self):
         if self.clock is None:
-            start = time.monotonic()
-            self.clock = lambda: time.monotonic() - start
+            self.clock = SessionClock()
 
     @classmethod
     def open(cls, source: str | int | Path, max_seconds: float | None = None, **kwargs) -> VideoSource:

@@ -5,7 +5,6 @@ sample that reached it."""
 import io
 import json
 import threading
-import time
 
 import cv2
 import numpy as np
@@ -37,9 +36,8 @@ def faulty_run(tmp_path_factory):
     folder = write_simulation(sim, tmp / "src")
     setup = json.loads((folder / "session.json").read_text())
     out = io.StringIO()
-    start = time.monotonic()
-    clock = lambda: time.monotonic() - start  # noqa: E731
-    fusion = live_fusion(setup, get_mode("ekf"), out, clock)
+    fusion = live_fusion(setup, get_mode("ekf"), out)
+    clock = fusion.clock
     said: list[str] = []
     monitor = StreamMonitor(say=said.append, camera_fps=30.0)
     corruption = Corruption(bit_flip=0.5, drop_byte=0.3, garbage=0.3, steps=CORRUPT_STEPS, seed=1)

@@ -14,7 +14,7 @@ from estimator.modes import get_mode
 from estimator.replay import replay
 from sensors.emulators import XbusEmulator
 from sensors.record import open_imu
-from sensors.session import read_session
+from sensors.session import SessionClock, read_session
 from sensors.simulate import simulate, write_simulation
 from sensors.video import VideoSource
 
@@ -34,9 +34,10 @@ def live_run(tmp_path_factory):
     }
     mode = get_mode("ekf")
     out = io.StringIO()
-    start = time.monotonic()
-    clock = lambda: time.monotonic() - start  # noqa: E731
+    clock = SessionClock()
+    time.sleep(2.0)  # a slow start (compilation, imports) before the sensors start
     fusion = live_fusion(setup, mode, out, clock)
+    fusion.ready_t = clock()  # the session clock when the filter was ready
     preview = cv2.VideoWriter(str(tmp / "preview.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (640, 480))
     with XbusEmulator(sim.session.imu) as emu:
         source = VideoSource.open(folder / "video.avi", clock=clock, realtime=True)
@@ -56,6 +57,12 @@ def test_live_rows_and_recording(live_run):
     assert fusion.rows == stats.frames == len(lines) - 1
     session = read_session(rec)
     assert len(session.camera) == stats.frames and "confidence" in session.camera.extra
+    # One clock, counting from the end of the start-up as a recording counts from its start: the
+    # two seconds slept and the compilation are not on it; the samples and estimates come after its
+    # zero, as soon as the devices are open.
+    first_row_t = float(lines[1].split(",")[0])
+    assert 0.0 <= fusion.ready_t < 0.05
+    assert fusion.ready_t < session.imu["t"][0] < 2.0 and fusion.ready_t < first_row_t < 2.0
 
 
 def test_replay_of_the_recording_equals_the_live_run(live_run):
@@ -179,8 +186,12 @@ def test_a_frame_announced_after_later_imu_samples_is_fused_in_its_place(tmp_pat
     rng = np.random.default_rng(0)
     uv = np.asarray(sim.wrist_pixel, float) + rng.normal(0.0, 1.0, (len(sim.cam_t), 2))
 
+    class Late(SessionClock):  # every event has waited long enough to be released
+        def __call__(self):
+            return 1e6
+
     def fusion():
-        return live_fusion(setup, get_mode("ekf"), io.StringIO(), lambda: 1e6)
+        return live_fusion(setup, get_mode("ekf"), io.StringIO(), Late())
 
     f0 = fusion()
     events = [

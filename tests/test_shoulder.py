@@ -142,7 +142,7 @@ def test_a_free_shoulder_needs_its_sensors(tmp_path, capsys):
     setup = json.loads((folder / "session.json").read_text())
     for kw in ({"shoulder": "free"}, {"imu_model": "both"}):
         with pytest.raises(ModeParameterError, match="live fusion"):
-            live_fusion(setup, get_mode("ekf").with_params(**kw), None, lambda: 0.0)
+            live_fusion(setup, get_mode("ekf").with_params(**kw), None)
     # the shoulder target and the accelerometer's lever arm go through session.json and camera.csv
     folder = write_simulation(
         simulate(seconds=2.0, seed=0, video=False, raw_imu=True, shoulder_target=True), tmp_path / "t"

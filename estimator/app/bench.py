@@ -220,7 +220,6 @@ def _emulated_live(clip_seconds: float, seconds: float | None = None, record: bo
     import io
     import json
     import tempfile
-    import time as _time
     from pathlib import Path
 
     from sensors.emulators import LoopedVideo, XbusEmulator
@@ -235,15 +234,14 @@ def _emulated_live(clip_seconds: float, seconds: float | None = None, record: bo
     with tempfile.TemporaryDirectory() as tmp:
         folder = write_simulation(sim, Path(tmp) / "src")
         setup = json.loads((folder / "session.json").read_text())
-        start = _time.monotonic()
-        clock = lambda: _time.monotonic() - start  # noqa: E731
         est = (
             open(Path(tmp) / "est.csv", "w", encoding="utf-8")
             if loop
             else contextlib.nullcontext(io.StringIO())
         )
         with est as out:
-            fusion = live_fusion(setup, get_mode("ekf"), out, clock)
+            fusion = live_fusion(setup, get_mode("ekf"), out)
+            clock = fusion.clock
             with XbusEmulator(sim.session.imu, seconds=loop) as emu:
                 if loop is None:
                     source = VideoSource.open(folder / "video.avi", clock=clock, realtime=True)

@@ -1235,9 +1235,9 @@ def _cmd_import_xbus(args) -> int:
 
 def _cmd_record(args) -> int:
     from sensors.record import open_imu, record
+    from sensors.session import SessionClock
 
-    start = time.monotonic()
-    clock = lambda: time.monotonic() - start  # noqa: E731  one clock for both streams
+    clock = SessionClock()  # one clock for both streams
     source = _camera_source(args, clock)
     imu = open_imu(args.imu, args.imu_kind, args.text_format, args.imu_rate, args.baud)
     subject = {"upper_arm_length": args.upper_arm or 0.30, "forearm_length": args.forearm or 0.27}
@@ -1301,11 +1301,9 @@ def _cmd_live(args) -> int:
         raise UsageError("--roi: live tracking needs the band's box in the first frame (X,Y,W,H in px)")
     if args.out != "-" and Path(args.out).exists():
         raise SessionError(f"{args.out}: already exists; live output never overwrites a file")
-    start = time.monotonic()
-    clock = lambda: time.monotonic() - start  # noqa: E731
     out = sys.stdout if args.out == "-" else open(args.out, "x", encoding="utf-8")
-    fusion = live_fusion(setup, mode, out, clock)  # compile before the sensors start streaming
-    source = _camera_source(args, clock)
+    fusion = live_fusion(setup, mode, out)  # compile before the sensors start streaming
+    source = _camera_source(args, fusion.clock)  # one clock, counting from here, as record's
     imu = open_imu(args.imu, args.imu_kind, args.text_format, args.imu_rate, args.baud)
     preview = None
     if args.preview:

@@ -32,6 +32,7 @@ from models import so3
 from models.arm import ArmGeometry
 from models.camera import PinholeCamera
 from models.state import FLEXION, ORIENTATION
+from sensors.session import SessionClock
 
 from ..filters import (
     IMU,
@@ -430,10 +431,15 @@ class LiveFusion:
 
 
 def live_fusion(
-    setup: dict, mode: ArmFilterMode, out: io.TextIOBase, clock: Callable[[], float]
+    setup: dict, mode: ArmFilterMode, out: io.TextIOBase, clock: SessionClock | None = None
 ) -> LiveFusion:
     """A :class:`LiveFusion` for a ``session.json`` set-up, compiled and ready. Create it before
-    starting the sensors: a device streaming while the filter compiles fills the port's buffer."""
+    starting the sensors: a device streaming while the filter compiles fills the port's buffer.
+
+    ``clock`` (a new one by default; ``fusion.clock``) is restarted once the filter is compiled, so
+    the sensors' stamps and the output's times count from about when the sensors start, as a
+    recording's do, not from before the seconds of compilation. Give the same clock to the camera
+    source and the recording."""
     from estimator.inputs import setup_parts
     from sensors.session import Session, validate_meta
 
@@ -453,12 +459,13 @@ def live_fusion(
         session.camera_model,
         session.reference_to_shoulder,
         out,
-        clock,
+        clock or SessionClock(),
         mounting=mounting,
         time_offset=time_offset,
         band_offset=band_offset,
     )
     fusion.warm_up()
+    fusion.clock.restart()
     return fusion
 
 
