@@ -37,7 +37,7 @@ class TuneResult:
     initial_log_likelihood_per_event: float
     steps: int
     converged: bool
-    message: str
+    message: str  # "converged", or why not in plain words
 
 
 def tune_objective(
@@ -71,6 +71,23 @@ def tune_objective(
     return loss, start
 
 
+def _plain_result(result, steps: int, max_steps: int) -> str:
+    """Why the optimiser stopped short, in plain words (optimistix's own message in brackets)."""
+    if result == optx.RESULTS.max_steps_reached:
+        return (
+            f"stopped after the {max_steps} steps allowed without converging; give more (--max-steps) "
+            "or learn fewer settings (--names)"
+        )
+    detail = str(optx.RESULTS[result]).strip().splitlines()
+    detail = f" (optimiser: {detail[0]})" if detail else ""
+    if result == optx.RESULTS.nonfinite:
+        return (
+            f"the likelihood became infinite or undefined after {steps} steps: a setting ran towards 0 or "
+            f"infinity; start from other values (--params){detail}"
+        )
+    return f"the optimiser stopped after {steps} steps without converging{detail}"
+
+
 def tune(
     sessions: Sequence[Session],
     mode: FusionMode | str = "ekf",
@@ -88,7 +105,7 @@ def tune(
     learned = {name: float(jnp.exp(sol.value[k])) for k, name in enumerate(names)}
     final = float(loss(sol.value))
     converged = bool(sol.result == optx.RESULTS.successful)
-    message = "converged" if converged else str(optx.RESULTS[sol.result]).strip() or "not converged"
     steps = int(sol.stats["num_steps"])
+    message = "converged" if converged else _plain_result(sol.result, steps, max_steps)
     initial = {name: float(jnp.exp(y0[k])) for k, name in enumerate(names)}
     return TuneResult(learned, initial, -final, -float(loss(y0)), steps, converged, message)

@@ -119,6 +119,38 @@ def test_tune_recovers_the_simulated_noise_levels():
     assert res.log_likelihood_per_event > res.initial_log_likelihood_per_event + 0.1
 
 
+def test_a_tune_that_does_not_converge_exits_2_in_plain_words(tmp_path, capsys, monkeypatch):
+    import optimistix as optx
+
+    import estimator.tune as tune_module
+    from estimator.tune import TuneResult, _plain_result
+
+    # what optimistix reports, said in plain words with what to try next
+    said = _plain_result(optx.RESULTS.max_steps_reached, 1, 1)
+    assert said.startswith("stopped after the 1 steps allowed") and "--max-steps" in said
+    said = _plain_result(optx.RESULTS.nonfinite, 7, 60)
+    assert "after 7 steps" in said and "--params" in said and "\n" not in said
+    # the command: the values reached are written (marked), one line on stderr, exit 2; a later
+    # --params of that file says it did not converge
+    folder = tmp_path / "s"
+    assert main(["simulate", str(folder), "--seconds", "1", "--no-video"]) == 0
+    capsys.readouterr()
+    stopped = TuneResult({"pixel_noise_px": 2.0}, {"pixel_noise_px": 1.5}, -1.0, -2.0, 1, False, said)
+    monkeypatch.setattr(tune_module, "tune", lambda *a, **k: stopped)
+    out = tmp_path / "p.json"
+    assert main(["tune", str(folder), "--names", "pixel_noise_px", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("armtrack: error: tune did not converge: the likelihood became infinite")
+    assert len(err.splitlines()) == 1 and str(out) in err
+    written = json.loads(out.read_text())
+    assert written["converged"] is False and written["params"] == {"pixel_noise_px": 2.0}
+    assert (
+        main(["replay", str(folder), "--mode", "ekf", "--params", str(out), "--out", str(tmp_path / "e.csv")])
+        == 0
+    )
+    assert f"{out}: tune did not converge on these values" in capsys.readouterr().err
+
+
 _GRADIENT_CHECK = """
 import json, sys
 import jax, jax.numpy as jnp, numpy as np

@@ -164,6 +164,8 @@ def _load_params(path: Path | None) -> dict:
     if path is None:
         return {}
     obj = read_json(path)
+    if isinstance(obj, dict) and obj.get("converged") is False:
+        print(f"armtrack: warning: {path}: tune did not converge on these values", file=sys.stderr)
     obj = obj.get("params", obj) if isinstance(obj, dict) else obj
     if not isinstance(obj, dict) or not all(isinstance(v, int | float | str | bool) for v in obj.values()):
         raise SessionError(f"{path}: expected a JSON object of parameter names to values")
@@ -1092,9 +1094,13 @@ def _cmd_tune(args) -> int:
     _write_json(args.out, out)
     for name in names:
         print(f"  {name:<16} {res.initial[name]:>10.4g} -> {res.params[name]:.4g}")
-    status = "converged" if res.converged else f"NOT converged ({res.message})"
-    print(f"{status} after {res.steps} steps in {time.perf_counter() - start:.1f} s; wrote {args.out}")
-    return 0 if res.converged else 1
+    took = f"{res.steps} steps in {time.perf_counter() - start:.1f} s"
+    if not res.converged:  # the values reached are kept, marked "converged": false
+        raise UsageError(
+            f"tune did not converge: {res.message}; {took}; the values reached are in {args.out}"
+        )
+    print(f"converged after {took}; wrote {args.out}")
+    return 0
 
 
 def _calibration_frames(args):
