@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import equinox as eqx
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
@@ -62,12 +63,26 @@ class PoseCalibration:
     converged: bool
     result: str
     steps: int
+    # 1-sigma, from the fit (Gauss-Newton at the solution, scaled by its residuals): the camera
+    # centre in S (m) and the rotation about S's x, y, z (deg); statistical only, a constant IMU
+    # heading offset (not observable, see the module's notes) is not in them
+    centre_std_m: np.ndarray = None
+    rotation_std_deg: np.ndarray = None
+    forearm_length_std_m: float | None = None
+
+    @property
+    def centre(self) -> np.ndarray:
+        """The camera centre in S (m): ``-Rᵀ t``."""
+        return -self.R.T @ self.t
 
     def to_json(self) -> dict:
         return {
             "R": self.R.tolist(),
             "t": self.t.tolist(),
+            "centre_std_m": None if self.centre_std_m is None else self.centre_std_m.tolist(),
+            "rotation_std_deg": None if self.rotation_std_deg is None else self.rotation_std_deg.tolist(),
             "forearm_length": self.forearm_length,
+            "forearm_length_std_m": self.forearm_length_std_m,
             "heading_rate_deg_per_s": self.heading_rate_deg_per_s,
             "rms_px": self.rms_px,
             "frames": int(len(self.frame_t)),
@@ -154,6 +169,30 @@ def _grid_flexion(problem: _Problem, y0) -> jax.Array:
 
 
 @eqx.filter_jit
+def _pose_covariance(problem: _Problem, y):
+    """The covariance of (rotation δ, camera centre, log forearm length) at the solution ``y``:
+    ``s² (JᵀJ)⁻¹`` over every unknown (flexion knots and drift included, then marginalised), with
+    ``J`` the Jacobian of the whitened robust residuals and ``s²`` their mean square per degree of
+    freedom (so the spread is the data's, not the assumed pixel noise's)."""
+    flat, unravel = jax.flatten_util.ravel_pytree(y)
+
+    def residuals(f):
+        robust, acc = problem(unravel(f), None)
+        return jnp.concatenate([robust.ravel(), acc])
+
+    def quantities(f):
+        v = unravel(f)
+        R, t, fl, _ = problem.unpack(v)
+        return jnp.concatenate([v["delta"], -R.T @ t, jnp.log(fl)[None]])
+
+    r, J = residuals(flat), jax.jacfwd(residuals)(flat)
+    s2 = r @ r / jnp.maximum(r.size - flat.size, 1)
+    G = jax.jacfwd(quantities)(flat)  # (7, unknowns)
+    H = J.T @ J + 1e-12 * jnp.eye(flat.size, dtype=flat.dtype)
+    return s2 * G @ jnp.linalg.solve(H, G.T)
+
+
+@eqx.filter_jit
 def _solve(problem: _Problem, y0, rtol: float, atol: float, max_steps: int):
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
     return optx.least_squares(problem, solver, y0, max_steps=max_steps, throw=False)
@@ -236,6 +275,7 @@ def self_calibrate(
     err = np.linalg.norm(np.asarray(problem.pixels(y)) - np.asarray(problem.uv), axis=1)
     inlier = err < 3.0 * loss_scale * pixel_noise_px
     converged = bool(sol.result == optx.RESULTS.successful)
+    std = np.sqrt(np.maximum(np.diag(np.asarray(_pose_covariance(problem, y))), 0.0))
     return PoseCalibration(
         R=R,
         t=t,
@@ -249,6 +289,9 @@ def self_calibrate(
         converged=converged,
         result="successful" if converged else str(optx.RESULTS[sol.result]),
         steps=steps,
+        centre_std_m=std[3:6],
+        rotation_std_deg=np.degrees(std[0:3]),
+        forearm_length_std_m=float(std[6] * fl) if estimate_forearm else None,
     )
 
 

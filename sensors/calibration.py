@@ -32,6 +32,7 @@ __all__ = [
     "CalibrationResult",
     "View",
     "board_pose",
+    "board_pose_std",
     "calibrate",
     "camera_pose_from_board",
     "detect",
@@ -317,6 +318,36 @@ def camera_pose_from_board(
     return R, t_CB - R @ t_SB
 
 
+def board_pose_std(
+    view: View, board: Board, K: np.ndarray, dist: np.ndarray, R_CB, t_CB, R_SB, t_SB
+) -> tuple[np.ndarray, np.ndarray]:
+    """1-sigma of the camera pose that :func:`camera_pose_from_board` gives from this view: the camera
+    centre in S (m) and the rotation about S's x, y, z (deg, ``R = R̂ exp(δ)``). From the corners'
+    reprojection Jacobian, ``s² (JᵀJ)⁻¹`` with ``s²`` the residuals' mean square per degree of
+    freedom, carried to the centre and rotation by central differences. Statistical only: the board's
+    placement in S (``board_origin``, ``board_rpy``) is taken as exact."""
+    obj = board.object_points().astype(np.float64)
+    rvec0 = cv2.Rodrigues(np.asarray(R_CB, float))[0].ravel()
+    p0 = np.concatenate([rvec0, np.asarray(t_CB, float).ravel()])
+    proj, J = cv2.projectPoints(obj, p0[:3], p0[3:], K, dist)
+    r = (proj.reshape(-1, 2) - view.corners.reshape(-1, 2)).ravel()
+    s2 = float(r @ r) / max(r.size - 6, 1)
+    cov = s2 * np.linalg.inv(J[:, :6].T @ J[:, :6])
+    R_hat, t_hat = camera_pose_from_board(R_CB, t_CB, R_SB, t_SB)
+
+    def pose(p):  # (δ, centre) of the camera pose from board pose p; δ near 0 (sin δ = δ to 1e-18)
+        R, t = camera_pose_from_board(cv2.Rodrigues(p[:3])[0], p[3:], R_SB, t_SB)
+        A = R_hat.T @ R
+        return np.concatenate(
+            [0.5 * np.array([A[2, 1] - A[1, 2], A[0, 2] - A[2, 0], A[1, 0] - A[0, 1]]), -R.T @ t]
+        )
+
+    h = 1e-6
+    G = np.stack([(pose(p0 + h * e) - pose(p0 - h * e)) / (2 * h) for e in np.eye(6)], axis=1)
+    std = np.sqrt(np.diag(G @ cov @ G.T))
+    return std[3:], np.degrees(std[:3])
+
+
 # --- files ------------------------------------------------------------------------------------------
 
 
@@ -331,8 +362,19 @@ def pose_from_board_image(image, board: Board, K, dist, board_origin, board_rpy_
     det = detect(pixels, board, str(image))
     R_CB, t_CB, rms = board_pose(det, board, np.asarray(K, float), np.asarray(dist, float))
     R_SB = np.asarray(so3.euler_zyx_to_matrix(np.radians(np.asarray(board_rpy_deg, float))))
-    R, t = camera_pose_from_board(R_CB, t_CB, R_SB, np.asarray(board_origin, float))
-    provenance = {"method": "board", "image": str(image), "rms_px": rms, "board": board.to_json()}
+    t_SB = np.asarray(board_origin, float)
+    R, t = camera_pose_from_board(R_CB, t_CB, R_SB, t_SB)
+    centre_std, rotation_std = board_pose_std(
+        det, board, np.asarray(K, float), np.asarray(dist, float), R_CB, t_CB, R_SB, t_SB
+    )
+    provenance = {
+        "method": "board",
+        "image": str(image),
+        "rms_px": rms,
+        "board": board.to_json(),
+        "centre_std_m": centre_std.tolist(),
+        "rotation_std_deg": rotation_std.tolist(),
+    }
     return R, t, provenance
 
 

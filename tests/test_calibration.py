@@ -2,6 +2,7 @@
 board pose by solvePnP, and `armtrack calibrate` / `calibrate-pose --board-image`."""
 
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -73,6 +74,28 @@ def test_board_pose_recovers_a_rendered_board():
     Rc, tc = cal.camera_pose_from_board(R_CB, t_CB, R_SB, t_SB)
     X_B = BOARD.object_points()[7].astype(float)
     np.testing.assert_allclose(Rc @ (R_SB @ X_B + t_SB) + tc, R_CB @ X_B + t_CB, atol=1e-12)
+
+
+def test_board_pose_std_matches_the_spread_of_repeated_solves():
+    """The camera pose's 1-sigma that calibrate-pose reports (centre in S, rotation about S's axes)
+    equals the spread of the poses solved from 200 noisy detections of one board, within 15 %."""
+    K = np.array([[536.0, 0, 342.3], [0, 536.0, 235.5], [0, 0, 1]])
+    dist = np.array([-0.266, -0.039, 0.0018, -0.0003, 0.238])
+    R_CB, t_CB = np.asarray(so3.exp(np.radians([10.0, -20.0, 5.0]))), np.array([-0.1, -0.06, 0.6])
+    R_SB, t_SB = np.asarray(so3.exp(np.array([0.0, 0.0, 0.3]))), np.array([0.1, 0.0, 0.0])
+    exact = cv2.projectPoints(BOARD.object_points().astype(float), cv2.Rodrigues(R_CB)[0], t_CB, K, dist)[0]
+    R_hat, _ = cal.camera_pose_from_board(R_CB, t_CB, R_SB, t_SB)
+    rng = np.random.default_rng(0)
+    poses, stds = [], []
+    for _ in range(200):
+        view = cal.View("noisy", (640, 480), exact.reshape(-1, 2) + rng.normal(0.0, 0.5, (len(exact), 2)))
+        R1, t1, _ = cal.board_pose(view, BOARD, K, dist)
+        R, t = cal.camera_pose_from_board(R1, t1, R_SB, t_SB)
+        poses.append(np.concatenate([-R.T @ t, np.degrees(np.asarray(so3.log(R_hat.T @ R)))]))
+        stds.append(np.concatenate(cal.board_pose_std(view, BOARD, K, dist, R1, t1, R_SB, t_SB)))
+    spread, predicted = np.std(poses, axis=0), np.median(stds, axis=0)
+    assert 2e-3 < spread[:3].max() < 5e-3 and 0.2 < spread[3:].max() < 0.5  # a real spread to match
+    np.testing.assert_allclose(predicted, spread, rtol=0.15)
 
 
 def _render_board(K, dist, R_CB, t_CB, size=(640, 480), px_per_square=40, board=BOARD, ss=4):
@@ -156,6 +179,12 @@ def test_cli_calibrate_pose_from_board_image(tmp_path, short_video_sim, capsys):
     assert np.degrees(float(so3.rotation_angle(np.asarray(meta["camera"]["R"]).T @ R_true))) < 0.3
     assert np.linalg.norm(np.asarray(meta["camera"]["t"]) - t_true) < 0.01
     assert meta["camera"]["calibration"]["method"] == "board"
+    # the pose's 1-sigma is stored and printed, rounded: mm and hundredths of a degree
+    calib = meta["camera"]["calibration"]
+    assert 0 < max(calib["centre_std_m"]) < 0.01 and 0 < max(calib["rotation_std_deg"]) < 0.5
+    out = capsys.readouterr().out
+    line = next(s for s in out.splitlines() if s.startswith("camera centre in S:"))
+    assert " m ± [" in line and " mm; rotation ± [" in line and re.search(r"\d\.\d{4}", line) is None
     assert (folder / "session.json.bak").exists()
     assert json.loads((folder / "session.json.bak").read_text())["camera"]["R"] == cam["R"]
 

@@ -55,6 +55,14 @@ def test_pose_recovered_from_a_poor_initial_guess(calibration_sim):
     h = float(np.mean(sim.heading_true))
     R_imu_frame = np.asarray(sim.camera_true.R) @ np.asarray(so3.exp(np.array([0.0, 0.0, -h])))
     assert _angle_deg(res.R, R_imu_frame) < 1.0
+    # The reported 1-sigma covers the errors that are left: each axis of the camera centre and of
+    # the rotation within 3 sigma, and the sigma itself sizeable (the centre moves with the
+    # rotation: 0.4 deg at 2 m is 1.4 cm), not a token value.
+    centre_err = res.centre - (-R_imu_frame.T @ np.asarray(sim.camera_true.t))
+    rotation_err = np.degrees(np.asarray(so3.log(R_imu_frame.T @ res.R)))
+    assert np.all(np.abs(centre_err) < 3 * res.centre_std_m), (centre_err, res.centre_std_m)
+    assert np.all(np.abs(rotation_err) < 3 * res.rotation_std_deg), (rotation_err, res.rotation_std_deg)
+    assert 1e-3 < res.centre_std_m.max() < 0.03 and 0.1 < res.rotation_std_deg.max() < 1.0
     # The outliers are recognised as such; the inliers fit at the IMU + pixel noise level.
     outliers = set(sim.session.meta["simulation"]["outlier_frames"])
     frame_index = np.searchsorted(sim.cam_t, res.frame_t - 1e-9)
@@ -82,7 +90,9 @@ def test_cli_calibrate_pose_writes_session_with_backup(tmp_path, capsys):
     # A second run keeps the first backup and adds another.
     assert main(args + ["--window=0,15"]) == 0
     assert (folder / "session.json.bak.1").exists() and (folder / "session.json.bak").read_text() == before
-    assert "self-calibration over" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "self-calibration over" in out and " mm; rotation ± [" in out
+    assert len(meta["camera"]["calibration"]["centre_std_m"]) == 3
 
 
 def test_cli_calibrate_pose_bad_window_is_status_2(tmp_path, capsys):

@@ -1162,7 +1162,8 @@ def _cmd_calibrate_pose(args) -> int:
         R, t, provenance = cal.pose_from_board_image(
             args.board_image, board, cam_meta["K"], cam_meta["dist"], args.board_origin, args.board_rpy
         )
-        print(f"board pose from {args.board_image}: reprojection RMS {provenance['rms_px']:.3f} px")
+        print(f"board pose from {args.board_image}: reprojection RMS {provenance['rms_px']:.2f} px")
+        centre_std, rotation_std = provenance["centre_std_m"], provenance["rotation_std_deg"]
     else:
         if isinstance(meta, dict) and isinstance(meta.get("camera"), dict):
             meta = {**meta, "camera": {**meta["camera"], **updates}}
@@ -1190,15 +1191,22 @@ def _cmd_calibrate_pose(args) -> int:
             f"self-calibration over {len(res.frame_t)} frames: RMS {res.rms_px:.2f} px, "
             f"{res.inliers} inliers, {res.steps} steps, {time.perf_counter() - start:.1f} s, {res.result}"
         )
+        centre_std, rotation_std = res.centre_std_m, res.rotation_std_deg
         if args.estimate_forearm:
-            print(f"forearm length {res.forearm_length:.3f} m (weakly determined: prefer a tape measure)")
+            print(
+                f"forearm length {res.forearm_length:.3f} ± {res.forearm_length_std_m:.3f} m (1σ; weakly "
+                "determined: prefer a tape measure)"
+            )
             subject = {"forearm_length": res.forearm_length}
         if not res.converged:
             print(
                 "armtrack: warning: the solve did not converge; check the result before use", file=sys.stderr
             )
-    centre = -R.T @ t
-    print(f"camera centre in S: {np.round(centre, 4).tolist()} m; t = {np.round(t, 4).tolist()}")
+    vec = lambda v, digits: "[" + ", ".join(f"{x:.{digits}f}" for x in v) + "]"  # noqa: E731
+    print(
+        f"camera centre in S: {vec(-R.T @ t, 3)} m ± {vec(1e3 * np.asarray(centre_std), 1)} mm; rotation "
+        f"± {vec(rotation_std, 2)} deg about S's x, y, z (1σ, from the fit's residuals); t = {vec(t, 3)} m"
+    )
     if args.dry_run:
         return 0
     backup = cal.update_session_camera(
