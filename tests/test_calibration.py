@@ -149,6 +149,22 @@ def test_cli_calibrate_without_a_board_is_status_2(tmp_path, capsys):
     assert not (tmp_path / "c.json").exists()
 
 
+def test_cli_calibrate_on_a_video_without_a_board_says_so(tmp_path, capsys):
+    clip = tmp_path / "blank.avi"
+    writer = cv2.VideoWriter(str(clip), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (320, 240))
+    for k in range(30):
+        writer.write(np.full((240, 320, 3), 100 + k, np.uint8))
+    writer.release()
+    assert main(["calibrate", str(clip), "--out", str(tmp_path / "c.json")]) == 2
+    captured = capsys.readouterr()
+    err = captured.err.strip()
+    assert err == (
+        f"armtrack: error: {clip}: no 9x6 chessboard found in any of the 6 frames scanned (every 5th); "
+        "check --board (inner corners), the lighting and that the whole board is in the picture"
+    )
+    assert captured.out == "" and not (tmp_path / "c.json").exists()
+
+
 def test_cli_calibrate_unreadable_video_is_status_2(tmp_path, capsys):
     bad = tmp_path / "clip.avi"
     bad.write_bytes(b"not a video")

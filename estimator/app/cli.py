@@ -1114,6 +1114,12 @@ def _calibration_frames(args):
         source = VideoSource.open(int(one) if one.isdigit() else one, max_seconds=args.seconds)
         with source:
             views, scanned = cal.video_views(((f.t, f.image) for f in source), board, count=args.views)
+        if not views:
+            raise cal.CalibrationError(
+                f"{one}: no {board.cols}x{board.rows} chessboard found in any of the {scanned} frames "
+                "scanned (every 5th); check --board (inner corners), the lighting and that the whole "
+                "board is in the picture"
+            )
         print(f"scanned {scanned} frames of {one}: board found in {len(views)} picked views")
         return board, views
     return board, list(cal.load_images(args.images))
