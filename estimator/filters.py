@@ -51,6 +51,7 @@ from models.state import (
     arm_space,
 )
 
+from .branches import BranchRun, BranchSettings, run_branch_filter, smoothing_history
 from .geometric import GeometricMode, cut_rows, geometric_fusion
 from .inputs import FusionInputs, is_traced
 from .kalman import (
@@ -91,6 +92,7 @@ __all__ = [
     "CAMERA",
     "SHOULDERS",
     "IMU_MODELS",
+    "branch_diagnostics",
 ]
 
 IMU, CAMERA = 0, 1  # the event kinds of the orientation and the wrist; the others follow (_extra_sensors)
@@ -267,12 +269,14 @@ def initial_state(inputs: FusionInputs, system: System, mode: ArmFilterMode, fle
 
 class FilterRun(eqx.Module):
     """A filter over one session: the bound system, the events, the result and the event index
-    of each camera frame."""
+    of each camera frame; with ``branches=2`` also the two-hypothesis run (``filtered`` is then its
+    better hypothesis after each event)."""
 
     system: System
     events: Events
     filtered: FilterResult
     camera_index: np.ndarray
+    branch_run: BranchRun | None = None
 
 
 class SmootherRun(eqx.Module):
@@ -335,6 +339,12 @@ ARM_PARAMETERS = {
     "q_gyro_bias": Parameter("q_gyro_bias", doc="(rad/s)²/s"),
     "gate_probability": Parameter("gate_probability"),
     "epsilon": Parameter("camera", _epsilon, doc="m (ray_sphere)"),
+    "branches": Parameter(
+        "branches", to_model=lambda v, _: int(v), doc="1, or 2: hold both ray-sphere branches"
+    ),
+    "branch_prior": Parameter("branch_settings", lambda b: b.prior, doc="a second branch's starting weight"),
+    "branch_separation_deg": Parameter("branch_settings", lambda b: b.min_separation_deg, doc="deg"),
+    "branch_swap_margin": Parameter("branch_settings", lambda b: b.swap_margin, doc="log weight"),
 }
 
 _SIGMA_POINT_PARAMETERS = {
@@ -380,6 +390,9 @@ class ArmFilterMode(FusionMode):
     imu_model: str = "euler"
     gyroscope: Gyroscope = Gyroscope()
     q_gyro_bias: float = 1e-8  # (rad/s)²/s: the gyroscope bias's random walk
+    # 2: hold the other ray-sphere branch as a second hypothesis where one exists (estimator.branches)
+    branches: int = 1
+    branch_settings: BranchSettings = BranchSettings()
 
     def __post_init__(self):
         if not isinstance(self.camera, AbstractCameraMeasurement):
@@ -390,6 +403,8 @@ class ArmFilterMode(FusionMode):
             raise ValueError(f"shoulder must be one of {', '.join(SHOULDERS)}, got {self.shoulder!r}")
         if self.imu_model not in IMU_MODELS:
             raise ValueError(f"imu_model must be one of {', '.join(IMU_MODELS)}, got {self.imu_model!r}")
+        if self.branches not in (1, 2):
+            raise ValueError(f"branches must be 1 or 2, got {self.branches!r}")
 
     @abc.abstractmethod
     def filter_algorithm(self):
@@ -440,6 +455,11 @@ def filter_session(mode: ArmFilterMode, inputs: FusionInputs, bucket: bool = Tru
         events = pad_events(events, bucket_length(int(events.t.shape[0])))
     start = initial_state(inputs, system, mode)
     x0, P0, t0 = start.mean, start.covariance, start.time
+    if mode.branches == 2:
+        br = run_branch_filter(
+            mode.filter_algorithm(), system, events, x0, P0, t0, CAMERA, mode.branch_settings
+        )
+        return FilterRun(system, events, br.filtered, cam_index, br)
     return FilterRun(
         system, events, run_filter(mode.filter_algorithm(), system, events, x0, P0, t0), cam_index
     )
@@ -450,7 +470,13 @@ def smooth_session(mode: ArmFilterMode, inputs: FusionInputs, bucket: bool = Tru
     :func:`filter_session`; a masked event after the last real one leaves the smoothed states
     unchanged)."""
     run = filter_session(mode, inputs, bucket)
-    return SmootherRun(run, rts_smoother(mode.filter_algorithm(), run.system, run.events, run.filtered))
+    # two branches: the final better hypothesis's own history, back to where it started
+    history = (
+        run.filtered
+        if run.branch_run is None
+        else smoothing_history(run.branch_run, np.asarray(run.events.t))
+    )
+    return SmootherRun(run, rts_smoother(mode.filter_algorithm(), run.system, run.events, history))
 
 
 def posterior_samples(mode: ArmFilterMode, inputs: FusionInputs, n: int = 100, seed: int = 0):
@@ -478,10 +504,26 @@ def _filtered_result(mode: ArmFilterMode, inputs: FusionInputs) -> FusionResult:
     """A causal filter mode's result: the filtered posterior at the camera frames."""
     r = filter_session(mode, inputs)
     f = r.filtered
-    diag = mode.diagnostics(f, r.camera_index)
+    diag = {**mode.diagnostics(f, r.camera_index), **branch_diagnostics(r)}
     return camera_frame_result(
         inputs, r.system, f.filtered_means, f.filtered_covariances, r.camera_index, diag
     )
+
+
+def branch_diagnostics(run: FilterRun) -> dict:
+    """With two branches: the camera frames at which both were held, the hypotheses started, and
+    the switches (the better one changed: the estimate went over to the other branch). Empty for
+    one branch."""
+    br = run.branch_run
+    if br is None:
+        return {}
+    idx = np.asarray(run.camera_index)
+    active, swapped = np.asarray(br.active), np.asarray(br.swapped)
+    return {
+        "branch_frames_two": int(active[idx].sum()),
+        "branch_started": int(np.asarray(br.started).sum()),
+        "branch_switches": int(swapped.sum()),
+    }
 
 
 @jax.jit
@@ -591,7 +633,7 @@ class RTSMode(ArmFilterMode):
     def run(self, inputs: FusionInputs) -> FusionResult:
         r = smooth_session(self, inputs)
         sm, f = r.smoothed, r.run
-        diag = self.diagnostics(f.filtered, f.camera_index)
+        diag = {**self.diagnostics(f.filtered, f.camera_index), **branch_diagnostics(f)}
         return camera_frame_result(
             inputs, f.system, sm.smoothed_means, sm.smoothed_covariances, f.camera_index, diag
         )

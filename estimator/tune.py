@@ -99,6 +99,10 @@ def tune(
     mode = get_mode(mode) if isinstance(mode, str) else mode
     if not isinstance(mode, ArmFilterMode) or not mode.vectorised:
         raise ModeParameterError(f"mode {mode.name!r} has no likelihood to tune; use ekf, ukf or rts")
+    if mode.branches != 1:
+        raise ModeParameterError(
+            "tune learns the one-branch filter's noise (branches=1); use its values with 2"
+        )
     loss, y0 = tune_objective(sessions, mode, names, dtype)
     solver = optx.BFGS(rtol=1e-5, atol=1e-5)
     sol = optx.minimise(loss, solver, y0, max_steps=max_steps, throw=False)

@@ -38,7 +38,7 @@ from .arm import (
 from .camera import PinholeCamera, back_project, project
 from .geometry import TWO_POINTS, choose_candidate, ray_sphere
 from .noise import AbstractNoise, Diagonal, Isotropic
-from .state import FLEXION, FLEXION_RATE, ORIENTATION, StateSpace
+from .state import FLEXION, FLEXION_RATE, FOREARM_DEVIATION, ORIENTATION, StateSpace
 
 __all__ = [
     "Prepared",
@@ -127,6 +127,53 @@ class AbstractCameraMeasurement(AbstractReacquiring):
     def seen_point(self, space, x):
         """What the camera sees (m, S): the band's centre."""
         return band_of(x, self.geometry, self.band_offset)
+
+    def other_branch(
+        self,
+        space,
+        x,
+        z,
+        min_separation: float = math.radians(15.0),
+        arc_tolerance: float = 0.05,
+        deviation_limit: float = math.radians(35.0),
+    ):
+        """The state on the other ray-sphere branch of the pixel ``z``, and whether there is one.
+
+        The pixel's ray meets the sphere of the band's radius about the state's elbow twice, or not
+        at all; the point nearer the state's own band is the state's branch, the other is returned as
+        a state: the same but for the flexion (rad) and, when the state has one, the forearm's
+        deviation, which put the band there, and a flexion rate of 0. There is one (``ok``) when the
+        ray meets the sphere twice in front of the camera, the other point's flexion lies within the
+        limits and at least ``min_separation`` (rad) from the state's, and the point is a forearm the
+        model allows: within ``arc_tolerance`` (m) of the flexion plane, or with a deviation of at
+        most ``deviation_limit`` (rad) where the state has the deviation block."""
+        geom = self.geometry
+        dtype = x[ORIENTATION].dtype
+        fl = jnp.asarray(geom.forearm_length, dtype)
+        radius = fl - jnp.asarray(self.band_offset, dtype)
+        shoulder = shoulder_of(x)  # the arm's maths below is about the shoulder joint
+        origin, d = back_project(self.camera, z)
+        elbow = elbow_of(x, geom) - shoulder
+        rs = ray_sphere(origin - shoulder, d, elbow, radius)
+        own = self.seen_point(space, x) - shoulder
+        near_is_own = jnp.linalg.norm(rs.near - own) <= jnp.linalg.norm(rs.far - own)
+        point = jnp.where(near_is_own, rs.far, rs.near)
+        depth = jnp.where(near_is_own, rs.lam_far, rs.lam_near)
+        wrist = elbow + (fl / radius) * (point - elbow)
+        a, off = flexion_from_wrist(x[ORIENTATION], wrist, geom)
+        ok = (rs.count == TWO_POINTS) & (depth > 0)
+        ok &= (a >= geom.flexion_min) & (a <= geom.flexion_max)
+        ok &= jnp.abs(a - x[FLEXION]) >= min_separation
+        out = dict(x)
+        out[FLEXION] = a.astype(x[FLEXION].dtype)
+        out[FLEXION_RATE] = jnp.zeros_like(x[FLEXION_RATE])
+        if FOREARM_DEVIATION in x:
+            beta = jnp.arcsin(jnp.clip(off / fl, -1.0, 1.0))
+            ok &= jnp.abs(beta) <= deviation_limit
+            out[FOREARM_DEVIATION] = beta.astype(x[FOREARM_DEVIATION].dtype)
+        else:
+            ok &= jnp.abs(off) <= arc_tolerance
+        return out, ok
 
 
 def _euclidean(z, z_hat):

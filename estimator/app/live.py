@@ -444,12 +444,12 @@ def live_fusion(
     from sensors.session import Session, validate_meta
 
     validate_meta(setup, "setup")
-    if getattr(mode, "shoulder", "fixed") != "fixed" or getattr(mode, "imu_model", "euler") != "euler":
+    if mode.shoulder != "fixed" or mode.imu_model != "euler" or mode.branches != 1:
         from estimator.modes import ModeParameterError
 
         raise ModeParameterError(
-            "live fusion uses the device's orientation with a fixed shoulder (shoulder=fixed,"
-            " imu_model=euler); replay a recorded session for the others"
+            "live fusion uses the device's orientation with a fixed shoulder and one branch"
+            " (shoulder=fixed, imu_model=euler, branches=1); replay a recorded session for the others"
         )
     session = Session(setup, None, None, None, None)
     geometry, mounting, time_offset, band_offset = setup_parts(session)

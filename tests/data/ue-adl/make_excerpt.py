@@ -1,6 +1,6 @@
 """Regenerate this folder's excerpt from the shared UE_ADL files (see SOURCES.md):
 ``python tests/data/ue-adl/make_excerpt.py ../shared/data/ue-adl``. Keeps the markers the import
-needs, the first FRAMES frames of each task trial, positions as exported (mm)."""
+needs, the first FRAMES frames of each drinking trial (400 of the combing one), positions as exported (mm)."""
 
 import sys
 from pathlib import Path
@@ -30,3 +30,5 @@ if __name__ == "__main__":
     excerpt(root / "ADL001/ADL001_static.csv", here / "ADL001_static.csv", CLUSTERS + LANDMARKS, None)
     excerpt(root / "ADL001/ADL001DR1.csv", here / "ADL001DR1_excerpt.csv", CLUSTERS, FRAMES)
     excerpt(root / "ADL001/ADL001DL1.csv", here / "ADL001DL1_excerpt.csv", CLUSTERS, FRAMES)
+    # combing: the hand passes where the camera's ray meets the forearm's sphere twice (branches)
+    excerpt(root / "ADL001/ADL001CR1.csv", here / "ADL001CR1_excerpt.csv", CLUSTERS, 400)

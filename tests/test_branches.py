@@ -1,0 +1,122 @@
+"""Two ray-sphere branches held at once (estimator.branches): the other branch's state, the filter
+on a real combing excerpt where one filter takes the wrong branch, and where nothing changes."""
+
+import math
+from pathlib import Path
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from estimator import get_mode, replay
+from estimator.branches import BranchRun, lineage
+from estimator.filters import CAMERA, arm_system
+from estimator.inputs import prepare
+from estimator.modes import ModeParameterError
+from sensors.mocap import VirtualSensors, import_trial, virtual_session
+from sensors.simulate import simulate
+
+DATA = Path(__file__).parent / "data" / "ue-adl"
+
+
+@eqx.filter_jit
+def _other(space, camera, R, flexion, z):
+    x = space.make(R.dtype, orientation=R, flexion=flexion)
+    other, ok = camera.other_branch(space, x, z)
+    return x, other, ok, camera.predict(space, other), camera.predict(space, x)
+
+
+def test_the_other_branch_puts_the_band_on_the_same_pixel():
+    # A camera at the subject's side during abduction: at t = 1.6 s the ray through the wrist meets
+    # the forearm's sphere twice, both points on the flexion arc (measured: 46 and 113 deg).
+    sim = simulate(seconds=2.0, seed=0, exercise="abduction", video=False, camera_position=(0.0, 2.0, 0.6))
+    inputs = prepare(sim.session)
+    pixel = jnp.asarray(sim.wrist_pixel[48])
+
+    def at(frame, **settings):
+        system = arm_system(inputs, get_mode("ekf", heading_bias=False, **settings))
+        space, camera = system.space, system.measurements[CAMERA]
+        k = int(np.searchsorted(sim.imu_t, sim.cam_t[frame]))
+        R, a = jnp.asarray(sim.R_true[k]), jnp.asarray(sim.flexion_true[k])
+        return _other(space, camera, R, a, jnp.asarray(sim.wrist_pixel[frame]))
+
+    # 4 DOF: the other point is within arc_tolerance (5 cm) of the flexion plane; the state puts the
+    # band on the arc beside it, a few pixels from the pixel at 2 m
+    x, other, ok, seen, _ = at(48)
+    assert bool(ok) and math.degrees(abs(float(other["flexion"] - x["flexion"]))) > 50.0
+    assert float(other["flexion_rate"]) == 0.0
+    assert 0.0 < np.linalg.norm(np.asarray(seen - pixel)) < 10.0
+    # with the forearm's deviation in the state the band is put on the ray exactly
+    x, other, ok, seen, _ = at(48, forearm_deviation=True)
+    assert bool(ok) and abs(float(other["forearm_deviation"])) > 1e-3
+    np.testing.assert_allclose(np.asarray(seen), np.asarray(pixel), atol=1e-6)  # px
+    # and back: the other branch of that is the state's own, up to the pixel's noise, on the ray
+    system = arm_system(inputs, get_mode("ekf", heading_bias=False, forearm_deviation=True))
+    camera = system.measurements[CAMERA]
+    back, ok_back = eqx.filter_jit(camera.other_branch)(system.space, other, pixel)
+    assert bool(ok_back) and math.degrees(abs(float(back["flexion"] - x["flexion"]))) < 2.0
+    np.testing.assert_allclose(
+        np.asarray(eqx.filter_jit(camera.predict)(system.space, back)), pixel, atol=1e-6
+    )
+    # at the start the other point is no arm the model allows (off the arc or past a limit)
+    assert not bool(at(0)[2])
+
+
+@pytest.fixture(scope="module")
+def combing():
+    """4 s of real hair combing (Vicon), virtual sensors: the hand goes up beside the head, where
+    the camera's ray meets the forearm's sphere twice for about two seconds."""
+    trial = import_trial(DATA / "ADL001CR1_excerpt.csv", DATA / "ADL001_static.csv", "R")
+    return [virtual_session(trial, VirtualSensors(seed=seed))[0] for seed in (1, 2)]
+
+
+def test_two_branches_keep_the_right_one_where_one_filter_takes_the_wrong(combing):
+    """Measured (seeds 1, 2; cm, wrist mean): geometric 8.2, 8.2; ekf with the forearm's deviation
+    13.3, 13.8 (it follows the wrong branch from 2.4 s on); two branches 4.1, 4.2, rts 4.2, 4.1."""
+    for session in combing:
+        geo = replay(session, "geometric").metrics["wrist"]["mean_cm"]
+        one = replay(session, get_mode("ekf", forearm_deviation=True)).metrics
+        two = replay(session, get_mode("ekf", forearm_deviation=True, branches=2)).metrics
+        rts = replay(session, get_mode("rts", forearm_deviation=True, branches=2)).metrics
+        assert one["wrist"]["mean_cm"] > 1.3 * geo  # the single filter on the wrong branch
+        assert two["wrist"]["mean_cm"] < 0.6 * geo and two["wrist"]["mean_cm"] < 0.4 * one["wrist"]["mean_cm"]
+        assert rts["wrist"]["mean_cm"] < 0.6 * geo
+        assert two["branch_started"] >= 1 and two["branch_switches"] >= 1 and two["branch_frames_two"] > 10
+        assert two["camera_rejected"] <= 0.05 * two["frames"]
+
+
+def test_two_branches_change_nothing_where_the_pixel_has_one():
+    """On the simulator's default set-up the second hypothesis, where one starts, never leads: the
+    estimates are the one-branch filter's and smoother's."""
+    sim = simulate(seconds=6.0, seed=0, exercise="elbow_flexion", video=False)
+    for name in ("ekf", "rts"):
+        one = replay(sim.session, get_mode(name))
+        two = replay(sim.session, get_mode(name, branches=2))
+        assert two.metrics["branch_frames_two"] > 0 and two.metrics["branch_switches"] == 0
+        np.testing.assert_allclose(np.asarray(two.result.wrist), np.asarray(one.result.wrist), atol=1e-9)
+
+
+def test_the_smoothed_history_follows_the_final_hypothesis_back_to_its_start():
+    # events 0..5: a hypothesis starts at 1 (slot 1), leads from 3 (swap), the old one is gone by 5
+    started = np.array([False, True, False, False, False, False])
+    swapped = np.array([False, False, False, True, False, False])
+    run = BranchRun(None, None, None, started, swapped, None)
+    assert lineage(run).tolist() == [0, 1, 1, 0, 0, 0]
+    t = np.arange(6.0)
+    # with a lag of 1 s the choice at each event is the one leading an event later
+    assert lineage(run, t, 1.0).tolist() == [0, 0, 1, 0, 0, 0]
+    assert lineage(run, t, 0.0).tolist() == [0] * 6
+
+
+def test_two_branches_are_refused_where_they_do_not_run():
+    from estimator.app.live import live_fusion
+    from estimator.tune import tune
+
+    sim = simulate(seconds=1.0, seed=0, video=False)
+    with pytest.raises(ModeParameterError, match="branches=1"):
+        live_fusion(sim.session.meta, get_mode("ekf", branches=2), None)
+    with pytest.raises(ModeParameterError, match="branches=1"):
+        tune([sim.session], get_mode("ekf", branches=2))
+    with pytest.raises(ModeParameterError, match="branches must be 1 or 2"):
+        get_mode("ekf", branches=3)
