@@ -84,6 +84,12 @@ def test_two_branches_keep_the_right_one_where_one_filter_takes_the_wrong(combin
         assert rts["wrist"]["mean_cm"] < 0.6 * geo
         assert two["branch_started"] >= 1 and two["branch_switches"] >= 1 and two["branch_frames_two"] > 10
         assert two["camera_rejected"] <= 0.05 * two["frames"]
+    # float32 (the command line's precision) holds the same branches (measured: 0.002 cm apart)
+    mode = get_mode("ekf", forearm_deviation=True, branches=2)
+    wide, narrow = (replay(combing[0], mode, dtype=d) for d in (jnp.float64, jnp.float32))
+    assert narrow.metrics["branch_switches"] == wide.metrics["branch_switches"]
+    gap = np.linalg.norm(np.asarray(wide.result.wrist) - np.asarray(narrow.result.wrist), axis=1)
+    assert np.nanmax(gap) < 0.002  # m
 
 
 def test_two_branches_change_nothing_where_the_pixel_has_one():
