@@ -84,11 +84,26 @@ def test_two_branches_keep_the_right_one_where_one_filter_takes_the_wrong(combin
         assert rts["wrist"]["mean_cm"] < 0.6 * geo
         assert two["branch_started"] >= 1 and two["branch_switches"] >= 1 and two["branch_frames_two"] > 10
         assert two["camera_rejected"] <= 0.05 * two["frames"]
-    # float32 (the command line's precision) holds the same branches (measured: 0.002 cm apart)
-    mode = get_mode("ekf", forearm_deviation=True, branches=2)
-    wide, narrow = (replay(combing[0], mode, dtype=d) for d in (jnp.float64, jnp.float32))
-    assert narrow.metrics["branch_switches"] == wide.metrics["branch_switches"]
-    gap = np.linalg.norm(np.asarray(wide.result.wrist) - np.asarray(narrow.result.wrist), axis=1)
+
+
+def test_the_command_line_holds_both_branches_in_float32(combing, tmp_path):
+    """`replay --branches 2` (float32, the command line's precision) holds the same branches as
+    float64 (measured: 0.002 cm apart) and reports them in the metrics."""
+    import json
+
+    from estimator.app.cli import main
+    from sensors.session import write_session
+
+    folder = write_session(combing[0], tmp_path / "comb")
+    params = Path(__file__).parents[1] / "examples" / "params" / "real_arms.json"
+    argv = ["replay", str(folder), "--mode", "ekf", "--params", str(params), "--branches", "2"]
+    assert main(argv + ["--out", str(tmp_path / "e.csv"), "--metrics", str(tmp_path / "m.json")]) == 0
+    metrics = json.loads((tmp_path / "m.json").read_text())
+    wide = replay(combing[0], get_mode("ekf", forearm_deviation=True, branches=2), dtype=jnp.float64)
+    assert metrics["branch_switches"] == wide.metrics["branch_switches"] >= 1
+    est = np.genfromtxt(tmp_path / "e.csv", delimiter=",", names=True)
+    narrow = np.stack([est[c] for c in ("wrist_x", "wrist_y", "wrist_z")], axis=1)
+    gap = np.linalg.norm(np.asarray(wide.result.wrist) - narrow, axis=1)
     assert np.nanmax(gap) < 0.002  # m
 
 

@@ -322,6 +322,13 @@ def _build_parser() -> argparse.ArgumentParser:
         help="a filter mode's IMU: the device's orientation (euler, default) or with imu.csv's raw gyr_* "
         "and acc_* as well (both)",
     )
+    r.add_argument(
+        "--branches",
+        type=int,
+        choices=(1, 2),
+        help="a filter mode's ray-sphere branches: 1 (default), or 2: where the camera's ray meets the "
+        "forearm's sphere twice, hold both as hypotheses (the hand near the face)",
+    )
 
     w = sub.add_parser("sweep", help="one mode over many sessions and parameter settings (batched)")
     w.add_argument("sessions", type=Path, nargs="+")
@@ -952,6 +959,8 @@ def _cmd_replay(args) -> int:
         params["shoulder"] = args.shoulder
     if args.imu_model:
         params["imu_model"] = args.imu_model
+    if args.branches:
+        params["branches"] = args.branches
     _known_mode(args.mode)
     session = _read_session(args, args.session)  # bad input is refused before the mode's JAX start-up
     est = _output(args.out or args.session / f"est_{args.mode}.csv", "--out")
