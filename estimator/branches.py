@@ -11,10 +11,11 @@ fit either. The paper settles it by motion smoothness frame by frame. Here both 
   the band on the other point, flexion rate 0;
 - both run the same filter step on every event (``jax.vmap`` over the pair);
 - each carries a score, a log weight: the second starts at ``log(prior)`` against the first (a
-  branch change is a priori unlikely), and at every camera frame each adds ``-NIS / 2`` (capped at
-  ``nis_cap``, so that one wild frame does not decide; the two share the covariance they started
-  with, so the NIS alone compares them);
-- the better one is hypothesis 0 after every event, and is what the causal filter reports;
+  branch change is a priori unlikely), and at every camera frame each adds ``-NIS / 2``, the NIS
+  capped at ``nis_cap`` so that one wild frame does not decide (the two share the covariance they
+  started with, so the NIS alone compares them);
+- the better one is hypothesis 0 after every event (the second takes its place once it leads by
+  more than ``swap_margin``), and is what the causal filter reports;
 - the second is dropped when its weight falls below ``prune`` of the first's, or when the two bands
   come within ``merge_distance`` (m) of each other (they agree).
 
@@ -23,7 +24,8 @@ pixel, which it therefore fits exactly.
 
 For the smoother the filter also keeps both hypotheses' filtered and predicted moments at every
 event and what happened to them (started, swapped); :func:`lineage` follows the final better one
-back through its swaps to where it started, which gives one consistent filtered sequence to smooth.
+back through its swaps to where it started, and :func:`smoothing_history` gives that one
+consistent filtered sequence to smooth (what ``rts`` and ``batch``'s start use).
 """
 
 from __future__ import annotations
