@@ -41,7 +41,15 @@ from jaxtyping import Array, Bool, Float
 
 from .kalman import Events, FilterCarry, FilterResult, StepOutput, System, init, scan_outputs, step
 
-__all__ = ["BranchSettings", "BranchRun", "run_branch_filter", "lineage", "smoothing_history"]
+__all__ = [
+    "BranchSettings",
+    "BranchRun",
+    "run_branch_filter",
+    "init_pair",
+    "branch_step",
+    "lineage",
+    "smoothing_history",
+]
 
 _AXIS = "branch"
 
@@ -123,6 +131,21 @@ def _branch_step(filt, system: System, camera_kind: int, settings: BranchSetting
     return new, (first_out, outs, active, start, swap, score[1])
 
 
+def init_pair(x0, P0, t0, n_kinds: int) -> _Carry:
+    """The two-hypothesis filter's state at time ``t0``: the first hypothesis ``(x0, P0)``, no
+    second yet (the online form: :func:`branch_step`)."""
+    one = init(x0, P0, t0, n_kinds)
+    pair = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), one)
+    return _Carry(pair, jnp.asarray([0.0, -jnp.inf], one.covariance.dtype), jnp.asarray(False))
+
+
+def branch_step(filt, system: System, carry: _Carry, event, camera_kind: int, settings: BranchSettings):
+    """One event of the two-hypothesis filter (online, as ``estimator.kalman.step``): the new state
+    and the leading hypothesis after the event (a :class:`estimator.kalman.FilterCarry`)."""
+    new, _ = _branch_step(filt, system, camera_kind, settings, carry, event)
+    return new, _take(new.pair, 0)
+
+
 @eqx.filter_jit
 def run_branch_filter(
     filt,
@@ -138,9 +161,7 @@ def run_branch_filter(
     """Filter a whole event stream holding up to two ray-sphere branches (see the module's notes);
     ``camera_kind``: the event kind of the camera model (``system.measurements[camera_kind]``, an
     :class:`models.measurements.AbstractCameraMeasurement`)."""
-    one = init(x0, P0, t0, len(system.measurements))
-    pair = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), one)
-    carry0 = _Carry(pair, jnp.asarray([0.0, -jnp.inf], P0.dtype), jnp.asarray(False))
+    carry0 = init_pair(x0, P0, t0, len(system.measurements))
 
     def body(carry, event):
         carry, (best, both, active, started, swapped, score) = _branch_step(

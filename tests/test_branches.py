@@ -130,13 +130,52 @@ def test_the_smoothed_history_follows_the_final_hypothesis_back_to_its_start():
     assert lineage(run, t, 0.0).tolist() == [0] * 6
 
 
+def test_live_fusion_holds_both_branches_as_a_replay_does(combing):
+    """`armtrack live` with two branches: the samples of the combing excerpt, fed one by one as the
+    sensor threads would, give the rows a replay of the session gives (1e-9 m), and those are the
+    two-branch ones, not the single filter's."""
+    import io
+    import threading
+
+    from estimator.app.live import CAMERA as LIVE_CAMERA
+    from estimator.app.live import IMU, live_fusion
+    from sensors.session import SessionClock
+
+    class Late(SessionClock):  # every event has waited long enough to be released
+        def __call__(self):
+            return 1e6
+
+    session = combing[0]
+    mode = get_mode("ekf", forearm_deviation=True, branches=2)
+    fusion = live_fusion(session.meta, mode, io.StringIO(), Late())
+    imu, cam = session.imu, session.camera
+    events = [
+        (IMU, t, fusion.imu_matrix([r, p, y]))
+        for t, r, p, y in zip(imu["t"], imu["roll"], imu["pitch"], imu["yaw"], strict=True)
+    ]
+    events += [
+        (LIVE_CAMERA, t, np.array([u, v])) for t, u, v in zip(cam["t"], cam["u"], cam["v"], strict=True)
+    ]
+    events.sort(key=lambda e: (e[1], e[0]))
+    drained = threading.Event()
+    drained.set()
+    for kind, t, z in events:
+        fusion.push(kind, t, z, bool(np.isfinite(z).all()) if kind == LIVE_CAMERA else True)
+    fusion.end(IMU)
+    fusion.end(LIVE_CAMERA)
+    fusion.run(drained)
+    rows = np.array([[float(x) for x in line.split(",")] for line in fusion.out.getvalue().splitlines()[1:]])
+    two = replay(session, mode, dtype=jnp.float64).result
+    one = replay(session, get_mode("ekf", forearm_deviation=True), dtype=jnp.float64).result
+    assert rows.shape[0] == len(cam["t"])
+    np.testing.assert_allclose(rows[:, 4:7], np.asarray(two.wrist), atol=1e-9)
+    assert np.nanmax(np.linalg.norm(rows[:, 4:7] - np.asarray(one.wrist), axis=1)) > 0.2  # m: another branch
+
+
 def test_two_branches_are_refused_where_they_do_not_run():
-    from estimator.app.live import live_fusion
     from estimator.tune import tune
 
     sim = simulate(seconds=1.0, seed=0, video=False)
-    with pytest.raises(ModeParameterError, match="branches=1"):
-        live_fusion(sim.session.meta, get_mode("ekf", branches=2), None)
     with pytest.raises(ModeParameterError, match="branches=1"):
         tune([sim.session], get_mode("ekf", branches=2))
     with pytest.raises(ModeParameterError, match="branches must be 1 or 2"):

@@ -34,6 +34,7 @@ from models.camera import PinholeCamera
 from models.state import FLEXION, ORIENTATION
 from sensors.session import SessionClock
 
+from ..branches import BranchSettings, branch_step, init_pair
 from ..filters import (
     IMU,
     ArmFilterMode,
@@ -103,10 +104,15 @@ class LatencyReport:
 
 
 @eqx.filter_jit
-def _live_step(filt, system, geometry, carry, event):
-    """One online step and the outputs of a row: elbow, wrist, R, flexion, wrist and elbow std."""
-    new, _ = step(filt, system, carry, event)
-    x, P = new.mean, new.covariance
+def _live_step(filt, system, geometry, carry, event, branches: BranchSettings | None = None):
+    """One online step and the outputs of a row: elbow, wrist, R, flexion, wrist and elbow std.
+    With ``branches`` the carry is the two-hypothesis filter's and the row is the leader's."""
+    if branches is None:
+        new, _ = step(filt, system, carry, event)
+        lead = new
+    else:
+        new, lead = branch_step(filt, system, carry, event, CAMERA, branches)
+    x, P = lead.mean, lead.covariance
     one = jax.tree_util.tree_map(lambda a: a[None], x)
     elbow, wrist, _, _, elbow_std, wrist_std = _positions_and_covariances(
         system.space, geometry, one, P[None]
@@ -327,12 +333,19 @@ class LiveFusion:
         start = initial_state(inputs, system, self.mode, flexion)
         x0, P0, t0 = start.mean, start.covariance, start.time
         self.system = system
-        self.carry = init(x0, P0, t0, len(system.measurements))
+        self.carry = self._init(x0, P0, t0, len(system.measurements))
         buffered, self._buffer = self._buffer, []
         self.report.startup_s = self.clock() - buffered[0][0]
         self.report.buffered = len(buffered)
         for ev in buffered:
             self._run_event(ev, record_latency=False)
+
+    @property
+    def _branches(self) -> BranchSettings | None:
+        return self.mode.branch_settings if self.mode.branches == 2 else None
+
+    def _init(self, x0, P0, t0, n_kinds: int):
+        return init(x0, P0, t0, n_kinds) if self._branches is None else init_pair(x0, P0, t0, n_kinds)
 
     def warm_up(self) -> None:
         """Compile the start and the step before the sensors run (a few seconds, once)."""
@@ -348,7 +361,7 @@ class LiveFusion:
         system = arm_system(inputs, self.mode)
         start = initial_state(inputs, system, self.mode, _initial_flexion(inputs))
         x0, P0, t0 = start.mean, start.covariance, start.time
-        carry = init(x0, P0, t0, len(system.measurements))
+        carry = self._init(x0, P0, t0, len(system.measurements))
         for kind in (IMU, CAMERA):
             ev = Events(
                 np.asarray(0.01, d),
@@ -356,7 +369,7 @@ class LiveFusion:
                 (np.asarray(R, d), np.asarray(K[:2, 2], d)),
                 np.asarray(True),
             )
-            jax.block_until_ready(_live_step(self.filt, system, inputs.geometry, carry, ev))
+            jax.block_until_ready(_live_step(self.filt, system, inputs.geometry, carry, ev, self._branches))
         self.imu_matrix([0.0, 0.0, 0.0])
         self._buffer = []
 
@@ -396,7 +409,7 @@ class LiveFusion:
             (np.asarray(z_imu, d), np.asarray(z_cam, d)),
             np.asarray(valid),
         )
-        self.carry, row = _live_step(self.filt, self.system, self.geometry, self.carry, event)
+        self.carry, row = _live_step(self.filt, self.system, self.geometry, self.carry, event, self._branches)
         if kind == CAMERA:
             row = np.asarray(row)
             latency = 1000.0 * (self.clock() - t)
@@ -444,12 +457,12 @@ def live_fusion(
     from sensors.session import Session, validate_meta
 
     validate_meta(setup, "setup")
-    if mode.shoulder != "fixed" or mode.imu_model != "euler" or mode.branches != 1:
+    if mode.shoulder != "fixed" or mode.imu_model != "euler":
         from estimator.modes import ModeParameterError
 
         raise ModeParameterError(
-            "live fusion uses the device's orientation with a fixed shoulder and one branch"
-            " (shoulder=fixed, imu_model=euler, branches=1); replay a recorded session for the others"
+            "live fusion uses the device's orientation with a fixed shoulder (shoulder=fixed,"
+            " imu_model=euler); replay a recorded session for the others"
         )
     session = Session(setup, None, None, None, None)
     geometry, mounting, time_offset, band_offset = setup_parts(session)
