@@ -51,6 +51,7 @@ from .filters import (
     ARM_PARAMETERS,
     ArmFilterMode,
     SmootherRun,
+    branch_diagnostics,
     camera_frame_result,
     initial_state,
     smooth_session,
@@ -403,7 +404,7 @@ class BatchMode(ArmFilterMode):
         start, problem = self.problem(inputs)
         sol = solve_map(problem, self.rtol, self.atol, self.max_steps)
         f = start.run
-        diagnostics = self.diagnostics(f.filtered, f.camera_index)
+        diagnostics = {**self.diagnostics(f.filtered, f.camera_index), **branch_diagnostics(f)}
         diagnostics["batch_status"] = (
             "successful" if sol.result == optx.RESULTS.successful else str(optx.RESULTS[sol.result]).strip()
         )

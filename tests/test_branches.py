@@ -73,17 +73,23 @@ def combing():
 
 def test_two_branches_keep_the_right_one_where_one_filter_takes_the_wrong(combing):
     """Measured (seeds 1, 2; cm, wrist mean): geometric 8.2, 8.2; ekf with the forearm's deviation
-    13.3, 13.8 (it follows the wrong branch from 2.4 s on); two branches 4.1, 4.2, rts 4.2, 4.1."""
+    13.3, 13.8 (it follows the wrong branch from 2.4 s on); two branches 4.1, 4.2, rts 4.2, 4.1;
+    batch 4.2 (seed 1)."""
     for session in combing:
         geo = replay(session, "geometric").metrics["wrist"]["mean_cm"]
         one = replay(session, get_mode("ekf", forearm_deviation=True)).metrics
         two = replay(session, get_mode("ekf", forearm_deviation=True, branches=2)).metrics
         rts = replay(session, get_mode("rts", forearm_deviation=True, branches=2)).metrics
+        assert rts["branch_switches"] == two["branch_switches"]  # the smoother's filter is the same
         assert one["wrist"]["mean_cm"] > 1.3 * geo  # the single filter on the wrong branch
         assert two["wrist"]["mean_cm"] < 0.6 * geo and two["wrist"]["mean_cm"] < 0.4 * one["wrist"]["mean_cm"]
         assert rts["wrist"]["mean_cm"] < 0.6 * geo
         assert two["branch_started"] >= 1 and two["branch_switches"] >= 1 and two["branch_frames_two"] > 10
         assert two["camera_rejected"] <= 0.05 * two["frames"]
+    # batch starts from that smoother (measured on seed 1: 14.4 -> 4.2 cm)
+    batch = replay(combing[0], get_mode("batch", forearm_deviation=True, branches=2)).metrics
+    assert batch["batch_status"] == "successful" and batch["branch_switches"] >= 1
+    assert batch["wrist"]["mean_cm"] < 0.6 * replay(combing[0], "geometric").metrics["wrist"]["mean_cm"]
 
 
 def test_the_command_line_holds_both_branches_in_float32(combing, tmp_path):
