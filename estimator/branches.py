@@ -93,7 +93,7 @@ def _take(tree, i):
 
 
 def _swap(tree, do):
-    return jax.tree_util.tree_map(lambda a: jnp.where(do, a[::-1], a) if a.ndim else a, tree)
+    return jax.tree_util.tree_map(lambda a: jnp.where(do, a[::-1], a), tree)
 
 
 def _branch_step(filt, system: System, camera_kind: int, settings: BranchSettings, carry: _Carry, event):
@@ -175,60 +175,35 @@ def run_branch_filter(
     return BranchRun(scan_outputs(best, keep_predicted), both, active, started, swapped, score)
 
 
-def _back(started: np.ndarray, swapped: np.ndarray, k: np.ndarray, slot: np.ndarray) -> np.ndarray:
-    """The slot after event ``k - 1`` of the hypotheses in ``slot`` after event ``k`` (arrays): one
-    started at ``k`` in slot 1 was its parent in slot 0; a swap at ``k`` exchanged the slots."""
-    slot = np.where(started[k] & (slot == 1), 0, slot)
-    return np.where(swapped[k], 1 - slot, slot)
-
-
-def lineage(run: BranchRun, t: np.ndarray | None = None, lag_s: float = math.inf) -> np.ndarray:
-    """For each event ``k``, the slot (0 or 1) of the hypothesis that was the better one ``lag_s``
-    seconds later (at the last event for ``inf``; ``t``: the event times), followed back through its
-    swaps and the event that started it (before which it is its parent, in slot 0). On the host."""
+def lineage(run: BranchRun) -> np.ndarray:
+    """For each event, the slot (0 or 1) that the final better hypothesis occupied after it,
+    followed back through its swaps to the event that started it (before which it is its parent,
+    in slot 0). On the host: one pass back over the events' flags."""
     started, swapped = np.asarray(run.started), np.asarray(run.swapped)
-    n = started.shape[0]
-    k = np.arange(n)
-    end = (
-        np.full(n, n - 1)
-        if math.isinf(lag_s)
-        else np.searchsorted(np.asarray(t), np.asarray(t) + lag_s, "right") - 1
-    )
-    end = np.clip(end, k, n - 1)
-    slot = np.zeros(n, np.int64)
-    at = end.copy()  # the slot is that after event `at`
-    while (at > k).any():
-        moving = at > k
-        slot[moving] = _back(started, swapped, at[moving], slot[moving])
-        at[moving] -= 1
+    slot = np.zeros(started.shape[0], np.int64)
+    j = 0  # after the last event the better one is in slot 0
+    for k in range(started.shape[0] - 1, -1, -1):
+        slot[k] = j
+        if started[k] and j == 1:  # it began here, from slot 0's state (after the swap)
+            j = 0
+        if swapped[k]:
+            j = 1 - j
     return slot
 
 
-def smoothing_history(
-    run: BranchRun, t, lag_s: float = math.inf, keep_predicted: bool = True
-) -> FilterResult:
-    """One filtered sequence for the smoother from a two-hypothesis run: at each event the state of
-    the hypothesis that was the better one ``lag_s`` seconds later (:func:`lineage`), with its own
-    predicted moments. Where the choice goes over to another hypothesis between two events, the
-    predicted covariance there is made so wide that the smoother carries nothing across (its gain
-    is about 0): the two histories are not one motion. Its log-likelihood, NIS and flags are those
-    of the causal run."""
-    idx = lineage(run, t, lag_s)
-    started, swapped = np.asarray(run.started), np.asarray(run.swapped)
-    k = np.arange(1, idx.shape[0])
-    cut = np.concatenate([[False], _back(started, swapped, k, idx[1:]) != idx[:-1]])
-    rows = jnp.arange(idx.shape[0])
-    slots = jax.device_put(idx)
+def smoothing_history(run: BranchRun, keep_predicted: bool = True) -> FilterResult:
+    """One filtered sequence for the smoother from a two-hypothesis run: the final better
+    hypothesis's own filtered and predicted moments at each event (:func:`lineage`), one motion
+    throughout. Its log-likelihood, NIS and flags are those of the causal run."""
+    rows = jnp.arange(run.started.shape[0])
+    slots = jax.device_put(lineage(run))
     pick = lambda a: a[rows, slots]  # noqa: E731
     h, f = run.hypotheses, run.filtered
-    P_pred = pick(h.predicted_covariance)
-    wide = 1e6 * jnp.eye(P_pred.shape[-1], dtype=P_pred.dtype)
-    P_pred = jnp.where(jax.device_put(cut)[:, None, None], wide, P_pred)
     return FilterResult(
         jax.tree_util.tree_map(pick, h.filtered_mean),
         pick(h.filtered_covariance),
         jax.tree_util.tree_map(pick, h.predicted_mean) if keep_predicted else None,
-        P_pred if keep_predicted else None,
+        pick(h.predicted_covariance) if keep_predicted else None,
         f.log_likelihood,
         f.nis,
         f.accepted,

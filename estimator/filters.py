@@ -471,11 +471,7 @@ def smooth_session(mode: ArmFilterMode, inputs: FusionInputs, bucket: bool = Tru
     unchanged)."""
     run = filter_session(mode, inputs, bucket)
     # two branches: the final better hypothesis's own history, back to where it started
-    history = (
-        run.filtered
-        if run.branch_run is None
-        else smoothing_history(run.branch_run, np.asarray(run.events.t))
-    )
+    history = run.filtered if run.branch_run is None else smoothing_history(run.branch_run)
     return SmootherRun(run, rts_smoother(mode.filter_algorithm(), run.system, run.events, history))
 
 

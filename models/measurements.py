@@ -133,7 +133,7 @@ class AbstractCameraMeasurement(AbstractReacquiring):
         space,
         x,
         z,
-        min_separation: float = math.radians(15.0),
+        min_separation: float,
         arc_tolerance: float = 0.05,
         deviation_limit: float = math.radians(35.0),
     ):

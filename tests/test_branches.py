@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from estimator import get_mode, replay
-from estimator.branches import BranchRun, lineage
+from estimator.branches import BranchRun, BranchSettings, lineage
 from estimator.filters import CAMERA, arm_system
 from estimator.inputs import prepare
 from estimator.modes import ModeParameterError
@@ -18,12 +18,13 @@ from sensors.mocap import VirtualSensors, import_trial, virtual_session
 from sensors.simulate import simulate
 
 DATA = Path(__file__).parent / "data" / "ue-adl"
+SEPARATION = math.radians(BranchSettings().min_separation_deg)  # the filter's own setting
 
 
 @eqx.filter_jit
 def _other(space, camera, R, flexion, z):
     x = space.make(R.dtype, orientation=R, flexion=flexion)
-    other, ok = camera.other_branch(space, x, z)
+    other, ok = camera.other_branch(space, x, z, SEPARATION)
     return x, other, ok, camera.predict(space, other), camera.predict(space, x)
 
 
@@ -54,7 +55,7 @@ def test_the_other_branch_puts_the_band_on_the_same_pixel():
     # and back: the other branch of that is the state's own, up to the pixel's noise, on the ray
     system = arm_system(inputs, get_mode("ekf", heading_bias=False, forearm_deviation=True))
     camera = system.measurements[CAMERA]
-    back, ok_back = eqx.filter_jit(camera.other_branch)(system.space, other, pixel)
+    back, ok_back = eqx.filter_jit(camera.other_branch)(system.space, other, pixel, SEPARATION)
     assert bool(ok_back) and math.degrees(abs(float(back["flexion"] - x["flexion"]))) < 2.0
     np.testing.assert_allclose(
         np.asarray(eqx.filter_jit(camera.predict)(system.space, back)), pixel, atol=1e-6
@@ -130,10 +131,6 @@ def test_the_smoothed_history_follows_the_final_hypothesis_back_to_its_start():
     swapped = np.array([False, False, False, True, False, False])
     run = BranchRun(None, None, None, started, swapped, None)
     assert lineage(run).tolist() == [0, 1, 1, 0, 0, 0]
-    t = np.arange(6.0)
-    # with a lag of 1 s the choice at each event is the one leading an event later
-    assert lineage(run, t, 1.0).tolist() == [0, 0, 1, 0, 0, 0]
-    assert lineage(run, t, 0.0).tolist() == [0] * 6
 
 
 def test_live_fusion_holds_both_branches_as_a_replay_does(combing):
