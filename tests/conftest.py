@@ -2,7 +2,13 @@
 
 import os
 
-import jax
+# The suite is compile-bound: XLA's optimisation passes cost more than they save on these small
+# sessions, so tests (and the command-line subprocesses they start, through the environment)
+# compile with them off. `JAX_DISABLE_MOST_OPTIMIZATIONS=0 pytest` runs the production compilation;
+# tests/test_runtime.py checks that both give the same estimates.
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
+
+import jax  # noqa: E402
 import pytest
 
 from estimator.runtime import configure_xla, memory_maps, relieve_memory_maps
@@ -12,6 +18,7 @@ configure_xla()  # before the first computation (see estimator.runtime)
 # in this process); tests of the cache give their subprocesses a folder of their own.
 os.environ.setdefault("ARMTRACK_CACHE_DIR", "off")
 jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_disable_most_optimizations", os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] != "0")
 
 
 @pytest.fixture(scope="session")

@@ -111,3 +111,45 @@ def test_compiled_programs_are_dropped_before_the_memory_maps_run_out():
     assert relieve_memory_maps(fraction=1.0) is False  # far from the limit: nothing dropped
     assert relieve_memory_maps(fraction=0.0) is True  # over any share: dropped
     assert memory_maps()[0] < before + grown / 2
+
+
+_ESTIMATES = """
+import sys
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+from estimator import get_mode, replay
+from sensors.simulate import simulate
+
+sim = simulate(seconds=3.0, seed=5, exercise="reach", video=False)
+wrists = [np.asarray(replay(sim.session, get_mode(m)).result.wrist) for m in ("ekf", "rts")]
+np.save(sys.argv[1], np.stack(wrists))
+"""
+
+
+def test_the_suites_unoptimised_compilation_gives_the_production_estimates(tmp_path):
+    """The suite compiles with XLA's optimisations off (tests/conftest.py); the command line and
+    library users compile with them on. The same ekf and rts replays, compiled both ways in fresh
+    processes, agree to 1e-9 m in float64."""
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    (tmp_path / "run.py").write_text(_ESTIMATES)
+    got = {}
+    for flag in ("0", "1"):
+        env = {**os.environ, "JAX_DISABLE_MOST_OPTIMIZATIONS": flag}
+        out = tmp_path / f"wrist{flag}.npy"
+        proc = subprocess.run(
+            [sys.executable, str(tmp_path / "run.py"), str(out)],
+            capture_output=True,
+            text=True,
+            env=env,
+            cwd=tmp_path,
+            timeout=300,
+        )
+        assert proc.returncode == 0, proc.stderr
+        got[flag] = np.load(out)
+    assert got["0"].shape[0] == 2 and np.isfinite(got["0"]).mean() > 0.9
+    np.testing.assert_allclose(got["1"], got["0"], atol=1e-9, rtol=0)
