@@ -9,7 +9,9 @@ pseudo-measurement). Flexion limits: estimate projection after every update (the
 Camera updates are gated at the ``gate_probability`` quantile of the chi-square distribution.
 Options: ``shoulder="free"`` adds the shoulder joint's motion to the state (the accelerometer moved
 to the joint and a shoulder target drive it); ``imu_model="both"`` adds the raw gyroscope (with a
-bias block) and the accelerometer (the tilt) to the device's orientation.
+bias block) and the accelerometer (the tilt) to the device's orientation, ``imu_model="raw"`` uses them
+instead of it (no device orientation at all); with either, imu.csv's magnetometer columns add the
+field's heading (``magnetometer``).
 """
 
 from __future__ import annotations
@@ -25,9 +27,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PyTree
 
+from models import so3
 from models.arm import elbow_of, flexion_from_wrist, wrist_of
 from models.dynamics import ConstantRateArm, JointProcess, RandomWalk
-from models.inertial import GYRO_BIAS, Accelerometer, Gyroscope, MeanRevertingTranslation
+from models.inertial import GYRO_BIAS, Accelerometer, Gyroscope, MagnetometerHeading, MeanRevertingTranslation
 from models.measurements import (
     AbstractCameraMeasurement,
     ImuOrientation,
@@ -97,7 +100,7 @@ __all__ = [
 
 IMU, CAMERA = 0, 1  # the event kinds of the orientation and the wrist; the others follow (_extra_sensors)
 SHOULDERS = ("fixed", "free")
-IMU_MODELS = ("euler", "both")
+IMU_MODELS = ("euler", "both", "raw")
 CAMERA_MODELS = {"pixel": WristPixel, "ray_sphere": RaySphereWrist}
 
 
@@ -108,6 +111,8 @@ def session_events(inputs: FusionInputs, mode: ArmFilterMode | None = None) -> t
     dtype = inputs.imu_R.dtype
     K = np.asarray(inputs.camera.K)
     imu = Stream(inputs.imu_t, inputs.imu_R, np.eye(3))
+    if mode is not None and mode.imu_model == "raw":  # no device orientation: an empty stream of its kind
+        imu = Stream(np.asarray(inputs.imu_t)[:0], np.asarray(inputs.imu_R)[:0], np.eye(3))
     # filler: the principal point keeps masked camera maths finite
     cam = Stream(inputs.cam_t, np.nan_to_num(np.asarray(inputs.cam_uv)), K[:2, 2], inputs.cam_valid)
     extra = [stream for stream, _ in _extra_sensors(inputs, mode)] if mode is not None else []
@@ -118,9 +123,10 @@ def session_events(inputs: FusionInputs, mode: ArmFilterMode | None = None) -> t
 def _extra_sensors(inputs: FusionInputs, mode: ArmFilterMode) -> list:
     """The ``(stream, measurement model)`` pairs beyond the IMU orientation and the wrist pixel, in
     the order of the system's measurements: the accelerometer moved to the shoulder joint (a free
-    shoulder, or ``imu_model="both"``), the shoulder target (a free shoulder), the gyroscope
-    (``imu_model="both"``)."""
-    free, raw = mode.shoulder == "free", mode.imu_model == "both"
+    shoulder, or ``imu_model`` ``both``/``raw``), the shoulder target (a free shoulder), the
+    gyroscope and, where imu.csv has its columns and ``magnetometer`` is on, the magnetometer's
+    heading (``imu_model`` ``both``/``raw``)."""
+    free, raw = mode.shoulder == "free", mode.imu_model in ("both", "raw")
     if free and inputs.acc_t is None and inputs.shoulder_uv is None:
         raise ModeParameterError(
             "shoulder=free needs the accelerometer (imu.csv columns acc_x,acc_y,acc_z in m/s² and"
@@ -128,7 +134,8 @@ def _extra_sensors(inputs: FusionInputs, mode: ArmFilterMode) -> list:
         )
     if raw and inputs.acc_t is None:
         raise ModeParameterError(
-            "imu_model=both needs imu.csv's columns gyr_x,gyr_y,gyr_z (rad/s) and acc_x,acc_y,acc_z (m/s²)"
+            f"imu_model={mode.imu_model} needs imu.csv's columns gyr_x,gyr_y,gyr_z (rad/s) and"
+            " acc_x,acc_y,acc_z (m/s²)"
         )
     out = []
     K = np.asarray(inputs.camera.K)
@@ -148,7 +155,19 @@ def _extra_sensors(inputs: FusionInputs, mode: ArmFilterMode) -> list:
     if raw:
         w = np.asarray(inputs.acc_w)
         out.append((Stream(inputs.acc_t, inputs.acc_w, np.zeros(3, w.dtype)), mode.gyroscope))
+        if inputs.mag is not None and mode.magnetometer:
+            m = np.asarray(inputs.mag)
+            ok = np.isfinite(m).all(axis=1)
+            ref = inputs.mag_reference
+            mag = eqx.tree_at(lambda a: a.reference, mode.magnetometer_model, ref, is_leaf=_none)
+            mag = eqx.tree_at(lambda a: a.gate, mag, chi2_quantile(mode.gate_probability, 1))
+            filler = np.asarray([0.0, 1.0, 0.0], m.dtype)
+            out.append((Stream(inputs.acc_t, np.where(ok[:, None], m, filler), filler, ok), mag))
     return out
+
+
+def _none(v):
+    return v is None
 
 
 def chi2_quantile(p: float, dof: int) -> float:
@@ -174,10 +193,10 @@ def arm_system(inputs: FusionInputs, mode: ArmFilterMode) -> System:
     free = mode.shoulder == "free"
     space = arm_space(
         (geom.flexion_min, geom.flexion_max),
-        heading_bias=mode.heading_bias,
+        heading_bias=mode.heading_bias and mode.imu_model != "raw",  # the device's heading drift
         forearm_deviation=mode.forearm_deviation,
         free_shoulder=free,
-        extra_blocks=(VectorBlock(GYRO_BIAS, 3),) if mode.imu_model == "both" else (),
+        extra_blocks=(VectorBlock(GYRO_BIAS, 3),) if mode.imu_model != "euler" else (),
     )
     camera = mode.camera
     gate = chi2_quantile(mode.gate_probability, camera.dim)
@@ -186,7 +205,7 @@ def arm_system(inputs: FusionInputs, mode: ArmFilterMode) -> System:
     process = mode.process
     if free:
         process = JointProcess((process, _shoulder_process(mode, inputs)))
-    if mode.imu_model == "both":
+    if mode.imu_model != "euler":
         process = JointProcess((process, RandomWalk(GYRO_BIAS, q=mode.q_gyro_bias)))
     return System(space, process, (mode.imu, camera, *extra))
 
@@ -215,6 +234,108 @@ def _initial_flexion(inputs: FusionInputs):
     return jnp.clip(a, geom.flexion_min, geom.flexion_max)
 
 
+def _rotation_between(a, b) -> np.ndarray:
+    """The smallest rotation taking the unit vector ``a`` to ``b``."""
+    axis = np.cross(a, b)
+    angle = math.atan2(float(np.linalg.norm(axis)), float(np.dot(a, b)))
+    n = np.linalg.norm(axis)
+    return np.asarray(so3.exp(axis / n * angle)) if n > 1e-12 else np.eye(3)
+
+
+def _about(axis, angle) -> np.ndarray:
+    return np.asarray(so3.exp(np.asarray(axis, float) * angle))
+
+
+class RawStart(eqx.Module):
+    """Where ``imu_model="raw"`` starts (no device orientation): the upper arm's orientation from
+    the accelerometer's tilt and a heading, the flexion, and how well the heading is known (rad)."""
+
+    orientation: np.ndarray
+    flexion: float | None
+    heading_std: float
+    source: str  # "magnetometer", "camera" or "none"
+
+
+def raw_start(
+    inputs: FusionInputs, mode: ArmFilterMode, search_s: float = 2.0, max_frames: int = 12
+) -> RawStart:
+    """The start of the raw-IMU filter, on the host. Tilt: the mean of the first 5 accelerometer
+    samples (at rest the specific force points up). Heading about S's vertical: the magnetometer's
+    (where ``magnetometer`` is on and imu.csv has it), else from the camera: over up to
+    ``max_frames`` frames in the first ``search_s`` seconds, with the orientation carried from the
+    start by the gyroscope, the heading (5° grid) under which every frame's pixel has a band
+    position (2° grid of flexion) projecting nearest it (a frame no heading explains within 30 px
+    counts 30 px); else 0 with a heading unknown (π). The flexion: the first frame's best at that
+    heading (the heading held where the magnetometer gave it), else mid-range."""
+    t_acc = np.asarray(inputs.acc_t, float)
+    f = np.asarray(inputs.acc_f, float)
+    up = np.asarray(inputs.acc_up, float)
+    t0 = float(np.asarray(inputs.imu_t)[0])
+
+    def tilt(i):
+        g = f[i : i + 5].mean(axis=0)
+        return _rotation_between(g / np.linalg.norm(g), up)
+
+    R0 = tilt(int(min(np.searchsorted(t_acc, t0), len(t_acc) - 1)))
+    psi, source, std = np.radians(np.arange(0.0, 360.0, 5.0)), "camera", math.radians(15.0)
+    if inputs.mag is not None and mode.magnetometer:
+        m = np.asarray(inputs.mag, float)
+        ok = np.flatnonzero(np.isfinite(m).all(axis=1))
+        if ok.size:
+            from models.inertial import heading_correction
+
+            ref = np.asarray(inputs.mag_reference, float)
+            declination = mode.magnetometer_model.declination
+            psi = np.asarray([float(heading_correction(ref @ R0, m[ok[:5]].mean(axis=0), declination))])
+            source, std = "magnetometer", math.radians(5.0)
+    cam_t, valid = np.asarray(inputs.cam_t, float), np.asarray(inputs.cam_valid)
+    frames = np.flatnonzero(valid & (cam_t <= t0 + search_s))
+    if not frames.size:
+        if source == "magnetometer":
+            return RawStart(_about(up, psi[0]) @ R0, None, std, source)
+        return RawStart(R0, None, math.pi, "none")
+    frames = frames[np.linspace(0, frames.size - 1, min(frames.size, max_frames)).round().astype(int)]
+    # the orientation at each frame up to the heading: the gyroscope's from R0 (a rotation about
+    # S's vertical before it is one after it, so the heading can be tried afterwards)
+    i0 = int(min(np.searchsorted(t_acc, t0), len(t_acc) - 1))
+    at = np.clip(np.searchsorted(t_acc, cam_t[frames]), i0, len(t_acc) - 1)
+    w = np.asarray(inputs.acc_w, float)
+    R_frames, R = [], R0
+    for i in range(i0, int(at.max()) + 1):
+        while len(R_frames) < len(at) and at[len(R_frames)] == i:
+            R_frames.append(R)
+        if i + 1 < len(t_acc):
+            R = R @ _exp(w[i] * (t_acc[i + 1] - t_acc[i]))
+    geom = inputs.geometry
+    ul, fl = float(geom.upper_arm_length), float(geom.forearm_length)
+    band = fl - float(inputs.band_offset)
+    alpha = np.arange(float(geom.flexion_min), float(geom.flexion_max) + 1e-9, math.radians(2.0))
+    arm_M = np.stack([ul + band * np.cos(alpha), np.zeros_like(alpha), band * np.sin(alpha)], -1)  # (a, 3)
+    turns = np.stack([_about(up, p) for p in psi])  # (h, 3, 3)
+    points = np.einsum("hij,kjl,al->khai", turns, np.stack(R_frames), arm_M)  # (k, h, a, 3) in S
+    from models.camera import project
+
+    cam = inputs.camera
+    depth = np.einsum("j,khaj->kha", np.asarray(cam.R, float)[2], points) + float(np.asarray(cam.t)[2])
+    uv = np.asarray(project(cam, jnp.asarray(points.reshape(-1, 3), inputs.cam_uv.dtype)), float)
+    seen = np.asarray(inputs.cam_uv, float)[frames, None, None]
+    err = np.linalg.norm(uv.reshape(*points.shape[:3], 2) - seen, axis=-1)
+    err = np.where(np.isfinite(err) & (depth > 0), err, np.inf)
+    best = err.min(axis=2)  # (k, h): each frame's best flexion per heading
+    score = (np.minimum(best, 30.0) ** 2).sum(axis=0)  # a frame no heading explains counts 30 px
+    h = int(np.argmin(score))
+    return RawStart(_about(up, psi[h]) @ R0, float(alpha[int(np.argmin(err[0, h]))]), std, source)
+
+
+def _exp(w) -> np.ndarray:
+    """Rodrigues' formula on the host."""
+    theta = float(np.linalg.norm(w))
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if theta < 1e-9:
+        return np.eye(3) + K
+    return np.eye(3) + math.sin(theta) / theta * K + (1.0 - math.cos(theta)) / theta**2 * (K @ K)
+
+
 # prior standard deviations of the blocks at the first IMU sample (rad, rad/s)
 _PRIOR_SIGMA = {
     ORIENTATION: math.radians(3.0),
@@ -241,6 +362,16 @@ def initial_state(inputs: FusionInputs, system: System, mode: ArmFilterMode, fle
     traced = is_traced(inputs)
     # the first sample taken on the host: no program per session length
     R0 = inputs.imu_R[0] if traced else jax.device_put(np.asarray(inputs.imu_R)[0])
+    raw = None
+    if mode.imu_model == "raw":
+        if traced:
+            raise ModeParameterError("imu_model=raw picks its start on the host: run it session by session")
+        raw = raw_start(inputs, mode)
+        R0 = jax.device_put(np.asarray(raw.orientation, R0.dtype))
+        if flexion is None and mode.initial_flexion_deg is None:
+            geom = inputs.geometry
+            mid = 0.5 * (float(geom.flexion_min) + float(geom.flexion_max))
+            flexion = jnp.asarray(mid if raw.flexion is None else raw.flexion, R0.dtype)
     if flexion is None and mode.initial_flexion_deg is not None:
         flexion = jnp.asarray(math.radians(mode.initial_flexion_deg), R0.dtype)
     x0 = space.make(
@@ -254,6 +385,11 @@ def initial_state(inputs: FusionInputs, system: System, mode: ArmFilterMode, fle
     if GYRO_BIAS in space:
         sig[GYRO_BIAS] = 0.01  # rad/s
     P0 = space.diagonal(sig, R0.dtype)
+    if raw is not None:  # the heading's own spread, about S's vertical (in the body tangent: R0ᵀ up)
+        i = space.index(ORIENTATION)
+        u = np.asarray(R0).T @ np.asarray(inputs.acc_up, float)
+        extra = raw.heading_std**2 - sig[ORIENTATION] ** 2
+        P0 = P0.at[i, i].add(jnp.asarray(extra * np.outer(u, u), R0.dtype))
     if mode.shoulder == "free":  # the shoulder's stationary spread about its rest point
         shape = _shoulder_process(mode, inputs).shape
         for block, std in zip(
@@ -336,6 +472,14 @@ ARM_PARAMETERS = {
         "imu_model", to_model=lambda v, _: choose("imu_model", v, {k: k for k in IMU_MODELS})
     ),
     "gyro_noise_rad_s": Parameter("gyroscope", lambda m: m.noise.sigma, doc="rad/s"),
+    "magnetometer": Parameter("magnetometer", to_model=lambda v, _: bool(v), doc="use imu.csv's mag_*"),
+    "mag_noise_deg": Parameter(
+        "magnetometer_model",
+        lambda m: m.noise.sigma,
+        lambda v, _: v * (math.pi / 180.0),
+        math.degrees,
+        "deg (the magnetometer's heading)",
+    ),
     "q_gyro_bias": Parameter("q_gyro_bias", doc="(rad/s)²/s"),
     "gate_probability": Parameter("gate_probability"),
     "epsilon": Parameter("camera", _epsilon, doc="m (ray_sphere)"),
@@ -387,8 +531,13 @@ class ArmFilterMode(FusionMode):
     shoulder_depth_std_m: float = 0.01  # the shoulder's spread along the camera's optical axis
     # "both": the device's orientation and the raw gyroscope (with a bias in the state) and
     # accelerometer (moved to the shoulder joint: the tilt, and a free shoulder's acceleration)
+    # "raw": the gyroscope and accelerometer instead of the device's orientation (none is used)
     imu_model: str = "euler"
     gyroscope: Gyroscope = Gyroscope()
+    # with imu_model both/raw, imu.csv's mag_* columns: the field's heading in the device's
+    # reference frame (z up, magnetic north +y; S through imu.reference_to_shoulder)
+    magnetometer: bool = True
+    magnetometer_model: MagnetometerHeading = MagnetometerHeading()
     q_gyro_bias: float = 1e-8  # (rad/s)²/s: the gyroscope bias's random walk
     # 2: hold the other ray-sphere branch as a second hypothesis where one exists (estimator.branches)
     branches: int = 1

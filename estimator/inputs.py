@@ -59,12 +59,18 @@ class FusionInputs(eqx.Module):
     acc_f: Float[Array, "k 3"] | None = None
     acc_up: Float[Array, " d"] | None = None
     acc_w: Float[Array, "k 3"] | None = None  # the gyroscope's rate at acc_t (rad/s, sensor frame)
+    # the magnetometer at acc_t (imu.csv's mag_* columns: any unit, sensor frame; NaN rows: none)
+    # and the rotation from S to the device's reference frame (z up, magnetic north along +y:
+    # the transpose of imu.reference_to_shoulder), in which the field's heading is read
+    mag: Float[Array, "k 3"] | None = None
+    mag_reference: Float[Array, "3 3"] | None = None
     # the shoulder target's pixels at cam_t (camera.csv's shoulder_u, shoulder_v; NaN: not seen)
     shoulder_uv: Float[Array, "m 2"] | None = None
 
 
 ACC_COLUMNS = ("acc_x", "acc_y", "acc_z")
 GYR_COLUMNS = ("gyr_x", "gyr_y", "gyr_z")
+MAG_COLUMNS = ("mag_x", "mag_y", "mag_z")
 
 
 def shoulder_specific_force(t, gyr, acc, lever_arm, smooth: int = 5) -> np.ndarray:
@@ -84,10 +90,11 @@ def shoulder_specific_force(t, gyr, acc, lever_arm, smooth: int = 5) -> np.ndarr
 
 
 def _accelerometer(session: Session, mount: np.ndarray):
-    """``(t, specific force at the shoulder, S's vertical, rate of turn)`` from imu.csv's raw
-    columns (rotated by the set-up's mounting like the orientations), or None without them. The
-    sensor's lever arm is ``imu.lever_arm_m`` of session.json (m, sensor frame), by default half the
-    upper arm along its x axis."""
+    """``(t, specific force at the shoulder, S's vertical, rate of turn, magnetometer)`` from
+    imu.csv's raw columns (rotated by the set-up's mounting like the orientations; the magnetometer
+    None without its columns, NaN where its cells are empty), or None without the gyroscope and
+    accelerometer. The sensor's lever arm is ``imu.lever_arm_m`` of session.json (m, sensor frame),
+    by default half the upper arm along its x axis."""
     imu = session.imu
     if not all(c in imu for c in ACC_COLUMNS + GYR_COLUMNS):
         return None
@@ -99,7 +106,8 @@ def _accelerometer(session: Session, mount: np.ndarray):
     rate = gyr[ok] @ mount.T
     force = shoulder_specific_force(t, rate, acc[ok] @ mount.T, mount @ lever)
     up = session.reference_to_shoulder @ np.array([0.0, 0.0, 1.0])
-    return t, force, up, rate
+    mag = imu.stack(*MAG_COLUMNS)[ok] @ mount.T if all(c in imu for c in MAG_COLUMNS) else None
+    return t, force, up, rate, mag
 
 
 def time_origin(session: Session) -> float:
@@ -141,6 +149,9 @@ def prepare(session: Session, dtype=None, setup: bool = True) -> FusionInputs:
             acc_up=device_array(acc[2], dtype),
             acc_w=device_array(acc[3], dtype),
         )
+        if acc[4] is not None:
+            extra["mag"] = device_array(acc[4], dtype)
+            extra["mag_reference"] = device_array(np.asarray(session.reference_to_shoulder).T, dtype)
     if "shoulder_u" in cam:
         extra["shoulder_uv"] = device_array(cam.stack("shoulder_u", "shoulder_v"), dtype)
     return FusionInputs(

@@ -325,8 +325,13 @@ def replay_many(
     inputs = [prepare(s, dtype) for s in sessions]
     jobs = [(i, j) for i in range(len(sessions)) for j in range(len(modes))]
     results: dict[tuple[int, int], Replay] = {}
-    # the vectorised filter holds one branch (a two-branch filter runs session by session)
-    batched = isinstance(mode, ArmFilterMode) and mode.vectorised and all(m.branches == 1 for m in modes)
+    # the vectorised filter holds one branch (a two-branch filter runs session by session), and
+    # starts from the device's orientation (imu_model=raw picks its start per session on the host)
+    batched = (
+        isinstance(mode, ArmFilterMode)
+        and mode.vectorised
+        and all(m.branches == 1 and m.imu_model != "raw" for m in modes)
+    )
     step = chunk_size if batched else 1
     for start in range(0, len(jobs), step):
         chunk = jobs[start : start + step]

@@ -9,8 +9,9 @@ SIDE: R or L). Writes each session under ``--out``, ``results.json`` (every tria
 prints the per-task table of the README (mean over trials of the per-trial mean and p95 errors, cm),
 beside the model's floors: how far the shoulder moves, and how far the true wrist lies from the
 4-DOF model's flexion arc. A mode named ``NAME+free`` runs with a free shoulder
-(``shoulder=free``), ``NAME+raw`` with the raw gyroscope and accelerometer as well
-(``imu_model=both``; ``NAME+free+raw`` both); with ``--shoulder-target`` the virtual camera also
+(``shoulder=free``), ``NAME+both`` with the raw gyroscope and accelerometer as well
+(``imu_model=both``; ``NAME+free+both`` both), ``NAME+raw`` with them instead of the device's
+orientation (``imu_model=raw``); with ``--shoulder-target`` the virtual camera also
 sees a target on the shoulder.
 """
 
@@ -76,14 +77,16 @@ def main(argv=None) -> int:
         row = {"trial": path.stem, "task": task, "side": side, "floors": report["floors"], "modes": {}}
         for name in modes:
             start = time.perf_counter()
-            base, *variants = name.split("+")  # NAME+free, NAME+raw, NAME+free+raw
+            base, *variants = name.split("+")  # NAME+free, NAME+both, NAME+raw, NAME+free+both
             mode = estimator.get_mode(base)
             if params and mode.probabilistic:
                 mode = mode.with_params(**params)
             if "free" in variants:
                 mode = mode.with_params(shoulder="free")
-            if "raw" in variants:
+            if "both" in variants:
                 mode = mode.with_params(imu_model="both")
+            if "raw" in variants:
+                mode = mode.with_params(imu_model="raw")
             rep = replay(session, mode)
             m = rep.metrics
             row["modes"][name] = {

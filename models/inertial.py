@@ -271,7 +271,10 @@ class MagnetometerHeading(AbstractMeasurement):
     part of ``Log(target h(x)ᵀ)``, so the update turns the estimate about the vertical only.
     Samples are refused (``ok`` false) when the field's norm is off ``field_norm`` by more than
     ``norm_tolerance`` (a fraction) or its dip off ``dip`` by more than ``dip_tolerance`` (rad);
-    ``field_norm = 0`` turns the checks off. Default noise: 3°.
+    ``field_norm = 0`` turns the checks off. Default noise: 3°. ``reference``: the rotation from the
+    state's frame to the field's reference frame (z up, magnetic north along +y), when they differ
+    (the arm's shoulder frame S: the transpose of the IMU's ``reference_to_shoulder``); None: the
+    same frame.
     """
 
     rotation_valued: ClassVar[bool] = False
@@ -282,10 +285,14 @@ class MagnetometerHeading(AbstractMeasurement):
     dip_tolerance: float = math.radians(3.0)
     declination: float = 0.0
     gate: float = math.inf
+    reference: Float[ArrayLike, "3 3"] | None = None
     dim: int = eqx.field(static=True, default=1)
 
+    def _in_reference(self, R):
+        return R if self.reference is None else jnp.asarray(self.reference, R.dtype) @ R
+
     def prepare(self, space, x, P, z):
-        R = x[ORIENTATION]
+        R = self._in_reference(x[ORIENTATION])
         psi = heading_correction(R, z, self.declination)
         target = so3.exp(jnp.stack([jnp.zeros_like(psi), jnp.zeros_like(psi), psi])) @ R
         norm = jnp.linalg.norm(z)
@@ -297,7 +304,7 @@ class MagnetometerHeading(AbstractMeasurement):
         return Prepared(target, self.noise, ok & (norm > 0))
 
     def predict(self, space, x):
-        return x[ORIENTATION]
+        return self._in_reference(x[ORIENTATION])
 
     def difference(self, z, z_hat):
         return so3.log(z @ z_hat.T)[2:3]  # the world-frame rotation's vertical part

@@ -318,9 +318,10 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument(
         "--imu-model",
-        choices=("euler", "both"),
-        help="a filter mode's IMU: the device's orientation (euler, default) or with imu.csv's raw gyr_* "
-        "and acc_* as well (both)",
+        choices=("euler", "both", "raw"),
+        help="a filter mode's IMU: the device's orientation (euler, default), with imu.csv's raw gyr_* "
+        "and acc_* as well (both), or those instead of it (raw); with both/raw, mag_* columns add the "
+        "magnetometer's heading",
     )
     r.add_argument(
         "--branches",
