@@ -257,7 +257,7 @@ class RawStart(eqx.Module):
 
 
 def raw_start(
-    inputs: FusionInputs, mode: ArmFilterMode, search_s: float = 2.0, max_frames: int = 12
+    inputs: FusionInputs, mode: ArmFilterMode, search_s: float = 5.0, max_frames: int = 24
 ) -> RawStart:
     """The start of the raw-IMU filter, on the host. Tilt: the mean of the first 5 accelerometer
     samples (at rest the specific force points up). Heading about S's vertical: the magnetometer's

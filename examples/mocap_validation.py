@@ -11,7 +11,8 @@ beside the model's floors: how far the shoulder moves, and how far the true wris
 4-DOF model's flexion arc. A mode named ``NAME+free`` runs with a free shoulder
 (``shoulder=free``), ``NAME+both`` with the raw gyroscope and accelerometer as well
 (``imu_model=both``; ``NAME+free+both`` both), ``NAME+raw`` with them instead of the device's
-orientation (``imu_model=raw``); with ``--shoulder-target`` the virtual camera also
+orientation (``imu_model=raw``), ``+nomag`` without the magnetometer that ``--magnetometer`` gives the
+virtual IMU; with ``--shoulder-target`` the virtual camera also
 sees a target on the shoulder.
 """
 
@@ -59,6 +60,9 @@ def main(argv=None) -> int:
         action="store_true",
         help="the virtual camera also sees a target on the shoulder (camera.csv's shoulder_u, shoulder_v)",
     )
+    p.add_argument(
+        "--magnetometer", action="store_true", help="the virtual IMU also has a magnetometer (mag_*)"
+    )
     args = p.parse_args(argv)
     estimator.configure()
     modes = args.modes.split(",")
@@ -70,7 +74,10 @@ def main(argv=None) -> int:
     for path, static, task, side in tqdm(todo, desc="trials", unit="trial"):
         folder = args.out / path.stem
         virtual = VirtualSensors(
-            seed=args.seed, flexion_axis=args.flexion_axis, shoulder_target=args.shoulder_target
+            seed=args.seed,
+            flexion_axis=args.flexion_axis,
+            shoulder_target=args.shoulder_target,
+            magnetometer=args.magnetometer,
         )
         _, report, _ = import_to_session(path, static, side, folder, virtual=virtual, overwrite=True)
         session = read_session(folder)
@@ -87,6 +94,8 @@ def main(argv=None) -> int:
                 mode = mode.with_params(imu_model="both")
             if "raw" in variants:
                 mode = mode.with_params(imu_model="raw")
+            if "nomag" in variants:
+                mode = mode.with_params(magnetometer=False)
             rep = replay(session, mode)
             m = rep.metrics
             row["modes"][name] = {

@@ -3,6 +3,7 @@ scoring against truth. Real data: a UE_ADL excerpt under tests/data/ue-adl (see 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import warnings
@@ -301,6 +302,8 @@ def test_virtual_sensors_agree_with_the_motion(right):
         gyro_noise_rad_s=0.0,
         acc_noise_m_s2=0.0,
         pixel_noise_px=0.0,
+        magnetometer=True,
+        mag_noise=0.0,
     )
     session, floors = virtual_session(right, quiet)
     from sensors.rotations import euler_to_matrix
@@ -324,6 +327,15 @@ def test_virtual_sensors_agree_with_the_motion(right):
     acc = imu.stack("acc_x", "acc_y", "acc_z")
     g_M = np.einsum("tji,j->ti", R, [0.0, 0.0, 9.81])
     assert np.abs(acc - g_M).mean() < 0.6 and abs(np.linalg.norm(acc, axis=-1).mean() - 9.81) < 0.3
+    # Magnetometer: a unit field of 60 deg dip with north along S's +y, seen along the sensor's axes;
+    # the other signals are those of a virtual IMU without one.
+    mag = imu.stack("mag_x", "mag_y", "mag_z")
+    field = np.array([0.0, np.cos(np.radians(60.0)), -np.sin(np.radians(60.0))])
+    np.testing.assert_allclose(mag, np.einsum("tji,j->ti", R, field), atol=1e-6)
+    plain, _ = virtual_session(right, dataclasses.replace(quiet, magnetometer=False, imu_noise_deg=1.0))
+    noisy, _ = virtual_session(right, dataclasses.replace(quiet, imu_noise_deg=1.0))
+    assert "mag_x" not in plain.imu
+    np.testing.assert_array_equal(plain.imu["roll"], noisy.imu["roll"])
     # Camera: the true wrist, projected by the session's own camera.
     from models.camera import project
 

@@ -475,6 +475,11 @@ def _build_parser() -> argparse.ArgumentParser:
         help="a second target on the shoulder (camera.csv gains shoulder_u,shoulder_v: the joint, projected)",
     )
     im.add_argument(
+        "--magnetometer",
+        action="store_true",
+        help="a virtual magnetometer (imu.csv gains mag_x,mag_y,mag_z: a unit field, north along S's +y)",
+    )
+    im.add_argument(
         "--imu-rate", type=float, help="resample the IMU to this rate (Hz; default: the mocap rate)"
     )
     im.add_argument("--camera-distance", type=float, default=2.0, help="camera to arm workspace (m)")
@@ -1413,6 +1418,7 @@ def _cmd_import_mocap(args) -> int:
             outlier_fraction=args.outliers,
             gap_fraction=args.gaps,
             shoulder_target=args.shoulder_target,
+            magnetometer=args.magnetometer,
             imu_rate_hz=args.imu_rate,
             camera_distance_m=args.camera_distance,
             camera_azimuth_deg=args.camera_azimuth,

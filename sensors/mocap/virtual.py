@@ -64,6 +64,11 @@ class VirtualSensors:
     heading_random_walk_deg: float = 0.15  # per sqrt(s)
     gyro_noise_rad_s: float = 0.01
     acc_noise_m_s2: float = 0.05
+    # a magnetometer (imu.csv's mag_*): a unit field of 60 deg dip, magnetic north along S's +y (the
+    # IMU's reference frame is S here), with mag_noise on each axis; its own random stream, so
+    # that the other signals are the same with it or without
+    magnetometer: bool = False
+    mag_noise: float = 0.01
     lowpass_hz: float = 6.0  # of the cluster's pose before differentiation
     camera_rate_hz: float = 30.0
     camera_start_s: float = 0.013
@@ -188,12 +193,20 @@ def virtual_session(trial: MocapTrial, options: VirtualSensors | None = None) ->
     omega = omega + rng.normal(size=(n, 3)) * cfg.gyro_noise_rad_s
     acc = acc + rng.normal(size=(n, 3)) * cfg.acc_noise_m_s2
     keep = seen
+    mag = {}
+    if cfg.magnetometer:
+        dip = math.radians(60.0)
+        field = np.array([0.0, math.cos(dip), -math.sin(dip)])
+        m = np.einsum("tji,j->ti", R_true, field)
+        m = m + np.random.default_rng([cfg.seed, 23]).normal(size=(n, 3)) * cfg.mag_noise
+        mag = {f"mag_{a}": m[keep, i] for i, a in enumerate("xyz")}
     imu = Table(
         {
             "t": t[keep],
             **{k: euler[keep, i] for i, k in enumerate(("roll", "pitch", "yaw"))},
             **{f"gyr_{a}": omega[keep, i] for i, a in enumerate("xyz")},
             **{f"acc_{a}": acc[keep, i] for i, a in enumerate("xyz")},
+            **mag,
         }
     )
 
