@@ -27,7 +27,6 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PyTree
 
-from models import so3
 from models.arm import elbow_of, flexion_from_wrist, wrist_of
 from models.dynamics import ConstantRateArm, JointProcess, RandomWalk
 from models.inertial import GYRO_BIAS, Accelerometer, Gyroscope, MagnetometerHeading, MeanRevertingTranslation
@@ -53,6 +52,7 @@ from models.state import (
     VectorBlock,
     arm_space,
 )
+from sensors.rotations import rotvec_to_matrix
 
 from .branches import BranchRun, BranchSettings, run_branch_filter, smoothing_history
 from .geometric import GeometricMode, cut_rows, geometric_fusion
@@ -230,7 +230,12 @@ def _initial_flexion(inputs: FusionInputs):
     if not has.any():
         return jnp.asarray(0.5 * (geom.flexion_min + geom.flexion_max), R.dtype)
     k = int(np.argmax(has))
-    a, _ = flexion_from_wrist(jax.device_put(R[k]), jax.device_put(wrist[k]), geom)
+    return _clipped_flexion(jax.device_put(R[k]), jax.device_put(wrist[k]), geom)
+
+
+@jax.jit
+def _clipped_flexion(R, wrist, geom):
+    a, _ = flexion_from_wrist(R, wrist, geom)
     return jnp.clip(a, geom.flexion_min, geom.flexion_max)
 
 
@@ -239,11 +244,11 @@ def _rotation_between(a, b) -> np.ndarray:
     axis = np.cross(a, b)
     angle = math.atan2(float(np.linalg.norm(axis)), float(np.dot(a, b)))
     n = np.linalg.norm(axis)
-    return np.asarray(so3.exp(axis / n * angle)) if n > 1e-12 else np.eye(3)
+    return rotvec_to_matrix(axis / n * angle) if n > 1e-12 else np.eye(3)
 
 
 def _about(axis, angle) -> np.ndarray:
-    return np.asarray(so3.exp(np.asarray(axis, float) * angle))
+    return rotvec_to_matrix(np.asarray(axis, float) * angle)
 
 
 class RawStart(eqx.Module):
@@ -305,7 +310,7 @@ def raw_start(
         while len(R_frames) < len(at) and at[len(R_frames)] == i:
             R_frames.append(R)
         if i + 1 < len(t_acc):
-            R = R @ _exp(w[i] * (t_acc[i + 1] - t_acc[i]))
+            R = R @ rotvec_to_matrix(w[i] * (t_acc[i + 1] - t_acc[i]))
     geom = inputs.geometry
     ul, fl = float(geom.upper_arm_length), float(geom.forearm_length)
     band = fl - float(inputs.band_offset)
@@ -327,15 +332,6 @@ def raw_start(
     return RawStart(_about(up, psi[h]) @ R0, float(alpha[int(np.argmin(err[0, h]))]), std, source)
 
 
-def _exp(w) -> np.ndarray:
-    """Rodrigues' formula on the host."""
-    theta = float(np.linalg.norm(w))
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if theta < 1e-9:
-        return np.eye(3) + K
-    return np.eye(3) + math.sin(theta) / theta * K + (1.0 - math.cos(theta)) / theta**2 * (K @ K)
-
-
 # prior standard deviations of the blocks at the first IMU sample (rad, rad/s)
 _PRIOR_SIGMA = {
     ORIENTATION: math.radians(3.0),
@@ -343,6 +339,12 @@ _PRIOR_SIGMA = {
     ANGULAR_VELOCITY: 0.5,
     FLEXION_RATE: 1.0,
 }
+
+
+@eqx.filter_jit
+def _prior(space: StateSpace, R0, flexion, sig: dict):
+    """The prior's mean and diagonal covariance: one compiled program instead of a dozen small ones."""
+    return space.make(R0.dtype, orientation=R0, flexion=flexion), space.diagonal(sig, R0.dtype)
 
 
 class InitialState(eqx.Module):
@@ -374,9 +376,7 @@ def initial_state(inputs: FusionInputs, system: System, mode: ArmFilterMode, fle
             flexion = jnp.asarray(mid if raw.flexion is None else raw.flexion, R0.dtype)
     if flexion is None and mode.initial_flexion_deg is not None:
         flexion = jnp.asarray(math.radians(mode.initial_flexion_deg), R0.dtype)
-    x0 = space.make(
-        R0.dtype, orientation=R0, flexion=_initial_flexion(inputs) if flexion is None else flexion
-    )
+    flexion = _initial_flexion(inputs) if flexion is None else flexion
     sig = {name: _PRIOR_SIGMA.get(name, 1.0) for name in space.names}
     if HEADING_BIAS in space:
         sig[HEADING_BIAS] = math.radians(mode.heading_prior_deg)
@@ -384,7 +384,7 @@ def initial_state(inputs: FusionInputs, system: System, mode: ArmFilterMode, fle
         sig[FOREARM_DEVIATION] = mode.process.deviation_std  # its stationary spread (rad)
     if GYRO_BIAS in space:
         sig[GYRO_BIAS] = 0.01  # rad/s
-    P0 = space.diagonal(sig, R0.dtype)
+    x0, P0 = _prior(space, R0, flexion, sig)
     if raw is not None:  # the heading's own spread, about S's vertical (in the body tangent: R0ᵀ up)
         i = space.index(ORIENTATION)
         u = np.asarray(R0).T @ np.asarray(inputs.acc_up, float)
@@ -672,7 +672,11 @@ def branch_diagnostics(run: FilterRun) -> dict:
 
 
 @jax.jit
-def _positions_and_covariances(space, geometry, means, covs):
+def _positions_and_covariances(space, geometry, means, covs, idx):
+    """The joints and their covariances at the events ``idx``, and the means there (one program:
+    the gathers too)."""
+    means = jax.tree_util.tree_map(lambda a: a[idx], means)
+
     def one(x, P):
         zero = jnp.zeros(space.dim, P.dtype)
         Je = jax.jacfwd(lambda d: elbow_of(space.boxplus(x, d), geometry))(zero)
@@ -688,7 +692,7 @@ def _positions_and_covariances(space, geometry, means, covs):
             jnp.sqrt(jnp.trace(Cw)),
         )
 
-    return jax.vmap(one)(means, covs)
+    return jax.vmap(one)(means, covs[idx]), means
 
 
 def camera_frame_result(
@@ -701,12 +705,10 @@ def camera_frame_result(
     idx = np.asarray(cam_index)
     if m:
         idx = np.concatenate([idx, np.full(bucket_length(m) - m, idx[-1])])
-    idx = jax.device_put(idx)
-    means = jax.tree_util.tree_map(lambda a: a[idx], means)
-    covs = covs[idx]
-    elbow, wrist, elbow_cov, wrist_cov, elbow_std, wrist_std = cut_rows(
-        _positions_and_covariances(system.space, inputs.geometry, means, covs), m
+    joints, means = _positions_and_covariances(
+        system.space, inputs.geometry, means, covs, jax.device_put(idx)
     )
+    elbow, wrist, elbow_cov, wrist_cov, elbow_std, wrist_std = cut_rows(joints, m)
     means = cut_rows(means, m)
     return FusionResult(
         inputs.cam_t,

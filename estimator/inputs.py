@@ -13,6 +13,7 @@ from jaxtyping import Array, Bool, Float
 from models import so3
 from models.arm import ArmGeometry
 from models.camera import PinholeCamera
+from sensors.rotations import rotvec_to_matrix
 from sensors.session import Session
 
 __all__ = ["FusionInputs", "prepare", "time_origin", "setup_parts", "device_array", "is_traced"]
@@ -174,7 +175,7 @@ def setup_parts(session: Session):
     ``setup`` block: the subject's geometry, the identity, 0 and 0."""
     geometry = session.geometry
     s = session.setup
-    mount = np.asarray(so3.exp(np.radians(np.asarray(s["mounting_deg"], float))))
+    mount = rotvec_to_matrix(np.radians(np.asarray(s["mounting_deg"], float)))  # one compiled program
     lengths = {k: s[k] for k in ("upper_arm_length", "forearm_length") if s[k] is not None}
     geometry = dataclasses.replace(geometry, **lengths) if lengths else geometry
     return geometry, mount, float(s["time_offset_s"]), float(s["band_offset_m"])

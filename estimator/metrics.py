@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from models import so3
+from sensors.rotations import matrix_to_euler_deg
 from sensors.session import Table, write_table
 
 from .results import FusionResult
@@ -85,7 +85,7 @@ def estimate_table(result: FusionResult, probabilistic: bool) -> Table:
     """The contract's ``EST.csv`` columns (positions in m, angles in degrees)."""
     elbow = np.asarray(result.elbow, float)
     wrist = np.asarray(result.wrist, float)
-    rpy = np.degrees(np.asarray(so3.matrix_to_euler_zyx(np.asarray(result.R, float)), float))
+    rpy = matrix_to_euler_deg(np.asarray(result.R, float))  # one compiled program
     data = {"t": np.asarray(result.t, float)}
     data.update({f"elbow_{a}": elbow[:, i] for i, a in enumerate("xyz")})
     data.update({f"wrist_{a}": wrist[:, i] for i, a in enumerate("xyz")})

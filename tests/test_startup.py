@@ -239,13 +239,14 @@ def test_the_command_line_reuses_compiled_programs_across_processes_and_lengths(
         return json.loads(proc.stdout.strip().splitlines()[-1])
 
     first = run("replay", str(folders[0]), "--mode", "geometric")
-    assert first["rc"] == 0 and len(first["misses"]) > 20 and not first["hits"]
+    assert first["rc"] == 0 and len(first["misses"]) >= 5 and not first["hits"], first
     assert "jit__geometric_fusion" in first["misses"]
     programs, size = runtime.cache_usage(cache)
     assert programs >= len(set(first["misses"])) - 5 and size > 0
     second = run("replay", str(folders[1]), "--mode", "geometric")
     assert second["rc"] == 0 and "jit__geometric_fusion" in second["hits"], second
-    assert "jit__geometric_fusion" not in second["misses"]
+    assert "jit__geometric_fusion" not in second["misses"], second
+    assert len(second["misses"]) <= 2, second
     held = runtime.cache_usage(cache)
     off = run("--no-cache", "replay", str(folders[1]), "--mode", "geometric")
     assert off["rc"] == 0 and not off["hits"] and runtime.cache_usage(cache) == held

@@ -114,8 +114,8 @@ def _live_step(filt, system, geometry, carry, event, branches: BranchSettings | 
         new, lead = branch_step(filt, system, carry, event, CAMERA, branches)
     x, P = lead.mean, lead.covariance
     one = jax.tree_util.tree_map(lambda a: a[None], x)
-    elbow, wrist, _, _, elbow_std, wrist_std = _positions_and_covariances(
-        system.space, geometry, one, P[None]
+    (elbow, wrist, _, _, elbow_std, wrist_std), _ = _positions_and_covariances(
+        system.space, geometry, one, P[None], jnp.zeros(1, jnp.int32)
     )
     rpy = jnp.degrees(so3.matrix_to_euler_zyx(x[ORIENTATION]))
     row = jnp.concatenate(
