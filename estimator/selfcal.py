@@ -198,6 +198,19 @@ def _solve(problem: _Problem, y0, rtol: float, atol: float, max_steps: int):
     return optx.least_squares(problem, solver, y0, max_steps=max_steps, throw=False)
 
 
+def knot_basis(t: np.ndarray, spacing_s: float) -> np.ndarray:
+    """``(frames, knots)`` weights of a piecewise-linear curve with knots every ``spacing_s`` from
+    ``t[0]``, at the times ``t`` (s): far fewer unknowns than frames (a dense least-squares step
+    stays cheap) and smooth by construction."""
+    knots = np.arange(t[0], t[-1] + spacing_s, spacing_s)
+    j = np.clip(np.searchsorted(knots, t, side="right") - 1, 0, len(knots) - 2)
+    w1 = (t - knots[j]) / spacing_s
+    W = np.zeros((len(t), len(knots)))
+    W[np.arange(len(t)), j] = 1.0 - w1
+    W[np.arange(len(t)), j + 1] = w1
+    return W
+
+
 def self_calibrate(
     inputs: FusionInputs,
     window: tuple[float, float] | None = None,
@@ -225,15 +238,7 @@ def self_calibrate(
     ft = jnp.asarray(t_cam[valid], dtype)
     R_imu = so3.interpolate(ft, inputs.imu_t, inputs.imu_R)
     cam = inputs.camera
-    # Flexion is a piecewise-linear curve with knots every knot_spacing_s: far fewer unknowns than
-    # frames (the dense LM step stays cheap) and smooth by construction.
-    f_np = np.asarray(ft)
-    knots = np.arange(f_np[0], f_np[-1] + knot_spacing_s, knot_spacing_s)
-    j = np.clip(np.searchsorted(knots, f_np, side="right") - 1, 0, len(knots) - 2)
-    w1 = (f_np - knots[j]) / knot_spacing_s
-    W = np.zeros((len(f_np), len(knots)))
-    W[np.arange(len(f_np)), j] = 1.0 - w1
-    W[np.arange(len(f_np)), j + 1] = w1
+    W = knot_basis(np.asarray(ft), knot_spacing_s)
     problem = _Problem(
         R_imu,
         ft - 0.5 * (ft[0] + ft[-1]),
@@ -251,7 +256,7 @@ def self_calibrate(
         estimate_forearm,
         estimate_heading_rate,
     )
-    y = {"delta": jnp.zeros(3, dtype), "t": jnp.asarray(cam.t, dtype), "s": jnp.zeros(len(knots), dtype)}
+    y = {"delta": jnp.zeros(3, dtype), "t": jnp.asarray(cam.t, dtype), "s": jnp.zeros(W.shape[1], dtype)}
     if estimate_forearm:
         y["log_fl"] = jnp.log(jnp.asarray(inputs.geometry.forearm_length, dtype))
     if estimate_heading_rate:

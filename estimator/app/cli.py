@@ -398,6 +398,20 @@ def _build_parser() -> argparse.ArgumentParser:
     q.add_argument("--estimate-forearm", action="store_true", help="also estimate the forearm length")
     q.add_argument("--dry-run", action="store_true", help="print the result, do not write session.json")
 
+    cs = sub.add_parser(
+        "calibrate-setup",
+        help="the set-up (camera clock offset, sensor mounting, band offset) into SESSION/session.json",
+    )
+    cs.add_argument("session", type=Path)
+    cs.add_argument("--window", type=_vector, help="T0,T1 (s, the session's clock) of free exercise to use")
+    cs.add_argument(
+        "--params",
+        default="time_offset",
+        help="comma-separated, of time_offset, mounting, band_offset (the last two are biased by a "
+        "moving shoulder and tape-measure lengths: see the README)",
+    )
+    cs.add_argument("--dry-run", action="store_true", help="print the result, do not write session.json")
+
     x = sub.add_parser("import-xbus", help="convert a raw Xsens Xbus byte log to a session's imu.csv")
     x.add_argument("file", type=Path)
     x.add_argument("--out", type=Path, required=True, help="imu.csv to write")
@@ -612,7 +626,7 @@ def _build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--params", type=Path, help="mode parameters from a JSON file")
 
     # commands that read session CSVs (or an IMU log, or an estimate) take the bad-row policy
-    for parser in (t, k, r, w, u, q, em, o, ev, ra, rp, pg, ex):
+    for parser in (t, k, r, w, u, q, cs, em, o, ev, ra, rp, pg, ex):
         _add_bad_rows(parser)
     for name, parser in sub.choices.items():
         if not parser.epilog:
@@ -630,6 +644,7 @@ EXAMPLES = {
     "tune": "armtrack tune s1 s2 --mode ekf --out params.json --names pixel_noise_px,q_flexion",
     "calibrate": "armtrack calibrate board/*.png --board 9x6 --square 0.025 --out camera.json",
     "calibrate-pose": "armtrack calibrate-pose my-session --camera camera.json",
+    "calibrate-setup": "armtrack calibrate-setup my-session --window 5,25",
     "import-xbus": "armtrack import-xbus capture.bin --out my-session/imu.csv",
     "record": "armtrack record my-session --imu /dev/ttyUSB0 --camera 0 --camera-json camera.json "
     "--upper-arm 0.30 --forearm 0.26 --seconds 60",
@@ -1237,6 +1252,59 @@ def _cmd_calibrate_pose(args) -> int:
     return 0
 
 
+def _cmd_calibrate_setup(args) -> int:
+    from estimator.setup import PARAMETERS, calibrate_session_setup
+    from sensors.session import update_session_json
+
+    params = tuple(p.strip() for p in args.params.split(",") if p.strip())
+
+    unknown = [p for p in params if p not in PARAMETERS]
+    if unknown or not params:
+        raise UsageError(f"--params: expected names from {', '.join(PARAMETERS)}, got {args.params!r}")
+    window = None
+    if args.window is not None:
+        if len(args.window) != 2 or not args.window[1] > args.window[0]:
+            raise UsageError(f"--window: expected T0,T1 with T1 > T0, got {args.window}")
+        window = tuple(args.window)
+    session = _read_session(args, args.session)
+    start = time.perf_counter()
+    res, block = calibrate_session_setup(session, params, window)
+    print(
+        f"set-up calibration over {res.frames} frames ({res.window[0]:.1f}-{res.window[1]:.1f} s): RMS "
+        f"{res.rms_px:.2f} px, {res.inliers} inliers, {res.steps} steps, "
+        f"{time.perf_counter() - start:.1f} s, {res.result}; upper arm {res.arm_speed_deg_s:.0f} deg/s rms"
+    )
+    lines = {
+        "time_offset": lambda: (
+            f"camera clock offset {1e3 * res.time_offset_s:.1f} ms "
+            f"± {1e3 * res.std['time_offset_s']:.1f} (halves: "
+            + ", ".join(f"{1e3 * h['time_offset_s']:.1f}" for h in res.halves)
+            + ")"
+        ),
+        "mounting": lambda: (
+            "sensor mounting ["
+            + ", ".join(f"{v:.2f}" for v in res.mounting_deg)
+            + "] deg ± ["
+            + ", ".join(f"{v:.2f}" for v in res.std["mounting_deg"])
+            + "] (rotation vector)"
+        ),
+        "band_offset": lambda: (
+            f"band offset {100 * res.band_offset_m:.2f} cm ± {100 * res.std['band_offset_m']:.2f} "
+            f"(with the forearm length {session.geometry.forearm_length:.3f} m as stated)"
+        ),
+    }
+    for name in params:
+        state = "determined" if res.determined[name] else "NOT determined by this data: keeps its prior"
+        print(f"  {lines[name]()}: {state}")
+    if not res.converged:
+        print("armtrack: warning: the solve did not converge; check the result before use", file=sys.stderr)
+    if args.dry_run:
+        return 0
+    backup = update_session_json(args.session, lambda meta: {**meta, "setup": block})
+    print(f"wrote {args.session / 'session.json'} (previous kept as {backup.name})")
+    return 0
+
+
 def _cmd_import_xbus(args) -> int:
     from sensors import xsens
     from sensors.session import SessionError, write_table
@@ -1648,6 +1716,7 @@ _COMMANDS = {
     "bench": _cmd_bench,
     "calibrate": _cmd_calibrate,
     "calibrate-pose": _cmd_calibrate_pose,
+    "calibrate-setup": _cmd_calibrate_setup,
     "import-xbus": _cmd_import_xbus,
     "record": _cmd_record,
     "live": _cmd_live,
