@@ -69,7 +69,9 @@ def undistort(
 
     Converges quadratically inside the image for calibrated lenses; 10 iterations reach float64
     round-off where OpenCV's default fixed-point scheme (5 iterations) still leaves an error near the
-    corners. Differentiable (the iterations are unrolled).
+    corners. Differentiable (a fixed trip count: a scan). A loop, not unrolled: unrolled, the ten
+    steps made every program that back-projects a pixel (the geometric pass, the filters'
+    re-acquisition) 50 % slower to compile and no faster to run.
     """
     xy_distorted = jnp.asarray(xy_distorted)
     dist = jnp.asarray(dist, dtype=xy_distorted.dtype)
@@ -82,7 +84,7 @@ def undistort(
             step = jnp.stack([J[1, 1] * r[0] - J[0, 1] * r[1], J[0, 0] * r[1] - J[1, 0] * r[0]]) / det
             return xy - step
 
-        return jax.lax.fori_loop(0, iterations, body, target, unroll=True)
+        return jax.lax.fori_loop(0, iterations, body, target)
 
     flat = xy_distorted.reshape(-1, 2)
     return jax.vmap(one)(flat).reshape(xy_distorted.shape)
