@@ -54,6 +54,7 @@ __all__ = [
     "PRIOR_STD",
     "DETERMINED_RATIO",
     "AGREEMENT",
+    "MIN_SPAN_S",
     "MIN_ARM_SPEED_DEG_S",
     "SetupCalibration",
     "calibrate_setup",
@@ -68,6 +69,9 @@ DETERMINED_RATIO = 0.5
 # how closely the window's two halves, fitted alone, must agree for a parameter to count as
 # determined: the precision a fusion needs (per mounting axis deg, s, m)
 AGREEMENT = {"mounting": 1.0, "time_offset": 0.01, "band_offset": 0.01}
+# the least span of tracked frames (s) to fit: on 3.5 s real-motion trials (virtual sensors, camera
+# 25 ms late) the clock came out 34-49 ms early, the halves apart by up to 200 ms
+MIN_SPAN_S = 10.0
 # below this rms angular speed of the upper arm (deg/s, over 0.1 s steps) the clock offset counts
 # as undetermined: it is seen only through the upper arm's motion. Not enough on its own: on the
 # simulated elbow-flexion exercise (25 deg/s) the sensor's wobble on the skin, driven by the
@@ -338,9 +342,9 @@ def calibrate_setup(
     ``inputs`` are a session's :class:`~estimator.inputs.FusionInputs` *as recorded*
     (``prepare(session, setup=False)``, but with the set-up's lengths in ``inputs.geometry``);
     ``prior`` holds the session's current values (``mounting_deg``, ``time_offset_s``,
-    ``band_offset_m``), the start and the priors' means. Needs at least 100 tracked frames; the
-    upper arm should move (the clock offset is seen through its motion) and the elbow flex over a
-    range (the mounting's roll is seen through the flexion plane).
+    ``band_offset_m``), the start and the priors' means. Needs at least 100 tracked frames over
+    :data:`MIN_SPAN_S` or more; the upper arm should move (the clock offset is seen through its
+    motion) and the elbow flex over a range (the mounting's roll is seen through the flexion plane).
 
     A parameter is *determined* when its posterior std is at most :data:`DETERMINED_RATIO` of its
     prior's and the two halves of the window, fitted alone, agree on it within
@@ -358,6 +362,12 @@ def calibrate_setup(
         valid &= (t_cam >= window[0]) & (t_cam <= window[1])
     if valid.sum() < 100:
         raise ValueError(f"only {int(valid.sum())} tracked camera frames in the window; need at least 100")
+    span = float(t_cam[valid][-1] - t_cam[valid][0])
+    if span < MIN_SPAN_S:
+        raise ValueError(
+            f"the tracked frames in the window span {span:.1f} s; "
+            f"need at least {MIN_SPAN_S:g} s of free exercise"
+        )
     dtype = inputs.imu_R.dtype
     options = dict(
         pixel_noise_px=pixel_noise_px,

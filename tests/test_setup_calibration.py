@@ -69,11 +69,13 @@ def test_cli_writes_the_block_keeps_a_backup_and_refuses_bad_input(late_camera, 
     assert main(["calibrate-setup", str(folder), "--window", "0,2"]) == 2
     err = capsys.readouterr().err
     assert str(folder) in err and "need at least 100" in err
-    assert main(["calibrate-setup", str(folder), "--window", "1,9", "--dry-run"]) == 0
+    assert main(["calibrate-setup", str(folder), "--window", "0,6"]) == 2
+    assert "span 5.8 s; need at least 10 s of free exercise" in capsys.readouterr().err
+    assert main(["calibrate-setup", str(folder), "--window", "0.5,11.5", "--dry-run"]) == 0
     out = capsys.readouterr().out
     assert "camera clock offset" in out and ": determined" in out
     assert (folder / "session.json").read_text() == original and not (folder / "session.json.bak").exists()
-    assert main(["calibrate-setup", str(folder), "--window", "1,9"]) == 0
+    assert main(["calibrate-setup", str(folder), "--window", "0.5,11.5"]) == 0
     assert "previous kept as session.json.bak" in capsys.readouterr().out
     assert (folder / "session.json.bak").read_text() == original
     setup = json.loads((folder / "session.json").read_text())["setup"]
