@@ -51,6 +51,7 @@ __all__ = [
     "shared_schedule",
     "vmapped_filter",
     "split_run",
+    "split_devices",
     "cpu_workers",
     "sweep_rows",
     "sweep_table",
@@ -174,23 +175,40 @@ def cpu_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def split_devices() -> list:
+    """The local devices :func:`split_run` spreads its slices over: all of them where there are
+    several (accelerators, or the CPU under XLA's ``--xla_force_host_platform_device_count``),
+    else none (one device: the slices share it, in threads)."""
+    devices = jax.local_devices()
+    return devices if len(devices) > 1 else []
+
+
 def split_run(fn, args, workers: int | None = None, extra: Parts | None = None, out_axis: int = 0) -> Parts:
     """``fn(*args)`` for a vmapped ``fn`` whose array leaves all lead with the job axis, run as
     ``workers`` equal slices in threads; the outputs stay per slice (:class:`Parts`). XLA:CPU runs
     one small-op vmapped scan on about one core; slices in threads use them all (README: batched
-    replays). The last job is repeated to make the slices equal, so that one
+    replays). Where there are several local devices (:func:`split_devices`), there is one slice
+    per device by default and slice k runs on device k (the job axis split over the devices). The
+    last job is repeated to make the slices equal, so that one
     compilation serves them all. With ``extra`` (the :class:`Parts` of an earlier call on the same
     jobs), slice k gets extra's part k as a last argument. ``out_axis``: where ``fn``'s outputs hold
     the job axis (0, or -1 for job-last outputs, as :func:`replay_many`'s vectorised filter gives)."""
     n = jax.tree_util.tree_leaves(args)[0].shape[0]
+    devices = split_devices()
     if extra is not None:
         workers, size = len(extra.parts), extra.size
     else:
-        workers = min(cpu_workers() if workers is None else workers, n)
+        default = len(devices) if devices else cpu_workers()
+        workers = min(default if workers is None else workers, n)
         size = -(-n // workers)
 
     def call(k):
         sliced = args if workers == 1 else _part_args(k, size, args)
+        if devices:
+            dev = devices[k % len(devices)]
+            sliced = jax.tree_util.tree_map(
+                lambda a: jax.device_put(a, dev) if eqx.is_array(a) else a, sliced
+            )
         return fn(*sliced, *([] if extra is None else [extra.parts[k]]))
 
     parts = [call(0)] if workers == 1 else _in_threads(call, range(workers))
@@ -210,6 +228,15 @@ def _part_args(k: int, size: int, args):
     return jax.tree_util.tree_map(lambda a: a[idx] if eqx.is_array(a) else a, args)
 
 
+def _on_default_device(tree):
+    """``tree``'s arrays on the default device (a no-op for those already there): the parts of a
+    run split over several devices meet the session's own arrays there."""
+    if not split_devices():
+        return tree
+    dev = jax.devices()[0]
+    return jax.tree_util.tree_map(lambda a: jax.device_put(a, dev) if eqx.is_array(a) else a, tree)
+
+
 @dataclasses.dataclass
 class Parts:
     """Outputs of :func:`split_run` kept per slice: ``take(b)`` is job ``b``'s pytree, ``joined()``
@@ -223,7 +250,7 @@ class Parts:
     def take(self, b: int):
         k = b % self.size
         pick = (lambda a: a[k]) if self.axis == 0 else (lambda a: a[..., k])
-        return jax.tree_util.tree_map(pick, self.parts[b // self.size])
+        return _on_default_device(jax.tree_util.tree_map(pick, self.parts[b // self.size]))
 
     def joined(self):
         if len(self.parts) == 1:
@@ -231,7 +258,7 @@ class Parts:
         n = self.n
 
         def join(*a):
-            out = jnp.concatenate(a, axis=self.axis)
+            out = jnp.concatenate(_on_default_device(list(a)), axis=self.axis)
             return out[:n] if self.axis == 0 else out[..., :n]
 
         return jax.tree_util.tree_map(join, *self.parts)

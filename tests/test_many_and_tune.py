@@ -83,6 +83,47 @@ def test_split_run_pads_slices_and_joins_them_in_order():
         np.testing.assert_array_equal(np.asarray(last.joined()[0]), np.asarray(direct[0]).T)
 
 
+_TWO_DEVICES = """
+import json, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+from estimator import get_mode
+from estimator.many import replay_many, split_devices, split_run
+from sensors.simulate import simulate
+assert len(jax.local_devices()) == 2 and len(split_devices()) == 2
+parts = split_run(jax.jit(jax.vmap(lambda a: a * 2)), (jax.numpy.arange(6.0),))
+placed = [sorted(d.id for d in p.devices()) for p in parts.parts]
+sessions = [simulate(seconds=s, seed=k, exercise=e, video=False).session
+            for k, (s, e) in enumerate([(5.0, "reach"), (6.0, "abduction"), (4.0, "mixed")])]
+out = {"placed": placed}
+for name in ("rts",):  # the filter's run, then the smoother's on the filter's parts
+    many = replay_many(sessions, name, chunk_size=4)
+    one = [get_mode(name).run(__import__("estimator").prepare(s)) for s in sessions]
+    out[name] = max(float(np.nanmax(np.abs(np.asarray(r[0].result.wrist) - np.asarray(o.wrist))))
+                    for r, o in zip(many, one))
+print(json.dumps(out))
+"""
+
+
+def test_replay_many_splits_the_jobs_over_several_devices(tmp_path):
+    """Where there are several local devices (here two CPU devices, as XLA's host platform gives
+    on request) each slice of the jobs runs on its own device, with the estimates of one session at
+    a time."""
+    import os
+    import subprocess
+    import sys
+
+    script = tmp_path / "two.py"
+    script.write_text(_TWO_DEVICES)
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["placed"] == [[0], [1]]
+    assert out["rts"] < 1e-9, out
+
+
 def test_parameter_grid_is_the_product():
     g = parameter_grid({"a": [1, 2], "b": [3, 4, 5]})
     assert len(g) == 6 and {"a": 2, "b": 5} in g
