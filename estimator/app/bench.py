@@ -16,6 +16,12 @@
   and ``armtrack replay`` of a 30 s session per mode with an empty compilation cache (cold) and
   again with the cache it left (warm).
 
+- ``demo``: ``armtrack demo`` (a short session, every mode) in a fresh process, cold and with the
+  cache the cold run left;
+- ``archive``: ``armtrack replay-all``'s engine (:func:`estimator.archive.replay_archive`, ``ekf``)
+  over simulated sessions of 30 s, in sessions per minute: in this process, and on local Dask
+  clusters of 1 and 2 worker processes.
+
 Numbers depend on the machine: quote them with its description (``platform.processor()``, cores).
 """
 
@@ -43,6 +49,8 @@ __all__ = [
     "bench_live",
     "bench_soak",
     "bench_startup",
+    "bench_demo",
+    "bench_archive",
     "machine",
 ]
 
@@ -449,4 +457,63 @@ def bench_startup(
             warm = _wall(argv, env, root)
             out["replay"][name] = {"cold_s": cold, "warm_s": warm}
             log(f"armtrack replay ({seconds:g} s) --mode {name}: cold {cold:.1f} s, warm cache {warm:.1f} s")
+    return out
+
+
+def bench_demo(seconds: float = 10.0, log=print) -> dict:
+    """Wall time (s) of ``armtrack demo --seconds SECONDS`` in a fresh process with an empty
+    compilation cache (cold), then with the cache it left (warm)."""
+    import tempfile
+    from pathlib import Path
+
+    out: dict = {"seconds": seconds}
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION")}
+        env["ARMTRACK_CACHE_DIR"] = str(root / "cache")
+        for run in ("cold", "warm"):
+            argv = ["demo", "--out", str(root / f"demo-{run}"), "--seconds", f"{seconds:g}"]
+            out[f"{run}_s"] = _wall(argv, env, root)
+        log(f"armtrack demo ({seconds:g} s): cold {out['cold_s']:.1f} s, warm cache {out['warm_s']:.1f} s")
+    return out
+
+
+def bench_archive(n_sessions: int = 32, seconds: float = 30.0, workers=(None, 1, 2), log=print) -> dict:
+    """``ekf`` over an archive of ``n_sessions`` simulated sessions of about ``seconds`` s (copies
+    of 4 simulations, 28-32 s long), chunks of 16, in sessions per minute: this process (None) and
+    local Dask clusters of 1 and 2 worker processes (each starts, compiles or loads its programs
+    and then fuses; the clusters' start-up is counted). A warm-up run in this process first fills
+    the compilation cache (the command line's, which the workers share), so that every setting
+    starts from the same cache."""
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from sensors.simulate import write_simulation
+
+    from ..archive import replay_archive
+
+    out: dict = {"sessions": n_sessions, "runs": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "archive"
+        protos = [
+            write_simulation(
+                simulate(seconds=seconds - 2.0 + 4.0 * k / 3, seed=k, video=False), Path(tmp) / f"p{k}"
+            )
+            for k in range(4)
+        ]
+        for i in range(n_sessions):
+            shutil.copytree(protos[i % 4], root / f"s{i:04d}")
+        replay_archive(root, "ekf", out=Path(tmp) / "warmup")
+        for w in workers:
+            start = time.perf_counter()
+            rows = replay_archive(root, "ekf", out=Path(tmp) / f"out-{w}", workers=w)
+            wall = time.perf_counter() - start
+            ok = sum(r["status"] == "ok" for r in rows)
+            name = "this process" if w is None else f"{w} Dask worker{'s' if w > 1 else ''}"
+            out["runs"][name] = {"wall_s": wall, "sessions_per_minute": 60.0 * ok / wall, "ok": ok}
+            log(
+                f"archive of {n_sessions} sessions (ekf), {name}: {wall:.1f} s = "
+                f"{60.0 * ok / wall:.0f} sessions/min"
+            )
     return out

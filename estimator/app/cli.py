@@ -540,7 +540,8 @@ def _build_parser() -> argparse.ArgumentParser:
         help="comma-separated: many (batched filters), batch (MAP mode at 60 s and 600 s), "
         "tracker (CAMSHIFT), live (latency against emulators), soak (live for an hour: latency of the "
         "last 5 minutes against the first 5, memory), startup (--help and replay wall times "
-        "in fresh processes, cold and with a warm compilation cache)",
+        "in fresh processes, cold and with a warm compilation cache), demo (armtrack demo, cold and "
+        "warm), archive (replay-all's sessions per minute: this process, 1 and 2 Dask workers)",
     )
     b.add_argument(
         "--soak-seconds", type=float, default=3600.0, help="how long the soak run lasts (s, real time)"
@@ -549,8 +550,9 @@ def _build_parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--quick",
         action="store_true",
-        help="a short run of the figures users wait for: startup for geometric, ekf and rts, and the "
-        "batched filters over 32 sessions (overrides --what and --sessions)",
+        help="every figure users wait for, small: startup for geometric, ekf, rts and batch, the "
+        "batched filters over 32 sessions, demo, and an archive of 16 sessions (overrides --what and "
+        "--sessions)",
     )
     b.add_argument("--sessions", type=int, default=256, help="sessions for the batched filter benchmark")
     b.add_argument("--out", type=Path, help="write the numbers as JSON")
@@ -1548,14 +1550,15 @@ def _cmd_bench(args) -> int:
     print(f"machine: {bench.machine()}")
     results = {"machine": bench.machine()}
     what = {w.strip() for w in args.what.split(",") if w.strip()}
-    known = ("many", "batch", "tracker", "live", "soak", "startup")
+    known = ("many", "batch", "tracker", "live", "soak", "startup", "demo", "archive")
     unknown = what - set(known)
     if unknown:
         names = ", ".join(sorted(unknown))
         raise UsageError(f"--what: unknown benchmark(s) {names}; expected {', '.join(known)}")
     sessions, modes = args.sessions, ("geometric", "ekf", "ukf", "rts", "batch")
     if args.quick:
-        what, sessions, modes = {"startup", "many"}, 32, ("geometric", "ekf", "rts")
+        what, sessions = {"startup", "many", "demo", "archive"}, 32
+        modes = ("geometric", "ekf", "rts", "batch")
     if "startup" in what:
         results["startup"] = bench.bench_startup(modes=modes)
     if "batch" in what:
@@ -1572,6 +1575,10 @@ def _cmd_bench(args) -> int:
         results["soak"] = bench.bench_soak(args.soak_seconds, window_s=window, plot=args.soak_plot)
     if "many" in what:
         results["many"] = bench.bench_many(sessions, repeats=3 if args.quick else 7)
+    if "demo" in what:
+        results["demo"] = bench.bench_demo()
+    if "archive" in what:
+        results["archive"] = bench.bench_archive(16 if args.quick else 64)
     if args.out:
         _write_json(args.out, results)
     return 0
