@@ -59,8 +59,12 @@ def test_the_modes_apply_the_calibrated_clock(calibrated, late_camera, tmp_path)
     assert after.metrics["wrist"]["mean_cm"] < before.metrics["wrist"]["mean_cm"]
 
 
-def test_cli_writes_the_block_keeps_a_backup_and_refuses_bad_input(late_camera, tmp_path, capsys):
+def test_cli_writes_the_block_keeps_a_backup_and_refuses_bad_input(
+    calibrated, late_camera, tmp_path, capsys, monkeypatch
+):
     import shutil
+
+    import estimator.setup
 
     folder = shutil.copytree(late_camera, tmp_path / "s")
     original = (folder / "session.json").read_text()
@@ -71,12 +75,22 @@ def test_cli_writes_the_block_keeps_a_backup_and_refuses_bad_input(late_camera, 
     assert str(folder) in err and "need at least 100" in err
     assert main(["calibrate-setup", str(folder), "--window", "0,6"]) == 2
     assert "span 5.8 s; need at least 10 s of free exercise" in capsys.readouterr().err
+    # the fit itself is the fixture's (tested above); here, what the command does with it
+    _, res, block = calibrated
+    asked = []
+
+    def fitted(session, params, window):
+        asked.append((str(session.path), params, window))
+        return res, block
+
+    monkeypatch.setattr(estimator.setup, "calibrate_session_setup", fitted)
     assert main(["calibrate-setup", str(folder), "--window", "0.5,11.5", "--dry-run"]) == 0
     out = capsys.readouterr().out
     assert "camera clock offset" in out and ": determined" in out
     assert (folder / "session.json").read_text() == original and not (folder / "session.json.bak").exists()
     assert main(["calibrate-setup", str(folder), "--window", "0.5,11.5"]) == 0
     assert "previous kept as session.json.bak" in capsys.readouterr().out
+    assert asked[-1] == (str(folder), ("time_offset",), (0.5, 11.5))
     assert (folder / "session.json.bak").read_text() == original
     setup = json.loads((folder / "session.json").read_text())["setup"]
     assert (
