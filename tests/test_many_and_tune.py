@@ -92,12 +92,18 @@ from estimator import get_mode
 from estimator.many import replay_many, split_devices, split_run
 from sensors.simulate import simulate
 assert len(jax.local_devices()) == 2 and len(split_devices()) == 2
-parts = split_run(jax.jit(jax.vmap(lambda a: a * 2)), (jax.numpy.arange(6.0),))
+x = jax.numpy.arange(6.0)
+parts = split_run(jax.jit(jax.vmap(lambda a: a * 2)), (x,))
 placed = [sorted(d.id for d in p.devices()) for p in parts.parts]
+# a second call on the same jobs gets the first's parts on their devices (the smoother's way)
+then = split_run(jax.jit(jax.vmap(lambda a, b: a + b)), (x,), extra=parts)
+assert [sorted(d.id for d in p.devices()) for p in then.parts] == placed
+np.testing.assert_array_equal(np.asarray(then.joined()), 3 * np.asarray(x))
+np.testing.assert_array_equal(np.asarray(then.take(4)), 12.0)
 sessions = [simulate(seconds=s, seed=k, exercise=e, video=False).session
             for k, (s, e) in enumerate([(5.0, "reach"), (6.0, "abduction"), (4.0, "mixed")])]
 out = {"placed": placed}
-for name in ("rts",):  # the filter's run, then the smoother's on the filter's parts
+for name in ("ekf",):
     many = replay_many(sessions, name, chunk_size=4)
     one = [get_mode(name).run(__import__("estimator").prepare(s)) for s in sessions]
     out[name] = max(float(np.nanmax(np.abs(np.asarray(r[0].result.wrist) - np.asarray(o.wrist))))
@@ -121,7 +127,7 @@ def test_replay_many_splits_the_jobs_over_several_devices(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["placed"] == [[0], [1]]
-    assert out["rts"] < 1e-9, out
+    assert out["ekf"] < 1e-9, out
 
 
 def test_parameter_grid_is_the_product():
