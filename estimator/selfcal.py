@@ -198,17 +198,27 @@ def _solve(problem: _Problem, y0, rtol: float, atol: float, max_steps: int):
     return optx.least_squares(problem, solver, y0, max_steps=max_steps, throw=False)
 
 
-def knot_basis(t: np.ndarray, spacing_s: float) -> np.ndarray:
+def knot_basis(t: np.ndarray, spacing_s: float, count: int | None = None) -> np.ndarray:
     """``(frames, knots)`` weights of a piecewise-linear curve with knots every ``spacing_s`` from
     ``t[0]``, at the times ``t`` (s): far fewer unknowns than frames (a dense least-squares step
-    stays cheap) and smooth by construction."""
-    knots = np.arange(t[0], t[-1] + spacing_s, spacing_s)
+    stays cheap) and smooth by construction. ``count``: that many knots (at least enough to cover
+    ``t``), so that fits over windows of slightly different spans share one shape."""
+    need = len(np.arange(t[0], t[-1] + spacing_s, spacing_s))
+    knots = t[0] + spacing_s * np.arange(max(need, count or 0))
     j = np.clip(np.searchsorted(knots, t, side="right") - 1, 0, len(knots) - 2)
     w1 = (t - knots[j]) / spacing_s
     W = np.zeros((len(t), len(knots)))
     W[np.arange(len(t)), j] = 1.0 - w1
     W[np.arange(len(t)), j + 1] = w1
     return W
+
+
+def knot_logits(W: np.ndarray, frame_alpha: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """The knots' unconstrained parameters (``α = lo + (hi - lo) sigmoid(s)``) of the curve
+    ``W s`` nearest the per-frame flexion ``frame_alpha`` (rad), kept off the limits."""
+    knot_alpha = np.linalg.lstsq(W + 1e-6, frame_alpha, rcond=None)[0]
+    u = np.clip((knot_alpha - lo) / (hi - lo), 0.02, 0.98)
+    return np.log(u) - np.log1p(-u)
 
 
 def self_calibrate(
@@ -270,9 +280,7 @@ def self_calibrate(
     for scale in (1e3 * loss_scale, loss_scale):
         problem = eqx.tree_at(lambda p: p.noise.loss.threshold, problem, jnp.asarray(scale, dtype))
         frame_alpha = np.asarray(_grid_flexion(problem, y))
-        knot_alpha = np.linalg.lstsq(W + 1e-6, frame_alpha, rcond=None)[0]
-        u = np.clip((knot_alpha - lo) / (hi - lo), 0.02, 0.98)
-        y = dict(y, s=jnp.asarray(np.log(u) - np.log1p(-u), dtype))
+        y = dict(y, s=jnp.asarray(knot_logits(W, frame_alpha, lo, hi), dtype))
         sol = _solve(problem, y, eps, eps, max_steps)
         y = sol.value
         steps += int(sol.stats["num_steps"])

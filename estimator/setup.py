@@ -47,7 +47,7 @@ from models.measurements import WristPixel
 from models.noise import Cauchy, Isotropic, Robust
 from models.state import arm_space
 
-from .selfcal import knot_basis
+from .selfcal import knot_basis, knot_logits
 
 __all__ = [
     "PARAMETERS",
@@ -266,12 +266,12 @@ def _covariance(problem: _Problem, y):
     return G @ jnp.linalg.solve(H, G.T)
 
 
-def _fit(inputs, R_imu, frames, mean, free, options):
-    """The joint solve on the camera frames ``frames`` (a boolean mask): the problem, the solution
-    and the solver's step count and result."""
+def _fit(inputs, R_imu, frames, mean, free, options, knots=None):
+    """The joint solve on the camera frames ``frames`` (a boolean mask; ``knots``: at least that
+    many flexion knots): the problem, the solution and the solver's step count and result."""
     dtype = inputs.imu_R.dtype
     ft = np.asarray(inputs.cam_t, float)[frames]
-    W = knot_basis(ft, options["knot_spacing_s"])
+    W = knot_basis(ft, options["knot_spacing_s"], knots)
     loss_scale = options["loss_scale"]
     problem = _Problem(
         inputs.imu_t,
@@ -306,9 +306,7 @@ def _fit(inputs, R_imu, frames, mean, free, options):
     for scale in (1e3 * loss_scale, loss_scale, loss_scale):
         problem = eqx.tree_at(lambda p: p.noise.loss.threshold, problem, jnp.asarray(scale, dtype))
         frame_alpha = np.asarray(_grid_flexion(problem, y))
-        knot_alpha = np.linalg.lstsq(W + 1e-6, frame_alpha, rcond=None)[0]
-        u = np.clip((knot_alpha - lo) / (hi - lo), 0.02, 0.98)
-        y = dict(y, s=jnp.asarray(np.log(u) - np.log1p(-u), dtype))
+        y = dict(y, s=jnp.asarray(knot_logits(W, frame_alpha, lo, hi), dtype))
         sol = _solve(problem, y, tol, options["max_steps"])
         y = sol.value
         steps += int(sol.stats["num_steps"])
@@ -389,13 +387,18 @@ def calibrate_setup(
     err = np.linalg.norm(np.asarray(problem.pixels(y)) - np.asarray(problem.uv), axis=1)
     inlier = err < 3.0 * loss_scale * pixel_noise_px
     sd = np.sqrt(np.maximum(np.diag(np.asarray(_covariance(problem, y))), 0.0))
-    # the two halves of the frames, each alone
+    # the two halves of the frames, each alone, in one shape (as many frames and knots: one
+    # compilation serves both; an odd middle frame is left out)
     idx = np.flatnonzero(valid)
+    h = len(idx) // 2
+    parts = (idx[:h], idx[-h:])
+    t_all = np.asarray(t_cam, float)
+    knots = max(knot_basis(t_all[part], knot_spacing_s).shape[1] for part in parts)
     halves = []
-    for part in (idx[: len(idx) // 2], idx[len(idx) // 2 :]):
+    for part in parts:
         mask = np.zeros_like(valid)
         mask[part] = True
-        p_h, y_h, _, _ = _fit(inputs, R_imu, mask, mean, free, options)
+        p_h, y_h, _, _ = _fit(inputs, R_imu, mask, mean, free, options, knots)
         sd_h = np.sqrt(np.maximum(np.diag(np.asarray(_covariance(p_h, y_h))), 0.0))
         halves.append((_values(p_h, y_h), sd_h))
     # the clock offset is seen only through the upper arm's own motion: its rms angular speed

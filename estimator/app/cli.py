@@ -1215,11 +1215,7 @@ def _cmd_calibrate_pose(args) -> int:
         validate_meta(meta, str(path))
         session = _read_session(args, args.session)
         session.meta = meta
-        window = None
-        if args.window is not None:
-            if len(args.window) != 2 or not args.window[1] > args.window[0]:
-                raise UsageError(f"--window: expected T0,T1 with T1 > T0, got {args.window}")
-            window = tuple(args.window)
+        window = _window(args.window)
         from estimator.selfcal import calibrate_session_pose
 
         start = time.perf_counter()
@@ -1254,6 +1250,15 @@ def _cmd_calibrate_pose(args) -> int:
     return 0
 
 
+def _window(value) -> tuple[float, float] | None:
+    """``--window T0,T1`` checked (T1 > T0), or None where not given."""
+    if value is None:
+        return None
+    if len(value) != 2 or not value[1] > value[0]:
+        raise UsageError(f"--window: expected T0,T1 with T1 > T0, got {value}")
+    return tuple(value)
+
+
 def _cmd_calibrate_setup(args) -> int:
     from estimator.setup import PARAMETERS, calibrate_session_setup
     from sensors.session import update_session_json
@@ -1263,11 +1268,7 @@ def _cmd_calibrate_setup(args) -> int:
     unknown = [p for p in params if p not in PARAMETERS]
     if unknown or not params:
         raise UsageError(f"--params: expected names from {', '.join(PARAMETERS)}, got {args.params!r}")
-    window = None
-    if args.window is not None:
-        if len(args.window) != 2 or not args.window[1] > args.window[0]:
-            raise UsageError(f"--window: expected T0,T1 with T1 > T0, got {args.window}")
-        window = tuple(args.window)
+    window = _window(args.window)
     session = _read_session(args, args.session)
     start = time.perf_counter()
     res, block = calibrate_session_setup(session, params, window)
