@@ -49,6 +49,7 @@ from models.noise import Cauchy, Full, Huber, Isotropic, Robust
 
 from .filters import (
     ARM_PARAMETERS,
+    CAMERA,
     ArmFilterMode,
     SmootherRun,
     branch_diagnostics,
@@ -392,9 +393,21 @@ class BatchMode(ArmFilterMode):
         x0, P0, t0 = start.mean, start.covariance, start.time
         sm = r.smoothed
         problem = map_problem(
-            r.run.system, r.run.events, x0, P0, t0, sm.smoothed_means, sm.smoothed_covariances
+            self._learnt_noise(r.run), r.run.events, x0, P0, t0, sm.smoothed_means, sm.smoothed_covariances
         )
         return r, problem
+
+    def _learnt_noise(self, run):
+        """The run's system, its camera noise scaled by the median of the scale the filter learnt
+        over the camera frames (``noise_adaptation``; else the system as it is)."""
+        if not self.camera.adaptation.enabled or len(run.camera_index) == 0:
+            return run.system
+        scale = jnp.median(run.filtered.noise_scale[jnp.asarray(run.camera_index)])
+        return eqx.tree_at(
+            lambda s: s.measurements[CAMERA].noise,
+            run.system,
+            run.system.measurements[CAMERA].noise.scaled(scale),
+        )
 
     def run(self, inputs: FusionInputs) -> FusionResult:
         with jax.enable_x64(True):

@@ -116,7 +116,7 @@ def _branch_step(filt, system: System, camera_kind: int, settings: BranchSetting
         space, first.mean, event.z[camera_kind], min_separation=math.radians(settings.min_separation_deg)
     )
     start = ~active & seen & exists
-    second = FilterCarry(other, first.covariance, first.time, first.streak)
+    second = dataclasses.replace(first, mean=other)
     second = jax.tree_util.tree_map(lambda s, b: jnp.where(start, s, b[1]), second, pair)
     pair = jax.tree_util.tree_map(lambda a, s: a.at[1].set(s), pair, second)
     first_out = _take(outs, 0)
@@ -208,4 +208,5 @@ def smoothing_history(run: BranchRun, keep_predicted: bool = True) -> FilterResu
         f.nis,
         f.accepted,
         f.rejected,
+        f.noise_scale,
     )

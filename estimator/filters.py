@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import abc
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import ClassVar
 
 import equinox as eqx
@@ -482,6 +482,15 @@ ARM_PARAMETERS = {
     ),
     "q_gyro_bias": Parameter("q_gyro_bias", doc="(rad/s)²/s"),
     "gate_probability": Parameter("gate_probability"),
+    "noise_adaptation": Parameter(
+        "camera",
+        lambda m: m.adaptation,
+        lambda v, mode: replace(mode.camera.adaptation, enabled=bool(v)),
+        lambda a: a.enabled,
+        "learn the camera noise's scale from the innovations",
+    ),
+    "noise_adaptation_window": Parameter("camera", lambda m: m.adaptation.window, doc="frames"),
+    "noise_scale_max": Parameter("camera", lambda m: m.adaptation.scale_max, doc="of the variance"),
     "epsilon": Parameter("camera", _epsilon, doc="m (ray_sphere)"),
     "branches": Parameter(
         "branches", to_model=lambda v, _: int(v), doc="1, or 2: hold both ray-sphere branches"
@@ -565,7 +574,12 @@ class ArmFilterMode(FusionMode):
         innovations said the state had diverged from what the camera sees), the filter re-seeded
         its state from the frame's geometric solution (:func:`estimator.kalman.step`).
         ``camera_reinitialized`` counts them, ``camera_reinitialized_frames`` gives the first 20
-        frame indices (a replay adds their times, ``camera_reinitialized_t``)."""
+        frame indices (a replay adds their times, ``camera_reinitialized_t``).
+        ``camera_mean_nis`` averages the NIS of every valid frame the model could use (outliers
+        included), ``camera_mean_nis_accepted`` of the frames the gate let through. With
+        ``noise_adaptation``, ``camera_noise_scale`` gives the learnt scale of the camera's noise
+        variance at the last frame and its median over the frames, and ``camera_noise_px`` the
+        pixel noise (standard deviation) that scale makes of ``pixel_noise_px``."""
         nis = np.asarray(res.nis)[cam_index]
         accepted = np.asarray(res.accepted)[cam_index]
         valid = accepted | np.asarray(res.rejected)[cam_index]
@@ -577,6 +591,19 @@ class ArmFilterMode(FusionMode):
             "camera_reinitialized_frames": resets[:20].tolist(),
             "log_likelihood": float(res.log_likelihood),
             "camera_mean_nis": float(np.nanmean(nis[np.isfinite(nis)])) if np.isfinite(nis).any() else None,
+            "camera_mean_nis_accepted": float(np.mean(nis[accepted])) if accepted.any() else None,
+            **self._adaptation_diagnostics(res, cam_index),
+        }
+
+    def _adaptation_diagnostics(self, res: FilterResult, cam_index) -> dict:
+        if not self.camera.adaptation.enabled or res.noise_scale is None or len(cam_index) == 0:
+            return {}
+        scale = np.asarray(res.noise_scale)[cam_index]
+        sigma = float(_gaussian(self.camera.noise).sigma)
+        last, median = float(scale[-1]), float(np.median(scale))
+        return {
+            "camera_noise_scale": {"last": last, "median": median},
+            "camera_noise_px": {"last": sigma * math.sqrt(last), "median": sigma * math.sqrt(median)},
         }
 
 

@@ -13,7 +13,9 @@ with ``boxplus``; covariances use the Joseph form ``(I - K H) P (I - K H)ᵀ + K
 the statistically linearised ``H = P_xzᵀ P⁻¹``; ``ukf_covariance_update="standard"`` gives the textbook
 ``P - K S Kᵀ`` instead) and are symmetrised after every step. Updates whose innovation exceeds the
 model's chi-square ``gate`` are rejected and counted. The measurement noise ``R`` is the prepared
-noise object's covariance (``models.noise``): no filter reads a model's noise fields.
+noise object's covariance (``models.noise``): no filter reads a model's noise fields. A model with an
+enabled ``adaptation`` (:class:`models.noise.NoiseAdaptation`) has ``R`` scaled by a factor that the
+filter learns from the innovations and carries between events (``FilterCarry.noise_scale``).
 """
 
 from __future__ import annotations
@@ -167,6 +169,8 @@ class FilterCarry(eqx.Module):
     covariance: Float[Array, "n n"]
     time: Float[Array, ""]  # of the last event (s)
     streak: Int[Array, " kinds"]  # each kind's consecutive gated-out updates (see :func:`step`)
+    noise_scale: Float[Array, " kinds"]  # each kind's learnt noise scale (1 where not adapted)
+    noise_count: Float[Array, " kinds"]  # how many measurements each kind's scale has absorbed
 
 
 class Update(eqx.Module):
@@ -178,6 +182,7 @@ class Update(eqx.Module):
     innovation: Float[Array, " d"]
     innovation_covariance: Float[Array, "d d"]
     ok: Bool[Array, ""]
+    noise_covariance: Float[Array, "d d"] | None = None  # the R used (scaled)
 
 
 class StepOutput(eqx.Module):
@@ -191,6 +196,7 @@ class StepOutput(eqx.Module):
     nis: Float[Array, ""]  # normalised innovation squared (NaN if masked, inf if unusable)
     accepted: Bool[Array, ""]
     rejected: Bool[Array, ""]  # a valid measurement refused by the gate or by the model
+    noise_scale: Float[Array, ""] | None = None  # the event kind's noise scale after the event
 
 
 class FilterResult(eqx.Module):
@@ -204,6 +210,7 @@ class FilterResult(eqx.Module):
     nis: Float[Array, " N"]  # normalised innovation squared of each update (NaN if masked)
     accepted: Bool[Array, " N"]
     rejected: Bool[Array, " N"]  # valid measurements refused by the gate or by the model
+    noise_scale: Float[Array, " N"] | None = None  # each event kind's noise scale after the event
 
 
 class MerweScaledSigmaPoints(eqx.Module):
@@ -246,10 +253,11 @@ class EKF(eqx.Module):
         F, _ = _transition_jacobian(space, process, x, dt, P.dtype)
         return jnp.linalg.solve(P_pred, F @ P).T
 
-    def update(self, system: System, model, x, P, z) -> Update:
+    def update(self, system: System, model, x, P, z, noise_scale=1.0) -> Update:
+        """The update with ``model``'s prepared noise covariance times ``noise_scale``."""
         space = system.space
         prep = model.prepare(space, x, P, z)
-        Rm = prep.noise.covariance(model.dim, P.dtype)
+        Rm = noise_scale * prep.noise.covariance(model.dim, P.dtype)
         # the residual at x ⊞ 0 = x (exactly) comes with its Jacobian
         H, y = value_and_jacfwd(lambda d: model.residual(space, space.boxplus(x, d), prep.z))(
             jnp.zeros(space.dim, P.dtype)
@@ -258,7 +266,7 @@ class EKF(eqx.Module):
         S = H @ P @ H.T + Rm
         K = spd_solve(S, H @ P).T  # P Hᵀ S⁻¹ (S, P symmetric)
         x_new = space.constrain(space.boxplus(x, K @ y))
-        return Update(x_new, _joseph(P, K, H, Rm), y, S, prep.ok)
+        return Update(x_new, _joseph(P, K, H, Rm), y, S, prep.ok, Rm)
 
 
 class UKF(eqx.Module):
@@ -293,11 +301,12 @@ class UKF(eqx.Module):
         C = (wc[:, None] * offsets).T @ (e - wm @ e)
         return jnp.linalg.solve(P_pred, C.T).T
 
-    def update(self, system: System, model, x, P, z) -> Update:
+    def update(self, system: System, model, x, P, z, noise_scale=1.0) -> Update:
+        """The update with ``model``'s prepared noise covariance times ``noise_scale``."""
         space = system.space
         wm, wc = self.points.weights(space.dim, P.dtype)
         prep = model.prepare(space, x, P, z)
-        Rm = prep.noise.covariance(model.dim, P.dtype)
+        Rm = noise_scale * prep.noise.covariance(model.dim, P.dtype)
         offsets, chi = self._sigmas(space, x, P)
         r = jax.vmap(lambda c: model.residual(space, c, prep.z))(chi)
         y = wm @ r
@@ -311,7 +320,7 @@ class UKF(eqx.Module):
         else:
             H = jnp.linalg.solve(P, Pxz).T  # statistical linearisation
             P_new = _joseph(P, K, H, Rm)
-        return Update(x_new, P_new, y, S, prep.ok)
+        return Update(x_new, P_new, y, S, prep.ok, Rm)
 
 
 def value_and_jacfwd(f, argnums=0):
@@ -416,7 +425,14 @@ def _gaussian_loglik(y, S):
 def init(x0, P0, t0, n_kinds: int = 2) -> FilterCarry:
     """The online filter's state at time ``t0`` (s) with mean ``x0`` and covariance ``P0``."""
     P0 = jnp.asarray(P0)
-    return FilterCarry(x0, P0, jnp.asarray(t0, P0.dtype), jnp.zeros(n_kinds, jnp.int32))
+    return FilterCarry(
+        x0,
+        P0,
+        jnp.asarray(t0, P0.dtype),
+        jnp.zeros(n_kinds, jnp.int32),
+        jnp.ones(n_kinds, P0.dtype),
+        jnp.zeros(n_kinds, P0.dtype),
+    )
 
 
 def step(filt, system: System, carry: FilterCarry, event: Events, batch_axis=None):
@@ -430,8 +446,14 @@ def step(filt, system: System, carry: FilterCarry, event: Events, batch_axis=Non
     axis' name as ``batch_axis``, so that the condition is "any job of the batch" (a batched
     ``cond`` would compute it at every event). Returns the new :class:`FilterCarry` and the event's
     :class:`StepOutput`.
+
+    Noise adaptation: a model whose ``adaptation`` is enabled updates with its noise covariance
+    scaled by the carried ``noise_scale`` of its kind, gated with that scale, and then moves the
+    scale by the rule of :class:`models.noise.NoiseAdaptation` (every valid measurement the model
+    could use, accepted or not).
     """
     x, P, streak = carry.mean, carry.covariance, carry.streak
+    scale, count = carry.noise_scale, carry.noise_count
     dt = jnp.maximum(event.t - carry.time, 0.0)
     x_pred, P_pred = filt.predict(system, x, P, dt)
     x_pred = system.space.constrain(x_pred)  # a prediction may run past a limit too
@@ -439,9 +461,11 @@ def step(filt, system: System, carry: FilterCarry, event: Events, batch_axis=Non
     def branch(k):
         model = system.measurements[k]
         reset_after = model.reset_after if isinstance(model, AbstractReacquiring) else 0
+        adaptation = getattr(model, "adaptation", None)
+        adapts = adaptation is not None and adaptation.enabled
 
         def run(args):
-            xp, Pp, z, valid, streak = args
+            xp, Pp, z, valid, streak, scale, count = args
             do_reset = jnp.asarray(False)
             if reset_after > 0:
                 do_reset = valid & (streak[k] >= reset_after)
@@ -455,7 +479,7 @@ def step(filt, system: System, carry: FilterCarry, event: Events, batch_axis=Non
                     return xr, jnp.where(do_reset, Pr, Pp)
 
                 xp, Pp = jax.lax.cond(needed, reseed, lambda xp, Pp: (xp, Pp), xp, Pp)
-            up = filt.update(system, model, xp, Pp, z[k])
+            up = filt.update(system, model, xp, Pp, z[k], *((scale[k],) if adapts else ()))
             ll, nis = _gaussian_loglik(up.innovation, up.innovation_covariance)
             nis = jnp.where(up.ok, nis, jnp.inf)
             accept = valid & up.ok & ((nis <= model.gate) | do_reset)
@@ -463,19 +487,35 @@ def step(filt, system: System, carry: FilterCarry, event: Events, batch_axis=Non
             P_out = jnp.where(accept, up.covariance, Pp)
             streak = streak.at[k].set(jnp.where(valid, jnp.where(accept, 0, streak[k] + 1), streak[k]))
             ll = jnp.where(accept, ll, 0.0)
-            return x_out, P_out, ll, jnp.where(valid, nis, jnp.nan), accept, valid & ~accept, streak
+            if adapts:
+                used = valid & up.ok
+                new = _adapted_scale(adaptation, scale[k], count[k], up, model.dim)
+                scale = scale.at[k].set(jnp.where(used, new, scale[k]))
+                count = count.at[k].set(count[k] + jnp.where(used, 1.0, 0.0))
+            nis = jnp.where(valid, nis, jnp.nan)
+            return x_out, P_out, ll, nis, accept, valid & ~accept, streak, scale, count, scale[k]
 
         return run
 
     branches = [branch(k) for k in range(len(system.measurements))]
-    args = (x_pred, P_pred, event.z, event.valid, streak)
+    args = (x_pred, P_pred, event.z, event.valid, streak, scale, count)
     if len(branches) == 1:
         out = branches[0](args)
     else:
         out = jax.lax.switch(event.kind, branches, args)
-    x_new, P_new, ll, nis, accept, reject, streak = out
-    new = FilterCarry(x_new, P_new, event.t, streak)
-    return new, StepOutput(x_pred, P_pred, x_new, P_new, ll, nis, accept, reject)
+    x_new, P_new, ll, nis, accept, reject, streak, scale, count, kind_scale = out
+    new = FilterCarry(x_new, P_new, event.t, streak, scale, count)
+    return new, StepOutput(x_pred, P_pred, x_new, P_new, ll, nis, accept, reject, kind_scale)
+
+
+def _adapted_scale(adaptation, scale, count, up: Update, dim: int):
+    """The noise scale after an update whose ``R = scale R₀`` (``up.noise_covariance``):
+    ``yᵀ R₀⁻¹ y`` and ``tr(R₀⁻¹ S)`` for :meth:`models.noise.NoiseAdaptation.next_scale`."""
+    y, S = up.innovation, up.innovation_covariance
+    solved = spd_solve(up.noise_covariance, jnp.concatenate([y[:, None], S], axis=1))
+    quadratic = scale * jnp.dot(y, solved[:, 0])
+    trace = scale * jnp.trace(solved[:, 1:])
+    return adaptation.next_scale(scale, count, quadratic, trace, dim)
 
 
 def scan_outputs(outputs: StepOutput, keep_predicted: bool = True) -> FilterResult:
@@ -489,6 +529,7 @@ def scan_outputs(outputs: StepOutput, keep_predicted: bool = True) -> FilterResu
         outputs.nis,
         outputs.accepted,
         outputs.rejected,
+        outputs.noise_scale,
     )
 
 

@@ -27,7 +27,6 @@ from .filters import ArmFilterMode, arm_system, camera_frame_result, initial_sta
 from .inputs import FusionInputs, prepare
 from .kalman import (
     Events,
-    FilterCarry,
     FilterResult,
     System,
     bucket_length,
@@ -128,10 +127,13 @@ def _lanes_filter(
     kind = events.kind[0] if shared_kind else to_last(events.kind)
     # [job, event, ...] -> [event, ..., job]: the scan runs over events, every array has the job last
     ev = Events(to_last(events.t), kind, to_last(events.z), to_last(events.valid))
-    types = init(x0, P0, t0, len(systems.measurements))  # the carry's types
-    streak = types.streak
-    carry = FilterCarry(
-        to_last(x0), to_last(jnp.asarray(P0)), types.time, jnp.zeros((*streak.shape, size), streak.dtype)
+    first = init(x0, P0, t0, len(systems.measurements))  # the carry's types and first values
+    per_job = lambda a: jnp.broadcast_to(a[..., None], (*a.shape, size))  # noqa: E731
+    carry = dataclasses.replace(
+        first,
+        mean=to_last(x0),
+        covariance=to_last(jnp.asarray(P0)),
+        **{f: per_job(getattr(first, f)) for f in ("streak", "noise_scale", "noise_count")},
     )
     batching = LanesBatching() if batching is None else batching
     one_step = batching.map_last(
@@ -358,6 +360,8 @@ def replay_many(
         isinstance(mode, ArmFilterMode)
         and mode.vectorised
         and all(m.branches == 1 and m.imu_model != "raw" for m in modes)
+        # one program for the chunk: the noise adaptation is on in all settings or in none
+        and len({m.camera.adaptation.enabled for m in modes}) == 1
     )
     step = chunk_size if batched else 1
     for start in range(0, len(jobs), step):

@@ -7,8 +7,10 @@ difference(z, predict(space, x))``; ``noise`` is the model's noise object (``mod
 the noise of that, at a linearisation point ``(x, P)`` (the model's own noise and ``z`` itself for
 most models; the ray-sphere model builds its 3-D wrist pseudo-measurement and propagated covariance
 there). ``gate`` is the chi-square threshold on the innovation above which a filter rejects an
-update (``inf``: never). Consumers (filters, smoothers, the batch solver, the filterpy bridge, tune)
-weigh residuals only through the prepared noise object.
+update (``inf``: never). A model may carry an ``adaptation`` (:class:`models.noise.NoiseAdaptation`;
+the camera models do): the filters then learn a scale of its noise from the innovations. Consumers
+(filters, smoothers, the batch solver, the filterpy bridge, tune) weigh residuals only through the
+prepared noise object.
 
 Models that can re-seed a filter from one measurement after a run of rejections (the camera models)
 derive from :class:`AbstractReacquiring` (``reset_after``, ``reinitialize``; see
@@ -37,7 +39,7 @@ from .arm import (
 )
 from .camera import PinholeCamera, back_project, project
 from .geometry import TWO_POINTS, choose_candidate, ray_sphere
-from .noise import AbstractNoise, Diagonal, Isotropic
+from .noise import AbstractNoise, Diagonal, Isotropic, NoiseAdaptation
 from .state import FLEXION, FLEXION_RATE, FOREARM_DEVIATION, ORIENTATION, StateSpace
 
 __all__ = [
@@ -254,6 +256,7 @@ class WristPixel(AbstractCameraMeasurement):
     reset_after: int = eqx.field(static=True, default=3)
     dim: int = eqx.field(static=True, default=2)
     band_offset: float = 0.0
+    adaptation: NoiseAdaptation = NoiseAdaptation()
 
     def prepare(self, space, x, P, z):
         return Prepared(z, self.noise, jnp.asarray(True))
@@ -315,6 +318,7 @@ class RaySphereWrist(AbstractCameraMeasurement):
     reset_after: int = eqx.field(static=True, default=3)
     dim: int = eqx.field(static=True, default=3)
     band_offset: float = 0.0
+    adaptation: NoiseAdaptation = NoiseAdaptation()
 
     def reinitialize(self, space, x, P, z):
         return reacquire_flexion(space, self.camera, self.geometry, x, P, z)

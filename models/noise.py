@@ -13,6 +13,9 @@ Every consumer asks the noise object, never a field of the measurement model:
 :class:`Isotropic`, :class:`Diagonal` and :class:`Full` are Gaussian; :class:`Robust` wraps one of
 them with a :class:`Cauchy` or :class:`Huber` loss (the Gaussian filters use its base covariance).
 ``sigma`` is the one name for a standard deviation, in the measurement's units.
+
+:class:`NoiseAdaptation` is a measurement model's optional rule for learning, while filtering, a
+scale ``λ`` of its noise covariance (``R = λ R₀``) from the innovations (covariance matching).
 """
 
 import abc
@@ -34,6 +37,7 @@ __all__ = [
     "Cauchy",
     "Huber",
     "Robust",
+    "NoiseAdaptation",
 ]
 
 
@@ -47,6 +51,13 @@ class AbstractNoise(eqx.Module):
     @abc.abstractmethod
     def sqrt_cost(self, r: Float[Array, " d"]) -> Float[Array, " d"]:
         """The residual whose squared norm is this noise's cost of ``r`` (whitened; robust if so)."""
+
+    def scaled(self, factor) -> "AbstractNoise":
+        """This noise with its covariance times ``factor`` (a robust noise keeps its loss). What
+        ``batch`` asks of a noise whose scale the filter learnt (``noise_adaptation``)."""
+        raise NotImplementedError(
+            f"{type(self).__name__} has no scaled(factor), which the noise adaptation needs"
+        )
 
     @abc.abstractmethod
     def propagate(self, J: Float[Array, "e d"], floor: float = 0.0) -> "AbstractNoise":
@@ -76,6 +87,9 @@ class Isotropic(AbstractGaussian):
     def covariance(self, dim, dtype):
         return jnp.eye(dim, dtype=dtype) * jnp.asarray(self.sigma, dtype) ** 2
 
+    def scaled(self, factor):
+        return Isotropic(self.sigma * jnp.sqrt(factor))
+
     def whiten(self, r):
         return r / self.sigma
 
@@ -94,6 +108,9 @@ class Diagonal(AbstractGaussian):
     def covariance(self, dim, dtype):
         s = jnp.broadcast_to(jnp.asarray(self.sigma, dtype), (dim,))
         return jnp.diag(s**2)
+
+    def scaled(self, factor):
+        return Diagonal(jnp.asarray(self.sigma) * jnp.sqrt(factor))
 
     def whiten(self, r):
         return r / jnp.asarray(self.sigma, r.dtype)
@@ -122,6 +139,9 @@ class Full(AbstractGaussian):
 
     def covariance(self, dim, dtype):
         return jnp.asarray(self.matrix, dtype)
+
+    def scaled(self, factor):
+        return Full(self.matrix * factor, self.sqrt_information / jnp.sqrt(factor))
 
     def whiten(self, r):
         return self.sqrt_information @ r
@@ -174,5 +194,39 @@ class Robust(AbstractNoise):
     def sqrt_cost(self, r):
         return self.loss.sqrt(self.base.whiten(r))
 
+    def scaled(self, factor):
+        return Robust(self.loss, self.base.scaled(factor))
+
     def propagate(self, J, floor=0.0):
         return Robust(self.loss, self.base.propagate(J, floor))
+
+
+class NoiseAdaptation(eqx.Module):
+    """Innovation-based covariance matching of a measurement's noise scale: the filters use
+    ``R = λ R₀`` (``R₀`` the prepared noise's covariance) and learn ``λ`` from the data.
+
+    An innovation ``y`` has covariance ``S = H P Hᵀ + λ R₀``, so each measurement gives the estimate
+    ``e = λ + (yᵀ R₀⁻¹ y − tr(R₀⁻¹ S)) / d`` of the scale (unbiased where the model is right). ``λ``
+    follows ``e`` as a running mean over the first measurements (as if ``prior_count`` of them had
+    given ``λ = 1``), then with exponential forgetting over ``window`` measurements; ``e`` is held to
+    ``[0, cap λ]``, so that one outlier moves ``λ`` by at most ``cap − 1`` times its weight, and ``λ``
+    to ``[scale_min, scale_max]`` (``scale_min = 1``: never below the stated noise). Every
+    valid, usable measurement counts, the gated ones too (capped): otherwise noise larger than
+    stated would gate frames without end instead of being learnt. The gate of a measurement uses
+    the scale learnt before it. ``enabled`` (static) switches the rule on; off, ``λ`` stays 1.
+    """
+
+    enabled: bool = eqx.field(static=True, default=False)
+    window: float = 20.0  # measurements
+    prior_count: float = 2.0  # measurements
+    cap: float = 4.0
+    scale_min: float = 1.0
+    scale_max: float = 100.0  # standard deviations up to 10x the stated ones
+
+    def next_scale(self, scale, count, quadratic, trace, dim: int):
+        """``λ`` after one measurement with ``quadratic = yᵀ R₀⁻¹ y`` and ``trace = tr(R₀⁻¹ S)``
+        (``S`` the innovation covariance at the scale ``scale``), ``count`` measurements having
+        been absorbed before it."""
+        estimate = jnp.clip(scale + (quadratic - trace) / dim, 0.0, self.cap * scale)
+        weight = 1.0 / jnp.minimum(self.prior_count + count + 1.0, self.window)
+        return jnp.clip(scale + (estimate - scale) * weight, self.scale_min, self.scale_max)

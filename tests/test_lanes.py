@@ -230,6 +230,7 @@ def test_the_filter_steps_fall_back_to_jax_vmap_no_more_than_today():
     sessions = [simulate(seconds=0.6, seed=k, video=False).session for k in range(2)]
     allowed = {
         ("ekf", "pixel"): {},
+        ("ekf", "adaptive"): {},  # the camera noise's learnt scale: no fallback either
         ("ukf", "pixel"): {"cholesky": 3, "lu": 2, "custom_linear_solve": 2},
         ("ekf", "ray_sphere"): {
             "cholesky": 3,
@@ -240,13 +241,21 @@ def test_the_filter_steps_fall_back_to_jax_vmap_no_more_than_today():
         },
     }
     for (name, camera), limit in allowed.items():
-        mode = get_mode(name, camera_model=camera)
+        adaptive = camera == "adaptive"
+        mode = get_mode(name, camera_model="pixel" if adaptive else camera, noise_adaptation=adaptive)
         st = stack_jobs([(prepare(s), mode) for s in sessions])
         sy, ev, x0, P0, t0 = st.system, st.events, st.x0, st.P0, st.t0
         first = jax.tree_util.tree_map(lambda a: to_last(a)[0], ev)
         event = Events(first.t, first.kind, first.z, first.valid)
         types = init(x0, P0, t0, 2)
-        carry = FilterCarry(to_last(x0), to_last(P0), types.time, jnp.zeros((2, 2), jnp.int32))
+        carry = FilterCarry(
+            to_last(x0),
+            to_last(P0),
+            types.time,
+            jnp.zeros((2, 2), jnp.int32),
+            jnp.ones((2, 2), P0.dtype),
+            jnp.zeros((2, 2), P0.dtype),
+        )
         counts = fallback_counts(
             lambda s, c, e, m=mode: step(m.filter_algorithm(), s, c, e, "jobs"),
             2,

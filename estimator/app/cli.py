@@ -330,6 +330,12 @@ def _build_parser() -> argparse.ArgumentParser:
         help="a filter mode's ray-sphere branches: 1 (default), or 2: where the camera's ray meets the "
         "forearm's sphere twice, hold both as hypotheses (the hand near the face)",
     )
+    r.add_argument(
+        "--noise-adaptation",
+        action="store_true",
+        help="a filter mode learns the camera noise's scale from the innovations (pixels noisier than "
+        "pixel_noise_px); metrics gain camera_noise_px",
+    )
 
     w = sub.add_parser("sweep", help="one mode over many sessions and parameter settings (batched)")
     w.add_argument("sessions", type=Path, nargs="+")
@@ -984,6 +990,8 @@ def _cmd_replay(args) -> int:
         params["imu_model"] = args.imu_model
     if args.branches:
         params["branches"] = args.branches
+    if args.noise_adaptation:
+        params["noise_adaptation"] = True
     _known_mode(args.mode)
     session = _read_session(args, args.session)  # bad input is refused before the mode's JAX start-up
     est = _output(args.out or args.session / f"est_{args.mode}.csv", "--out")
