@@ -13,7 +13,10 @@ beside the model's floors: how far the shoulder moves, and how far the true wris
 (``imu_model=both``; ``NAME+free+both`` both), ``NAME+raw`` with them instead of the device's
 orientation (``imu_model=raw``), ``+nomag`` without the magnetometer that ``--magnetometer`` gives the
 virtual IMU; with ``--shoulder-target`` the virtual camera also
-sees a target on the shoulder.
+sees a target on the shoulder. ``--pixel-noise`` and ``--outliers`` make the virtual camera's tracking
+noisier than the modes' stated 1.5 px (what a webcam's band tracking gives); after the table, each
+filter mode's camera NIS per degree of freedom, gated frames and the pixel noise it learnt
+(``noise_adaptation``), and its wrist against ``geometric``'s trial by trial.
 """
 
 from __future__ import annotations
@@ -63,6 +66,8 @@ def main(argv=None) -> int:
     p.add_argument(
         "--magnetometer", action="store_true", help="the virtual IMU also has a magnetometer (mag_*)"
     )
+    p.add_argument("--pixel-noise", type=float, default=1.5, help="the virtual camera's pixel noise (px)")
+    p.add_argument("--outliers", type=float, default=0.0, help="fraction of camera frames 20-60 px off (0-1)")
     args = p.parse_args(argv)
     estimator.configure()
     modes = args.modes.split(",")
@@ -78,6 +83,8 @@ def main(argv=None) -> int:
             flexion_axis=args.flexion_axis,
             shoulder_target=args.shoulder_target,
             magnetometer=args.magnetometer,
+            pixel_noise_px=args.pixel_noise,
+            outlier_fraction=args.outliers,
         )
         _, report, _ = import_to_session(path, static, side, folder, virtual=virtual, overwrite=True)
         session = read_session(folder)
@@ -106,7 +113,17 @@ def main(argv=None) -> int:
                 "wrist_frames": m["wrist"]["frames"],
                 "camera_frames": m["frames"],
                 "seconds": time.perf_counter() - start,
-                **{k: m[k] for k in ("camera_updates", "camera_rejected", "camera_mean_nis") if k in m},
+                **{
+                    k: m[k]
+                    for k in (
+                        "camera_updates",
+                        "camera_rejected",
+                        "camera_mean_nis",
+                        "camera_mean_nis_accepted",
+                        "camera_noise_px",
+                    )
+                    if k in m
+                },
                 **({"shoulder_mean_cm": m["shoulder"]["mean_cm"]} if "shoulder" in m else {}),
             }
         rows.append(row)
@@ -139,6 +156,35 @@ def print_table(rows, modes, axis: str = "epicondyles") -> None:
         print(line)
     print("cm; mean/p95 per trial, averaged over the task's trials; floors: mean shoulder displacement,")
     print(f"mean distance of the true wrist from the model's flexion arc ({axis} axis)")
+    print_consistency(rows, modes)
+
+
+def print_consistency(rows, modes) -> None:
+    """Per filter mode over all trials: the wrist mean and p95 averaged, their ratios to
+    ``geometric``'s trial by trial (mean of the ratios), trials better / more than 10 % worse, the
+    camera NIS per degree of freedom (median over the trials, of all usable frames and of the
+    accepted ones), the gated share of frames and the learnt pixel noise."""
+    geo = [r["modes"].get("geometric") for r in rows]
+    for m in modes:
+        ms = [r["modes"][m] for r in rows]
+        line = f"{m:<16} wrist {np.mean([x['wrist_mean_cm'] for x in ms]):.2f}"
+        line += f" / {np.mean([x['wrist_p95_cm'] for x in ms]):.2f} cm"
+        if m != "geometric" and all(geo):
+            w = np.array([x["wrist_mean_cm"] / g["wrist_mean_cm"] for x, g in zip(ms, geo, strict=True)])
+            p = np.array([x["wrist_p95_cm"] / g["wrist_p95_cm"] for x, g in zip(ms, geo, strict=True)])
+            line += f"; x geometric {w.mean():.3f} / {p.mean():.3f}, better on {(w < 1).sum()}"
+            line += f", >10 % worse on {(w > 1.1).sum()}"
+        if all("camera_mean_nis" in x for x in ms):
+            dof = 2.0  # the pixel camera model
+            nis = [x["camera_mean_nis"] / dof for x in ms]
+            acc = [(x.get("camera_mean_nis_accepted") or np.nan) / dof for x in ms]
+            gated = [x["camera_rejected"] / max(1, x["camera_rejected"] + x["camera_updates"]) for x in ms]
+            line += f"; NIS/dof {np.median(nis):.2f} ({min(nis):.2f}-{max(nis):.2f})"
+            line += f", accepted {np.nanmedian(acc):.2f}; gated {100 * np.mean(gated):.1f} %"
+            line += f" (max {100 * max(gated):.1f})"
+            px = [x["camera_noise_px"]["median"] for x in ms if "camera_noise_px" in x]
+            line += f"; learnt {np.median(px):.2f} px" if px else ""
+        print(line)
 
 
 if __name__ == "__main__":

@@ -106,7 +106,8 @@ def test_the_command_line_holds_both_branches_in_float32(combing, tmp_path):
     argv = ["replay", str(folder), "--mode", "ekf", "--params", str(params), "--branches", "2"]
     assert main(argv + ["--out", str(tmp_path / "e.csv"), "--metrics", str(tmp_path / "m.json")]) == 0
     metrics = json.loads((tmp_path / "m.json").read_text())
-    wide = replay(combing[0], get_mode("ekf", forearm_deviation=True, branches=2), dtype=jnp.float64)
+    settings = json.loads(params.read_text())  # the forearm's deviation, the noise adaptation
+    wide = replay(combing[0], get_mode("ekf", **settings, branches=2), dtype=jnp.float64)
     assert metrics["branch_switches"] == wide.metrics["branch_switches"] >= 1
     est = np.genfromtxt(tmp_path / "e.csv", delimiter=",", names=True)
     narrow = np.stack([est[c] for c in ("wrist_x", "wrist_y", "wrist_z")], axis=1)

@@ -197,7 +197,7 @@ def test_simulate_realistic_setup_writes_its_errors(tmp_path):
     assert meta["subject"]["forearm_length"] != 0.27  # taped, not the truth
 
 
-def test_the_real_arms_parameter_file_switches_the_forearm_deviation_on():
+def test_the_real_arms_parameter_file_switches_the_forearm_deviation_and_noise_adaptation_on():
     from pathlib import Path
 
     from estimator.app.cli import _load_params
@@ -208,6 +208,7 @@ def test_the_real_arms_parameter_file_switches_the_forearm_deviation_on():
     for name in ("ekf", "ukf", "rts", "batch"):
         mode = get_mode(name, **params)
         assert mode.forearm_deviation and not get_mode(name).forearm_deviation
+        assert mode.camera.adaptation.enabled and not get_mode(name).camera.adaptation.enabled
     from estimator.filters import arm_system
     from estimator.inputs import prepare
 
