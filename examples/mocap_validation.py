@@ -68,6 +68,12 @@ def main(argv=None) -> int:
     )
     p.add_argument("--pixel-noise", type=float, default=1.5, help="the virtual camera's pixel noise (px)")
     p.add_argument("--outliers", type=float, default=0.0, help="fraction of camera frames 20-60 px off (0-1)")
+    p.add_argument(
+        "--elbow-centre",
+        default="epicondyles",
+        choices=("epicondyles", "functional"),
+        help="the truth's elbow (import-mocap --elbow-centre)",
+    )
     args = p.parse_args(argv)
     estimator.configure()
     modes = args.modes.split(",")
@@ -86,9 +92,19 @@ def main(argv=None) -> int:
             pixel_noise_px=args.pixel_noise,
             outlier_fraction=args.outliers,
         )
-        _, report, _ = import_to_session(path, static, side, folder, virtual=virtual, overwrite=True)
+        _, report, _ = import_to_session(
+            path, static, side, folder, virtual=virtual, overwrite=True, elbow_centre=args.elbow_centre
+        )
         session = read_session(folder)
-        row = {"trial": path.stem, "task": task, "side": side, "floors": report["floors"], "modes": {}}
+        row = {
+            "trial": path.stem,
+            "task": task,
+            "side": side,
+            "floors": report["floors"],
+            "forearm_length_std_mm": report["forearm_length_std_mm"],
+            "upper_arm_length_std_mm": report["upper_arm_length_std_mm"],
+            "modes": {},
+        }
         for name in modes:
             start = time.perf_counter()
             base, *variants = name.split("+")  # NAME+free, NAME+both, NAME+raw, NAME+free+both

@@ -36,7 +36,7 @@ from sensors.mocap.segments import (
     landmarks_in_cluster,
 )
 from sensors.rotations import kabsch, rotvec_to_matrix
-from sensors.session import Table, read_session, read_table
+from sensors.session import TRUTH_SCHEMA, Table, read_session, read_table
 
 DATA = Path(__file__).parent / "data" / "ue-adl"
 STATIC = DATA / "ADL001_static.csv"
@@ -255,6 +255,51 @@ def test_truth_in_the_shoulder_frame(right):
     fl = np.linalg.norm(right.wrist - right.elbow, axis=-1)
     assert fl.std() < 0.006  # the forearm's length holds to a few mm (4.9 mm here: skin motion)
     assert report["rejected_markers"] == {}
+
+
+COMBING = DATA / "ADL001CR1_excerpt.csv"
+
+
+def test_the_functional_elbow_centre_holds_the_forearm_length_where_the_cluster_slides(tmp_path, capsys):
+    """Hair combing, deep flexion: the upper-arm cluster slides, so the epicondyles' midpoint it
+    carries moves against the forearm by cm and |elbow - wrist| swings (9.9 mm std); the point of
+    the functional flexion axis nearest that midpoint is held by both segments (3.1 mm)."""
+    epi = import_trial(COMBING, STATIC, "R")
+    fun = import_trial(COMBING, STATIC, "R", elbow_centre="functional")
+    std = lambda tr: 1000 * np.linalg.norm(tr.wrist - tr.elbow, axis=-1).std()  # noqa: E731
+    assert std(epi) > 8.0 and std(fun) < 3.5
+    assert fun.report["upper_arm_length_std_mm"] < 3.0  # the upper arm's length holds too
+    assert fun.report["elbow_centre"] == "functional" and epi.report["elbow_centre"] == "epicondyles"
+    by = fun.report["forearm_length_std_mm_by_elbow_centre"]
+    assert by == epi.report["forearm_length_std_mm_by_elbow_centre"]
+    assert abs(by["functional"] - std(fun)) < 1e-9 and abs(by["epicondyles"] - std(epi)) < 1e-9
+    # Only the elbow moves, by 1-4 cm, onto the axis as both clusters see it.
+    np.testing.assert_array_equal(fun.wrist, epi.wrist)
+    np.testing.assert_array_equal(fun.shoulder, epi.shoulder)
+    shift = np.linalg.norm(fun.elbow - epi.elbow, axis=-1)
+    assert 0.01 < np.median(shift) < 0.04
+    assert abs(1000 * np.median(shift) - fun.report["elbow_centre_shift_mm"]) < 1e-9
+    ax = fun.elbow_axis
+    local = fun.fits["upper_arm"].to_local(fun.elbow)  # the elbow, in the upper-arm frame, is on the axis
+    off = np.cross(local - ax.point_a, ax.direction_a)
+    assert np.median(np.linalg.norm(off, axis=-1)) < 1.5 * ax.rms_m
+    np.testing.assert_allclose(np.cross(fun.elbow_local - ax.point_a, ax.direction_a), 0.0, atol=1e-12)
+    # The virtual IMU's x axis follows the chosen centre.
+    from sensors.mocap.virtual import sensor_axes
+
+    M = sensor_axes(fun, "functional")
+    x = fun.elbow_local - fun.glenohumeral.local_b
+    np.testing.assert_allclose(M[:, 0], x / np.linalg.norm(x), atol=1e-12)
+    # The command: --elbow-centre writes that truth and says so; a wrong name is refused.
+    out = tmp_path / "s"
+    argv = ["import-mocap", str(COMBING), "--static", str(STATIC), "--side", "R", "--out", str(out)]
+    assert main(argv + ["--elbow-centre", "functional"]) == 0
+    assert "elbow at the functional" in capsys.readouterr().out
+    truth = read_table(out / "truth.csv", TRUTH_SCHEMA)
+    np.testing.assert_allclose(truth.stack("elbow_x", "elbow_y", "elbow_z"), fun.elbow, atol=1e-6)
+    assert json.loads((out / "mocap.json").read_text())["elbow_centre"] == "functional"
+    with pytest.raises(MocapError, match="elbow centre 'bone': expected one of epicondyles, functional"):
+        import_trial(COMBING, STATIC, "R", elbow_centre="bone")
 
 
 def test_left_arm_is_mirrored_into_the_right_arm_convention(right, left):

@@ -476,6 +476,13 @@ def _build_parser() -> argparse.ArgumentParser:
     im.add_argument("--markers", type=Path, help="marker map JSON (default: the UE_ADL marker set)")
     im.add_argument("--up", default="z", choices=("x", "y", "z"), help="the lab's vertical axis (default z)")
     im.add_argument(
+        "--elbow-centre",
+        default="epicondyles",
+        choices=("epicondyles", "functional"),
+        help="the truth's elbow: the epicondyles' midpoint (default), or that point moved onto the "
+        "functional flexion axis (held by both segments; the forearm's length then holds to ~1 mm)",
+    )
+    im.add_argument(
         "--virtual-sensors", action="store_true", help="also synthesise imu.csv, camera.csv, session.json"
     )
     im.add_argument(
@@ -1504,13 +1511,22 @@ def _cmd_import_mocap(args) -> int:
             taped_lengths_cm=args.taped_lengths,
         )
     _, report, written = import_to_session(
-        args.trial, args.static, args.side, args.out, marker_map, virtual, args.overwrite, args.up
+        args.trial,
+        args.static,
+        args.side,
+        args.out,
+        marker_map,
+        virtual,
+        args.overwrite,
+        args.up,
+        elbow_centre=args.elbow_centre,
     )
     print(
         f"{args.trial.name}: {report['frames_with_truth']}/{report['frames']} frames with truth, "
         f"{'left arm mirrored, ' if report['mirrored'] else ''}"
         f"upper arm {100 * report['upper_arm_length_m']:.1f} cm, "
-        f"forearm {100 * report['forearm_length_m']:.1f} cm (std {report['forearm_length_std_mm']:.1f} mm), "
+        f"forearm {100 * report['forearm_length_m']:.1f} cm (std {report['forearm_length_std_mm']:.1f} mm, "
+        f"elbow at the {report['elbow_centre']}), "
         f"glenohumeral residual {report['glenohumeral_residual_mm']:.1f} mm, "
         f"shoulder moves {report['shoulder_displacement_mean_cm']:.1f} cm on average"
     )

@@ -8,9 +8,13 @@ every position is reflected, rotations stay proper, and ``mirrored: true`` is sa
 
 Joints: elbow = midpoint of the epicondyles, wrist = midpoint of the styloids, both carried from the
 static trial by their segment's cluster (upper arm, forearm); glenohumeral centre = the functional
-joint centre of the acromion and upper-arm clusters (SCoRE). Which markers form which cluster and
-landmark is a :class:`MarkerMap`; the default is the UE_ADL marker set (``RSHO1-4`` acromion,
-``RUAR1-4`` upper arm, ``RLAR1-4`` forearm, ``RLEP``/``RMEP``, ``RSPR``/``RSPU``; ``L`` for the left).
+joint centre of the acromion and upper-arm clusters (SCoRE). With ``elbow_centre="functional"`` the
+elbow is instead the point of the functional flexion axis (SARA) nearest the epicondyles' midpoint,
+found in the upper-arm and in the forearm cluster frames and averaged: a point that both segments
+hold, so the forearm's length |elbow - wrist| no longer follows the upper-arm cluster's sliding.
+Which markers form which cluster and landmark is a :class:`MarkerMap`; the default is the UE_ADL
+marker set (``RSHO1-4`` acromion, ``RUAR1-4`` upper arm, ``RLAR1-4`` forearm, ``RLEP``/``RMEP``,
+``RSPR``/``RSPU``; ``L`` for the left).
 """
 
 from __future__ import annotations
@@ -58,6 +62,7 @@ LANDMARKS = {  # landmark -> the cluster that carries it
     "ulnar_styloid": "forearm",
 }
 _UP = {"x": 0, "y": 1, "z": 2}
+ELBOW_CENTRES = ("epicondyles", "functional")
 
 
 @dataclass(frozen=True)
@@ -170,6 +175,7 @@ class MocapTrial:
     glenohumeral: JointCentre
     elbow_axis: HingeAxis  # functional (SARA), upper arm -> forearm
     report: dict = field(default_factory=dict)
+    elbow_local: np.ndarray | None = None  # the elbow centre in the upper-arm cluster frame
 
     @property
     def valid(self) -> np.ndarray:
@@ -213,11 +219,16 @@ def import_trial(
     marker_map: MarkerMap = UE_ADL_MAP,
     up: str = "z",
     outlier_m: float = 0.01,
+    elbow_centre: str = "epicondyles",
 ) -> MocapTrial:
-    """Import one task trial with its static calibration trial (paths or :class:`MarkerData`)."""
+    """Import one task trial with its static calibration trial (paths or :class:`MarkerData`).
+    ``elbow_centre``: ``"epicondyles"`` (their midpoint, carried by the upper-arm cluster) or
+    ``"functional"`` (that point moved onto the functional flexion axis; the module says how)."""
     side = side.upper()
     if side not in ("R", "L"):
         raise MocapError(f"side {side!r}: expected R or L")
+    if elbow_centre not in ELBOW_CENTRES:
+        raise MocapError(f"elbow centre {elbow_centre!r}: expected one of {', '.join(ELBOW_CENTRES)}")
     trial = trial if isinstance(trial, MarkerData) else read_markers(trial)
     static = static if isinstance(static, MarkerData) else read_markers(static)
     clusters, landmark_names = marker_map.names(side)
@@ -250,17 +261,34 @@ def import_trial(
         raise MocapError(f"{trial.source}: {exc}") from None
     shoulder = gh.world(fits["acromion"], fits["upper_arm"])
     carry = lambda lm: fits[LANDMARKS[lm]].to_world(local_lm[lm])  # noqa: E731
-    elbow = 0.5 * (carry("lateral_epicondyle") + carry("medial_epicondyle"))
     wrist = 0.5 * (carry("radial_styloid") + carry("ulnar_styloid"))
+    mid_upper = 0.5 * (local_lm["lateral_epicondyle"] + local_lm["medial_epicondyle"])
+    epicondyles = fits["upper_arm"].to_world(mid_upper)
+    # The same midpoint in the forearm cluster's frame (from the static trial's epicondyle markers),
+    # each moved onto the hinge axis as that frame sees it.
+    epi_names = [landmark_names["lateral_epicondyle"], landmark_names["medial_epicondyle"]]
+    in_forearm = landmarks_in_cluster(static_s, fits_static["forearm"], epi_names)
+    mid_forearm = 0.5 * (in_forearm[epi_names[0]] + in_forearm[epi_names[1]])
+    on_axis = lambda p, q, d: q + ((p - q) @ d) * d  # noqa: E731  the axis point nearest p
+    centre_upper = on_axis(mid_upper, axis.point_a, axis.direction_a)
+    centre_forearm = on_axis(mid_forearm, axis.point_b, axis.direction_b)
+    functional = 0.5 * (fits["upper_arm"].to_world(centre_upper) + fits["forearm"].to_world(centre_forearm))
+    elbow = functional if elbow_centre == "functional" else epicondyles
     ok = ~(np.isnan(shoulder) | np.isnan(elbow) | np.isnan(wrist)).any(-1)
     if not ok.any():
         raise MocapError(f"{trial.source}: no frame has all three clusters (acromion, upper arm, forearm)")
     origin = shoulder[np.flatnonzero(ok)[0]].copy()
     shoulder, elbow, wrist = shoulder - origin, elbow - origin, wrist - origin
+    epicondyles, functional = epicondyles - origin, functional - origin
     for f in fits.values():
         f.p = f.p - origin
     ul = np.linalg.norm(elbow - shoulder, axis=-1)[ok]
     fl = np.linalg.norm(wrist - elbow, axis=-1)[ok]
+    shift = np.linalg.norm((functional - epicondyles)[ok], axis=-1)
+    fl_std = {  # mm, for both elbow centres
+        name: float(1000 * np.linalg.norm(wrist - e, axis=-1)[ok].std())
+        for name, e in (("epicondyles", epicondyles), ("functional", functional))
+    }
     move = np.linalg.norm(shoulder[ok] - shoulder[ok][0], axis=-1)
     report = {
         "trial": trial.source,
@@ -281,7 +309,13 @@ def import_trial(
         "upper_arm_length_m": float(np.median(ul)),
         "forearm_length_m": float(np.median(fl)),
         "forearm_length_std_mm": float(1000 * fl.std()),
+        "upper_arm_length_std_mm": float(1000 * ul.std()),
+        "elbow_centre": elbow_centre,
+        "forearm_length_std_mm_by_elbow_centre": fl_std,
+        # how far the functional centre lies from the epicondyles' midpoint (median over frames)
+        "elbow_centre_shift_mm": float(1000 * np.median(shift)),
         "shoulder_displacement_mean_cm": float(100 * move.mean()),
         "shoulder_displacement_max_cm": float(100 * move.max()),
     }
-    return MocapTrial(trial.t, shoulder, elbow, wrist, side, fits, local_lm, gh, axis, report)
+    elbow_local = centre_upper if elbow_centre == "functional" else mid_upper
+    return MocapTrial(trial.t, shoulder, elbow, wrist, side, fits, local_lm, gh, axis, report, elbow_local)

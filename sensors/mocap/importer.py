@@ -30,13 +30,14 @@ def import_to_session(
     virtual: VirtualSensors | None = None,
     overwrite: bool = False,
     up: str = "z",
+    elbow_centre: str = "epicondyles",
 ) -> tuple[MocapTrial, dict, list[Path]]:
     """Import and write; returns the trial, the report (with the model's floors when virtual
     sensors were made) and the files written."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise MocapError(f"{out}: exists and is not a folder")
-    imported = import_trial(trial, static, side, marker_map, up)
+    imported = import_trial(trial, static, side, marker_map, up, elbow_centre=elbow_centre)
     report = dict(imported.report)
     recorded = (out / "session.json").exists() and virtual is None
     targets = ["truth.csv", "mocap.json"] + (["imu.csv", "camera.csv", "session.json"] if virtual else [])

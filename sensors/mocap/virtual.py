@@ -101,7 +101,9 @@ class VirtualSensors:
 def sensor_axes(trial: MocapTrial, flexion_axis: str) -> np.ndarray:
     """Columns: the virtual IMU's x, y, z axes in the upper-arm cluster frame."""
     lm = trial.landmarks_local
-    elbow = 0.5 * (lm["lateral_epicondyle"] + lm["medial_epicondyle"])
+    elbow = trial.elbow_local
+    if elbow is None:
+        elbow = 0.5 * (lm["lateral_epicondyle"] + lm["medial_epicondyle"])
     x = elbow - trial.glenohumeral.local_b
     x /= np.linalg.norm(x)
     if flexion_axis == "epicondyles":
