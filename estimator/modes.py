@@ -143,8 +143,15 @@ class FusionMode(abc.ABC):
         return mode
 
     def parameter_values(self) -> dict:
-        """The user-facing settings and their values (``PARAMETERS`` order)."""
-        return {key: p.get(self) for key, p in type(self).PARAMETERS.items()}
+        """The user-facing settings and their values (``PARAMETERS`` order); a setting that does
+        not apply to this configuration (``epsilon`` of a pixel camera model) is left out."""
+        values = {}
+        for key, p in type(self).PARAMETERS.items():
+            try:
+                values[key] = p.get(self)
+            except ModeParameterError:
+                continue
+        return values
 
 
 def register_mode(cls: type[FusionMode]) -> type[FusionMode]:

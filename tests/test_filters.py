@@ -239,6 +239,10 @@ def test_one_parameter_table_reaches_the_model_objects():
     values = mode.parameter_values()
     assert values["imu_noise_deg"] == pytest.approx(2.0) and values["camera_model"] == "ray_sphere"
     assert get_mode("ekf", **values).parameter_values() == values  # the table round-trips
+    for name in ("ekf", "ukf", "rts", "batch"):  # the defaults too: epsilon does not apply to pixels
+        values = get_mode(name).parameter_values()
+        assert "epsilon" not in values and values["camera_model"] == "pixel"
+        assert get_mode(name, **values).parameter_values() == values
     assert get_mode("ekf", camera_model="ray_sphere", epsilon=0.05).camera.epsilon == 0.05
     with pytest.raises(ValueError, match="epsilon applies to the ray_sphere"):
         get_mode("ekf", epsilon=0.05)
