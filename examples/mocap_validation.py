@@ -129,6 +129,8 @@ def main(argv=None) -> int:
                 "wrist_frames": m["wrist"]["frames"],
                 "camera_frames": m["frames"],
                 "seconds": time.perf_counter() - start,
+                # the camera measurement's degrees of freedom (2: pixel, 3: ray_sphere), for NIS per dof
+                **({"camera_dim": mode.camera.dim} if mode.probabilistic else {}),
                 **{
                     k: m[k]
                     for k in (
@@ -191,9 +193,8 @@ def print_consistency(rows, modes) -> None:
             line += f"; x geometric {w.mean():.3f} / {p.mean():.3f}, better on {(w < 1).sum()}"
             line += f", >10 % worse on {(w > 1.1).sum()}"
         if all("camera_mean_nis" in x for x in ms):
-            dof = 2.0  # the pixel camera model
-            nis = [x["camera_mean_nis"] / dof for x in ms]
-            acc = [(x.get("camera_mean_nis_accepted") or np.nan) / dof for x in ms]
+            nis = [x["camera_mean_nis"] / x.get("camera_dim", 2) for x in ms]
+            acc = [(x.get("camera_mean_nis_accepted") or np.nan) / x.get("camera_dim", 2) for x in ms]
             gated = [x["camera_rejected"] / max(1, x["camera_rejected"] + x["camera_updates"]) for x in ms]
             line += f"; NIS/dof {np.median(nis):.2f} ({min(nis):.2f}-{max(nis):.2f})"
             line += f", accepted {np.nanmedian(acc):.2f}; gated {100 * np.mean(gated):.1f} %"
