@@ -49,7 +49,7 @@ from models.noise import Cauchy, Full, Huber, Isotropic, Robust
 
 from .filters import (
     ARM_PARAMETERS,
-    CAMERA,
+    WRIST,
     ArmFilterMode,
     SmootherRun,
     branch_diagnostics,
@@ -403,10 +403,11 @@ class BatchMode(ArmFilterMode):
         if not self.camera.adaptation.enabled or len(run.camera_index) == 0:
             return run.system
         scale = jnp.median(run.filtered.noise_scale[jnp.asarray(run.camera_index)])
+        wrist = run.system.kind(WRIST)
         return eqx.tree_at(
-            lambda s: s.measurements[CAMERA].noise,
+            lambda s: s.measurements[wrist].noise,
             run.system,
-            run.system.measurements[CAMERA].noise.scaled(scale),
+            run.system.measurements[wrist].noise.scaled(scale),
         )
 
     def run(self, inputs: FusionInputs) -> FusionResult:

@@ -87,16 +87,21 @@ def filterpy_arm_ekf(inputs, mode):
 
     from models.arm import wrist_of
 
-    from .filters import CAMERA, arm_system, initial_state, session_events
+    from .filters import arm_system, initial_state, session_events
 
     system = arm_system(inputs, mode)
-    events, _ = session_events(inputs)
-    imu_model, cam_model = system.measurements
+    events, _ = session_events(inputs, mode)
+    if system.names != ("orientation", "wrist"):
+        raise ValueError(
+            f"the filterpy EKF runs the orientation and the wrist only, not {', '.join(system.names)}"
+        )
+    imu_kind, camera_kind = system.kind("orientation"), system.kind("wrist")
+    imu_model, cam_model = system.measurements[imu_kind], system.measurements[camera_kind]
     fp_imu = filterpy_callables(system, imu_model)
     fp_cam = filterpy_callables(system, cam_model)
     kinds, ts = np.asarray(events.kind), np.asarray(events.t)
-    z_imu = np.asarray(so3.log(events.z[0]))
-    z_cam = np.asarray(events.z[1])
+    z_imu = np.asarray(so3.log(events.z[imu_kind]))
+    z_cam = np.asarray(events.z[camera_kind])
     start = initial_state(inputs, system, mode)
     x0, P0, t0 = start.mean, start.covariance, start.time
     wrist = jax.jit(lambda x: wrist_of(system.space.from_vector(x), inputs.geometry))
@@ -110,7 +115,7 @@ def filterpy_arm_ekf(inputs, mode):
             ekf.F, ekf.Q = fp_imu.F(ekf.x, dt), fp_imu.Q(dt)
             ekf.x = fp_imu.fx(ekf.x, dt)
             ekf.P = ekf.F @ ekf.P @ ekf.F.T + ekf.Q
-            if kinds[k] == CAMERA:
+            if kinds[k] == camera_kind:
                 ekf.update(z_cam[k], fp_cam.HJacobian, fp_cam.hx, R=fp_cam.R)
                 wrists.append(np.asarray(wrist(jnp.asarray(ekf.x))))
             else:

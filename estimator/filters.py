@@ -7,11 +7,15 @@ IMU orientation (``models.measurements.ImuOrientation``) and the camera through 
 pseudo-measurement). Flexion limits: estimate projection after every update (the state space's
 ``BoxLimits`` constraint).
 Camera updates are gated at the ``gate_probability`` quantile of the chi-square distribution.
-Options: ``shoulder="free"`` adds the shoulder joint's motion to the state (the accelerometer moved
-to the joint and a shoulder target drive it); ``imu_model="both"`` adds the raw gyroscope (with a
-bias block) and the accelerometer (the tilt) to the device's orientation, ``imu_model="raw"`` uses them
-instead of it (no device orientation at all); with either, imu.csv's magnetometer columns add the
-field's heading (``magnetometer``).
+
+A mode is the filter algorithm, the arm and a tuple of sensors (``estimator.fusion``): its settings
+are presets that build the sensors (``ArmFilterMode.sensors``). ``shoulder="free"`` adds the shoulder
+joint's motion to the state (the accelerometer moved to the joint and a shoulder target drive it);
+``imu_model="both"`` adds the raw gyroscope (with a bias block) and the accelerometer (the tilt) to
+the device's orientation, ``imu_model="raw"`` uses them instead of it (no device orientation at
+all); with either, imu.csv's magnetometer columns add the field's heading (``magnetometer``).
+``extra_sensors`` adds any other sensor object, in every filter and smoother mode and the batch
+solver.
 """
 
 from __future__ import annotations
@@ -25,11 +29,10 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, PyTree
 
-from models.arm import elbow_of, flexion_from_wrist, wrist_of
-from models.dynamics import ConstantRateArm, JointProcess, RandomWalk
-from models.inertial import GYRO_BIAS, Accelerometer, Gyroscope, MagnetometerHeading, MeanRevertingTranslation
+from models.arm import elbow_of, wrist_of
+from models.dynamics import ConstantRateArm
+from models.inertial import Accelerometer, Gyroscope, MagnetometerHeading, MeanRevertingTranslation
 from models.measurements import (
     AbstractCameraMeasurement,
     ImuOrientation,
@@ -38,35 +41,23 @@ from models.measurements import (
     WristPixel,
 )
 from models.noise import AbstractGaussian, Isotropic, Robust
-from models.state import (
-    ANGULAR_VELOCITY,
-    FLEXION,
-    FLEXION_RATE,
-    FOREARM_DEVIATION,
-    HEADING_BIAS,
-    ORIENTATION,
-    SHOULDER_ACCELERATION,
-    SHOULDER_POSITION,
-    SHOULDER_VELOCITY,
-    StateSpace,
-    VectorBlock,
-    arm_space,
-)
-from sensors.rotations import rotvec_to_matrix
+from models.state import FLEXION, ORIENTATION, SHOULDER_ACCELERATION, SHOULDER_POSITION, SHOULDER_VELOCITY
 
 from .branches import BranchRun, BranchSettings, run_branch_filter, smoothing_history
-from .geometric import GeometricMode, cut_rows, geometric_fusion
-from .inputs import FusionInputs, is_traced
+from .fusion import AbstractSensor, OrientationSensor, WristBandSensor, assemble, sensor_events
+from .fusion import start as fusion_start
+from .fusion.presets import arm_sensors
+from .fusion.start import InitialState
+from .geometric import cut_rows
+from .inputs import FusionInputs
 from .kalman import (
     EKF,
     UKF,
     Events,
     FilterResult,
     MerweScaledSigmaPoints,
-    Stream,
     System,
     bucket_length,
-    merge_streams,
     pad_events,
     run_filter,
 )
@@ -91,316 +82,42 @@ __all__ = [
     "smooth_session",
     "posterior_samples",
     "camera_frame_result",
-    "IMU",
-    "CAMERA",
+    "WRIST",
     "SHOULDERS",
     "IMU_MODELS",
     "branch_diagnostics",
 ]
 
-IMU, CAMERA = 0, 1  # the event kinds of the orientation and the wrist; the others follow (_extra_sensors)
 SHOULDERS = ("fixed", "free")
 IMU_MODELS = ("euler", "both", "raw")
 CAMERA_MODELS = {"pixel": WristPixel, "ray_sphere": RaySphereWrist}
+WRIST = "wrist"  # the wristband sensor's name: the camera frames a result is reported at
+_PLAIN = (OrientationSensor(), WristBandSensor())
 
 
 def session_events(inputs: FusionInputs, mode: ArmFilterMode | None = None) -> tuple[Events, np.ndarray]:
-    """Merge the IMU and camera streams (and the raw inertial and shoulder-target streams a
-    ``mode`` uses: a free shoulder, ``imu_model="both"``) into one time-ordered event sequence (IMU
-    first at equal times). Returns the events and the event index of every camera frame."""
-    dtype = inputs.imu_R.dtype
-    K = np.asarray(inputs.camera.K)
-    imu = Stream(inputs.imu_t, inputs.imu_R, np.eye(3))
-    if mode is not None and mode.imu_model == "raw":  # no device orientation: an empty stream of its kind
-        imu = Stream(np.asarray(inputs.imu_t)[:0], np.asarray(inputs.imu_R)[:0], np.eye(3))
-    # filler: the principal point keeps masked camera maths finite
-    cam = Stream(inputs.cam_t, np.nan_to_num(np.asarray(inputs.cam_uv)), K[:2, 2], inputs.cam_valid)
-    extra = [stream for stream, _ in _extra_sensors(inputs, mode)] if mode is not None else []
-    events, indices = merge_streams([imu, cam, *extra], dtype)
-    return events, indices[1]
-
-
-def _extra_sensors(inputs: FusionInputs, mode: ArmFilterMode) -> list:
-    """The ``(stream, measurement model)`` pairs beyond the IMU orientation and the wrist pixel, in
-    the order of the system's measurements: the accelerometer moved to the shoulder joint (a free
-    shoulder, or ``imu_model`` ``both``/``raw``), the shoulder target (a free shoulder), the
-    gyroscope and, where imu.csv has its columns and ``magnetometer`` is on, the magnetometer's
-    heading (``imu_model`` ``both``/``raw``)."""
-    free, raw = mode.shoulder == "free", mode.imu_model in ("both", "raw")
-    if free and inputs.acc_t is None and inputs.shoulder_uv is None:
-        raise ModeParameterError(
-            "shoulder=free needs the accelerometer (imu.csv columns acc_x,acc_y,acc_z in m/s² and"
-            " gyr_x,gyr_y,gyr_z in rad/s) or a shoulder target (camera.csv columns shoulder_u,shoulder_v)"
-        )
-    if raw and inputs.acc_t is None:
-        raise ModeParameterError(
-            f"imu_model={mode.imu_model} needs imu.csv's columns gyr_x,gyr_y,gyr_z (rad/s) and"
-            " acc_x,acc_y,acc_z (m/s²)"
-        )
-    out = []
-    K = np.asarray(inputs.camera.K)
-    if inputs.acc_t is not None and (free or raw):
-        f = np.asarray(inputs.acc_f)
-        up = inputs.acc_up if is_traced(inputs) else tuple(float(u) for u in np.asarray(inputs.acc_up))
-        acc = eqx.tree_at(lambda a: a.up, mode.accelerometer, up)
-        acc = eqx.tree_at(lambda a: a.gate, acc, chi2_quantile(mode.gate_probability, 3))
-        out.append((Stream(inputs.acc_t, inputs.acc_f, np.asarray([0.0, 0.0, 9.81], f.dtype)), acc))
-    if inputs.shoulder_uv is not None and free:
-        uv = np.asarray(inputs.shoulder_uv)
-        target = eqx.tree_at(
-            lambda m: m.camera, mode.shoulder_target, inputs.camera, is_leaf=lambda v: v is None
-        )
-        target = eqx.tree_at(lambda m: m.gate, target, chi2_quantile(mode.gate_probability, 2))
-        out.append((Stream(inputs.cam_t, np.nan_to_num(uv), K[:2, 2], ~np.isnan(uv).any(axis=1)), target))
-    if raw:
-        w = np.asarray(inputs.acc_w)
-        out.append((Stream(inputs.acc_t, inputs.acc_w, np.zeros(3, w.dtype)), mode.gyroscope))
-        if inputs.mag is not None and mode.magnetometer:
-            m = np.asarray(inputs.mag)
-            ok = np.isfinite(m).all(axis=1)
-            ref = inputs.mag_reference
-            mag = eqx.tree_at(lambda a: a.reference, mode.magnetometer_model, ref, is_leaf=_none)
-            mag = eqx.tree_at(lambda a: a.gate, mag, chi2_quantile(mode.gate_probability, 1))
-            filler = np.asarray([0.0, 1.0, 0.0], m.dtype)
-            out.append((Stream(inputs.acc_t, np.where(ok[:, None], m, filler), filler, ok), mag))
-    return out
-
-
-def _none(v):
-    return v is None
-
-
-def chi2_quantile(p: float, dof: int) -> float:
-    """The ``p`` quantile of the chi-square distribution with ``dof`` degrees of freedom. Two, the
-    pixel camera's, in closed form (``-2 ln(1 - p)``); others through scipy (whose stats module
-    costs a second of start-up, so it is imported only then). ``p = 1`` gives infinity: no gate."""
-    if not 0.0 <= p <= 1.0:
-        raise ValueError(f"gate probability must lie in [0, 1], got {p}")
-    if p == 1.0:
-        return math.inf
-    if dof == 2:
-        return float(-2.0 * math.log1p(-p))
-    from scipy.special import chdtri
-
-    return float(chdtri(dof, 1.0 - p))
+    """The events of the sensors ``mode`` fuses on the session (without a mode: the device's
+    orientation and the wristband), merged in time order (in the sensors' order at equal times).
+    Returns the events and the event index of every camera frame."""
+    sensors = _PLAIN if mode is None else mode.sensors(inputs)
+    events, indices = sensor_events(inputs, sensors)
+    return events, indices[WRIST]
 
 
 def arm_system(inputs: FusionInputs, mode: ArmFilterMode) -> System:
-    """The mode's models bound to a session: the arm state (flexion limits from the subject), the
-    process model, the IMU model and the camera model with the session's camera and the mode's
-    chi-square gate."""
-    geom = inputs.geometry
-    free = mode.shoulder == "free"
-    space = arm_space(
-        (geom.flexion_min, geom.flexion_max),
-        heading_bias=mode.heading_bias and mode.imu_model != "raw",  # the device's heading drift
-        forearm_deviation=mode.forearm_deviation,
-        free_shoulder=free,
-        extra_blocks=(VectorBlock(GYRO_BIAS, 3),) if mode.imu_model != "euler" else (),
-    )
-    camera = mode.camera
-    gate = chi2_quantile(mode.gate_probability, camera.dim)
-    camera = camera.bind(inputs.camera, geom, gate, inputs.band_offset)
-    extra = [model for _, model in _extra_sensors(inputs, mode)]
-    process = mode.process
-    if free:
-        process = JointProcess((process, _shoulder_process(mode, inputs)))
-    if mode.imu_model != "euler":
-        process = JointProcess((process, RandomWalk(GYRO_BIAS, q=mode.q_gyro_bias)))
-    return System(space, process, (mode.imu, camera, *extra))
-
-
-def _shoulder_process(mode: ArmFilterMode, inputs: FusionInputs) -> MeanRevertingTranslation:
-    """The mode's shoulder motion with its spread along the camera's optical axis held to
-    ``shoulder_depth_std_m``: one camera sees the shoulder's depth only through the arm's apparent
-    size, which a heading error changes as well (see the README's free-shoulder section)."""
-    p = mode.shoulder_process
-    n = jnp.asarray(inputs.camera.R)[2]  # the optical axis in S
-    k2 = (jnp.asarray(mode.shoulder_depth_std_m) / jnp.asarray(p.position_std)) ** 2
-    shape = jnp.eye(3, dtype=n.dtype) - (1.0 - k2) * jnp.outer(n, n)
-    return eqx.tree_at(lambda q: q.shape, p, shape.astype(n.dtype), is_leaf=lambda v: v is None)
-
-
-def _initial_flexion(inputs: FusionInputs):
-    """Flexion at the first frame the paper's geometric method resolves (mid-range if none)."""
-    g = geometric_fusion(inputs, GeometricMode.epsilon, GeometricMode.arc_tolerance)
-    geom = inputs.geometry
-    wrist, R = np.asarray(g.wrist), np.asarray(g.R)  # the frame is picked on the host
-    has = ~np.isnan(wrist).any(axis=1)
-    if not has.any():
-        return jnp.asarray(0.5 * (geom.flexion_min + geom.flexion_max), R.dtype)
-    k = int(np.argmax(has))
-    return _clipped_flexion(jax.device_put(R[k]), jax.device_put(wrist[k]), geom)
-
-
-@jax.jit
-def _clipped_flexion(R, wrist, geom):
-    a, _ = flexion_from_wrist(R, wrist, geom)
-    return jnp.clip(a, geom.flexion_min, geom.flexion_max)
-
-
-def _rotation_between(a, b) -> np.ndarray:
-    """The smallest rotation taking the unit vector ``a`` to ``b``."""
-    axis = np.cross(a, b)
-    angle = math.atan2(float(np.linalg.norm(axis)), float(np.dot(a, b)))
-    n = np.linalg.norm(axis)
-    return rotvec_to_matrix(axis / n * angle) if n > 1e-12 else np.eye(3)
-
-
-def _about(axis, angle) -> np.ndarray:
-    return rotvec_to_matrix(np.asarray(axis, float) * angle)
-
-
-class RawStart(eqx.Module):
-    """Where ``imu_model="raw"`` starts (no device orientation): the upper arm's orientation from
-    the accelerometer's tilt and a heading, the flexion, and how well the heading is known (rad)."""
-
-    orientation: np.ndarray
-    flexion: float | None
-    heading_std: float
-    source: str  # "magnetometer", "camera" or "none"
-
-
-def raw_start(
-    inputs: FusionInputs, mode: ArmFilterMode, search_s: float = 5.0, max_frames: int = 24
-) -> RawStart:
-    """The start of the raw-IMU filter, on the host. Tilt: the mean of the first 5 accelerometer
-    samples (at rest the specific force points up). Heading about S's vertical: the magnetometer's
-    (where ``magnetometer`` is on and imu.csv has it), else from the camera: over up to
-    ``max_frames`` frames in the first ``search_s`` seconds, with the orientation carried from the
-    start by the gyroscope, the heading (5° grid) under which every frame's pixel has a band
-    position (2° grid of flexion) projecting nearest it (a frame no heading explains within 30 px
-    counts 30 px); else 0 with a heading unknown (π). The flexion: the first frame's best at that
-    heading (the heading held where the magnetometer gave it), else mid-range."""
-    t_acc = np.asarray(inputs.acc_t, float)
-    f = np.asarray(inputs.acc_f, float)
-    up = np.asarray(inputs.acc_up, float)
-    t0 = float(np.asarray(inputs.imu_t)[0])
-
-    def tilt(i):
-        g = f[i : i + 5].mean(axis=0)
-        return _rotation_between(g / np.linalg.norm(g), up)
-
-    R0 = tilt(int(min(np.searchsorted(t_acc, t0), len(t_acc) - 1)))
-    psi, source, std = np.radians(np.arange(0.0, 360.0, 5.0)), "camera", math.radians(15.0)
-    if inputs.mag is not None and mode.magnetometer:
-        m = np.asarray(inputs.mag, float)
-        ok = np.flatnonzero(np.isfinite(m).all(axis=1))
-        if ok.size:
-            from models.inertial import heading_correction
-
-            ref = np.asarray(inputs.mag_reference, float)
-            declination = mode.magnetometer_model.declination
-            psi = np.asarray([float(heading_correction(ref @ R0, m[ok[:5]].mean(axis=0), declination))])
-            source, std = "magnetometer", math.radians(5.0)
-    cam_t, valid = np.asarray(inputs.cam_t, float), np.asarray(inputs.cam_valid)
-    frames = np.flatnonzero(valid & (cam_t <= t0 + search_s))
-    if not frames.size:
-        if source == "magnetometer":
-            return RawStart(_about(up, psi[0]) @ R0, None, std, source)
-        return RawStart(R0, None, math.pi, "none")
-    frames = frames[np.linspace(0, frames.size - 1, min(frames.size, max_frames)).round().astype(int)]
-    # the orientation at each frame up to the heading: the gyroscope's from R0 (a rotation about
-    # S's vertical before it is one after it, so the heading can be tried afterwards)
-    i0 = int(min(np.searchsorted(t_acc, t0), len(t_acc) - 1))
-    at = np.clip(np.searchsorted(t_acc, cam_t[frames]), i0, len(t_acc) - 1)
-    w = np.asarray(inputs.acc_w, float)
-    R_frames, R = [], R0
-    for i in range(i0, int(at.max()) + 1):
-        while len(R_frames) < len(at) and at[len(R_frames)] == i:
-            R_frames.append(R)
-        if i + 1 < len(t_acc):
-            R = R @ rotvec_to_matrix(w[i] * (t_acc[i + 1] - t_acc[i]))
-    geom = inputs.geometry
-    ul, fl = float(geom.upper_arm_length), float(geom.forearm_length)
-    band = fl - float(inputs.band_offset)
-    alpha = np.arange(float(geom.flexion_min), float(geom.flexion_max) + 1e-9, math.radians(2.0))
-    arm_M = np.stack([ul + band * np.cos(alpha), np.zeros_like(alpha), band * np.sin(alpha)], -1)  # (a, 3)
-    turns = np.stack([_about(up, p) for p in psi])  # (h, 3, 3)
-    points = np.einsum("hij,kjl,al->khai", turns, np.stack(R_frames), arm_M)  # (k, h, a, 3) in S
-    from models.camera import project
-
-    cam = inputs.camera
-    depth = np.einsum("j,khaj->kha", np.asarray(cam.R, float)[2], points) + float(np.asarray(cam.t)[2])
-    uv = np.asarray(project(cam, jnp.asarray(points.reshape(-1, 3), inputs.cam_uv.dtype)), float)
-    seen = np.asarray(inputs.cam_uv, float)[frames, None, None]
-    err = np.linalg.norm(uv.reshape(*points.shape[:3], 2) - seen, axis=-1)
-    err = np.where(np.isfinite(err) & (depth > 0), err, np.inf)
-    best = err.min(axis=2)  # (k, h): each frame's best flexion per heading
-    score = (np.minimum(best, 30.0) ** 2).sum(axis=0)  # a frame no heading explains counts 30 px
-    h = int(np.argmin(score))
-    return RawStart(_about(up, psi[h]) @ R0, float(alpha[int(np.argmin(err[0, h]))]), std, source)
-
-
-# prior standard deviations of the blocks at the first IMU sample (rad, rad/s)
-_PRIOR_SIGMA = {
-    ORIENTATION: math.radians(3.0),
-    FLEXION: math.radians(15.0),
-    ANGULAR_VELOCITY: 0.5,
-    FLEXION_RATE: 1.0,
-}
-
-
-@eqx.filter_jit
-def _prior(space: StateSpace, R0, flexion, sig: dict):
-    """The prior's mean and diagonal covariance: one compiled program instead of a dozen small ones."""
-    return space.make(R0.dtype, orientation=R0, flexion=flexion), space.diagonal(sig, R0.dtype)
-
-
-class InitialState(eqx.Module):
-    """The filters' prior: mean, covariance (tangent layout) and time (s)."""
-
-    mean: PyTree
-    covariance: Float[Array, "n n"]
-    time: Float[Array, ""]
+    """The mode's arm and sensors bound to a session (:func:`estimator.fusion.assemble`): the arm
+    state (flexion limits from the subject), the process model, and each sensor's state parts and
+    measurement model, gated at the mode's ``gate_probability``."""
+    return assemble(inputs, mode.sensors(inputs), mode.process, mode.forearm_deviation, mode.gate_probability)
 
 
 def initial_state(inputs: FusionInputs, system: System, mode: ArmFilterMode, flexion=None) -> InitialState:
-    """Mean, covariance and time at the first IMU sample; documented prior widths (rad, rad/s). The
-    flexion is ``flexion`` (rad) if given, else the mode's ``initial_flexion_deg`` if set, else the
-    geometric method's at its first resolved frame. Blocks beyond the arm's start at zero with a
-    unit standard deviation (a model that adds one sets its own prior through ``system``)."""
-    space: StateSpace = system.space
-    traced = is_traced(inputs)
-    # the first sample taken on the host: no program per session length
-    R0 = inputs.imu_R[0] if traced else jax.device_put(np.asarray(inputs.imu_R)[0])
-    raw = None
-    if mode.imu_model == "raw":
-        if traced:
-            raise ModeParameterError("imu_model=raw picks its start on the host: run it session by session")
-        raw = raw_start(inputs, mode)
-        R0 = jax.device_put(np.asarray(raw.orientation, R0.dtype))
-        if flexion is None and mode.initial_flexion_deg is None:
-            geom = inputs.geometry
-            mid = 0.5 * (float(geom.flexion_min) + float(geom.flexion_max))
-            flexion = jnp.asarray(mid if raw.flexion is None else raw.flexion, R0.dtype)
-    if flexion is None and mode.initial_flexion_deg is not None:
-        flexion = jnp.asarray(math.radians(mode.initial_flexion_deg), R0.dtype)
-    flexion = _initial_flexion(inputs) if flexion is None else flexion
-    sig = {name: _PRIOR_SIGMA.get(name, 1.0) for name in space.names}
-    if HEADING_BIAS in space:
-        sig[HEADING_BIAS] = math.radians(mode.heading_prior_deg)
-    if FOREARM_DEVIATION in space:
-        sig[FOREARM_DEVIATION] = mode.process.deviation_std  # its stationary spread (rad)
-    if GYRO_BIAS in space:
-        sig[GYRO_BIAS] = 0.01  # rad/s
-    x0, P0 = _prior(space, R0, flexion, sig)
-    if raw is not None:  # the heading's own spread, about S's vertical (in the body tangent: R0ᵀ up)
-        i = space.index(ORIENTATION)
-        u = np.asarray(R0).T @ np.asarray(inputs.acc_up, float)
-        extra = raw.heading_std**2 - sig[ORIENTATION] ** 2
-        P0 = P0.at[i, i].add(jnp.asarray(extra * np.outer(u, u), R0.dtype))
-    if mode.shoulder == "free":  # the shoulder's stationary spread about its rest point
-        shape = _shoulder_process(mode, inputs).shape
-        for block, std in zip(
-            (SHOULDER_POSITION, SHOULDER_VELOCITY, SHOULDER_ACCELERATION),
-            mode.shoulder_process.stationary_std(R0.dtype),
-            strict=True,
-        ):
-            i = space.index(block)
-            P0 = P0.at[i, i].set(std**2 * shape)
-    t0 = inputs.imu_t[0] if traced else jax.device_put(np.asarray(inputs.imu_t)[0])
-    return InitialState(x0, P0, t0)
+    """The mode's prior at the first IMU sample (:func:`estimator.fusion.start.initial_state`); the
+    flexion ``flexion`` (rad) if given, else the mode's ``initial_flexion_deg``, else the geometric
+    method's."""
+    return fusion_start.initial_state(
+        inputs, system, mode.sensors(inputs), mode.process, mode.initial_flexion_deg, flexion
+    )
 
 
 class FilterRun(eqx.Module):
@@ -551,6 +268,9 @@ class ArmFilterMode(FusionMode):
     # 2: hold the other ray-sphere branch as a second hypothesis where one exists (estimator.branches)
     branches: int = 1
     branch_settings: BranchSettings = BranchSettings()
+    # sensors fused beyond the ones the settings above choose (estimator.fusion.AbstractSensor:
+    # a user's own, e.g. ``replay --sensor examples/elbow_marker.py:ElbowMarker``)
+    extra_sensors: tuple[AbstractSensor, ...] = ()
 
     def __post_init__(self):
         if not isinstance(self.camera, AbstractCameraMeasurement):
@@ -563,6 +283,19 @@ class ArmFilterMode(FusionMode):
             raise ValueError(f"imu_model must be one of {', '.join(IMU_MODELS)}, got {self.imu_model!r}")
         if self.branches not in (1, 2):
             raise ValueError(f"branches must be 1 or 2, got {self.branches!r}")
+        for sensor in self.extra_sensors:
+            if not isinstance(sensor, AbstractSensor):
+                raise ValueError(
+                    f"extra_sensors holds {type(sensor).__name__}, not an estimator.fusion.AbstractSensor"
+                )
+
+    def sensors(self, inputs: FusionInputs) -> tuple[AbstractSensor, ...]:
+        """The sensors this mode fuses on a session (:func:`estimator.fusion.presets.arm_sensors`:
+        the settings above as a composition, then ``extra_sensors``)."""
+        return arm_sensors(self, inputs)
+
+    def sensors_to_read(self) -> tuple[AbstractSensor, ...]:
+        return self.extra_sensors
 
     @abc.abstractmethod
     def filter_algorithm(self):
@@ -633,7 +366,7 @@ def filter_session(mode: ArmFilterMode, inputs: FusionInputs, bucket: bool = Tru
     x0, P0, t0 = start.mean, start.covariance, start.time
     if mode.branches == 2:
         br = run_branch_filter(
-            mode.filter_algorithm(), system, events, x0, P0, t0, CAMERA, mode.branch_settings
+            mode.filter_algorithm(), system, events, x0, P0, t0, system.kind(WRIST), mode.branch_settings
         )
         return FilterRun(system, events, br.filtered, cam_index, br)
     return FilterRun(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 
 import equinox as eqx
 import jax
@@ -16,15 +17,25 @@ from models.camera import PinholeCamera
 from sensors.rotations import rotvec_to_matrix
 from sensors.session import Session
 
-__all__ = ["FusionInputs", "prepare", "time_origin", "setup_parts", "device_array", "is_traced"]
+from .fusion.accelerometer import AccelerometerSensor
+from .fusion.base import AbstractSensor, ReadContext, SensorStream
+from .fusion.gyroscope import GyroscopeSensor
+from .fusion.magnetometer import MagnetometerSensor
+from .fusion.shoulder_target import ShoulderTargetSensor
+from .kalman import bucket_length, is_traced
+
+__all__ = [
+    "FusionInputs",
+    "SensorStream",
+    "STANDARD_READERS",
+    "prepare",
+    "time_origin",
+    "setup_parts",
+    "device_array",
+    "is_traced",
+]
 
 _euler_to_matrix = jax.jit(so3.euler_zyx_to_matrix)
-
-
-def is_traced(tree) -> bool:
-    """Whether any leaf of ``tree`` is a tracer (the caller is being traced by ``jit``, ``vmap``,
-    ...): host-side shortcuts such as :func:`device_array` padding do not apply then."""
-    return any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves(tree))
 
 
 def device_array(x, dtype=None) -> jax.Array:
@@ -53,62 +64,16 @@ class FusionInputs(eqx.Module):
     geometry: ArmGeometry
     camera: PinholeCamera
     band_offset: Float[Array, ""] = 0.0
-    # the accelerometer moved to the shoulder joint (shoulder=free, imu_model=both), where imu.csv
-    # has the acc_* and gyr_* columns: sample times (s), specific force at the joint (m/s², sensor
-    # frame) and S's vertical (gravity is -9.81 acc_up); None without those columns
-    acc_t: Float[Array, " k"] | None = None
-    acc_f: Float[Array, "k 3"] | None = None
-    acc_up: Float[Array, " d"] | None = None
-    acc_w: Float[Array, "k 3"] | None = None  # the gyroscope's rate at acc_t (rad/s, sensor frame)
-    # the magnetometer at acc_t (imu.csv's mag_* columns: any unit, sensor frame; NaN rows: none)
-    # and the rotation from S to the device's reference frame (z up, magnetic north along +y:
-    # the transpose of imu.reference_to_shoulder), in which the field's heading is read
-    mag: Float[Array, "k 3"] | None = None
-    mag_reference: Float[Array, "3 3"] | None = None
-    # the shoulder target's pixels at cam_t (camera.csv's shoulder_u, shoulder_v; NaN: not seen)
-    shoulder_uv: Float[Array, "m 2"] | None = None
+    # the device's reference frame in S (imu.reference_to_shoulder: z up, magnetic north along +y)
+    reference: Float[Array, "3 3"] | None = None
+    # the sensors' own streams beyond the orientation and the wrist, keyed by the sensor's name
+    # (estimator.fusion: "accelerometer", "gyroscope", "magnetometer", "shoulder_target", a
+    # user's sensor); a stream the session lacks is absent
+    streams: dict[str, SensorStream] = eqx.field(default_factory=dict)
 
 
-ACC_COLUMNS = ("acc_x", "acc_y", "acc_z")
-GYR_COLUMNS = ("gyr_x", "gyr_y", "gyr_z")
-MAG_COLUMNS = ("mag_x", "mag_y", "mag_z")
-
-
-def shoulder_specific_force(t, gyr, acc, lever_arm, smooth: int = 5) -> np.ndarray:
-    """Accelerometer samples (m/s², sensor frame) moved to the shoulder joint: less the centripetal
-    and tangential terms of a sensor ``lever_arm`` (m, sensor frame) from it
-    (:func:`models.inertial.lever_arm_force`), with the gyroscope's rate (rad/s) for ω and its
-    central difference, averaged over ``smooth`` samples, for α."""
-    from models.inertial import lever_arm_force
-
-    t, gyr = np.asarray(t, float), np.asarray(gyr, float)
-    alpha = np.gradient(gyr, t, axis=0) if len(t) > 2 else np.zeros_like(gyr)
-    if smooth > 1 and len(t) > smooth:
-        kernel = np.ones(smooth) / smooth
-        alpha = np.stack([np.convolve(alpha[:, i], kernel, mode="same") for i in range(3)], -1)
-    r = np.asarray(lever_arm, float)
-    return np.asarray(acc, float) - np.asarray(lever_arm_force(gyr, alpha, r[None, :]), float)
-
-
-def _accelerometer(session: Session, mount: np.ndarray):
-    """``(t, specific force at the shoulder, S's vertical, rate of turn, magnetometer)`` from
-    imu.csv's raw columns (rotated by the set-up's mounting like the orientations; the magnetometer
-    None without its columns, NaN where its cells are empty), or None without the gyroscope and
-    accelerometer. The sensor's lever arm is ``imu.lever_arm_m`` of session.json (m, sensor frame),
-    by default half the upper arm along its x axis."""
-    imu = session.imu
-    if not all(c in imu for c in ACC_COLUMNS + GYR_COLUMNS):
-        return None
-    acc, gyr = imu.stack(*ACC_COLUMNS), imu.stack(*GYR_COLUMNS)
-    ok = np.isfinite(acc).all(axis=1) & np.isfinite(gyr).all(axis=1)
-    t = np.asarray(imu["t"], float)[ok]
-    default = [0.5 * float(session.geometry.upper_arm_length), 0.0, 0.0]
-    lever = np.asarray(session.meta["imu"].get("lever_arm_m", default), float)
-    rate = gyr[ok] @ mount.T
-    force = shoulder_specific_force(t, rate, acc[ok] @ mount.T, mount @ lever)
-    up = session.reference_to_shoulder @ np.array([0.0, 0.0, 1.0])
-    mag = imu.stack(*MAG_COLUMNS)[ok] @ mount.T if all(c in imu for c in MAG_COLUMNS) else None
-    return t, force, up, rate, mag
+# the streams every session is read for (where it has their columns); a mode's own sensors add theirs
+STANDARD_READERS = (AccelerometerSensor(), ShoulderTargetSensor(), GyroscopeSensor(), MagnetometerSensor())
 
 
 def time_origin(session: Session) -> float:
@@ -118,13 +83,14 @@ def time_origin(session: Session) -> float:
     return float(session.imu["t"][0])
 
 
-def prepare(session: Session, dtype=None, setup: bool = True) -> FusionInputs:
+def prepare(
+    session: Session, dtype=None, setup: bool = True, sensors: Sequence[AbstractSensor] = ()
+) -> FusionInputs:
     """Convert a session (Euler degrees, CSV columns) to :class:`FusionInputs`, with its calibrated
     set-up applied (``setup=False``: as recorded). Times are counted from :func:`time_origin`
     (in float64, before the cast to ``dtype``); :func:`estimator.replay.finish` reports results at
-    the session's own times."""
-    from .kalman import bucket_length
-
+    the session's own times. The streams of :data:`STANDARD_READERS` and of ``sensors`` (a mode's
+    own: ``FusionMode.sensors_to_read``) are read where the session has them."""
     cam = session.require_camera()
     dtype = dtype or jnp.zeros(()).dtype
     imu = session.imu
@@ -136,25 +102,17 @@ def prepare(session: Session, dtype=None, setup: bool = True) -> FusionInputs:
     valid = ~np.isnan(uv).any(axis=1)
     origin = time_origin(session)
     cam_t = np.asarray(cam["t"], float) - origin
-    geometry, band_offset, mount = session.geometry, 0.0, np.eye(3)
+    geometry, band_offset, mount, time_offset = session.geometry, 0.0, np.eye(3), 0.0
     if setup:
         geometry, mount, time_offset, band_offset = setup_parts(session)
         R = R @ mount.T
         cam_t = cam_t - time_offset
-    extra = {}
-    acc = _accelerometer(session, mount)
-    if acc is not None:
-        extra.update(
-            acc_t=device_array(acc[0] - origin, dtype),
-            acc_f=device_array(acc[1], dtype),
-            acc_up=device_array(acc[2], dtype),
-            acc_w=device_array(acc[3], dtype),
-        )
-        if acc[4] is not None:
-            extra["mag"] = device_array(acc[4], dtype)
-            extra["mag_reference"] = device_array(np.asarray(session.reference_to_shoulder).T, dtype)
-    if "shoulder_u" in cam:
-        extra["shoulder_uv"] = device_array(cam.stack("shoulder_u", "shoulder_v"), dtype)
+    context = ReadContext(origin, time_offset, mount, dtype)
+    streams = {}
+    for sensor in (*STANDARD_READERS, *sensors):
+        stream = sensor.read(session, context)
+        if stream is not None:
+            streams[sensor.name] = stream
     return FusionInputs(
         device_array(np.asarray(imu["t"], float) - origin, dtype),
         device_array(R, dtype),
@@ -164,7 +122,8 @@ def prepare(session: Session, dtype=None, setup: bool = True) -> FusionInputs:
         jax_tree_astype(geometry, dtype),
         jax_tree_astype(session.camera_model, dtype),
         jnp.asarray(band_offset, dtype),
-        **extra,
+        device_array(session.reference_to_shoulder, dtype),
+        streams,
     )
 
 

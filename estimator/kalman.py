@@ -35,6 +35,7 @@ from models.state import AbstractStateSpace
 
 __all__ = [
     "System",
+    "is_traced",
     "Events",
     "Stream",
     "merge_streams",
@@ -53,13 +54,30 @@ __all__ = [
 ]
 
 
+def is_traced(tree) -> bool:
+    """Whether any leaf of ``tree`` is a tracer (the caller is being traced by ``jit``, ``vmap``,
+    ...): host-side shortcuts such as padding on the host do not apply then."""
+    return any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves(tree))
+
+
 class System(eqx.Module):
     """A state space, a process model and the measurement models of each event kind (the kind is
-    the index into ``measurements``)."""
+    the index into ``measurements``); ``names`` (optional) names each kind's sensor, so that
+    callers find a kind by name (:meth:`kind`) rather than by position."""
 
     space: AbstractStateSpace
     process: AbstractProcess
     measurements: tuple[AbstractMeasurement, ...]
+    names: tuple[str, ...] = eqx.field(static=True, default=())
+
+    def kind(self, name: str) -> int:
+        """The event kind of the sensor called ``name``."""
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise KeyError(
+                f"no sensor named {name!r}; the system has {', '.join(self.names) or 'none'}"
+            ) from None
 
 
 class Events(eqx.Module):
@@ -97,8 +115,6 @@ def pad_events(events: Events, n: int) -> Events:
         raise ValueError(f"cannot pad {events.t.shape[0]} events to {n}")
     if pad == 0:
         return events
-
-    from .inputs import is_traced
 
     traced = is_traced(events)
     xp = jnp if traced else np  # concrete events are padded on the host (no program per length)

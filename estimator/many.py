@@ -351,7 +351,8 @@ def replay_many(
     mode = get_mode(mode) if isinstance(mode, str) else mode
     settings = [dict(p) for p in params] if params else [{}]
     modes = [mode.with_params(**p) for p in settings]
-    inputs = [prepare(s, dtype) for s in sessions]
+    to_read = tuple({id(x): x for m in modes for x in m.sensors_to_read()}.values())
+    inputs = [prepare(s, dtype, sensors=to_read) for s in sessions]
     jobs = [(i, j) for i in range(len(sessions)) for j in range(len(modes))]
     results: dict[tuple[int, int], Replay] = {}
     # the vectorised filter holds one branch (a two-branch filter runs session by session), and

@@ -121,6 +121,11 @@ class FusionMode(abc.ABC):
     def run(self, inputs: FusionInputs) -> FusionResult:
         """Fuse a prepared session; estimates at the camera frame times."""
 
+    def sensors_to_read(self) -> tuple:
+        """Sensors whose streams ``estimator.inputs.prepare`` reads for this mode beyond the
+        standard ones (a mode with a user's sensor: that sensor)."""
+        return ()
+
     def with_params(self, **params) -> FusionMode:
         """A copy with the given user-facing settings (names of ``PARAMETERS``), applied in the
         table's order (so that e.g. ``camera_model`` is set before ``epsilon``)."""

@@ -33,7 +33,7 @@ def replay(session: Session, mode: FusionMode | str, dtype=None) -> Replay:
 
     mode = get_mode(mode) if isinstance(mode, str) else mode
     relieve_memory_maps()  # many replays of different shapes in one process: see estimator.runtime
-    inputs = prepare(session, dtype)
+    inputs = prepare(session, dtype, sensors=mode.sensors_to_read())
     start = time.perf_counter()
     result = mode.run(inputs)
     result.wrist.block_until_ready()

@@ -11,7 +11,7 @@ import pytest
 
 from estimator import get_mode, replay
 from estimator.branches import BranchRun, BranchSettings, lineage
-from estimator.filters import CAMERA, arm_system
+from estimator.filters import WRIST, arm_system
 from estimator.inputs import prepare
 from estimator.modes import ModeParameterError
 from sensors.mocap import VirtualSensors, import_trial, virtual_session
@@ -37,7 +37,7 @@ def test_the_other_branch_puts_the_band_on_the_same_pixel():
 
     def at(frame, **settings):
         system = arm_system(inputs, get_mode("ekf", heading_bias=False, **settings))
-        space, camera = system.space, system.measurements[CAMERA]
+        space, camera = system.space, system.measurements[system.kind(WRIST)]
         k = int(np.searchsorted(sim.imu_t, sim.cam_t[frame]))
         R, a = jnp.asarray(sim.R_true[k]), jnp.asarray(sim.flexion_true[k])
         return _other(space, camera, R, a, jnp.asarray(sim.wrist_pixel[frame]))
@@ -54,7 +54,7 @@ def test_the_other_branch_puts_the_band_on_the_same_pixel():
     np.testing.assert_allclose(np.asarray(seen), np.asarray(pixel), atol=1e-6)  # px
     # and back: the other branch of that is the state's own, up to the pixel's noise, on the ray
     system = arm_system(inputs, get_mode("ekf", heading_bias=False, forearm_deviation=True))
-    camera = system.measurements[CAMERA]
+    camera = system.measurements[system.kind(WRIST)]
     back, ok_back = eqx.filter_jit(camera.other_branch)(system.space, other, pixel, SEPARATION)
     assert bool(ok_back) and math.degrees(abs(float(back["flexion"] - x["flexion"]))) < 2.0
     np.testing.assert_allclose(

@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from estimator import get_mode, replay
-from estimator.filters import arm_system, raw_start
+from estimator.filters import arm_system
+from estimator.fusion import MagnetometerSensor
+from estimator.fusion.start import raw_start
 from estimator.inputs import prepare
 from estimator.modes import ModeParameterError
 from models import so3
@@ -62,8 +64,11 @@ def test_the_raw_start_finds_the_heading_from_the_magnetometer_or_the_camera(dri
     inputs = prepare(drifting.session)
     R_true = drifting.R_true[0]
     # measured: 2.0 deg either way
-    for magnetometer, source, tolerance_deg in ((True, "magnetometer", 4.0), (False, "camera", 5.0)):
-        start = raw_start(inputs, get_mode("ekf").with_params(imu_model="raw", magnetometer=magnetometer))
+    for magnetometer, source, tolerance_deg in (
+        (MagnetometerSensor(), "magnetometer", 4.0),
+        (None, "camera", 5.0),
+    ):
+        start = raw_start(inputs, magnetometer)
         err = np.degrees(np.linalg.norm(np.asarray(so3.log(R_true.T @ start.orientation))))
         assert start.source == source and err < tolerance_deg, (source, err)
     # the camera's grid also gives the flexion

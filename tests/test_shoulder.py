@@ -11,7 +11,8 @@ import pytest
 
 from estimator import get_mode
 from estimator.app.cli import main
-from estimator.inputs import prepare, shoulder_specific_force
+from estimator.fusion.accelerometer import shoulder_specific_force
+from estimator.inputs import prepare
 from estimator.metrics import estimate_table
 from estimator.modes import ModeParameterError
 from estimator.replay import replay
@@ -153,7 +154,9 @@ def test_a_free_shoulder_needs_its_sensors(tmp_path, capsys):
         and "lever_arm_m" in json.loads((folder / "session.json").read_text())["imu"]
     )
     inputs = prepare(back)
-    assert inputs.shoulder_uv.shape == (len(back.camera), 2) and inputs.acc_f.shape == (len(back.imu), 3)
+    streams = inputs.streams
+    assert streams["shoulder_target"].z.shape == (len(back.camera), 2)
+    assert streams["accelerometer"].z.shape == (len(back.imu), 3)
 
 
 def test_the_raw_gyroscope_and_accelerometer_sharpen_the_arms_orientation(moving):

@@ -267,7 +267,7 @@ def test_the_gate_quantile_needs_no_scipy_stats():
     two degrees of freedom, scipy.special otherwise, infinity (no gate) at probability 1."""
     from scipy.stats import chi2
 
-    from estimator.filters import chi2_quantile
+    from estimator.fusion import chi2_quantile
 
     for p in (0.0, 0.5, 0.9, 0.999, 0.999999):
         for dof in (1, 2, 3):

@@ -35,21 +35,17 @@ from models.state import FLEXION, ORIENTATION
 from sensors.session import SessionClock
 
 from ..branches import BranchSettings, branch_step, init_pair
-from ..filters import (
-    IMU,
-    ArmFilterMode,
-    _initial_flexion,
-    _positions_and_covariances,
-    arm_system,
-    initial_state,
-)
+from ..filters import ArmFilterMode, _positions_and_covariances, arm_system, initial_state
+from ..fusion.start import initial_flexion
 from ..geometric import GeometricMode, geometric_fusion
 from ..inputs import FusionInputs, _euler_to_matrix  # the conversion replay uses
 from ..kalman import Events, init, step
 
 __all__ = ["LiveFusion", "LatencyReport"]
 
-CAMERA = 1
+# the live filter's event kinds: the sensors of its mode (the device's orientation, the wristband)
+IMU, CAMERA = 0, 1
+LIVE_SENSORS = ("orientation", "wrist")
 EST_COLUMNS = ",".join(
     ["t", "elbow_x", "elbow_y", "elbow_z", "wrist_x", "wrist_y", "wrist_z", "roll", "pitch", "yaw"]
     + ["elbow_flexion", "wrist_std", "elbow_std", "latency_ms"]
@@ -323,13 +319,15 @@ class LiveFusion:
     def _start(self, inputs: FusionInputs, t_first: float, R_first) -> None:
         """The same start as a replay: this frame's flexion, the state at the first IMU sample."""
         d = self.dtype
-        flexion = _initial_flexion(inputs)
+        flexion = initial_flexion(inputs)
         imu_t, imu_R = np.array(inputs.imu_t), np.array(inputs.imu_R)  # numpy: nothing to compile
         imu_t[0], imu_R[0] = t_first - (self._origin or 0.0), R_first
         inputs = eqx.tree_at(
             lambda i: (i.imu_t, i.imu_R), inputs, (jnp.asarray(imu_t, d), jnp.asarray(imu_R, d))
         )
         system = arm_system(inputs, self.mode)
+        if system.names != LIVE_SENSORS:  # the event kinds below are these two's
+            raise ValueError(f"live fusion runs {', '.join(LIVE_SENSORS)}, not {', '.join(system.names)}")
         start = initial_state(inputs, system, self.mode, flexion)
         x0, P0, t0 = start.mean, start.covariance, start.time
         self.system = system
@@ -359,7 +357,7 @@ class LiveFusion:
         ]
         inputs, first = self._frame_inputs(1)
         system = arm_system(inputs, self.mode)
-        start = initial_state(inputs, system, self.mode, _initial_flexion(inputs))
+        start = initial_state(inputs, system, self.mode, initial_flexion(inputs))
         x0, P0, t0 = start.mean, start.covariance, start.time
         carry = self._init(x0, P0, t0, len(system.measurements))
         for kind in (IMU, CAMERA):
@@ -457,12 +455,12 @@ def live_fusion(
     from sensors.session import Session, validate_meta
 
     validate_meta(setup, "setup")
-    if mode.shoulder != "fixed" or mode.imu_model != "euler":
+    if mode.shoulder != "fixed" or mode.imu_model != "euler" or mode.extra_sensors:
         from estimator.modes import ModeParameterError
 
         raise ModeParameterError(
-            "live fusion uses the device's orientation with a fixed shoulder (shoulder=fixed,"
-            " imu_model=euler); replay a recorded session for the others"
+            "live fusion uses the device's orientation and the wristband with a fixed shoulder"
+            " (shoulder=fixed, imu_model=euler, no --sensor); replay a recorded session for the others"
         )
     session = Session(setup, None, None, None, None)
     geometry, mounting, time_offset, band_offset = setup_parts(session)
