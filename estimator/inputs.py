@@ -17,11 +17,8 @@ from models.camera import PinholeCamera
 from sensors.rotations import rotvec_to_matrix
 from sensors.session import Session
 
-from .fusion.accelerometer import AccelerometerSensor
 from .fusion.base import AbstractSensor, ReadContext, SensorStream
-from .fusion.gyroscope import GyroscopeSensor
-from .fusion.magnetometer import MagnetometerSensor
-from .fusion.shoulder_target import ShoulderTargetSensor
+from .fusion.presets import STANDARD_READERS
 from .kalman import bucket_length, is_traced
 
 __all__ = [
@@ -70,10 +67,6 @@ class FusionInputs(eqx.Module):
     # (estimator.fusion: "accelerometer", "gyroscope", "magnetometer", "shoulder_target", a
     # user's sensor); a stream the session lacks is absent
     streams: dict[str, SensorStream] = eqx.field(default_factory=dict)
-
-
-# the streams every session is read for (where it has their columns); a mode's own sensors add theirs
-STANDARD_READERS = (AccelerometerSensor(), ShoulderTargetSensor(), GyroscopeSensor(), MagnetometerSensor())
 
 
 def time_origin(session: Session) -> float:

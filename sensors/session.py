@@ -153,6 +153,26 @@ class Table:
         """Columns side by side, shape ``(rows, len(names))``."""
         return np.stack([self.data[n] for n in names], axis=-1)
 
+    def has(self, *names: str) -> bool:
+        """Whether the table has all these columns (known or extra)."""
+        return all(n in self.data or n in self.extra for n in names)
+
+    def numbers(self, *names: str, display: str = "table") -> np.ndarray:
+        """Columns as floats side by side, shape ``(rows, len(names))``: a known column as parsed,
+        an extra one (a user's sensor's) parsed here, NaN where a cell is empty. A cell that is not
+        a finite number raises a :class:`BadRowError` naming ``display``, its line and column."""
+        out = []
+        for n in names:
+            if n in self.data:
+                out.append(np.asarray(self.data[n], float))
+                continue
+            if n not in self.extra:
+                raise SessionError(f"{display}: no column '{n}'")
+            lines = self.lines or list(range(2, len(self) + 2))
+            values, _ = _column(self.extra[n], lines, display, n, nullable=True, drop=False)
+            out.append(values)
+        return np.stack(out, axis=-1)
+
     def dropped_summary(self) -> dict | None:
         """What ``on_bad_rows="drop"`` skipped: ``{"dropped": n, "rows": rows read, "reasons":
         {reason: count}, "lines": [first 20 file lines]}``; None when nothing was."""

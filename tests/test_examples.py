@@ -33,21 +33,27 @@ def test_live_example_replays_to_the_same_estimates(tmp_path):
     assert re.search(r"live: 150 estimates from 500 IMU samples and 150 frames", proc.stdout), proc.stdout
 
 
-def test_custom_measurement_example_adds_a_model_and_a_block_without_touching_the_library(tmp_path):
-    """examples/custom_measurement.py: a shoulder colour target (a new measurement model) and a
-    shoulder-position block, through ekf, rts and batch; on a session whose shoulder lifts by up
-    to 5 cm the elbow error must drop well below the 4-DOF model's in every mode."""
-    proc = _run_example("custom_measurement.py", tmp_path, "unused")
+def test_the_elbow_marker_example_is_a_sensor_in_one_file_used_by_every_filter_mode(tmp_path):
+    """examples/elbow_marker.py: a user's sensor (a marker on the elbow, its model, its columns and
+    their synthesis) in one file; on a simulated abduction every filter mode and the batch solver
+    fuse it, and each is closer at the elbow with it (measured: ekf 0.369 -> 0.360 cm, rts 0.293 ->
+    0.266, batch 0.285 -> 0.260) and no worse at the wrist; replay_many gives replay's estimates."""
+    proc = _run_example("elbow_marker.py", tmp_path, "out")
     rows = re.findall(
-        r"(ekf|rts|batch): elbow ([\d.]+) cm, wrist ([\d.]+) cm with the shoulder target; "
-        r"4-DOF: elbow ([\d.]+) cm, wrist ([\d.]+) cm",
+        r"(\w+): elbow ([\d.]+) cm, wrist ([\d.]+) cm with the elbow marker; "
+        r"without: elbow ([\d.]+) cm, wrist ([\d.]+) cm",
         proc.stdout,
     )
-    assert {r[0] for r in rows} == {"ekf", "rts", "batch"}, proc.stdout
-    for name, elbow, wrist, elbow_4dof, wrist_4dof in rows:
-        assert float(elbow) < 0.6 * float(elbow_4dof), (name, proc.stdout)
-        assert float(wrist) < float(wrist_4dof), (name, proc.stdout)
-        assert float(elbow) < 2.0, (name, proc.stdout)
+    assert {r[0] for r in rows} == {"ekf", "ukf", "rts", "batch"}, proc.stdout
+    for name, elbow, wrist, elbow_without, wrist_without in rows:
+        assert float(elbow) < float(elbow_without), (name, proc.stdout)
+        assert float(wrist) <= float(wrist_without) + 0.002, (name, proc.stdout)
+        if name in ("rts", "batch"):  # the smoothers gain most (measured: 9 %)
+            assert float(elbow) < 0.95 * float(elbow_without), (name, proc.stdout)
+    m = re.search(r"largest wrist difference from replay ([\d.e+-]+) m", proc.stdout)
+    assert m and float(m.group(1)) < 1e-5, proc.stdout
+    header = (tmp_path / "out" / "camera.csv").read_text().splitlines()[0]
+    assert header.split(",")[-2:] == ["elbow_u", "elbow_v"]
 
 
 def test_mocap_validation_example_scores_a_real_trial(tmp_path):

@@ -270,6 +270,14 @@ def _build_parser() -> argparse.ArgumentParser:
         "camera.csv's shoulder_u,shoulder_v with --no-video",
     )
     s.add_argument("--date", help="the session's date in session.json (ISO 8601, e.g. 2026-03-02)")
+    s.add_argument(
+        "--sensor",
+        action="append",
+        default=[],
+        metavar="PATH.py:CLASS",
+        help="a sensor of your own (estimator.fusion.AbstractSensor in a Python file) whose columns "
+        "are synthesised from the truth as well; with --no-video",
+    )
 
     t = sub.add_parser("track", help="CAMSHIFT over the session's video, writes SESSION/camera.csv")
     t.add_argument("session", type=Path)
@@ -335,6 +343,14 @@ def _build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="a filter mode learns the camera noise's scale from the innovations (pixels noisier than "
         "pixel_noise_px); metrics gain camera_noise_px",
+    )
+    r.add_argument(
+        "--sensor",
+        action="append",
+        default=[],
+        metavar="PATH.py:CLASS",
+        help="fuse another sensor as well: a class of estimator.fusion.AbstractSensor in a Python file "
+        "(e.g. examples/elbow_marker.py:ElbowMarker); filter modes only; repeat for several",
     )
 
     w = sub.add_parser("sweep", help="one mode over many sessions and parameter settings (batched)")
@@ -515,6 +531,14 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     im.add_argument("--taped-lengths", type=float, help="segment lengths as taped: uniform error within +-CM")
     im.add_argument("--overwrite", action="store_true", help="replace existing files in --out")
+    im.add_argument(
+        "--sensor",
+        action="append",
+        default=[],
+        metavar="PATH.py:CLASS",
+        help="with --virtual-sensors: a sensor of your own (estimator.fusion.AbstractSensor in a "
+        "Python file) whose columns are synthesised from the markers as well",
+    )
 
     o = sub.add_parser(
         "orient", help="orientation from raw gyroscope and accelerometer (and magnetometer) samples"
@@ -863,6 +887,9 @@ def _cmd_export(args) -> int:
 def _cmd_simulate(args) -> int:
     from sensors.simulate import simulate, write_simulation
 
+    sensors = _load_sensors(args.sensor)
+    if sensors and not args.no_video:
+        raise UsageError("--sensor: a simulated sensor's columns need --no-video (track rewrites camera.csv)")
     start = time.perf_counter()
     sim = simulate(
         seconds=args.seconds,
@@ -875,6 +902,10 @@ def _cmd_simulate(args) -> int:
         _iso_date(args.date, "--date")
         sim.session.meta["date"] = args.date
     folder = write_simulation(sim, args.out_dir)
+    if sensors:
+        from estimator.fusion.synthesis import add_sensor_columns
+
+        add_sensor_columns(folder, sensors, args.seed, sim.camera_true)
     took = time.perf_counter() - start
     print(f"wrote {folder} ({args.exercise}, {args.seconds:g} s, seed {args.seed}) in {took:.1f} s")
     return 0
@@ -1004,7 +1035,7 @@ def _cmd_replay(args) -> int:
     est = _output(args.out or args.session / f"est_{args.mode}.csv", "--out")
     met = _output(args.metrics or args.session / f"metrics_{args.mode}.json", "--metrics")
     _output(args.plot, "--plot")
-    mode = get_mode(args.mode, **params)
+    mode = _with_sensors(get_mode(args.mode, **params), args.sensor)
     from estimator.metrics import write_estimates
     from estimator.replay import replay
 
@@ -1024,6 +1055,33 @@ def _cmd_replay(args) -> int:
         _print_table([rep.metrics])
     print(f"wrote {est}, {met}" + (f" and the plot {args.plot}" if args.plot else ""))
     return 0
+
+
+def _load_sensors(specs: list[str]) -> tuple:
+    """The sensors of ``--sensor PATH.py:CLASS`` (a usage error for a spec that names no sensor
+    class)."""
+    if not specs:
+        return ()
+    from estimator.fusion.loading import SensorLoadError, load_sensor
+
+    try:
+        return tuple(load_sensor(spec) for spec in specs)
+    except SensorLoadError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def _with_sensors(mode, specs: list[str]):
+    """``mode`` fusing the sensors of ``--sensor`` as well (a usage error for a mode that fuses no
+    sensors of its own)."""
+    if not specs:
+        return mode
+    import dataclasses
+
+    from estimator.filters import ArmFilterMode
+
+    if not isinstance(mode, ArmFilterMode):
+        raise UsageError(f"--sensor: mode {mode.name!r} fuses no other sensors; use ekf, ukf, rts or batch")
+    return dataclasses.replace(mode, extra_sensors=(*mode.extra_sensors, *_load_sensors(specs)))
 
 
 def _cmd_demo(args) -> int:
@@ -1510,6 +1568,11 @@ def _cmd_import_mocap(args) -> int:
             camera_azimuth_deg=args.camera_azimuth,
             taped_lengths_cm=args.taped_lengths,
         )
+    sensors = _load_sensors(args.sensor)
+    if sensors and not args.virtual_sensors:
+        raise UsageError(
+            "--sensor needs --virtual-sensors: its columns are synthesised with the virtual camera"
+        )
     _, report, written = import_to_session(
         args.trial,
         args.static,
@@ -1536,6 +1599,11 @@ def _cmd_import_mocap(args) -> int:
             f"model floor: true wrist {f['arc_distance_' + args.flexion_axis + '_mean_cm']:.1f} cm (mean) "
             f"from the 4-DOF flexion arc ({args.flexion_axis} axis)"
         )
+    if sensors:
+        from estimator.fusion.synthesis import add_sensor_columns
+
+        added = add_sensor_columns(args.out, sensors, args.seed)
+        print(f"{args.out / 'camera.csv'}: added {', '.join(added) or 'no columns'}")
     print("wrote " + ", ".join(str(p) for p in written))
     return 0
 

@@ -454,7 +454,6 @@ def live_fusion(
     from estimator.inputs import setup_parts
     from sensors.session import Session, validate_meta
 
-    validate_meta(setup, "setup")
     if mode.shoulder != "fixed" or mode.imu_model != "euler" or mode.extra_sensors:
         from estimator.modes import ModeParameterError
 
@@ -462,6 +461,7 @@ def live_fusion(
             "live fusion uses the device's orientation and the wristband with a fixed shoulder"
             " (shoulder=fixed, imu_model=euler, no --sensor); replay a recorded session for the others"
         )
+    validate_meta(setup, "setup")
     session = Session(setup, None, None, None, None)
     geometry, mounting, time_offset, band_offset = setup_parts(session)
     fusion = LiveFusion(

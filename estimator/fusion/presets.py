@@ -1,5 +1,6 @@
-"""The arm modes' settings as sensor compositions: what the flags users know
-(``imu_model``, ``shoulder``, ``magnetometer``, ``heading_bias``, ...) build."""
+"""The built-in sensors' registration: which streams a session is read for, and the arm modes'
+settings as sensor compositions (what the flags users know, ``imu_model``, ``shoulder``,
+``magnetometer``, ``heading_bias``, ..., build)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,11 @@ from .shoulder import ShoulderMotion
 from .shoulder_target import ShoulderTargetSensor
 from .wrist import WristBandSensor
 
-__all__ = ["arm_sensors"]
+__all__ = ["arm_sensors", "STANDARD_READERS"]
+
+# the built-in sensors whose streams every session is read for (estimator.inputs.prepare, where the
+# session has their columns); a mode's own sensors add theirs (FusionMode.sensors_to_read)
+STANDARD_READERS = (AccelerometerSensor(), ShoulderTargetSensor(), GyroscopeSensor(), MagnetometerSensor())
 
 
 def arm_sensors(mode, inputs) -> tuple[AbstractSensor, ...]:
