@@ -1,3 +1,3 @@
-from .app.cli import main
+from estimator.app.cli import main
 
 raise SystemExit(main())

@@ -21,11 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, PyTree
 
-from sensors.session import Session, Table
-
-from .filters import ArmFilterMode, arm_system, camera_frame_result, initial_state, session_events
-from .inputs import FusionInputs, prepare
-from .kalman import (
+from estimator.core.kalman import (
     Events,
     FilterResult,
     System,
@@ -36,10 +32,19 @@ from .kalman import (
     scan_outputs,
     step,
 )
-from .lanes import AbstractBatching, LanesBatching, from_last, to_last
-from .modes import FusionMode, ModeParameterError, get_mode
-from .replay import Replay, finish
-from .smoother import rts_smoother
+from estimator.core.lanes import AbstractBatching, LanesBatching, from_last, to_last
+from estimator.core.smoother import rts_smoother
+from estimator.fusion.inputs import FusionInputs, prepare
+from estimator.modes import FusionMode, ModeParameterError, get_mode
+from estimator.modes.filters import (
+    ArmFilterMode,
+    arm_system,
+    camera_frame_result,
+    initial_state,
+    session_events,
+)
+from estimator.replay import Replay, finish
+from sensors.session import Session, Table
 
 __all__ = [
     "replay_many",
@@ -98,7 +103,7 @@ def vmapped_filter(
 
     With ``shared_kind`` (see :func:`shared_schedule`) the kind sequence stays unbatched, so each
     step runs its own measurement update only: under vmap a ``switch`` on a batched index computes
-    every branch. ``batching`` (an :class:`estimator.lanes.AbstractBatching`) runs the same filter
+    every branch. ``batching`` (an :class:`estimator.core.lanes.AbstractBatching`) runs the same filter
     step with the job axis as the minor axis of every array (``LanesBatching()``: the batch-last
     interpreter, the fastest on CPU, see ``armtrack bench --what many``); None: ``jax.vmap`` with the
     job axis first. All give the same results and derivatives."""

@@ -8,13 +8,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .modes import FusionMode, get_mode
-from .runtime import relieve_memory_maps
+from estimator.modes import FusionMode, get_mode
 
 if TYPE_CHECKING:  # JAX is imported when a replay runs, not when the package is (fast start-up)
+    from estimator.modes.results import FusionResult
     from sensors.session import Session
-
-    from .results import FusionResult
 
 __all__ = ["Replay", "replay", "finish"]
 
@@ -28,11 +26,14 @@ class Replay:
 
 def replay(session: Session, mode: FusionMode | str, dtype=None) -> Replay:
     """Run ``mode`` (an instance or a registered name) over ``session``; metrics per the contract
-    (error statistics when the session has ``truth.csv``). ``runtime_s`` includes compilation."""
-    from .inputs import prepare
+    (error statistics when the session has ``truth.csv``). ``runtime_s`` includes compilation.
+
+    It changes no process-wide state. A program that replays many sessions of different lengths
+    in one process calls :func:`estimator.app.runtime.relieve_memory_maps` between them (JAX's
+    compiled programs hold memory maps until the process's allowance runs out)."""
+    from estimator.fusion.inputs import prepare
 
     mode = get_mode(mode) if isinstance(mode, str) else mode
-    relieve_memory_maps()  # many replays of different shapes in one process: see estimator.runtime
     inputs = prepare(session, dtype, sensors=mode.sensors_to_read())
     start = time.perf_counter()
     result = mode.run(inputs)
@@ -48,7 +49,7 @@ def finish(session: Session, mode: FusionMode, result: FusionResult, inputs, run
     Shared by :func:`replay` and the batched replays."""
     import equinox as eqx
 
-    from .metrics import compute_metrics
+    from estimator.analysis.metrics import compute_metrics
 
     frame_t = np.asarray(session.require_camera()["t"], float) - session.setup["time_offset_s"]
     result = eqx.tree_at(lambda r: r.t, result, frame_t)

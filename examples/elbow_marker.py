@@ -32,8 +32,8 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from estimator.core.kalman import Stream
 from estimator.fusion import AbstractSensor, SensorStream, with_gate
-from estimator.kalman import Stream
 from models.arm import ArmGeometry, elbow_of
 from models.camera import PinholeCamera, project
 from models.measurements import AbstractMeasurement, Prepared

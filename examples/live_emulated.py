@@ -17,7 +17,7 @@ import numpy as np
 
 from estimator import configure
 from estimator.app.live import live_fusion, run_live
-from estimator.inputs import prepare
+from estimator.fusion.inputs import prepare
 from estimator.modes import get_mode
 from sensors.emulators import XbusEmulator
 from sensors.record import open_imu

@@ -12,7 +12,8 @@ beside the model's floors: how far the shoulder moves, and how far the true wris
 (``shoulder=free``), ``NAME+both`` with the raw gyroscope and accelerometer as well
 (``imu_model=both``; ``NAME+free+both`` both), ``NAME+raw`` with them instead of the device's
 orientation (``imu_model=raw``), ``+nomag`` without the magnetometer that ``--magnetometer`` gives the
-virtual IMU; with ``--shoulder-target`` the virtual camera also
+virtual IMU, ``+sensor`` with the sensor of ``--sensor PATH.py:CLASS`` as well (its columns emitted by
+the virtual sensors); with ``--shoulder-target`` the virtual camera also
 sees a target on the shoulder. ``--pixel-noise`` and ``--outliers`` make the virtual camera's tracking
 noisier than the modes' stated 1.5 px (what a webcam's band tracking gives); after the table, each
 filter mode's camera NIS per degree of freedom, gated frames and the pixel noise it learnt
@@ -22,6 +23,7 @@ filter mode's camera NIS per degree of freedom, gated frames and the pixel noise
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
 import time
@@ -31,6 +33,9 @@ import numpy as np
 from tqdm import tqdm
 
 import estimator
+from estimator.app.runtime import relieve_memory_maps
+from estimator.fusion import load_sensor
+from estimator.fusion.synthesis import add_sensor_columns
 from estimator.replay import replay
 from sensors.mocap import VirtualSensors, import_to_session
 from sensors.session import read_session
@@ -74,8 +79,14 @@ def main(argv=None) -> int:
         choices=("epicondyles", "functional"),
         help="the truth's elbow (import-mocap --elbow-centre)",
     )
+    p.add_argument(
+        "--sensor",
+        help="a sensor of your own (PATH.py:CLASS, e.g. examples/elbow_marker.py:ElbowMarker): the virtual "
+        "sensors emit its columns, and a mode named NAME+sensor fuses it",
+    )
     args = p.parse_args(argv)
     estimator.configure()
+    sensor = load_sensor(args.sensor) if args.sensor else None
     modes = args.modes.split(",")
     params = json.loads(args.params.read_text()) if args.params else {}
     rows = []
@@ -95,6 +106,8 @@ def main(argv=None) -> int:
         _, report, _ = import_to_session(
             path, static, side, folder, virtual=virtual, overwrite=True, elbow_centre=args.elbow_centre
         )
+        if sensor is not None:
+            add_sensor_columns(folder, [sensor], args.seed)
         session = read_session(folder)
         row = {
             "trial": path.stem,
@@ -119,6 +132,11 @@ def main(argv=None) -> int:
                 mode = mode.with_params(imu_model="raw")
             if "nomag" in variants:
                 mode = mode.with_params(magnetometer=False)
+            if "sensor" in variants:
+                if sensor is None:
+                    raise SystemExit(f"mode {name}: give --sensor PATH.py:CLASS")
+                mode = dataclasses.replace(mode, extra_sensors=(sensor,))
+            relieve_memory_maps()  # hundreds of programs: see estimator.app.runtime
             rep = replay(session, mode)
             m = rep.metrics
             row["modes"][name] = {

@@ -3,7 +3,7 @@
     pip install -e '.[broad]'          # h5py, to read the benchmark's HDF5 files
     python examples/orientation_broad.py --broad ../shared/data/broad [--trials 02,07] [--json out.json]
 
-For every trial (HDF5 file) in the folder: armtrack's orientation estimator (``estimator.orientation``;
+For every trial (HDF5 file) in the folder: armtrack's orientation estimator (``estimator.core.orientation``;
 9D with the magnetometer, 6D without; forward-filtered, which is causal, and RTS-smoothed) and its
 total / heading / inclination RMSE (degrees, on the trial's ``movement`` samples, BROAD's
 definitions) beside VQF's from the folder's SOURCES.md, with the ratios the project's targets are
@@ -68,7 +68,7 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from estimator.orientation import OrientationParams, estimate_orientation, orientation_errors
+    from estimator.core.orientation import OrientationParams, estimate_orientation, orientation_errors
 
     ref = vqf_reference(args.broad)
     wanted = None if args.trials is None else {t.strip() for t in args.trials.split(",")}

@@ -4,7 +4,7 @@ Each session is :func:`sensors.simulate.hostile_session` (one to three of: a hug
 stopping, the camera lost or lost for a span, microsecond steps, the arm held still for minutes,
 the arm straight down and straight up with the elbow at its limits, absurd pixels, the camera at
 5 fps, the camera starting long before the IMU, Unix-time stamps). Every replay is checked by
-:func:`estimator.robustness.problems` (finite estimates, flexion within the limits, symmetric
+:func:`estimator.analysis.robustness.problems` (finite estimates, flexion within the limits, symmetric
 positive semi-definite position covariances); a sample of the sessions also runs in float32 and is
 compared with float64. CI runs 1,000 short sessions through ekf (``tests/test_robustness.py``);
 this script runs more, and longer:
@@ -32,7 +32,7 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
-    from estimator.robustness import problems, replay_hostile
+    from estimator.analysis.robustness import problems, replay_hostile
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--sessions", type=int, default=1000)

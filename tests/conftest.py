@@ -11,9 +11,9 @@ os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 import jax  # noqa: E402
 import pytest
 
-from estimator.runtime import configure_xla, memory_maps, relieve_memory_maps
+from estimator.app.runtime import configure_xla, memory_maps, relieve_memory_maps
 
-configure_xla()  # before the first computation (see estimator.runtime)
+configure_xla()  # before the first computation (see estimator.app.runtime)
 # The command line's persistent compilation cache stays off in the suite (the CLI tests run main()
 # in this process); tests of the cache give their subprocesses a folder of their own.
 os.environ.setdefault("ARMTRACK_CACHE_DIR", "off")
@@ -33,7 +33,7 @@ def short_video_sim():
 def _release_compiled_programs():
     """Between test modules, drop JAX's compiled programs once the process holds more than 40 % of
     its memory-map allowance (each compiled XLA:CPU program keeps ~18 maps; past
-    vm.max_map_count a late compilation crashes with SIGSEGV or SIGABRT, see estimator.runtime).
+    vm.max_map_count a late compilation crashes with SIGSEGV or SIGABRT, see estimator.app.runtime).
     Where /proc cannot tell, after every module."""
     yield
     if memory_maps() is None:

@@ -1,4 +1,4 @@
-"""Replaying an archive (estimator.archive, `armtrack replay-all`): every session found, one bad
+"""Replaying an archive (estimator.app.archive, `armtrack replay-all`): every session found, one bad
 session reported without stopping the rest, and a local Dask cluster of 2 worker processes giving
 the same files as a single-process run."""
 
@@ -10,8 +10,8 @@ import sys
 
 import pytest
 
+from estimator.app.archive import find_sessions
 from estimator.app.cli import main
-from estimator.archive import find_sessions
 from sensors.session import SessionError
 from sensors.simulate import simulate, write_simulation
 

@@ -8,7 +8,7 @@ import optimistix as optx
 import pytest
 
 from estimator import get_mode, prepare, replay
-from estimator.batch import (
+from estimator.core.batch import (
     BlockTridiagonalDampedNewton,
     BlockTridiagonalLM,
     NormalBlocks,
@@ -16,7 +16,7 @@ from estimator.batch import (
     block_tridiagonal_inverse_diagonal,
     block_tridiagonal_solve,
 )
-from estimator.inputs import jax_tree_astype
+from estimator.fusion.inputs import jax_tree_astype
 from models.robust import robust_sqrt
 from sensors.simulate import simulate
 
@@ -234,7 +234,7 @@ def test_smoothers_resolve_the_branch_the_filter_gets_wrong_at_an_ambiguous_star
 
 
 def test_initial_flexion_can_be_given():
-    from estimator.filters import arm_system, initial_state
+    from estimator.modes.filters import arm_system, initial_state
 
     inputs = prepare(simulate(seconds=1.0, seed=2, video=False).session)
     mode = get_mode("batch", initial_flexion_deg=40.0)

@@ -1,4 +1,4 @@
-"""Two ray-sphere branches held at once (estimator.branches): the other branch's state, the filter
+"""Two ray-sphere branches held at once (estimator.core.branches): the other branch's state, the filter
 on a real combing excerpt where one filter takes the wrong branch, and where nothing changes."""
 
 import math
@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from estimator import get_mode, replay
-from estimator.branches import BranchRun, BranchSettings, lineage
-from estimator.filters import WRIST, arm_system
-from estimator.inputs import prepare
+from estimator.core.branches import BranchRun, BranchSettings, lineage
+from estimator.fusion.inputs import prepare
 from estimator.modes import ModeParameterError
+from estimator.modes.filters import WRIST, arm_system
 from sensors.mocap import VirtualSensors, import_trial, virtual_session
 from sensors.simulate import simulate
 
@@ -177,7 +177,7 @@ def test_live_fusion_holds_both_branches_as_a_replay_does(combing):
 
 
 def test_two_branches_are_refused_where_they_do_not_run():
-    from estimator.tune import tune
+    from estimator.calibrate.tune import tune
 
     sim = simulate(seconds=1.0, seed=0, video=False)
     with pytest.raises(ModeParameterError, match="branches=1"):

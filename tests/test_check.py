@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from estimator.analysis.check import check_result, check_session
 from estimator.app.cli import main
-from estimator.check import check_result, check_session
 from sensors.session import read_session
 from sensors.simulate import simulate
 

@@ -200,7 +200,7 @@ def test_simulate_realistic_setup_writes_its_errors(tmp_path):
 def test_the_real_arms_parameter_file_switches_the_forearm_deviation_and_noise_adaptation_on():
     from pathlib import Path
 
-    from estimator.app.cli import _load_params
+    from estimator.app.cli.common import _load_params
     from estimator.modes import get_mode
     from models.state import FOREARM_DEVIATION
 
@@ -209,8 +209,8 @@ def test_the_real_arms_parameter_file_switches_the_forearm_deviation_and_noise_a
         mode = get_mode(name, **params)
         assert mode.forearm_deviation and not get_mode(name).forearm_deviation
         assert mode.camera.adaptation.enabled and not get_mode(name).camera.adaptation.enabled
-    from estimator.filters import arm_system
-    from estimator.inputs import prepare
+    from estimator.fusion.inputs import prepare
+    from estimator.modes.filters import arm_system
 
     inputs = prepare(simulate(seconds=1.0, seed=1, video=False).session)
     assert FOREARM_DEVIATION in arm_system(inputs, get_mode("ekf", **params)).space

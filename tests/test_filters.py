@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from estimator import get_mode, prepare, replay
-from estimator.filterpy_bridge import filterpy_arm_ekf
-from estimator.filters import arm_system, initial_state, session_events
-from estimator.kalman import EKF, init, run_filter, step
+from estimator.analysis.filterpy_bridge import filterpy_arm_ekf
+from estimator.core.kalman import EKF, init, run_filter, step
+from estimator.modes.filters import arm_system, initial_state, session_events
 from models.arm import wrist_of
 from sensors.simulate import simulate
 

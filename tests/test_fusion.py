@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from estimator.app.cli import main
-from estimator.filters import WRIST, arm_system, session_events
 from estimator.fusion import (
     AbstractSensor,
     AbstractStatePart,
@@ -18,10 +17,11 @@ from estimator.fusion import (
     assemble,
     load_sensor,
 )
+from estimator.fusion.inputs import prepare
 from estimator.fusion.loading import SensorLoadError
 from estimator.fusion.presets import arm_sensors
-from estimator.inputs import prepare
 from estimator.modes import get_mode
+from estimator.modes.filters import WRIST, arm_system, session_events
 from models.camera import project
 from models.dynamics import ConstantRateArm, RandomWalk
 from models.state import VectorBlock

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from estimator import get_mode, prepare, replay
-from estimator.geometric import CASES, geometric_fusion
-from estimator.inputs import FusionInputs
+from estimator.fusion.geometric import CASES, geometric_fusion
+from estimator.fusion.inputs import FusionInputs
 from models import so3
 from models.arm import ArmGeometry, forward_kinematics
 from models.camera import PinholeCamera, look_at, project

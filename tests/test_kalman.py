@@ -6,9 +6,9 @@ import pytest
 from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 from scipy.stats import multivariate_normal
 
-from estimator.filterpy_bridge import filterpy_callables
-from estimator.kalman import EKF, UKF, Events, System, init, run_filter, step
-from estimator.kalman import MerweScaledSigmaPoints as JaxMerwe
+from estimator.analysis.filterpy_bridge import filterpy_callables
+from estimator.core.kalman import EKF, UKF, Events, System, init, run_filter, step
+from estimator.core.kalman import MerweScaledSigmaPoints as JaxMerwe
 from models.dynamics import ConstantVelocity
 from models.measurements import LinearGaussian, RangeBearing
 from models.noise import Full, Isotropic
@@ -167,7 +167,7 @@ def _smoother_reference(t, means, covs):
 
 @pytest.mark.parametrize("filt", [EKF(), UKF()])
 def test_rts_reduces_to_the_kalman_smoother_and_agrees_with_filterpy(data, filt):
-    from estimator.smoother import rts_smoother
+    from estimator.core.smoother import rts_smoother
 
     t, pos, _ = data
     H, R = np.eye(2, 4), np.eye(2) * 0.01
@@ -187,8 +187,8 @@ def test_rts_reduces_to_the_kalman_smoother_and_agrees_with_filterpy(data, filt)
 def test_batch_map_equals_the_rts_smoother_on_a_linear_gaussian_chain(data):
     """On a linear-Gaussian chain the MAP trajectory is the smoother's mean, and the diagonal blocks
     of the Gauss-Newton inverse are its covariances (the batch solver is generic over systems)."""
-    from estimator.batch import map_trajectory
-    from estimator.smoother import rts_smoother
+    from estimator.core.batch import map_trajectory
+    from estimator.core.smoother import rts_smoother
 
     t, pos, _ = data
     H, R = np.eye(2, 4), np.diag([0.01, 0.02])
@@ -199,7 +199,7 @@ def test_batch_map_equals_the_rts_smoother_on_a_linear_gaussian_chain(data):
     sm = rts_smoother(EKF(), system, events, res)
     # start the solve away from the answer: the MAP solve must find it, not just keep the start
     start = sm.smoothed_means + 0.3
-    from estimator.batch import map_problem, solve_map
+    from estimator.core.batch import map_problem, solve_map
 
     problem = map_problem(
         system, events, jnp.asarray(X0), jnp.asarray(P0), 0.0, start, sm.smoothed_covariances

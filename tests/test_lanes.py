@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from estimator.lanes import LanesBatching, VmapBatching, fallback_counts, from_last, to_last, vmap_last
+from estimator.core.lanes import LanesBatching, VmapBatching, fallback_counts, from_last, to_last, vmap_last
 from models import so3
 
 B = 5
@@ -154,7 +154,7 @@ def test_the_vectorised_filter_equals_its_vmap_batching(dtype):
     then a select), lanes against jax.vmap: every named result, in float32 and float64."""
     import equinox as eqx
 
-    from estimator.inputs import prepare
+    from estimator.fusion.inputs import prepare
     from estimator.many import shared_schedule, stack_jobs, vmapped_filter
     from estimator.modes import get_mode
     from sensors.simulate import simulate
@@ -203,7 +203,7 @@ def test_derivatives_are_jax_vmaps_custom_rules_included():
 
 
 def test_an_untested_jax_falls_back_to_vmap_with_one_warning(monkeypatch):
-    import estimator.lanes as lanes
+    import estimator.core.lanes as lanes
 
     monkeypatch.setattr(lanes, "TESTED_JAX", ((0, 1),))
     monkeypatch.setattr(lanes, "_warned", [])
@@ -221,8 +221,8 @@ def test_an_untested_jax_falls_back_to_vmap_with_one_warning(monkeypatch):
 def test_the_filter_steps_fall_back_to_jax_vmap_no_more_than_today():
     """Equations without a batch-last rule run through jax.vmap's (slower); the ekf step has none
     left (add_any was the last: 34 per step), the others only their library calls."""
-    from estimator.inputs import prepare
-    from estimator.kalman import Events, FilterCarry, init, step
+    from estimator.core.kalman import Events, FilterCarry, init, step
+    from estimator.fusion.inputs import prepare
     from estimator.many import stack_jobs
     from estimator.modes import get_mode
     from sensors.simulate import simulate

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from estimator.app.live import EST_COLUMNS, live_fusion, run_live
-from estimator.inputs import prepare, time_origin
+from estimator.fusion.inputs import prepare, time_origin
 from estimator.modes import get_mode
 from estimator.replay import replay
 from sensors.emulators import XbusEmulator

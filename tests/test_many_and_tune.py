@@ -9,8 +9,8 @@ import pytest
 
 from estimator import get_mode, replay
 from estimator.app.cli import main
+from estimator.calibrate.tune import tune
 from estimator.many import parameter_grid, replay_many
-from estimator.tune import tune
 from sensors.simulate import simulate, write_simulation
 
 
@@ -42,9 +42,9 @@ def test_a_grid_over_one_session_shares_its_schedule_and_equals_single_runs(mixe
     """One session x a grid of settings: every job has the same event kinds, so the vectorised
     filter runs only each event's own update (unbatched switch); results equal one-at-a-time runs."""
 
-    from estimator.filters import session_events
-    from estimator.inputs import prepare
+    from estimator.fusion.inputs import prepare
     from estimator.many import shared_schedule, stack_jobs
+    from estimator.modes.filters import session_events
 
     session = mixed_lengths[0]
     grid = parameter_grid({"pixel_noise_px": [1.0, 2.0], "q_flexion": [5.0, 20.0]})
@@ -169,8 +169,8 @@ def test_tune_recovers_the_simulated_noise_levels():
 def test_a_tune_that_does_not_converge_exits_2_in_plain_words(tmp_path, capsys, monkeypatch):
     import optimistix as optx
 
-    import estimator.tune as tune_module
-    from estimator.tune import TuneResult, _plain_result
+    import estimator.calibrate.tune as tune_module
+    from estimator.calibrate.tune import TuneResult, _plain_result
 
     # what optimistix reports, said in plain words with what to try next
     said = _plain_result(optx.RESULTS.max_steps_reached, 1, 1)
@@ -205,7 +205,7 @@ from jax.test_util import check_grads
 from estimator import configure, get_mode
 configure()
 jax.config.update("jax_enable_x64", True)
-from estimator.tune import tune_objective
+from estimator.calibrate.tune import tune_objective
 from sensors.simulate import simulate
 
 sessions = [simulate(seconds=1.2, seed=50 + k, exercise="mixed", video=False).session for k in range(2)]
@@ -253,8 +253,8 @@ def test_reacquisition_in_one_job_of_a_batch_matches_its_single_run():
     cond on "any job"), which must not change that job's result nor the others'."""
     from scipy.stats import chi2
 
-    from estimator.filters import filter_session
-    from estimator.inputs import prepare
+    from estimator.fusion.inputs import prepare
+    from estimator.modes.filters import filter_session
 
     clean = simulate(seconds=4.0, seed=5, exercise="reach", video=False).session
     burst = simulate(seconds=4.0, seed=5, exercise="reach", video=False).session
@@ -291,7 +291,7 @@ def test_reacquisition_in_one_job_of_a_batch_matches_its_single_run():
 def test_reinitializations_follow_the_filters_rule():
     """A re-seed at a valid frame after reset_after valid frames in a row that the gate refused;
     invalid (lost) frames neither count nor break the streak."""
-    from estimator.filters import _reinitializations
+    from estimator.modes.filters import _reinitializations
 
     acc = np.array([1, 0, 0, 0, 1, 0, 0, 1, 0, 0, 0, 0, 1], bool)
     valid = np.array([1, 1, 1, 1, 1, 1, 1, 1, 1, 0, 1, 1, 1], bool)

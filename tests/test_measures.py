@@ -1,4 +1,4 @@
-"""Clinical measures (estimator.measures) against hand-computed values."""
+"""Clinical measures (estimator.analysis.measures) against hand-computed values."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from estimator import measures as M
-from estimator.smoother import SmootherResult, sample_smoothed
+from estimator.analysis import measures as M
+from estimator.core.smoother import SmootherResult, sample_smoothed
 
 
 def min_jerk(tau):

@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from estimator.analysis.evaluate import EST_SCHEMA, evaluate
 from estimator.app.cli import main
-from estimator.evaluate import EST_SCHEMA, evaluate
 from sensors.mocap import (
     MarkerData,
     MocapError,

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from estimator import get_mode, prepare, replay
-from estimator.filters import filter_session
 from estimator.many import replay_many
+from estimator.modes.filters import filter_session
 from models.noise import NoiseAdaptation
 from sensors.simulate import simulate
 

@@ -11,8 +11,8 @@ import scipy.integrate
 import scipy.linalg
 
 from estimator.app.cli import main
-from estimator.kalman import EKF, System
-from estimator.orientation import (
+from estimator.core.kalman import EKF, System
+from estimator.core.orientation import (
     OrientationParams,
     estimate_orientation,
     initial_orientation,

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from estimator import get_mode, replay
-from estimator.filters import arm_system
 from estimator.fusion import MagnetometerSensor
+from estimator.fusion.inputs import prepare
 from estimator.fusion.start import raw_start
-from estimator.inputs import prepare
 from estimator.modes import ModeParameterError
+from estimator.modes.filters import arm_system
 from models import so3
 from sensors.simulate import simulate
 

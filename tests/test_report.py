@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimator import measures as M
+from estimator.analysis import measures as M
 from estimator.app.cli import main
 from estimator.app.report import Assessment, progress_trends
 from sensors.mocap.readers import read_c3d, read_trc
@@ -165,9 +165,9 @@ def test_static_report_without_plotly_figures(reported, tmp_path):
 
 
 def test_posterior_draws_spread_like_the_smoother_covariance(reported):
-    from estimator.filters import posterior_samples
-    from estimator.inputs import prepare
+    from estimator.fusion.inputs import prepare
     from estimator.modes import get_mode
+    from estimator.modes.filters import posterior_samples
     from estimator.replay import replay
 
     session = read_session(reported)

@@ -2,7 +2,7 @@
 
 1,000 short hostile sessions (``sensors.simulate.hostile_session``) through the vectorised EKF;
 every replay keeps finite estimates, the flexion limits and symmetric positive semi-definite
-position covariances (``estimator.robustness.problems``). One session of each hostile kind is
+position covariances (``estimator.analysis.robustness.problems``). One session of each hostile kind is
 checked at every event (the full state covariance positive definite, filtered and smoothed), and
 a sample runs in float32 against float64. ``examples/robustness.py`` runs 10,000, longer.
 """
@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from estimator.robustness import problems, replay_hostile, state_covariance_problems
+from estimator.analysis.robustness import problems, replay_hostile, state_covariance_problems
 from sensors.simulate import HOSTILE_KINDS, hostile_session
 
 N = 1000
@@ -82,11 +82,11 @@ def test_the_invariants_are_checks_that_can_fail(ekf_runs):
 def test_state_covariances_stay_positive_definite_at_every_event():
     """One session of each hostile kind, at every event: the filtered, predicted and smoothed
     state covariances are finite, symmetric and positive definite."""
-    from estimator.filters import arm_system, initial_state, session_events
-    from estimator.inputs import prepare
-    from estimator.kalman import EKF, bucket_length, pad_events, run_filter
+    from estimator.core.kalman import EKF, bucket_length, pad_events, run_filter
+    from estimator.core.smoother import rts_smoother
+    from estimator.fusion.inputs import prepare
     from estimator.modes import get_mode
-    from estimator.smoother import rts_smoother
+    from estimator.modes.filters import arm_system, initial_state, session_events
 
     mode = get_mode("ekf")
     jobs = []
@@ -113,7 +113,7 @@ def test_float32_agrees_with_float64_on_hostile_sessions(ekf_runs):
     broken, and the wrist within the documented tolerance of float64 (README, reliability; per
     session the largest difference: float32 rounding can flip a gate decision, which moves a
     frame's estimate by centimetres, so the tolerance is on the median and the 90th percentile)."""
-    from estimator.kalman import bucket_length
+    from estimator.core.kalman import bucket_length
 
     sessions, reps = ekf_runs
     size = [bucket_length(len(s.imu) + len(s.camera) + 1) for s in sessions]
@@ -132,10 +132,10 @@ def test_float32_agrees_with_float64_on_hostile_sessions(ekf_runs):
 def test_unix_time_stamps_fuse_in_float32_as_relative_ones_in_float64():
     """Found by the hostile sessions: float32 rounds 1.7e9 s to 128 s, and a session stamped with
     Unix times lost its clock (ekf 14 cm off, geometric no estimate). Inputs count from the first
-    IMU sample (estimator.inputs.time_origin); results come back at the session's own times."""
+    IMU sample (estimator.fusion.inputs.time_origin); results come back at the session's own times."""
     import copy
 
-    from estimator.inputs import prepare, time_origin
+    from estimator.fusion.inputs import prepare, time_origin
     from estimator.replay import replay
     from sensors.simulate import simulate
 

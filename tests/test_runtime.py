@@ -1,4 +1,4 @@
-"""The process-wide XLA settings (estimator.runtime) and the miscompilation they avoid."""
+"""The process-wide XLA settings (estimator.app.runtime) and the miscompilation they avoid."""
 
 import os
 
@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from estimator import runtime
+from estimator.app import runtime
 
 
 def test_vmapped_small_matvec_then_sum_is_right_under_jit():
@@ -97,7 +97,7 @@ def test_compiled_programs_are_dropped_before_the_memory_maps_run_out():
     import jax
     import jax.numpy as jnp
 
-    from estimator.runtime import memory_maps, relieve_memory_maps
+    from estimator.app.runtime import memory_maps, relieve_memory_maps
 
     counts = memory_maps()
     if counts is None:

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from estimator.app.cli import main
-from estimator.inputs import prepare
-from estimator.selfcal import self_calibrate
+from estimator.calibrate.selfcal import self_calibrate
+from estimator.fusion.inputs import prepare
 from models import so3
 from models.robust import robust_sqrt
 from sensors.simulate import simulate, write_simulation

@@ -1,4 +1,4 @@
-"""Set-up calibration (estimator.setup, `armtrack calibrate-setup`): the camera's clock offset
+"""Set-up calibration (estimator.calibrate.setup, `armtrack calibrate-setup`): the camera's clock offset
 recovered from free exercise, what the data cannot tell kept at its prior, the session.json
 block every mode then applies."""
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from estimator.app.cli import main
+from estimator.calibrate.setup import PRIOR_STD, calibrate_session_setup
 from estimator.replay import replay
-from estimator.setup import PRIOR_STD, calibrate_session_setup
 from sensors.session import read_session
 from sensors.simulate import simulate, write_simulation
 
@@ -64,7 +64,7 @@ def test_cli_writes_the_block_keeps_a_backup_and_refuses_bad_input(
 ):
     import shutil
 
-    import estimator.setup
+    import estimator.calibrate.setup
 
     folder = shutil.copytree(late_camera, tmp_path / "s")
     original = (folder / "session.json").read_text()
@@ -83,7 +83,7 @@ def test_cli_writes_the_block_keeps_a_backup_and_refuses_bad_input(
         asked.append((str(session.path), params, window))
         return res, block
 
-    monkeypatch.setattr(estimator.setup, "calibrate_session_setup", fitted)
+    monkeypatch.setattr(estimator.calibrate.setup, "calibrate_session_setup", fitted)
     assert main(["calibrate-setup", str(folder), "--window", "0.5,11.5", "--dry-run"]) == 0
     out = capsys.readouterr().out
     assert "camera clock offset" in out and ": determined" in out

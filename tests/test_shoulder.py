@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from estimator import get_mode
+from estimator.analysis.metrics import estimate_table
 from estimator.app.cli import main
 from estimator.fusion.accelerometer import shoulder_specific_force
-from estimator.inputs import prepare
-from estimator.metrics import estimate_table
+from estimator.fusion.inputs import prepare
 from estimator.modes import ModeParameterError
 from estimator.replay import replay
 from models import so3
@@ -162,7 +162,7 @@ def test_a_free_shoulder_needs_its_sensors(tmp_path, capsys):
 def test_the_raw_gyroscope_and_accelerometer_sharpen_the_arms_orientation(moving):
     # imu_model="both": the device's orientation (1 deg noise) and the raw rate of turn (0.01
     # rad/s, a bias the state learns) and specific force (moved to the shoulder joint: the tilt).
-    from estimator.filters import filter_session
+    from estimator.modes.filters import filter_session
     from models.inertial import GYRO_BIAS
 
     still = moving[1]

@@ -13,10 +13,11 @@ import jax
 import numpy as np
 import pytest
 
-from estimator import get_mode, prepare, replay, runtime
-from estimator.filters import smooth_session
-from estimator.geometric import _geometric_fusion, geometric_fusion
-from estimator.kalman import bucket_length
+from estimator import get_mode, prepare, replay
+from estimator.app import runtime
+from estimator.core.kalman import bucket_length
+from estimator.fusion.geometric import _geometric_fusion, geometric_fusion
+from estimator.modes.filters import smooth_session
 from sensors.simulate import simulate, write_simulation
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -65,8 +66,8 @@ def test_modes_are_listed_without_importing_them_and_loaded_on_first_use(tmp_pat
         "names = estimator.available_modes()\n"
         "before = 'jax' in sys.modules\n"
         "mode = estimator.get_mode('ekf', pixel_noise_px=2.0)\n"
-        "print(names, before, type(mode).__name__, 'estimator.filters' in sys.modules,\n"
-        "      'estimator.batch' in sys.modules)\n"
+        "print(names, before, type(mode).__name__, 'estimator.modes.filters' in sys.modules,\n"
+        "      'estimator.modes.batch' in sys.modules)\n"
     )
     proc = _python(code, tmp_path)
     assert proc.returncode == 0, proc.stderr
@@ -161,7 +162,7 @@ def test_a_filter_replay_of_a_new_length_compiles_nothing(two_lengths, compiles)
     """After one session, `replay` with ekf of another length in the same buckets, and its checks,
     compile no program at all: the filter, the geometric start, the joint positions and the
     conversions on the way all run on bucket-padded shapes or on the host."""
-    from estimator.check import check_session
+    from estimator.analysis.check import check_session
 
     mode = get_mode("ekf")
     first, second = (sim.session for sim in two_lengths)

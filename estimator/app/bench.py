@@ -18,7 +18,7 @@
 
 - ``demo``: ``armtrack demo`` (a short session, every mode) in a fresh process, cold and with the
   cache the cold run left;
-- ``archive``: ``armtrack replay-all``'s engine (:func:`estimator.archive.replay_archive`, ``ekf``)
+- ``archive``: ``armtrack replay-all``'s engine (:func:`estimator.app.archive.replay_archive`, ``ekf``)
   over simulated sessions of 30 s, in sessions per minute: in this process, and on local Dask
   clusters of 1 and 2 worker processes.
 
@@ -35,12 +35,11 @@ import equinox as eqx
 import jax
 import numpy as np
 
+from estimator.analysis.filterpy_bridge import filterpy_arm_ekf
+from estimator.fusion.inputs import prepare
+from estimator.many import _filter_many, cpu_workers, shared_schedule, split_run, stack_jobs, vmapped_filter
+from estimator.modes import get_mode
 from sensors.simulate import simulate
-
-from ..filterpy_bridge import filterpy_arm_ekf
-from ..inputs import prepare
-from ..many import _filter_many, cpu_workers, shared_schedule, split_run, stack_jobs, vmapped_filter
-from ..modes import get_mode
 
 __all__ = [
     "bench_batch",
@@ -73,7 +72,7 @@ def _timed(fn, repeats=1):
 def bench_batch(lengths=(60.0, 600.0), repeats: int = 3, log=print) -> dict:
     """Batch MAP time per session length (``mixed`` exercise, default noise), the first call (with
     compilation) apart from the median of ``repeats`` warm calls."""
-    from ..replay import replay
+    from estimator.replay import replay
 
     mode = get_mode("batch")
     out: dict = {}
@@ -149,7 +148,7 @@ def bench_many(n_sessions=256, repeats: int = 7, log=print) -> dict:
             "steps_per_s": steps / warm,
             "steps_per_s_range": [steps / max(times), steps / min(times)],
         }
-        label = "job axis minor (estimator.lanes)" if name == "lanes" else "jax.vmap (job axis first)"
+        label = "job axis minor (estimator.core.lanes)" if name == "lanes" else "jax.vmap (job axis first)"
         log(
             f"ekf x {n_sessions} sessions of 20 s ({steps} filter steps, {workers} thread(s)), {label}: "
             f"{warm:.2f} s after compilation (median of {repeats}; first call {compile_s:.1f} s) = "
@@ -230,12 +229,11 @@ def _emulated_live(clip_seconds: float, seconds: float | None = None, record: bo
     import tempfile
     from pathlib import Path
 
+    from estimator.app.live import live_fusion, run_live
     from sensors.emulators import LoopedVideo, XbusEmulator
     from sensors.record import open_imu
     from sensors.simulate import write_simulation
     from sensors.video import VideoSource
-
-    from .live import live_fusion, run_live
 
     sim = simulate(seconds=clip_seconds, seed=3, exercise="elbow_flexion")
     loop = None if seconds is None else seconds + 5.0
@@ -489,9 +487,8 @@ def bench_archive(n_sessions: int = 32, seconds: float = 30.0, workers=(None, 1,
     import tempfile
     from pathlib import Path
 
+    from estimator.app.archive import replay_archive
     from sensors.simulate import write_simulation
-
-    from ..archive import replay_archive
 
     out: dict = {"sessions": n_sessions, "runs": {}}
     with tempfile.TemporaryDirectory() as tmp:

@@ -28,18 +28,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from estimator.core.branches import BranchSettings, branch_step, init_pair
+from estimator.core.kalman import Events, init, step
+from estimator.fusion.geometric import geometric_fusion
+from estimator.fusion.inputs import FusionInputs, _euler_to_matrix  # the conversion replay uses
+from estimator.fusion.start import initial_flexion
+from estimator.modes.filters import ArmFilterMode, _positions_and_covariances, arm_system, initial_state
+from estimator.modes.geometric import GeometricMode
 from models import so3
 from models.arm import ArmGeometry
 from models.camera import PinholeCamera
 from models.state import FLEXION, ORIENTATION
 from sensors.session import SessionClock
-
-from ..branches import BranchSettings, branch_step, init_pair
-from ..filters import ArmFilterMode, _positions_and_covariances, arm_system, initial_state
-from ..fusion.start import initial_flexion
-from ..geometric import GeometricMode, geometric_fusion
-from ..inputs import FusionInputs, _euler_to_matrix  # the conversion replay uses
-from ..kalman import Events, init, step
 
 __all__ = ["LiveFusion", "LatencyReport"]
 
@@ -451,7 +451,7 @@ def live_fusion(
     the sensors' stamps and the output's times count from about when the sensors start, as a
     recording's do, not from before the seconds of compilation. Give the same clock to the camera
     source and the recording."""
-    from estimator.inputs import setup_parts
+    from estimator.fusion.inputs import setup_parts
     from sensors.session import Session, validate_meta
 
     if mode.shoulder != "fixed" or mode.imu_model != "euler" or mode.extra_sensors:

@@ -18,9 +18,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from estimator.modes.results import FusionResult
 from sensors.session import Table
-
-from ..results import FusionResult
 
 __all__ = ["plot_comparison", "comparison_figure"]
 

@@ -1,9 +1,9 @@
 """What a therapist reads: a session's clinical measures, its report page, progress over sessions.
 
 - :func:`assess` fuses a session with one mode, measures its repetitions
-  (:mod:`estimator.measures`) and, for the filter modes (``ekf``, ``ukf``, ``rts``, and ``batch``
+  (:mod:`estimator.analysis.measures`) and, for the filter modes (``ekf``, ``ukf``, ``rts``, and ``batch``
   through the smoother it starts from), puts a confidence interval on every measure from draws of
-  the RTS smoother's posterior (:func:`estimator.filters.posterior_samples`).
+  the RTS smoother's posterior (:func:`estimator.modes.filters.posterior_samples`).
 - :func:`report_html` writes one self-contained page (it opens with no network): the arm in 3D,
   playable over time with the wrist's 2σ sphere; the elbow and wrist traces (x, y, z against time,
   ±2σ, the truth when the session has it); the wrist speed with the repetitions shaded; the measures
@@ -28,9 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from estimator.analysis import measures as M
 from sensors.session import Session, SessionError, Table
-
-from .. import measures as M
 
 __all__ = [
     "Assessment",
@@ -143,12 +142,12 @@ def assess(
 ) -> Assessment:
     """Fuse ``session`` with ``mode`` (a name or a mode object), measure it and, for a filter mode
     with ``samples`` > 0, put 95 % intervals on the measures from that many posterior draws.
-    ``settings`` go to :func:`estimator.measures.measure_session`; the truth, when the session has
+    ``settings`` go to :func:`estimator.analysis.measures.measure_session`; the truth, when the session has
     one, is measured too (``truth_measures``)."""
-    from estimator.check import check_result, check_session
-    from estimator.filters import ArmFilterMode, posterior_samples
-    from estimator.inputs import prepare
+    from estimator.analysis.check import check_result, check_session
+    from estimator.fusion.inputs import prepare
     from estimator.modes import get_mode
+    from estimator.modes.filters import ArmFilterMode, posterior_samples
     from estimator.replay import replay
 
     mode = get_mode(mode) if isinstance(mode, str) else mode
@@ -566,7 +565,7 @@ def _static_figures(a: Assessment, truth: Table | None, camera: Table | None) ->
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from .plot import comparison_figure
+    from estimator.app.plot import comparison_figure
 
     r = a.result
     wr, el = np.asarray(r.wrist, float), np.asarray(r.elbow, float)

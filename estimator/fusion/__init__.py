@@ -10,26 +10,26 @@ is loaded by :func:`load_sensor` (``armtrack replay --sensor PATH.py:ClassName``
 ``estimator.fusion.start`` holds the filters' prior (it builds on the geometric mode).
 """
 
-from .accelerometer import AccelerometerSensor as AccelerometerSensor
-from .base import AbstractSensor as AbstractSensor
-from .base import AbstractStatePart as AbstractStatePart
-from .base import MissingStreamError as MissingStreamError
-from .base import ReadContext as ReadContext
-from .base import SensorStream as SensorStream
-from .base import chi2_quantile as chi2_quantile
-from .base import with_gate as with_gate
-from .gyroscope import GyroBias as GyroBias
-from .gyroscope import GyroscopeSensor as GyroscopeSensor
-from .loading import load_sensor as load_sensor
-from .magnetometer import MagnetometerSensor as MagnetometerSensor
-from .orientation import HeadingBias as HeadingBias
-from .orientation import OrientationSensor as OrientationSensor
-from .shoulder import ShoulderMotion as ShoulderMotion
-from .shoulder_target import ShoulderTargetSensor as ShoulderTargetSensor
-from .system import assemble as assemble
-from .system import sensor_events as sensor_events
-from .system import state_parts as state_parts
-from .wrist import WristBandSensor as WristBandSensor
+from estimator.fusion.accelerometer import AccelerometerSensor as AccelerometerSensor
+from estimator.fusion.base import AbstractSensor as AbstractSensor
+from estimator.fusion.base import AbstractStatePart as AbstractStatePart
+from estimator.fusion.base import MissingStreamError as MissingStreamError
+from estimator.fusion.base import ReadContext as ReadContext
+from estimator.fusion.base import SensorStream as SensorStream
+from estimator.fusion.base import chi2_quantile as chi2_quantile
+from estimator.fusion.base import with_gate as with_gate
+from estimator.fusion.gyroscope import GyroBias as GyroBias
+from estimator.fusion.gyroscope import GyroscopeSensor as GyroscopeSensor
+from estimator.fusion.loading import load_sensor as load_sensor
+from estimator.fusion.magnetometer import MagnetometerSensor as MagnetometerSensor
+from estimator.fusion.orientation import HeadingBias as HeadingBias
+from estimator.fusion.orientation import OrientationSensor as OrientationSensor
+from estimator.fusion.shoulder import ShoulderMotion as ShoulderMotion
+from estimator.fusion.shoulder_target import ShoulderTargetSensor as ShoulderTargetSensor
+from estimator.fusion.system import assemble as assemble
+from estimator.fusion.system import sensor_events as sensor_events
+from estimator.fusion.system import state_parts as state_parts
+from estimator.fusion.wrist import WristBandSensor as WristBandSensor
 
 __all__ = [
     "AbstractSensor",

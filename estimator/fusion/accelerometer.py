@@ -6,14 +6,13 @@ from __future__ import annotations
 import equinox as eqx
 import numpy as np
 
+from estimator.core.kalman import Stream, is_traced
+from estimator.fusion.base import AbstractSensor, SensorStream, with_gate
+from estimator.fusion.imu_columns import inertial_rows
+from estimator.fusion.shoulder import ShoulderMotion
 from models.inertial import Accelerometer, lever_arm_force
 from models.noise import Isotropic
 from models.state import SHOULDER_ACCELERATION
-
-from ..kalman import Stream, is_traced
-from .base import AbstractSensor, SensorStream, with_gate
-from .imu_columns import inertial_rows
-from .shoulder import ShoulderMotion
 
 __all__ = ["AccelerometerSensor", "shoulder_specific_force"]
 

@@ -30,12 +30,11 @@ import jax
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
+from estimator.core.kalman import Stream
+from estimator.errors import ModeParameterError
 from models.dynamics import AbstractProcess
 from models.measurements import AbstractMeasurement
 from models.state import AbstractBlock
-
-from ..kalman import Stream
-from ..modes import ModeParameterError
 
 if TYPE_CHECKING:
     from sensors.session import Session
@@ -136,7 +135,7 @@ class AbstractSensor(eqx.Module):
 
     @abc.abstractmethod
     def stream(self, inputs) -> Stream:
-        """Its events for ``estimator.kalman.merge_streams``: times, values, a filler that keeps
+        """Its events for ``estimator.core.kalman.merge_streams``: times, values, a filler that keeps
         the model's maths finite at other sensors' events, and which are valid."""
 
     @abc.abstractmethod

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from estimator.core.kalman import Stream
+from estimator.fusion.base import AbstractSensor, AbstractStatePart, SensorStream
+from estimator.fusion.imu_columns import inertial_rows
 from models.dynamics import RandomWalk
 from models.inertial import GYRO_BIAS, Gyroscope
 from models.state import VectorBlock
-
-from ..kalman import Stream
-from .base import AbstractSensor, AbstractStatePart, SensorStream
-from .imu_columns import inertial_rows
 
 __all__ = ["GyroscopeSensor", "GyroBias"]
 

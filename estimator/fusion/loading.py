@@ -6,7 +6,7 @@ import importlib.util
 import sys
 from pathlib import Path
 
-from .base import AbstractSensor
+from estimator.fusion.base import AbstractSensor
 
 __all__ = ["load_sensor", "SensorLoadError"]
 

@@ -5,11 +5,10 @@ from __future__ import annotations
 import equinox as eqx
 import numpy as np
 
+from estimator.core.kalman import Stream
+from estimator.fusion.base import AbstractSensor, SensorStream, with_gate
+from estimator.fusion.imu_columns import inertial_rows
 from models.inertial import MagnetometerHeading
-
-from ..kalman import Stream
-from .base import AbstractSensor, SensorStream, with_gate
-from .imu_columns import inertial_rows
 
 __all__ = ["MagnetometerSensor"]
 

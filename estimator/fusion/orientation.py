@@ -6,11 +6,10 @@ import math
 
 import numpy as np
 
+from estimator.core.kalman import Stream
+from estimator.fusion.base import AbstractSensor, AbstractStatePart
 from models.measurements import ImuOrientation
 from models.state import HEADING_BIAS, VectorBlock
-
-from ..kalman import Stream
-from .base import AbstractSensor, AbstractStatePart
 
 __all__ = ["OrientationSensor", "HeadingBias"]
 

@@ -4,19 +4,19 @@ settings as sensor compositions (what the flags users know, ``imu_model``, ``sho
 
 from __future__ import annotations
 
-from ..modes import ModeParameterError
-from .accelerometer import AccelerometerSensor
-from .base import AbstractSensor
-from .gyroscope import GyroBias, GyroscopeSensor
-from .magnetometer import MagnetometerSensor
-from .orientation import HeadingBias, OrientationSensor
-from .shoulder import ShoulderMotion
-from .shoulder_target import ShoulderTargetSensor
-from .wrist import WristBandSensor
+from estimator.errors import ModeParameterError
+from estimator.fusion.accelerometer import AccelerometerSensor
+from estimator.fusion.base import AbstractSensor
+from estimator.fusion.gyroscope import GyroBias, GyroscopeSensor
+from estimator.fusion.magnetometer import MagnetometerSensor
+from estimator.fusion.orientation import HeadingBias, OrientationSensor
+from estimator.fusion.shoulder import ShoulderMotion
+from estimator.fusion.shoulder_target import ShoulderTargetSensor
+from estimator.fusion.wrist import WristBandSensor
 
 __all__ = ["arm_sensors", "STANDARD_READERS"]
 
-# the built-in sensors whose streams every session is read for (estimator.inputs.prepare, where the
+# the built-in sensors whose streams every session is read for (estimator.fusion.inputs.prepare, where the
 # session has their columns); a mode's own sensors add theirs (FusionMode.sensors_to_read)
 STANDARD_READERS = (AccelerometerSensor(), ShoulderTargetSensor(), GyroscopeSensor(), MagnetometerSensor())
 

@@ -7,10 +7,9 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 
+from estimator.fusion.base import AbstractStatePart
 from models.inertial import MeanRevertingTranslation
 from models.state import SHOULDER_ACCELERATION, SHOULDER_POSITION, SHOULDER_VELOCITY, VectorBlock
-
-from .base import AbstractStatePart
 
 __all__ = ["ShoulderMotion"]
 

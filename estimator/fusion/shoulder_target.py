@@ -6,11 +6,10 @@ from __future__ import annotations
 import equinox as eqx
 import numpy as np
 
+from estimator.core.kalman import Stream
+from estimator.fusion.base import AbstractSensor, SensorStream, with_gate
+from estimator.fusion.shoulder import ShoulderMotion
 from models.measurements import ShoulderPixel
-
-from ..kalman import Stream
-from .base import AbstractSensor, SensorStream, with_gate
-from .shoulder import ShoulderMotion
 
 __all__ = ["ShoulderTargetSensor"]
 

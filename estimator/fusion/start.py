@@ -18,6 +18,14 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PyTree
 
+from estimator.core.kalman import System, is_traced
+from estimator.errors import ModeParameterError
+from estimator.fusion.base import AbstractSensor, MissingStreamError
+from estimator.fusion.geometric import geometric_fusion
+from estimator.fusion.magnetometer import MagnetometerSensor
+from estimator.fusion.orientation import OrientationSensor
+from estimator.fusion.system import state_parts
+from estimator.modes.geometric import GeometricMode
 from models.arm import flexion_from_wrist
 from models.camera import project
 from models.dynamics import ConstantRateArm
@@ -25,16 +33,8 @@ from models.inertial import heading_correction
 from models.state import ANGULAR_VELOCITY, FLEXION, FLEXION_RATE, FOREARM_DEVIATION, ORIENTATION, StateSpace
 from sensors.rotations import rotvec_to_matrix
 
-from ..geometric import GeometricMode, geometric_fusion
-from ..kalman import System, is_traced
-from ..modes import ModeParameterError
-from .base import AbstractSensor, MissingStreamError
-from .magnetometer import MagnetometerSensor
-from .orientation import OrientationSensor
-from .system import state_parts
-
 if TYPE_CHECKING:
-    from ..inputs import FusionInputs
+    from estimator.fusion.inputs import FusionInputs
 
 __all__ = ["InitialState", "RawStart", "initial_state", "raw_start", "initial_flexion"]
 

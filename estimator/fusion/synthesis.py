@@ -10,9 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from estimator.fusion.base import AbstractSensor
 from sensors.session import SessionError, read_session, write_table
-
-from .base import AbstractSensor
 
 __all__ = ["add_sensor_columns"]
 

@@ -15,11 +15,10 @@ from collections.abc import Sequence
 import equinox as eqx
 import numpy as np
 
+from estimator.core.kalman import Events, System, merge_streams
+from estimator.fusion.base import AbstractSensor, AbstractStatePart
 from models.dynamics import AbstractProcess, JointProcess
 from models.state import HEADING_BIAS, arm_space
-
-from ..kalman import Events, System, merge_streams
-from .base import AbstractSensor, AbstractStatePart
 
 __all__ = ["state_parts", "assemble", "sensor_events", "check_sensors"]
 

@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from estimator.core.kalman import Stream
+from estimator.fusion.base import AbstractSensor, chi2_quantile
 from models.measurements import AbstractCameraMeasurement, WristPixel
-
-from ..kalman import Stream
-from .base import AbstractSensor, chi2_quantile
 
 __all__ = ["WristBandSensor"]
 

@@ -1,11 +1,11 @@
 """Set-up calibration (``armtrack calibrate-setup``): the sensor's mounting on the humerus, the
 camera's clock offset and the band's offset up the forearm, from a stretch of free exercise.
 
-The unknowns, solved jointly by Levenberg–Marquardt (optimistix), as :mod:`estimator.selfcal` does
+The unknowns, solved jointly by Levenberg–Marquardt (optimistix), as :mod:`estimator.calibrate.selfcal` does
 for the camera pose:
 
 - the set-up parameters named in ``params`` (:data:`PARAMETERS`): the mounting as a rotation vector
-  ``m`` (the humerus' orientation is the sensor's ``R Exp(m)ᵀ``, as ``estimator.inputs.prepare``
+  ``m`` (the humerus' orientation is the sensor's ``R Exp(m)ᵀ``, as ``estimator.fusion.inputs.prepare``
   applies it), the camera's clock offset ``τ`` (s: a frame stamped ``t`` was captured at ``t - τ``;
   the IMU's orientation is interpolated there, so ``τ`` is differentiable through the upper arm's
   motion) and the band offset ``b`` (m, up the forearm from the wrist joint);
@@ -40,14 +40,13 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from estimator.calibrate.selfcal import knot_basis, knot_logits
 from models import so3
 from models.arm import ArmGeometry
 from models.camera import PinholeCamera
 from models.measurements import WristPixel
 from models.noise import Cauchy, Isotropic, Robust
 from models.state import arm_space
-
-from .selfcal import knot_basis, knot_logits
 
 __all__ = [
     "PARAMETERS",
@@ -337,7 +336,7 @@ def calibrate_setup(
     """Estimate the set-up parameters ``params`` (a subset of :data:`PARAMETERS`) from the camera
     frames in ``window`` (s on the inputs' clock; default: all).
 
-    ``inputs`` are a session's :class:`~estimator.inputs.FusionInputs` *as recorded*
+    ``inputs`` are a session's :class:`~estimator.fusion.inputs.FusionInputs` *as recorded*
     (``prepare(session, setup=False)``, but with the set-up's lengths in ``inputs.geometry``);
     ``prior`` holds the session's current values (``mounting_deg``, ``time_offset_s``,
     ``band_offset_m``), the start and the priors' means. Needs at least 100 tracked frames over
@@ -447,9 +446,8 @@ def calibrate_session_setup(session, params=PARAMETERS, window=None, **options):
     block with the determined parameters replaced, their posterior std under ``std`` and the fit's
     provenance under ``calibration``. A session that cannot be calibrated (too few tracked frames)
     raises ``SessionError`` naming the session."""
+    from estimator.fusion.inputs import jax_tree_astype, prepare, setup_parts, time_origin
     from sensors.session import SessionError
-
-    from .inputs import jax_tree_astype, prepare, setup_parts, time_origin
 
     inputs = prepare(session, setup=False)
     geometry, _, _, _ = setup_parts(session)  # the set-up's lengths, if it has any

@@ -21,11 +21,10 @@ import math
 
 import numpy as np
 
+from estimator.analysis.metrics import joint_errors
 from sensors.mocap.convert import flexion_angle
 from sensors.rotations import kabsch
 from sensors.session import TRUTH_SCHEMA, Schema, SessionError, Table, read_table
-
-from .metrics import joint_errors
 
 __all__ = ["EST_SCHEMA", "ALIGNMENTS", "evaluate", "evaluate_files", "estimate_lag"]
 

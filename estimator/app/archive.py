@@ -101,16 +101,16 @@ def replay_chunk(
     ``chunk_size`` jobs (default: its length), so that all chunks share one compiled program.
     ``on_bad_rows``: how each session's CSVs are read (:func:`sensors.session.read_table`)."""
     if worker:
-        from .runtime import configure_xla, enable_compilation_cache
+        from estimator.app.runtime import configure_xla, enable_compilation_cache, relieve_memory_maps
 
         configure_xla()
         if cache:
             enable_compilation_cache()
+        relieve_memory_maps()  # a worker replays chunk after chunk: see estimator.app.runtime
+    from estimator.analysis.metrics import write_estimates
+    from estimator.many import replay_many
+    from estimator.modes import get_mode
     from sensors.session import atomic_write_text, read_session
-
-    from .many import replay_many
-    from .metrics import write_estimates
-    from .modes import get_mode
 
     root_p, out_p = Path(root), Path(out) if out is not None else None
     rows: dict[str, dict] = {}
@@ -166,7 +166,7 @@ def replay_archive(
     programs in their compilation cache.
     ``progress(done, total)`` is called as sessions finish. ``on_bad_rows``: as in
     :func:`replay_chunk`."""
-    from .modes import get_mode
+    from estimator.modes import get_mode
 
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be at least 1, got {chunk_size}")

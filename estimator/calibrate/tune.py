@@ -16,12 +16,11 @@ from dataclasses import dataclass
 import jax.numpy as jnp
 import optimistix as optx
 
+from estimator.fusion.inputs import prepare
+from estimator.many import shared_schedule, stack_jobs, stack_systems, vmapped_filter
+from estimator.modes import FusionMode, ModeParameterError, get_mode
+from estimator.modes.filters import ArmFilterMode, arm_system
 from sensors.session import Session
-
-from .filters import ArmFilterMode, arm_system
-from .inputs import prepare
-from .many import shared_schedule, stack_jobs, stack_systems, vmapped_filter
-from .modes import FusionMode, ModeParameterError, get_mode
 
 __all__ = ["TUNABLE", "TuneResult", "tune", "tune_objective"]
 

@@ -87,10 +87,9 @@ def replay_hostile(
     group, vectorised for the filter modes). Returns ``(sessions, replays)`` in seed order."""
     import collections
 
+    from estimator.core.kalman import bucket_length
+    from estimator.many import replay_many
     from sensors.simulate import hostile_session
-
-    from .kalman import bucket_length
-    from .many import replay_many
 
     sessions = [hostile_session(int(k), seconds=seconds, still_seconds=still_seconds) for k in seeds]
     groups = collections.defaultdict(list)

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PyTree
 
-from .kalman import Events, FilterResult, System
+from estimator.core.kalman import Events, FilterResult, System
 
 __all__ = ["SmootherResult", "rts_smoother", "sample_smoothed"]
 

@@ -1,7 +1,7 @@
 """Clinical movement measures from an arm trajectory: repetitions, speed, smoothness and ranges.
 
 Pure functions on positions in the shoulder frame S (m; x forward, y to the subject's left, z up)
-at times ``t`` (s): an ``EST.csv``, a ``truth.csv`` or a :class:`~estimator.results.FusionResult`
+at times ``t`` (s): an ``EST.csv``, a ``truth.csv`` or a :class:`~estimator.modes.results.FusionResult`
 (:func:`trajectory_from_table`, :func:`trajectory_from_result`). What a therapist reads, after the
 kinematic outcome measures recommended for upper-limb stroke rehabilitation research.
 
@@ -43,7 +43,7 @@ moves: its largest distance from its position at onset).
 
 :func:`summarise` gives each measure's mean, standard deviation and trend (least-squares slope per
 repetition) over the session. :func:`measure_intervals` turns posterior samples of the trajectory
-(e.g. :func:`estimator.filters.posterior_samples`) into a confidence interval per measure, on the
+(e.g. :func:`estimator.modes.filters.posterior_samples`) into a confidence interval per measure, on the
 repetitions of the point estimate.
 """
 
@@ -482,7 +482,7 @@ def measure_intervals(
     base: Measures, samples: Sequence[Trajectory], level: float = 0.95
 ) -> list[dict[str, tuple[float, float]]]:
     """Per repetition of ``base``, a ``level`` confidence interval of each measure from trajectory
-    ``samples`` (draws from a smoother's posterior, :func:`estimator.filters.posterior_samples`),
+    ``samples`` (draws from a smoother's posterior, :func:`estimator.modes.filters.posterior_samples`),
     measured on ``base``'s repetitions.
 
     A draw carries the posterior's frame-to-frame noise, which the posterior mean does not: ranges

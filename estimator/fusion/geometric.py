@@ -24,8 +24,7 @@ The per-frame geometry is vectorised; only the choice that depends on the previo
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
-from typing import ClassVar
+from typing import TYPE_CHECKING
 
 import equinox as eqx
 import jax
@@ -33,17 +32,16 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from estimator.core.kalman import bucket_length, is_traced
 from models import so3
 from models.arm import arc_distance, elbow_position, flexion_from_wrist
 from models.camera import back_project
 from models.geometry import TANGENT, TWO_POINTS, choose_candidate, ray_sphere
 
-from .inputs import FusionInputs, is_traced
-from .kalman import bucket_length
-from .modes import FusionMode, field_parameters, register_mode
-from .results import FusionResult
+if TYPE_CHECKING:
+    from estimator.fusion.inputs import FusionInputs
 
-__all__ = ["GeometricMode", "GeometricFrames", "geometric_fusion", "CASES"]
+__all__ = ["GeometricFrames", "geometric_fusion", "pad_inputs", "cut_rows", "CASES"]
 
 # Per-frame decision codes, reported in the diagnostics.
 LOST, HOLD, NEAR_MISS, ONE_POINT, TWO_CHOSEN = 0, 1, 2, 3, 4
@@ -65,7 +63,7 @@ def geometric_fusion(inputs: FusionInputs, epsilon, arc_tolerance) -> GeometricF
     """Run the paper's method over a session. ``epsilon`` and ``arc_tolerance`` in metres.
 
     Returns :class:`GeometricFrames` at the camera frame times. The IMU samples and camera frames
-    are padded to :func:`estimator.kalman.bucket_length` (the last orientation held at later
+    are padded to :func:`estimator.core.kalman.bucket_length` (the last orientation held at later
     times, where the interpolation holds it anyway; lost frames after the last, which the causal
     frame-by-frame choice never looks back on), so that one compiled program serves sessions of
     different lengths; the padding is cut off again."""
@@ -160,25 +158,3 @@ def _geometric_fusion(inputs: FusionInputs, epsilon, arc_tolerance):
     _, (wrist, case) = jax.lax.scan(step, init, xs)
     flexion, _ = flexion_from_wrist(R, wrist, geom)
     return GeometricFrames(elbow, wrist, R, case, flexion)
-
-
-@register_mode
-@dataclass(frozen=True)
-class GeometricMode(FusionMode):
-    """The paper's per-frame ray-sphere fusion. ``epsilon`` (m): eq. 7's tolerance for rays that miss
-    the sphere; ``arc_tolerance`` (m): how far a candidate may lie from the flexion arc."""
-
-    name: ClassVar[str] = "geometric"
-    probabilistic: ClassVar[bool] = False
-    epsilon: float = 0.03
-    arc_tolerance: float = 0.05
-
-    def run(self, inputs: FusionInputs) -> FusionResult:
-        g = geometric_fusion(inputs, self.epsilon, self.arc_tolerance)
-        elbow, wrist, R, flexion = g.elbow, g.wrist, g.R, g.flexion
-        codes = np.asarray(g.case)
-        diagnostics = {f"frames_{name}": int((codes == k).sum()) for k, name in enumerate(CASES)}
-        return FusionResult(inputs.cam_t, elbow, wrist, R, flexion, diagnostics=diagnostics)
-
-
-GeometricMode.PARAMETERS = field_parameters(GeometricMode)

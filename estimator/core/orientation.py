@@ -1,6 +1,6 @@
 """Orientation on its own from raw inertial data: gyroscope, accelerometer, optional magnetometer.
 
-:func:`estimate_orientation` runs the library's error-state EKF (``estimator.kalman``), and with
+:func:`estimate_orientation` runs the library's error-state EKF (``estimator.core.kalman``), and with
 ``smooth=True`` its RTS smoother, on the state of ``models.inertial.orientation_space``
 (orientation, angular velocity, gyroscope bias) with the gyroscope, accelerometer and magnetometer
 models of ``models.inertial``: no filter code of its own. Each IMU sample is up to three events at
@@ -180,6 +180,8 @@ def estimate_orientation(
     import jax
     import jax.numpy as jnp
 
+    from estimator.core.kalman import EKF, Stream, System, merge_streams, run_filter
+    from estimator.core.smoother import rts_smoother
     from models import so3
     from models.dynamics import JointProcess
     from models.inertial import (
@@ -192,9 +194,6 @@ def estimate_orientation(
         orientation_space,
     )
     from models.noise import Isotropic
-
-    from .kalman import EKF, Stream, System, merge_streams, run_filter
-    from .smoother import rts_smoother
 
     p = params or OrientationParams()
     t = np.asarray(t, float)

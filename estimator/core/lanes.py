@@ -73,7 +73,7 @@ def interpreter_supported() -> bool:
     if not _warned:
         _warned.append(True)
         warnings.warn(
-            f"estimator.lanes: jax {jax.__version__} is not among the tested versions "
+            f"estimator.core.lanes: jax {jax.__version__} is not among the tested versions "
             f"{', '.join('.'.join(map(str, v)) for v in TESTED_JAX)}; batching with jax.vmap instead",
             RuntimeWarning,
             stacklevel=3,

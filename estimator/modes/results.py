@@ -13,7 +13,7 @@ __all__ = ["FusionResult"]
 
 class FusionResult(eqx.Module):
     """Estimates at the camera frame times ``t`` (s), in the shoulder frame S (m). A mode's
-    ``run`` counts ``t`` on its inputs' clock, from :func:`estimator.inputs.time_origin` (the
+    ``run`` counts ``t`` on its inputs' clock, from :func:`estimator.fusion.inputs.time_origin` (the
     session's first IMU sample); :func:`estimator.replay.replay` reports the session's own times.
 
     Rows without an estimate hold NaN (empty cells in ``EST.csv``). ``flexion`` is in rad;

@@ -3,7 +3,7 @@
 filterpy works on plain vectors: a state is offered in its space's vector coordinates
 (``space.to_vector``: the blocks in order, a rotation block as its rotation vector). filterpy's
 additive update ``x + K y`` then acts on the rotation vector directly (not the error-state form of
-``estimator.kalman``), which agrees with it to first order and is what a filterpy user can run.
+``estimator.core.kalman``), which agrees with it to first order and is what a filterpy user can run.
 Jacobians come from ``jax.jacfwd``; the measurement noise ``R`` is the model's noise object's
 covariance.
 """
@@ -85,9 +85,8 @@ def filterpy_arm_ekf(inputs, mode):
     and returns the wrist (m, frame S) after every camera update; ``.n_events`` is its length."""
     from filterpy.kalman import ExtendedKalmanFilter
 
+    from estimator.modes.filters import arm_system, initial_state, session_events
     from models.arm import wrist_of
-
-    from .filters import arm_system, initial_state, session_events
 
     system = arm_system(inputs, mode)
     events, _ = session_events(inputs, mode)

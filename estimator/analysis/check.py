@@ -117,8 +117,8 @@ def _rates(session: Session) -> list[Finding]:
 
 
 def _camera(session: Session) -> list[Finding]:
-    from .geometric import HOLD, NEAR_MISS, geometric_fusion
-    from .inputs import prepare
+    from estimator.fusion.geometric import HOLD, NEAR_MISS, geometric_fusion
+    from estimator.fusion.inputs import prepare
 
     out = []
     cam_meta = session.meta.get("camera", {})

@@ -19,9 +19,11 @@ import importlib
 from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any, ClassVar
 
+from estimator.errors import ModeParameterError, UnknownModeError
+
 if TYPE_CHECKING:  # this module stays free of JAX: the command line lists modes before importing it
-    from .inputs import FusionInputs
-    from .results import FusionResult
+    from estimator.fusion.inputs import FusionInputs
+    from estimator.modes.results import FusionResult
 
 __all__ = [
     "FusionMode",
@@ -42,21 +44,12 @@ _REGISTRY: dict[str, type[FusionMode]] = {}
 # The built-in modes and the modules that register them, imported on first use (listing the names,
 # e.g. for ``armtrack --help``, imports no JAX).
 BUILTIN_MODES: dict[str, str] = {
-    "geometric": "estimator.geometric",
-    "ekf": "estimator.filters",
-    "ukf": "estimator.filters",
-    "rts": "estimator.filters",
-    "batch": "estimator.batch",
+    "geometric": "estimator.modes.geometric",
+    "ekf": "estimator.modes.filters",
+    "ukf": "estimator.modes.filters",
+    "rts": "estimator.modes.filters",
+    "batch": "estimator.modes.batch",
 }
-
-
-class UnknownModeError(KeyError):
-    def __str__(self) -> str:  # KeyError would quote the whole message
-        return str(self.args[0])
-
-
-class ModeParameterError(ValueError):
-    """A parameter the mode does not have, or a value it refuses."""
 
 
 def _identity(v, mode=None):
@@ -122,7 +115,7 @@ class FusionMode(abc.ABC):
         """Fuse a prepared session; estimates at the camera frame times."""
 
     def sensors_to_read(self) -> tuple:
-        """Sensors whose streams ``estimator.inputs.prepare`` reads for this mode beyond the
+        """Sensors whose streams ``estimator.fusion.inputs.prepare`` reads for this mode beyond the
         standard ones (a mode with a user's sensor: that sensor)."""
         return ()
 

@@ -6,10 +6,9 @@ import math
 
 import numpy as np
 
+from estimator.modes.results import FusionResult
 from sensors.rotations import matrix_to_euler_deg
 from sensors.session import Table, write_table
-
-from .results import FusionResult
 
 __all__ = ["joint_errors", "compute_metrics", "estimate_table", "write_estimates", "flexion_limit_violations"]
 

@@ -30,6 +30,27 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from estimator.core.branches import BranchRun, BranchSettings, run_branch_filter, smoothing_history
+from estimator.core.kalman import (
+    EKF,
+    UKF,
+    Events,
+    FilterResult,
+    MerweScaledSigmaPoints,
+    System,
+    bucket_length,
+    pad_events,
+    run_filter,
+)
+from estimator.core.smoother import SmootherResult, rts_smoother, sample_smoothed
+from estimator.fusion import AbstractSensor, OrientationSensor, WristBandSensor, assemble, sensor_events
+from estimator.fusion import start as fusion_start
+from estimator.fusion.geometric import cut_rows
+from estimator.fusion.inputs import FusionInputs
+from estimator.fusion.presets import arm_sensors
+from estimator.fusion.start import InitialState
+from estimator.modes import FusionMode, ModeParameterError, Parameter, choose, register_mode
+from estimator.modes.results import FusionResult
 from models.arm import elbow_of, wrist_of
 from models.dynamics import ConstantRateArm
 from models.inertial import Accelerometer, Gyroscope, MagnetometerHeading, MeanRevertingTranslation
@@ -42,28 +63,6 @@ from models.measurements import (
 )
 from models.noise import AbstractGaussian, Isotropic, Robust
 from models.state import FLEXION, ORIENTATION, SHOULDER_ACCELERATION, SHOULDER_POSITION, SHOULDER_VELOCITY
-
-from .branches import BranchRun, BranchSettings, run_branch_filter, smoothing_history
-from .fusion import AbstractSensor, OrientationSensor, WristBandSensor, assemble, sensor_events
-from .fusion import start as fusion_start
-from .fusion.presets import arm_sensors
-from .fusion.start import InitialState
-from .geometric import cut_rows
-from .inputs import FusionInputs
-from .kalman import (
-    EKF,
-    UKF,
-    Events,
-    FilterResult,
-    MerweScaledSigmaPoints,
-    System,
-    bucket_length,
-    pad_events,
-    run_filter,
-)
-from .modes import FusionMode, ModeParameterError, Parameter, choose, register_mode
-from .results import FusionResult
-from .smoother import SmootherResult, rts_smoother, sample_smoothed
 
 __all__ = [
     "ArmFilterMode",
@@ -265,7 +264,7 @@ class ArmFilterMode(FusionMode):
     magnetometer: bool = True
     magnetometer_model: MagnetometerHeading = MagnetometerHeading()
     q_gyro_bias: float = 1e-8  # (rad/s)²/s: the gyroscope bias's random walk
-    # 2: hold the other ray-sphere branch as a second hypothesis where one exists (estimator.branches)
+    # 2: hold the other ray-sphere branch as a second hypothesis where one exists (estimator.core.branches)
     branches: int = 1
     branch_settings: BranchSettings = BranchSettings()
     # sensors fused beyond the ones the settings above choose (estimator.fusion.AbstractSensor:
@@ -305,7 +304,7 @@ class ArmFilterMode(FusionMode):
         """Camera update counts, the log-likelihood and the mean camera NIS of a filter run, and
         the re-initialisations: where ``camera.reset_after`` frames in a row failed the gate (the
         innovations said the state had diverged from what the camera sees), the filter re-seeded
-        its state from the frame's geometric solution (:func:`estimator.kalman.step`).
+        its state from the frame's geometric solution (:func:`estimator.core.kalman.step`).
         ``camera_reinitialized`` counts them, ``camera_reinitialized_frames`` gives the first 20
         frame indices (a replay adds their times, ``camera_reinitialized_t``).
         ``camera_mean_nis`` averages the NIS of every valid frame the model could use (outliers
@@ -342,7 +341,7 @@ class ArmFilterMode(FusionMode):
 
 def _reinitializations(accepted: np.ndarray, valid: np.ndarray, reset_after: int) -> np.ndarray:
     """Indices of the measurements at which the filter re-seeded from them: the rule of
-    :func:`estimator.kalman.step` (a valid measurement after ``reset_after`` valid ones in a row
+    :func:`estimator.core.kalman.step` (a valid measurement after ``reset_after`` valid ones in a row
     that the gate refused) replayed on its accepted/valid flags."""
     if reset_after <= 0:
         return np.zeros(0, int)
@@ -356,7 +355,7 @@ def _reinitializations(accepted: np.ndarray, valid: np.ndarray, reset_after: int
 
 def filter_session(mode: ArmFilterMode, inputs: FusionInputs, bucket: bool = True) -> FilterRun:
     """Run ``mode``'s filter over a session. With ``bucket`` the events are padded to
-    :func:`estimator.kalman.bucket_length` with masked events (the results at the real events are
+    :func:`estimator.core.kalman.bucket_length` with masked events (the results at the real events are
     the same), so that sessions of different lengths share one compiled filter."""
     system = arm_system(inputs, mode)
     events, cam_index = session_events(inputs, mode)
@@ -386,7 +385,7 @@ def smooth_session(mode: ArmFilterMode, inputs: FusionInputs, bucket: bool = Tru
 
 def posterior_samples(mode: ArmFilterMode, inputs: FusionInputs, n: int = 100, seed: int = 0):
     """``n`` draws of the elbow and wrist trajectories (m, S) at the camera frame times from the
-    RTS smoother's posterior of ``mode``'s filter (:func:`estimator.smoother.sample_smoothed`):
+    RTS smoother's posterior of ``mode``'s filter (:func:`estimator.core.smoother.sample_smoothed`):
     arrays ``(n, frames, 3)``. What the clinical measures' intervals are computed from."""
     if not isinstance(mode, ArmFilterMode):
         raise TypeError(f"posterior samples need a filter mode (ekf, ukf, rts), not {mode.name!r}")
@@ -459,7 +458,7 @@ def camera_frame_result(
     inputs: FusionInputs, system: System, means, covs, cam_index, diagnostics
 ) -> FusionResult:
     """A posterior (filtered or smoothed, one row per event) at the camera frame times. The frames
-    are padded to :func:`estimator.kalman.bucket_length` for the compiled joint positions (one
+    are padded to :func:`estimator.core.kalman.bucket_length` for the compiled joint positions (one
     program serves sessions of different lengths) and cut back."""
     m = len(cam_index)
     idx = np.asarray(cam_index)

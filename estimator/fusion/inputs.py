@@ -11,15 +11,14 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
+from estimator.core.kalman import bucket_length, is_traced
+from estimator.fusion.base import AbstractSensor, ReadContext, SensorStream
+from estimator.fusion.presets import STANDARD_READERS
 from models import so3
 from models.arm import ArmGeometry
 from models.camera import PinholeCamera
 from sensors.rotations import rotvec_to_matrix
 from sensors.session import Session
-
-from .fusion.base import AbstractSensor, ReadContext, SensorStream
-from .fusion.presets import STANDARD_READERS
-from .kalman import bucket_length, is_traced
 
 __all__ = [
     "FusionInputs",

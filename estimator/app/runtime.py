@@ -29,17 +29,18 @@ jax/jaxlib and the same XLA flags loads them instead. The command line turns it 
 it holds at most ``ARMTRACK_CACHE_MAX_MB`` (default 2048) MB, least recently used entries going
 first; ``armtrack cache`` shows it and ``armtrack cache --clear`` empties it. Sessions of different
 lengths share programs because the filters pad their event sequences to a few bucket lengths
-(``estimator.filters.bucket_length``).
+(``estimator.modes.filters.bucket_length``).
 
-**Compiled programs and memory maps.** Each program XLA:CPU compiles keeps about 18 memory
-mappings for as long as JAX caches it; a filter mode on one session shape compiles hundreds, the
-four offline modes about 4,900 maps per session length. Linux allows a process
-``vm.max_map_count`` maps (65,530 by default), and past it XLA fails inside a compilation ("LLVM
-compilation error: Cannot allocate memory", then SIGSEGV or SIGABRT), whatever memory is free:
-measured here after 13 replays of 4 modes on sessions of different lengths.
+**Compiled programs and memory maps.** Each program XLA:CPU compiles keeps memory mappings for
+as long as JAX caches it, and a replay compiles many. Linux allows a process ``vm.max_map_count``
+maps (65,530 by default), and past it XLA fails inside a compilation ("LLVM compilation error:
+Cannot allocate memory", then SIGSEGV or SIGABRT), whatever memory is free: a process that replays
+many sessions of different lengths with several modes reaches it.
 :func:`relieve_memory_maps` drops JAX's compiled programs when the process holds more than half
-of its allowance; :func:`estimator.replay` calls it before each replay (a later replay of the same
-shape compiles again, which costs seconds, not a crash).
+of its allowance (a later replay of the same shape compiles again, which costs seconds, not a
+crash). Applications that run many replays call it between them (the test suite, the examples
+that validate on whole data sets, ``armtrack demo`` between modes and ``replay-all`` between
+chunks); a library call never does.
 """
 
 from __future__ import annotations

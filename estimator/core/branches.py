@@ -39,7 +39,16 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from .kalman import Events, FilterCarry, FilterResult, StepOutput, System, init, scan_outputs, step
+from estimator.core.kalman import (
+    Events,
+    FilterCarry,
+    FilterResult,
+    StepOutput,
+    System,
+    init,
+    scan_outputs,
+    step,
+)
 
 __all__ = [
     "BranchSettings",
@@ -140,8 +149,8 @@ def init_pair(x0, P0, t0, n_kinds: int) -> _Carry:
 
 
 def branch_step(filt, system: System, carry: _Carry, event, camera_kind: int, settings: BranchSettings):
-    """One event of the two-hypothesis filter (online, as ``estimator.kalman.step``): the new state
-    and the leading hypothesis after the event (a :class:`estimator.kalman.FilterCarry`)."""
+    """One event of the two-hypothesis filter (online, as ``estimator.core.kalman.step``): the new state
+    and the leading hypothesis after the event (a :class:`estimator.core.kalman.FilterCarry`)."""
     new, _ = _branch_step(filt, system, camera_kind, settings, carry, event)
     return new, _take(new.pair, 0)
 

@@ -35,14 +35,13 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from estimator.fusion.inputs import FusionInputs
 from models import so3
 from models.arm import ArmGeometry, wrist_position
 from models.camera import PinholeCamera, project
 from models.measurements import WristPixel
 from models.noise import Cauchy, Isotropic, Robust
 from models.state import arm_space
-
-from .inputs import FusionInputs
 
 __all__ = ["PoseCalibration", "self_calibrate", "calibrate_session_pose"]
 
@@ -312,9 +311,8 @@ def calibrate_session_pose(session, window=None, estimate_forearm: bool = False)
     """:func:`self_calibrate` on a session (its ``session.json`` pose as the start), and the
     provenance block for ``session.json`` (method, fit, convergence). A session that cannot be
     calibrated (too few tracked frames) raises ``SessionError`` naming the session."""
+    from estimator.fusion.inputs import prepare
     from sensors.session import SessionError
-
-    from .inputs import prepare
 
     try:
         res = self_calibrate(prepare(session), window=window, estimate_forearm=estimate_forearm)

@@ -1,0 +1,73 @@
+"""The ``armtrack`` command line (also ``python -m estimator``): one module per command group.
+
+Exit status: 0 on success, 2 on bad input or usage (one line on stderr, no traceback), 1 on an
+internal error. Modes are looked up in the registry, so a new mode needs no change here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import traceback
+
+from estimator.app.cli import calibration, devices, fusion, reports, sessions, tools
+from estimator.app.cli.common import EXAMPLES, UsageError, _Parser
+
+__all__ = ["main", "EXAMPLES", "UsageError"]
+
+GROUPS = (fusion, sessions, calibration, devices, reports, tools)
+_COMMANDS = {name: cmd for group in GROUPS for name, cmd in group.COMMANDS.items()}
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    """The parser: the global options, then each command group's commands."""
+    p = _Parser(prog="armtrack", description="3D arm tracking from one upper-arm IMU and one camera.")
+    p.add_argument(
+        "--no-cache",
+        action="store_true",
+        help="compile afresh instead of loading compiled programs from the cache "
+        "(`armtrack cache` shows where it is)",
+    )
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    for group in GROUPS:
+        group.add_parsers(sub)
+    for name, parser in sub.choices.items():
+        if not parser.epilog:
+            parser.epilog = f"example: {EXAMPLES[name]}"
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line. Arguments are parsed, and bad ones refused, before JAX is imported."""
+    from estimator.app.runtime import configure_xla, enable_compilation_cache
+    from estimator.modes import ModeParameterError, UnknownModeError
+    from sensors.session import BadRowError, SessionError
+
+    args = None
+    try:
+        args = _build_parser().parse_args(argv)
+        configure_xla()  # the application's process-wide XLA settings, before any JAX computation
+        if not args.no_cache:
+            try:
+                enable_compilation_cache()
+            except ValueError as exc:  # a bad ARMTRACK_CACHE_MAX_MB
+                raise UsageError(str(exc)) from None
+        return _COMMANDS[args.command](args)
+    except (UsageError, SessionError, UnknownModeError, ModeParameterError) as exc:
+        hint = ""
+        if isinstance(exc, BadRowError) and getattr(args, "on_bad_rows", None) == "error":
+            hint = " (--on-bad-rows drop skips such rows and reports them)"
+        print(f"armtrack: error: {exc}{hint}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("armtrack: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # internal error: say so in one line, details on request
+        print(f"armtrack: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        if os.environ.get("ARMTRACK_DEBUG"):
+            traceback.print_exc()
+        else:
+            print("armtrack: set ARMTRACK_DEBUG=1 for the traceback", file=sys.stderr)
+        return 1
