@@ -160,16 +160,23 @@ def _lanes_filter(
     return res if job_last else from_last(res)
 
 
-@eqx.filter_jit
-def _filter_many(filt, systems, events, x0, P0, t0, shared_kind=False, keep_predicted=True):
-    """The vectorised filter of :func:`replay_many` and the benchmark: lanes, results job-last."""
-    return _lanes_filter(filt, systems, events, x0, P0, t0, shared_kind, keep_predicted, job_last=True)
+BATCHINGS = ("vmap", "lanes")
 
 
 @eqx.filter_jit
-def _smooth_many(filt, systems, events, results):
-    """The RTS smoother over jobs, from :func:`_filter_many`'s (job-last) results."""
-    return eqx.filter_vmap(lambda s, e, r: rts_smoother(filt, s, e, r))(systems, events, from_last(results))
+def _filter_many(filt, systems, events, x0, P0, t0, shared_kind=False, keep_predicted=True, lanes=False):
+    """The vectorised filter of :func:`replay_many` and the benchmark: ``jax.vmap`` (job axis
+    first), or with ``lanes`` the batch-last interpreter (results job-last)."""
+    if lanes:
+        return _lanes_filter(filt, systems, events, x0, P0, t0, shared_kind, keep_predicted, job_last=True)
+    return vmapped_filter(filt, systems, events, x0, P0, t0, shared_kind, keep_predicted)
+
+
+@eqx.filter_jit
+def _smooth_many(filt, systems, events, results, job_last=False):
+    """The RTS smoother over jobs, from :func:`_filter_many`'s results (``job_last``: the lanes')."""
+    results = from_last(results) if job_last else results
+    return eqx.filter_vmap(lambda s, e, r: rts_smoother(filt, s, e, r))(systems, events, results)
 
 
 def cpu_workers() -> int:
@@ -311,7 +318,7 @@ def stack_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]) -> StackedJobs:
     return StackedJobs(systems, cam_idx, stack_systems(systems, jobs[0][0].imu_R.dtype), ev, x0, P0, t0)
 
 
-def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
+def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]], lanes: bool = False):
     """One vectorised filter (and smoother) run; returns per-job FusionResults."""
     filt = jobs[0][1].filter_algorithm()
     st = stack_jobs(jobs)
@@ -319,9 +326,13 @@ def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]):
     x0, P0, t0 = st.x0, st.P0, st.t0
     shared = shared_schedule(ev)
     smoothed = jobs[0][1].smoothed
-    res = split_run(lambda *a: _filter_many(filt, *a, shared, smoothed), (sys, ev, x0, P0, t0), out_axis=-1)
+    res = split_run(
+        lambda *a: _filter_many(filt, *a, shared, smoothed, lanes),
+        (sys, ev, x0, P0, t0),
+        out_axis=-1 if lanes else 0,
+    )
     if smoothed:
-        sm = split_run(lambda *a: _smooth_many(filt, *a), (sys, ev), extra=res)
+        sm = split_run(lambda *a: _smooth_many(filt, *a, lanes), (sys, ev), extra=res)
     out = []
     for b, ((inputs, mode), system, ci) in enumerate(zip(jobs, systems, cam_idx, strict=True)):
         r = res.take(b)
@@ -342,6 +353,7 @@ def replay_many(
     chunk_size: int = 64,
     progress=None,
     fill_chunks: bool = False,
+    batching: str = "vmap",
 ) -> list[list[Replay]]:
     """Run ``mode`` over every session and every setting in ``params`` (a list of parameter dicts;
     default: the mode as given). Returns ``results[session][setting]`` as :class:`Replay` objects.
@@ -352,7 +364,12 @@ def replay_many(
     ``fill_chunks`` pads every chunk to ``chunk_size`` jobs (repeating its last), also a single
     short one: then every call with that chunk size runs the same compiled program (what an
     archive's chunks want); by default a batch smaller than one chunk runs as it is.
+    ``batching``: ``"vmap"`` (``jax.vmap``, the default) or ``"lanes"`` (the batch-last interpreter
+    of :mod:`estimator.core.lanes`: experimental, faster on CPU, tested on the JAX versions it
+    declares; ``armtrack bench --what many`` measures both).
     """
+    if batching not in BATCHINGS:
+        raise ValueError(f"batching {batching!r}: expected one of {', '.join(BATCHINGS)}")
     mode = get_mode(mode) if isinstance(mode, str) else mode
     settings = [dict(p) for p in params] if params else [{}]
     modes = [mode.with_params(**p) for p in settings]
@@ -376,7 +393,8 @@ def replay_many(
         if batched:
             fill = len(jobs) > step or fill_chunks
             padded = chunk + [chunk[-1]] * (step - len(chunk)) if fill else chunk
-            fused = _run_filter_jobs([(inputs[i], modes[j]) for i, j in padded])[: len(chunk)]
+            fused = _run_filter_jobs([(inputs[i], modes[j]) for i, j in padded], batching == "lanes")
+            fused = fused[: len(chunk)]
         else:
             fused = [modes[j].run(inputs[i]) for i, j in chunk]
         runtime = (time.perf_counter() - t0) / len(chunk)

@@ -38,6 +38,18 @@ def test_replay_many_equals_one_at_a_time(mixed_lengths, name):
             assert not np.allclose(np.asarray(row[0].result.wrist), np.asarray(got.result.wrist))
 
 
+def test_the_lanes_batching_is_opt_in_and_gives_the_vmap_estimates(mixed_lengths):
+    """jax.vmap is replay_many's batching; the batch-last interpreter (batching="lanes") gives the
+    same filtered and smoothed estimates."""
+    by = {b: replay_many(mixed_lengths, "rts", chunk_size=4, batching=b) for b in ("vmap", "lanes")}
+    for a, b in zip(by["vmap"], by["lanes"], strict=True):
+        for field in ("wrist", "elbow", "wrist_std"):
+            x, y = np.asarray(getattr(a[0].result, field)), np.asarray(getattr(b[0].result, field))
+            np.testing.assert_allclose(x, y, atol=1e-5)  # float32: one rounding order against another
+    with pytest.raises(ValueError, match="batching 'loops': expected one of vmap, lanes"):
+        replay_many(mixed_lengths, "ekf", batching="loops")
+
+
 def test_a_grid_over_one_session_shares_its_schedule_and_equals_single_runs(mixed_lengths):
     """One session x a grid of settings: every job has the same event kinds, so the vectorised
     filter runs only each event's own update (unbatched switch); results equal one-at-a-time runs."""

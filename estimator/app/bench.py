@@ -31,13 +31,12 @@ import os
 import platform
 import time
 
-import equinox as eqx
 import jax
 import numpy as np
 
 from estimator.analysis.filterpy_bridge import filterpy_arm_ekf
 from estimator.fusion.inputs import prepare
-from estimator.many import _filter_many, cpu_workers, shared_schedule, split_run, stack_jobs, vmapped_filter
+from estimator.many import _filter_many, cpu_workers, shared_schedule, split_run, stack_jobs
 from estimator.modes import get_mode
 from sensors.simulate import simulate
 
@@ -133,8 +132,8 @@ def bench_many(n_sessions=256, repeats: int = 7, log=print) -> dict:
     # but not counted)
     steps = sum(int(i.imu_t.shape[0]) + int(i.cam_t.shape[0]) for i in inputs)
     variants = {
-        "lanes": lambda *a: _filter_many(filt, *a, shared, False),
-        "vmap": lambda *a: _vmap_filter_many(filt, *a, shared),
+        "vmap": lambda *a: _filter_many(filt, *a, shared, False),  # the default batching
+        "lanes": lambda *a: _filter_many(filt, *a, shared, False, True),
     }
     out: dict = {"sessions": n_sessions, "threads": workers, "steps": steps}
     for name, fn in variants.items():
@@ -154,25 +153,21 @@ def bench_many(n_sessions=256, repeats: int = 7, log=print) -> dict:
             f"{warm:.2f} s after compilation (median of {repeats}; first call {compile_s:.1f} s) = "
             f"{steps / warm:,.0f} steps/s (range {steps / max(times):,.0f}-{steps / min(times):,.0f})"
         )
-    ours = out["lanes"]["steps_per_s"]
+    ours = out["vmap"]["steps_per_s"]
     theirs = _filterpy_steps_per_second(base[0].session)
     log(
         f"filterpy ExtendedKalmanFilter, same models, one session after another: {theirs:,.0f} steps/s "
-        f"-> vectorised JAX is {ours / theirs:.0f}x (lanes / vmap: {ours / out['vmap']['steps_per_s']:.2f}x)"
+        f"-> vectorised JAX (jax.vmap, the default) is {ours / theirs:.0f}x "
+        f"(lanes, opt-in, / vmap: {out['lanes']['steps_per_s'] / ours:.2f}x)"
     )
     out.update(
-        warm_s=out["lanes"]["warm_s"],
-        compile_s=out["lanes"]["compile_s"],
+        warm_s=out["vmap"]["warm_s"],
+        compile_s=out["vmap"]["compile_s"],
         steps_per_s=ours,
         filterpy_steps_per_s=theirs,
         speedup=ours / theirs,
     )
     return out
-
-
-@eqx.filter_jit
-def _vmap_filter_many(filt, systems, events, x0, P0, t0, shared):
-    return vmapped_filter(filt, systems, events, x0, P0, t0, shared, keep_predicted=False)
 
 
 def bench_tracker(seconds: float = 10.0, repeats: int = 3, log=print) -> dict:

@@ -121,6 +121,13 @@ def _add_sweep(sub) -> None:
     )
     w.add_argument("--params", type=Path, help="base mode parameters from a JSON file")
     w.add_argument(
+        "--batching",
+        choices=("vmap", "lanes"),
+        default="vmap",
+        help="how the filter is vectorised over the jobs: jax.vmap, or the experimental batch-last "
+        "interpreter (faster on CPU; `armtrack bench --what many` measures both)",
+    )
+    w.add_argument(
         "--out", type=Path, default=Path("sweep"), help="writes OUT.csv and OUT.json (default: sweep)"
     )
     _add_bad_rows(w)
@@ -336,7 +343,8 @@ def _cmd_sweep(args) -> int:
     sessions = [_read_session(args, p) for p in args.sessions]
     _output(args.out.with_suffix(".csv"), "--out")
     with tqdm(total=len(sessions) * len(grid), desc=f"sweep {mode.name}", unit="run", disable=None) as bar:
-        results = replay_many(sessions, mode, grid, progress=lambda done, total: bar.update(done - bar.n))
+        progress = lambda done, total: bar.update(done - bar.n)  # noqa: E731
+        results = replay_many(sessions, mode, grid, progress=progress, batching=args.batching)
     rows = sweep_rows([str(p) for p in args.sessions], results)
     table = sweep_table(rows)
     csv_path, json_path = args.out.with_suffix(".csv"), args.out.with_suffix(".json")
