@@ -84,10 +84,12 @@ class ElbowMarker(AbstractSensor):
         valid = ~np.isnan(uv).any(axis=1)
         return SensorStream.from_host(context.camera_times(session), uv, valid, context.dtype)
 
+    def filler(self, inputs):
+        return np.asarray(inputs.camera.K)[:2, 2]  # the principal point keeps masked maths finite
+
     def stream(self, inputs):
         s = self.recorded(inputs)
-        K = np.asarray(inputs.camera.K)  # filler: the principal point keeps masked maths finite
-        return Stream(s.t, np.nan_to_num(np.asarray(s.z)), K[:2, 2], s.valid)
+        return Stream(s.t, np.nan_to_num(np.asarray(s.z)), self.filler(inputs), s.valid)
 
     def measurement(self, inputs, gate_probability):
         bound = (inputs.camera, inputs.geometry)

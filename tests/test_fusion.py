@@ -191,13 +191,55 @@ def test_a_bad_cell_in_a_sensors_column_names_the_file_and_line(marked, tmp_path
         prepare(read_session(folder), sensors=(load_sensor(MARKER),))
 
 
-def test_live_fusion_refuses_extra_sensors():
+class _Instant:
+    """A clock far past every stamp: the live fusion releases each event as soon as it is queued."""
+
+    def __call__(self):
+        return 1e9
+
+    def restart(self):
+        pass
+
+
+def test_live_fusion_runs_a_users_sensor_as_a_replay_does(marked):
+    """The elbow marker's samples pushed by name with the frames' stamps (an emulated stream): the
+    live rows are the replay's with the marker, and not the replay's without it."""
+    import io
+    import json
+    import threading
+
+    from estimator.app.live import CAMERA, IMU, live_fusion
+    from estimator.replay import replay
+
+    session = read_session(marked)
+    mode = dataclasses.replace(get_mode("ekf"), extra_sensors=(load_sensor(MARKER),))
+    out = io.StringIO()
+    fusion = live_fusion(json.loads((marked / "session.json").read_text()), mode, out, _Instant())
+    imu, cam = session.imu, session.camera
+    for t, r, p, y in zip(imu["t"], imu["roll"], imu["pitch"], imu["yaw"], strict=True):
+        fusion.push(IMU, float(t), fusion.imu_matrix([r, p, y]))
+    marker = cam.numbers("elbow_u", "elbow_v")
+    for t, u, v, m in zip(cam["t"], cam["u"], cam["v"], marker, strict=True):
+        fusion.push(CAMERA, float(t), np.array([u, v]), bool(np.isfinite([u, v]).all()))
+        fusion.push("elbow_marker", float(t), m, bool(np.isfinite(m).all()))
+    fusion.end(IMU)
+    fusion.end(CAMERA)
+    fusion.run(threading.Event())
+    rows = np.array([[float(x) for x in line.split(",")] for line in out.getvalue().splitlines()[1:]])
+    with_marker = replay(session, mode).result
+    without = replay(session, get_mode("ekf")).result
+    assert len(rows) == len(cam) and fusion.late_events == 0
+    np.testing.assert_allclose(rows[:, 4:7], np.asarray(with_marker.wrist), atol=1e-5)
+    np.testing.assert_allclose(rows[:, 1:4], np.asarray(with_marker.elbow), atol=1e-5)
+    assert np.abs(rows[:, 1:4] - np.asarray(without.elbow)).max() > 1e-4
+
+
+def test_live_fusion_refuses_what_it_cannot_run():
     from estimator.app.live import live_fusion
     from estimator.modes import ModeParameterError
 
-    mode = dataclasses.replace(get_mode("ekf"), extra_sensors=(load_sensor(MARKER),))
-    with pytest.raises(ModeParameterError, match="no --sensor"):
-        live_fusion({}, mode, None)
+    with pytest.raises(ModeParameterError, match="shoulder=fixed, imu_model=euler"):
+        live_fusion({}, get_mode("ekf", shoulder="free"), None)
 
 
 def test_import_mocap_emits_the_sensors_column_with_the_virtual_camera(tmp_path, capsys):

@@ -15,6 +15,7 @@ one output row in the ``EST.csv`` layout plus ``latency_ms`` (sensor timestamp t
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import io
 import math
@@ -30,6 +31,7 @@ import numpy as np
 
 from estimator.core.branches import BranchSettings, branch_step, init_pair
 from estimator.core.kalman import Events, init, step
+from estimator.fusion.base import SensorStream
 from estimator.fusion.geometric import geometric_fusion
 from estimator.fusion.inputs import FusionInputs, _euler_to_matrix  # the conversion replay uses
 from estimator.fusion.start import initial_flexion
@@ -43,9 +45,9 @@ from sensors.session import SessionClock
 
 __all__ = ["LiveFusion", "LatencyReport"]
 
-# the live filter's event kinds: the sensors of its mode (the device's orientation, the wristband)
+# the live filter's event kinds: the device's orientation and the wristband (the mode's extra
+# sensors follow: LiveFusion.kinds)
 IMU, CAMERA = 0, 1
-LIVE_SENSORS = ("orientation", "wrist")
 EST_COLUMNS = ",".join(
     ["t", "elbow_x", "elbow_y", "elbow_z", "wrist_x", "wrist_y", "wrist_z", "roll", "pitch", "yaw"]
     + ["elbow_flexion", "wrist_std", "elbow_std", "latency_ms"]
@@ -153,6 +155,15 @@ class LiveFusion:
         self.clock = clock
         self.dtype = dtype or jnp.zeros(()).dtype  # float64 with jax_enable_x64, else float32
         self.filt = mode.filter_algorithm()
+        # event kinds: the device's orientation, the wristband, then the mode's extra sensors, whose
+        # samples are pushed by name with the camera's stamps (push("elbow_marker", t, (u, v)))
+        self.extra = tuple(mode.extra_sensors)
+        self.kinds = {
+            "orientation": IMU,
+            "wrist": CAMERA,
+            **{s.name: 2 + i for i, s in enumerate(self.extra)},
+        }
+        self._fillers: list | None = None  # each kind's stand-in value at the other kinds' events
         self._heap: list = []
         self._seq = 0
         self._cond = threading.Condition()
@@ -196,7 +207,9 @@ class LiveFusion:
         with self._cond:
             self._cam_busy = t - self.time_offset
 
-    def push(self, kind: int, t: float, z, valid: bool = True) -> None:
+    def push(self, kind: int | str, t: float, z, valid: bool = True) -> None:
+        """A sample of the sensor ``kind`` (an event kind, or the sensor's name) stamped ``t`` (s)."""
+        kind = self.kinds[kind] if isinstance(kind, str) else kind
         if kind != IMU:
             t = t - self.time_offset  # the capture time
         with self._cond:
@@ -297,7 +310,13 @@ class LiveFusion:
             self.camera,
             jnp.asarray(self.band_offset, d),
         )
-        return inputs, (first[0], first[3])
+        # the extra sensors' streams: masked stand-ins (the start takes nothing from them)
+        streams = {}
+        for s in self.extra:
+            filler = np.asarray(s.filler(inputs), d)
+            z = np.broadcast_to(filler, (n, *filler.shape))
+            streams[s.name] = SensorStream.from_host(cam_t - origin, z, np.zeros(n, bool), d)
+        return dataclasses.replace(inputs, streams=streams), (first[0], first[3])
 
     def _try_start(self) -> None:
         while self._tried < len(self._buffer):
@@ -325,9 +344,7 @@ class LiveFusion:
         inputs = eqx.tree_at(
             lambda i: (i.imu_t, i.imu_R), inputs, (jnp.asarray(imu_t, d), jnp.asarray(imu_R, d))
         )
-        system = arm_system(inputs, self.mode)
-        if system.names != LIVE_SENSORS:  # the event kinds below are these two's
-            raise ValueError(f"live fusion runs {', '.join(LIVE_SENSORS)}, not {', '.join(system.names)}")
+        system = self._system(inputs)
         start = initial_state(inputs, system, self.mode, flexion)
         x0, P0, t0 = start.mean, start.covariance, start.time
         self.system = system
@@ -337,6 +354,16 @@ class LiveFusion:
         self.report.buffered = len(buffered)
         for ev in buffered:
             self._run_event(ev, record_latency=False)
+
+    def _system(self, inputs: FusionInputs):
+        """The mode's system on the start's inputs, its event kinds checked against this
+        fusion's, and each kind's filler."""
+        system = arm_system(inputs, self.mode)
+        if system.names != tuple(self.kinds):  # the event kinds pushed are these
+            raise ValueError(f"live fusion runs {', '.join(self.kinds)}, not {', '.join(system.names)}")
+        K = np.asarray(self.camera.K)
+        self._fillers = [np.eye(3), K[:2, 2], *(np.asarray(s.filler(inputs)) for s in self.extra)]
+        return system
 
     @property
     def _branches(self) -> BranchSettings | None:
@@ -356,15 +383,15 @@ class LiveFusion:
             (0.02, IMU, -1, R, True),
         ]
         inputs, first = self._frame_inputs(1)
-        system = arm_system(inputs, self.mode)
+        system = self._system(inputs)
         start = initial_state(inputs, system, self.mode, initial_flexion(inputs))
         x0, P0, t0 = start.mean, start.covariance, start.time
         carry = self._init(x0, P0, t0, len(system.measurements))
-        for kind in (IMU, CAMERA):
+        for kind in range(len(system.measurements)):
             ev = Events(
                 np.asarray(0.01, d),
                 np.asarray(kind, np.int32),
-                (np.asarray(R, d), np.asarray(K[:2, 2], d)),
+                tuple(np.asarray(f, d) for f in self._fillers),
                 np.asarray(True),
             )
             jax.block_until_ready(_live_step(self.filt, system, inputs.geometry, carry, ev, self._branches))
@@ -397,15 +424,13 @@ class LiveFusion:
                 return
         before = self.carry
         d = self.dtype
-        cx, cy = np.asarray(self.camera.K)[:2, 2]
-        z_imu = z if kind == IMU else np.eye(3)
-        z_cam = np.asarray(z, float) if (kind == CAMERA and valid) else np.array([cx, cy])
-        # numpy leaves: equinox passes them as traced arrays (no per-call device conversion).
+        # this kind's value (the orientation's always), every other kind's filler; numpy leaves:
+        # equinox passes them as traced arrays (no per-call device conversion)
+        zs = tuple(
+            np.asarray(z if k == kind and (valid or k == IMU) else f, d) for k, f in enumerate(self._fillers)
+        )
         event = Events(
-            np.asarray(t - (self._origin or 0.0), d),
-            np.asarray(kind, np.int32),
-            (np.asarray(z_imu, d), np.asarray(z_cam, d)),
-            np.asarray(valid),
+            np.asarray(t - (self._origin or 0.0), d), np.asarray(kind, np.int32), zs, np.asarray(valid)
         )
         self.carry, row = _live_step(self.filt, self.system, self.geometry, self.carry, event, self._branches)
         if kind == CAMERA:
@@ -454,12 +479,12 @@ def live_fusion(
     from estimator.fusion.inputs import setup_parts
     from sensors.session import Session, validate_meta
 
-    if mode.shoulder != "fixed" or mode.imu_model != "euler" or mode.extra_sensors:
+    if mode.shoulder != "fixed" or mode.imu_model != "euler":
         from estimator.modes import ModeParameterError
 
         raise ModeParameterError(
-            "live fusion uses the device's orientation and the wristband with a fixed shoulder"
-            " (shoulder=fixed, imu_model=euler, no --sensor); replay a recorded session for the others"
+            "live fusion uses the device's orientation and the wristband (and a mode's extra sensors) with"
+            " a fixed shoulder (shoulder=fixed, imu_model=euler); replay a recorded session for the others"
         )
     validate_meta(setup, "setup")
     session = Session(setup, None, None, None, None)

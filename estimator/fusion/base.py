@@ -138,6 +138,12 @@ class AbstractSensor(eqx.Module):
         """Its events for ``estimator.core.kalman.merge_streams``: times, values, a filler that keeps
         the model's maths finite at other sensors' events, and which are valid."""
 
+    def filler(self, inputs) -> np.ndarray:
+        """The value that stands in for its measurement at other sensors' events (the stream's
+        filler). Live fusion asks for it before any sample arrives: a sensor used live gives it
+        without reading its stream."""
+        return np.asarray(self.stream(inputs).filler)
+
     @abc.abstractmethod
     def measurement(self, inputs, gate_probability: float) -> AbstractMeasurement:
         """Its measurement model bound to the session (camera, subject, reference frames), gated
