@@ -20,15 +20,14 @@ import heapq
 import io
 import math
 import threading
-from array import array
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from estimator.app.latency import LatencyReport
 from estimator.core.branches import BranchSettings, branch_step, init_pair
 from estimator.core.kalman import Events, init, step
 from estimator.fusion.base import SensorStream
@@ -52,53 +51,6 @@ EST_COLUMNS = ",".join(
     ["t", "elbow_x", "elbow_y", "elbow_z", "wrist_x", "wrist_y", "wrist_z", "roll", "pitch", "yaw"]
     + ["elbow_flexion", "wrist_std", "elbow_std", "latency_ms"]
 )
-
-
-def _floats() -> array:
-    return array("d")
-
-
-@dataclass
-class LatencyReport:
-    """Latency (sensor stamp to estimate, ms) per event once the filter runs. ``summary()`` gives
-    the whole run and, separately, the steady state: events stamped ``settle_s`` (1 s) or more
-    after the first filtered one, once the start-up backlog (events buffered while the filter
-    compiled) has drained. Stored as packed float64 arrays (8 bytes per value: an hour at 130
-    events/s is 11 MB), so that a long run does not grow by Python objects."""
-
-    latencies_ms: array = field(default_factory=_floats)  # per event, once the filter runs
-    latency_t: array = field(default_factory=_floats)  # the events' stamps (s)
-    settle_s: float = 1.0
-    camera_latencies_ms: array = field(default_factory=_floats)
-    startup_s: float | None = None  # first event to the filter's start (buffered meanwhile)
-    buffered: int = 0
-    backlog: array = field(default_factory=_floats)  # queued events at each release
-
-    def summary(self) -> dict:
-        lat = np.asarray(self.latencies_ms, float)
-        cam = np.asarray(self.camera_latencies_ms, float)
-        b = np.asarray(self.backlog, float) if len(self.backlog) else np.zeros(1)
-        half = len(b) // 2
-        t = np.asarray(self.latency_t, float)
-        steady = lat[t >= t[0] + self.settle_s] if t.size == lat.size and t.size else lat[:0]
-        stat = lambda f: float(f(steady)) if steady.size else None  # noqa: E731
-        return {
-            "startup_s": self.startup_s,
-            "buffered_events": self.buffered,
-            "events": int(lat.size),
-            "mean_latency_ms": float(lat.mean()) if lat.size else None,
-            "p95_latency_ms": float(np.percentile(lat, 95)) if lat.size else None,
-            "max_latency_ms": float(lat.max()) if lat.size else None,
-            "steady_events": int(steady.size),
-            "steady_mean_latency_ms": stat(np.mean),
-            "steady_median_latency_ms": stat(np.median),
-            "steady_p95_latency_ms": stat(lambda a: np.percentile(a, 95)),
-            "steady_max_latency_ms": stat(np.max),
-            "camera_mean_latency_ms": float(cam.mean()) if cam.size else None,
-            "backlog_first_half_mean": float(b[:half].mean()) if half else 0.0,
-            "backlog_second_half_mean": float(b[half:].mean()) if half else 0.0,
-            "backlog_max": int(b.max()),
-        }
 
 
 @eqx.filter_jit
@@ -505,6 +457,31 @@ def live_fusion(
     return fusion
 
 
+def _preview_drawer(camera, frames: dict, preview):
+    """``draw(t, elbow, wrist)``: the frame of time ``t`` (taken out of ``frames``) with the
+    estimated arm drawn on it, written to ``preview``."""
+    import cv2
+
+    from models.camera import project
+
+    sh = np.asarray(project(camera, jnp.zeros(3)))
+
+    def draw(t, elbow, wrist):
+        img = frames.pop(t, None)
+        if img is None:
+            return
+        img = img.copy()
+        pts = np.asarray(project(camera, jnp.stack([jnp.asarray(elbow), jnp.asarray(wrist)])))
+        a, b, c = (tuple(int(round(x)) for x in p) for p in (sh, pts[0], pts[1]))
+        cv2.line(img, a, b, (0, 200, 255), 3)
+        cv2.line(img, b, c, (255, 120, 0), 3)
+        for p in (a, b, c):
+            cv2.circle(img, p, 5, (255, 255, 255), -1)
+        preview.write(img)
+
+    return draw
+
+
 def run_live(
     fusion: LiveFusion,
     setup: dict,
@@ -527,9 +504,6 @@ def run_live(
     goes on through them: a frozen camera's repeated pictures are not tracked (the filter
     predicts), frames are fused without an IMU that has gone quiet, a disconnected IMU is
     reopened (:class:`sensors.record.ReconnectingImu`)."""
-    import cv2
-
-    from models.camera import project
     from sensors.camshift import CamShiftTracker
     from sensors.record import AppendCsv, imu_row, record
 
@@ -572,22 +546,7 @@ def run_live(
         fusion.push(CAMERA, t, (u, v) if tracked else (math.nan, math.nan), tracked)
 
     if preview is not None:
-        sh = np.asarray(project(camera, jnp.zeros(3)))
-
-        def draw(t, elbow, wrist):
-            img = frames_for_preview.pop(t, None)
-            if img is None:
-                return
-            img = img.copy()
-            pts = np.asarray(project(camera, jnp.stack([jnp.asarray(elbow), jnp.asarray(wrist)])))
-            a, b, c = (tuple(int(round(x)) for x in p) for p in (sh, pts[0], pts[1]))
-            cv2.line(img, a, b, (0, 200, 255), 3)
-            cv2.line(img, b, c, (255, 120, 0), 3)
-            for p in (a, b, c):
-                cv2.circle(img, p, 5, (255, 255, 255), -1)
-            preview.write(img)
-
-        fusion.on_estimate = draw
+        fusion.on_estimate = _preview_drawer(camera, frames_for_preview, preview)
 
     result = {}
 
