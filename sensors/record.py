@@ -28,7 +28,8 @@ import numpy as np
 
 from .rotations import matrix_to_euler_deg
 from .serial_imu import ImuReading
-from .session import FORMAT, SessionClock, SessionError, _format_cell, atomic_write_text
+from .session import FORMAT, SessionClock, SessionError, atomic_write_text
+from .session.tables import _format_cell
 
 __all__ = [
     "ClockMapper",

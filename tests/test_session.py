@@ -269,7 +269,7 @@ def test_the_fewest_rows_are_dropped_to_make_time_increase():
     larger increasing subset exists, and of two rows at one time the earlier stays."""
     import itertools
 
-    from sensors.session import _increasing
+    from sensors.session.tables import _increasing
 
     rng = np.random.default_rng(17)
     for _ in range(300):

@@ -75,7 +75,8 @@ def test_unknown_exercise_is_rejected():
 
 def test_realistic_setup_has_the_systematic_errors_it_states():
     from models.arm import ArmGeometry, flexion_from_wrist
-    from sensors.simulate import REALISTIC_SETUP, carrying_angle
+    from sensors.simulate import REALISTIC_SETUP
+    from sensors.simulate.motion import carrying_angle
 
     sim = simulate(seconds=3.0, seed=4, exercise="elbow_flexion", video=False, **REALISTIC_SETUP)
     cfg, meta = sim.config, sim.session.meta

@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..session import SessionError, _parse_float
+from ..session import SessionError
+from ..session.tables import _parse_float
 
 __all__ = [
     "MocapError",

@@ -1,23 +1,13 @@
-"""Read, validate and write the session folder of the architecture's contract.
-
-A session folder holds ``session.json``, ``imu.csv``, ``camera.csv`` and/or a video, and optionally
-``truth.csv``. Readers reject malformed input with a :class:`SessionError` whose one-line message
-names the file, the line or field, and what was expected; they never guess. Unknown extra columns and
-JSON fields are kept verbatim and written back unchanged. Writers replace each file atomically
-(write to a temporary file in the same folder, then rename), so a failed write never leaves a
-half-written file behind and never destroys the previous one.
-"""
+"""The session CSV files: schemas, tables, reading with file-and-line errors, atomic writing."""
 
 from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 import os
 import tempfile
-import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -25,62 +15,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:  # the models (JAX) load when a session's geometry or camera model is asked for
-    from models.arm import ArmGeometry
-    from models.camera import PinholeCamera
-
-__all__ = [
-    "FORMAT",
-    "SessionError",
-    "BadRowError",
-    "BAD_ROW_POLICIES",
-    "Table",
-    "Session",
-    "IMU_SCHEMA",
-    "CAMERA_SCHEMA",
-    "TRUTH_SCHEMA",
-    "read_session",
-    "read_json",
-    "write_session",
-    "read_table",
-    "write_table",
-    "atomic_write_text",
-    "validate_meta",
-    "camera_table",
-    "SETUP_FIELDS",
-    "update_session_json",
-    "describe_dropped",
-    "SessionClock",
-]
-
-FORMAT = "armtrack-session/1"
-
-
-class SessionClock:
-    """The session clock: seconds since it was started, on ``time.monotonic()`` (which a change of
-    the wall clock does not move). One clock serves every stream of a recording; ``restart()`` sets
-    its zero again, as ``armtrack live`` does once its filter is compiled, so that live output counts
-    from the moment the sensors start, as ``armtrack record``'s files do."""
-
-    def __init__(self) -> None:
-        self.restart()
-
-    def restart(self) -> None:
-        self._start = time.monotonic()
-
-    def __call__(self) -> float:
-        return time.monotonic() - self._start
-
-
-class SessionError(ValueError):
-    """Malformed session input. The message is one line: file, line or field, what was expected."""
-
-
-class BadRowError(SessionError):
-    """A defect of one data row (a cell that is empty, not a number or not finite, a wrong cell
-    count, a repeated or backward time, a duplicated row): what ``on_bad_rows="drop"`` skips."""
-
-
-BAD_ROW_POLICIES = ("error", "drop")
+    pass
+from sensors.session.errors import BAD_ROW_POLICIES, BadRowError, SessionError
 
 
 @dataclass(frozen=True)
@@ -105,11 +41,15 @@ IMU_SCHEMA = Schema(
     ("t", "roll", "pitch", "yaw"),
     (("gyr_x", "gyr_y", "gyr_z"), ("acc_x", "acc_y", "acc_z"), ("mag_x", "mag_y", "mag_z")),
 )
+
+
 RAW_IMU_SCHEMA = Schema(  # `armtrack orient`: raw inertial samples (a session's imu.csv qualifies too)
     "IMU.csv",
     ("t", "gyr_x", "gyr_y", "gyr_z", "acc_x", "acc_y", "acc_z"),
     (("mag_x", "mag_y", "mag_z"),),
 )
+
+
 CAMERA_SCHEMA = Schema(  # optional: a second target, on the shoulder (px; free-shoulder modes)
     "camera.csv",
     ("t", "u", "v"),
@@ -117,6 +57,8 @@ CAMERA_SCHEMA = Schema(  # optional: a second target, on the shoulder (px; free-
     nullable=("u", "v", "shoulder_u", "shoulder_v"),
     together=(("u", "v"), ("shoulder_u", "shoulder_v")),
 )
+
+
 TRUTH_SCHEMA = Schema(
     "truth.csv",
     ("t", "elbow_x", "elbow_y", "elbow_z", "wrist_x", "wrist_y", "wrist_z"),
@@ -451,267 +393,6 @@ def write_table(path: Path, table: Table) -> None:
     atomic_write_text(path, buf.getvalue())
 
 
-# --- session.json ----------------------------------------------------------------------------------
-
-
-def _describe(shape: tuple[int, ...]) -> str:
-    return "x".join(map(str, shape)) + " numbers" if len(shape) > 1 else f"{shape[0]} numbers"
-
-
-def _matrix(meta: Mapping, key: str, shape: tuple[int, ...], display: str) -> np.ndarray:
-    obj = meta
-    for part in key.split("."):
-        if not isinstance(obj, Mapping) or part not in obj:
-            raise SessionError(f"{display}: field '{key}' is missing; expected {_describe(shape)}")
-        obj = obj[part]
-    try:
-        arr = np.asarray(obj, dtype=float)
-    except (TypeError, ValueError):
-        raise SessionError(f"{display}: field '{key}': expected numbers, got {obj!r}") from None
-    if arr.shape != shape:
-        want = "x".join(map(str, shape)) if len(shape) > 1 else f"{shape[0]} numbers"
-        got = "x".join(map(str, arr.shape)) or "a scalar"
-        raise SessionError(f"{display}: field '{key}': expected {want}, got {got}")
-    if not np.all(np.isfinite(arr)):
-        raise SessionError(f"{display}: field '{key}': expected finite numbers")
-    return arr
-
-
-def _rotation(meta: Mapping, key: str, display: str) -> np.ndarray:
-    R = _matrix(meta, key, (3, 3), display)
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-5 or np.linalg.det(R) < 0:
-        raise SessionError(f"{display}: field '{key}': expected a rotation matrix (orthonormal, det +1)")
-    return R
-
-
-def _positive(meta: Mapping, section: str, key: str, display: str) -> float:
-    value = meta.get(section, {}).get(key)
-    if not isinstance(value, int | float) or isinstance(value, bool) or not value > 0:
-        raise SessionError(
-            f"{display}: field '{section}.{key}': expected a positive number (m), got {value!r}"
-        )
-    return float(value)
-
-
-# session.json's optional ``setup`` block (written by ``armtrack calibrate-setup``): the set-up's
-# calibrated parameters, applied by every fusion mode; name -> (shape, positive, default)
-SETUP_FIELDS = {
-    "mounting_deg": ((3,), False, (0.0, 0.0, 0.0)),  # rotation vector of the sensor on the humerus
-    "band_offset_m": ((), False, 0.0),  # the band's centre, up the forearm from the wrist joint
-    "time_offset_s": ((), False, 0.0),  # camera stamps minus the capture time
-    "upper_arm_length": ((), True, None),  # m; None: subject.upper_arm_length
-    "forearm_length": ((), True, None),  # m; None: subject.forearm_length
-}
-
-
-def _validate_setup(meta: dict, display: str) -> None:
-    block = meta["setup"]
-    if not isinstance(block, dict):
-        raise SessionError(f"{display}: field 'setup': expected an object")
-    for name, (shape, positive, _) in SETUP_FIELDS.items():
-        if name not in block:
-            continue
-        value = block[name]
-        if shape == ():
-            if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value):
-                raise SessionError(f"{display}: field 'setup.{name}': expected a number, got {value!r}")
-            if positive and not value > 0:
-                raise SessionError(
-                    f"{display}: field 'setup.{name}': expected a positive number, got {value!r}"
-                )
-        else:
-            _matrix(meta, f"setup.{name}", shape, display)
-    band = block.get("band_offset_m", 0.0)
-    forearm = block.get("forearm_length", meta["subject"].get("forearm_length"))
-    if isinstance(forearm, int | float) and not abs(band) < 0.5 * forearm:
-        raise SessionError(
-            f"{display}: field 'setup.band_offset_m': expected less than half the forearm "
-            f"({0.5 * forearm:g} m), got {band!r}"
-        )
-
-
-def validate_meta(meta: object, display: str = "session.json") -> dict:
-    """Check ``session.json`` content; returns it unchanged (unknown fields are kept)."""
-    if not isinstance(meta, dict):
-        raise SessionError(f"{display}: expected a JSON object at the top level")
-    fmt = meta.get("format")
-    if fmt != FORMAT:
-        raise SessionError(f"{display}: field 'format': expected {FORMAT!r}, got {fmt!r}")
-    for section in ("subject", "imu", "camera"):
-        if not isinstance(meta.get(section), dict):
-            raise SessionError(f"{display}: field '{section}': expected an object")
-    _positive(meta, "subject", "upper_arm_length", display)
-    _positive(meta, "subject", "forearm_length", display)
-    if "elbow_flexion_limits_deg" in meta["subject"]:
-        lo, hi = _matrix(meta, "subject.elbow_flexion_limits_deg", (2,), display)
-        if not lo < hi:
-            raise SessionError(
-                f"{display}: field 'subject.elbow_flexion_limits_deg': expected [min, max] with min < max"
-            )
-    euler = meta["imu"].get("euler", "zyx-deg")
-    if euler != "zyx-deg":
-        raise SessionError(f"{display}: field 'imu.euler': expected 'zyx-deg', got {euler!r}")
-    if "reference_to_shoulder" in meta["imu"]:
-        _rotation(meta, "imu.reference_to_shoulder", display)
-    if "lever_arm_m" in meta["imu"]:
-        r = _matrix(meta, "imu.lever_arm_m", (3,), display)
-        if not np.linalg.norm(r) < 1.0:
-            raise SessionError(
-                f"{display}: field 'imu.lever_arm_m': expected the sensor's offset from the shoulder"
-                " joint in m (under 1 m)"
-            )
-    cam = meta["camera"]
-    for key in ("width", "height"):
-        v = cam.get(key)
-        if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
-            raise SessionError(
-                f"{display}: field 'camera.{key}': expected a positive integer (px), got {v!r}"
-            )
-    K = _matrix(meta, "camera.K", (3, 3), display)
-    if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1]) and K[1, 0] == 0):
-        raise SessionError(f"{display}: field 'camera.K': expected [[fx,s,cx],[0,fy,cy],[0,0,1]], fx, fy > 0")
-    dist = cam.get("dist", [0.0] * 5)
-    if not isinstance(dist, list) or len(dist) not in (4, 5):
-        raise SessionError(f"{display}: field 'camera.dist': expected 4 or 5 numbers [k1,k2,p1,p2(,k3)]")
-    _matrix(meta, "camera.dist", (len(dist),), display)
-    _rotation(meta, "camera.R", display)
-    _matrix(meta, "camera.t", (3,), display)
-    if "setup" in meta:
-        _validate_setup(meta, display)
-    video = meta.get("video")
-    if video is not None and not isinstance(video, str):
-        raise SessionError(f"{display}: field 'video': expected a file name, got {video!r}")
-    return meta
-
-
-@dataclass
-class Session:
-    """A session in memory. ``meta`` is ``session.json``; tables follow the contract's columns."""
-
-    meta: dict
-    imu: Table
-    camera: Table | None = None
-    truth: Table | None = None
-    path: Path | None = None
-
-    @property
-    def geometry(self) -> ArmGeometry:
-        s = self.meta["subject"]
-        from models.arm import DEFAULT_FLEXION_LIMITS_DEG, ArmGeometry
-
-        limits = s.get("elbow_flexion_limits_deg", DEFAULT_FLEXION_LIMITS_DEG)
-        return ArmGeometry.from_degrees(s["upper_arm_length"], s["forearm_length"], tuple(limits))
-
-    @property
-    def setup(self) -> dict:
-        """The calibrated set-up (``SETUP_FIELDS``; defaults where the block or a field is absent)."""
-        block = self.meta.get("setup") or {}
-        return {name: block.get(name, default) for name, (_, _, default) in SETUP_FIELDS.items()}
-
-    @property
-    def camera_model(self) -> PinholeCamera:
-        from models.camera import PinholeCamera
-
-        c = self.meta["camera"]
-        return PinholeCamera(
-            np.asarray(c["K"], float),
-            np.asarray(c.get("dist", [0.0] * 5), float),
-            np.asarray(c["R"], float),
-            np.asarray(c["t"], float),
-            c["width"],
-            c["height"],
-        )
-
-    @property
-    def reference_to_shoulder(self) -> np.ndarray:
-        return np.asarray(self.meta["imu"].get("reference_to_shoulder", np.eye(3)), float)
-
-    @property
-    def video_path(self) -> Path | None:
-        name = self.meta.get("video")
-        if name is None or self.path is None:
-            return None
-        return self.path / name
-
-    def dropped_rows(self) -> dict[str, dict]:
-        """Per file (``imu.csv``, ``camera.csv``, ``truth.csv``), what reading with
-        ``on_bad_rows="drop"`` skipped (:meth:`Table.dropped_summary`); empty when nothing was."""
-        tables = (("imu.csv", self.imu), ("camera.csv", self.camera), ("truth.csv", self.truth))
-        return {name: t.dropped_summary() for name, t in tables if t is not None and t.dropped}
-
-    def require_camera(self) -> Table:
-        """The camera track, or a SessionError that says how to make one."""
-        if self.camera is not None:
-            return self.camera
-        where = self.path / "camera.csv" if self.path else "camera.csv"
-        hint = (
-            f"; run `armtrack track {self.path}` to make it from {self.meta['video']}"
-            if self.meta.get("video")
-            else ""
-        )
-        raise SessionError(f"{where}: file not found{hint}")
-
-
-def read_json(path: Path):
-    """A JSON file, or a SessionError naming the file (and line) when it is missing or malformed."""
-    try:
-        return json.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SessionError(f"{path}: file not found") from None
-    except json.JSONDecodeError as exc:
-        raise SessionError(f"{path}:{exc.lineno}: invalid JSON ({exc.msg})") from None
-    except IsADirectoryError:
-        raise SessionError(f"{path}: is a folder; expected a JSON file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SessionError(f"{path}: cannot be read ({exc})") from None
-
-
-def read_session(folder: str | os.PathLike, on_bad_rows: str = "error") -> Session:
-    """Read and validate a session folder. ``on_bad_rows`` applies to each CSV (see
-    :func:`read_table`); :meth:`Session.dropped_rows` says what was skipped."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise SessionError(f"{folder}: not a session folder (no such directory)")
-    meta_path = folder / "session.json"
-    meta = read_json(meta_path)
-    validate_meta(meta, str(meta_path))
-    imu = read_table(folder / "imu.csv", IMU_SCHEMA, on_bad_rows=on_bad_rows)
-    camera = (
-        read_table(folder / "camera.csv", CAMERA_SCHEMA, on_bad_rows=on_bad_rows)
-        if (folder / "camera.csv").exists()
-        else None
-    )
-    if camera is None:
-        video = meta.get("video")
-        if not video:
-            raise SessionError(f"{folder / 'camera.csv'}: file not found, and session.json names no 'video'")
-        if not (folder / video).exists():
-            raise SessionError(f"{folder / video}: video named in session.json not found, and no camera.csv")
-    truth = (
-        read_table(folder / "truth.csv", TRUTH_SCHEMA, on_bad_rows=on_bad_rows)
-        if (folder / "truth.csv").exists()
-        else None
-    )
-    return Session(meta, imu, camera, truth, folder)
-
-
-def write_session(session: Session, folder: str | os.PathLike) -> Path:
-    """Write a session folder (creating it); each file is replaced atomically after validation."""
-    folder = Path(folder)
-    validate_meta(session.meta, str(folder / "session.json"))
-    folder.mkdir(parents=True, exist_ok=True)
-    for name, table in (
-        ("imu.csv", session.imu),
-        ("camera.csv", session.camera),
-        ("truth.csv", session.truth),
-    ):
-        if table is not None:
-            write_table(folder / name, table)
-    atomic_write_text(folder / "session.json", json.dumps(session.meta, indent=2) + "\n")
-    session.path = folder
-    return folder
-
-
 def camera_table(
     t: Sequence[float],
     uv: np.ndarray,
@@ -726,25 +407,3 @@ def camera_table(
         shoulder_uv = np.asarray(shoulder_uv, float)
         data.update(shoulder_u=shoulder_uv[:, 0], shoulder_v=shoulder_uv[:, 1])
     return Table(data, dict(extra or {}))
-
-
-def update_session_json(folder: str | Path, change) -> Path:
-    """Rewrite a session's ``session.json`` as ``change(meta)`` (a new dict), keeping the previous
-    file as ``session.json.bak`` (or ``.bak.1``, ``.bak.2`` ... if backups exist). The new content is
-    validated before it replaces the old one, and written atomically, once. Returns the backup."""
-    import shutil
-
-    path = Path(folder) / "session.json"
-    meta = read_json(path)
-    if not isinstance(meta, dict):
-        raise SessionError(f"{path}: expected a JSON object at the top level")
-    new = change(meta)
-    validate_meta(new, str(path))
-    backup = path.with_name("session.json.bak")
-    n = 0
-    while backup.exists():
-        n += 1
-        backup = path.with_name(f"session.json.bak.{n}")
-    shutil.copy2(path, backup)
-    atomic_write_text(path, json.dumps(new, indent=2) + "\n")
-    return backup
