@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, PyTree
 
+from estimator.app.runtime import replay_hook
 from estimator.core.kalman import (
     Events,
     FilterResult,
@@ -370,6 +371,7 @@ def replay_many(
     """
     if batching not in BATCHINGS:
         raise ValueError(f"batching {batching!r}: expected one of {', '.join(BATCHINGS)}")
+    replay_hook()  # the application's configured policy (estimator.configure), if any
     mode = get_mode(mode) if isinstance(mode, str) else mode
     settings = [dict(p) for p in params] if params else [{}]
     modes = [mode.with_params(**p) for p in settings]

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from estimator.app.runtime import replay_hook
 from estimator.modes import FusionMode, get_mode
 
 if TYPE_CHECKING:  # JAX is imported when a replay runs, not when the package is (fast start-up)
@@ -28,12 +29,15 @@ def replay(session: Session, mode: FusionMode | str, dtype=None) -> Replay:
     """Run ``mode`` (an instance or a registered name) over ``session``; metrics per the contract
     (error statistics when the session has ``truth.csv``). ``runtime_s`` includes compilation.
 
-    It changes no process-wide state. A program that replays many sessions of different lengths
-    in one process calls :func:`estimator.app.runtime.relieve_memory_maps` between them (JAX's
-    compiled programs hold memory maps until the process's allowance runs out)."""
+    It changes no process-wide state of its own accord: a program that called
+    ``estimator.configure()`` (the command line does) has the memory maps relieved first
+    (:func:`estimator.app.runtime.replay_hook`: JAX's compiled programs hold memory maps until the
+    process's allowance runs out); otherwise a program that replays many sessions of different
+    lengths calls :func:`estimator.app.runtime.relieve_memory_maps` between them."""
     from estimator.fusion.inputs import prepare
 
     mode = get_mode(mode) if isinstance(mode, str) else mode
+    replay_hook()  # the application's configured policy (estimator.configure), if any
     inputs = prepare(session, dtype, sensors=mode.sensors_to_read())
     start = time.perf_counter()
     result = mode.run(inputs)

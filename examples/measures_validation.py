@@ -31,7 +31,6 @@ from tqdm import tqdm
 
 import estimator
 from estimator.analysis import measures as M
-from estimator.app.runtime import relieve_memory_maps
 from estimator.modes import get_mode
 from estimator.replay import replay
 from sensors.session import read_session
@@ -61,7 +60,6 @@ def compare(session, modes, params) -> dict:
     for name in modes:
         mode = get_mode(name, **(params if name != "geometric" else {}))
         start = time.perf_counter()
-        relieve_memory_maps()  # many programs in one process: see estimator.app.runtime
         est = M.measure_session(M.trajectory_from_result(replay(session, mode).result))
         pairs = match(truth, est)
         out["modes"][name] = {

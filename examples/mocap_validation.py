@@ -33,7 +33,6 @@ import numpy as np
 from tqdm import tqdm
 
 import estimator
-from estimator.app.runtime import relieve_memory_maps
 from estimator.fusion import load_sensor
 from estimator.fusion.synthesis import add_sensor_columns
 from estimator.replay import replay
@@ -136,7 +135,6 @@ def main(argv=None) -> int:
                 if sensor is None:
                     raise SystemExit(f"mode {name}: give --sensor PATH.py:CLASS")
                 mode = dataclasses.replace(mode, extra_sensors=(sensor,))
-            relieve_memory_maps()  # hundreds of programs: see estimator.app.runtime
             rep = replay(session, mode)
             m = rep.metrics
             row["modes"][name] = {

@@ -153,3 +153,19 @@ def test_the_suites_unoptimised_compilation_gives_the_production_estimates(tmp_p
         got[flag] = np.load(out)
     assert got["0"].shape[0] == 2 and np.isfinite(got["0"]).mean() > 0.9
     np.testing.assert_allclose(got["1"], got["0"], atol=1e-9, rtol=0)
+
+
+def test_replays_relieve_the_memory_maps_only_where_the_application_said_so(monkeypatch):
+    """No library call touches JAX's caches of its own accord: the policy is configure_xla's."""
+    calls = []
+    monkeypatch.setattr(runtime, "relieve_memory_maps", lambda *a: calls.append(a) or False)
+    monkeypatch.setattr(runtime, "_POLICY", {"relieve_maps": False})
+    runtime.replay_hook()
+    assert calls == []
+    monkeypatch.setenv("ARMTRACK_KEEP_XLA_FLAGS", "1")  # the flags themselves left alone here
+    runtime.configure_xla(relieve_maps=True)
+    runtime.replay_hook()
+    assert len(calls) == 1
+    runtime.configure_xla(relieve_maps=False)
+    runtime.replay_hook()
+    assert len(calls) == 1

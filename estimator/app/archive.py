@@ -101,12 +101,11 @@ def replay_chunk(
     ``chunk_size`` jobs (default: its length), so that all chunks share one compiled program.
     ``on_bad_rows``: how each session's CSVs are read (:func:`sensors.session.read_table`)."""
     if worker:
-        from estimator.app.runtime import configure_xla, enable_compilation_cache, relieve_memory_maps
+        from estimator.app.runtime import configure_xla, enable_compilation_cache
 
         configure_xla()
         if cache:
             enable_compilation_cache()
-        relieve_memory_maps()  # a worker replays chunk after chunk: see estimator.app.runtime
     from estimator.analysis.metrics import write_estimates
     from estimator.many import replay_many
     from estimator.modes import get_mode

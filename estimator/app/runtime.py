@@ -38,9 +38,10 @@ Cannot allocate memory", then SIGSEGV or SIGABRT), whatever memory is free: a pr
 many sessions of different lengths with several modes reaches it.
 :func:`relieve_memory_maps` drops JAX's compiled programs when the process holds more than half
 of its allowance (a later replay of the same shape compiles again, which costs seconds, not a
-crash). Applications that run many replays call it between them (the test suite, the examples
-that validate on whole data sets, ``armtrack demo`` between modes and ``replay-all`` between
-chunks); a library call never does.
+crash). It is the application's choice: :func:`configure_xla` (``estimator.configure()``, which
+the command line and programs call first) has each replay relieve the maps before it starts;
+without that call no library function touches JAX's caches, and a program calls it itself
+between replays (the test suite does). ``estimator.many.replay_many`` follows the same policy.
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ __all__ = [
     "parse_version",
     "memory_maps",
     "relieve_memory_maps",
+    "replay_hook",
 ]
 
 EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
@@ -99,10 +101,14 @@ def wanted_flags() -> list[str]:
     return flags
 
 
-def configure_xla() -> bool:
+def configure_xla(relieve_maps: bool = True) -> bool:
     """Add the :func:`wanted_flags` missing from ``XLA_FLAGS`` (unless ``ARMTRACK_KEEP_XLA_FLAGS=1``).
     True if all of them are set, here or before, with these values. Call it before the first JAX
-    computation of the process."""
+    computation of the process. ``relieve_maps``: the application's choice that each replay first
+    relieves the memory maps (:func:`relieve_memory_maps`, through :func:`replay_hook`): a
+    program that replays many sessions then cannot run out of them. Without this call no replay
+    touches JAX's caches."""
+    _POLICY["relieve_maps"] = bool(relieve_maps)
     flags = os.environ.get("XLA_FLAGS", "")
     given = flags.split()
     names = {f.split("=", 1)[0] for f in given}
@@ -126,6 +132,16 @@ def memory_maps() -> tuple[int, int] | None:
     except (OSError, ValueError):
         return None
     return held, limit
+
+
+_POLICY = {"relieve_maps": False}  # set by the application (configure_xla), never by the library
+
+
+def replay_hook() -> None:
+    """What :func:`estimator.replay.replay` does before a replay: what the application configured
+    (:func:`configure_xla`'s ``relieve_maps``), nothing otherwise."""
+    if _POLICY["relieve_maps"]:
+        relieve_memory_maps()
 
 
 def relieve_memory_maps(fraction: float = 0.5) -> bool:

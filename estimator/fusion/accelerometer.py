@@ -7,8 +7,8 @@ import equinox as eqx
 import numpy as np
 
 from estimator.core.kalman import Stream, is_traced
-from estimator.fusion.base import AbstractSensor, SensorStream, with_gate
-from estimator.fusion.imu_columns import inertial_rows
+from estimator.fusion.base import AbstractSensor, with_gate
+from estimator.fusion.imu_columns import RAW_COLUMNS_TEXT, inertial_rows, inertial_stream
 from estimator.fusion.shoulder import ShoulderMotion
 from models.inertial import Accelerometer, lever_arm_force
 from models.noise import Isotropic
@@ -46,7 +46,7 @@ class AccelerometerSensor(AbstractSensor):
     motion: ShoulderMotion | None = None
 
     def columns(self):
-        return "imu.csv's columns gyr_x,gyr_y,gyr_z (rad/s) and acc_x,acc_y,acc_z (m/s²)"
+        return RAW_COLUMNS_TEXT
 
     def read(self, session, context):
         rows = inertial_rows(session, context.mounting)
@@ -56,7 +56,7 @@ class AccelerometerSensor(AbstractSensor):
         default = [0.5 * float(session.geometry.upper_arm_length), 0.0, 0.0]
         lever = np.asarray(session.meta["imu"].get("lever_arm_m", default), float)
         force = shoulder_specific_force(t, rate, acc, context.mounting @ lever)
-        return SensorStream.from_host(t - context.origin, force, np.ones(len(t), bool), context.dtype)
+        return inertial_stream(t, force, context)
 
     def stream(self, inputs):
         s = self.recorded(inputs)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from estimator.core.kalman import Stream
-from estimator.fusion.base import AbstractSensor, AbstractStatePart, SensorStream
-from estimator.fusion.imu_columns import inertial_rows
+from estimator.fusion.base import AbstractSensor, AbstractStatePart
+from estimator.fusion.imu_columns import RAW_COLUMNS_TEXT, inertial_rows, inertial_stream
 from models.dynamics import RandomWalk
 from models.inertial import GYRO_BIAS, Gyroscope
 from models.state import VectorBlock
@@ -41,14 +41,14 @@ class GyroscopeSensor(AbstractSensor):
     bias: GyroBias = GyroBias()
 
     def columns(self):
-        return "imu.csv's columns gyr_x,gyr_y,gyr_z (rad/s) and acc_x,acc_y,acc_z (m/s²)"
+        return RAW_COLUMNS_TEXT
 
     def read(self, session, context):
         rows = inertial_rows(session, context.mounting)
         if rows is None:
             return None
         t, rate, _, _ = rows
-        return SensorStream.from_host(t - context.origin, rate, np.ones(len(t), bool), context.dtype)
+        return inertial_stream(t, rate, context)
 
     def stream(self, inputs):
         s = self.recorded(inputs)

@@ -6,8 +6,8 @@ import equinox as eqx
 import numpy as np
 
 from estimator.core.kalman import Stream
-from estimator.fusion.base import AbstractSensor, SensorStream, with_gate
-from estimator.fusion.imu_columns import inertial_rows
+from estimator.fusion.base import AbstractSensor, with_gate
+from estimator.fusion.imu_columns import inertial_rows, inertial_stream
 from models.inertial import MagnetometerHeading
 
 __all__ = ["MagnetometerSensor"]
@@ -30,7 +30,7 @@ class MagnetometerSensor(AbstractSensor):
             return None
         t, _, _, mag = rows
         m = np.asarray(mag, context.dtype)
-        return SensorStream.from_host(t - context.origin, m, np.isfinite(m).all(axis=1), context.dtype)
+        return inertial_stream(t, m, context, np.isfinite(m).all(axis=1))
 
     def stream(self, inputs):
         s = self.recorded(inputs)

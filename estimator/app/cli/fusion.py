@@ -237,7 +237,6 @@ def _with_sensors(mode, specs: list[str]):
 def _cmd_demo(args) -> int:
     from estimator.analysis.metrics import write_estimates
     from estimator.app.plot import plot_comparison
-    from estimator.app.runtime import relieve_memory_maps
     from estimator.modes import available_modes, get_mode
     from estimator.replay import replay
     from sensors.camshift import track_session, tracking_errors
@@ -264,7 +263,6 @@ def _cmd_demo(args) -> int:
     for name in available_modes():
         accepted = get_mode(name).PARAMETERS
         mode = get_mode(name, **{k: v for k, v in params.items() if k in accepted})
-        relieve_memory_maps()  # five modes' programs in one process: see estimator.app.runtime
         rep = replay(session, mode)
         write_estimates(out / f"est_{name}.csv", rep.result, mode.probabilistic)
         results[name] = rep.result
