@@ -31,11 +31,10 @@ from estimator.app.latency import LatencyReport
 from estimator.core.branches import BranchSettings, branch_step, init_pair
 from estimator.core.kalman import Events, init, step
 from estimator.fusion.base import SensorStream
-from estimator.fusion.geometric import geometric_fusion
+from estimator.fusion.geometric import ARC_TOLERANCE, EPSILON, geometric_fusion
 from estimator.fusion.inputs import FusionInputs, _euler_to_matrix  # the conversion replay uses
 from estimator.fusion.start import initial_flexion
 from estimator.modes.filters import ArmFilterMode, _positions_and_covariances, arm_system, initial_state
-from estimator.modes.geometric import GeometricMode
 from models import so3
 from models.arm import ArmGeometry
 from models.camera import PinholeCamera
@@ -281,7 +280,7 @@ class LiveFusion:
                 return  # wait for the IMU sample after this frame
             self._tried += 1
             inputs, (t_first, R_first) = got
-            wrist = geometric_fusion(inputs, GeometricMode.epsilon, GeometricMode.arc_tolerance).wrist
+            wrist = geometric_fusion(inputs, EPSILON, ARC_TOLERANCE).wrist
             if bool(jnp.isnan(wrist[0]).any()):
                 continue
             self._start(inputs, t_first, R_first)

@@ -41,7 +41,20 @@ from models.geometry import TANGENT, TWO_POINTS, choose_candidate, ray_sphere
 if TYPE_CHECKING:
     from estimator.fusion.inputs import FusionInputs
 
-__all__ = ["GeometricFrames", "geometric_fusion", "pad_inputs", "cut_rows", "CASES"]
+__all__ = [
+    "GeometricFrames",
+    "geometric_fusion",
+    "pad_inputs",
+    "cut_rows",
+    "CASES",
+    "EPSILON",
+    "ARC_TOLERANCE",
+]
+
+# the paper's tolerances (m): eq. 7's for rays that miss the sphere, and how far a candidate may
+# lie from the flexion arc (the geometric mode's defaults; the filters' start uses them too)
+EPSILON = 0.03
+ARC_TOLERANCE = 0.05
 
 # Per-frame decision codes, reported in the diagnostics.
 LOST, HOLD, NEAR_MISS, ONE_POINT, TWO_CHOSEN = 0, 1, 2, 3, 4

@@ -21,11 +21,10 @@ from jaxtyping import Array, Float, PyTree
 from estimator.core.kalman import System, is_traced
 from estimator.errors import ModeParameterError
 from estimator.fusion.base import AbstractSensor, MissingStreamError
-from estimator.fusion.geometric import geometric_fusion
+from estimator.fusion.geometric import ARC_TOLERANCE, EPSILON, geometric_fusion
 from estimator.fusion.magnetometer import MagnetometerSensor
 from estimator.fusion.orientation import OrientationSensor
 from estimator.fusion.system import state_parts
-from estimator.modes.geometric import GeometricMode
 from models.arm import flexion_from_wrist
 from models.camera import project
 from models.dynamics import ConstantRateArm
@@ -41,7 +40,7 @@ __all__ = ["InitialState", "RawStart", "initial_state", "raw_start", "initial_fl
 
 def initial_flexion(inputs: FusionInputs):
     """Flexion at the first frame the paper's geometric method resolves (mid-range if none)."""
-    g = geometric_fusion(inputs, GeometricMode.epsilon, GeometricMode.arc_tolerance)
+    g = geometric_fusion(inputs, EPSILON, ARC_TOLERANCE)
     geom = inputs.geometry
     wrist, R = np.asarray(g.wrist), np.asarray(g.R)  # the frame is picked on the host
     has = ~np.isnan(wrist).any(axis=1)

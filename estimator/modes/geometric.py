@@ -8,7 +8,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from estimator.fusion.geometric import CASES, geometric_fusion
+from estimator.fusion.geometric import ARC_TOLERANCE, CASES, EPSILON, geometric_fusion
 from estimator.fusion.inputs import FusionInputs
 from estimator.modes import FusionMode, field_parameters, register_mode
 from estimator.modes.results import FusionResult
@@ -22,8 +22,8 @@ class GeometricMode(FusionMode):
 
     name: ClassVar[str] = "geometric"
     probabilistic: ClassVar[bool] = False
-    epsilon: float = 0.03
-    arc_tolerance: float = 0.05
+    epsilon: float = EPSILON
+    arc_tolerance: float = ARC_TOLERANCE
 
     def run(self, inputs: FusionInputs) -> FusionResult:
         g = geometric_fusion(inputs, self.epsilon, self.arc_tolerance)

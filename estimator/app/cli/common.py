@@ -205,6 +205,19 @@ def _warn(session, metrics=None) -> list:
     return found
 
 
+def _add_sensor_option(parser, what: str) -> None:
+    """``--sensor PATH.py:CLASS`` (repeatable): a class of estimator.fusion.AbstractSensor in a
+    Python file, e.g. examples/elbow_marker.py:ElbowMarker; ``what`` says what the command does
+    with it."""
+    parser.add_argument(
+        "--sensor",
+        action="append",
+        metavar="PATH.py:CLASS",
+        help=f"a sensor of your own (estimator.fusion.AbstractSensor in a Python file, e.g. "
+        f"examples/elbow_marker.py:ElbowMarker): {what}; repeat for several",
+    )
+
+
 def _load_sensors(specs: list[str]) -> tuple:
     """The sensors of ``--sensor PATH.py:CLASS`` (a usage error for a spec that names no sensor
     class)."""

@@ -15,6 +15,7 @@ from estimator.app.cli.common import (
     _UNMODELLED_HELP,
     UsageError,
     _add_bad_rows,
+    _add_sensor_option,
     _known_mode,
     _load_params,
     _load_sensors,
@@ -97,13 +98,7 @@ def _add_replay(sub) -> None:
         help="a filter mode learns the camera noise's scale from the innovations (pixels noisier than "
         "pixel_noise_px); metrics gain camera_noise_px",
     )
-    r.add_argument(
-        "--sensor",
-        action="append",
-        metavar="PATH.py:CLASS",
-        help="fuse another sensor as well: a class of estimator.fusion.AbstractSensor in a Python file "
-        "(e.g. examples/elbow_marker.py:ElbowMarker); filter modes only; repeat for several",
-    )
+    _add_sensor_option(r, "fused as well (filter modes only)")
     _add_bad_rows(r)
 
 

@@ -14,6 +14,7 @@ from estimator.app.cli.common import (
     _UNMODELLED_HELP,
     UsageError,
     _add_bad_rows,
+    _add_sensor_option,
     _camera_meta,
     _known_mode,
     _load_params,
@@ -80,13 +81,7 @@ def _add_simulate(sub) -> None:
         "camera.csv's shoulder_u,shoulder_v with --no-video",
     )
     s.add_argument("--date", help="the session's date in session.json (ISO 8601, e.g. 2026-03-02)")
-    s.add_argument(
-        "--sensor",
-        action="append",
-        metavar="PATH.py:CLASS",
-        help="a sensor of your own (estimator.fusion.AbstractSensor in a Python file) whose columns "
-        "are synthesised from the truth as well; with --no-video",
-    )
+    _add_sensor_option(s, "its columns synthesised from the truth as well (with --no-video)")
 
 
 def _add_track(sub) -> None:
@@ -199,13 +194,7 @@ def _add_import_mocap(sub) -> None:
     )
     im.add_argument("--taped-lengths", type=float, help="segment lengths as taped: uniform error within +-CM")
     im.add_argument("--overwrite", action="store_true", help="replace existing files in --out")
-    im.add_argument(
-        "--sensor",
-        action="append",
-        metavar="PATH.py:CLASS",
-        help="with --virtual-sensors: a sensor of your own (estimator.fusion.AbstractSensor in a "
-        "Python file) whose columns are synthesised from the markers as well",
-    )
+    _add_sensor_option(im, "its columns synthesised from the markers as well (with --virtual-sensors)")
 
 
 def _add_export(sub) -> None:
