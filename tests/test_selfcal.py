@@ -3,14 +3,28 @@
 import json
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from estimator.app.cli import main
+from estimator.calibrate.problem import (
+    PixelFit,
+    covariance,
+    fit,
+    knot_basis,
+    knot_logits,
+    pixel_errors,
+    result_text,
+)
 from estimator.calibrate.selfcal import self_calibrate
 from estimator.fusion.inputs import prepare
 from models import so3
+from models.arm import ArmGeometry
+from models.camera import PinholeCamera, look_at
+from models.measurements import WristPixel
+from models.noise import Cauchy, Isotropic, Robust
 from models.robust import robust_sqrt
 from sensors.simulate import simulate, write_simulation
 
@@ -100,3 +114,57 @@ def test_cli_calibrate_pose_bad_window_is_status_2(tmp_path, capsys):
     folder = write_simulation(sim, tmp_path / "s")
     assert main(["calibrate-pose", str(folder), "--window=5,1"]) == 2
     assert "--window" in capsys.readouterr().err
+
+
+class _TranslationFit(PixelFit):
+    """A toy calibration on the shared problem: the camera's translation unknown, the arm's
+    orientation known at every frame."""
+
+    R_arm: jax.Array
+    R_cam: jax.Array
+
+    def states(self, y, flexion=None):
+        return {"orientation": self.R_arm, "flexion": self.frame_flexion(y) if flexion is None else flexion}
+
+    def model(self, y):
+        K = jnp.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+        return WristPixel(
+            camera=PinholeCamera(K, jnp.zeros(5), self.R_cam, y["t"]),
+            geometry=self.geometry,
+            noise=self.noise,
+        )
+
+
+def test_the_shared_problem_recovers_its_unknowns_and_scales_the_spread_by_the_data():
+    rng = np.random.default_rng(3)
+    m = 60
+    ft = np.linspace(0.0, 3.0, m)
+    W = knot_basis(ft, 0.25)
+    R_arm = so3.exp(jnp.asarray(np.stack([0.6 * np.sin(ft), 0.4 * np.cos(2 * ft), 0.3 * ft], -1)))
+    R_cam, t_cam = look_at([0.3, -2.0, 0.0], [0.0, 0.0, -0.3])
+    geometry = ArmGeometry(0.3, 0.25, 0.0, np.radians(150.0))
+    noise = Robust(Cauchy(jnp.asarray(1e6)), Isotropic(jnp.asarray(1.0)))
+    problem = _TranslationFit(
+        jnp.zeros((m, 2)), jnp.asarray(W), jnp.asarray(0.25), geometry, noise, jnp.asarray(10.0), R_arm, R_cam
+    )
+    s_true = jnp.asarray(knot_logits(W, 1.0 + 0.5 * np.sin(2 * ft), 0.0, np.radians(150.0)))
+    y_true = {"t": t_cam, "s": s_true}
+    clean = eqx.tree_at(lambda p: p.uv, problem, problem.pixels(y_true))
+    start = {"t": t_cam + jnp.array([0.05, -0.03, 0.1]), "s": jnp.zeros_like(s_true)}
+    solved, y, steps, result = fit(clean, start, (1e3, 5.0), 1e-9, 200)
+    assert result_text(result) == "successful" and steps > 0
+    np.testing.assert_allclose(np.asarray(y["t"]), np.asarray(t_cam), atol=1e-4)  # 0.1 mm
+    _, _, rms = pixel_errors(solved, y, 3.0)
+    assert rms < 0.05  # px; the flexion smoothness prior pulls a little
+    # the spread: the assumed noise's where the data fits better than it (the floor), scaled by
+    # the pixels' mean square per degree of freedom where they are worse (the smoothness prior,
+    # not data, is not scaled: hence 1 %, not exact)
+    quantities = lambda v: v["t"]  # noqa: E731
+    nominal = np.asarray(covariance(clean, y_true, quantities))
+    noisy_uv = clean.uv + 10.0 * rng.normal(size=(m, 2))
+    noisy = eqx.tree_at(lambda p: p.uv, clean, noisy_uv)
+    flat_size = 3 + s_true.size
+    s2 = float(np.sum((noisy_uv - clean.uv) ** 2) / (2 * m - flat_size))
+    assert s2 > 50.0
+    np.testing.assert_allclose(np.asarray(covariance(noisy, y_true, quantities)), s2 * nominal, rtol=1e-2)
+    assert np.all(np.sqrt(np.diag(nominal)) > 1e-4)

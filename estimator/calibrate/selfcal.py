@@ -20,8 +20,9 @@ What the data cannot tell, and is therefore not estimated:
 - a constant IMU heading offset, which is the same as a camera rotation about the vertical: the
   recovered pose is the camera pose *in the IMU's reference frame*, which is what fusion needs.
 
-Flexion is initialised per frame by a grid search under the initial pose, then everything is solved
-jointly. The optimistix result code is returned (``converged``); nothing is hidden when it fails.
+The problem is the calibrations' shared one (:mod:`estimator.calibrate.problem`): flexion is
+initialised per frame by a grid search under the initial pose, then everything is solved jointly.
+The optimistix result code is returned (``converged``); nothing is hidden when it fails.
 """
 
 from __future__ import annotations
@@ -30,20 +31,27 @@ from dataclasses import dataclass
 
 import equinox as eqx
 import jax
-import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from estimator.calibrate.problem import (
+    PixelFit,
+    covariance,
+    fit,
+    knot_basis,
+    knot_logits,
+    pixel_errors,
+    result_text,
+)
 from estimator.fusion.inputs import FusionInputs
 from models import so3
-from models.arm import ArmGeometry, wrist_position
-from models.camera import PinholeCamera, project
+from models.arm import ArmGeometry
+from models.camera import PinholeCamera
 from models.measurements import WristPixel
 from models.noise import Cauchy, Isotropic, Robust
-from models.state import arm_space
 
-__all__ = ["PoseCalibration", "self_calibrate", "calibrate_session_pose"]
+__all__ = ["PoseCalibration", "self_calibrate", "calibrate_session_pose", "knot_basis", "knot_logits"]
 
 
 @dataclass
@@ -62,7 +70,8 @@ class PoseCalibration:
     converged: bool
     result: str
     steps: int
-    # 1-sigma, from the fit (Gauss-Newton at the solution, scaled by its residuals): the camera
+    # 1-sigma, from the fit (Gauss-Newton at the solution, the pixels' part scaled by their mean
+    # square where it exceeds the assumed noise's, estimator.calibrate.problem.covariance): the camera
     # centre in S (m) and the rotation about S's x, y, z (deg); statistical only, a constant IMU
     # heading offset (not observable, see the module's notes) is not in them
     centre_std_m: np.ndarray = None
@@ -92,26 +101,19 @@ class PoseCalibration:
         }
 
 
-class _Problem(eqx.Module):
+class _PoseFit(PixelFit):
+    """The camera's pose (a rotation increment ``delta`` on ``R0``, the translation ``t``), optionally
+    the forearm length (``log_fl``) and the heading drift rate (``rate``, rad/s)."""
+
     R_imu: jax.Array  # (m, 3, 3) at the frames
     dt: jax.Array  # (m,) s from the window's middle
-    uv: jax.Array  # (m, 2)
-    W: jax.Array  # (m, knots): linear interpolation of the flexion knots at the frames
-    knot_h: jax.Array  # knot spacing (s)
     R0: jax.Array
-    geometry: ArmGeometry
     K: jax.Array
     dist: jax.Array
-    noise: Robust  # of one pixel coordinate
-    accel_sigma: jax.Array
     width: int = eqx.field(static=True)
     height: int = eqx.field(static=True)
     with_forearm: bool = eqx.field(static=True)
     with_heading: bool = eqx.field(static=True)
-
-    def flexion(self, s):
-        lo, hi = self.geometry.flexion_min, self.geometry.flexion_max
-        return lo + (hi - lo) * jax.nn.sigmoid(s)
 
     def unpack(self, y):
         R = self.R0 @ so3.exp(y["delta"])
@@ -127,97 +129,17 @@ class _Problem(eqx.Module):
         )
         return WristPixel(camera=cam, geometry=geom, noise=self.noise)
 
-    def states(self, y):
+    def states(self, y, flexion=None):
         """The arm state at each frame (orientation with the heading drift removed, flexion)."""
         _, _, _, rate = self.unpack(y)
         z = jnp.zeros_like(self.dt)
         R_corr = so3.exp(jnp.stack([z, z, -rate * self.dt], -1)) @ self.R_imu
-        return {"orientation": R_corr, "flexion": self.W @ self.flexion(y["s"])}
+        return {"orientation": R_corr, "flexion": self.frame_flexion(y) if flexion is None else flexion}
 
-    def pixels(self, y):
-        model, space = self.model(y), arm_space(None)
-        return jax.vmap(lambda x: model.predict(space, x), in_axes=({"orientation": 0, "flexion": 0},))(
-            self.states(y)
-        )
-
-    def __call__(self, y, args):
-        model, space = self.model(y), arm_space(None)
-        r = jax.vmap(lambda x, z: model.residual(space, x, z), in_axes=({"orientation": 0, "flexion": 0}, 0))(
-            self.states(y), self.uv
-        )
-        # Smooth flexion: a weak white-noise angular acceleration prior on the knots.
-        a = self.flexion(y["s"])
-        acc = (a[2:] - 2.0 * a[1:-1] + a[:-2]) / self.knot_h**2
-        robust = jax.vmap(jax.vmap(lambda e: model.noise.sqrt_cost(e[None])[0]))(r)  # per pixel axis
-        return robust, acc * jnp.sqrt(self.knot_h) / self.accel_sigma
-
-
-@eqx.filter_jit
-def _grid_flexion(problem: _Problem, y0) -> jax.Array:
-    """Per-frame flexion (rad) minimising the pixel error under the initial pose, on a 1° grid."""
-    geom = problem.geometry
-    grid = jnp.linspace(geom.flexion_min, geom.flexion_max, 150)
-    R, t, fl, _ = problem.unpack(y0)
-    cam = PinholeCamera(problem.K, problem.dist, R, t, problem.width, problem.height)
-    g = ArmGeometry(geom.upper_arm_length, fl, geom.flexion_min, geom.flexion_max)
-    px = jax.vmap(lambda a: project(cam, wrist_position(problem.R_imu, jnp.full(problem.dt.shape, a), g)))(
-        grid
-    )
-    err = jnp.sum((px - problem.uv[None]) ** 2, -1)  # (grid, m)
-    return grid[jnp.argmin(err, axis=0)]
-
-
-@eqx.filter_jit
-def _pose_covariance(problem: _Problem, y):
-    """The covariance of (rotation δ, camera centre, log forearm length) at the solution ``y``:
-    ``s² (JᵀJ)⁻¹`` over every unknown (flexion knots and drift included, then marginalised), with
-    ``J`` the Jacobian of the whitened robust residuals and ``s²`` their mean square per degree of
-    freedom (so the spread is the data's, not the assumed pixel noise's)."""
-    flat, unravel = jax.flatten_util.ravel_pytree(y)
-
-    def residuals(f):
-        robust, acc = problem(unravel(f), None)
-        return jnp.concatenate([robust.ravel(), acc])
-
-    def quantities(f):
-        v = unravel(f)
-        R, t, fl, _ = problem.unpack(v)
-        return jnp.concatenate([v["delta"], -R.T @ t, jnp.log(fl)[None]])
-
-    r, J = residuals(flat), jax.jacfwd(residuals)(flat)
-    s2 = r @ r / jnp.maximum(r.size - flat.size, 1)
-    G = jax.jacfwd(quantities)(flat)  # (7, unknowns)
-    H = J.T @ J + 1e-12 * jnp.eye(flat.size, dtype=flat.dtype)
-    return s2 * G @ jnp.linalg.solve(H, G.T)
-
-
-@eqx.filter_jit
-def _solve(problem: _Problem, y0, rtol: float, atol: float, max_steps: int):
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
-    return optx.least_squares(problem, solver, y0, max_steps=max_steps, throw=False)
-
-
-def knot_basis(t: np.ndarray, spacing_s: float, count: int | None = None) -> np.ndarray:
-    """``(frames, knots)`` weights of a piecewise-linear curve with knots every ``spacing_s`` from
-    ``t[0]``, at the times ``t`` (s): far fewer unknowns than frames (a dense least-squares step
-    stays cheap) and smooth by construction. ``count``: that many knots (at least enough to cover
-    ``t``), so that fits over windows of slightly different spans share one shape."""
-    need = len(np.arange(t[0], t[-1] + spacing_s, spacing_s))
-    knots = t[0] + spacing_s * np.arange(max(need, count or 0))
-    j = np.clip(np.searchsorted(knots, t, side="right") - 1, 0, len(knots) - 2)
-    w1 = (t - knots[j]) / spacing_s
-    W = np.zeros((len(t), len(knots)))
-    W[np.arange(len(t)), j] = 1.0 - w1
-    W[np.arange(len(t)), j + 1] = w1
-    return W
-
-
-def knot_logits(W: np.ndarray, frame_alpha: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """The knots' unconstrained parameters (``α = lo + (hi - lo) sigmoid(s)``) of the curve
-    ``W s`` nearest the per-frame flexion ``frame_alpha`` (rad), kept off the limits."""
-    knot_alpha = np.linalg.lstsq(W + 1e-6, frame_alpha, rcond=None)[0]
-    u = np.clip((knot_alpha - lo) / (hi - lo), 0.02, 0.98)
-    return np.log(u) - np.log1p(-u)
+    def pose_quantities(self, y):
+        """The rotation increment (rad), the camera centre in S (m) and the log forearm length."""
+        R, t, fl, _ = self.unpack(y)
+        return jnp.concatenate([y["delta"], -R.T @ t, jnp.log(fl)[None]])
 
 
 def self_calibrate(
@@ -248,58 +170,46 @@ def self_calibrate(
     R_imu = so3.interpolate(ft, inputs.imu_t, inputs.imu_R)
     cam = inputs.camera
     W = knot_basis(np.asarray(ft), knot_spacing_s)
-    problem = _Problem(
-        R_imu,
-        ft - 0.5 * (ft[0] + ft[-1]),
-        jnp.asarray(np.asarray(inputs.cam_uv)[valid], dtype),
-        jnp.asarray(W, dtype),
-        jnp.asarray(knot_spacing_s, dtype),
-        jnp.asarray(cam.R, dtype),
-        inputs.geometry,
-        jnp.asarray(cam.K, dtype),
-        jnp.asarray(cam.dist, dtype),
-        Robust(Cauchy(jnp.asarray(1e3 * loss_scale, dtype)), Isotropic(jnp.asarray(pixel_noise_px, dtype))),
-        jnp.asarray(flexion_accel_rad_s2, dtype),
-        cam.width,
-        cam.height,
-        estimate_forearm,
-        estimate_heading_rate,
+    problem = _PoseFit(
+        uv=jnp.asarray(np.asarray(inputs.cam_uv)[valid], dtype),
+        W=jnp.asarray(W, dtype),
+        knot_h=jnp.asarray(knot_spacing_s, dtype),
+        geometry=inputs.geometry,
+        noise=Robust(Cauchy(jnp.asarray(loss_scale, dtype)), Isotropic(jnp.asarray(pixel_noise_px, dtype))),
+        accel_sigma=jnp.asarray(flexion_accel_rad_s2, dtype),
+        R_imu=R_imu,
+        dt=ft - 0.5 * (ft[0] + ft[-1]),
+        R0=jnp.asarray(cam.R, dtype),
+        K=jnp.asarray(cam.K, dtype),
+        dist=jnp.asarray(cam.dist, dtype),
+        width=cam.width,
+        height=cam.height,
+        with_forearm=estimate_forearm,
+        with_heading=estimate_heading_rate,
     )
     y = {"delta": jnp.zeros(3, dtype), "t": jnp.asarray(cam.t, dtype), "s": jnp.zeros(W.shape[1], dtype)}
     if estimate_forearm:
         y["log_fl"] = jnp.log(jnp.asarray(inputs.geometry.forearm_length, dtype))
     if estimate_heading_rate:
         y["rate"] = jnp.zeros((), dtype)
-    geom = inputs.geometry
-    lo, hi = float(geom.flexion_min), float(geom.flexion_max)
-    eps = 1e-6 if dtype == jnp.float64 else 1e-4
-    steps = 0
-    # Continuation: a wide loss first (a poor initial pose makes many frames look like outliers),
-    # then the flexion re-seeded under the improved pose, then the requested loss.
-    for scale in (1e3 * loss_scale, loss_scale):
-        problem = eqx.tree_at(lambda p: p.noise.loss.threshold, problem, jnp.asarray(scale, dtype))
-        frame_alpha = np.asarray(_grid_flexion(problem, y))
-        y = dict(y, s=jnp.asarray(knot_logits(W, frame_alpha, lo, hi), dtype))
-        sol = _solve(problem, y, eps, eps, max_steps)
-        y = sol.value
-        steps += int(sol.stats["num_steps"])
+    tol = 1e-6 if dtype == jnp.float64 else 1e-4
+    # a wide loss first (a poor initial pose makes many frames look like outliers), then the requested
+    problem, y, steps, result = fit(problem, y, (1e3 * loss_scale, loss_scale), tol, max_steps)
     R, t, fl, rate = (np.asarray(x) for x in problem.unpack(y))
-    err = np.linalg.norm(np.asarray(problem.pixels(y)) - np.asarray(problem.uv), axis=1)
-    inlier = err < 3.0 * loss_scale * pixel_noise_px
-    converged = bool(sol.result == optx.RESULTS.successful)
-    std = np.sqrt(np.maximum(np.diag(np.asarray(_pose_covariance(problem, y))), 0.0))
+    err, inlier, rms = pixel_errors(problem, y, 3.0 * loss_scale * pixel_noise_px)
+    std = np.sqrt(np.maximum(np.diag(np.asarray(covariance(problem, y, problem.pose_quantities))), 0.0))
     return PoseCalibration(
         R=R,
         t=t,
         forearm_length=float(fl),
         heading_rate_deg_per_s=float(np.degrees(rate)),
-        flexion=np.asarray(problem.W @ problem.flexion(y["s"])),
+        flexion=np.asarray(problem.frame_flexion(y)),
         frame_t=np.asarray(ft),
         residual_px=err,
-        rms_px=float(np.sqrt(np.mean(err[inlier] ** 2))) if inlier.any() else float("nan"),
+        rms_px=rms,
         inliers=int(inlier.sum()),
-        converged=converged,
-        result="successful" if converged else str(optx.RESULTS[sol.result]),
+        converged=bool(result == optx.RESULTS.successful),
+        result=result_text(result),
         steps=steps,
         centre_std_m=std[3:6],
         rotation_std_deg=np.degrees(std[0:3]),

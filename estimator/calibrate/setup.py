@@ -1,15 +1,16 @@
 """Set-up calibration (``armtrack calibrate-setup``): the sensor's mounting on the humerus, the
 camera's clock offset and the band's offset up the forearm, from a stretch of free exercise.
 
-The unknowns, solved jointly by Levenberg–Marquardt (optimistix), as :mod:`estimator.calibrate.selfcal` does
-for the camera pose:
+The unknowns, solved jointly by Levenberg–Marquardt (optimistix) on the calibrations' shared
+problem (:mod:`estimator.calibrate.problem`, which :mod:`estimator.calibrate.selfcal` uses for the
+camera pose):
 
 - the set-up parameters named in ``params`` (:data:`PARAMETERS`): the mounting as a rotation vector
   ``m`` (the humerus' orientation is the sensor's ``R Exp(m)ᵀ``, as ``estimator.fusion.inputs.prepare``
   applies it), the camera's clock offset ``τ`` (s: a frame stamped ``t`` was captured at ``t - τ``;
   the IMU's orientation is interpolated there, so ``τ`` is differentiable through the upper arm's
   motion) and the band offset ``b`` (m, up the forearm from the wrist joint);
-- the elbow's flexion at every frame, as a piecewise-linear curve (``selfcal.knot_basis``) under a
+- the elbow's flexion at every frame, as a piecewise-linear curve (``problem.knot_basis``) under a
   weak acceleration prior: the forearm moves freely, no motion model biases the clock offset;
 - a constant out-of-plane angle of the forearm (the carrying angle, rad; reported, not written:
   the filters with ``forearm_deviation`` follow it), so that the mounting does not absorb it.
@@ -35,18 +36,23 @@ from functools import partial
 
 import equinox as eqx
 import jax
-import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from estimator.calibrate.selfcal import knot_basis, knot_logits
+from estimator.calibrate.problem import (
+    PixelFit,
+    covariance,
+    fit,
+    grid_flexion,
+    knot_basis,
+    pixel_errors,
+    result_text,
+)
 from models import so3
-from models.arm import ArmGeometry
 from models.camera import PinholeCamera
 from models.measurements import WristPixel
 from models.noise import Cauchy, Isotropic, Robust
-from models.state import arm_space
 
 __all__ = [
     "PARAMETERS",
@@ -143,24 +149,17 @@ class SetupCalibration:
 _KEYS = {"mounting": "mounting_deg", "time_offset": "time_offset_s", "band_offset": "band_offset_m"}
 
 
-class _Problem(eqx.Module):
+class _SetupFit(PixelFit):
+    """The set-up parameters named in ``free`` (the rest at the session's values, ``prior``) and a
+    constant carrying angle (``carrying``, rad)."""
+
     imu_t: jax.Array  # (n,) s
     imu_R: jax.Array  # (n, 3, 3) the sensor's orientation as recorded (no set-up applied)
     cam_t: jax.Array  # (m,) s, the frames' stamps
-    uv: jax.Array  # (m, 2)
-    W: jax.Array  # (m, knots)
-    knot_h: jax.Array
     camera: PinholeCamera
-    geometry: ArmGeometry
-    noise: Robust  # of one pixel coordinate
-    accel_sigma: jax.Array
     prior: dict  # name -> the session's value (rad rotation vector, s, m)
     prior_std: dict
     free: tuple = eqx.field(static=True)
-
-    def flexion(self, s):
-        lo, hi = self.geometry.flexion_min, self.geometry.flexion_max
-        return lo + (hi - lo) * jax.nn.sigmoid(s)
 
     def value(self, y, name):
         return y[name] if name in self.free else self.prior[name]
@@ -168,7 +167,7 @@ class _Problem(eqx.Module):
     def states(self, y, flexion=None):
         M = so3.exp(self.value(y, "mounting"))
         R = so3.interpolate(self.cam_t - self.value(y, "time_offset"), self.imu_t, self.imu_R) @ M.T
-        a = self.W @ self.flexion(y["s"]) if flexion is None else flexion
+        a = self.frame_flexion(y) if flexion is None else flexion
         return {"orientation": R, "flexion": a, "forearm_deviation": jnp.broadcast_to(y["carrying"], a.shape)}
 
     def model(self, y) -> WristPixel:
@@ -179,23 +178,14 @@ class _Problem(eqx.Module):
             band_offset=self.value(y, "band_offset"),
         )
 
-    def pixels(self, y, flexion=None):
-        model, space = self.model(y), arm_space(None)
-        return jax.vmap(lambda x: model.predict(space, x))(self.states(y, flexion))
-
-    def robust_pixels(self, y, flexion=None):
-        """The whitened, robust pixel residuals ``(frames, 2)`` (the noise object's, per axis)."""
-        model, space = self.model(y), arm_space(None)
-        r = jax.vmap(lambda x, z: model.residual(space, x, z))(self.states(y, flexion), self.uv)
-        return jax.vmap(jax.vmap(lambda e: model.noise.sqrt_cost(e[None])[0]))(r)
-
-    def __call__(self, y, args):
-        robust = self.robust_pixels(y)
-        a = self.flexion(y["s"])
-        acc = (a[2:] - 2.0 * a[1:-1] + a[:-2]) / self.knot_h**2
+    def priors(self, y):
         priors = [jnp.atleast_1d((y[n] - self.prior[n]) / self.prior_std[n]) for n in self.free]
         priors.append(jnp.atleast_1d(y["carrying"] / CARRYING_PRIOR_STD))
-        return robust, acc * jnp.sqrt(self.knot_h) / self.accel_sigma, jnp.concatenate(priors)
+        return (jnp.concatenate(priors),)
+
+    def free_values(self, y):
+        """The free parameters, flattened in the order of ``free``."""
+        return jnp.concatenate([jnp.atleast_1d(y[n]) for n in self.free])
 
 
 @partial(jax.jit, static_argnums=1)
@@ -209,60 +199,20 @@ def _smoothed(R, half: int):
 
 
 @eqx.filter_jit
-def _grid_flexion(problem: _Problem, y) -> jax.Array:
-    """Per-frame flexion (rad) with the smallest pixel error under the parameters ``y``, on a 1°
-    grid (it picks a ray–sphere branch per frame; the joint solve refines it)."""
-    geom = problem.geometry
-    grid = jnp.linspace(geom.flexion_min, geom.flexion_max, 150)
-    px = jax.vmap(lambda a: problem.pixels(y, jnp.full(problem.cam_t.shape, a)))(grid)
-    return grid[jnp.argmin(jnp.sum((px - problem.uv[None]) ** 2, -1), axis=0)]
-
-
-@eqx.filter_jit
-def _profile(problem: _Problem, y, offsets) -> jax.Array:
+def _profile(problem: _SetupFit, y, offsets) -> jax.Array:
     """The robust pixel cost at each clock offset in ``offsets`` (s), flexion per frame on a grid."""
 
     def cost(tau):
         v = dict(y, time_offset=tau)
-        return jnp.sum(problem.robust_pixels(v, _grid_flexion(problem, v)) ** 2)
+        return jnp.sum(problem.robust_pixels(v, grid_flexion(problem, v)) ** 2)
 
     return jax.lax.map(cost, offsets)
 
 
-def _clock_start(problem: _Problem, y, mean, std: float, step: float = 0.005):
+def _clock_start(problem: _SetupFit, y, mean, std: float, step: float = 0.005):
     span = 3.0 * std
     offsets = mean + jnp.arange(-span, span + 0.5 * step, step, dtype=mean.dtype)
     return offsets[jnp.argmin(_profile(problem, y, offsets))]
-
-
-@eqx.filter_jit
-def _solve(problem: _Problem, y0, tol: float, max_steps: int):
-    solver = optx.LevenbergMarquardt(rtol=tol, atol=tol)
-    return optx.least_squares(problem, solver, y0, max_steps=max_steps, throw=False)
-
-
-@eqx.filter_jit
-def _covariance(problem: _Problem, y):
-    """The posterior covariance of the free set-up parameters (in the order of ``problem.free``,
-    flattened) at ``y``: ``(JᵀJ)⁻¹`` of the whitened residuals, priors included, with every other
-    unknown marginalised; the pixel part scaled by its mean square per degree of freedom when that
-    exceeds 1 (so the spread is the data's, when the data is worse than the assumed noise)."""
-    flat, unravel = jax.flatten_util.ravel_pytree(y)
-
-    def pixel_and_rest(f):
-        robust, acc, prior = problem(unravel(f), None)
-        return robust.ravel(), jnp.concatenate([acc, prior])
-
-    (rp, _), (Jp, Jr) = pixel_and_rest(flat), jax.jacfwd(pixel_and_rest)(flat)
-    s2 = jnp.maximum(rp @ rp / jnp.maximum(rp.size - flat.size, 1), 1.0)
-    H = Jp.T @ Jp / s2 + Jr.T @ Jr + 1e-12 * jnp.eye(flat.size, dtype=flat.dtype)
-
-    def params(f):
-        v = unravel(f)
-        return jnp.concatenate([jnp.atleast_1d(v[n]) for n in problem.free])
-
-    G = jax.jacfwd(params)(flat)
-    return G @ jnp.linalg.solve(H, G.T)
 
 
 def _fit(inputs, R_imu, frames, mean, free, options, knots=None):
@@ -272,23 +222,23 @@ def _fit(inputs, R_imu, frames, mean, free, options, knots=None):
     ft = np.asarray(inputs.cam_t, float)[frames]
     W = knot_basis(ft, options["knot_spacing_s"], knots)
     loss_scale = options["loss_scale"]
-    problem = _Problem(
-        inputs.imu_t,
-        R_imu,
-        jnp.asarray(ft, dtype),
-        jnp.asarray(np.asarray(inputs.cam_uv)[frames], dtype),
-        jnp.asarray(W, dtype),
-        jnp.asarray(options["knot_spacing_s"], dtype),
-        inputs.camera,
-        inputs.geometry,
-        Robust(
+    problem = _SetupFit(
+        uv=jnp.asarray(np.asarray(inputs.cam_uv)[frames], dtype),
+        W=jnp.asarray(W, dtype),
+        knot_h=jnp.asarray(options["knot_spacing_s"], dtype),
+        geometry=inputs.geometry,
+        noise=Robust(
             Cauchy(jnp.asarray(1e3 * loss_scale, dtype)),
             Isotropic(jnp.asarray(options["pixel_noise_px"], dtype)),
         ),
-        jnp.asarray(options["flexion_accel_rad_s2"], dtype),
-        mean,
-        {k: jnp.asarray(v, dtype) for k, v in PRIOR_STD.items()},
-        free,
+        accel_sigma=jnp.asarray(options["flexion_accel_rad_s2"], dtype),
+        imu_t=inputs.imu_t,
+        imu_R=R_imu,
+        cam_t=jnp.asarray(ft, dtype),
+        camera=inputs.camera,
+        prior=mean,
+        prior_std={k: jnp.asarray(v, dtype) for k, v in PRIOR_STD.items()},
+        free=free,
     )
     y = {n: mean[n] for n in free}
     y.update(s=jnp.zeros(W.shape[1], dtype), carrying=jnp.zeros((), dtype))
@@ -297,19 +247,10 @@ def _fit(inputs, R_imu, frames, mean, free, options, knots=None):
         # sample, even smoothed): a profile over a grid of offsets (flexion per frame on a grid,
         # the rest at the prior) picks the start, the joint solve refines it.
         y["time_offset"] = _clock_start(problem, y, mean["time_offset"], PRIOR_STD["time_offset"])
-    lo, hi = float(inputs.geometry.flexion_min), float(inputs.geometry.flexion_max)
     tol = 1e-7 if dtype == jnp.float64 else 1e-4
-    steps = 0
-    # A wide loss first (the session's set-up may put many frames far off), the flexion re-seeded
-    # under the improved set-up (a frame's branch may change), then the requested loss.
-    for scale in (1e3 * loss_scale, loss_scale, loss_scale):
-        problem = eqx.tree_at(lambda p: p.noise.loss.threshold, problem, jnp.asarray(scale, dtype))
-        frame_alpha = np.asarray(_grid_flexion(problem, y))
-        y = dict(y, s=jnp.asarray(knot_logits(W, frame_alpha, lo, hi), dtype))
-        sol = _solve(problem, y, tol, options["max_steps"])
-        y = sol.value
-        steps += int(sol.stats["num_steps"])
-    return problem, y, steps, sol.result
+    # a wide loss first (the session's set-up may put many frames far off), the flexion re-seeded
+    # under the improved set-up (a frame's branch may change), then the requested loss
+    return fit(problem, y, (1e3 * loss_scale, loss_scale, loss_scale), tol, options["max_steps"])
 
 
 def _values(problem, y) -> dict:
@@ -383,9 +324,8 @@ def calibrate_setup(
     R_imu = _smoothed(inputs.imu_R, half) if half > 0 else inputs.imu_R
     problem, y, steps, result = _fit(inputs, R_imu, valid, mean, free, options)
     ft_all = np.asarray(t_cam, float)[valid]
-    err = np.linalg.norm(np.asarray(problem.pixels(y)) - np.asarray(problem.uv), axis=1)
-    inlier = err < 3.0 * loss_scale * pixel_noise_px
-    sd = np.sqrt(np.maximum(np.diag(np.asarray(_covariance(problem, y))), 0.0))
+    err, inlier, rms = pixel_errors(problem, y, 3.0 * loss_scale * pixel_noise_px)
+    sd = np.sqrt(np.maximum(np.diag(np.asarray(covariance(problem, y, problem.free_values))), 0.0))
     # the two halves of the frames, each alone, in one shape (as many frames and knots: one
     # compilation serves both; an odd middle frame is left out)
     idx = np.flatnonzero(valid)
@@ -398,7 +338,7 @@ def calibrate_setup(
         mask = np.zeros_like(valid)
         mask[part] = True
         p_h, y_h, _, _ = _fit(inputs, R_imu, mask, mean, free, options, knots)
-        sd_h = np.sqrt(np.maximum(np.diag(np.asarray(_covariance(p_h, y_h))), 0.0))
+        sd_h = np.sqrt(np.maximum(np.diag(np.asarray(covariance(p_h, y_h, p_h.free_values))), 0.0))
         halves.append((_values(p_h, y_h), sd_h))
     # the clock offset is seen only through the upper arm's own motion: its rms angular speed
     # (over 0.1 s steps: sample to sample, the sensor's noise would pass for motion)
@@ -417,7 +357,6 @@ def calibrate_setup(
         if name == "time_offset" and arm_speed < MIN_ARM_SPEED_DEG_S:
             determined[name] = False
         std[_KEYS[name]] = unit(s) if name == "mounting" else float(s[0])
-    converged = bool(result == optx.RESULTS.successful)
     value = {n: np.asarray(problem.value(y, n), float) for n in PARAMETERS}
     ft = ft_all
     return SetupCalibration(
@@ -429,10 +368,10 @@ def calibrate_setup(
         determined=determined,
         frames=int(valid.sum()),
         window=(float(ft[0]), float(ft[-1])),
-        rms_px=float(np.sqrt(np.mean(err[inlier] ** 2))) if inlier.any() else float("nan"),
+        rms_px=rms,
         inliers=int(inlier.sum()),
-        converged=converged,
-        result="successful" if converged else str(optx.RESULTS[result]),
+        converged=bool(result == optx.RESULTS.successful),
+        result=result_text(result),
         steps=steps,
         prior={k: prior[k] for k in ("mounting_deg", "time_offset_s", "band_offset_m")},
         arm_speed_deg_s=arm_speed,
