@@ -228,6 +228,85 @@ def _session_meta(camera_meta: dict, subject: dict, imu_meta: dict, video: bool)
     return meta
 
 
+class _Acquisition:
+    """The two acquisition threads of :func:`record`: each reads its device until the recording is
+    done, writes what it read (``out_dir`` None: nothing) and counts it in ``stats``. A device error
+    ends the recording; what was recorded stays."""
+
+    def __init__(self, out_dir, stats, stop, done, clock, monitor, on_sample, on_read):
+        self.out_dir, self.stats, self.stop, self.done, self.clock = out_dir, stats, stop, done, clock
+        self.monitor, self.on_sample, self.on_read = monitor, on_sample, on_read
+        self.lock = threading.Lock()
+
+    def imu_loop(self, imu_reader):
+        mapper = ClockMapper()
+        table = None
+        last = None
+        connection = getattr(imu_reader, "connection", 1)
+        try:
+            for reading in imu_reader.readings(stop=self.done):
+                if getattr(imu_reader, "connection", 1) != connection:  # the port was reopened
+                    connection = imu_reader.connection
+                    mapper.reanchor()
+                t = mapper(reading, self.clock())
+                if self.monitor is not None:
+                    self.monitor.imu(t)
+                row = imu_row(t, reading)
+                if table is None and self.out_dir is not None:
+                    header = ["t", "roll", "pitch", "yaw"]
+                    header += ["gyr_x", "gyr_y", "gyr_z"] if reading.gyr is not None else []
+                    header += ["acc_x", "acc_y", "acc_z"] if reading.acc is not None else []
+                    table = AppendCsv(self.out_dir / "imu.csv", header)
+                if table is not None:
+                    if len(row) != len(table.header):  # a sample without the gyro/acc of the first
+                        row = (row[:4] + last[4:])[: len(table.header)] if last else None
+                    if row is not None:
+                        table.write(row)
+                        last = row
+                with self.lock:
+                    self.stats.imu_samples += 1
+                if self.on_sample is not None:
+                    self.on_sample("imu", t, reading)
+        except Exception as exc:  # a device error ends the recording, recorded data stays
+            self.stats.errors.append(f"imu: {type(exc).__name__}: {exc}")
+        finally:
+            self.stop.set()
+            if table is not None:
+                table.close()
+
+    def camera_loop(self, frames):
+        write = self.out_dir is not None
+        stamps = AppendCsv(self.out_dir / "video_frames.csv", ["t", "dropped_before"]) if write else None
+        video = open(self.out_dir / "video.mjpeg", "xb") if write else None
+        try:
+            for frame in frames:
+                if self.on_read is not None:
+                    self.on_read("camera", frame.t)
+                if self.done():
+                    break
+                if self.monitor is not None:
+                    self.monitor.frame(frame.t, frame.repeated)
+                if write:
+                    ok, jpg = cv2.imencode(".jpg", frame.image, [cv2.IMWRITE_JPEG_QUALITY, 90])
+                    if not ok:
+                        continue
+                    video.write(jpg.tobytes())
+                    video.flush()
+                    stamps.write([frame.t, frame.dropped_before])
+                with self.lock:
+                    self.stats.frames += 1
+                    self.stats.dropped_frames += frame.dropped_before
+                if self.on_sample is not None:
+                    self.on_sample("camera", frame.t, frame)
+        except Exception as exc:
+            self.stats.errors.append(f"camera: {type(exc).__name__}: {exc}")
+        finally:
+            self.stop.set()
+            if write:
+                video.close()
+                stamps.close()
+
+
 def record(
     out_dir: Path,
     imu_reader,
@@ -267,7 +346,6 @@ def record(
     if write:
         atomic_write_text(out_dir / "session.json", json.dumps(meta, indent=2) + "\n")
     stats = RecordStats()
-    lock = threading.Lock()
     if isinstance(imu_reader, ReconnectingImu):
         imu_reader.monitor, imu_reader.clock = monitor, clock
     deadline = None if seconds is None else clock() + seconds
@@ -275,76 +353,10 @@ def record(
     def done() -> bool:
         return stop.is_set() or (deadline is not None and clock() >= deadline)
 
-    def imu_loop():
-        mapper = ClockMapper()
-        table = None
-        last = None
-        connection = getattr(imu_reader, "connection", 1)
-        try:
-            for reading in imu_reader.readings(stop=done):
-                if getattr(imu_reader, "connection", 1) != connection:  # the port was reopened
-                    connection = imu_reader.connection
-                    mapper.reanchor()
-                t = mapper(reading, clock())
-                if monitor is not None:
-                    monitor.imu(t)
-                row = imu_row(t, reading)
-                if table is None and write:
-                    header = ["t", "roll", "pitch", "yaw"]
-                    header += ["gyr_x", "gyr_y", "gyr_z"] if reading.gyr is not None else []
-                    header += ["acc_x", "acc_y", "acc_z"] if reading.acc is not None else []
-                    table = AppendCsv(out_dir / "imu.csv", header)
-                if table is not None:
-                    if len(row) != len(table.header):  # a sample without the gyro/acc of the first
-                        row = (row[:4] + last[4:])[: len(table.header)] if last else None
-                    if row is not None:
-                        table.write(row)
-                        last = row
-                with lock:
-                    stats.imu_samples += 1
-                if on_sample is not None:
-                    on_sample("imu", t, reading)
-        except Exception as exc:  # a device error ends the recording, recorded data stays
-            stats.errors.append(f"imu: {type(exc).__name__}: {exc}")
-        finally:
-            stop.set()
-            if table is not None:
-                table.close()
-
-    def camera_loop():
-        stamps = AppendCsv(out_dir / "video_frames.csv", ["t", "dropped_before"]) if write else None
-        video = open(out_dir / "video.mjpeg", "xb") if write else None
-        try:
-            for frame in frames:
-                if on_read is not None:
-                    on_read("camera", frame.t)
-                if done():
-                    break
-                if monitor is not None:
-                    monitor.frame(frame.t, frame.repeated)
-                if write:
-                    ok, jpg = cv2.imencode(".jpg", frame.image, [cv2.IMWRITE_JPEG_QUALITY, 90])
-                    if not ok:
-                        continue
-                    video.write(jpg.tobytes())
-                    video.flush()
-                    stamps.write([frame.t, frame.dropped_before])
-                with lock:
-                    stats.frames += 1
-                    stats.dropped_frames += frame.dropped_before
-                if on_sample is not None:
-                    on_sample("camera", frame.t, frame)
-        except Exception as exc:
-            stats.errors.append(f"camera: {type(exc).__name__}: {exc}")
-        finally:
-            stop.set()
-            if write:
-                video.close()
-                stamps.close()
-
-    threads = [threading.Thread(target=imu_loop, name="imu", daemon=True)]
+    run = _Acquisition(out_dir if write else None, stats, stop, done, clock, monitor, on_sample, on_read)
+    threads = [threading.Thread(target=run.imu_loop, args=(imu_reader,), name="imu", daemon=True)]
     if frames is not None:
-        threads.append(threading.Thread(target=camera_loop, name="camera", daemon=True))
+        threads.append(threading.Thread(target=run.camera_loop, args=(frames,), name="camera", daemon=True))
     t_start = clock()
     for th in threads:
         th.start()

@@ -25,7 +25,7 @@ from estimator.fusion.magnetometer import MagnetometerSensor as MagnetometerSens
 from estimator.fusion.orientation import HeadingBias as HeadingBias
 from estimator.fusion.orientation import OrientationSensor as OrientationSensor
 from estimator.fusion.shoulder import ShoulderMotion as ShoulderMotion
-from estimator.fusion.shoulder_target import ShoulderTargetSensor as ShoulderTargetSensor
+from estimator.fusion.shoulder import ShoulderTargetSensor as ShoulderTargetSensor
 from estimator.fusion.system import assemble as assemble
 from estimator.fusion.system import sensor_events as sensor_events
 from estimator.fusion.system import state_parts as state_parts

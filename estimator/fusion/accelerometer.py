@@ -7,9 +7,8 @@ import equinox as eqx
 import numpy as np
 
 from estimator.core.kalman import Stream, is_traced
-from estimator.fusion.base import AbstractSensor, with_gate
+from estimator.fusion.base import AbstractSensor, AbstractStatePart, with_gate
 from estimator.fusion.imu_columns import RAW_COLUMNS_TEXT, inertial_rows, inertial_stream
-from estimator.fusion.shoulder import ShoulderMotion
 from models.inertial import Accelerometer, lever_arm_force
 from models.noise import Isotropic
 from models.state import SHOULDER_ACCELERATION
@@ -43,7 +42,7 @@ class AccelerometerSensor(AbstractSensor):
     model: Accelerometer = Accelerometer(
         noise=Isotropic(0.1), acceleration_gain=0.0, acceleration_block=SHOULDER_ACCELERATION
     )
-    motion: ShoulderMotion | None = None
+    motion: AbstractStatePart | None = None  # the free shoulder's (estimator.fusion.shoulder)
 
     def columns(self):
         return RAW_COLUMNS_TEXT

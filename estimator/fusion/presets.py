@@ -10,8 +10,7 @@ from estimator.fusion.base import AbstractSensor
 from estimator.fusion.gyroscope import GyroBias, GyroscopeSensor
 from estimator.fusion.magnetometer import MagnetometerSensor
 from estimator.fusion.orientation import HeadingBias, OrientationSensor
-from estimator.fusion.shoulder import ShoulderMotion
-from estimator.fusion.shoulder_target import ShoulderTargetSensor
+from estimator.fusion.shoulder import ShoulderMotion, ShoulderTargetSensor
 from estimator.fusion.wrist import WristBandSensor
 
 __all__ = ["arm_sensors", "STANDARD_READERS"]

@@ -1,17 +1,23 @@
 """The free shoulder: the joint's position, velocity and acceleration in the state (m, m/s, m/s²,
-frame S), a state part shared by the sensors that move it (the accelerometer at the joint, the
-shoulder target)."""
+frame S), a state part shared by the sensors that move it (the accelerometer at the joint,
+:mod:`estimator.fusion.accelerometer`, and the shoulder target here: a second colour target on the
+shoulder, camera.csv's ``shoulder_u,shoulder_v``, seen by the same camera, which places the moving
+joint across the camera's ray). With its registration in :mod:`estimator.fusion.presets` this file
+is the whole of the free shoulder above the models."""
 
 from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 
-from estimator.fusion.base import AbstractStatePart
+from estimator.core.kalman import Stream
+from estimator.fusion.base import AbstractSensor, AbstractStatePart, SensorStream, with_gate
 from models.inertial import MeanRevertingTranslation
+from models.measurements import ShoulderPixel
 from models.state import SHOULDER_ACCELERATION, SHOULDER_POSITION, SHOULDER_VELOCITY, VectorBlock
 
-__all__ = ["ShoulderMotion"]
+__all__ = ["ShoulderMotion", "ShoulderTargetSensor"]
 
 SHOULDER_BLOCKS = (SHOULDER_POSITION, SHOULDER_VELOCITY, SHOULDER_ACCELERATION)
 
@@ -45,3 +51,37 @@ class ShoulderMotion(AbstractStatePart):
             i = space.index(block)
             P0 = P0.at[i, i].set(std**2 * shape)
         return P0
+
+
+class ShoulderTargetSensor(AbstractSensor):
+    """The shoulder target's pixel (px) at the camera's frame times, through ``model``
+    (``ShoulderPixel``: the state's shoulder joint projected); empty cells are frames where it was
+    not seen. The shoulder joint moves by ``motion``."""
+
+    name = "shoulder_target"
+    model: ShoulderPixel = ShoulderPixel()
+    motion: ShoulderMotion = ShoulderMotion()
+
+    def columns(self):
+        return "camera.csv's columns shoulder_u,shoulder_v (px)"
+
+    def read(self, session, context):
+        cam = session.require_camera()
+        if "shoulder_u" not in cam:
+            return None
+        uv = np.asarray(cam.stack("shoulder_u", "shoulder_v"), context.dtype)
+        return SensorStream.from_host(
+            context.camera_times(session), uv, ~np.isnan(uv).any(axis=1), context.dtype
+        )
+
+    def stream(self, inputs):
+        s = self.recorded(inputs)
+        K = np.asarray(inputs.camera.K)
+        return Stream(s.t, np.nan_to_num(np.asarray(s.z)), K[:2, 2], s.valid)
+
+    def measurement(self, inputs, gate_probability):
+        model = eqx.tree_at(lambda m: m.camera, self.model, inputs.camera, is_leaf=lambda v: v is None)
+        return with_gate(model, gate_probability)
+
+    def state_parts(self):
+        return (self.motion,)

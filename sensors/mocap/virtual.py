@@ -161,6 +161,40 @@ def virtual_session(trial: MocapTrial, options: VirtualSensors | None = None) ->
         raise MocapError(
             f"{trial.report.get('trial')}: fewer than 20 frames with the upper arm and all joints"
         )
+    first = int(np.flatnonzero(ok)[0])
+    imu, imu_meta, M = _virtual_imu(trial, cfg, rng, ok)
+    camera, camera_meta, sim = _virtual_camera(trial, cfg, rng, first)
+    report = trial.report
+    ul, fl = report["upper_arm_length_m"], report["forearm_length_m"]
+    if cfg.taped_lengths_cm:
+        ul += rng.uniform(-1, 1) * cfg.taped_lengths_cm / 100.0
+        fl += rng.uniform(-1, 1) * cfg.taped_lengths_cm / 100.0
+    truth = trial.truth_table()
+    truth.data["t"] = truth["t"] - trial.t[first]
+    floors = _floors(trial)
+    meta = {
+        "format": FORMAT,
+        "subject": {
+            "upper_arm_length": float(ul),
+            "forearm_length": float(fl),
+            "elbow_flexion_limits_deg": [0.0, 149.75],
+        },
+        "imu": imu_meta,
+        "camera": camera_meta,
+        "mocap": dict(report, floors=floors),
+        "virtual_sensors": {
+            **{k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
+            "sensor_axes_in_upper_arm_cluster": M.tolist(),
+            **sim,
+        },
+    }
+    return Session(meta, imu, camera, truth), floors
+
+
+def _virtual_imu(trial: MocapTrial, cfg: VirtualSensors, rng, ok):
+    """imu.csv of an Xsens-like sensor on the upper-arm cluster (where the cluster was seen), its
+    ``session.json`` block and the sensor's axes in the cluster."""
+    fit = trial.fits["upper_arm"]
     first, last = np.flatnonzero(ok)[[0, -1]]
     span = np.arange(first, last + 1)
     rate = float(trial.report["rate_hz"])
@@ -211,7 +245,19 @@ def virtual_session(trial: MocapTrial, options: VirtualSensors | None = None) ->
             **mag,
         }
     )
+    meta = {
+        "euler": "zyx-deg",
+        "reference_to_shoulder": np.eye(3).tolist(),
+        "rate_hz": float(cfg.imu_rate_hz or rate),
+        "lever_arm_m": lever_arm.tolist(),
+    }
+    return imu, meta, M
 
+
+def _virtual_camera(trial: MocapTrial, cfg: VirtualSensors, rng, first: int):
+    """camera.csv of a camera looking at the arm (the true wrist projected, with noise, outliers,
+    gaps and, where asked, the shoulder target), its ``session.json`` block and what was simulated
+    (the outlier and gap frames, the camera's position)."""
     valid = trial.valid
     tv = trial.t[valid] - trial.t[first]
     wrist, elbow = trial.wrist[valid], trial.elbow[valid]
@@ -243,53 +289,36 @@ def virtual_session(trial: MocapTrial, options: VirtualSensors | None = None) ->
         shoulder_c = np.stack([np.interp(cam_t, tv, shoulder[:, i]) for i in range(3)], -1)
         shoulder_px = np.asarray(_project(cam, shoulder_c), float)
         shoulder_px = shoulder_px + rng.normal(size=shoulder_px.shape) * cfg.pixel_noise_px
-    camera = camera_table(cam_t, noisy, shoulder_uv=shoulder_px)
+    meta = {
+        "width": cfg.width,
+        "height": cfg.height,
+        "K": [list(r) for r in DEFAULT_K],
+        "dist": list(DEFAULT_DIST),
+        "R": R_cam.tolist(),
+        "t": t_cam.tolist(),
+        "rate_hz": cfg.camera_rate_hz,
+    }
+    simulated = {
+        "outlier_frames": np.flatnonzero(outliers).tolist(),
+        "gap_frames": np.flatnonzero(gaps).tolist(),
+        "camera_position_m": position_cam.tolist(),
+    }
+    return camera_table(cam_t, noisy, shoulder_uv=shoulder_px), meta, simulated
 
-    report = trial.report
-    ul, fl = report["upper_arm_length_m"], report["forearm_length_m"]
-    if cfg.taped_lengths_cm:
-        ul += rng.uniform(-1, 1) * cfg.taped_lengths_cm / 100.0
-        fl += rng.uniform(-1, 1) * cfg.taped_lengths_cm / 100.0
-    truth = trial.truth_table()
-    truth.data["t"] = truth["t"] - trial.t[first]
+
+def _floors(trial: MocapTrial) -> dict:
+    """What no arm model of a hinge on a fixed shoulder can beat on the trial: the true wrist's
+    distance from the flexion arc for each axis of ``FLEXION_AXES`` (cm), the shoulder's
+    displacement (cm)."""
+    valid, report = trial.valid, trial.report
+    elbow, wrist = trial.elbow[valid], trial.wrist[valid]
     floors = {}
     geometry = ArmGeometry.from_degrees(report["upper_arm_length_m"], report["forearm_length_m"])
     for axis in FLEXION_AXES:
-        Rm = (fit.R @ sensor_axes(trial, axis))[valid]
+        Rm = (trial.fits["upper_arm"].R @ sensor_axes(trial, axis))[valid]
         d = arc_distance(Rm, elbow, wrist, geometry)
         floors[f"arc_distance_{axis}_mean_cm"] = float(100 * d.mean())
         floors[f"arc_distance_{axis}_p95_cm"] = float(100 * np.percentile(d, 95))
     floors["shoulder_displacement_mean_cm"] = report["shoulder_displacement_mean_cm"]
     floors["shoulder_displacement_max_cm"] = report["shoulder_displacement_max_cm"]
-    meta = {
-        "format": FORMAT,
-        "subject": {
-            "upper_arm_length": float(ul),
-            "forearm_length": float(fl),
-            "elbow_flexion_limits_deg": [0.0, 149.75],
-        },
-        "imu": {
-            "euler": "zyx-deg",
-            "reference_to_shoulder": np.eye(3).tolist(),
-            "rate_hz": float(cfg.imu_rate_hz or rate),
-            "lever_arm_m": lever_arm.tolist(),
-        },
-        "camera": {
-            "width": cfg.width,
-            "height": cfg.height,
-            "K": [list(r) for r in DEFAULT_K],
-            "dist": list(DEFAULT_DIST),
-            "R": R_cam.tolist(),
-            "t": t_cam.tolist(),
-            "rate_hz": cfg.camera_rate_hz,
-        },
-        "mocap": dict(report, floors=floors),
-        "virtual_sensors": {
-            **{k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
-            "sensor_axes_in_upper_arm_cluster": M.tolist(),
-            "outlier_frames": np.flatnonzero(outliers).tolist(),
-            "gap_frames": np.flatnonzero(gaps).tolist(),
-            "camera_position_m": position_cam.tolist(),
-        },
-    }
-    return Session(meta, imu, camera, truth), floors
+    return floors

@@ -223,19 +223,8 @@ def _increasing(t: np.ndarray) -> np.ndarray:
     return np.array(keep[::-1], dtype=int)
 
 
-def read_table(path: Path, schema: Schema, display: str | None = None, on_bad_rows: str = "error") -> Table:
-    """Read and validate one CSV of the session folder (header row, then one row per sample).
-
-    ``on_bad_rows``: ``"error"`` (default) refuses the file at its first bad row with a
-    :class:`BadRowError` naming the line; ``"drop"`` skips rows with an empty, non-numeric or
-    non-finite cell, a wrong cell count, a partly empty target, and the fewest rows that make time
-    strictly increase (repeated times, duplicated rows, times out of order; the earlier of two rows
-    at the same time stays). The table's ``dropped`` lists each skipped row's line and reason.
-    Defects of the file itself (header, no rows) are errors under either policy."""
-    if on_bad_rows not in BAD_ROW_POLICIES:
-        raise ValueError(f"on_bad_rows: expected one of {', '.join(BAD_ROW_POLICIES)}, got {on_bad_rows!r}")
-    drop = on_bad_rows == "drop"
-    display = display or str(path)
+def _csv_rows(path: Path, display: str) -> list[list[str]]:
+    """The file's rows of cells (a spreadsheet's BOM, ``;`` or tab delimiters accepted)."""
     try:
         text = Path(path).read_text(encoding="utf-8-sig")  # a spreadsheet's "CSV UTF-8" starts with a BOM
     except FileNotFoundError:
@@ -245,9 +234,14 @@ def read_table(path: Path, schema: Schema, display: str | None = None, on_bad_ro
     first = text.split("\n", 1)[0]
     delimiter = "," if "," in first else next((d for d in ";\t" if d in first), ",")
     try:
-        rows = list(csv.reader(io.StringIO(text), delimiter=delimiter))
+        return list(csv.reader(io.StringIO(text), delimiter=delimiter))
     except csv.Error as exc:  # e.g. a field over the csv module's size limit: not a session file
         raise SessionError(f"{display}: not a readable CSV file ({exc})") from None
+
+
+def _header(rows: list[list[str]], schema: Schema, display: str) -> tuple[list[str], list[str]]:
+    """The header's columns and those of the schema present (the required, then whole optional
+    groups); a header that does not fit the schema is an error naming line 1."""
     if not rows or not any(c.strip() for c in rows[0]):
         raise SessionError(f"{display}:1: empty file; expected a header starting {','.join(schema.required)}")
     header = [c.strip() for c in rows[0]]
@@ -270,6 +264,46 @@ def read_table(path: Path, schema: Schema, display: str | None = None, on_bad_ro
                 f"expected all of {','.join(group)}"
             )
         present += have
+    return header, present
+
+
+def _drop_out_of_order(t: np.ndarray, keep: np.ndarray, body: list) -> list[tuple[int, str]]:
+    """Among the rows ``keep`` marks, the fewest to leave out for time ``t`` to increase strictly
+    (the earlier of two rows at the same time stays): ``keep`` is updated in place, and each left-out
+    row's line and reason returned (a duplicate row, a repeated time, a time out of order)."""
+    order = np.flatnonzero(keep)
+    kept = order[_increasing(t[keep])]
+    dropped = []
+    for k in np.setdiff1d(order, kept).tolist():
+        j = int(np.searchsorted(kept, k)) - 1  # the row kept before it
+        twin = int(kept[j]) if j >= 0 and t[kept[j]] == t[k] else None
+        if twin is None:
+            why = "time out of order"
+        elif [c.strip() for c in body[k][1]] == [c.strip() for c in body[twin][1]]:
+            why = "duplicate row"
+        else:
+            why = "repeated time"
+        dropped.append((body[k][0], why))
+    keep[:] = False
+    keep[kept] = True
+    return dropped
+
+
+def read_table(path: Path, schema: Schema, display: str | None = None, on_bad_rows: str = "error") -> Table:
+    """Read and validate one CSV of the session folder (header row, then one row per sample).
+
+    ``on_bad_rows``: ``"error"`` (default) refuses the file at its first bad row with a
+    :class:`BadRowError` naming the line; ``"drop"`` skips rows with an empty, non-numeric or
+    non-finite cell, a wrong cell count, a partly empty target, and the fewest rows that make time
+    strictly increase (repeated times, duplicated rows, times out of order; the earlier of two rows
+    at the same time stays). The table's ``dropped`` lists each skipped row's line and reason.
+    Defects of the file itself (header, no rows) are errors under either policy."""
+    if on_bad_rows not in BAD_ROW_POLICIES:
+        raise ValueError(f"on_bad_rows: expected one of {', '.join(BAD_ROW_POLICIES)}, got {on_bad_rows!r}")
+    drop = on_bad_rows == "drop"
+    display = display or str(path)
+    rows = _csv_rows(path, display)
+    header, present = _header(rows, schema, display)
     index = {c: i for i, c in enumerate(header)}
     body = [(n, r) for n, r in enumerate(rows[1:], start=2) if any(c.strip() for c in r)]
     if not body:
@@ -318,22 +352,8 @@ def read_table(path: Path, schema: Schema, display: str | None = None, on_bad_ro
     keep = np.array([b is None for b in bad])
     if drop:
         dropped += [(line, b) for line, b in zip(lines, bad, strict=True) if b is not None]
-        t = values["t"][keep]
-        order = np.flatnonzero(keep)
-        if np.any(np.diff(t) <= 0):
-            kept = order[_increasing(t)]
-            for k in np.setdiff1d(order, kept).tolist():
-                j = int(np.searchsorted(kept, k)) - 1  # the row kept before it
-                twin = int(kept[j]) if j >= 0 and values["t"][kept[j]] == values["t"][k] else None
-                if twin is None:
-                    why = "time out of order"
-                elif all(body[k][1][index[c]].strip() == body[twin][1][index[c]].strip() for c in header):
-                    why = "duplicate row"
-                else:
-                    why = "repeated time"
-                dropped.append((lines[k], why))
-            keep[:] = False
-            keep[kept] = True
+        if np.any(np.diff(values["t"][keep]) <= 0):
+            dropped += _drop_out_of_order(values["t"], keep, body)
         if not keep.any():
             why = ", ".join(sorted({w for _, w in dropped}))
             raise SessionError(f"{display}: no valid data rows ({rows_read} read, all dropped: {why})")
