@@ -1,8 +1,10 @@
 """Live fusion against the emulators: the recorded-then-replayed session gives the live result."""
 
+import dataclasses
 import io
 import json
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -237,3 +239,64 @@ def test_a_frame_announced_after_later_imu_samples_is_fused_in_its_place(tmp_pat
     assert f2.late_events == 1 and len(rows) == len(in_order) - 1
     np.testing.assert_array_equal(rows[:30, :-1], in_order[:30, :-1])
     assert not np.isin(in_order[30, 0], rows[:, 0])
+
+
+def test_cli_live_fuses_a_users_sensor_from_an_emulated_stream(live_run, tmp_path, capsys):
+    """`armtrack live --sensor examples/elbow_marker.py:ElbowMarker --emulate-sensors S`: the
+    marker's recorded pixel k is fused with live frame k, exactly as a replay of the recording
+    (with the marker's column added) fuses it, and it pulls the elbow toward the truth."""
+    import csv
+    import shutil
+
+    from estimator.app.cli import main
+    from estimator.fusion import load_sensor
+    from estimator.fusion.synthesis import add_sensor_columns
+
+    sim, *_ = live_run
+    marker = f"{Path(__file__).resolve().parents[1] / 'examples' / 'elbow_marker.py'}:ElbowMarker"
+    folder = shutil.copytree(Path(live_run[4]).parent / "src", tmp_path / "marked")
+    assert main(["track", str(folder)]) == 0  # camera.csv, to which the marker's column is added
+    add_sensor_columns(folder, [load_sensor(marker)], seed=3, camera=sim.camera_true)
+    roi = ",".join(
+        str(int(v)) for v in json.loads((folder / "session.json").read_text())["simulation"]["band_roi"]
+    )
+    out, rec = tmp_path / "live.csv", tmp_path / "rec"
+    with XbusEmulator(sim.session.imu) as emu:
+        argv = ["live", "--setup", str(folder), "--imu", emu.path, "--camera", str(folder / "video.avi")]
+        argv += ["--roi", roi, "--out", str(out), "--record", str(rec), "--sensor", marker]
+        assert main(argv + ["--emulate-sensors", str(folder)]) == 0, capsys.readouterr().err
+    rows = np.loadtxt(out, delimiter=",", skiprows=1)
+    marked = read_session(folder)
+    assert len(rows) == len(marked.camera) == len(sim.cam_t)
+    # the recording with the marker's column (row k: the marker's sample k) replays to the live rows
+    with open(rec / "camera.csv", newline="") as f:
+        table = list(csv.reader(f))
+    cells = list(zip(marked.camera.extra["elbow_u"], marked.camera.extra["elbow_v"], strict=True))
+    with open(rec / "camera.csv", "w", newline="") as f:
+        csv.writer(f).writerows(
+            [table[0] + ["elbow_u", "elbow_v"]] + [r + list(c) for r, c in zip(table[1:], cells, strict=True)]
+        )
+    recorded = read_session(rec)
+    with_marker = dataclasses.replace(get_mode("ekf"), extra_sensors=(load_sensor(marker),))
+    res = replay(recorded, with_marker).result
+    # (a replay leaves frames after the IMU's last sample unestimated; the live run, whose IMU
+    # may end before its last frame, predicts them)
+    within = np.asarray(res.t) <= recorded.imu["t"][-1]
+    assert within.sum() >= len(rows) - 2
+    np.testing.assert_allclose(np.asarray(res.elbow)[within], rows[within, 1:4], atol=1e-9)
+    np.testing.assert_allclose(np.asarray(res.wrist)[within], rows[within, 4:7], atol=1e-9)
+    # and the marker moved the elbow toward the truth (frame k of the live run is frame k simulated)
+    truth = sim.session.truth
+    true_elbow = np.stack([np.interp(sim.cam_t, truth["t"], truth[f"elbow_{a}"]) for a in "xyz"], -1)
+    plain = np.asarray(replay(recorded, get_mode("ekf")).result.elbow)
+    err_marker = np.linalg.norm(rows[within, 1:4] - true_elbow[within], axis=1).mean()
+    err_plain = np.linalg.norm(plain[within] - true_elbow[within], axis=1).mean()
+    # (this short simulation's elbow is within 4 mm already: the marker moves it by millimetres)
+    assert np.abs(rows[within, 1:4] - plain[within]).max() > 1e-3
+    assert err_marker < err_plain, (err_marker, err_plain)
+    # a sensor of one's own without an emulated stream is a one-line usage error
+    capsys.readouterr()
+    argv = ["live", "--setup", str(folder), "--imu", "/dev/null", "--camera", "0", "--roi", roi]
+    assert main(argv + ["--sensor", marker]) == 2
+    err = capsys.readouterr().err
+    assert "--emulate-sensors" in err and len(err.strip().splitlines()) == 1

@@ -481,6 +481,33 @@ def _preview_drawer(camera, frames: dict, preview):
     return draw
 
 
+def emulated_samples(sensors, session) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """An emulated device for each of ``sensors`` (a user's sensor that has none live): its stream
+    as recorded in ``session`` (the sensor's own :meth:`~estimator.fusion.AbstractSensor.read`),
+    one sample per camera frame, for :func:`run_live`'s ``emulated``: the ``k``-th sample goes with
+    the ``k``-th live camera frame (a video file played with its session). A session without the
+    sensor's columns, or a stream that is not one sample per camera frame, is a
+    :class:`~sensors.session.SessionError` naming the session."""
+    from estimator.fusion.base import ReadContext
+    from sensors.session import SessionError
+
+    frames = len(session.require_camera())
+    context = ReadContext(0.0, 0.0, np.eye(3), np.float64)
+    out = {}
+    for sensor in sensors:
+        stream = sensor.read(session, context)
+        if stream is None:
+            raise SessionError(f"{session.path}: sensor {sensor.name!r} needs {sensor.columns()}")
+        z, valid = np.asarray(stream.z, float), np.asarray(stream.valid, bool)
+        if len(z) != frames:
+            raise SessionError(
+                f"{session.path}: sensor {sensor.name!r} has {len(z)} samples, camera.csv {frames} frames;"
+                " live fusion replays an emulated sensor frame by frame"
+            )
+        out[sensor.name] = (z, valid)
+    return out
+
+
 def run_live(
     fusion: LiveFusion,
     setup: dict,
@@ -492,6 +519,7 @@ def run_live(
     stop: threading.Event | None = None,
     preview=None,
     monitor=None,
+    emulated: dict | None = None,
 ) -> tuple[LiveFusion, object]:
     """Acquire (and record, when ``record_dir`` is given), track and fuse until the streams end,
     ``seconds`` pass or ``stop`` is set. ``setup`` is the ``session.json`` object the fusion was
@@ -502,7 +530,8 @@ def run_live(
     (a :class:`sensors.faults.StreamMonitor`) reports the sensors' faults as they happen; the run
     goes on through them: a frozen camera's repeated pictures are not tracked (the filter
     predicts), frames are fused without an IMU that has gone quiet, a disconnected IMU is
-    reopened (:class:`sensors.record.ReconnectingImu`)."""
+    reopened (:class:`sensors.record.ReconnectingImu`). ``emulated`` (:func:`emulated_samples`):
+    the mode's extra sensors' samples, the ``k``-th pushed with the ``k``-th camera frame."""
     from sensors.camshift import CamShiftTracker
     from sensors.record import AppendCsv, imu_row, record
 
@@ -510,6 +539,7 @@ def run_live(
     stop = stop or threading.Event()
     tracker = None
     cam_csv = None
+    frame_index = 0
     frames_for_preview: dict = {}
     if record_dir is not None and frames is not None:
         from pathlib import Path
@@ -520,7 +550,7 @@ def run_live(
         fusion.camera_started(t - 0.002)  # margin for the read-to-callback gap
 
     def on_sample(kind, t, value):
-        nonlocal tracker, cam_csv
+        nonlocal tracker, cam_csv, frame_index
         if kind == "imu":
             rpy = imu_row(t, value)[1:4]
             fusion.push(IMU, t, fusion.imu_matrix(rpy))
@@ -543,6 +573,10 @@ def run_live(
         if preview is not None:
             frames_for_preview[t - fusion.time_offset] = image  # keyed by the estimate's time
         fusion.push(CAMERA, t, (u, v) if tracked else (math.nan, math.nan), tracked)
+        for name, (z, valid) in (emulated or {}).items():  # after the wristband, as in a replay
+            if frame_index < len(z):
+                fusion.push(name, t, z[frame_index], bool(valid[frame_index]))
+        frame_index += 1
 
     if preview is not None:
         fusion.on_estimate = _preview_drawer(camera, frames_for_preview, preview)

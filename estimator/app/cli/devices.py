@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -9,8 +10,10 @@ from pathlib import Path
 from estimator.app.cli.common import (
     UsageError,
     _add_bad_rows,
+    _add_sensor_option,
     _camera_meta,
     _load_params,
+    _load_sensors,
     _read_session,
     _roi,
 )
@@ -43,6 +46,33 @@ def _add_live(sub) -> None:
     lv.add_argument("--record", type=Path, help="also record the session (with the live camera.csv) here")
     lv.add_argument("--preview", type=Path, help="write the video with the estimated arm drawn on it")
     lv.add_argument("--seconds", type=float, help="stop after S seconds (default: until Ctrl-C)")
+    _add_sensor_option(lv, "fused as well, its samples from --emulate-sensors")
+    lv.add_argument(
+        "--emulate-sensors",
+        type=Path,
+        metavar="SESSION",
+        help="a session folder whose camera.csv holds the --sensor columns: each sensor's recorded"
+        " sample k is fused with live camera frame k (play that session's video with --camera)",
+    )
+
+
+def _emulated_sensors(args):
+    """``--sensor`` with ``--emulate-sensors``: the sensors and their samples, frame by frame, from
+    that session (None without them; a usage error for one without the other)."""
+    if not args.sensor and args.emulate_sensors is None:
+        return None
+    if not args.sensor:
+        raise UsageError("--emulate-sensors: name the sensors to emulate with --sensor PATH.py:CLASS")
+    if args.emulate_sensors is None:
+        raise UsageError(
+            "--sensor: live fusion reads no device for a sensor of your own; give --emulate-sensors"
+            " SESSION to fuse its recorded samples frame by frame (or push them from Python:"
+            " LiveFusion.push(name, t, z))"
+        )
+    from estimator.app.live import emulated_samples
+
+    sensors = _load_sensors(args.sensor)
+    return sensors, emulated_samples(sensors, _read_session(args, args.emulate_sensors))
 
 
 def _add_emulate_imu(sub) -> None:
@@ -162,6 +192,9 @@ def _cmd_live(args) -> int:
         raise UsageError(f"--mode {args.mode}: live fusion needs an online filter (ekf or ukf)")
     if args.camera is None:
         raise UsageError("--camera: live fusion needs a camera (an index or a video file)")
+    emulated = _emulated_sensors(args)
+    if emulated:
+        mode = dataclasses.replace(mode, extra_sensors=(*mode.extra_sensors, *emulated[0]))
     roi = args.roi or (setup.get("simulation", {}) if isinstance(setup, dict) else {}).get("band_roi")
     if roi is None:
         raise UsageError("--roi: live tracking needs the band's box in the first frame (X,Y,W,H in px)")
@@ -189,6 +222,7 @@ def _cmd_live(args) -> int:
             args.seconds,
             preview=preview,
             monitor=monitor,
+            emulated=emulated[1] if emulated else None,
         )
     except ValueError as exc:
         raise SessionError(str(exc)) from None
