@@ -6,8 +6,8 @@ the arm straight down and straight up with the elbow at its limits, absurd pixel
 5 fps, the camera starting long before the IMU, Unix-time stamps). Every replay is checked by
 :func:`estimator.analysis.robustness.problems` (finite estimates, flexion within the limits, symmetric
 positive semi-definite position covariances); a sample of the sessions also runs in float32 and is
-compared with float64. CI runs 1,000 short sessions through ekf (``tests/test_robustness.py``);
-this script runs more, and longer:
+compared with float64. CI runs 1,000 short sessions through ekf
+(``tests/estimator/analysis/test_robustness.py``); this script runs more, and longer:
 
     python examples/robustness.py --sessions 10000 --modes ekf,ukf,rts --still-seconds 180
 """

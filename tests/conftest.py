@@ -5,7 +5,7 @@ import os
 # The suite is compile-bound: XLA's optimisation passes cost more than they save on these small
 # sessions, so tests (and the command-line subprocesses they start, through the environment)
 # compile with them off. `JAX_DISABLE_MOST_OPTIMIZATIONS=0 pytest` runs the production compilation;
-# tests/test_runtime.py checks that both give the same estimates.
+# tests/estimator/app/test_runtime.py checks that both give the same estimates.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 import jax  # noqa: E402

@@ -3,7 +3,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.paths import ROOT
 
 
 def _run_example(name: str, tmp_path: Path, out: str) -> subprocess.CompletedProcess:

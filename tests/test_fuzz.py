@@ -39,6 +39,7 @@ from sensors.xsens import (
     decode_stream,
     encode_frame,
 )
+from tests.paths import DATA
 
 EXAMPLES = int(os.environ.get("ARMTRACK_FUZZ_EXAMPLES", "150"))  # per property (150 in CI)
 FUZZ = settings(
@@ -422,8 +423,7 @@ def test_a_vicon_row_of_a_frame_number_alone_is_a_frame_of_gaps(tmp_path):
 
 def test_c3d_points_without_labels_are_named_by_index():
     """Found by atheris (tests/fuzz_atheris.py c3d): fewer labels than points raised ValueError."""
-    from pathlib import Path
 
-    out = read_c3d(Path(__file__).parent / "data" / "fuzz" / "c3d_points_without_labels.c3d")
+    out = read_c3d(DATA / "fuzz" / "c3d_points_without_labels.c3d")
     assert out.names == ["point1", "point2"] and out.xyz.shape == (3, 2, 3)
     assert "2 point(s) without a label, named point<k>" in out.meta["warnings"]

@@ -4,7 +4,9 @@
 own) but that points to a unit or set-up mistake, and says which number triggered it:
 
 - ``length_units``: an arm length outside human ranges (upper arm 0.15–0.50 m, forearm 0.12–0.45 m;
-  a value 100 or 1000 times larger is named as centimetres or millimetres);
+  a value 100 or 1000 times larger is named as centimetres or millimetres). One outside
+  :data:`POSSIBLE_LENGTH_M` (no arm's segment, not metres) is an *error* (``Finding.error``): the
+  command line refuses the session (exit 2) instead of fusing it;
 - ``imu_radians``: IMU angles that all stay within ±π over a session that moves: radians where
   degrees are expected;
 - ``camera_uncalibrated``: ``camera.pose`` says ``uncalibrated`` (``new-session``'s placeholder);
@@ -29,9 +31,11 @@ import numpy as np
 
 from sensors.session import Session
 
-__all__ = ["Finding", "check_session", "check_result", "HUMAN_LENGTHS_M"]
+__all__ = ["Finding", "check_session", "check_result", "HUMAN_LENGTHS_M", "POSSIBLE_LENGTH_M"]
 
 HUMAN_LENGTHS_M = {"upper_arm_length": (0.15, 0.50), "forearm_length": (0.12, 0.45)}
+# a segment length outside this (m) is no arm's: the file's unit is not metres
+POSSIBLE_LENGTH_M = (0.05, 1.0)
 MISS_MARGIN_M = 0.05  # a ray this far outside the forearm's sphere cannot be the wrist
 GATED_FRACTION = 0.2
 RATE_TOLERANCE = 0.2
@@ -40,10 +44,12 @@ RATE_TOLERANCE = 0.2
 @dataclass(frozen=True)
 class Finding:
     """One plausibility warning: a stable ``code`` and a one-line ``message`` naming the file or
-    field and the number that triggered it."""
+    field and the number that triggered it. ``error``: the session cannot be right as it is (the
+    command line refuses it rather than warn)."""
 
     code: str
     message: str
+    error: bool = False
 
     def __str__(self) -> str:
         return self.message
@@ -74,6 +80,7 @@ def _lengths(session: Session) -> list[Finding]:
                     "length_units",
                     f"{_where(session, 'session.json')}: field '{block}.{key}' = {v:g} m is outside "
                     f"human ranges ({lo:g}-{hi:g} m){hint}",
+                    error=not POSSIBLE_LENGTH_M[0] <= v <= POSSIBLE_LENGTH_M[1],
                 )
             )
     return out

@@ -4,7 +4,7 @@
 covers the frame, a flexion outside the subject's limits, a position covariance that is not finite,
 not symmetric or not positive semi-definite. :func:`state_covariance_problems` checks a filter's
 full state covariance at every event (symmetric, positive definite, finite). The property test
-(``tests/test_robustness.py``) and ``examples/robustness.py`` run them over
+(``tests/estimator/analysis/test_robustness.py``) and ``examples/robustness.py`` run them over
 :func:`sensors.simulate.hostile_session` sessions.
 """
 

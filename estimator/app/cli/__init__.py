@@ -46,6 +46,10 @@ def main(argv: list[str] | None = None) -> int:
     from sensors.session import BadRowError, SessionError
 
     args = None
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv:  # a bare `armtrack`: what it can do, not argparse's complaint
+        _build_parser().print_help()
+        return 0
     try:
         args = _build_parser().parse_args(argv)
         configure_xla()  # the application's process-wide XLA settings, before any JAX computation

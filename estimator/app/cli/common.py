@@ -196,10 +196,15 @@ def _known_mode(name: str) -> str:
 
 def _warn(session, metrics=None) -> list:
     """The session's plausibility warnings (before a fusion) or the fusion's (with ``metrics``),
-    printed on stderr."""
+    printed on stderr; a finding that is an error (a length that is no arm's) refuses the session
+    (``SessionError``, exit 2) before anything is written."""
     from estimator.analysis.check import check_result, check_session
+    from sensors.session import SessionError
 
     found = check_session(session) if metrics is None else check_result(session, metrics)
+    errors = [f for f in found if f.error]
+    if errors:
+        raise SessionError(str(errors[0]))
     for f in found:
         print(f"warning: {f}", file=sys.stderr)
     return found

@@ -8,6 +8,7 @@ import pytest
 
 from estimator.app.cli import main
 from sensors.simulate import simulate
+from tests.paths import ROOT
 
 EST_COLUMNS = [
     "t", "elbow_x", "elbow_y", "elbow_z", "wrist_x", "wrist_y", "wrist_z",
@@ -198,13 +199,12 @@ def test_simulate_realistic_setup_writes_its_errors(tmp_path):
 
 
 def test_the_real_arms_parameter_file_switches_the_forearm_deviation_and_noise_adaptation_on():
-    from pathlib import Path
 
     from estimator.app.cli.common import _load_params
     from estimator.modes import get_mode
     from models.state import FOREARM_DEVIATION
 
-    params = _load_params(Path(__file__).parents[1] / "examples" / "params" / "real_arms.json")
+    params = _load_params(ROOT / "examples" / "params" / "real_arms.json")
     for name in ("ekf", "ukf", "rts", "batch"):
         mode = get_mode(name, **params)
         assert mode.forearm_deviation and not get_mode(name).forearm_deviation
@@ -228,6 +228,14 @@ def test_every_subcommand_help_shows_an_example():
     for name, p in sub.choices.items():
         text = p.format_help()
         assert "example: armtrack " + name in text.replace("\n", " ").replace("  ", " "), name
+
+
+def test_a_bare_armtrack_prints_its_commands(capsys):
+    from estimator.app.cli import main
+
+    assert main([]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: armtrack") and "replay" in out and "import-mocap" in out
 
 
 def test_comparison_plot_panels_bands_and_lost_frames():

@@ -1,7 +1,6 @@
 """Orientation from raw inertial data: the models, the estimator, a real BROAD excerpt, the CLI."""
 
 import math
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -27,10 +26,11 @@ from models.inertial import (
     MeanRevertingTranslation,
     orientation_space,
 )
+from tests.paths import DATA
 
 jax.config.update("jax_enable_x64", True)
 
-EXCERPT = Path(__file__).parent / "data" / "broad" / "07_fast_rotation_excerpt.csv"
+EXCERPT = DATA / "broad" / "07_fast_rotation_excerpt.csv"
 
 
 def _rot(rpy_deg):

@@ -2,7 +2,6 @@
 
 import json
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,8 +10,9 @@ from estimator.analysis.check import check_result, check_session
 from estimator.app.cli import main
 from sensors.session import read_session
 from sensors.simulate import simulate
+from tests.paths import ROOT
 
-MINIMAL = Path(__file__).parents[1] / "examples" / "sessions" / "minimal"
+MINIMAL = ROOT / "examples" / "sessions" / "minimal"
 
 
 @pytest.fixture()
@@ -82,16 +82,27 @@ def test_cli_check_and_replay_report_warnings(tmp_path, capsys):
     assert main(["check", str(folder), "--strict"]) == 0
     assert "no warnings" in capsys.readouterr().out
     meta = json.loads((folder / "session.json").read_text())
-    meta["subject"]["forearm_length"] = 26.0
+    meta["subject"]["upper_arm_length"] = 0.55  # long for an arm, but an arm's: a warning
     (folder / "session.json").write_text(json.dumps(meta))
     assert main(["check", str(folder)]) == 0
     assert main(["check", str(folder), "--strict"]) == 2
     err = capsys.readouterr().err
-    assert "warning:" in err and "'subject.forearm_length' = 26 m" in err
+    assert "warning:" in err and "'subject.upper_arm_length' = 0.55 m" in err
     assert main(["replay", str(folder), "--mode", "geometric"]) == 0
-    assert "centimetres?" in capsys.readouterr().err
+    assert "outside human ranges" in capsys.readouterr().err
     metrics = json.loads((folder / "metrics_geometric.json").read_text())
-    assert any("subject.forearm_length" in w for w in metrics["warnings"])
+    assert any("subject.upper_arm_length" in w for w in metrics["warnings"])
+    # centimetres are no arm's metres: an error, not a warning; nothing fused, nothing written
+    meta["subject"].update(upper_arm_length=0.3, forearm_length=26.0)
+    (folder / "session.json").write_text(json.dumps(meta))
+    assert main(["check", str(folder)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "'subject.forearm_length' = 26 m" in err
+    assert "centimetres? expected metres (0.26 m)" in err
+    before = sorted(p.name for p in folder.iterdir())
+    assert main(["replay", str(folder), "--mode", "ekf"]) == 2
+    assert "centimetres?" in capsys.readouterr().err
+    assert sorted(p.name for p in folder.iterdir()) == before
 
 
 def test_new_user_path_from_a_skeleton_to_a_plot(tmp_path, capsys):

@@ -19,6 +19,7 @@ from sensors.record import open_imu
 from sensors.session import SessionClock, read_session
 from sensors.simulate import simulate, write_simulation
 from sensors.video import VideoSource
+from tests.paths import ROOT
 
 
 @pytest.fixture(scope="module")
@@ -253,7 +254,7 @@ def test_cli_live_fuses_a_users_sensor_from_an_emulated_stream(live_run, tmp_pat
     from estimator.fusion.synthesis import add_sensor_columns
 
     sim, *_ = live_run
-    marker = f"{Path(__file__).resolve().parents[1] / 'examples' / 'elbow_marker.py'}:ElbowMarker"
+    marker = f"{ROOT / 'examples' / 'elbow_marker.py'}:ElbowMarker"
     folder = shutil.copytree(Path(live_run[4]).parent / "src", tmp_path / "marked")
     assert main(["track", str(folder)]) == 0  # camera.csv, to which the marker's column is added
     add_sensor_columns(folder, [load_sensor(marker)], seed=3, camera=sim.camera_true)

@@ -7,7 +7,6 @@ import dataclasses
 import json
 import math
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -37,8 +36,9 @@ from sensors.mocap.segments import (
 )
 from sensors.rotations import kabsch, rotvec_to_matrix
 from sensors.session import TRUTH_SCHEMA, Table, read_session, read_table
+from tests.paths import DATA as _DATA
 
-DATA = Path(__file__).parent / "data" / "ue-adl"
+DATA = _DATA / "ue-adl"
 STATIC = DATA / "ADL001_static.csv"
 RIGHT = DATA / "ADL001DR1_excerpt.csv"
 LEFT = DATA / "ADL001DL1_excerpt.csv"

@@ -1,7 +1,6 @@
 """estimator.fusion: sensors as parts, the system assembled from them, a user's sensor from a file."""
 
 import dataclasses
-from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -26,8 +25,8 @@ from models.camera import project
 from models.dynamics import ConstantRateArm, RandomWalk
 from models.state import VectorBlock
 from sensors.session import BadRowError, read_session
+from tests.paths import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 MARKER = f"{ROOT / 'examples' / 'elbow_marker.py'}:ElbowMarker"
 
 

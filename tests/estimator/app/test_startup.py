@@ -7,7 +7,6 @@ import os
 import re
 import subprocess
 import sys
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -19,8 +18,6 @@ from estimator.core.kalman import bucket_length
 from estimator.fusion.geometric import _geometric_fusion, geometric_fusion
 from estimator.modes.filters import smooth_session
 from sensors.simulate import simulate, write_simulation
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _python(code: str, cwd, **env) -> subprocess.CompletedProcess:

@@ -11,6 +11,7 @@ from estimator.many import replay_many
 from estimator.modes.filters import filter_session
 from models.noise import NoiseAdaptation
 from sensors.simulate import simulate
+from tests.paths import ROOT
 
 ADAPT = {"noise_adaptation": True}
 
@@ -177,11 +178,10 @@ def test_real_arm_settings_learn_the_noise_on_a_real_excerpt():
     5 px, fused with examples/params/real_arms.json with and without the adaptation. Measured: wrist
     3.20 -> 2.82 cm (geometric 3.48), NIS per dof 8.0 -> 1.5, gated 39 % -> 1 %, learnt 5.3 px."""
     import json
-    from pathlib import Path
 
     from sensors.mocap import VirtualSensors, import_trial, virtual_session
 
-    root = Path(__file__).parents[1]
+    root = ROOT
     params = json.loads((root / "examples" / "params" / "real_arms.json").read_text())
     assert params["noise_adaptation"] and params["forearm_deviation"]
     data = root / "tests" / "data" / "ue-adl"

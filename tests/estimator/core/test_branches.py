@@ -2,7 +2,6 @@
 on a real combing excerpt where one filter takes the wrong branch, and where nothing changes."""
 
 import math
-from pathlib import Path
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -16,8 +15,10 @@ from estimator.modes import ModeParameterError
 from estimator.modes.filters import WRIST, arm_system
 from sensors.mocap import VirtualSensors, import_trial, virtual_session
 from sensors.simulate import simulate
+from tests.paths import DATA as _DATA
+from tests.paths import ROOT
 
-DATA = Path(__file__).parent / "data" / "ue-adl"
+DATA = _DATA / "ue-adl"
 SEPARATION = math.radians(BranchSettings().min_separation_deg)  # the filter's own setting
 
 
@@ -102,7 +103,7 @@ def test_the_command_line_holds_both_branches_in_float32(combing, tmp_path):
     from sensors.session import write_session
 
     folder = write_session(combing[0], tmp_path / "comb")
-    params = Path(__file__).parents[1] / "examples" / "params" / "real_arms.json"
+    params = ROOT / "examples" / "params" / "real_arms.json"
     argv = ["replay", str(folder), "--mode", "ekf", "--params", str(params), "--branches", "2"]
     assert main(argv + ["--out", str(tmp_path / "e.csv"), "--metrics", str(tmp_path / "m.json")]) == 0
     metrics = json.loads((tmp_path / "m.json").read_text())

@@ -12,8 +12,9 @@ import pytest
 from estimator.app.cli import main
 from models import so3
 from sensors import calibration as cal
+from tests.paths import DATA as _DATA
 
-DATA = Path(__file__).parent / "data" / "opencv-calib"
+DATA = _DATA / "opencv-calib"
 IMAGES = sorted(str(p) for p in DATA.glob("left*.jpg"))
 BOARD = cal.Board.parse("9x6", 0.025)
 
