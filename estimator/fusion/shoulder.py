@@ -7,19 +7,35 @@ is the whole of the free shoulder above the models."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import ClassVar
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
 from estimator.core.kalman import Stream
+from estimator.errors import ModeParameterError
 from estimator.fusion.base import AbstractSensor, AbstractStatePart, SensorStream, with_gate
+from estimator.settings import Parameter, choose
 from models.inertial import MeanRevertingTranslation
 from models.measurements import ShoulderPixel
 from models.state import SHOULDER_ACCELERATION, SHOULDER_POSITION, SHOULDER_VELOCITY, VectorBlock
 
-__all__ = ["ShoulderMotion", "ShoulderTargetSensor"]
+__all__ = [
+    "ShoulderMotion",
+    "ShoulderTargetSensor",
+    "FreeShoulderSettings",
+    "SHOULDERS",
+    "free_shoulder_sensors",
+]
+
+SHOULDERS = ("fixed", "free")
 
 SHOULDER_BLOCKS = (SHOULDER_POSITION, SHOULDER_VELOCITY, SHOULDER_ACCELERATION)
+SHOULDER_PROCESS = MeanRevertingTranslation(
+    position_std=0.03, hold_time_constant=1.5, acceleration_time_constant=0.1, blocks=SHOULDER_BLOCKS
+)
 
 
 class ShoulderMotion(AbstractStatePart):
@@ -29,9 +45,7 @@ class ShoulderMotion(AbstractStatePart):
     The prior is the process's stationary spread."""
 
     name = "shoulder_motion"
-    process_model: MeanRevertingTranslation = MeanRevertingTranslation(
-        position_std=0.03, hold_time_constant=1.5, acceleration_time_constant=0.1, blocks=SHOULDER_BLOCKS
-    )
+    process_model: MeanRevertingTranslation = SHOULDER_PROCESS
     depth_std_m: float = 0.01
 
     def blocks(self):
@@ -85,3 +99,47 @@ class ShoulderTargetSensor(AbstractSensor):
 
     def state_parts(self):
         return (self.motion,)
+
+
+@dataclass(frozen=True)
+class FreeShoulderSettings:
+    """The free shoulder's settings in an arm filter mode (``ArmFilterMode`` holds them through
+    ``estimator.fusion.presets.SensorSettings``); by name, :attr:`PARAMETERS`."""
+
+    PARAMETERS: ClassVar[dict[str, Parameter]] = {
+        "shoulder": Parameter(
+            "shoulder", to_model=lambda v, _: choose("shoulder", v, {k: k for k in SHOULDERS})
+        ),
+        "shoulder_std_m": Parameter("shoulder_process", lambda p: p.position_std, doc="m"),
+        "shoulder_hold_s": Parameter("shoulder_process", lambda p: p.hold_time_constant, doc="s"),
+        "shoulder_depth_std_m": Parameter("shoulder_depth_std_m", doc="m"),
+        "shoulder_pixel_noise_px": Parameter("shoulder_target", lambda m: m.noise.sigma, doc="px"),
+    }
+
+    # "free": the shoulder joint moves (position, velocity, acceleration in the state), held near
+    # its rest point by shoulder_process and driven by the accelerometer moved to the joint and the
+    # shoulder target, where the session has them
+    shoulder: str = "fixed"
+    shoulder_process: MeanRevertingTranslation = SHOULDER_PROCESS
+    shoulder_target: ShoulderPixel = ShoulderPixel()
+    shoulder_depth_std_m: float = 0.01  # the shoulder's spread along the camera's optical axis
+
+    def check_settings(self) -> None:
+        if self.shoulder not in SHOULDERS:
+            raise ValueError(f"shoulder must be one of {', '.join(SHOULDERS)}, got {self.shoulder!r}")
+
+
+def free_shoulder_sensors(mode, streams) -> tuple[ShoulderMotion | None, tuple[AbstractSensor, ...]]:
+    """With ``shoulder="free"``: the shoulder's motion (for the accelerometer, which moves it too)
+    and the shoulder target where the session has it; else ``(None, ())``. A free shoulder with
+    neither the accelerometer nor the target is a :class:`ModeParameterError`."""
+    if mode.shoulder != "free":
+        return None, ()
+    if "accelerometer" not in streams and "shoulder_target" not in streams:
+        raise ModeParameterError(
+            "shoulder=free needs the accelerometer (imu.csv columns acc_x,acc_y,acc_z in m/s² and"
+            " gyr_x,gyr_y,gyr_z in rad/s) or a shoulder target (camera.csv columns shoulder_u,shoulder_v)"
+        )
+    motion = ShoulderMotion(mode.shoulder_process, mode.shoulder_depth_std_m)
+    target = (ShoulderTargetSensor(mode.shoulder_target, motion),) if "shoulder_target" in streams else ()
+    return motion, target

@@ -9,8 +9,8 @@ pseudo-measurement). Flexion limits: estimate projection after every update (the
 Camera updates are gated at the ``gate_probability`` quantile of the chi-square distribution.
 
 A mode is the filter algorithm, the arm and a tuple of sensors (``estimator.fusion``): its settings
-are presets that build the sensors (``ArmFilterMode.sensors``). ``shoulder="free"`` adds the shoulder
-joint's motion to the state (the accelerometer moved to the joint and a shoulder target drive it);
+are presets that build the sensors (``ArmFilterMode.sensors``; the built-in sensors' own settings,
+e.g. the free shoulder's, come with them: ``estimator.fusion.presets.SensorSettings``);
 ``imu_model="both"`` adds the raw gyroscope (with a bias block) and the accelerometer (the tilt) to
 the device's orientation, ``imu_model="raw"`` uses them instead of it (no device orientation at
 all); with either, imu.csv's magnetometer columns add the field's heading (``magnetometer``).
@@ -47,22 +47,22 @@ from estimator.fusion import AbstractSensor, OrientationSensor, WristBandSensor,
 from estimator.fusion import start as fusion_start
 from estimator.fusion.geometric import cut_rows
 from estimator.fusion.inputs import FusionInputs
-from estimator.fusion.presets import arm_sensors
+from estimator.fusion.presets import SENSOR_PARAMETERS, SensorSettings, arm_sensors
+from estimator.fusion.shoulder import SHOULDERS
 from estimator.fusion.start import InitialState
 from estimator.modes import FusionMode, ModeParameterError, Parameter, choose, register_mode
 from estimator.modes.results import FusionResult
 from models.arm import elbow_of, wrist_of
 from models.dynamics import ConstantRateArm
-from models.inertial import Accelerometer, Gyroscope, MagnetometerHeading, MeanRevertingTranslation
+from models.inertial import Accelerometer, Gyroscope, MagnetometerHeading
 from models.measurements import (
     AbstractCameraMeasurement,
     ImuOrientation,
     RaySphereWrist,
-    ShoulderPixel,
     WristPixel,
 )
 from models.noise import AbstractGaussian, Isotropic, Robust
-from models.state import FLEXION, ORIENTATION, SHOULDER_ACCELERATION, SHOULDER_POSITION, SHOULDER_VELOCITY
+from models.state import FLEXION, ORIENTATION, SHOULDER_ACCELERATION, SHOULDER_POSITION
 
 __all__ = [
     "ArmFilterMode",
@@ -87,7 +87,6 @@ __all__ = [
     "branch_diagnostics",
 ]
 
-SHOULDERS = ("fixed", "free")
 IMU_MODELS = ("euler", "both", "raw")
 CAMERA_MODELS = {"pixel": WristPixel, "ray_sphere": RaySphereWrist}
 WRIST = "wrist"  # the wristband sensor's name: the camera frames a result is reported at
@@ -178,12 +177,8 @@ ARM_PARAMETERS = {
     ),
     "deviation_time_constant": Parameter("process", lambda p: p.deviation_time_constant, doc="s"),
     "initial_flexion_deg": Parameter("initial_flexion_deg"),
-    "shoulder": Parameter("shoulder", to_model=lambda v, _: choose("shoulder", v, {k: k for k in SHOULDERS})),
-    "shoulder_std_m": Parameter("shoulder_process", lambda p: p.position_std, doc="m"),
-    "shoulder_hold_s": Parameter("shoulder_process", lambda p: p.hold_time_constant, doc="s"),
-    "shoulder_depth_std_m": Parameter("shoulder_depth_std_m", doc="m"),
+    **SENSOR_PARAMETERS,  # the settings the built-in sensors bring (estimator.fusion.presets)
     "acc_noise_m_s2": Parameter("accelerometer", lambda m: m.noise.sigma, doc="m/s²"),
-    "shoulder_pixel_noise_px": Parameter("shoulder_target", lambda m: m.noise.sigma, doc="px"),
     "imu_model": Parameter(
         "imu_model", to_model=lambda v, _: choose("imu_model", v, {k: k for k in IMU_MODELS})
     ),
@@ -224,9 +219,11 @@ _SIGMA_POINT_PARAMETERS = {
 
 
 @dataclass(frozen=True)
-class ArmFilterMode(FusionMode):
+class ArmFilterMode(SensorSettings, FusionMode):
     """What the arm modes share: the model objects (process, IMU and camera measurement models with
-    their noise objects) and the filter settings. Settings by name: :data:`ARM_PARAMETERS`."""
+    their noise objects), the filter settings and the settings the built-in sensors bring
+    (:class:`~estimator.fusion.presets.SensorSettings`: the free shoulder's). Settings by name:
+    :data:`ARM_PARAMETERS`."""
 
     probabilistic: ClassVar[bool] = True
     vectorised: ClassVar[bool] = True  # replay_many runs it as one vmapped filter (and smoother)
@@ -240,20 +237,9 @@ class ArmFilterMode(FusionMode):
     forearm_deviation: bool = False  # the forearm may leave the sensor's flexion plane (a 5th DOF)
     initial_flexion_deg: float | None = None  # start flexion; None: the geometric method picks it
     gate_probability: float = 0.999
-    # "free": the shoulder joint moves (position, velocity, acceleration in the state), held near
-    # its rest point by shoulder_process and driven by the accelerometer moved to the joint
-    shoulder: str = "fixed"
-    shoulder_process: MeanRevertingTranslation = MeanRevertingTranslation(
-        position_std=0.03,
-        hold_time_constant=1.5,
-        acceleration_time_constant=0.1,
-        blocks=(SHOULDER_POSITION, SHOULDER_VELOCITY, SHOULDER_ACCELERATION),
-    )
     accelerometer: Accelerometer = Accelerometer(
         noise=Isotropic(0.1), acceleration_gain=0.0, acceleration_block=SHOULDER_ACCELERATION
     )
-    shoulder_target: ShoulderPixel = ShoulderPixel()
-    shoulder_depth_std_m: float = 0.01  # the shoulder's spread along the camera's optical axis
     # "both": the device's orientation and the raw gyroscope (with a bias in the state) and
     # accelerometer (moved to the shoulder joint: the tilt, and a free shoulder's acceleration)
     # "raw": the gyroscope and accelerometer instead of the device's orientation (none is used)
@@ -276,8 +262,7 @@ class ArmFilterMode(FusionMode):
             raise ValueError(f"camera must be a camera measurement model, got {type(self.camera).__name__}")
         if not isinstance(_gaussian(self.camera.noise), AbstractGaussian):
             raise ValueError("the camera noise must be Gaussian or Robust(loss, Gaussian)")
-        if self.shoulder not in SHOULDERS:
-            raise ValueError(f"shoulder must be one of {', '.join(SHOULDERS)}, got {self.shoulder!r}")
+        self.check_settings()
         if self.imu_model not in IMU_MODELS:
             raise ValueError(f"imu_model must be one of {', '.join(IMU_MODELS)}, got {self.imu_model!r}")
         if self.branches not in (1, 2):

@@ -1,6 +1,7 @@
 """estimator.fusion: sensors as parts, the system assembled from them, a user's sensor from a file."""
 
 import dataclasses
+import re
 
 import jax.numpy as jnp
 import numpy as np
@@ -256,3 +257,23 @@ def test_import_mocap_emits_the_sensors_column_with_the_virtual_camera(tmp_path,
     elbow = np.stack([np.interp(t, session.truth["t"], session.truth[f"elbow_{a}"]) for a in "xyz"], -1)
     err = np.linalg.norm(uv - np.asarray(project(session.camera_model, jnp.asarray(elbow))), axis=1)
     assert np.isfinite(uv).all() and 1.5 < np.median(err) < 3.5  # 2 px per axis: a median of 2.4 px
+
+
+def test_the_free_shoulder_is_its_file_and_its_registration():
+    """The free shoulder's two sensors (the accelerometer moves it through the state part it is
+    given), its state part and its settings are named in fusion/shoulder.py and registered in
+    fusion/presets.py: no other file of the estimator names them, so adding it touched two."""
+    names = re.compile(
+        r"\b(ShoulderMotion|ShoulderTargetSensor|FreeShoulderSettings|free_shoulder_sensors|ShoulderPixel"
+        r"|shoulder_process|shoulder_depth_std_m)\b"
+    )
+    found = {
+        str(p.relative_to(ROOT)) for p in (ROOT / "estimator").rglob("*.py") if names.search(p.read_text())
+    }
+    assert found == {"estimator/fusion/shoulder.py", "estimator/fusion/presets.py"}
+    # and the mode holds its settings all the same: by name, and as the sensors it builds
+    mode = get_mode("ekf", shoulder="free", shoulder_std_m=0.05, shoulder_pixel_noise_px=2.5)
+    assert (
+        mode.shoulder_process.position_std == 0.05
+        and mode.parameter_values()["shoulder_pixel_noise_px"] == 2.5
+    )
