@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from estimator.app.emulated import emulated_samples as emulated_samples  # (live.emulated_samples)
 from estimator.app.latency import LatencyReport
 from estimator.core.branches import BranchSettings, branch_step, init_pair
 from estimator.core.kalman import Events, init, step
@@ -481,33 +482,6 @@ def _preview_drawer(camera, frames: dict, preview):
     return draw
 
 
-def emulated_samples(sensors, session) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """An emulated device for each of ``sensors`` (a user's sensor that has none live): its stream
-    as recorded in ``session`` (the sensor's own :meth:`~estimator.fusion.AbstractSensor.read`),
-    one sample per camera frame, for :func:`run_live`'s ``emulated``: the ``k``-th sample goes with
-    the ``k``-th live camera frame (a video file played with its session). A session without the
-    sensor's columns, or a stream that is not one sample per camera frame, is a
-    :class:`~sensors.session.SessionError` naming the session."""
-    from estimator.fusion.base import ReadContext
-    from sensors.session import SessionError
-
-    frames = len(session.require_camera())
-    context = ReadContext(0.0, 0.0, np.eye(3), np.float64)
-    out = {}
-    for sensor in sensors:
-        stream = sensor.read(session, context)
-        if stream is None:
-            raise SessionError(f"{session.path}: sensor {sensor.name!r} needs {sensor.columns()}")
-        z, valid = np.asarray(stream.z, float), np.asarray(stream.valid, bool)
-        if len(z) != frames:
-            raise SessionError(
-                f"{session.path}: sensor {sensor.name!r} has {len(z)} samples, camera.csv {frames} frames;"
-                " live fusion replays an emulated sensor frame by frame"
-            )
-        out[sensor.name] = (z, valid)
-    return out
-
-
 def run_live(
     fusion: LiveFusion,
     setup: dict,
@@ -530,8 +504,9 @@ def run_live(
     (a :class:`sensors.faults.StreamMonitor`) reports the sensors' faults as they happen; the run
     goes on through them: a frozen camera's repeated pictures are not tracked (the filter
     predicts), frames are fused without an IMU that has gone quiet, a disconnected IMU is
-    reopened (:class:`sensors.record.ReconnectingImu`). ``emulated`` (:func:`emulated_samples`):
-    the mode's extra sensors' samples, the ``k``-th pushed with the ``k``-th camera frame."""
+    reopened (:class:`sensors.record.ReconnectingImu`). ``emulated``
+    (:func:`~estimator.app.emulated.emulated_samples`): the mode's extra sensors' samples, the
+    ``k``-th pushed with the ``k``-th camera frame."""
     from sensors.camshift import CamShiftTracker
     from sensors.record import AppendCsv, imu_row, record
 

@@ -69,7 +69,7 @@ def _emulated_sensors(args):
             " SESSION to fuse its recorded samples frame by frame (or push them from Python:"
             " LiveFusion.push(name, t, z))"
         )
-    from estimator.app.live import emulated_samples
+    from estimator.app.emulated import emulated_samples
 
     sensors = _load_sensors(args.sensor)
     return sensors, emulated_samples(sensors, _read_session(args, args.emulate_sensors))
