@@ -200,14 +200,14 @@ def split_devices() -> list:
 
 def split_run(fn, args, workers: int | None = None, extra: Parts | None = None, out_axis: int = 0) -> Parts:
     """``fn(*args)`` for a vmapped ``fn`` whose array leaves all lead with the job axis, run as
-    ``workers`` equal slices in threads; the outputs stay per slice (:class:`Parts`). XLA:CPU runs
-    one small-op vmapped scan on about one core; slices in threads use them all (README: batched
-    replays). Where there are several local devices (:func:`split_devices`), there is one slice
-    per device by default and slice k runs on device k (the job axis split over the devices). The
-    last job is repeated to make the slices equal, so that one
-    compilation serves them all. With ``extra`` (the :class:`Parts` of an earlier call on the same
-    jobs), slice k gets extra's part k as a last argument. ``out_axis``: where ``fn``'s outputs hold
-    the job axis (0, or -1 for job-last outputs, as :func:`replay_many`'s vectorised filter gives)."""
+    ``workers`` equal slices in threads; the outputs stay per slice (:class:`Parts`). XLA:CPU runs one
+    small-op vmapped scan on about one core; slices in threads use them all (docs/guide/offline.md:
+    batched replays). Where there are several local devices (:func:`split_devices`), there is one slice
+    per device by default and slice k runs on device k (the job axis split over the devices). The last
+    job is repeated to make the slices equal, so that one compilation serves them all. With ``extra``
+    (the :class:`Parts` of an earlier call on the same jobs), slice k gets extra's part k as a last
+    argument. ``out_axis``: where ``fn``'s outputs hold the job axis (0, or -1 for job-last outputs, as
+    :func:`replay_many`'s vectorised filter gives)."""
     n = jax.tree_util.tree_leaves(args)[0].shape[0]
     devices = split_devices()
     if extra is not None:

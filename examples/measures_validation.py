@@ -7,7 +7,7 @@ truth, on simulated sessions and on real arm motion (motion-capture trials with 
 Simulated: the exercises reach, elbow_flexion and abduction, ``--seeds`` seeds each, 30 s, camera
 pixels from the projected band with the simulator's noise. Real: every trial of a UE_ADL-style
 folder (``examples/mocap_validation.py`` describes it) imported with virtual sensors; the filters
-run with ``examples/params/real_arms.json`` there (the forearm-deviation state; the README's
+run with ``examples/params/real_arms.json`` there (the forearm-deviation state; the user guide's
 real-arm measures were taken before that file also switched the noise adaptation on and lowered
 ``q_flexion``).
 

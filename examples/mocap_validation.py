@@ -6,10 +6,10 @@ with virtual sensors, fused by each mode, scored against the markers, summarised
 The folder holds one sub-folder per subject with ``<SUBJECT>_static.csv`` and task trials named
 ``<SUBJECT><TASK><SIDE><k>.csv`` (TASK: A reach across, C comb hair, D drink, F forward reach;
 SIDE: R or L). Writes each session under ``--out``, ``results.json`` (every trial, every mode) and
-prints the per-task table of the README (mean over trials of the per-trial mean and p95 errors, cm),
-beside the model's floors: how far the shoulder moves, and how far the true wrist lies from the
-4-DOF model's flexion arc. A mode named ``NAME+free`` runs with a free shoulder
-(``shoulder=free``), ``NAME+both`` with the raw gyroscope and accelerometer as well
+prints the per-task table of the user guide (docs/tutorials/motion-capture.md: mean over trials of
+the per-trial mean and p95 errors, cm), beside the model's floors: how far the shoulder moves, and
+how far the true wrist lies from the 4-DOF model's flexion arc. A mode named ``NAME+free`` runs
+with a free shoulder (``shoulder=free``), ``NAME+both`` with the raw gyroscope and accelerometer as well
 (``imu_model=both``; ``NAME+free+both`` both), ``NAME+raw`` with them instead of the device's
 orientation (``imu_model=raw``), ``+nomag`` without the magnetometer that ``--magnetometer`` gives the
 virtual IMU, ``+sensor`` with the sensor of ``--sensor PATH.py:CLASS`` as well (its columns emitted by

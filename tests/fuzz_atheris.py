@@ -8,7 +8,7 @@ caused it (saved as ``crash-*`` in the working folder).
     python tests/fuzz_atheris.py xbus -atheris_runs=200000
     python tests/fuzz_atheris.py session|vicon|trc|c3d|text [libFuzzer options]
 
-The README's reliability section records the runs made so far (target, inputs, result).
+The user guide's reliability section records the runs made so far (target, inputs, result).
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ Every reader of outside data either returns its result or raises its documented 
 (``XbusError`` from the Xbus decoders, ``SessionError`` from the session readers, ``MocapError``
 from the motion-capture readers, ``ValueError`` from a text-IMU format spec), whatever the bytes;
 and valid frames or rows embedded in garbage are all recovered. The example counts are in
-``EXAMPLES`` (the README's reliability section quotes them); ``tests/fuzz_atheris.py`` runs the
+``EXAMPLES`` (the user guide's reliability section quotes them); ``tests/fuzz_atheris.py`` runs the
 same targets under a coverage-guided fuzzer, outside CI.
 """
 

@@ -16,7 +16,7 @@ Two XLA:CPU defaults are turned off (each only if ``XLA_FLAGS`` does not set it 
   0.10.2 hands small dots and reductions to YNNPACK, which (a) computes a vmapped 3x3 matrix-vector
   product followed by a sum wrongly under ``jit`` (a public report; reproduced here, and
   ``tests/estimator/app/test_runtime.py`` checks it stays right), and (b) runs the filters'
-  batched 3x3 and 9x9 products slower than XLA's own kernels (measured in the README).
+  batched 3x3 and 9x9 products slower than XLA's own kernels (measured in docs/guide/startup.md).
 
 ``ARMTRACK_KEEP_XLA_FLAGS=1`` leaves ``XLA_FLAGS`` alone.
 

@@ -80,7 +80,7 @@ MIN_SPAN_S = 10.0
 # below this rms angular speed of the upper arm (deg/s, over 0.1 s steps) the clock offset counts
 # as undetermined: it is seen only through the upper arm's motion. Not enough on its own: on the
 # simulated elbow-flexion exercise (25 deg/s) the sensor's wobble on the skin, driven by the
-# forearm, still biases it by about 100 ms (README, "Set-up calibration")
+# forearm, still biases it by about 100 ms (docs/tutorials/motion-capture.md, "Set-up calibration")
 MIN_ARM_SPEED_DEG_S = 15.0
 
 

@@ -184,7 +184,7 @@ class BlockTridiagonalLM(optx.AbstractGaussNewton):
 
 
 def _map_events(f, *xs):
-    """``vmap(f)`` over the leading (event) axis, in chunks that stay in cache (see the README's
+    """``vmap(f)`` over the leading (event) axis, in chunks that stay in cache (see docs/guide/offline.md,
     batch-mode timings)."""
     return jax.lax.map(lambda a: f(*a), xs, batch_size=_CHUNK)
 

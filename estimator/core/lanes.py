@@ -2,7 +2,7 @@
 
 ``jax.vmap`` puts the batch axis first. For the filters' tiny arrays (3x3 rotations, 9x9
 covariances) that leaves a minor dimension of 3 or 9, and XLA:CPU's loops over such arrays barely
-vectorise (the README gives the measured cost of an elementwise op on ``f32[128, 9, 9]`` against
+vectorise (docs/guide/offline.md gives the measured cost of an elementwise op on ``f32[128, 9, 9]`` against
 ``f32[9, 9, 128]``), and batched dots become a loop of tiny matrix products. :func:`vmap_last` runs
 the same per-job function with the batch axis as the minor (last) axis of every batched array, so
 that every op runs along the batch: it traces the function once for one job and evaluates its

@@ -52,7 +52,7 @@ class OrientationParams:
     Start: the first ``init_window`` seconds (mean specific force, mean field), with standard
     deviations ``init_orientation_std`` (rad) and ``init_bias_std`` (rad/s).
 
-    The defaults were chosen on the BROAD trials (README: orientation), so they are not a held-out
+    The defaults were chosen on the BROAD trials (docs/concepts/orientation.md), so they are not a held-out
     result there."""
 
     gyro_noise: float = 0.005

@@ -64,8 +64,9 @@ def _mixed(rng, t):
 
 
 def _calibration(rng, t):
-    """The camera self-calibration motion (README): slow wide sweeps of the whole arm, elbow near
-    straight, so that the wrist covers a large part of the image and of the reach sphere."""
+    """The camera self-calibration motion (docs/tutorials/home-camera.md): slow wide sweeps of the
+    whole arm, elbow near straight, so that the wrist covers a large part of the image and of the
+    reach sphere."""
     e = 60.0 + 45.0 * np.sin(2 * np.pi * t / 6.0) + _smooth_noise(rng, t, 3.0)
     p = -30.0 + 40.0 * np.sin(2 * np.pi * t / 4.3 + 1.0) + _smooth_noise(rng, t, 3.0)
     r = -20.0 + _smooth_noise(rng, t, 10.0)

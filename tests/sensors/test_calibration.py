@@ -180,12 +180,12 @@ def test_cli_calibrate_pose_from_board_image(tmp_path, short_video_sim, capsys):
     cam = short_video_sim.session.meta["camera"]
     K, dist = np.asarray(cam["K"]), np.asarray(cam["dist"])
     # The board held in front of the shoulder, its printed face to the camera (board x to the
-    # image's right, y down, as the README tells): its pose in S is what the user states.
+    # image's right, y down, as the user guide tells): its pose in S is what the user states.
     R_true, t_true = np.asarray(short_video_sim.camera_true.R), np.asarray(short_video_sim.camera_true.t)
     R_SB = R_true.T @ np.asarray(so3.exp(np.radians([10.0, -15.0, 5.0])))
     t_SB = np.array([0.3, -0.2, 0.0])
     R_CB, t_CB = R_true @ R_SB, R_true @ t_SB + t_true
-    big = cal.Board(9, 6, 0.05)  # 50 x 35 cm: the README asks for squares of at least 4 cm here
+    big = cal.Board(9, 6, 0.05)  # 50 x 35 cm: the user guide asks for squares of at least 4 cm here
     img = _render_board(K, dist, R_CB, t_CB, board=big)
     cv2.imwrite(str(tmp_path / "board.png"), img)
     rpy = np.degrees(np.asarray(so3.matrix_to_euler_zyx(R_SB)))

@@ -79,7 +79,7 @@ def _add_calibrate_setup(sub) -> None:
         "--params",
         default="time_offset",
         help="comma-separated, of time_offset, mounting, band_offset (the last two are biased by a "
-        "moving shoulder and tape-measure lengths: see the README)",
+        "moving shoulder and tape-measure lengths: see docs/tutorials/motion-capture.md)",
     )
     cs.add_argument("--dry-run", action="store_true", help="print the result, do not write session.json")
     _add_bad_rows(cs)

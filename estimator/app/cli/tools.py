@@ -75,7 +75,9 @@ def _add_orient(sub) -> None:
         help="use the mag_* columns: heading in east-north-up (without: free heading, starting at 0)",
     )
     o.add_argument("--smooth", action="store_true", help="RTS-smooth over the whole recording (not causal)")
-    o.add_argument("--params", type=Path, help="JSON object of orientation parameters (README: orientation)")
+    o.add_argument(
+        "--params", type=Path, help="JSON object of orientation parameters (docs/concepts/orientation.md)"
+    )
     o.add_argument("--gyro-delay", type=float, help="s the gyroscope is stamped late (overrides --params)")
     _add_bad_rows(o)
 

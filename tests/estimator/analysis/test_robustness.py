@@ -110,7 +110,7 @@ def test_state_covariances_stay_positive_definite_at_every_event():
 
 def test_float32_agrees_with_float64_on_hostile_sessions(ekf_runs):
     """48 of the sessions (of one padded length: one compiled program) in float32: no invariant
-    broken, and the wrist within the documented tolerance of float64 (README, reliability; per
+    broken, and the wrist within the documented tolerance of float64 (docs/results/reliability.md; per
     session the largest difference: float32 rounding can flip a gate decision, which moves a
     frame's estimate by centimetres, so the tolerance is on the median and the 90th percentile)."""
     from estimator.core.kalman import bucket_length

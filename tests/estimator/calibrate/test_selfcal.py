@@ -43,7 +43,7 @@ def _perturbed(inputs, angle_deg, offset_m, seed=0):
 
 @pytest.fixture(scope="module")
 def calibration_sim():
-    # 20 s of the README's calibration motion at the simulator's default noise (1 deg IMU noise,
+    # 20 s of the user guide's calibration motion at the simulator's default noise (1 deg IMU noise,
     # heading drift and random walk, soft tissue, 1.5 px), 3 % outlier pixels of 20-60 px.
     return simulate(seconds=20.0, seed=0, exercise="calibration", video=False, outlier_fraction=0.03)
 

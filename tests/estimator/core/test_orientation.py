@@ -179,7 +179,7 @@ def _excerpt():
 def broad():
     table, truth, moving = _excerpt()
     gyr, acc, mag = (table.stack(f"{s}_x", f"{s}_y", f"{s}_z") for s in ("gyr", "acc", "mag"))
-    params = OrientationParams(gyro_delay=0.0035)  # this IMU's (see the README's BROAD table)
+    params = OrientationParams(gyro_delay=0.0035)  # this IMU's (see docs/guide/offline.md, BROAD table)
     runs = {
         "9D": estimate_orientation(table["t"], gyr, acc, mag, params=params),
         "9D smoothed": estimate_orientation(table["t"], gyr, acc, mag, smooth=True, params=params),
@@ -192,7 +192,7 @@ def broad():
 def test_real_fast_rotation_excerpt_is_tracked_within_a_degree(broad):
     """The first seven seconds of BROAD's fast rotation (up to 25 rad/s), the filter started from
     one second of rest: about a degree, as the published VQF filter over the whole trial (0.96 deg
-    inclination, 1.71 deg total; armtrack's whole-trial figures are in the README)."""
+    inclination, 1.71 deg total; armtrack's whole-trial figures are in the user guide (docs/))."""
     errors, _ = broad
     assert errors["9D"]["samples"] > 1500
     assert errors["9D"]["inclination_deg"] < 1.25, errors
@@ -206,7 +206,7 @@ def test_float32_agrees_with_float64_on_the_excerpt(broad):
     errors, runs = broad
     a, b = runs["9D"].quat, runs["9D float32"].quat
     diff = orientation_errors(b, a)["total_deg"]
-    assert diff < 0.05, diff  # the README's documented tolerance
+    assert diff < 0.05, diff  # the user guide's documented tolerance
     assert abs(errors["9D float32"]["total_deg"] - errors["9D"]["total_deg"]) < 0.05
 
 
