@@ -9,34 +9,82 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import textwrap
 import traceback
 
 from estimator.app.cli import calibration, devices, fusion, reports, sessions, tools
-from estimator.app.cli.common import EXAMPLES, UsageError, _Parser
+from estimator.app.cli.common import EXAMPLES, UsageError, _Help, _Parser
 
 __all__ = ["main", "EXAMPLES", "UsageError"]
 
 GROUPS = (fusion, sessions, calibration, devices, reports, tools)
 _COMMANDS = {name: cmd for group in GROUPS for name, cmd in group.COMMANDS.items()}
 
+# how `armtrack --help` lists the commands: by what a user is doing, the developers' tools last
+HELP_SECTIONS = (
+    ("try it", ("demo",)),
+    ("sessions", ("new-session", "check", "simulate", "track", "import-xbus", "import-mocap", "export")),
+    ("fusing", ("replay", "replay-all", "evaluate", "orient", "sweep", "tune")),
+    ("calibrating", ("calibrate", "calibrate-pose", "calibrate-setup")),
+    ("devices", ("record", "live")),
+    ("reports", ("report", "progress")),
+    ("developer tools", ("bench", "cache", "emulate-imu")),
+)
+
 
 def _build_parser() -> argparse.ArgumentParser:
     """The parser: the global options, then each command group's commands."""
-    p = _Parser(prog="armtrack", description="3D arm tracking from one upper-arm IMU and one camera.")
+    p = _Parser(
+        prog="armtrack",
+        description="3D arm tracking from one upper-arm IMU and one camera.",
+        formatter_class=_TopHelp,
+    )
     p.add_argument(
         "--no-cache",
         action="store_true",
         help="compile afresh instead of loading compiled programs from the cache "
         "(`armtrack cache` shows where it is)",
     )
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    sub = p.add_subparsers(
+        dest="command",
+        required=True,
+        parser_class=_Parser,
+        metavar="COMMAND",
+        help="one of the commands below; `armtrack COMMAND --help` for its options and an example",
+    )
 
     for group in GROUPS:
         group.add_parsers(sub)
     for name, parser in sub.choices.items():
         if not parser.epilog:
             parser.epilog = f"example: {EXAMPLES[name]}"
+    p.epilog = _command_sections(sub)
     return p
+
+
+def _command_sections(sub) -> str:
+    """The commands listed once each, by :data:`HELP_SECTIONS` (argparse's own flat list, with the
+    names also in braces, is emptied)."""
+    helps = {a.dest: a.help for a in sub._choices_actions}
+    listed = [name for _, names in HELP_SECTIONS for name in names]
+    assert sorted(listed) == sorted(sub.choices), "every command in exactly one help section"
+    width = max(map(len, listed)) + 4
+    out = []
+    for title, names in HELP_SECTIONS:
+        out += ["", f"{title}:"] if out else [f"{title}:"]
+        for name in names:
+            lines = textwrap.wrap(helps[name], 96 - width)
+            out.append(f"  {name:<{width - 2}}{lines[0]}")
+            out += [" " * width + line for line in lines[1:]]
+    sub._choices_actions.clear()
+    return "\n".join(out)
+
+
+class _TopHelp(_Help):
+    """The top-level help: the command sections (the epilog) as they are laid out."""
+
+    def _fill_text(self, text, width, indent):
+        return "".join(indent + line for line in text.splitlines(keepends=True))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 import time
 from pathlib import Path
@@ -177,7 +178,14 @@ def _add_evaluate(sub) -> None:
     ev = sub.add_parser("evaluate", help="errors of an estimate against truth (cm, flexion in deg)")
     ev.add_argument("estimate", type=Path, help="EST.csv from replay")
     ev.add_argument("truth", type=Path, help="truth.csv (e.g. from import-mocap)")
-    ev.add_argument("--align", default="none", choices=("none", "rigid", "rigid+lag"))
+    ev.add_argument(
+        "--align",
+        default="none",
+        choices=("none", "rigid", "rigid+lag"),
+        help="first fit the estimate onto the truth by a rotation and shift (and a clock lag): for a truth"
+        " in a frame of its own (a lab's markers); refused where the truth shares the estimate's frame"
+        " (a simulated or virtual-sensor session), where it would fit real errors away",
+    )
     ev.add_argument("--max-lag", type=float, default=2.0, help="largest clock offset searched (s)")
     ev.add_argument("--out", type=Path, help="write the errors as JSON")
     _add_bad_rows(ev)
@@ -461,6 +469,8 @@ def _cmd_evaluate(args) -> int:
     from estimator.analysis.evaluate import evaluate_files
 
     _output(args.out, "--out")
+    if args.align != "none":
+        _refuse_alignment_in_a_shared_frame(args.truth)
     out = evaluate_files(args.estimate, args.truth, args.align, args.max_lag, args.on_bad_rows)
     for path, summary in out.get("dropped_rows", {}).items():
         _report_dropped(path, summary)
@@ -484,6 +494,23 @@ def _cmd_evaluate(args) -> int:
         _write_json(args.out, out)
         print(f"wrote {args.out}")
     return 0
+
+
+def _refuse_alignment_in_a_shared_frame(truth: Path) -> None:
+    """A usage error where ``truth`` is a session's own truth.csv in the estimate's frame S: a
+    simulation's, or motion capture imported with virtual sensors (whose camera and IMU were
+    placed in the truth's frame)."""
+    meta_path = truth.parent / "session.json"
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, ValueError):
+        return  # not a session's truth: its frame is its own
+    kind = next((k for k in ("simulation", "virtual_sensors") if isinstance(meta, dict) and k in meta), None)
+    if kind is not None:
+        raise UsageError(
+            f"--align: {truth} shares the estimate's frame S ({meta_path} has a '{kind}' block); an"
+            " alignment would fit real errors away: use --align none"
+        )
 
 
 COMMANDS = {

@@ -1,5 +1,6 @@
 import csv
 import json
+import re
 import subprocess
 import sys
 
@@ -230,12 +231,19 @@ def test_every_subcommand_help_shows_an_example():
         assert "example: armtrack " + name in text.replace("\n", " ").replace("  ", " "), name
 
 
-def test_a_bare_armtrack_prints_its_commands(capsys):
-    from estimator.app.cli import main
+def test_a_bare_armtrack_prints_its_commands_once_each_by_section(capsys):
+    from estimator.app.cli import HELP_SECTIONS, main
 
     assert main([]) == 0
     out = capsys.readouterr().out
-    assert out.startswith("usage: armtrack") and "replay" in out and "import-mocap" in out
+    assert out.startswith("usage: armtrack [-h] [--no-cache] COMMAND ...")
+    assert "{" not in out  # no brace list of every command
+    listed = re.findall(r"^  ([a-z][a-z-]*)  +\S", out, flags=re.M)
+    assert sorted(listed) == sorted(n for _, names in HELP_SECTIONS for n in names)
+    assert len(listed) == len(set(listed)) == 24
+    # the developers' commands come last, in their own section
+    tail = out[out.index("developer tools:") :]
+    assert all(f"  {name} " in tail for name in ("bench", "cache", "emulate-imu"))
 
 
 def test_comparison_plot_panels_bands_and_lost_frames():
@@ -316,3 +324,32 @@ def test_on_bad_rows_drop_fuses_what_is_left_and_reports_what_was_dropped(sim_fo
     assert "dropped_rows" not in clean
     assert abs(m["wrist"]["mean_cm"] - clean["wrist"]["mean_cm"]) < 0.1
     assert abs(m["elbow"]["mean_cm"] - clean["elbow"]["mean_cm"]) < 0.1
+
+
+def test_evaluate_refuses_to_align_a_truth_in_the_estimates_own_frame(tmp_path, capsys):
+    """A simulated (or virtual-sensor) session's truth is in the estimate's frame S: a rigid fit
+    would take real errors away, so --align is a usage error there; a truth in a frame of its own
+    (a file outside such a session) is aligned as asked."""
+    import shutil
+
+    from estimator.app.cli import main
+    from sensors.simulate import simulate, write_simulation
+
+    folder = write_simulation(simulate(seconds=1.0, seed=0, video=False), tmp_path / "s")
+    est = tmp_path / "est.csv"
+    with open(folder / "truth.csv") as f:
+        rows = list(csv.reader(f))
+    cols = ["t"] + [f"{j}_{a}" for j in ("elbow", "wrist") for a in "xyz"]
+    idx = [rows[0].index(c) for c in cols]
+    with open(est, "w", newline="") as f:
+        csv.writer(f).writerows([cols] + [[r[i] for i in idx] for r in rows[1:]])
+    capsys.readouterr()
+    assert main(["evaluate", str(est), str(folder / "truth.csv"), "--align", "rigid"]) == 2
+    err = capsys.readouterr().err
+    assert (
+        "shares the estimate's frame S" in err and "'simulation' block" in err and len(err.splitlines()) == 1
+    )
+    assert main(["evaluate", str(est), str(folder / "truth.csv")]) == 0  # unaligned: as it is
+    lab = shutil.copy(folder / "truth.csv", tmp_path / "lab_truth.csv")  # a frame of its own
+    assert main(["evaluate", str(est), str(lab), "--align", "rigid"]) == 0
+    assert "aligned: rotation 0.00 deg" in capsys.readouterr().out
