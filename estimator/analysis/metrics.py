@@ -96,6 +96,9 @@ def estimate_table(result: FusionResult, probabilistic: bool) -> Table:
     if result.shoulder is not None:
         shoulder = np.asarray(result.shoulder, float)
         data.update({f"shoulder_{a}": shoulder[:, i] for i, a in enumerate("xyz")})
+    if np.asarray(result.elbow).dtype == np.float32:  # written as float32 (0.3, not 0.30000001192092896)
+        t32 = np.asarray(result.t).dtype == np.float32
+        data = {k: v if (k == "t" and not t32) else v.astype(np.float32) for k, v in data.items()}
     return Table(data)
 
 

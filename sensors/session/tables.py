@@ -378,6 +378,15 @@ def _format_cell(x: float) -> str:
     return "" if math.isnan(x) else repr(float(x))
 
 
+def _format_column(col) -> list[str]:
+    """Each value as the shortest text that reads back to it in the column's precision (a float32
+    column's 0.3 as ``0.3``, not as the float64 nearest it); NaN as an empty cell."""
+    col = np.asarray(col)
+    if col.dtype == np.float32:
+        return ["" if math.isnan(x) else str(x) for x in col]
+    return [_format_cell(x) for x in col]
+
+
 def atomic_write_text(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file and a rename (all or nothing)."""
     path = Path(path)
@@ -406,9 +415,7 @@ def write_table(path: Path, table: Table) -> None:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(table.columns)
-    cols = [
-        [_format_cell(x) for x in table.data[c]] if c in table.data else table.extra[c] for c in table.columns
-    ]
+    cols = [_format_column(table.data[c]) if c in table.data else table.extra[c] for c in table.columns]
     w.writerows(zip(*cols, strict=True))
     atomic_write_text(path, buf.getvalue())
 

@@ -295,3 +295,33 @@ def test_read_session_drop_reports_per_file(tmp_path):
         "imu.csv": {"dropped": 1, "rows": 4, "reasons": {"duplicate row": 1}, "lines": [4]}
     }
     assert read_session(make_session(tmp_path / "clean")).dropped_rows() == {}
+
+
+def test_float32_estimates_are_written_short_and_read_back_exactly(tmp_path):
+    """EST.csv of a float32 fusion: each value as float32's shortest text (0.3, not the float64
+    0.30000001192092896), reading back to the same float32; float64 columns keep 17 digits."""
+    from estimator.analysis.evaluate import EST_SCHEMA
+    from estimator.analysis.metrics import write_estimates
+    from estimator.modes.results import FusionResult
+    from sensors.session import read_table
+
+    rng = np.random.default_rng(0)
+    f32 = lambda *shape: rng.normal(size=shape).astype(np.float32)  # noqa: E731
+    R = np.tile(np.eye(3, dtype=np.float32), (4, 1, 1))
+    wrist = f32(4, 3)
+    wrist[:, 2] = -0.3
+    res = FusionResult(np.arange(4, dtype=np.float32) / 30, f32(4, 3), wrist, R, np.full(4, 0.3, np.float32))
+    write_estimates(tmp_path / "est.csv", res, probabilistic=False)
+    text = (tmp_path / "est.csv").read_text()
+    assert ",-0.3," in text and "0.30000001192092896" not in text
+    back = read_table(tmp_path / "est.csv", EST_SCHEMA)
+    for j, joint in enumerate(("elbow", "wrist")):
+        for i, a in enumerate("xyz"):
+            got = back[f"{joint}_{a}"].astype(np.float32)
+            np.testing.assert_array_equal(got, np.asarray((res.elbow, res.wrist)[j])[:, i])
+    np.testing.assert_array_equal(back["t"].astype(np.float32), np.asarray(res.t))
+    x64 = FusionResult(
+        *(np.asarray(a, np.float64) for a in (res.t, res.elbow, res.wrist, res.R, res.flexion))
+    )
+    write_estimates(tmp_path / "est64.csv", x64, probabilistic=False)
+    assert "0.30000001192092896" in (tmp_path / "est64.csv").read_text()
