@@ -535,3 +535,27 @@ def test_forearm_deviation_lets_the_filter_follow_a_real_forearm(right):
     assert dev["elbow"]["mean_cm"] < 0.5 * plain["elbow"]["mean_cm"]
     assert dev["camera_rejected"] <= 0.05 * dev["frames"]
     assert 0.5 <= dev["camera_mean_nis"] / 2 <= 2.0  # per degree of freedom
+
+
+def test_datasets_says_what_to_fetch_and_checks_a_folder(tmp_path, capsys):
+    """`armtrack datasets`: each public data set's source, licence, layout and split, fetching
+    nothing; on a folder, which subjects are there and which of them are for reporting."""
+    import shutil
+
+    from estimator.app.cli import main
+
+    assert main(["datasets"]) == 0
+    out = capsys.readouterr().out
+    assert "MiaH-kin/UE_ADLdatabase" in out and "dlaidig/broad" in out and "CC-BY-4.0" in out
+    assert "report on: ADL004, ADL005" in out and "report on: 05, 12, 15, 27, 31, 35" in out
+    for subject in ("ADL001", "ADL004"):
+        (tmp_path / "ue" / subject).mkdir(parents=True)
+        shutil.copy(STATIC, tmp_path / "ue" / subject / f"{subject}_static.csv")
+    shutil.copy(RIGHT, tmp_path / "ue" / "ADL001" / "ADL001DR1.csv")
+    assert main(["datasets", str(tmp_path / "ue")]) == 0
+    out = capsys.readouterr().out
+    assert "ue-adl: 1 trial file(s)" in out and "choose settings on: ADL001\n" in out
+    assert "report on (validation): ADL004" in out and "missing: ADL004/: no task trial" in out
+    assert main(["datasets", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "neither data set's layout" in err and len(err.strip().splitlines()) == 1

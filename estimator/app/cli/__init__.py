@@ -23,7 +23,10 @@ _COMMANDS = {name: cmd for group in GROUPS for name, cmd in group.COMMANDS.items
 # how `armtrack --help` lists the commands: by what a user is doing, the developers' tools last
 HELP_SECTIONS = (
     ("try it", ("demo",)),
-    ("sessions", ("new-session", "check", "simulate", "track", "import-xbus", "import-mocap", "export")),
+    (
+        "sessions",
+        ("new-session", "check", "simulate", "track", "import-xbus", "import-mocap", "datasets", "export"),
+    ),
     ("fusing", ("replay", "replay-all", "evaluate", "orient", "sweep", "tune")),
     ("calibrating", ("calibrate", "calibrate-pose", "calibrate-setup")),
     ("devices", ("record", "live")),

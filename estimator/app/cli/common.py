@@ -138,6 +138,7 @@ def _read_session(args, folder: Path):
 
 # one example per subcommand, shown at the end of its --help
 EXAMPLES = {
+    "datasets": "armtrack datasets ../data/ue-adl",
     "demo": "armtrack demo --out armtrack-demo --seconds 20",
     "simulate": "armtrack simulate my-sim --exercise abduction --no-video --realistic-setup",
     "track": "armtrack track my-session --auto-roi green",

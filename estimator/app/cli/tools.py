@@ -15,10 +15,11 @@ from estimator.app.cli.common import (
 
 
 def add_parsers(sub) -> None:
-    """The bench, cache, orient commands."""
+    """The bench, cache, orient, datasets commands."""
     _add_bench(sub)
     _add_cache(sub)
     _add_orient(sub)
+    _add_datasets(sub)
 
 
 def _add_bench(sub) -> None:
@@ -54,6 +55,34 @@ def _add_cache(sub) -> None:
         "cache", help="where the compiled-program cache is and what it holds; --clear empties it"
     )
     ca.add_argument("--clear", action="store_true", help="delete the cached programs")
+
+
+def _add_datasets(sub) -> None:
+    d = sub.add_parser(
+        "datasets",
+        help="the public data sets to validate on: where to get them, and a check of a folder of one",
+    )
+    d.add_argument(
+        "folder",
+        type=Path,
+        nargs="?",
+        help="a downloaded data set's folder: which of its subjects or trials are there, which are for"
+        " choosing settings and which for reporting (nothing is fetched)",
+    )
+
+
+def _cmd_datasets(args) -> int:
+    from sensors.datasets import describe, inspect_folder
+
+    if args.folder is None:
+        print("\n".join(describe()))
+        return 0
+    try:
+        report = inspect_folder(args.folder)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    print("\n".join(report.lines()))
+    return 0
 
 
 def _add_orient(sub) -> None:
@@ -187,6 +216,7 @@ def _cmd_orient(args) -> int:
 
 
 COMMANDS = {
+    "datasets": _cmd_datasets,
     "bench": _cmd_bench,
     "cache": _cmd_cache,
     "orient": _cmd_orient,

@@ -240,7 +240,7 @@ def test_a_bare_armtrack_prints_its_commands_once_each_by_section(capsys):
     assert "{" not in out  # no brace list of every command
     listed = re.findall(r"^  ([a-z][a-z-]*)  +\S", out, flags=re.M)
     assert sorted(listed) == sorted(n for _, names in HELP_SECTIONS for n in names)
-    assert len(listed) == len(set(listed)) == 24
+    assert len(listed) == len(set(listed)) == 25
     # the developers' commands come last, in their own section
     tail = out[out.index("developer tools:") :]
     assert all(f"  {name} " in tail for name in ("bench", "cache", "emulate-imu"))
