@@ -144,10 +144,26 @@ def test_a_false_header_at_the_end_of_a_file_holds_no_frame_back():
 @FUZZ
 @given(st.sampled_from([MID.MTData2, MID.MTData, MID.SetOutputMode]), st.binary(max_size=120))
 def test_xbus_data_messages_of_random_bytes_decode_or_raise_xbus_error(mid, data):
+    """A data message decodes to a sample whose fields have their documented shapes, or raises
+    XbusError with a one-line message; a message that is not data gives None."""
     try:
-        decode_data(Frame(0xFF, mid, data), None)
-    except XbusError:
-        pass
+        sample = decode_data(Frame(0xFF, mid, data), None)
+    except XbusError as exc:
+        assert mid != MID.SetOutputMode and str(exc) and "\n" not in str(exc)
+        return
+    if mid == MID.SetOutputMode:
+        assert sample is None
+        return
+    _assert_sample_shapes(sample)
+
+
+def _assert_sample_shapes(sample):
+    shapes = {"R": (3, 3), "quaternion": (4,), "euler_deg": (3,), "acc": (3,), "gyr": (3,), "mag": (3,)}
+    for name, shape in shapes.items():
+        value = getattr(sample, name)
+        assert value is None or np.shape(value) == shape, (name, value)
+    assert sample.counter is None or 0 <= sample.counter <= 0xFFFF
+    assert sample.frame in ("ENU", "NED", "NWU")
 
 
 @FUZZ
@@ -160,9 +176,13 @@ def test_xbus_data_messages_of_random_bytes_decode_or_raise_xbus_error(mid, data
 def test_mtdata2_packets_with_any_ids_and_sizes_decode_or_raise_xbus_error(packets):
     data = b"".join(struct.pack(">HB", did, len(p)) + p for did, p in packets)
     try:
-        decode_data(Frame(0xFF, MID.MTData2, data), None)
-    except XbusError:
-        pass
+        sample = decode_data(Frame(0xFF, MID.MTData2, data), None)
+    except XbusError as exc:
+        assert str(exc) and "\n" not in str(exc)
+        return
+    _assert_sample_shapes(sample)
+    if not packets:
+        assert sample.R is None and sample.counter is None  # an empty message holds nothing
 
 
 # --- text IMU ---------------------------------------------------------------------------------------
@@ -205,10 +225,18 @@ def test_text_imu_lines_between_garbage_lines_are_all_recovered(n, seed, garbage
 @FUZZ
 @given(st.text(max_size=60))
 def test_text_imu_format_specs_parse_or_raise_value_error(spec):
+    """A spec parses to a format of a known kind with as many columns as the kind needs, or raises
+    ValueError naming the spec."""
     try:
-        TextFormat.parse(spec)
-    except ValueError:
-        pass
+        fmt = TextFormat.parse(spec)
+    except ValueError as exc:
+        assert repr(spec) in str(exc) or "text IMU format" in str(exc), str(exc)
+        return
+    assert fmt.kind in ("euler", "quaternion", "matrix", "raw") and spec.startswith(fmt.kind)
+    need = {"euler": 3, "quaternion": 4, "matrix": 9, "raw": 0}[fmt.kind]
+    assert len(fmt.columns) >= need and fmt.angle_unit in ("deg", "rad")
+    if fmt.kind == "raw":
+        assert fmt.gyr is not None and fmt.acc is not None
 
 
 @FUZZ

@@ -10,6 +10,7 @@ from estimator.analysis.check import check_result, check_session
 from estimator.app.cli import main
 from sensors.session import read_session
 from sensors.simulate import simulate
+from tests.figures import assert_figure
 from tests.paths import ROOT
 
 MINIMAL = ROOT / "examples" / "sessions" / "minimal"
@@ -132,4 +133,5 @@ def test_new_user_path_from_a_skeleton_to_a_plot(tmp_path, capsys):
     assert main(["check", str(folder), "--strict"]) == 0
     plot = tmp_path / "plot.png"
     assert main(["replay", str(folder), "--mode", "geometric", "--plot", str(plot)]) == 0
-    assert plot.stat().st_size > 10_000 and "warning" not in capsys.readouterr().err
+    assert_figure(plot, min_size=(1000, 700))
+    assert "warning" not in capsys.readouterr().err

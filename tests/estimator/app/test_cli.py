@@ -9,6 +9,7 @@ import pytest
 
 from estimator.app.cli import main
 from sensors.simulate import simulate
+from tests.figures import assert_figure
 from tests.paths import ROOT
 
 EST_COLUMNS = [
@@ -40,7 +41,7 @@ def test_replay_writes_the_contract_files(sim_folder, tmp_path, capsys):
     assert m["mode"] == "geometric" and m["frames"] == len(rows) - 1
     assert set(m["wrist"]) >= {"mean_cm", "rmse_cm", "p95_cm", "max_cm", "rmse_xyz_cm"}
     assert 0.1 < m["elbow"]["mean_cm"] < 3.0 and 0.1 < m["wrist"]["mean_cm"] < 6.0  # sane, not a target
-    assert plot.stat().st_size > 10_000
+    assert_figure(plot, min_size=(1000, 700))  # the mode's line drawn
     assert "geometric" in capsys.readouterr().out
 
 
@@ -69,7 +70,7 @@ def test_plot_into_a_missing_folder_is_created(sim_folder, tmp_path):
     plot = tmp_path / "new" / "deeper" / "p.png"
     argv = ["replay", str(sim_folder), "--mode", "geometric", "--out", str(tmp_path / "e.csv")]
     assert main(argv + ["--metrics", str(tmp_path / "m.json"), "--plot", str(plot)]) == 0
-    assert plot.stat().st_size > 10_000
+    assert_figure(plot, min_size=(1000, 700))  # the mode's line drawn
 
 
 def test_replay_on_a_session_this_project_did_not_write(tmp_path):
@@ -170,7 +171,7 @@ def test_demo_prints_the_table_and_writes_both_files(tmp_path, capsys):
     (geo,) = [m for m in metrics["modes"] if m["mode"] == "geometric"]
     assert geo["elbow"]["mean_cm"] <= 2.0 and geo["wrist"]["mean_cm"] <= 6.0
     assert metrics["tracking"]["lost"] == 0 and metrics["tracking"]["median_px"] < 4.0
-    assert (out / "comparison.png").stat().st_size > 20_000
+    assert_figure(out / "comparison.png", min_size=(1000, 700), colours=4)  # the modes, one colour each
     assert (out / "session" / "camera.csv").exists()
 
 

@@ -19,6 +19,7 @@ from sensors.record import open_imu
 from sensors.session import SessionClock, read_session
 from sensors.simulate import simulate, write_simulation
 from sensors.video import VideoSource
+from tests.figures import assert_figure
 from tests.paths import ROOT
 
 
@@ -153,7 +154,7 @@ def test_soak_benchmark_reports_both_windows_and_memory(tmp_path):
     first, last = out["first_window"], out["last_window"]
     assert out["median_ratio_last_first"] == last["median_ms"] / first["median_ms"]
     assert len(out["memory"]) >= 10 and out["peak_rss_mb"] >= max(m for _, m in out["memory"])
-    assert plot.stat().st_size > 10_000
+    assert_figure(plot, min_size=(700, 500), colours=2, min_pixels=30)  # median and 95th percentile
 
 
 def _fed(fusion, batches):
