@@ -3,6 +3,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from tests.paths import ROOT
 
 
@@ -18,6 +20,7 @@ def _run_example(name: str, tmp_path: Path, out: str) -> subprocess.CompletedPro
     return proc
 
 
+@pytest.mark.slow
 def test_quickstart_runs_and_reports_paper_level_errors(tmp_path):
     proc = _run_example("quickstart.py", tmp_path, "s")
     m = re.search(r"geometric: elbow ([\d.]+) cm, wrist ([\d.]+) cm", proc.stdout)
@@ -26,6 +29,7 @@ def test_quickstart_runs_and_reports_paper_level_errors(tmp_path):
     assert (tmp_path / "s" / "camera.csv").exists()
 
 
+@pytest.mark.slow
 def test_live_example_replays_to_the_same_estimates(tmp_path):
     proc = _run_example("live_emulated.py", tmp_path, "out")
     m = re.search(r"largest wrist difference ([\d.e+-]+) m", proc.stdout)
@@ -33,6 +37,7 @@ def test_live_example_replays_to_the_same_estimates(tmp_path):
     assert re.search(r"live: 150 estimates from 500 IMU samples and 150 frames", proc.stdout), proc.stdout
 
 
+@pytest.mark.slow
 def test_the_elbow_marker_example_is_a_sensor_in_one_file_used_by_every_filter_mode(tmp_path):
     """examples/elbow_marker.py: a user's sensor (a marker on the elbow, its model, its columns and
     their synthesis) in one file; on a simulated abduction every filter mode and the batch solver
@@ -56,6 +61,7 @@ def test_the_elbow_marker_example_is_a_sensor_in_one_file_used_by_every_filter_m
     assert header.split(",")[-2:] == ["elbow_u", "elbow_v"]
 
 
+@pytest.mark.slow
 def test_mocap_validation_example_scores_a_real_trial(tmp_path):
     """examples/mocap_validation.py on a UE_ADL-style folder holding the committed excerpt."""
     import shutil

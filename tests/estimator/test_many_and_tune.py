@@ -21,6 +21,7 @@ def mixed_lengths():
     return [simulate(seconds=s, seed=k, exercise=e, video=False).session for k, (s, e) in enumerate(spec)]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["ekf", "rts", "geometric"])
 def test_replay_many_equals_one_at_a_time(mixed_lengths, name):
     grid = parameter_grid({"imu_noise_deg": [0.5, 1.0]}) if name != "geometric" else None
@@ -38,6 +39,7 @@ def test_replay_many_equals_one_at_a_time(mixed_lengths, name):
             assert not np.allclose(np.asarray(row[0].result.wrist), np.asarray(got.result.wrist))
 
 
+@pytest.mark.slow
 def test_the_lanes_batching_is_opt_in_and_gives_the_vmap_estimates(mixed_lengths):
     """jax.vmap is replay_many's batching; the batch-last interpreter (batching="lanes") gives the
     same filtered and smoothed estimates."""
@@ -50,6 +52,7 @@ def test_the_lanes_batching_is_opt_in_and_gives_the_vmap_estimates(mixed_lengths
         replay_many(mixed_lengths, "ekf", batching="loops")
 
 
+@pytest.mark.slow
 def test_a_grid_over_one_session_shares_its_schedule_and_equals_single_runs(mixed_lengths):
     """One session x a grid of settings: every job has the same event kinds, so the vectorised
     filter runs only each event's own update (unbatched switch); results equal one-at-a-time runs."""
@@ -72,6 +75,7 @@ def test_a_grid_over_one_session_shares_its_schedule_and_equals_single_runs(mixe
         assert got.metrics["log_likelihood"] == pytest.approx(single.metrics["log_likelihood"], rel=1e-9)
 
 
+@pytest.mark.slow
 def test_split_run_pads_slices_and_joins_them_in_order():
 
     from estimator.many import split_run
@@ -124,6 +128,7 @@ print(json.dumps(out))
 """
 
 
+@pytest.mark.slow
 def test_replay_many_splits_the_jobs_over_several_devices(tmp_path):
     """Where there are several local devices (here two CPU devices, as XLA's host platform gives
     on request) each slice of the jobs runs on its own device, with the estimates of one session at
@@ -147,6 +152,7 @@ def test_parameter_grid_is_the_product():
     assert len(g) == 6 and {"a": 2, "b": 5} in g
 
 
+@pytest.mark.slow
 def test_sweep_writes_csv_and_json(tmp_path, capsys):
     folders = []
     for k in range(2):
@@ -164,6 +170,7 @@ def test_sweep_writes_csv_and_json(tmp_path, capsys):
     assert main(["sweep", folders[0], "--mode", "ekf", "--param", "nope=1"]) == 2
 
 
+@pytest.mark.slow
 def test_tune_recovers_the_simulated_noise_levels():
     """From a start 3x off, the learned IMU and pixel noise land within 30 % of the simulator's."""
     sessions = [
@@ -178,6 +185,7 @@ def test_tune_recovers_the_simulated_noise_levels():
     assert res.log_likelihood_per_event > res.initial_log_likelihood_per_event + 0.1
 
 
+@pytest.mark.slow
 def test_a_tune_that_does_not_converge_exits_2_in_plain_words(tmp_path, capsys, monkeypatch):
     import optimistix as optx
 
@@ -232,6 +240,7 @@ print(json.dumps({"grad": grad.tolist(), "central": central}))
 """
 
 
+@pytest.mark.slow
 def test_tune_gradient_equals_finite_differences(tmp_path):
     """The objective tune minimises is differentiated through the scan filter (reverse mode, as
     tune's BFGS does): its gradient in all four tunable settings must match central differences
@@ -259,6 +268,7 @@ def test_tune_refuses_modes_without_a_likelihood(mixed_lengths):
         tune(mixed_lengths[:1], "ekf", names=("epsilon",))
 
 
+@pytest.mark.slow
 def test_reacquisition_in_one_job_of_a_batch_matches_its_single_run():
     """A burst of far-off pixels makes one session's filter re-seed from the camera (after
     ``reset_after`` refused frames); under vmap the re-seed runs only when some job needs it (a
@@ -300,6 +310,7 @@ def test_reacquisition_in_one_job_of_a_batch_matches_its_single_run():
     )
 
 
+@pytest.mark.slow
 def test_reinitializations_follow_the_filters_rule():
     """A re-seed at a valid frame after reset_after valid frames in a row that the gate refused;
     invalid (lost) frames neither count nor break the streak."""

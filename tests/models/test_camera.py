@@ -55,6 +55,7 @@ def test_undistort_matches_opencv_converged(cam, points):
     np.testing.assert_allclose(ours, X_C[:, :2] / X_C[:, 2:], atol=1e-11)
 
 
+@pytest.mark.slow
 def test_undistort_is_differentiable():
     xd = np.array([0.3, -0.2])
     J = jax.jacfwd(undistort)(xd, DIST)

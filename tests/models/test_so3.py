@@ -19,6 +19,7 @@ def test_euler_round_trip(roll, pitch, yaw):
     np.testing.assert_allclose(back, rpy, atol=1e-9)
 
 
+@pytest.mark.slow
 @settings(max_examples=40, deadline=None)
 @given(st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3))
 def test_exp_log_and_quaternion_round_trips(w):
@@ -63,6 +64,7 @@ def test_gimbal_lock_neighbourhood(offset, sign):
     assert abs(back[1]) <= np.pi / 2 + 1e-12
 
 
+@pytest.mark.slow
 def test_finite_gradients_at_singular_points():
     for w in (np.zeros(3), np.array([np.pi, 0.0, 0.0]), np.array([0.0, 0.0, np.pi - 1e-9])):
         J = jax.jacfwd(lambda v: so3.log(so3.exp(v)))(w)
@@ -96,12 +98,14 @@ def test_boxplus_boxminus_inverse_and_batch():
     assert so3.matrix_to_euler_zyx(R0.reshape(5, 3, 3)).shape == (5, 3)
 
 
+@pytest.mark.slow
 def test_interpolate_is_geodesic():
     R0, R1 = so3.exp(np.array([0.0, 0.0, 0.2])), so3.exp(np.array([0.0, 0.0, 1.0]))
     R = so3.interpolate(np.array([-1.0, 0.25, 0.5, 2.0]), np.array([0.0, 1.0]), np.stack([R0, R1]))
     np.testing.assert_allclose(so3.log(R)[:, 2], [0.2, 0.4, 0.6, 1.0], atol=1e-12)
 
 
+@pytest.mark.slow
 def test_float32_agrees_with_float64():
     rng = np.random.default_rng(1)
     w = rng.normal(size=(50, 3))
@@ -120,6 +124,7 @@ def _central_jacobian(f, x, h):
     return np.stack(cols, -1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("angle", [0.0, 1e-6, 3e-3, 0.0101, 0.5, 2.0, np.pi - 1e-3])
 def test_custom_derivatives_of_exp_and_log_match_finite_differences(angle):
     """exp and log carry analytic JVPs (right Jacobians): they must agree with central differences

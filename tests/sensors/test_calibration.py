@@ -58,6 +58,7 @@ def test_select_views_spreads_over_the_image(views):
     assert np.ptp(centres[:, 0]) > 100 or np.ptp(centres[:, 1]) > 100
 
 
+@pytest.mark.slow
 def test_board_pose_recovers_a_rendered_board():
     """Render the board with a known pose through the real calibration's camera, then solvePnP."""
     K = np.array([[536.0, 0, 342.3], [0, 536.0, 235.5], [0, 0, 1]])
@@ -77,6 +78,7 @@ def test_board_pose_recovers_a_rendered_board():
     np.testing.assert_allclose(Rc @ (R_SB @ X_B + t_SB) + tc, R_CB @ X_B + t_CB, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_board_pose_std_matches_the_spread_of_repeated_solves():
     """The camera pose's 1-sigma that calibrate-pose reports (centre in S, rotation about S's axes)
     equals the spread of the poses solved from 200 noisy detections of one board, within 15 %."""
@@ -173,6 +175,7 @@ def test_cli_calibrate_unreadable_video_is_status_2(tmp_path, capsys):
     assert "cannot open video" in capsys.readouterr().err or "no frames" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_cli_calibrate_pose_from_board_image(tmp_path, short_video_sim, capsys):
     from sensors.simulate import write_simulation
 
@@ -206,6 +209,7 @@ def test_cli_calibrate_pose_from_board_image(tmp_path, short_video_sim, capsys):
     assert json.loads((folder / "session.json.bak").read_text())["camera"]["R"] == cam["R"]
 
 
+@pytest.mark.slow
 def test_cli_calibrate_from_a_video_picks_views(tmp_path, capsys):
     K = np.array([[536.0, 0, 342.3], [0, 536.0, 235.5], [0, 0, 1]])
     dist = np.array([-0.266, -0.039, 0.0018, -0.0003, 0.238])

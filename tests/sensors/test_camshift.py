@@ -7,6 +7,7 @@ from sensors.session import SessionError, read_session
 from sensors.simulate import write_simulation
 
 
+@pytest.mark.slow
 def test_tracks_the_rendered_band(short_video_sim):
     sim = short_video_sim
     uv, conf = track_frames(sim.frames, sim.session.meta["simulation"]["band_roi"])
@@ -107,6 +108,7 @@ def _runs(mask):
     return runs
 
 
+@pytest.mark.slow
 def test_living_room_targets(living_room):
     sim, uv, conf = living_room
     visible, hidden = sim.band_fraction >= 0.5, sim.band_fraction < 0.05
@@ -164,6 +166,7 @@ def test_track_without_video_is_status_2(tmp_path, capsys):
     assert "no video to track" in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_auto_roi_finds_the_band_and_track_stores_the_box(tmp_path, short_video_sim, capsys):
     import json
 

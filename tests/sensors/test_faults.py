@@ -56,6 +56,7 @@ def faulty_run(tmp_path_factory):
     return sim, fusion, stats, rows, said, monitor, emu, corruption, imu_start, read_session(tmp / "rec")
 
 
+@pytest.mark.slow
 def test_live_runs_through_the_faults_and_reports_each_once(faulty_run):
     _, fusion, stats, rows, said, monitor, *_ = faulty_run
     assert not stats.errors and fusion.rows == stats.frames == len(rows)
@@ -69,6 +70,7 @@ def test_live_runs_through_the_faults_and_reports_each_once(faulty_run):
     assert said[0].startswith("t=") and "IMU disconnected" in said[0]
 
 
+@pytest.mark.slow
 def test_each_fault_is_reported_at_its_time(faulty_run):
     _, _, _, _, _, monitor, emu, _, imu_start, session = faulty_run
     video_start = _first_frame(session)
@@ -101,6 +103,7 @@ def _flexion_errors(sim, rows, imu_start):
     return rows[:, 0] + best[1], best[2]
 
 
+@pytest.mark.slow
 def test_the_estimates_recover(faulty_run):
     # Without faults this run's flexion is within 0.7 deg (median, 1.8 p90) of the truth. The
     # faults cost: the IMU away (the orientation predicted, ~7 deg median for that second) and the
@@ -116,6 +119,7 @@ def test_the_estimates_recover(faulty_run):
     assert np.abs(e[stall_end + 8 : stall_end + 30]).max() < 8.0  # re-started within 8 frames
 
 
+@pytest.mark.slow
 def test_the_recording_keeps_every_sample_that_reached_it(faulty_run):
     sim, _, stats, _, _, _, emu, corruption, _, session = faulty_run
     assert len(session.imu) == stats.imu_samples  # every sample the reader gave is in imu.csv
@@ -139,6 +143,7 @@ def test_the_recording_keeps_every_sample_that_reached_it(faulty_run):
     assert {f["kind"] for f in faults} == {f.kind for f in faulty_run[5].faults}
 
 
+@pytest.mark.slow
 def test_a_frozen_picture_is_not_tracked(faulty_run):
     session = faulty_run[-1]
     u = np.asarray(session.camera["u"])

@@ -339,6 +339,7 @@ def test_marker_map_file(tmp_path):
 # --- virtual sensors --------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_virtual_sensors_agree_with_the_motion(right):
     quiet = VirtualSensors(
         imu_noise_deg=0.0,
@@ -517,6 +518,7 @@ def test_import_truth_into_a_recorded_session(tmp_path):
     assert sorted(p.name for p in written) == ["mocap.json", "session.json", "truth.csv"]
 
 
+@pytest.mark.slow
 def test_forearm_deviation_lets_the_filter_follow_a_real_forearm(right):
     """Real drinking motion, virtual sensors: the forearm leaves the sensor's flexion plane by
     centimetres. The 4-DOF ekf fits that plane to both sensors and loses to the paper's rule, its

@@ -38,6 +38,7 @@ def _wait_rows(path, rows, timeout=60.0):
     raise AssertionError(f"{path}: fewer than {rows} rows after {timeout} s")
 
 
+@pytest.mark.slow
 def test_sigkill_leaves_a_readable_session(tmp_path, source_session):
     sim, folder = source_session
     with XbusEmulator(sim.session.imu) as emu:
@@ -100,6 +101,7 @@ def test_record_refuses_an_existing_session(tmp_path, source_session, capsys):
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_record_survives_a_pulled_cable_and_says_so(tmp_path, source_session):
     # The adapter is unplugged for 0.8 s and comes back under the same name (a /dev/serial/by-id
     # link): the recording goes on, stderr has the fault once with its time, session.json keeps it.

@@ -11,6 +11,7 @@ def sims():
     return {ex: simulate(seconds=6.0, seed=5, exercise=ex, video=False) for ex in EXERCISES}
 
 
+@pytest.mark.slow
 def test_seeded_and_reproducible():
     a, b = simulate(seconds=2.0, seed=1, video=False), simulate(seconds=2.0, seed=1, video=False)
     c = simulate(seconds=2.0, seed=2, video=False)
@@ -19,6 +20,7 @@ def test_seeded_and_reproducible():
     assert not np.allclose(a.session.imu["yaw"], c.session.imu["yaw"])
 
 
+@pytest.mark.slow
 def test_rates_and_truth_are_consistent(sims):
     sim = sims["reach"]
     assert np.allclose(np.diff(sim.session.imu["t"]), 0.01)
@@ -73,6 +75,7 @@ def test_unknown_exercise_is_rejected():
         simulate(exercise="yoga")
 
 
+@pytest.mark.slow
 def test_realistic_setup_has_the_systematic_errors_it_states():
     from models.arm import ArmGeometry, flexion_from_wrist
     from sensors.simulate import REALISTIC_SETUP

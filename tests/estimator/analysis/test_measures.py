@@ -49,6 +49,7 @@ def _sparc_continuous(T=1.0, cutoff=10.0, threshold=0.05):
     return -np.sum(np.sqrt((np.diff(f) / (f[-1] - f[0])) ** 2 + np.diff(m) ** 2))
 
 
+@pytest.mark.slow
 def test_sparc_of_a_minimum_jerk_speed_matches_the_continuous_spectrum_and_is_dimensionless():
     reference = _sparc_continuous()
     t = np.arange(0, 1.0 + 1e-9, 1 / 100)
@@ -273,6 +274,7 @@ class _Euclidean:
         return x
 
 
+@pytest.mark.slow
 def test_backward_sampling_reproduces_the_smoothed_joint_covariance():
     """On a Gauss-Markov chain x_k+1 = a x_k + w (2 states), the draws' covariances equal P_k|N,
     the cross-covariances C_k, and the lag-2 covariance C_0 P_1⁻¹ C_1 (Markov)."""

@@ -34,6 +34,7 @@ def _final_quarter_wrist_cm(session, rep):
     return 100 * np.nanmedian(err) if np.isfinite(err).any() else np.nan
 
 
+@pytest.mark.slow
 def test_a_thousand_hostile_sessions_keep_the_invariants_through_the_ekf(ekf_runs):
     sessions, reps = ekf_runs
     kinds = collections.Counter(k for s in sessions for k in s.meta["hostile"])
@@ -55,6 +56,7 @@ def test_a_thousand_hostile_sessions_keep_the_invariants_through_the_ekf(ekf_run
     assert np.median(seen) < 1.5 and np.percentile(seen, 75) < 3.0
 
 
+@pytest.mark.slow
 def test_the_invariants_are_checks_that_can_fail(ekf_runs):
     """``problems`` reports a non-finite estimate, a flexion past a limit and a covariance that is
     not positive semi-definite (else the test above proves nothing)."""
@@ -79,6 +81,7 @@ def test_the_invariants_are_checks_that_can_fail(ekf_runs):
     ]
 
 
+@pytest.mark.slow
 def test_state_covariances_stay_positive_definite_at_every_event():
     """One session of each hostile kind, at every event: the filtered, predicted and smoothed
     state covariances are finite, symmetric and positive definite."""
@@ -108,6 +111,7 @@ def test_state_covariances_stay_positive_definite_at_every_event():
             assert state_covariance_problems(C) == [], (kind, name)
 
 
+@pytest.mark.slow
 def test_float32_agrees_with_float64_on_hostile_sessions(ekf_runs):
     """48 of the sessions (of one padded length: one compiled program) in float32: no invariant
     broken, and the wrist within the documented tolerance of float64 (docs/results/reliability.md; per
@@ -129,6 +133,7 @@ def test_float32_agrees_with_float64_on_hostile_sessions(ekf_runs):
     assert np.median(worst) < 0.01 and np.percentile(worst, 90) < 0.5  # cm
 
 
+@pytest.mark.slow
 def test_unix_time_stamps_fuse_in_float32_as_relative_ones_in_float64():
     """Found by the hostile sessions: float32 rounds 1.7e9 s to 128 s, and a session stamped with
     Unix times lost its clock (ekf 14 cm off, geometric no estimate). Inputs count from the first

@@ -28,6 +28,7 @@ def archive(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow
 def test_sessions_are_found_and_sorted(archive, tmp_path):
     names = [str(p.relative_to(archive)) for p in find_sessions(archive)]
     assert names == ["p1/day1", "p1/day2", "p2/day1", "p2/day2"]
@@ -66,6 +67,7 @@ def _rows(path):
         return list(csv.DictReader(handle))
 
 
+@pytest.mark.slow
 def test_single_process_and_a_local_dask_cluster_write_the_same_results(archive, tmp_path):
     pytest.importorskip("distributed")
     cache = tmp_path / "cache"

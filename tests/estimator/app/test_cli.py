@@ -30,6 +30,7 @@ def sim_folder(tmp_path_factory):
     return folder
 
 
+@pytest.mark.slow
 def test_replay_writes_the_contract_files(sim_folder, tmp_path, capsys):
     est, met, plot = tmp_path / "EST.csv", tmp_path / "M.json", tmp_path / "p.png"
     argv = ["replay", str(sim_folder), "--mode", "geometric", "--out", str(est), "--metrics", str(met)]
@@ -73,6 +74,7 @@ def test_plot_into_a_missing_folder_is_created(sim_folder, tmp_path):
     assert_figure(plot, min_size=(1000, 700))  # the mode's line drawn
 
 
+@pytest.mark.slow
 def test_replay_on_a_session_this_project_did_not_write(tmp_path):
     """Columns in another order, extra columns, CRLF lines, irregular 50 Hz IMU, 15 Hz camera with
     lost frames, no truth.csv: EST.csv has one row per camera row, empty where no estimate."""
@@ -160,6 +162,7 @@ def test_corrupt_session_exits_2_from_the_console_entry_point(sim_folder, tmp_pa
     assert not (bad / "est_geometric.csv").exists()
 
 
+@pytest.mark.slow
 def test_demo_prints_the_table_and_writes_both_files(tmp_path, capsys):
     """The demo pipeline (reach, seed 0, rendered and tracked; 8 s instead of the default 20 s to
     keep the suite short): the paper's accuracy."""
@@ -175,6 +178,7 @@ def test_demo_prints_the_table_and_writes_both_files(tmp_path, capsys):
     assert (out / "session" / "camera.csv").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("camera_model", ["pixel", "ray_sphere"])
 def test_replay_filter_modes_write_std_columns(sim_folder, tmp_path, camera_model):
     est = tmp_path / "EST.csv"
@@ -232,6 +236,11 @@ def test_every_subcommand_help_shows_an_example():
         assert "example: armtrack " + name in text.replace("\n", " ").replace("  ", " "), name
 
 
+def test_python_dash_m_estimator_is_the_command_line():
+    proc = subprocess.run([sys.executable, "-m", "estimator"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and proc.stdout.startswith("usage: armtrack"), proc.stderr
+
+
 def test_a_bare_armtrack_prints_its_commands_once_each_by_section(capsys):
     from estimator.app.cli import HELP_SECTIONS, main
 
@@ -247,6 +256,7 @@ def test_a_bare_armtrack_prints_its_commands_once_each_by_section(capsys):
     assert all(f"  {name} " in tail for name in ("bench", "cache", "emulate-imu"))
 
 
+@pytest.mark.slow
 def test_comparison_plot_panels_bands_and_lost_frames():
     from estimator import replay
     from estimator.app.plot import comparison_figure

@@ -53,6 +53,7 @@ def live_run(tmp_path_factory):
     return sim, fusion, stats, out.getvalue(), tmp / "rec", mode
 
 
+@pytest.mark.slow
 def test_live_rows_and_recording(live_run):
     sim, fusion, stats, text, rec, _ = live_run
     lines = text.splitlines()
@@ -69,6 +70,7 @@ def test_live_rows_and_recording(live_run):
     assert fusion.ready_t < session.imu["t"][0] < 2.0 and fusion.ready_t < first_row_t < 2.0
 
 
+@pytest.mark.slow
 def test_replay_of_the_recording_equals_the_live_run(live_run):
     _, _, _, text, rec, mode = live_run
     rows = np.array([[float(x) for x in line.split(",")] for line in text.splitlines()[1:]])
@@ -86,6 +88,7 @@ def test_replay_of_the_recording_equals_the_live_run(live_run):
     np.testing.assert_allclose(np.asarray(res.wrist_std), rows[:, 11], rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_live_estimates_follow_the_arm(live_run):
     # The recording's clock is not the simulator's, but the arm is: the live wrist track spans the
     # simulated one (elbow flexion about 110 degrees at 27 cm).
@@ -95,6 +98,7 @@ def test_live_estimates_follow_the_arm(live_run):
     assert np.all(np.abs(np.linalg.norm(rows[:, 4:7] - rows[:, 1:4], axis=1) - 0.27) < 1e-6)
 
 
+@pytest.mark.slow
 def test_preview_shows_the_estimated_arm(live_run):
     _, fusion, stats, _, rec, _ = live_run
     with VideoSource.open(rec.parent / "preview.avi") as src:
@@ -124,6 +128,7 @@ def test_cli_live_needs_the_band_region(tmp_path, capsys):
     assert "--roi" in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_latency_summary_separates_the_start_up_transient(live_run):
     from estimator.app.live import LatencyReport
 
@@ -139,6 +144,7 @@ def test_latency_summary_separates_the_start_up_transient(live_run):
     assert live["steady_median_latency_ms"] <= live["p95_latency_ms"]
 
 
+@pytest.mark.slow
 def test_soak_benchmark_reports_both_windows_and_memory(tmp_path):
     # A few seconds of the hour-long benchmark: the clip plays forwards and backwards past its end,
     # the two windows and the memory samples are where they should be, the figure is written.
@@ -176,6 +182,7 @@ def _fed(fusion, batches):
     return np.array([[float(x) for x in line.split(",")] for line in fusion.out.getvalue().splitlines()[1:]])
 
 
+@pytest.mark.slow
 def test_a_frame_announced_after_later_imu_samples_is_fused_in_its_place(tmp_path):
     # The camera thread stamps a frame, then hands it over; on a loaded machine the filter can run
     # IMU samples stamped after the frame in between. The frame is still fused in its time order
@@ -243,6 +250,7 @@ def test_a_frame_announced_after_later_imu_samples_is_fused_in_its_place(tmp_pat
     assert not np.isin(in_order[30, 0], rows[:, 0])
 
 
+@pytest.mark.slow
 def test_cli_live_fuses_a_users_sensor_from_an_emulated_stream(live_run, tmp_path, capsys):
     """`armtrack live --sensor examples/elbow_marker.py:ElbowMarker --emulate-sensors S`: the
     marker's recorded pixel k is fused with live frame k, exactly as a replay of the recording

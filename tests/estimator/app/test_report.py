@@ -53,6 +53,7 @@ def reported(tmp_path_factory):
     return folder
 
 
+@pytest.mark.slow
 def test_report_page_is_self_contained_and_holds_the_measures(reported):
     from html.parser import HTMLParser
 
@@ -114,6 +115,7 @@ def _chromium(page: Path, *args):
     return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.slow
 def test_report_renders_in_a_headless_browser_without_script_errors(reported, tmp_path):
     from PIL import Image
 
@@ -136,6 +138,7 @@ def test_report_renders_in_a_headless_browser_without_script_errors(reported, tm
     assert arm_pixels(no_gl) < 10  # and the check would see a 3D view that failed
 
 
+@pytest.mark.slow
 def test_static_report_without_plotly_figures(reported, tmp_path):
     out = tmp_path / "static.html"
     csv = tmp_path / "m.csv"
@@ -164,6 +167,7 @@ def test_static_report_without_plotly_figures(reported, tmp_path):
     assert "sparc" in cols and "sparc_lo" not in cols  # no intervals from a deterministic mode
 
 
+@pytest.mark.slow
 def test_posterior_draws_spread_like_the_smoother_covariance(reported):
     from estimator.fusion.inputs import prepare
     from estimator.modes import get_mode
@@ -213,6 +217,7 @@ def test_progress_trend_is_the_change_per_week():
     assert np.isnan(trends["sparc"])
 
 
+@pytest.mark.slow
 def test_progress_page_over_dated_sessions_and_a_session_without_a_date(reported, tmp_path, capsys):
     from sensors.session import update_session_json
 
@@ -323,6 +328,7 @@ def test_export_trc_c3d_and_csv_keep_the_positions_and_the_gaps(tmp_path, capsys
     assert len(err) == 1 and "not regular" in err[0] and not (tmp_path / "bad.c3d").exists()
 
 
+@pytest.mark.slow
 def test_measures_json_is_plain_json(reported):
     from estimator.app.report import assess, measures_json
 
@@ -333,6 +339,7 @@ def test_measures_json_is_plain_json(reported):
     assert back["date"].startswith("2026-03-02")
 
 
+@pytest.mark.slow
 def test_measures_from_the_smoothed_estimate_match_the_truths_on_seeded_sessions():
     """The issue's validation targets on the simulator, for rts: the repetition count exact, and on
     the session's repetitions mean |elbow range error| < 3 deg, |SPARC error| < 5 %, |movement
@@ -356,6 +363,7 @@ def test_measures_from_the_smoothed_estimate_match_the_truths_on_seeded_sessions
     assert np.mean(rom) < 3.0 and np.mean(sparc) < 0.05 and np.mean(mt) < 0.05, (rom, sparc, mt)
 
 
+@pytest.mark.slow
 def test_a_session_with_no_estimate_to_measure_exits_2(reported, tmp_path, capsys):
     from sensors.session import CAMERA_SCHEMA, read_table
 

@@ -91,6 +91,7 @@ def test_importing_the_library_changes_no_process_state(tmp_path):
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
 
 
+@pytest.mark.slow
 def test_compiled_programs_are_dropped_before_the_memory_maps_run_out():
     """XLA:CPU keeps ~18 memory maps per compiled program; past vm.max_map_count it crashes inside
     a compilation. relieve_memory_maps drops the compiled programs before that."""
@@ -127,6 +128,7 @@ np.save(sys.argv[1], np.stack(wrists))
 """
 
 
+@pytest.mark.slow
 def test_the_suites_unoptimised_compilation_gives_the_production_estimates(tmp_path):
     """The suite compiles with XLA's optimisations off (tests/conftest.py); the command line and
     library users compile with them on. The same ekf and rts replays, compiled both ways in fresh

@@ -87,6 +87,7 @@ def two_lengths():
     return [simulate(seconds=s, seed=8, exercise="mixed", video=False) for s in (2.6, 2.9)]
 
 
+@pytest.mark.slow
 def test_padding_leaves_the_filter_and_smoother_unchanged(two_lengths):
     """The masked events after the last real one change nothing: filtered and smoothed states at
     the real events equal the unpadded run's (float64)."""
@@ -139,6 +140,7 @@ def compiles():
     log.setLevel(old)
 
 
+@pytest.mark.slow
 def test_geometric_padding_is_exact_and_shared_by_lengths(two_lengths, compiles):
     """The geometric pass pads IMU samples and frames: the same answer as unpadded, and a session
     of 2.9 s after one of 2.6 s compiles nothing (one bucket for both)."""
@@ -214,6 +216,7 @@ print(json.dumps({"rc": rc, **found}))
 """
 
 
+@pytest.mark.slow
 def test_the_command_line_reuses_compiled_programs_across_processes_and_lengths(tmp_path, two_lengths):
     """`armtrack replay` keeps its programs in ARMTRACK_CACHE_DIR; the next process, on a session of
     another length in the same buckets, compiles almost nothing; `--no-cache` and `armtrack cache

@@ -56,6 +56,7 @@ def test_elementwise_robust_residual_is_the_cauchy_cost():
     np.testing.assert_allclose(robust_sqrt(jnp.array([[1e-6]]), c)[:, 0], [1e-6], rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_pose_recovered_from_a_poor_initial_guess(calibration_sim):
     sim = calibration_sim
     assert len(sim.session.meta["simulation"]["outlier_frames"]) > 10
@@ -90,6 +91,7 @@ def test_too_few_frames_is_a_clear_error(calibration_sim):
         self_calibrate(prepare(calibration_sim.session), window=(0.0, 0.3))
 
 
+@pytest.mark.slow
 def test_cli_calibrate_pose_writes_session_with_backup(tmp_path, capsys):
     sim = simulate(seconds=20.0, seed=1, exercise="calibration", video=False)
     folder = write_simulation(sim, tmp_path / "s")
@@ -135,6 +137,7 @@ class _TranslationFit(PixelFit):
         )
 
 
+@pytest.mark.slow
 def test_the_shared_problem_recovers_its_unknowns_and_scales_the_spread_by_the_data():
     rng = np.random.default_rng(3)
     m = 60

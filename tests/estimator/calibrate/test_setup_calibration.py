@@ -28,6 +28,7 @@ def calibrated(late_camera):
     return session, *calibrate_session_setup(session, ("time_offset", "mounting"))
 
 
+@pytest.mark.slow
 def test_the_clock_offset_is_recovered_and_the_mounting_left_alone(calibrated):
     session, res, block = calibrated
     assert res.converged and res.frames > 300 and res.rms_px < 3.5
@@ -44,6 +45,7 @@ def test_the_clock_offset_is_recovered_and_the_mounting_left_alone(calibrated):
     assert res.arm_speed_deg_s > 20.0
 
 
+@pytest.mark.slow
 def test_the_modes_apply_the_calibrated_clock(calibrated, late_camera, tmp_path):
     import shutil
 
@@ -59,6 +61,7 @@ def test_the_modes_apply_the_calibrated_clock(calibrated, late_camera, tmp_path)
     assert after.metrics["wrist"]["mean_cm"] < before.metrics["wrist"]["mean_cm"]
 
 
+@pytest.mark.slow
 def test_cli_writes_the_block_keeps_a_backup_and_refuses_bad_input(
     calibrated, late_camera, tmp_path, capsys, monkeypatch
 ):

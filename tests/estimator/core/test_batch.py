@@ -56,6 +56,7 @@ def _random_chain(N=7, n=3, seed=0):
     return residuals, normal_blocks, N, n
 
 
+@pytest.mark.slow
 def test_block_tridiagonal_algebra_matches_dense():
     residuals, normal_blocks, N, n = _random_chain()
     x0 = jnp.zeros((N, n))
@@ -74,6 +75,7 @@ def test_block_tridiagonal_algebra_matches_dense():
         np.testing.assert_allclose(S[m], inv[m * n : (m + 1) * n, m * n : (m + 1) * n], atol=1e-10)
 
 
+@pytest.mark.slow
 def test_levenberg_marquardt_on_a_linear_chain_reaches_the_least_squares_solution():
     residuals, normal_blocks, N, n = _random_chain(N=9, n=2, seed=3)
     solver = BlockTridiagonalLM(1e-10, 1e-12, descent=BlockTridiagonalDampedNewton(normal_blocks))
@@ -99,6 +101,7 @@ def test_robust_losses_are_square_roots_of_their_costs():
         np.testing.assert_allclose(robust_sqrt(r, c, loss), r, rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_structured_normal_equations_equal_autodiff_of_the_whole_residual_vector():
     """The blocks the descent builds from per-event Jacobians are exactly JᵀJ and Jᵀr of the
     residual vector optimistix sees (a 0.6 s session: 78 events, with camera frames and a flexion
@@ -131,6 +134,7 @@ def batch_runs():
     return out
 
 
+@pytest.mark.slow
 def test_batch_meets_the_targets_and_is_no_worse_than_rts(batch_runs):
     for ex, (_, rts, batch) in batch_runs.items():
         mb, mr = batch.metrics, rts.metrics
@@ -144,6 +148,7 @@ def test_batch_meets_the_targets_and_is_no_worse_than_rts(batch_runs):
         assert np.all(std > 0) and np.median(std) < 0.02, ex
 
 
+@pytest.mark.slow
 def test_batch_posterior_std_is_calibrated(batch_runs):
     """The MAP covariance from the factorisation: wrist NEES per degree of freedom near 1."""
     for ex, (sim, _, batch) in batch_runs.items():
@@ -155,6 +160,7 @@ def test_batch_posterior_std_is_calibrated(batch_runs):
         assert 0.3 <= nees <= 3.0, (ex, nees)
 
 
+@pytest.mark.slow
 def test_batch_from_float32_inputs_agrees(batch_runs):
     """The solve runs in float64 whatever the inputs: float32 session arrays change the result by
     their own rounding only."""
@@ -164,12 +170,14 @@ def test_batch_from_float32_inputs_agrees(batch_runs):
     np.testing.assert_allclose(np.asarray(r32.wrist), np.asarray(batch.result.wrist), atol=2e-4)
 
 
+@pytest.mark.slow
 def test_batch_reports_a_non_converged_solve(batch_runs):
     sim, _, _ = batch_runs["reach"]
     m = replay(sim.session, get_mode("batch", max_steps=2, rtol=1e-14, atol=1e-14)).metrics
     assert m["batch_status"] != "successful" and m["batch_steps"] == 2
 
 
+@pytest.mark.slow
 def test_batch_runs_the_ray_sphere_camera_model(batch_runs):
     """Any measurement model works in the batch solver: the ray-sphere pseudo-measurement, prepared
     at the RTS estimate, with the robust loss from its (propagated) noise object."""
@@ -192,6 +200,7 @@ def test_batch_rejects_bad_settings():
         get_mode("batch", max_steps=0)
 
 
+@pytest.mark.slow
 def test_replay_many_runs_the_batch_solve_not_its_rts_start(batch_runs):
     from estimator.many import replay_many
 
@@ -210,6 +219,7 @@ def _wrist_errors_cm(sim, rep):
     return np.linalg.norm(np.asarray(rep.result.wrist) - truth, axis=1) * 100
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1])
 def test_smoothers_resolve_the_branch_the_filter_gets_wrong_at_an_ambiguous_start(seed):
     """Camera placed in the forearm's flexion plane at the start (elbow flexion exercise): both

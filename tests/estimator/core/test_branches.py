@@ -29,6 +29,7 @@ def _other(space, camera, R, flexion, z):
     return x, other, ok, camera.predict(space, other), camera.predict(space, x)
 
 
+@pytest.mark.slow
 def test_the_other_branch_puts_the_band_on_the_same_pixel():
     # A camera at the subject's side during abduction: at t = 1.6 s the ray through the wrist meets
     # the forearm's sphere twice, both points on the flexion arc (measured: 46 and 113 deg).
@@ -73,6 +74,7 @@ def combing():
     return [virtual_session(trial, VirtualSensors(seed=seed))[0] for seed in (1, 2)]
 
 
+@pytest.mark.slow
 def test_two_branches_keep_the_right_one_where_one_filter_takes_the_wrong(combing):
     """Measured (seeds 1, 2; cm, wrist mean): geometric 8.2, 8.2; ekf with the forearm's deviation
     13.3, 13.8 (it follows the wrong branch from 2.4 s on); two branches 4.1, 4.2, rts 4.2, 4.1;
@@ -94,6 +96,7 @@ def test_two_branches_keep_the_right_one_where_one_filter_takes_the_wrong(combin
     assert batch["wrist"]["mean_cm"] < 0.6 * replay(combing[0], "geometric").metrics["wrist"]["mean_cm"]
 
 
+@pytest.mark.slow
 def test_the_command_line_holds_both_branches_in_float32(combing, tmp_path):
     """`replay --branches 2` (float32, the command line's precision) holds the same branches as
     float64 (measured: 0.002 cm apart) and reports them in the metrics."""
@@ -116,6 +119,7 @@ def test_the_command_line_holds_both_branches_in_float32(combing, tmp_path):
     assert np.nanmax(gap) < 0.002  # m
 
 
+@pytest.mark.slow
 def test_two_branches_change_nothing_where_the_pixel_has_one():
     """On the simulator's default set-up the second hypothesis, where one starts, never leads: the
     estimates are the one-branch filter's and smoother's."""
@@ -135,6 +139,7 @@ def test_the_smoothed_history_follows_the_final_hypothesis_back_to_its_start():
     assert lineage(run).tolist() == [0, 1, 1, 0, 0, 0]
 
 
+@pytest.mark.slow
 def test_live_fusion_holds_both_branches_as_a_replay_does(combing):
     """`armtrack live` with two branches: the samples of the combing excerpt, fed one by one as the
     sensor threads would, give the rows a replay of the session gives (1e-9 m), and those are the
@@ -177,6 +182,7 @@ def test_live_fusion_holds_both_branches_as_a_replay_does(combing):
     assert np.nanmax(np.linalg.norm(rows[:, 4:7] - np.asarray(one.wrist), axis=1)) > 0.2  # m: another branch
 
 
+@pytest.mark.slow
 def test_two_branches_are_refused_where_they_do_not_run():
     from estimator.calibrate.tune import tune
 

@@ -56,6 +56,7 @@ def _kalman_reference(t, z, H, R):
     return np.array(means), np.array(covs), ll
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "filt", [EKF(), UKF(), UKF(covariance_update="standard"), UKF(JaxMerwe(1e-1, 2.0, 1.0))]
 )
@@ -119,6 +120,7 @@ def test_ukf_agrees_with_filterpy_on_a_nonlinear_model(data):
         t_prev = tk
 
 
+@pytest.mark.slow
 def test_online_step_equals_the_scan_and_masks_invalid_updates(data):
     t, pos, _ = data
     system = System(SPACE, PROCESS, (LinearGaussian(jnp.eye(2, 4), Isotropic(0.1)),))
@@ -184,6 +186,7 @@ def test_rts_reduces_to_the_kalman_smoother_and_agrees_with_filterpy(data, filt)
     assert np.all(np.trace(Ps, axis1=1, axis2=2) <= np.trace(covs, axis1=1, axis2=2) + 1e-12)
 
 
+@pytest.mark.slow
 def test_batch_map_equals_the_rts_smoother_on_a_linear_gaussian_chain(data):
     """On a linear-Gaussian chain the MAP trajectory is the smoother's mean, and the diagonal blocks
     of the Gauss-Newton inverse are its covariances (the batch solver is generic over systems)."""

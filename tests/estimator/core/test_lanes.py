@@ -40,6 +40,7 @@ def test_elementwise_with_shared_operands_scalars_and_size_one_axes():
     check(f, (_data((3, 4), 0), _data((), 1, False), _data((3, 4), 2)), (True, False, True))
 
 
+@pytest.mark.slow
 def test_dot_products_of_every_shape():
     def f(A, M, v, T):
         return (
@@ -59,6 +60,7 @@ def test_dot_products_of_every_shape():
     check(f, (*args[:2], args[2][0], args[3]), (True, True, False, True))
 
 
+@pytest.mark.slow
 def test_indexing_slicing_and_updates():
     def f(x, i):
         return (
@@ -124,6 +126,7 @@ def test_collectives_over_the_named_axis():
     check(f, (_data((2,), 0) * 0.01,), (True,), axis_name="jobs")  # nobody: the other branch
 
 
+@pytest.mark.slow
 def test_custom_derivative_rules_and_library_calls_evaluate_forward():
     def f(w, A):
         R = so3.exp(w)
@@ -148,6 +151,7 @@ def test_a_batched_input_without_the_batch_axis_last_is_refused():
         vmap_last(lambda x: x, B)(jnp.ones((B, 3)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_the_vectorised_filter_equals_its_vmap_batching(dtype):
     """The arm ekf over sessions of different lengths and schedules (a batched kind: every branch
@@ -218,6 +222,7 @@ def test_an_untested_jax_falls_back_to_vmap_with_one_warning(monkeypatch):
     assert counter == []
 
 
+@pytest.mark.slow
 def test_the_filter_steps_fall_back_to_jax_vmap_no_more_than_today():
     """Equations without a batch-last rule run through jax.vmap's (slower); the ekf step has none
     left (add_any was the last: 34 per step), the others only their library calls."""

@@ -40,6 +40,7 @@ def _rot(rpy_deg):
 # --- models ----------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dt", [0.0035, 0.1, 2.0])
 def test_held_translation_matches_van_loan_discretisation(dt):
     """F and Q of the held sensor's linear motion equal a numerical discretisation of the same
@@ -87,6 +88,7 @@ def test_gyroscope_and_accelerometer_predictions():
     assert float(noisy.noise.sigma) == pytest.approx(math.hypot(0.5, 15.0))
 
 
+@pytest.mark.slow
 def test_magnetometer_turns_about_the_vertical_only_and_refuses_disturbances():
     space = orientation_space(linear=False)
     R_true = _rot([10.0, 25.0, 40.0])
@@ -148,6 +150,7 @@ def _simulated(seconds=20.0, rate=100.0, seed=0):
     return t, gyr, acc, mag, R, bias
 
 
+@pytest.mark.slow
 def test_estimator_recovers_a_simulated_rotation_and_gyro_bias():
     """Pure rotation, no linear acceleration: both accelerometer models converge, the quasi-static
     one faster (it has no motion to tell gravity from); the gyroscope bias is found."""
@@ -189,6 +192,7 @@ def broad():
     return {k: orientation_errors(r.quat, truth, moving) for k, r in runs.items()}, runs
 
 
+@pytest.mark.slow
 def test_real_fast_rotation_excerpt_is_tracked_within_a_degree(broad):
     """The first seven seconds of BROAD's fast rotation (up to 25 rad/s), the filter started from
     one second of rest: about a degree, as the published VQF filter over the whole trial (0.96 deg
@@ -202,6 +206,7 @@ def test_real_fast_rotation_excerpt_is_tracked_within_a_degree(broad):
     assert errors["9D smoothed"]["total_deg"] <= errors["9D"]["total_deg"], errors
 
 
+@pytest.mark.slow
 def test_float32_agrees_with_float64_on_the_excerpt(broad):
     errors, runs = broad
     a, b = runs["9D"].quat, runs["9D float32"].quat
@@ -227,6 +232,7 @@ def test_estimator_refuses_bad_input_with_the_sample_named():
 # --- the command line ----------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_orient_command_writes_unit_quaternions_and_refuses_bad_files(tmp_path, capsys):
     table, truth, moving = _excerpt()
     out = tmp_path / "orient.csv"

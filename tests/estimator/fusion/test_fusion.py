@@ -40,6 +40,7 @@ def marked(tmp_path_factory):
     return folder
 
 
+@pytest.mark.slow
 def test_simulate_emits_the_sensors_column_from_the_truth(marked):
     """The synthesised column is the projected true elbow plus the sensor's 2 px noise."""
     session = read_session(marked)
@@ -201,6 +202,7 @@ class _Instant:
         pass
 
 
+@pytest.mark.slow
 def test_live_fusion_runs_a_users_sensor_as_a_replay_does(marked):
     """The elbow marker's samples pushed by name with the frames' stamps (an emulated stream): the
     live rows are the replay's with the marker, and not the replay's without it."""

@@ -44,6 +44,7 @@ def _run(inputs, eps=0.03, arc=0.05):
     return np.asarray(elbow), np.asarray(wrist), [CASES[c] for c in np.asarray(case)]
 
 
+@pytest.mark.slow
 def test_flexion_arc_rejects_the_hyperextended_candidate():
     # Camera in front at elbow height looking back: the ray through the wrist (alpha = 90 deg,
     # forearm forward) passes through the elbow, so the far candidate is alpha = -90 deg.
@@ -117,6 +118,7 @@ def sessions():
     }
 
 
+@pytest.mark.slow
 def test_accuracy_on_simulated_sessions_meets_the_paper(sessions):
     """Paper: elbow ~2 cm, wrist 4-6 cm. Projected-truth pixels with 1.5 px noise."""
     for name, s in sessions.items():

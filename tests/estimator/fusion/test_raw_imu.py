@@ -40,6 +40,7 @@ def _without_device_orientation(session):
     return dataclasses.replace(session, imu=dataclasses.replace(imu, data=data))
 
 
+@pytest.mark.slow
 def test_raw_uses_no_device_orientation_and_tracks_the_arm(drifting):
     session = drifting.session
     raw = _metrics(session, imu_model="raw")
@@ -75,6 +76,7 @@ def test_the_raw_start_finds_the_heading_from_the_magnetometer_or_the_camera(dri
     assert abs(start.flexion - drifting.flexion_true[0]) < np.radians(10.0)
 
 
+@pytest.mark.slow
 def test_the_magnetometer_holds_the_heading_of_both(drifting):
     """``both``: the device's drifting heading is corrected by the field's (the heading bias block
     learns the drift; measured: elbow 0.55 -> 0.36 cm)."""
@@ -94,6 +96,7 @@ def test_raw_needs_the_raw_columns_and_refuses_live():
         get_mode("ekf").with_params(imu_model="raw").run(prepare(plain))
 
 
+@pytest.mark.slow
 def test_raw_runs_through_the_unscented_filter_and_both_smoothers(drifting):
     """The same models in ``ukf``, ``rts`` and ``batch`` (measured, cm, elbow / wrist: ekf
     0.14 / 0.46, ukf 0.14 / 0.48, rts 0.13 / 0.30, batch 0.12 / 0.31)."""

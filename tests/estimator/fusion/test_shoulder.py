@@ -31,6 +31,7 @@ def _rigid_body(n=1001, rate=200.0):
     return t, R, point
 
 
+@pytest.mark.slow
 def test_the_lever_arm_correction_moves_the_accelerometer_to_the_joint():
     # A sensor 15 cm from the joint on a body turning at up to ~4 rad/s feels a few m/s² more
     # than the joint; less the centripetal and tangential terms (from the gyro's rate and its
@@ -53,6 +54,7 @@ def test_the_lever_arm_correction_moves_the_accelerometer_to_the_joint():
     assert np.degrees(np.linalg.norm(np.asarray(so3.log(Rk.T @ R[-1])))) < 0.5
 
 
+@pytest.mark.slow
 def test_the_simulators_raw_signals_agree_with_its_orientation_and_leave_other_sessions_alone():
     plain = simulate(seconds=6.0, seed=1, exercise="reach", video=False)
     sim = simulate(seconds=6.0, seed=1, exercise="reach", video=False, raw_imu=True, magnetometer=True)
@@ -91,6 +93,7 @@ def moving():
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["ekf", "rts"])
 def test_a_free_shoulder_follows_a_moving_shoulder(moving, name):
     session, still = moving
@@ -116,6 +119,7 @@ def test_a_free_shoulder_follows_a_moving_shoulder(moving, name):
     assert free["wrist"]["mean_cm"] < fixed["wrist"]["mean_cm"] + 0.4
 
 
+@pytest.mark.slow
 def test_the_unscented_filter_and_the_batch_solver_run_the_free_shoulder():
     kw = dict(seconds=3.0, seed=2, exercise="reach", video=False, raw_imu=True, shoulder_target=True)
     session = simulate(shoulder_sway_m=0.04, shoulder_motion_m=0.02, **kw).session
@@ -159,6 +163,7 @@ def test_a_free_shoulder_needs_its_sensors(tmp_path, capsys):
     assert streams["accelerometer"].z.shape == (len(back.imu), 3)
 
 
+@pytest.mark.slow
 def test_the_raw_gyroscope_and_accelerometer_sharpen_the_arms_orientation(moving):
     # imu_model="both": the device's orientation (1 deg noise) and the raw rate of turn (0.01
     # rad/s, a bias the state learns) and specific force (moved to the shoulder joint: the tilt).
@@ -182,6 +187,7 @@ def test_the_raw_gyroscope_and_accelerometer_sharpen_the_arms_orientation(moving
         mode.run(prepare(plain))
 
 
+@pytest.mark.slow
 def test_track_follows_the_shoulder_target_in_the_video(tmp_path):
     # The simulator draws the shoulder target (a magenta disc) in the video; `track` follows it
     # beside the band from simulation.shoulder_roi, and the free shoulder runs on what it tracked.

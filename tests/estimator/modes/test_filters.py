@@ -37,6 +37,7 @@ def _wrist_truth(sim, t):
     return np.stack([np.interp(t, tr["t"], tr[f"wrist_{a}"]) for a in "xyz"], -1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["ekf", "ukf", "ekf-rs"])
 def test_accuracy_targets_on_default_sessions(runs, name):
     """Wrist mean <= 2.5 cm, p95 <= 5 cm, elbow <= 1 cm; better than the paper's per-frame rule."""
@@ -50,6 +51,7 @@ def test_accuracy_targets_on_default_sessions(runs, name):
     assert mean(name) < 0.85 * mean("geometric")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["rts", "rts-u"])
 def test_smoother_targets(runs, name):
     """rts: wrist mean <= 1.8 cm and p95 <= 4 cm, better than the filter it smooths."""
@@ -62,6 +64,7 @@ def test_smoother_targets(runs, name):
         assert np.all(np.asarray(r.wrist_std) <= np.asarray(rf.wrist_std) + 1e-9)  # smoothing shrinks
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["ekf", "ukf"])
 def test_covariance_is_consistent(sessions, runs, name):
     """NEES of the wrist and NIS of the camera, per degree of freedom, within a factor of two of 1."""
@@ -78,6 +81,7 @@ def test_covariance_is_consistent(sessions, runs, name):
         assert 0.5 <= scale <= 2.0, (ex, scale)
 
 
+@pytest.mark.slow
 def test_branch_ambiguity_resolved_when_the_camera_looks_along_the_forearm_plane():
     """Abduction towards a camera at the subject's side: the per-frame rule flips branch; the
     filters do not (p95 bounded)."""
@@ -108,6 +112,7 @@ def _occlude(sim, start, seconds=1.0):
     return lost
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["ekf", "ukf"])
 def test_one_second_occlusion(name):
     """During a 1 s camera loss the wrist error is bounded by how far the unseen forearm moved
@@ -132,6 +137,7 @@ def test_one_second_occlusion(name):
     assert checked_small >= 1
 
 
+@pytest.mark.slow
 def test_outliers_are_gated():
     """2 % of frames tens of pixels off: the gate keeps the mean error within 20 % of the clean run."""
     for ex in ("reach", "elbow_flexion"):
@@ -146,6 +152,7 @@ def test_outliers_are_gated():
         assert ungated["wrist"]["mean_cm"] > noisy["wrist"]["mean_cm"]
 
 
+@pytest.mark.slow
 def test_flexion_never_leaves_the_limits(sessions):
     """With limits narrower than the motion, every estimate stays on the arc."""
     sim = sessions["elbow_flexion"]
@@ -161,6 +168,7 @@ def test_flexion_never_leaves_the_limits(sessions):
         sim.session.meta["subject"]["elbow_flexion_limits_deg"] = [0.0, 149.75]
 
 
+@pytest.mark.slow
 def test_heading_bias_state_lets_vision_correct_inertial_drift():
     sim = simulate(seed=0, exercise="reach", video=False, heading_drift_deg_per_s=1.0)
     with_bias = replay(sim.session, "ekf").metrics
@@ -175,6 +183,7 @@ def short_session():
     return simulate(seconds=4.0, seed=6, exercise="mixed", video=False).session
 
 
+@pytest.mark.slow
 def test_online_step_reproduces_the_batch_filter(short_session):
     inputs = prepare(short_session)
     mode = get_mode("ekf")
@@ -201,6 +210,7 @@ def test_online_step_reproduces_the_batch_filter(short_session):
     assert len(traces) == 1  # compiled once, not per call
 
 
+@pytest.mark.slow
 def test_filterpy_ekf_on_the_arm_model_follows_the_same_trajectory(short_session):
     """filterpy's ExtendedKalmanFilter with the bridge's callables (additive rotation-vector
     update) against the error-state JAX EKF on the same models and data."""
@@ -218,6 +228,7 @@ def test_filterpy_ekf_on_the_arm_model_follows_the_same_trajectory(short_session
     assert np.median(diff) < 1e-3 and diff.max() < 5e-3
 
 
+@pytest.mark.slow
 def test_float32_agrees_with_float64(sessions):
     s = sessions["reach"].session
     mode = get_mode("ekf")
@@ -256,6 +267,7 @@ def test_one_parameter_table_reaches_the_model_objects():
     assert get_mode("ukf", sigma_alpha=0.3).points.alpha == 0.3
 
 
+@pytest.mark.slow
 def test_realistic_setup_keeps_the_filter_within_the_paper_rule():
     """``--realistic-setup`` (taped lengths, camera pose and clock off, sensor 3 deg off the humerus,
     band 2 cm from the wrist, a carrying angle, shoulder motion), no calibration: the ekf with the

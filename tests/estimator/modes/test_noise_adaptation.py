@@ -73,6 +73,7 @@ def test_every_noise_scales():
     assert Robust(Cauchy(3.0), Isotropic(1.5)).scaled(4.0).loss == Cauchy(3.0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["ekf", "ukf"])
 def test_a_larger_pixel_noise_is_learnt(runs, name):
     """With 5 px of real noise against 1.5 stated: without adaptation the camera NIS per degree of
@@ -92,6 +93,7 @@ def test_a_larger_pixel_noise_is_learnt(runs, name):
     assert "camera_noise_px" not in plain
 
 
+@pytest.mark.slow
 def test_the_smoother_and_the_map_solver_use_what_the_filter_learnt(noisy, runs):
     """rts smooths the adapted filter; batch weighs the pixels with the camera noise scaled by the
     median of the filter's learnt scale."""
@@ -107,6 +109,7 @@ def test_the_smoother_and_the_map_solver_use_what_the_filter_learnt(noisy, runs)
     assert adapted["camera_noise_px"] == pytest.approx(ekf["camera_noise_px"])
 
 
+@pytest.mark.slow
 def test_stated_noise_is_kept_where_it_is_right():
     """Pixels with the stated 1.5 px noise: the scale stays near 1 (it never goes below) and the
     estimates are within a millimetre of the plain filter's."""
@@ -118,6 +121,7 @@ def test_stated_noise_is_kept_where_it_is_right():
     assert np.nanmean(diff) < 1e-3
 
 
+@pytest.mark.slow
 def test_outliers_are_still_gated():
     """5 px noise and 4 % of frames 20-60 px off: the learnt scale follows the noise, not the
     outliers, and the gate still refuses them."""
@@ -136,6 +140,7 @@ def test_outliers_are_still_gated():
     assert 4.0 <= np.median(learnt) <= 7.0
 
 
+@pytest.mark.slow
 def test_vectorised_and_float32_runs_agree(noisy):
     """replay_many's vectorised filter carries the scale as the one-at-a-time filter does; float32
     lands within a millimetre of float64."""
@@ -173,6 +178,7 @@ def test_the_command_line_switch(noisy, tmp_path, capsys):
     assert len(err) == 1 and "noise_adaptation" in err[0]
 
 
+@pytest.mark.slow
 def test_real_arm_settings_learn_the_noise_on_a_real_excerpt():
     """3 s of real drinking (Vicon, tests/data/ue-adl) with virtual sensors whose camera tracks at
     5 px, fused with examples/params/real_arms.json with and without the adaptation. Measured: wrist
