@@ -30,7 +30,7 @@ HELP_SECTIONS = (
     ("fusing", ("replay", "replay-all", "evaluate", "orient", "sweep", "tune")),
     ("calibrating", ("calibrate", "calibrate-pose", "calibrate-setup")),
     ("devices", ("record", "live")),
-    ("reports", ("report", "progress")),
+    ("reports", ("report", "progress", "plot")),
     ("developer tools", ("bench", "cache", "emulate-imu")),
 )
 

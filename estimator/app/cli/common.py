@@ -138,6 +138,7 @@ def _read_session(args, folder: Path):
 
 # one example per subcommand, shown at the end of its --help
 EXAMPLES = {
+    "plot": "armtrack plot SESSION SESSION/est_ekf.csv SESSION/est_rts.csv --out ekf-and-rts.png",
     "datasets": "armtrack datasets ../data/ue-adl",
     "demo": "armtrack demo --out armtrack-demo --seconds 20",
     "simulate": "armtrack simulate my-sim --exercise abduction --no-video --realistic-setup",

@@ -1,4 +1,4 @@
-"""The command line's the therapist's pages: report, progress."""
+"""The command line's the therapist's pages and figures: report, progress, plot."""
 
 from __future__ import annotations
 
@@ -19,9 +19,64 @@ from estimator.app.cli.common import (
 
 
 def add_parsers(sub) -> None:
-    """The report, progress commands."""
+    """The report, progress, plot commands."""
     _add_report(sub)
     _add_progress(sub)
+    _add_plot(sub)
+
+
+def _add_plot(sub) -> None:
+    pl = sub.add_parser("plot", help="draw estimates (EST.csv files) against the session's truth, as a PNG")
+    pl.add_argument(
+        "session", type=Path, help="the session the estimates are of (its truth, if any, is drawn)"
+    )
+    pl.add_argument("estimates", type=Path, nargs="+", help="EST.csv files from replay, one line each")
+    pl.add_argument("--label", action="append", help="a name for each EST.csv (default: its file name)")
+    pl.add_argument("--out", type=Path, default=Path("comparison.png"), help="the PNG to write")
+    _add_bad_rows(pl)
+
+
+def _estimate_result(path: Path, on_bad_rows: str):
+    """An EST.csv as the figure's FusionResult: positions (m), flexion (rad), the orientation (its
+    roll, pitch, yaw, where it has them)."""
+    from estimator.analysis.evaluate import EST_SCHEMA
+    from estimator.modes.results import FusionResult
+    from sensors.rotations import euler_to_matrix
+    from sensors.session import read_table
+
+    est = read_table(path, EST_SCHEMA, on_bad_rows=on_bad_rows)
+    n = len(est)
+    rpy = est.numbers("roll", "pitch", "yaw", display=str(path)) if est.has("roll", "pitch", "yaw") else None
+    R = np.tile(np.eye(3), (n, 1, 1)) if rpy is None else euler_to_matrix(np.radians(np.nan_to_num(rpy)))
+    flexion = np.radians(est["elbow_flexion"]) if "elbow_flexion" in est.data else np.full(n, np.nan)
+    return FusionResult(
+        est["t"],
+        est.stack("elbow_x", "elbow_y", "elbow_z"),
+        est.stack("wrist_x", "wrist_y", "wrist_z"),
+        R,
+        flexion,
+    )
+
+
+def _cmd_plot(args) -> int:
+    from estimator.app.plot import plot_comparison
+
+    labels = args.label or [p.stem.removeprefix("est_") for p in args.estimates]
+    if len(labels) != len(args.estimates):
+        raise UsageError(
+            f"--label: {len(labels)} given for {len(args.estimates)} EST.csv files; give one each"
+        )
+    if len(set(labels)) != len(labels):
+        raise UsageError(f"--label: the names must differ, got {', '.join(labels)}")
+    _output(args.out, "--out")
+    session = _read_session(args, args.session)
+    results = {
+        name: _estimate_result(p, args.on_bad_rows) for name, p in zip(labels, args.estimates, strict=True)
+    }
+    title = f"{args.session.name}: " + ", ".join(results)
+    plot_comparison(results, session.truth, args.out, title=title, camera=session.camera)
+    print(f"wrote {args.out}")
+    return 0
 
 
 def _add_report(sub) -> None:
@@ -130,4 +185,5 @@ def _cmd_progress(args) -> int:
 COMMANDS = {
     "report": _cmd_report,
     "progress": _cmd_progress,
+    "plot": _cmd_plot,
 }

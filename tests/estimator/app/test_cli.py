@@ -250,7 +250,7 @@ def test_a_bare_armtrack_prints_its_commands_once_each_by_section(capsys):
     assert "{" not in out  # no brace list of every command
     listed = re.findall(r"^  ([a-z][a-z-]*)  +\S", out, flags=re.M)
     assert sorted(listed) == sorted(n for _, names in HELP_SECTIONS for n in names)
-    assert len(listed) == len(set(listed)) == 25
+    assert len(listed) == len(set(listed)) == 26
     # the developers' commands come last, in their own section
     tail = out[out.index("developer tools:") :]
     assert all(f"  {name} " in tail for name in ("bench", "cache", "emulate-imu"))
@@ -364,3 +364,31 @@ def test_evaluate_refuses_to_align_a_truth_in_the_estimates_own_frame(tmp_path, 
     lab = shutil.copy(folder / "truth.csv", tmp_path / "lab_truth.csv")  # a frame of its own
     assert main(["evaluate", str(est), str(lab), "--align", "rigid"]) == 0
     assert "aligned: rotation 0.00 deg" in capsys.readouterr().out
+
+
+def test_plot_draws_estimates_from_their_files_against_the_truth(sim_folder, tmp_path, capsys):
+    """`armtrack plot SESSION EST.csv...`: one line per file (named by --label or the file), the
+    truth in black; a label count that does not match, or a missing file, is a one-line error."""
+    est = tmp_path / "est_geometric.csv"
+    argv = ["replay", str(sim_folder), "--mode", "geometric", "--out", str(est)]
+    assert main(argv + ["--metrics", str(tmp_path / "m.json")]) == 0
+    with open(est) as f:
+        rows = list(csv.reader(f))
+    shifted = tmp_path / "shifted.csv"  # the same estimate 3 cm higher: a second line of its own
+    iz = rows[0].index("wrist_z")
+    with open(shifted, "w", newline="") as f:
+        csv.writer(f).writerows(
+            [rows[0]]
+            + [r[:iz] + [repr(float(r[iz]) + 0.03) if r[iz] else ""] + r[iz + 1 :] for r in rows[1:]]
+        )
+    out = tmp_path / "cmp.png"
+    capsys.readouterr()
+    assert main(["plot", str(sim_folder), str(est), str(shifted), "--out", str(out)]) == 0
+    assert f"wrote {out}" in capsys.readouterr().out
+    assert_figure(out, min_size=(1000, 900), colours=2)  # geometric and the shifted copy
+    assert main(["plot", str(sim_folder), str(est), "--label", "a", "--label", "b"]) == 2
+    assert "--label: 2 given for 1 EST.csv files" in capsys.readouterr().err
+    assert main(["plot", str(sim_folder), str(tmp_path / "none.csv"), "--out", str(tmp_path / "x.png")]) == 2
+    err = capsys.readouterr().err
+    assert "none.csv: file not found" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x.png").exists()
