@@ -70,7 +70,9 @@ def _add_replay(sub) -> None:
         help="write a plot here: positions against the truth with ±2σ bands, errors, flexion, lost frames",
     )
     r.add_argument(
-        "--camera-model", choices=("pixel", "ray_sphere"), help="camera measurement model of a filter mode"
+        "--camera-model",
+        choices=("pixel", "ray_sphere"),
+        help="camera measurement model of a filter mode (default: pixel, or the --params file's)",
     )
     r.add_argument("--params", type=Path, help="mode parameters from a JSON file (e.g. from `armtrack tune`)")
     r.add_argument(
