@@ -40,7 +40,6 @@ from estimator.calibrate.problem import (
     covariance,
     fit,
     knot_basis,
-    knot_logits,
     pixel_errors,
     result_text,
 )
@@ -51,7 +50,7 @@ from models.camera import PinholeCamera
 from models.measurements import WristPixel
 from models.noise import Cauchy, Isotropic, Robust
 
-__all__ = ["PoseCalibration", "self_calibrate", "calibrate_session_pose", "knot_basis", "knot_logits"]
+__all__ = ["PoseCalibration", "self_calibrate", "calibrate_session_pose"]
 
 
 @dataclass

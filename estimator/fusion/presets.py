@@ -47,9 +47,6 @@ class SensorSettings(FreeShoulderSettings):
     these): each sensor file's settings class is a base here, its parameters in
     :data:`SENSOR_PARAMETERS`."""
 
-    def check_settings(self) -> None:
-        FreeShoulderSettings.check_settings(self)
-
 
 SENSOR_PARAMETERS = {**FreeShoulderSettings.PARAMETERS}
 
