@@ -50,6 +50,7 @@ nav:
       - A moving shoulder: concepts/shoulder.md
       - The simulator: concepts/simulator.md
   - Results:
+      - Real arms: results/real-arms.md
       - Reliability: results/reliability.md
   - Reference:
       - API: reference/api.md

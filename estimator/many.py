@@ -42,6 +42,7 @@ from estimator.modes.filters import (
     arm_system,
     camera_frame_result,
     initial_state,
+    model_variance,
     session_events,
 )
 from estimator.replay import Replay, finish
@@ -342,7 +343,8 @@ def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]], lanes: bool
             means, covs = s_b.smoothed_means, s_b.smoothed_covariances
         else:
             means, covs = r.filtered_means, r.filtered_covariances
-        out.append(camera_frame_result(inputs, system, means, covs, ci, mode.diagnostics(r, ci)))
+        diag = mode.diagnostics(r, ci)
+        out.append(camera_frame_result(inputs, system, means, covs, ci, diag, model_variance(mode, system)))
     return out
 
 

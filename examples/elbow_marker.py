@@ -16,7 +16,8 @@ camera.csv gains ``elbow_u,elbow_v`` (px, empty where the marker was not seen). 
 marker at the elbow joint's centre; a real marker on the lateral epicondyle sits a few centimetres
 out along the flexion axis (``offset_m``, m along the sensor's y axis).
 
-Run as a script, it fuses a simulated abduction with each filter mode with and without the marker
+Run as a script, it fuses a simulated abduction (the simulator's ideal arm, so with the modes'
+``IDEAL_ARM`` settings) with each filter mode with and without the marker
 and prints the mean errors, then the same through ``replay_many`` (vectorised):
 
     python examples/elbow_marker.py [OUT_DIR]
@@ -117,6 +118,7 @@ def main(out_dir: str = "elbow-marker-demo", seconds: float = 6.0, seed: int = 1
     from estimator.fusion.synthesis import add_sensor_columns
     from estimator.many import replay_many
     from estimator.modes import get_mode
+    from estimator.modes.filters import IDEAL_ARM
     from estimator.replay import replay
     from sensors.session import read_session
     from sensors.simulate import simulate, write_simulation
@@ -128,7 +130,7 @@ def main(out_dir: str = "elbow-marker-demo", seconds: float = 6.0, seed: int = 1
     session = read_session(folder)
     errors = {}
     for name in ("ekf", "ukf", "rts", "batch"):
-        base = get_mode(name)
+        base = get_mode(name, **IDEAL_ARM)  # the simulator's arm is the ideal 4-DOF one
         marked = dataclasses.replace(base, extra_sensors=(ElbowMarker(),))
         (without, with_marker) = (replay(session, mode).metrics for mode in (base, marked))
         errors[name] = (without, with_marker)
@@ -137,7 +139,7 @@ def main(out_dir: str = "elbow-marker-demo", seconds: float = 6.0, seed: int = 1
             f"{name}: elbow {e1:.3f} cm, wrist {w1:.3f} cm with the elbow marker;"
             f" without: elbow {e0:.3f} cm, wrist {w0:.3f} cm"
         )
-    marked = dataclasses.replace(get_mode("ekf"), extra_sensors=(ElbowMarker(),))
+    marked = dataclasses.replace(get_mode("ekf", **IDEAL_ARM), extra_sensors=(ElbowMarker(),))
     one = replay(session, marked).result.wrist
     many = replay_many([session, session], marked)
     gap = max(float(np.nanmax(np.abs(np.asarray(r[0].result.wrist) - np.asarray(one)))) for r in many)

@@ -15,6 +15,11 @@ prepared noise object.
 Models that can re-seed a filter from one measurement after a run of rejections (the camera models)
 derive from :class:`AbstractReacquiring` (``reset_after``, ``reinitialize``; see
 ``estimator.kalman.step``). The same models serve the EKF, the UKF, the smoothers and the batch solver.
+
+A model may move some state blocks by only a fraction of its gain (``gain_fractions``, ``(block,
+fraction)`` pairs; the camera models carry them): fraction 0 leaves the block to the other
+measurements, the update using its uncertainty but never moving it (a partial-update Schmidt-Kalman
+update, ``estimator.core.kalman.held_gain``).
 """
 
 import abc
@@ -257,6 +262,7 @@ class WristPixel(AbstractCameraMeasurement):
     dim: int = eqx.field(static=True, default=2)
     band_offset: float = 0.0
     adaptation: NoiseAdaptation = NoiseAdaptation()
+    gain_fractions: tuple[tuple[str, float], ...] = eqx.field(static=True, default=())
 
     def prepare(self, space, x, P, z):
         return Prepared(z, self.noise, jnp.asarray(True))
@@ -319,6 +325,7 @@ class RaySphereWrist(AbstractCameraMeasurement):
     dim: int = eqx.field(static=True, default=3)
     band_offset: float = 0.0
     adaptation: NoiseAdaptation = NoiseAdaptation()
+    gain_fractions: tuple[tuple[str, float], ...] = eqx.field(static=True, default=())
 
     def reinitialize(self, space, x, P, z):
         return reacquire_flexion(space, self.camera, self.geometry, x, P, z)

@@ -40,3 +40,20 @@ def _release_compiled_programs():
         jax.clear_caches()
     else:
         relieve_memory_maps(0.4)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _ideal_arm(request):
+    """A test module that sets ``IDEAL_ARM_SIMULATOR = True`` tests the filters' maths on the simulator's
+    ideal arm (exactly the 4-DOF model): every mode it gets by name starts from
+    ``estimator.modes.filters.IDEAL_ARM`` (the settings before the real-arm defaults) instead of
+    the real-arm defaults. Active before the module's own fixtures (autouse, module scope)."""
+    if not getattr(request.module, "IDEAL_ARM_SIMULATOR", False):
+        yield
+        return
+    from estimator.modes import set_default_settings
+    from estimator.modes.filters import IDEAL_ARM
+
+    old = set_default_settings(IDEAL_ARM)
+    yield
+    set_default_settings(old)

@@ -3,9 +3,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from tests.paths import ROOT
+from tests.paths import EXAMPLES, ROOT
 
 
 def _run_example(name: str, tmp_path: Path, out: str) -> subprocess.CompletedProcess:
@@ -101,3 +102,24 @@ def test_the_minimal_hand_written_session_reads_and_fuses():
     assert np.isnan(flexion[np.isclose(t, 0.75)]).all()  # the frame where the band was lost
     late = (t > 0.5) & ~np.isnan(flexion)
     np.testing.assert_allclose(flexion[late], 45.0 * t[late], atol=1.0)
+
+
+def test_the_real_arm_tuning_solves_the_model_error_that_makes_the_nees_one():
+    """examples/tune_real_arms.py's arithmetic: errors drawn with a covariance 3 mm per axis wider
+    than the filter states have a NEES/dof above 2, and the model error it solves for (3 mm)
+    restores 1, within the sampling's spread."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("tune_real_arms", EXAMPLES / "tune_real_arms.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    rng = np.random.default_rng(0)
+    rows = []
+    for _ in range(5):
+        stated = np.diag([1e-6, 4e-6, 9e-6])  # m², what the filter says
+        true = stated + 0.003**2 * np.eye(3)
+        err = rng.multivariate_normal(np.zeros(3), true, size=4000)
+        rows.append({"error": err, "cov": np.broadcast_to(stated, (4000, 3, 3))})
+    assert tool.nees_per_dof(rows[0]) > 2.0  # overconfident
+    assert abs(tool.nees_per_dof(rows[0], 0.003) - 1.0) < 0.05
+    assert abs(tool.model_error_for(rows) - 0.3) < 0.03  # cm

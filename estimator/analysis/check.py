@@ -197,7 +197,7 @@ def check_result(session: Session, metrics: dict) -> list[Finding]:
         Finding(
             "camera_gated",
             f"{_where(session, 'camera.csv')}: the {metrics.get('mode')} gate refused {rejected} of {frames} "
-            "camera frames: the noise or the set-up does not match this session (a real arm: try "
-            "--params examples/params/real_arms.json; else check the camera pose)",
+            "camera frames: the noise or the set-up does not match this session (check the camera pose "
+            "and the lengths; a noisy tracker: a larger pixel_noise_px)",
         )
     ]

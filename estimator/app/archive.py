@@ -165,13 +165,15 @@ def replay_archive(
     programs in their compilation cache.
     ``progress(done, total)`` is called as sessions finish. ``on_bad_rows``: as in
     :func:`replay_chunk`."""
-    from estimator.modes import get_mode
+    from estimator.modes import mode_from_params
 
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be at least 1, got {chunk_size}")
     if workers is not None and workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
-    get_mode(mode, **dict(params or {}))  # an unknown mode or parameter fails here, not per chunk
+    # an unknown mode or parameter fails here, not per chunk; another mode's settings are left out
+    _, skipped = mode_from_params(mode, dict(params or {}))
+    params = {k: v for k, v in dict(params or {}).items() if k not in skipped}
     root = Path(root)
     folders = [str(f) for f in find_sessions(root)]
     chunks = [folders[i : i + chunk_size] for i in range(0, len(folders), chunk_size)]

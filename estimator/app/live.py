@@ -35,7 +35,13 @@ from estimator.fusion.base import SensorStream
 from estimator.fusion.geometric import ARC_TOLERANCE, EPSILON, geometric_fusion
 from estimator.fusion.inputs import FusionInputs, _euler_to_matrix  # the conversion replay uses
 from estimator.fusion.start import initial_flexion
-from estimator.modes.filters import ArmFilterMode, _positions_and_covariances, arm_system, initial_state
+from estimator.modes.filters import (
+    ArmFilterMode,
+    _positions_and_covariances,
+    arm_system,
+    initial_state,
+    model_variance,
+)
 from models import so3
 from models.arm import ArmGeometry
 from models.camera import PinholeCamera
@@ -54,9 +60,10 @@ EST_COLUMNS = ",".join(
 
 
 @eqx.filter_jit
-def _live_step(filt, system, geometry, carry, event, branches: BranchSettings | None = None):
-    """One online step and the outputs of a row: elbow, wrist, R, flexion, wrist and elbow std.
-    With ``branches`` the carry is the two-hypothesis filter's and the row is the leader's."""
+def _live_step(filt, system, geometry, carry, event, branches: BranchSettings | None = None, model_var=0.0):
+    """One online step and the outputs of a row: elbow, wrist, R, flexion, wrist and elbow std
+    (with the mode's model variance, m² per axis, as a replay reports them). With ``branches`` the
+    carry is the two-hypothesis filter's and the row is the leader's."""
     if branches is None:
         new, _ = step(filt, system, carry, event)
         lead = new
@@ -65,7 +72,7 @@ def _live_step(filt, system, geometry, carry, event, branches: BranchSettings | 
     x, P = lead.mean, lead.covariance
     one = jax.tree_util.tree_map(lambda a: a[None], x)
     (elbow, wrist, _, _, elbow_std, wrist_std), _ = _positions_and_covariances(
-        system.space, geometry, one, P[None], jnp.zeros(1, jnp.int32)
+        system.space, geometry, one, P[None], jnp.zeros(1, jnp.int32), model_var
     )
     rpy = jnp.degrees(so3.matrix_to_euler_zyx(x[ORIENTATION]))
     row = jnp.concatenate(
@@ -107,6 +114,7 @@ class LiveFusion:
         self.clock = clock
         self.dtype = dtype or jnp.zeros(()).dtype  # float64 with jax_enable_x64, else float32
         self.filt = mode.filter_algorithm()
+        self._model_var = 0.0  # the mode's model variance (m² per axis), once the system is built
         # event kinds: the device's orientation, the wristband, then the mode's extra sensors, whose
         # samples are pushed by name with the camera's stamps (push("elbow_marker", t, (u, v)))
         self.extra = tuple(mode.extra_sensors)
@@ -300,6 +308,7 @@ class LiveFusion:
         start = initial_state(inputs, system, self.mode, flexion)
         x0, P0, t0 = start.mean, start.covariance, start.time
         self.system = system
+        self._model_var = model_variance(self.mode, system)
         self.carry = self._init(x0, P0, t0, len(system.measurements))
         buffered, self._buffer = self._buffer, []
         self.report.startup_s = self.clock() - buffered[0][0]
@@ -338,6 +347,7 @@ class LiveFusion:
         system = self._system(inputs)
         start = initial_state(inputs, system, self.mode, initial_flexion(inputs))
         x0, P0, t0 = start.mean, start.covariance, start.time
+        self._model_var = model_variance(self.mode, system)
         carry = self._init(x0, P0, t0, len(system.measurements))
         for kind in range(len(system.measurements)):
             ev = Events(
@@ -346,7 +356,9 @@ class LiveFusion:
                 tuple(np.asarray(f, d) for f in self._fillers),
                 np.asarray(True),
             )
-            jax.block_until_ready(_live_step(self.filt, system, inputs.geometry, carry, ev, self._branches))
+            jax.block_until_ready(
+                _live_step(self.filt, system, inputs.geometry, carry, ev, self._branches, self._model_var)
+            )
         self.imu_matrix([0.0, 0.0, 0.0])
         self._buffer = []
 
@@ -384,7 +396,9 @@ class LiveFusion:
         event = Events(
             np.asarray(t - (self._origin or 0.0), d), np.asarray(kind, np.int32), zs, np.asarray(valid)
         )
-        self.carry, row = _live_step(self.filt, self.system, self.geometry, self.carry, event, self._branches)
+        self.carry, row = _live_step(
+            self.filt, self.system, self.geometry, self.carry, event, self._branches, self._model_var
+        )
         if kind == CAMERA:
             row = np.asarray(row)
             latency = 1000.0 * (self.clock() - t)

@@ -280,7 +280,7 @@ class EKF(eqx.Module):
         )
         H = -H
         S = H @ P @ H.T + Rm
-        K = spd_solve(S, H @ P).T  # P Hᵀ S⁻¹ (S, P symmetric)
+        K = held_gain(space, model, spd_solve(S, H @ P).T)  # P Hᵀ S⁻¹ (S, P symmetric)
         x_new = space.constrain(space.boxplus(x, K @ y))
         return Update(x_new, _joseph(P, K, H, Rm), y, S, prep.ok, Rm)
 
@@ -329,9 +329,9 @@ class UKF(eqx.Module):
         dr = r - y
         S = (wc[:, None] * dr).T @ dr + Rm
         Pxz = -(wc[:, None] * offsets).T @ dr  # state vs predicted measurement (h = z - r)
-        K = spd_solve(S, Pxz.T).T
+        K = held_gain(space, model, spd_solve(S, Pxz.T).T)
         x_new = space.constrain(space.boxplus(x, K @ y))
-        if self.covariance_update == "standard":
+        if self.covariance_update == "standard" and not held_blocks(space, model):
             P_new = _sym(P - K @ S @ K.T)
         else:
             H = jnp.linalg.solve(P, Pxz).T  # statistical linearisation
@@ -363,6 +363,27 @@ def _transition_jacobian(space, process, x, dt, dtype):
         return space.boxminus(process.predict(space, space.boxplus(x, d), dt), x_pred)
 
     return jax.jacfwd(moved)(jnp.zeros(space.dim, dtype)), x_pred
+
+
+def held_blocks(space, model) -> dict[str, float]:
+    """The state blocks of ``space`` that ``model`` moves by only a fraction of its Kalman gain
+    (0: not at all), from its ``gain_fractions`` (``(block, fraction)`` pairs; a measurement model
+    may carry them, none by default)."""
+    return {n: float(f) for n, f in getattr(model, "gain_fractions", ()) if n in space and f != 1.0}
+
+
+def held_gain(space, model, K):
+    """``K`` with the rows of ``model``'s held blocks scaled by their fractions: a partial-update
+    Schmidt-Kalman update (fraction 0: a "consider" block, whose uncertainty the update uses but
+    which it never moves). With the Joseph form the covariance stays the true one of that
+    (suboptimal) gain."""
+    held = held_blocks(space, model)
+    if not held:
+        return K
+    scale = np.ones(space.dim)
+    for name, fraction in held.items():
+        scale[space.index(name)] = fraction
+    return K * jnp.asarray(scale, K.dtype)[:, None]
 
 
 def _sym(P):

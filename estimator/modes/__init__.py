@@ -33,9 +33,13 @@ __all__ = [
     "choose",
     "register_mode",
     "get_mode",
+    "set_default_settings",
+    "mode_from_params",
     "available_modes",
     "mode_class",
     "BUILTIN_MODES",
+    "RECOMMENDED_MODE",
+    "RECOMMENDED_LIVE_MODE",
     "UnknownModeError",
     "ModeParameterError",
 ]
@@ -51,6 +55,11 @@ BUILTIN_MODES: dict[str, str] = {
     "rts": "estimator.modes.filters",
     "batch": "estimator.modes.batch",
 }
+
+# What a user gets without choosing (docs/concepts/modes.md, "Which mode"): a recorded session is
+# smoothed (rts: each estimate uses the whole recording), a live one filtered (ekf: causal).
+RECOMMENDED_MODE = "rts"
+RECOMMENDED_LIVE_MODE = "ekf"
 
 
 def field_parameters(cls) -> dict[str, Parameter]:
@@ -129,8 +138,40 @@ def mode_class(name: str) -> type[FusionMode]:
     return _REGISTRY[name]
 
 
+def mode_from_params(name: str, params: Mapping) -> tuple[FusionMode, list[str]]:
+    """The mode ``name`` with the settings of ``params`` that it takes, and the names of those it
+    does not take but another built-in mode does (one parameters file drives every mode side by
+    side: ``geometric`` ignores the filters' settings). A name that no mode takes is an error."""
+    table = type(get_mode(name)).PARAMETERS  # an unknown mode: UnknownModeError
+    skipped = sorted(k for k in params if k not in table)
+    known = set()
+    for other in BUILTIN_MODES:
+        known |= set(mode_class(other).PARAMETERS)
+    unknown = [k for k in skipped if k not in known]
+    if unknown:
+        raise ModeParameterError(
+            f"no mode has a parameter {', '.join(map(repr, unknown))}; mode {name!r} takes: "
+            f"{', '.join(sorted(table)) or 'none'}"
+        )
+    return get_mode(name, **{k: v for k, v in params.items() if k in table}), skipped
+
+
+_DEFAULT_SETTINGS: dict = {}
+
+
+def set_default_settings(settings: Mapping | None) -> dict:
+    """Settings that :func:`get_mode` applies before its own parameters, each to the modes that
+    take it (e.g. ``estimator.modes.filters.IDEAL_ARM`` for work on the simulator's ideal arm,
+    exactly the 4-DOF model); ``None`` or ``{}``: the built-in defaults (the real-arm ones).
+    Process-wide; returns the settings it replaces, so that a caller can put them back."""
+    global _DEFAULT_SETTINGS
+    old, _DEFAULT_SETTINGS = _DEFAULT_SETTINGS, dict(settings or {})
+    return old
+
+
 def get_mode(name: str, **params) -> FusionMode:
-    """An instance of the mode registered as ``name`` with the given parameters."""
+    """An instance of the mode registered as ``name`` with the given parameters (after the
+    settings of :func:`set_default_settings`, where any)."""
     try:
         cls = mode_class(name)
     except KeyError:
@@ -139,4 +180,5 @@ def get_mode(name: str, **params) -> FusionMode:
         mode = cls()
     except (TypeError, ValueError) as exc:
         raise ModeParameterError(f"mode {name!r}: {exc}") from None
-    return mode.with_params(**params)
+    table = cls.PARAMETERS
+    return mode.with_params(**{**{k: v for k, v in _DEFAULT_SETTINGS.items() if k in table}, **params})

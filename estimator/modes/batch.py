@@ -23,6 +23,8 @@ from estimator.modes.filters import (
     branch_diagnostics,
     camera_frame_result,
     initial_state,
+    model_variance,
+    real_arm_camera,
     smooth_session,
 )
 from estimator.modes.results import FusionResult
@@ -61,7 +63,7 @@ class BatchMode(ArmFilterMode):
         "robust_loss": Parameter("camera", lambda c: c.noise.loss, _robust_loss, _loss_name, "cauchy, huber"),
         "robust_threshold": Parameter("camera", lambda c: c.noise.loss.threshold, doc="standard deviations"),
     }
-    camera: AbstractCameraMeasurement = WristPixel(noise=Robust(Cauchy(3.0), Isotropic(1.5)))
+    camera: AbstractCameraMeasurement = real_arm_camera(WristPixel(noise=Robust(Cauchy(3.0), Isotropic(1.5))))
     max_steps: int = 50
     rtol: float = 1e-3  # optimistix's Cauchy termination: every state moves less than
     atol: float = 1e-5  # atol + rtol |δ| (rad, m, rad/s) and every residual less than atol + rtol |r|
@@ -112,4 +114,12 @@ class BatchMode(ArmFilterMode):
         )
         diagnostics["batch_steps"] = int(sol.steps)
         diagnostics["batch_cost"] = float(sol.cost)
-        return camera_frame_result(inputs, f.system, sol.means, sol.covariances, f.camera_index, diagnostics)
+        return camera_frame_result(
+            inputs,
+            f.system,
+            sol.means,
+            sol.covariances,
+            f.camera_index,
+            diagnostics,
+            model_variance(self, f.system),
+        )

@@ -61,8 +61,15 @@ from models.measurements import (
     RaySphereWrist,
     WristPixel,
 )
-from models.noise import AbstractGaussian, Isotropic, Robust
-from models.state import FLEXION, ORIENTATION, SHOULDER_ACCELERATION, SHOULDER_POSITION
+from models.noise import AbstractGaussian, Isotropic, NoiseAdaptation, Robust
+from models.state import (
+    ANGULAR_VELOCITY,
+    FLEXION,
+    HEADING_BIAS,
+    ORIENTATION,
+    SHOULDER_ACCELERATION,
+    SHOULDER_POSITION,
+)
 
 __all__ = [
     "ArmFilterMode",
@@ -72,6 +79,8 @@ __all__ = [
     "FilterRun",
     "SmootherRun",
     "ARM_PARAMETERS",
+    "REAL_ARM",
+    "IDEAL_ARM",
     "CAMERA_MODELS",
     "arm_system",
     "session_events",
@@ -81,6 +90,7 @@ __all__ = [
     "smooth_session",
     "posterior_samples",
     "camera_frame_result",
+    "model_variance",
     "WRIST",
     "SHOULDERS",
     "IMU_MODELS",
@@ -88,6 +98,54 @@ __all__ = [
 ]
 
 IMU_MODELS = ("euler", "both", "raw")
+
+# The defaults: the settings a real arm needs, chosen on the motion capture of the tuning subjects
+# by ``python examples/tune_real_arms.py`` (which writes them to examples/params/real_arms.json; a
+# test checks that the two agree) and reported on other subjects in docs/results/real-arms.md.
+REAL_ARM = {
+    "forearm_deviation": True,
+    "noise_adaptation": True,
+    "upper_arm_from_imu": True,
+    "camera_heading_gain": 0.1,
+    "heading_prior_deg": 0.25,
+    "q_flexion": 3.0,
+    "deviation_std_deg": 20.0,
+    "deviation_time_constant": 10.0,
+    "model_error_cm": 1.53,
+}
+# The ideal arm, exactly the 4-DOF model (the simulator's by default): the settings before the
+# real-arm defaults, for tests of the filters' maths where the arm has no unmodelled freedom.
+IDEAL_ARM = {
+    "forearm_deviation": False,
+    "noise_adaptation": False,
+    "upper_arm_from_imu": False,
+    "camera_heading_gain": 1.0,
+    "heading_prior_deg": 5.0,
+    "q_flexion": 10.0,
+    "deviation_std_deg": math.degrees(0.2),
+    "deviation_time_constant": 2.0,
+    "model_error_cm": 0.0,
+}
+UPPER_ARM = (ORIENTATION, ANGULAR_VELOCITY)  # the blocks the IMU alone moves with upper_arm_from_imu
+
+
+def real_arm_camera(camera: AbstractCameraMeasurement) -> AbstractCameraMeasurement:
+    """``camera`` with the real-arm defaults' noise adaptation and gain fractions."""
+    return replace(
+        camera,
+        adaptation=NoiseAdaptation(enabled=REAL_ARM["noise_adaptation"]),
+        gain_fractions=(
+            *((n, 0.0) for n in UPPER_ARM if REAL_ARM["upper_arm_from_imu"]),
+            (HEADING_BIAS, REAL_ARM["camera_heading_gain"]),
+        ),
+    )
+
+
+REAL_ARM_PROCESS = ConstantRateArm(
+    q_flexion=REAL_ARM["q_flexion"],
+    deviation_std=math.radians(REAL_ARM["deviation_std_deg"]),
+    deviation_time_constant=REAL_ARM["deviation_time_constant"],
+)
 CAMERA_MODELS = {"pixel": WristPixel, "ray_sphere": RaySphereWrist}
 WRIST = "wrist"  # the wristband sensor's name: the camera frames a result is reported at
 _PLAIN = (OrientationSensor(), WristBandSensor())
@@ -144,11 +202,32 @@ def _gaussian(noise):
 def _camera_model(name, mode):
     cls = choose("camera_model", name, CAMERA_MODELS)
     old = mode.camera
-    return cls(noise=old.noise, reset_after=old.reset_after)
+    return cls(
+        noise=old.noise,
+        reset_after=old.reset_after,
+        adaptation=old.adaptation,
+        gain_fractions=old.gain_fractions,
+    )
 
 
 def _camera_model_name(camera):
     return next(k for k, cls in CAMERA_MODELS.items() if isinstance(camera, cls))
+
+
+def _with_fractions(camera, fractions: dict):
+    held = {**dict(camera.gain_fractions), **fractions}
+    return replace(camera, gain_fractions=tuple((k, v) for k, v in held.items() if v != 1.0))
+
+
+def _upper_arm_from_imu(value, mode):
+    return _with_fractions(mode.camera, dict.fromkeys(UPPER_ARM, 0.0 if value else 1.0))
+
+
+def _camera_heading_gain(value, mode):
+    value = float(value)
+    if not 0.0 <= value <= 1.0:
+        raise ModeParameterError(f"camera_heading_gain {value}: expected a fraction from 0 to 1")
+    return _with_fractions(mode.camera, {HEADING_BIAS: value})
 
 
 def _epsilon(camera):
@@ -203,6 +282,25 @@ ARM_PARAMETERS = {
     "noise_adaptation_window": Parameter("camera", lambda m: m.adaptation.window, doc="frames"),
     "noise_scale_max": Parameter("camera", lambda m: m.adaptation.scale_max, doc="of the variance"),
     "epsilon": Parameter("camera", _epsilon, doc="m (ray_sphere)"),
+    "upper_arm_from_imu": Parameter(
+        "camera",
+        None,
+        _upper_arm_from_imu,
+        lambda camera: all(dict(camera.gain_fractions).get(n) == 0.0 for n in UPPER_ARM),
+        "the camera never turns the upper arm: its orientation and rate are the IMU's alone",
+    ),
+    "camera_heading_gain": Parameter(
+        "camera",
+        None,
+        _camera_heading_gain,
+        lambda camera: dict(camera.gain_fractions).get(HEADING_BIAS, 1.0),
+        "the fraction of its Kalman gain by which the camera moves the heading bias (0-1)",
+    ),
+    "model_error_cm": Parameter(
+        "model_error_cm",
+        doc="cm per axis: the arm's unmodelled motion (the fixed shoulder's, soft tissue), added to the "
+        "joints' reported uncertainty",
+    ),
     "branches": Parameter(
         "branches", to_model=lambda v, _: int(v), doc="1, or 2: hold both ray-sphere branches"
     ),
@@ -229,13 +327,17 @@ class ArmFilterMode(SensorSettings, FusionMode):
     vectorised: ClassVar[bool] = True  # replay_many runs it as one vmapped filter (and smoother)
     smoothed: ClassVar[bool] = False  # replay_many smooths the vectorised filter's result
     online: ClassVar[bool] = False  # runs live, one event at a time (armtrack live)
-    process: ConstantRateArm = ConstantRateArm()
+    process: ConstantRateArm = REAL_ARM_PROCESS
     imu: ImuOrientation = ImuOrientation()
-    camera: AbstractCameraMeasurement = WristPixel()
+    camera: AbstractCameraMeasurement = real_arm_camera(WristPixel())
     heading_bias: bool = True
-    heading_prior_deg: float = 5.0
-    forearm_deviation: bool = False  # the forearm may leave the sensor's flexion plane (a 5th DOF)
+    heading_prior_deg: float = REAL_ARM["heading_prior_deg"]
+    # the forearm may leave the sensor's flexion plane (a 5th DOF)
+    forearm_deviation: bool = REAL_ARM["forearm_deviation"]
     initial_flexion_deg: float | None = None  # start flexion; None: the geometric method picks it
+    # cm per axis: what the arm model leaves out (with the shoulder fixed: the shoulder girdle's
+    # motion, soft tissue, tape-measured lengths), added to the joints' reported covariances
+    model_error_cm: float = REAL_ARM["model_error_cm"]
     gate_probability: float = 0.999
     accelerometer: Accelerometer = Accelerometer(
         noise=Isotropic(0.1), acceleration_gain=0.0, acceleration_block=SHOULDER_ACCELERATION
@@ -395,7 +497,13 @@ def _filtered_result(mode: ArmFilterMode, inputs: FusionInputs) -> FusionResult:
     f = r.filtered
     diag = {**mode.diagnostics(f, r.camera_index), **branch_diagnostics(r)}
     return camera_frame_result(
-        inputs, r.system, f.filtered_means, f.filtered_covariances, r.camera_index, diag
+        inputs,
+        r.system,
+        f.filtered_means,
+        f.filtered_covariances,
+        r.camera_index,
+        diag,
+        model_variance(mode, r.system),
     )
 
 
@@ -416,16 +524,18 @@ def branch_diagnostics(run: FilterRun) -> dict:
 
 
 @jax.jit
-def _positions_and_covariances(space, geometry, means, covs, idx):
+def _positions_and_covariances(space, geometry, means, covs, idx, model_variance=0.0):
     """The joints and their covariances at the events ``idx``, and the means there (one program:
-    the gathers too)."""
+    the gathers too). ``model_variance`` (m², per axis) is added to both joints' covariances: the
+    model error that no state holds (:func:`model_variance`)."""
     means = jax.tree_util.tree_map(lambda a: a[idx], means)
 
     def one(x, P):
         zero = jnp.zeros(space.dim, P.dtype)
         Je = jax.jacfwd(lambda d: elbow_of(space.boxplus(x, d), geometry))(zero)
         Jw = jax.jacfwd(lambda d: wrist_of(space.boxplus(x, d), geometry))(zero)
-        Ce, Cw = Je @ P @ Je.T, Jw @ P @ Jw.T
+        extra = jnp.asarray(model_variance, P.dtype) * jnp.eye(3, dtype=P.dtype)
+        Ce, Cw = Je @ P @ Je.T + extra, Jw @ P @ Jw.T + extra
         Ce, Cw = 0.5 * (Ce + Ce.T), 0.5 * (Cw + Cw.T)  # symmetric to the last bit (float32: 5e-5)
         return (
             elbow_of(x, geometry),
@@ -439,10 +549,22 @@ def _positions_and_covariances(space, geometry, means, covs, idx):
     return jax.vmap(one)(means, covs[idx]), means
 
 
+def model_variance(mode, system: System) -> float:
+    """The variance (m², per axis) that a mode adds to its joints' reported covariances: its
+    ``model_error_cm`` squared where the shoulder is fixed (the arm's unmodelled motion: the shoulder
+    girdle's 1-3 cm, soft tissue, lengths off by a tape measure's error), 0 with a free shoulder, whose
+    state holds the shoulder's motion."""
+    sigma = getattr(mode, "model_error_cm", 0.0)
+    if SHOULDER_POSITION in system.space:
+        return 0.0
+    return (0.01 * float(sigma)) ** 2
+
+
 def camera_frame_result(
-    inputs: FusionInputs, system: System, means, covs, cam_index, diagnostics
+    inputs: FusionInputs, system: System, means, covs, cam_index, diagnostics, model_variance=0.0
 ) -> FusionResult:
-    """A posterior (filtered or smoothed, one row per event) at the camera frame times. The frames
+    """A posterior (filtered or smoothed, one row per event) at the camera frame times, the joints'
+    covariances with ``model_variance`` (m² per axis, :func:`model_variance`) added. The frames
     are padded to :func:`estimator.core.kalman.bucket_length` for the compiled joint positions (one
     program serves sessions of different lengths) and cut back."""
     m = len(cam_index)
@@ -450,7 +572,7 @@ def camera_frame_result(
     if m:
         idx = np.concatenate([idx, np.full(bucket_length(m) - m, idx[-1])])
     joints, means = _positions_and_covariances(
-        system.space, inputs.geometry, means, covs, jax.device_put(idx)
+        system.space, inputs.geometry, means, covs, jax.device_put(idx), model_variance
     )
     elbow, wrist, elbow_cov, wrist_cov, elbow_std, wrist_std = cut_rows(joints, m)
     means = cut_rows(means, m)
@@ -526,5 +648,11 @@ class RTSMode(ArmFilterMode):
         sm, f = r.smoothed, r.run
         diag = {**self.diagnostics(f.filtered, f.camera_index), **branch_diagnostics(f)}
         return camera_frame_result(
-            inputs, f.system, sm.smoothed_means, sm.smoothed_covariances, f.camera_index, diag
+            inputs,
+            f.system,
+            sm.smoothed_means,
+            sm.smoothed_covariances,
+            f.camera_index,
+            diag,
+            model_variance(self, f.system),
         )

@@ -13,6 +13,9 @@ from estimator.calibrate.tune import tune
 from estimator.many import parameter_grid, replay_many
 from sensors.simulate import simulate, write_simulation
 
+# the filters' maths on the simulator's ideal arm: modes by name start from IDEAL_ARM (tests/conftest.py)
+IDEAL_ARM_SIMULATOR = True
+
 
 @pytest.fixture(scope="module")
 def mixed_lengths():

@@ -20,6 +20,9 @@ from sensors.session import read_session
 from sensors.simulate import simulate, write_simulation
 from sensors.video import VideoSource
 
+# the filters' maths on the simulator's ideal arm: modes by name start from IDEAL_ARM (tests/conftest.py)
+IDEAL_ARM_SIMULATOR = True
+
 # the faults, in the video's and the IMU stream's own seconds (the live clock adds its start)
 DISCONNECT_AT, AWAY_S = 2.0, 1.0
 STALL = (3.5, 4.5)

@@ -525,11 +525,12 @@ def test_forearm_deviation_lets_the_filter_follow_a_real_forearm(right):
     gate refusing a third of the frames; with the forearm's deviation in the state it follows the
     camera, gates nothing, and is no worse than the rule (measured: 6.3 -> 1.8 cm, geometric 2.0)."""
     from estimator import get_mode, replay
+    from estimator.modes.filters import IDEAL_ARM
 
     session, _ = virtual_session(right, VirtualSensors(seed=0))
     geo = replay(session, "geometric").metrics
-    plain = replay(session, "ekf").metrics
-    dev = replay(session, get_mode("ekf", forearm_deviation=True)).metrics
+    plain = replay(session, get_mode("ekf", **IDEAL_ARM)).metrics  # the settings before real arms
+    dev = replay(session, get_mode("ekf", **{**IDEAL_ARM, "forearm_deviation": True})).metrics
     assert plain["wrist"]["mean_cm"] > 1.5 * geo["wrist"]["mean_cm"]
     assert plain["camera_rejected"] > 0.2 * plain["frames"]
     assert dev["wrist"]["mean_cm"] <= 1.0 * geo["wrist"]["mean_cm"]

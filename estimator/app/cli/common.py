@@ -143,7 +143,7 @@ EXAMPLES = {
     "demo": "armtrack demo --out armtrack-demo --seconds 20",
     "simulate": "armtrack simulate my-sim --exercise abduction --no-video --realistic-setup",
     "track": "armtrack track my-session --auto-roi green",
-    "replay": "armtrack replay my-session --mode ekf --params examples/params/real_arms.json --plot ekf.png",
+    "replay": "armtrack replay my-session --plot rts.png",
     "sweep": "armtrack sweep s1 s2 --mode ekf --param pixel_noise_px=1,2,4 --out sweep",
     "tune": "armtrack tune s1 s2 --mode ekf --out params.json --names pixel_noise_px,q_flexion",
     "calibrate": "armtrack calibrate board/*.png --board 9x6 --square 0.025 --out camera.json",
@@ -185,6 +185,20 @@ def _write_json(path: Path, obj) -> None:
 
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, json.dumps(obj, indent=2) + "\n")
+
+
+def _mode(name: str, params: dict):
+    """The mode ``name`` with the settings of ``params`` it takes; those it does not take (another
+    mode's: ``geometric`` and the filters' settings) are listed once on stderr, not refused."""
+    from estimator.modes import mode_from_params
+
+    mode, skipped = mode_from_params(name, params)
+    if skipped:
+        print(
+            f"armtrack: note: mode {name} does not use {', '.join(skipped)} (left to the modes that do)",
+            file=sys.stderr,
+        )
+    return mode
 
 
 def _known_mode(name: str) -> str:

@@ -39,7 +39,7 @@ def _add_live(sub) -> None:
     lv.add_argument(
         "--setup", type=Path, required=True, help="a session.json (or its folder): subject, camera pose"
     )
-    lv.add_argument("--mode", default="ekf", help="an online filter mode: ekf or ukf")
+    lv.add_argument("--mode", default="ekf", help="an online filter mode: ekf (default) or ukf")
     lv.add_argument("--params", type=Path, help="mode parameters from a JSON file")
     lv.add_argument("--roi", type=_roi, help="X,Y,W,H of the band in the first frame (px)")
     lv.add_argument("--out", default="-", help="estimates CSV (default: stdout)")

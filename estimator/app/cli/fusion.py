@@ -20,6 +20,7 @@ from estimator.app.cli.common import (
     _known_mode,
     _load_params,
     _load_sensors,
+    _mode,
     _output,
     _read_session,
     _report_dropped,
@@ -57,11 +58,15 @@ def _add_demo(sub) -> None:
 
 
 def _add_replay(sub) -> None:
-    from estimator.modes import available_modes
+    from estimator.modes import RECOMMENDED_MODE, available_modes
 
     r = sub.add_parser("replay", help="fuse a session")
     r.add_argument("session", type=Path)
-    r.add_argument("--mode", required=True, help=f"one of: {', '.join(available_modes())}")
+    r.add_argument(
+        "--mode",
+        default=RECOMMENDED_MODE,
+        help=f"one of: {', '.join(available_modes())} (default: {RECOMMENDED_MODE}, the recommended one)",
+    )
     r.add_argument("--out", type=Path, help="EST.csv path (default: SESSION/est_MODE.csv)")
     r.add_argument("--metrics", type=Path, help="metrics JSON path (default: SESSION/metrics_MODE.json)")
     r.add_argument(
@@ -242,7 +247,7 @@ def _with_sensors(mode, specs: list[str]):
 def _cmd_demo(args) -> int:
     from estimator.analysis.metrics import write_estimates
     from estimator.app.plot import plot_comparison
-    from estimator.modes import available_modes, get_mode
+    from estimator.modes import available_modes, mode_from_params
     from estimator.replay import replay
     from sensors.camshift import track_session, tracking_errors
     from sensors.session import CAMERA_SCHEMA, read_session, read_table, write_table
@@ -266,8 +271,7 @@ def _cmd_demo(args) -> int:
     results, rows = {}, []
     params = _load_params(args.params)
     for name in available_modes():
-        accepted = get_mode(name).PARAMETERS
-        mode = get_mode(name, **{k: v for k, v in params.items() if k in accepted})
+        mode, _ = mode_from_params(name, params)
         rep = replay(session, mode)
         write_estimates(out / f"est_{name}.csv", rep.result, mode.probabilistic)
         results[name] = rep.result
@@ -289,25 +293,28 @@ def _cmd_demo(args) -> int:
 
 
 def _cmd_replay(args) -> int:
-    from estimator.modes import get_mode
 
     params = _load_params(args.params)
+    flags = {}  # a flag asks for a setting: a mode without it refuses it (the file's are listed)
     if args.camera_model:
-        params["camera_model"] = args.camera_model
+        flags["camera_model"] = args.camera_model
     if args.shoulder:
-        params["shoulder"] = args.shoulder
+        flags["shoulder"] = args.shoulder
     if args.imu_model:
-        params["imu_model"] = args.imu_model
+        flags["imu_model"] = args.imu_model
     if args.branches:
-        params["branches"] = args.branches
+        flags["branches"] = args.branches
     if args.noise_adaptation:
-        params["noise_adaptation"] = True
+        flags["noise_adaptation"] = True
     _known_mode(args.mode)
     session = _read_session(args, args.session)  # bad input is refused before the mode's JAX start-up
     est = _output(args.out or args.session / f"est_{args.mode}.csv", "--out")
     met = _output(args.metrics or args.session / f"metrics_{args.mode}.json", "--metrics")
     _output(args.plot, "--plot")
-    mode = _with_sensors(get_mode(args.mode, **params), args.sensor)
+    from estimator.modes import get_mode
+
+    get_mode(args.mode, **flags)  # a flag the mode does not take: one line, exit 2
+    mode = _with_sensors(_mode(args.mode, {**params, **flags}), args.sensor)
     from estimator.analysis.metrics import write_estimates
     from estimator.replay import replay
 

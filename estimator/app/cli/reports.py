@@ -13,6 +13,7 @@ from estimator.app.cli.common import (
     _add_bad_rows,
     _known_mode,
     _load_params,
+    _mode,
     _output,
     _read_session,
 )
@@ -117,7 +118,6 @@ def _say(text: str) -> None:
 
 
 def _cmd_report(args) -> int:
-    from estimator.modes import get_mode
     from sensors.session import atomic_write_text, write_table
 
     params = _load_params(args.params)
@@ -127,7 +127,7 @@ def _cmd_report(args) -> int:
     session = _read_session(args, args.session)  # bad input is refused before the JAX start-up
     out = _output(args.out or args.session / "report.html", "--out")
     csv = _output(args.measures or args.session / f"measures_{name}.csv", "--measures")
-    mode = get_mode(name, **params)
+    mode = _mode(name, params)
     from estimator.app.report import assess, measures_table, report_html
 
     start = time.perf_counter()
@@ -148,7 +148,6 @@ def _cmd_report(args) -> int:
 
 
 def _cmd_progress(args) -> int:
-    from estimator.modes import get_mode
     from sensors.session import SessionError, Table, atomic_write_text, write_table
 
     params = _load_params(args.params)
@@ -156,7 +155,7 @@ def _cmd_progress(args) -> int:
     out = _output(args.out, "--out")
     csv = _output(args.csv, "--csv")
     sessions = [_read_session(args, folder) for folder in args.sessions]  # every one, before any fusion
-    mode = get_mode(args.mode, **params)
+    mode = _mode(args.mode, params)
     from estimator.app.report import PROGRESS_MEASURES, assess, progress_html, progress_rows
 
     assessments = []

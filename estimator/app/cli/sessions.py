@@ -19,6 +19,7 @@ from estimator.app.cli.common import (
     _known_mode,
     _load_params,
     _load_sensors,
+    _mode,
     _output,
     _read_session,
     _roi,
@@ -344,7 +345,7 @@ def _cmd_new_session(args) -> int:
     print(f"  1. fill {out / 'imu.csv'}: t (s), roll, pitch, yaw (degrees, ZYX) of the upper-arm sensor")
     print(f"  2. fill {out / 'camera.csv'} (t, u, v in px), or add a video and run `armtrack track {out}`")
     print(f"  3. the camera pose is a placeholder ('pose': 'uncalibrated'): `armtrack calibrate-pose {out}`")
-    print(f"  4. `armtrack check {out}`, then `armtrack replay {out} --mode ekf`")
+    print(f"  4. `armtrack check {out}`, then `armtrack replay {out}`")
     return 0
 
 
@@ -442,7 +443,6 @@ def _cmd_import_mocap(args) -> int:
 def _cmd_export(args) -> int:
     from estimator.analysis.evaluate import EST_SCHEMA
     from estimator.analysis.measures import trajectory_from_result, trajectory_from_table
-    from estimator.modes import get_mode
     from estimator.replay import replay
     from sensors.mocap.readers import MarkerData, write_c3d, write_trc
     from sensors.session import Table, read_table, write_table
@@ -453,7 +453,7 @@ def _cmd_export(args) -> int:
     else:
         params = _load_params(args.params)
         session = _read_session(args, args.session)
-        mode = get_mode(_known_mode(args.mode), **params)
+        mode = _mode(_known_mode(args.mode), params)
         traj = trajectory_from_result(replay(session, mode).result)
         label = mode.name
     out = _output(args.out or args.session / f"markers_{label}.{args.format}", "--out")

@@ -122,7 +122,6 @@ def test_replay_on_a_session_this_project_did_not_write(tmp_path):
             ["replay", "{sim}", "--mode", "geometric", "--camera-model", "pixel"],
             "has no parameter 'camera_model'",
         ),
-        (["replay", "{sim}"], "the following arguments are required: --mode"),
         (["track", "{sim}"], "field 'video': missing"),
         (["track", "{sim}", "--roi", "1,2,3"], "expected X,Y,W,H"),
         (["simulate", "{sim}", "--no-video"], "already holds a session"),
@@ -204,22 +203,23 @@ def test_simulate_realistic_setup_writes_its_errors(tmp_path):
     assert meta["subject"]["forearm_length"] != 0.27  # taped, not the truth
 
 
-def test_the_real_arms_parameter_file_switches_the_forearm_deviation_and_noise_adaptation_on():
-
-    from estimator.app.cli.common import _load_params
-    from estimator.modes import get_mode
-    from models.state import FOREARM_DEVIATION
-
-    params = _load_params(ROOT / "examples" / "params" / "real_arms.json")
-    for name in ("ekf", "ukf", "rts", "batch"):
-        mode = get_mode(name, **params)
-        assert mode.forearm_deviation and not get_mode(name).forearm_deviation
-        assert mode.camera.adaptation.enabled and not get_mode(name).camera.adaptation.enabled
-    from estimator.fusion.inputs import prepare
-    from estimator.modes.filters import arm_system
-
-    inputs = prepare(simulate(seconds=1.0, seed=1, video=False).session)
-    assert FOREARM_DEVIATION in arm_system(inputs, get_mode("ekf", **params)).space
+def test_replay_without_a_mode_smooths_and_one_parameter_file_drives_every_mode(sim_folder, tmp_path, capsys):
+    """`replay` with no --mode runs the recommended rts with the real-arm defaults; the real-arm
+    file given to geometric is listed, not refused (one file for a side-by-side run)."""
+    params = ROOT / "examples" / "params" / "real_arms.json"
+    met = tmp_path / "m.json"
+    assert main(["replay", str(sim_folder), "--out", str(tmp_path / "e.csv"), "--metrics", str(met)]) == 0
+    m = json.loads(met.read_text())
+    assert m["mode"] == "rts" and m["camera_noise_px"]["median"] >= 1.5  # the defaults' adaptation
+    capsys.readouterr()
+    argv = ["replay", str(sim_folder), "--mode", "geometric", "--params", str(params)]
+    assert main(argv + ["--out", str(tmp_path / "g.csv"), "--metrics", str(tmp_path / "g.json")]) == 0
+    err = capsys.readouterr().err
+    assert "mode geometric does not use" in err and "forearm_deviation" in err and err.count("\n") == 1
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"q_flexon": 1}')
+    assert main(["replay", str(sim_folder), "--mode", "geometric", "--params", str(bad)]) == 2
+    assert "no mode has a parameter 'q_flexon'" in capsys.readouterr().err
 
 
 def test_every_subcommand_help_shows_an_example():

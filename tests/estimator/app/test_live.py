@@ -22,6 +22,9 @@ from sensors.video import VideoSource
 from tests.figures import assert_figure
 from tests.paths import ROOT
 
+# the filters' maths on the simulator's ideal arm: modes by name start from IDEAL_ARM (tests/conftest.py)
+IDEAL_ARM_SIMULATOR = True
+
 
 @pytest.fixture(scope="module")
 def live_run(tmp_path_factory):
@@ -39,7 +42,7 @@ def live_run(tmp_path_factory):
     mode = get_mode("ekf")
     out = io.StringIO()
     clock = SessionClock()
-    time.sleep(2.0)  # a slow start (compilation, imports) before the sensors start
+    time.sleep(4.0)  # a slow start (compilation, imports) before the sensors start
     fusion = live_fusion(setup, mode, out, clock)
     fusion.ready_t = clock()  # the session clock when the filter was ready
     preview = cv2.VideoWriter(str(tmp / "preview.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (640, 480))
@@ -63,11 +66,12 @@ def test_live_rows_and_recording(live_run):
     session = read_session(rec)
     assert len(session.camera) == stats.frames and "confidence" in session.camera.extra
     # One clock, counting from the end of the start-up as a recording counts from its start: the
-    # two seconds slept and the compilation are not on it; the samples and estimates come after its
-    # zero, as soon as the devices are open.
+    # four seconds slept and the compilation are not on it; the samples and estimates come after its
+    # zero, as soon as the devices are open (2.3 s at most measured on a loaded 2-core machine, so
+    # the bound is the slept time, which a clock counting it could not come under).
     first_row_t = float(lines[1].split(",")[0])
     assert 0.0 <= fusion.ready_t < 0.05
-    assert fusion.ready_t < session.imu["t"][0] < 2.0 and fusion.ready_t < first_row_t < 2.0
+    assert fusion.ready_t < session.imu["t"][0] < 4.0 and fusion.ready_t < first_row_t < 4.0
 
 
 @pytest.mark.slow

@@ -20,6 +20,9 @@ from estimator.app.report import Assessment, progress_trends
 from sensors.mocap.readers import read_c3d, read_trc
 from sensors.session import Table, read_session, write_table
 
+# the filters' maths on the simulator's ideal arm: modes by name start from IDEAL_ARM (tests/conftest.py)
+IDEAL_ARM_SIMULATOR = True
+
 
 def _csv(path: Path) -> dict[str, np.ndarray]:
     with open(path, newline="") as handle:

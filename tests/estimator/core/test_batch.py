@@ -20,6 +20,9 @@ from estimator.fusion.inputs import jax_tree_astype
 from models.robust import robust_sqrt
 from sensors.simulate import simulate
 
+# the filters' maths on the simulator's ideal arm: modes by name start from IDEAL_ARM (tests/conftest.py)
+IDEAL_ARM_SIMULATOR = True
+
 
 def _dense(D, U):
     N, n, _ = D.shape

@@ -12,11 +12,13 @@ from estimator import get_mode, replay
 from estimator.core.branches import BranchRun, BranchSettings, lineage
 from estimator.fusion.inputs import prepare
 from estimator.modes import ModeParameterError
-from estimator.modes.filters import WRIST, arm_system
+from estimator.modes.filters import IDEAL_ARM, WRIST, arm_system
 from sensors.mocap import VirtualSensors, import_trial, virtual_session
 from sensors.simulate import simulate
 from tests.paths import DATA as _DATA
-from tests.paths import ROOT
+
+# the filters' maths on the simulator's ideal arm: modes by name start from IDEAL_ARM (tests/conftest.py)
+IDEAL_ARM_SIMULATOR = True
 
 DATA = _DATA / "ue-adl"
 SEPARATION = math.radians(BranchSettings().min_separation_deg)  # the filter's own setting
@@ -106,7 +108,11 @@ def test_the_command_line_holds_both_branches_in_float32(combing, tmp_path):
     from sensors.session import write_session
 
     folder = write_session(combing[0], tmp_path / "comb")
-    params = ROOT / "examples" / "params" / "real_arms.json"
+    # the forearm's deviation and the noise adaptation on the ideal arm's other settings (the
+    # real-arm settings before the defaults held the upper arm to the IMU): a session that switches
+    params = tmp_path / "params.json"
+    old = {"forearm_deviation": True, "noise_adaptation": True, "q_flexion": 0.5}
+    params.write_text(json.dumps({**IDEAL_ARM, **old}))
     argv = ["replay", str(folder), "--mode", "ekf", "--params", str(params), "--branches", "2"]
     assert main(argv + ["--out", str(tmp_path / "e.csv"), "--metrics", str(tmp_path / "m.json")]) == 0
     metrics = json.loads((tmp_path / "m.json").read_text())

@@ -93,7 +93,8 @@ def test_the_flags_build_their_sensor_compositions(marked):
     assert "heading_bias" not in arm_system(inputs, get_mode("ekf", heading_bias=False)).space
     # the free shoulder's motion is one part, held once, though two sensors need it
     free = arm_system(inputs, get_mode("ekf", shoulder="free")).space
-    assert free.names.count("shoulder_position") == 1 and free.dim == 9 + 9
+    fixed = arm_system(inputs, get_mode("ekf")).space  # 10: the forearm's deviation by default
+    assert free.names.count("shoulder_position") == 1 and free.dim == fixed.dim + 9 == 10 + 9
 
 
 class _Bias(AbstractStatePart):

@@ -16,6 +16,9 @@ from estimator.modes.filters import arm_system
 from models import so3
 from sensors.simulate import simulate
 
+# the filters' maths on the simulator's ideal arm: modes by name start from IDEAL_ARM (tests/conftest.py)
+IDEAL_ARM_SIMULATOR = True
+
 KW = dict(seconds=8.0, seed=3, exercise="abduction", video=False, raw_imu=True, magnetometer=True)
 
 

@@ -13,6 +13,9 @@ from estimator.modes.filters import arm_system, initial_state, session_events
 from models.arm import wrist_of
 from sensors.simulate import simulate
 
+# the filters' maths on the simulator's ideal arm: modes by name start from IDEAL_ARM (tests/conftest.py)
+IDEAL_ARM_SIMULATOR = True
+
 EXERCISES = ("reach", "elbow_flexion", "abduction", "mixed")
 
 

@@ -13,6 +13,9 @@ from models.noise import NoiseAdaptation
 from sensors.simulate import simulate
 from tests.paths import ROOT
 
+# the filters' maths on the simulator's ideal arm: modes by name start from IDEAL_ARM (tests/conftest.py)
+IDEAL_ARM_SIMULATOR = True
+
 ADAPT = {"noise_adaptation": True}
 
 

@@ -1,0 +1,326 @@
+"""Choose the filters' real-arm defaults on some subjects' motion capture, report them on others.
+
+    python examples/tune_real_arms.py ../shared/data/ue-adl --out real-arms \\
+        --write examples/params/real_arms.json --page docs/results/real-arms.md
+
+Every trial of a UE_ADL-style folder (``<SUBJECT>/<SUBJECT>_static.csv`` and
+``<SUBJECT><TASK><SIDE><k>.csv``) is imported with virtual sensors (``import-mocap
+--virtual-sensors``: an IMU on the upper-arm cluster with 1° noise and heading drift, a camera 2 m
+in front with the real lens and 1.5 px noise), once with the exact set-up and once with a realistic
+one (lengths by tape measure, ±1.5 cm). The subjects named by ``--validation`` (the folder's
+SOURCES.md names them: ADL004 and ADL005) are never looked at while choosing.
+
+Choosing, on the tuning subjects' exact-set-up trials, with ``ekf``:
+
+1. the camera's share of the heading correction (``camera_heading_gain``), the heading's starting
+   uncertainty (``heading_prior_deg``), the flexion's acceleration (``q_flexion``) and the forearm's
+   deviation (``deviation_std_deg``, ``deviation_time_constant``), over a small grid: among the
+   settings that still follow a long session's heading drift (``DRIFT``), the setting
+   whose elbow is worst against the IMU alone (``geometric``'s elbow) by the least, then the
+   smallest mean wrist error against ``geometric``'s, trial by trial;
+2. ``model_error_cm``, the arm's unmodelled motion added to the joints' reported covariance: the
+   value that makes the median wrist NEES per degree of freedom 1 (solved on the errors and
+   covariances of step 1's winner).
+
+The settings that are not chosen here are fixed in the file: ``upper_arm_from_imu`` (the camera never
+turns the upper arm), ``forearm_deviation`` and ``noise_adaptation``.
+Writes ``--write`` (the parameters: the library's defaults are these, a test checks that they
+agree) and ``--page`` (the results table, tuning and validation rows apart, with the date, the
+commit and this command).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import itertools
+import json
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+import estimator
+from estimator.many import replay_many
+from estimator.replay import replay
+from sensors.mocap import VirtualSensors, import_to_session
+from sensors.session import read_session
+
+NAME = re.compile(r"^(?P<subject>.+?)(?P<task>[ACDF])(?P<side>[RL])(?P<k>\d+)$")
+FIXED = {"upper_arm_from_imu": True, "forearm_deviation": True, "noise_adaptation": True}
+GRID = {
+    "camera_heading_gain": (0.03, 0.1, 0.3, 1.0),
+    "heading_prior_deg": (0.25, 0.5, 1.0),
+    "q_flexion": (0.5, 3.0),
+    "deviation_std_deg": (11.5, 20.0),
+    "deviation_time_constant": (2.0, 10.0),
+}
+# the long-session heading drift a setting must still follow: a simulated 120 s reaching session
+# whose IMU heading drifts 0.1 deg/s (12 deg in all), the elbow at most this fraction of geometric's
+DRIFT = {"seconds": 120.0, "exercise": "reach", "heading_drift_deg_per_s": 0.1, "video": False, "seed": 0}
+DRIFT_RATIO = 0.8
+CONDITIONS = {"exact": {}, "realistic": {"taped_lengths_cm": 1.5}}
+REPORTED = ("geometric", "ekf", "rts")
+
+
+def trials(root: Path):
+    for static in sorted(root.glob("*/*_static.csv")):
+        subject = static.name[: -len("_static.csv")]
+        for path in sorted(static.parent.glob(f"{subject}*.csv")):
+            m = NAME.match(path.stem)
+            if m and path != static:
+                yield subject, path, static, m["side"]
+
+
+def import_all(root: Path, out: Path, seed: int, reuse: bool = False) -> dict:
+    """``{condition: {trial: (subject, session)}}``, every trial imported with virtual sensors
+    (``reuse``: read back from ``out`` where a previous run imported it)."""
+    todo = list(trials(root))
+    if not todo:
+        raise SystemExit(f"{root}: no <SUBJECT>/<SUBJECT>_static.csv with task trials found")
+    sessions: dict = {c: {} for c in CONDITIONS}
+    for (subject, path, static, side), cond in tqdm(
+        list(itertools.product(todo, CONDITIONS)), desc="import", unit="trial"
+    ):
+        folder = out / cond / path.stem
+        if not (reuse and (folder / "session.json").exists()):
+            virtual = VirtualSensors(seed=seed, **CONDITIONS[cond])
+            import_to_session(path, static, side, folder, virtual=virtual, overwrite=True)
+        sessions[cond][path.stem] = (subject, read_session(folder))
+    return sessions
+
+
+def scores(sessions: list, mode) -> list[dict]:
+    """Per session: elbow and wrist mean/p95 (cm) and, for a filter, the wrist errors (m) and
+    covariances (m²) at the frames with an estimate."""
+    if mode.probabilistic:
+        reps = [r[0] for r in replay_many(sessions, mode)]
+    else:
+        reps = [replay(s, mode) for s in sessions]
+    rows = []
+    for s, rep in zip(sessions, reps, strict=True):
+        m = rep.metrics
+        row = {
+            "elbow": m["elbow"]["mean_cm"],
+            "wrist": m["wrist"]["mean_cm"],
+            "wrist_p95": m["wrist"]["p95_cm"],
+        }
+        r = rep.result
+        if r.wrist_cov is not None:
+            t, w, tr = np.asarray(r.t), np.asarray(r.wrist), s.truth
+            ok = ~np.isnan(w).any(1) & (t >= tr["t"][0]) & (t <= tr["t"][-1])
+            truth = np.stack([np.interp(t[ok], tr["t"], tr[f"wrist_{a}"]) for a in "xyz"], -1)
+            row["error"], row["cov"] = w[ok] - truth, np.asarray(r.wrist_cov)[ok]
+        rows.append(row)
+    return rows
+
+
+def nees_per_dof(row: dict, added_m: float = 0.0) -> float:
+    """The mean wrist NEES per degree of freedom with ``added_m`` (m) per axis added to the
+    covariances."""
+    C = row["cov"] + added_m**2 * np.eye(3)
+    e = row["error"]
+    return float(np.mean(np.einsum("ni,nij,nj->n", e, np.linalg.inv(C), e)) / 3.0)
+
+
+def model_error_for(rows: list[dict], target: float = 1.0) -> float:
+    """The ``model_error_cm`` (0.1 mm steps) at which the median NEES/dof is ``target``."""
+    lo, hi = 0.0, 0.2  # m
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if np.median([nees_per_dof(r, mid) for r in rows]) > target:
+            lo = mid
+        else:
+            hi = mid
+    return round(100.0 * hi, 2)
+
+
+def summary(rows: list[dict], geo: list[dict]) -> dict:
+    def mean(key, rs):
+        return float(np.mean([r[key] for r in rs]))
+
+    out = {k: mean(k, rows) for k in ("elbow", "wrist", "wrist_p95")}
+    out["x_wrist"] = float(np.mean([r["wrist"] / g["wrist"] for r, g in zip(rows, geo, strict=True)]))
+    out["x_p95"] = float(np.mean([r["wrist_p95"] / g["wrist_p95"] for r, g in zip(rows, geo, strict=True)]))
+    d = [r["elbow"] - g["elbow"] for r, g in zip(rows, geo, strict=True)]
+    out["elbow_worse"] = int(sum(x > 0 for x in d))
+    out["elbow_worst_cm"] = float(max(d))
+    out["wrist_10pc_worse"] = int(sum(r["wrist"] > 1.1 * g["wrist"] for r, g in zip(rows, geo, strict=True)))
+    if "cov" in rows[0]:
+        nees = [nees_per_dof(r) for r in rows]
+        out["nees_median"], out["nees_min"], out["nees_max"] = (
+            float(np.median(nees)),
+            float(min(nees)),
+            float(max(nees)),
+        )
+        out["nees_in_band"] = int(sum(0.5 <= x <= 2.0 for x in nees))
+    out["trials"] = len(rows)
+    return out
+
+
+def choose(tuning: list, geo: list) -> tuple[dict, list]:
+    """The grid's winner on the tuning sessions (see the module docstring) and the candidates'
+    scores. A setting that does not follow the simulated long-session drift (``DRIFT``) is not
+    eligible."""
+    from sensors.simulate import simulate
+
+    drift = simulate(**DRIFT).session
+    drift_geo = replay(drift, "geometric").metrics["elbow"]["mean_cm"]
+    table = []
+    for values in tqdm(list(itertools.product(*GRID.values())), desc="grid", unit="setting"):
+        setting = dict(zip(GRID, values, strict=True))
+        mode = estimator.get_mode("ekf", **FIXED, **setting, model_error_cm=0.0)
+        rows = scores(tuning, mode)
+        s = summary(rows, geo)
+        s["drift_ratio"] = replay(drift, mode).metrics["elbow"]["mean_cm"] / drift_geo
+        table.append((setting, s, rows))
+    eligible = [c for c in table if c[1]["drift_ratio"] <= DRIFT_RATIO]
+    if not eligible:
+        best = min(c[1]["drift_ratio"] for c in table)
+        print(
+            f"no setting follows the drift to {DRIFT_RATIO:g}x geometric's elbow (the best: {best:.2f}x); "
+            "choosing among all of them",
+            file=sys.stderr,
+        )
+        eligible = table
+    best = min(eligible, key=lambda c: (round(max(0.0, c[1]["elbow_worst_cm"]), 2), c[1]["x_wrist"]))
+    return best, table
+
+
+def commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+        )
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "-uno"], capture_output=True, text=True
+        ).stdout
+        return out.stdout.strip() + (" (with uncommitted changes)" if dirty.strip() else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def page(params, results, grid, subjects, command) -> str:
+    tuning, validation = subjects
+    lines = [
+        "# Real arms: the defaults and how they hold",
+        "",
+        f"Generated {datetime.date.today().isoformat()} at commit `{commit()}` by",
+        "",
+        f"    {command}",
+        "",
+        "Real arm motion (UE_ADL motion capture; virtual IMU and camera synthesised from the markers, as",
+        "`armtrack import-mocap --virtual-sensors` makes them). The filters' defaults were chosen on the",
+        f"**tuning** subjects ({', '.join(tuning)}) and are reported on the **validation** subjects",
+        f"({', '.join(validation)}), which the choice never saw. *exact*: the set-up as measured;",
+        "*realistic*: lengths by tape measure (±1.5 cm). Errors in cm: per trial mean and p95, averaged",
+        "over trials; x geometric: the ratio to the paper's rule (`geometric`), trial by trial, averaged;",
+        "elbow > IMU: trials where the elbow is worse than the IMU alone gives it (`geometric`'s elbow),",
+        "and by how much at worst; NEES: the wrist's normalised estimation error squared per degree of",
+        "freedom (1 when the reported uncertainty is right), median and range over trials.",
+        "",
+        "The defaults (`examples/params/real_arms.json`, the library's own values):",
+        "",
+        "```json",
+        json.dumps(params, indent=2),
+        "```",
+        "",
+        "| data | set-up | mode | trials | elbow | wrist | wrist p95 | x geometric (mean / p95) "
+        "| elbow > IMU | wrist >10 % worse | NEES/dof |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for (data, cond, mode), s in results.items():
+        nees = (
+            f"{s['nees_median']:.2f} ({s['nees_min']:.2f}–{s['nees_max']:.2f}), "
+            f"{s['nees_in_band']} in [0.5, 2]"
+            if "nees_median" in s
+            else ""
+        )
+        ratio = "1" if mode == "geometric" else f"{s['x_wrist']:.2f}x / {s['x_p95']:.2f}x"
+        worse = "" if mode == "geometric" else f"{s['elbow_worse']} (+{max(0.0, s['elbow_worst_cm']):.2f})"
+        bad = "" if mode == "geometric" else str(s["wrist_10pc_worse"])
+        lines.append(
+            f"| {data} | {cond} | {mode} | {s['trials']} | {s['elbow']:.2f} | {s['wrist']:.2f} | "
+            f"{s['wrist_p95']:.2f} | {ratio} | {worse} | {bad} | {nees} |"
+        )
+    lines += [
+        "",
+        "The grid (tuning subjects, exact set-up, `ekf`, before `model_error_cm`). drift: the elbow",
+        f"against `geometric`'s on a simulated {DRIFT['seconds']:g} s session whose IMU heading drifts",
+        f"{DRIFT['heading_drift_deg_per_s']:g} deg/s; a setting above {DRIFT_RATIO:g} is not eligible"
+        + (
+            "."
+            if any(c[1]["drift_ratio"] <= DRIFT_RATIO for c in grid)
+            else f", but none reached it (the best: {min(c[1]['drift_ratio'] for c in grid):.2f}), so the"
+            " choice was made among all of them: the defaults follow such a drift only a little."
+        ),
+        "",
+        "| " + " | ".join(GRID) + " | elbow | wrist | x geometric | elbow > IMU (worst) | drift |",
+        "|" + "---|" * (len(GRID) + 5),
+    ]
+    for setting, s, _ in grid:
+        lines.append(
+            "| "
+            + " | ".join(f"{v:g}" for v in setting.values())
+            + f" | {s['elbow']:.2f} | {s['wrist']:.2f} | {s['x_wrist']:.3f} | {s['elbow_worse']}"
+            f" (+{max(0.0, s['elbow_worst_cm']):.2f}) | {s['drift_ratio']:.2f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("root", type=Path)
+    p.add_argument("--out", type=Path, default=Path("real-arms"), help="where the imported sessions go")
+    p.add_argument("--validation", default="ADL004,ADL005", help="the subjects never tuned on")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--reuse", action="store_true", help="read the sessions already imported under --out")
+    p.add_argument("--write", type=Path, help="write the chosen parameters (JSON) here")
+    p.add_argument("--page", type=Path, help="write the results page (Markdown) here")
+    args = p.parse_args(argv)
+    command = "python " + " ".join(shlex.quote(a) for a in [sys.argv[0], *(argv or sys.argv[1:])])
+    estimator.configure()
+    held_out = set(args.validation.split(","))
+    sessions = import_all(args.root, args.out, args.seed, args.reuse)
+    subjects = sorted({subj for subj, _ in sessions["exact"].values()})
+    if not held_out <= set(subjects):
+        raise SystemExit(f"--validation {args.validation}: not all of them are in {args.root}")
+    split = {
+        "tuning": [k for k, (subj, _) in sessions["exact"].items() if subj not in held_out],
+        "validation": [k for k, (subj, _) in sessions["exact"].items() if subj in held_out],
+    }
+    tuning = [sessions["exact"][k][1] for k in split["tuning"]]
+    geo = scores(tuning, estimator.get_mode("geometric"))
+    (setting, _, rows), grid = choose(tuning, geo)
+    params = {**FIXED, **setting, "model_error_cm": model_error_for(rows)}
+    print("chosen:", json.dumps(params))
+    results = {}
+    for data, cond in itertools.product(split, CONDITIONS):
+        group = [sessions[cond][k][1] for k in split[data]]
+        geo_rows = scores(group, estimator.get_mode("geometric"))
+        for mode in REPORTED:
+            rows = geo_rows if mode == "geometric" else scores(group, estimator.get_mode(mode, **params))
+            results[(data, cond, mode)] = summary(rows, geo_rows)
+            s = results[(data, cond, mode)]
+            print(
+                f"{data:<11}{cond:<10}{mode:<10} elbow {s['elbow']:.2f} wrist {s['wrist']:.2f} "
+                f"p95 {s['wrist_p95']:.2f} x {s['x_wrist']:.3f}/{s['x_p95']:.3f} "
+                f"elbow worse {s['elbow_worse']} (+{s['elbow_worst_cm']:.2f})"
+                + (f" NEES {s['nees_median']:.2f}" if "nees_median" in s else "")
+            )
+    if args.write:
+        args.write.write_text(json.dumps(params, indent=2) + "\n")
+    if args.page:
+        held = sorted(held_out)
+        args.page.write_text(
+            page(params, results, grid, ([s for s in subjects if s not in held_out], held), command)
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
