@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import re
 import time
 from pathlib import Path
 
@@ -36,20 +35,11 @@ import estimator
 from estimator.fusion import load_sensor
 from estimator.fusion.synthesis import add_sensor_columns
 from estimator.replay import replay
+from sensors.datasets import mocap_trials
 from sensors.mocap import VirtualSensors, import_to_session
 from sensors.session import read_session
 
 TASKS = {"A": "reach across", "C": "comb hair", "D": "drink", "F": "forward reach"}
-NAME = re.compile(r"^(?P<subject>.+?)(?P<task>[ACDF])(?P<side>[RL])(?P<k>\d+)$")
-
-
-def trials(root: Path):
-    for static in sorted(root.glob("*/*_static.csv")):
-        subject = static.name[: -len("_static.csv")]
-        for path in sorted(static.parent.glob(f"{subject}*.csv")):
-            m = NAME.match(path.stem)
-            if m and path != static:
-                yield path, static, m["task"], m["side"]
 
 
 def main(argv=None) -> int:
@@ -89,7 +79,7 @@ def main(argv=None) -> int:
     modes = args.modes.split(",")
     params = json.loads(args.params.read_text()) if args.params else {}
     rows = []
-    todo = list(trials(args.root))
+    todo = [(t.path, t.static, t.task, t.side) for t in mocap_trials(args.root)]
     if not todo:
         raise SystemExit(f"{args.root}: no <SUBJECT>_static.csv with task trials found")
     for path, static, task, side in tqdm(todo, desc="trials", unit="trial"):

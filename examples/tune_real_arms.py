@@ -35,7 +35,6 @@ import argparse
 import datetime
 import itertools
 import json
-import re
 import shlex
 import subprocess
 import sys
@@ -47,10 +46,10 @@ from tqdm import tqdm
 import estimator
 from estimator.many import replay_many
 from estimator.replay import replay
+from sensors.datasets import DATASETS, mocap_trials
 from sensors.mocap import VirtualSensors, import_to_session
 from sensors.session import read_session
 
-NAME = re.compile(r"^(?P<subject>.+?)(?P<task>[ACDF])(?P<side>[RL])(?P<k>\d+)$")
 FIXED = {"upper_arm_from_imu": True, "forearm_deviation": True, "noise_adaptation": True}
 GRID = {
     "camera_heading_gain": (0.03, 0.1, 0.3, 1.0),
@@ -67,19 +66,10 @@ CONDITIONS = {"exact": {}, "realistic": {"taped_lengths_cm": 1.5}}
 REPORTED = ("geometric", "ekf", "rts")
 
 
-def trials(root: Path):
-    for static in sorted(root.glob("*/*_static.csv")):
-        subject = static.name[: -len("_static.csv")]
-        for path in sorted(static.parent.glob(f"{subject}*.csv")):
-            m = NAME.match(path.stem)
-            if m and path != static:
-                yield subject, path, static, m["side"]
-
-
 def import_all(root: Path, out: Path, seed: int, reuse: bool = False) -> dict:
     """``{condition: {trial: (subject, session)}}``, every trial imported with virtual sensors
     (``reuse``: read back from ``out`` where a previous run imported it)."""
-    todo = list(trials(root))
+    todo = [(t.subject, t.path, t.static, t.side) for t in mocap_trials(root)]
     if not todo:
         raise SystemExit(f"{root}: no <SUBJECT>/<SUBJECT>_static.csv with task trials found")
     sessions: dict = {c: {} for c in CONDITIONS}
@@ -276,7 +266,11 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("root", type=Path)
     p.add_argument("--out", type=Path, default=Path("real-arms"), help="where the imported sessions go")
-    p.add_argument("--validation", default="ADL004,ADL005", help="the subjects never tuned on")
+    p.add_argument(
+        "--validation",
+        default=",".join(DATASETS["ue-adl"].validation),
+        help="the subjects never tuned on (default: the data set's validation subjects)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--reuse", action="store_true", help="read the sessions already imported under --out")
     p.add_argument("--write", type=Path, help="write the chosen parameters (JSON) here")

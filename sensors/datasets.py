@@ -9,7 +9,15 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["Dataset", "DATASETS", "FolderReport", "inspect_folder", "describe"]
+__all__ = [
+    "Dataset",
+    "DATASETS",
+    "FolderReport",
+    "MocapTrialFile",
+    "inspect_folder",
+    "describe",
+    "mocap_trials",
+]
 
 
 @dataclass(frozen=True)
@@ -121,6 +129,35 @@ def inspect_folder(folder: str | Path) -> FolderReport:
         f"{folder}: neither data set's layout (UE_ADL: ADLnnn/ sub-folders; BROAD: NN_name.hdf5 files);"
         " `armtrack datasets` says what to fetch"
     )
+
+
+# a task trial of a UE_ADL-style folder: <SUBJECT><TASK><SIDE><k>.csv beside <SUBJECT>_static.csv
+_TASK_TRIAL = re.compile(r"^(?P<subject>.+?)(?P<task>[ACDF])(?P<side>[RL])(?P<k>\d+)$")
+
+
+@dataclass(frozen=True)
+class MocapTrialFile:
+    """One task trial of a UE_ADL-style folder: its subject, file, the subject's static trial, the
+    task (A reach across, C comb hair, D drink, F forward reach) and the side (R or L)."""
+
+    subject: str
+    path: Path
+    static: Path
+    task: str
+    side: str
+
+
+def mocap_trials(root: str | Path) -> list[MocapTrialFile]:
+    """The task trials under ``root`` (``<SUBJECT>/<SUBJECT>_static.csv`` and
+    ``<SUBJECT>/<SUBJECT><TASK><SIDE><k>.csv``), subject by subject, in name order."""
+    out = []
+    for static in sorted(Path(root).glob("*/*_static.csv")):
+        subject = static.name[: -len("_static.csv")]
+        for path in sorted(static.parent.glob(f"{subject}*.csv")):
+            m = _TASK_TRIAL.match(path.stem)
+            if m and path != static:
+                out.append(MocapTrialFile(subject, path, static, m["task"], m["side"]))
+    return out
 
 
 def _ue_adl(folder: Path, subjects: list[str]) -> FolderReport:

@@ -131,14 +131,10 @@ UPPER_ARM = (ORIENTATION, ANGULAR_VELOCITY)  # the blocks the IMU alone moves wi
 
 def real_arm_camera(camera: AbstractCameraMeasurement) -> AbstractCameraMeasurement:
     """``camera`` with the real-arm defaults' noise adaptation and gain fractions."""
-    return replace(
-        camera,
-        adaptation=NoiseAdaptation(enabled=REAL_ARM["noise_adaptation"]),
-        gain_fractions=(
-            *((n, 0.0) for n in UPPER_ARM if REAL_ARM["upper_arm_from_imu"]),
-            (HEADING_BIAS, REAL_ARM["camera_heading_gain"]),
-        ),
-    )
+    fractions = dict.fromkeys(UPPER_ARM, 0.0 if REAL_ARM["upper_arm_from_imu"] else 1.0)
+    fractions[HEADING_BIAS] = REAL_ARM["camera_heading_gain"]
+    adapted = replace(camera, adaptation=NoiseAdaptation(enabled=REAL_ARM["noise_adaptation"]))
+    return _with_fractions(adapted, fractions)
 
 
 REAL_ARM_PROCESS = ConstantRateArm(
@@ -215,6 +211,7 @@ def _camera_model_name(camera):
 
 
 def _with_fractions(camera, fractions: dict):
+    """``camera`` with ``fractions`` (block -> fraction of the gain) over its own; 1 is dropped."""
     held = {**dict(camera.gain_fractions), **fractions}
     return replace(camera, gain_fractions=tuple((k, v) for k, v in held.items() if v != 1.0))
 
@@ -554,10 +551,9 @@ def model_variance(mode, system: System) -> float:
     ``model_error_cm`` squared where the shoulder is fixed (the arm's unmodelled motion: the shoulder
     girdle's 1-3 cm, soft tissue, lengths off by a tape measure's error), 0 with a free shoulder, whose
     state holds the shoulder's motion."""
-    sigma = getattr(mode, "model_error_cm", 0.0)
     if SHOULDER_POSITION in system.space:
         return 0.0
-    return (0.01 * float(sigma)) ** 2
+    return (0.01 * float(mode.model_error_cm)) ** 2
 
 
 def camera_frame_result(

@@ -559,6 +559,11 @@ def test_datasets_says_what_to_fetch_and_checks_a_folder(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "ue-adl: 1 trial file(s)" in out and "choose settings on: ADL001\n" in out
     assert "report on (validation): ADL004" in out and "missing: ADL004/: no task trial" in out
+    from sensors.datasets import mocap_trials  # what the validation scripts iterate over
+
+    (found,) = mocap_trials(tmp_path / "ue")  # the static trials are not task trials
+    assert (found.subject, found.task, found.side, found.path.name) == ("ADL001", "D", "R", "ADL001DR1.csv")
+    assert found.static == tmp_path / "ue" / "ADL001" / "ADL001_static.csv"
     assert main(["datasets", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "neither data set's layout" in err and len(err.strip().splitlines()) == 1
