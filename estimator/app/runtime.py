@@ -56,6 +56,7 @@ __all__ = [
     "cache_usage",
     "clear_cache",
     "enable_compilation_cache",
+    "disable_compilation_cache",
     "EIGEN_FLAG",
     "YNN_FLAG",
     "configure_xla",
@@ -203,6 +204,18 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | No
         for key, value in settings.items():
             os.environ[key.upper()] = str(value)
     return folder
+
+
+def disable_compilation_cache() -> None:
+    """Compile every program afresh in this process: no persistent compilation cache, not even one
+    that JAX's own ``JAX_COMPILATION_CACHE_DIR`` names (``armtrack --no-cache``). Like
+    :func:`enable_compilation_cache`, it acts before the process's first compilation."""
+    if "jax" in sys.modules:
+        import jax
+
+        jax.config.update("jax_enable_compilation_cache", False)
+    else:
+        os.environ["JAX_ENABLE_COMPILATION_CACHE"] = "false"
 
 
 def _entries(folder: Path | None) -> list[Path]:

@@ -92,7 +92,7 @@ class _TopHelp(_Help):
 
 def main(argv: list[str] | None = None) -> int:
     """The command line. Arguments are parsed, and bad ones refused, before JAX is imported."""
-    from estimator.app.runtime import configure_xla, enable_compilation_cache
+    from estimator.app.runtime import configure_xla, disable_compilation_cache, enable_compilation_cache
     from estimator.modes import ModeParameterError, UnknownModeError
     from sensors.session import BadRowError, SessionError
 
@@ -104,7 +104,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = _build_parser().parse_args(argv)
         configure_xla()  # the application's process-wide XLA settings, before any JAX computation
-        if not args.no_cache:
+        if args.no_cache:
+            disable_compilation_cache()
+        else:
             try:
                 enable_compilation_cache()
             except ValueError as exc:  # a bad ARMTRACK_CACHE_MAX_MB

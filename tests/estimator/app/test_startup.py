@@ -249,7 +249,10 @@ def test_the_command_line_reuses_compiled_programs_across_processes_and_lengths(
     assert "jit__geometric_fusion" not in second["misses"], second
     assert len(second["misses"]) <= 2, second
     held = runtime.cache_usage(cache)
-    off = run("--no-cache", "replay", str(folders[1]), "--mode", "geometric")
+    # --no-cache compiles afresh even where JAX's own variable names a cache (the suite's does)
+    off = run(
+        "--no-cache", "replay", str(folders[1]), "--mode", "geometric", JAX_COMPILATION_CACHE_DIR=str(cache)
+    )
     assert off["rc"] == 0 and not off["hits"] and runtime.cache_usage(cache) == held
     proc = subprocess.run(
         [sys.executable, "-m", "estimator", "cache", "--clear"],
