@@ -25,13 +25,22 @@ then looks for a blob of the band's size near the predicted position (the band b
 distractor), and otherwise restarts from the prediction next frame instead of following the
 distractor away. ``confidence`` is the product of the five scores (mass against the first frame's,
 size, shape, motion, colour), each in [0, 1].
+
+The arm bounds the search: the caller may give each frame the region of the image the band can
+occupy (``reach``: a convex polygon in pixels, e.g. the image of the sphere of forearm length around
+the IMU's elbow, ``estimator.fusion.reach.ArmReach``). The back-projection is then cut to it, so
+CAMSHIFT, the checks and the whole-frame re-acquisition see nothing of the band's colour outside
+it: an object of the band's colour out of the arm's reach is never taken for the band. A frame with
+no position says why (``TrackPoint.reason``): ``hidden`` (nothing of the band's size found),
+``outside_reach`` (a blob of the band's size and colour was there, but outside the reachable
+region), ``refused`` (a window that failed a check).
 """
 
 from __future__ import annotations
 
 import itertools
 from collections import deque
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -42,6 +51,7 @@ __all__ = [
     "TrackerConfig",
     "CamShiftTracker",
     "TrackPoint",
+    "LOST_REASONS",
     "read_video",
     "track_frames",
     "find_band",
@@ -120,13 +130,19 @@ class TrackerConfig:
     max_doubt_frames: int = 15  # refused this many frames in a row: start afresh from CAMSHIFT
 
 
+# why a frame has no position (camera.csv's lost_reason; empty where the band was tracked)
+LOST_REASONS = ("hidden", "outside_reach", "refused", "repeated_frame")
+
+
 @dataclass(frozen=True)
 class TrackPoint:
-    """One frame's result: centroid (px, raw image) or NaN when lost; back-projection mass ratio."""
+    """One frame's result: centroid (px, raw image) or NaN when lost; back-projection mass ratio;
+    where lost, why (one of :data:`LOST_REASONS`; empty when tracked)."""
 
     u: float
     v: float
     confidence: float
+    reason: str = ""
 
     @property
     def tracked(self) -> bool:
@@ -172,6 +188,7 @@ class CamShiftTracker:
         self._last: np.ndarray | None = None  # last accepted position (px) ...
         self._velocity = np.zeros(2)  # ... and its motion per frame
         self._gap = 0  # frames since then
+        self._why = "hidden"  # why the frame being tracked has no position, when it has none
 
     def _mask(self, hsv: np.ndarray) -> np.ndarray:
         c = self.config
@@ -244,24 +261,46 @@ class CamShiftTracker:
     def _lose(self, confidence: float = 0.0) -> TrackPoint:
         self.lost = True
         self._last = None
-        return TrackPoint(np.nan, np.nan, confidence)
+        return TrackPoint(np.nan, np.nan, confidence, self._why)
 
-    def update(self, frame: np.ndarray, predicted: tuple[float, float] | None = None) -> TrackPoint:
+    def _reason(self, prob: np.ndarray, outside: np.ndarray | None) -> str:
+        """Why a frame has no position when nothing of the band's size was found in ``prob``: a
+        blob of its size in the back-projection ``outside`` the reachable region, or hidden."""
+        if outside is not None and self._reacquire(outside) is not None:
+            return "outside_reach"
+        return "hidden"
+
+    def update(
+        self,
+        frame: np.ndarray,
+        predicted: tuple[float, float] | None = None,
+        reach: np.ndarray | None = None,
+    ) -> TrackPoint:
         """Track one BGR frame. ``predicted``: where the arm's model expects the band (px), when
-        the caller has a prediction; else the band's own constant-velocity extrapolation."""
+        the caller has a prediction; else the band's own constant-velocity extrapolation.
+        ``reach``: the convex region (``(k, 2)`` polygon, px) the band can occupy in this frame;
+        nothing outside it is taken for the band (None: the whole frame)."""
         c = self.config
         hsv = cv2.cvtColor(frame, cv2.COLOR_BGR2HSV)
         mask = self._mask(hsv)
         prob = self._backproject(hsv, mask)
+        outside = None
+        if reach is not None:
+            inside = np.zeros(prob.shape, np.uint8)
+            cv2.fillConvexPoly(inside, np.round(np.asarray(reach, float)).astype(np.int32), 255)
+            outside = cv2.bitwise_and(prob, cv2.bitwise_not(inside))
+            prob = cv2.bitwise_and(prob, inside)
+        self._why = "hidden"
         if self.lost:
             found = self._reacquire(prob)
             if found is None:
-                return TrackPoint(np.nan, np.nan, 0.0)
+                return TrackPoint(np.nan, np.nan, 0.0, self._reason(prob, outside))
             self.window, self.lost = found, False
         criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, c.max_iterations, c.epsilon_px)
         _, window = cv2.CamShift(prob, self.window, criteria)
         x, y, w, h = window
         if w < c.min_window_px or h < c.min_window_px:
+            self._why = self._reason(prob, outside)
             return self._lose()
         mass, centre, colour = self._measure(prob, hsv, mask, window)
         self._gap += 1
@@ -274,6 +313,7 @@ class CamShiftTracker:
         if centre is None or mass < c.lost_fraction * self.reference_mass:
             near = self._near(prob, at, gate) if at is not None else None  # the band moved on
             if near is None:
+                self._why = self._reason(prob, outside)
                 return self._lose(mass / self.reference_mass)
             window = near
             mass, centre, colour = self._measure(prob, hsv, mask, window)
@@ -305,12 +345,12 @@ class CamShiftTracker:
                         max(int(2 * half), 2),
                     )
                     self.window = self._clip(self.window, prob.shape)
-                return TrackPoint(np.nan, np.nan, 0.0)
+                return TrackPoint(np.nan, np.nan, 0.0, "refused")
             window = near
             mass, centre, colour = self._measure(prob, hsv, mask, window)
             if centre is None:
                 self._doubts += 1
-                return TrackPoint(np.nan, np.nan, 0.0)
+                return TrackPoint(np.nan, np.nan, 0.0, "refused")
             jump = float(np.hypot(*(centre - at))) if at is not None else 0.0
             growth, shape = mass / self.recent_mass, self._shape(window)
         self.window = window
@@ -369,19 +409,26 @@ def track_targets(
     frames: Iterable[np.ndarray],
     rois: Sequence[tuple[int, int, int, int]],
     config: TrackerConfig | None = None,
+    reach: Callable[[int], np.ndarray | None] | None = None,
+    reasons: list[str] | None = None,
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """One tracker per region of the first frame (the band, a shoulder target), all in one pass
-    over the frames; ``(uv, confidence)`` per region, ``uv`` NaN where that target was lost."""
+    over the frames; ``(uv, confidence)`` per region, ``uv`` NaN where that target was lost.
+    ``reach(k)``: the region (convex polygon, px) the first target (the band) can occupy in frame
+    ``k``, or None (see :meth:`CamShiftTracker.update`). ``reasons``, when given, receives the
+    first target's :attr:`TrackPoint.reason` per frame."""
     it = iter(frames)
     try:
         first = next(it)
     except StopIteration:
         raise ValueError("no frames to track") from None
     trackers = [CamShiftTracker(first, tuple(roi), config) for roi in rois]
-    points = [[t.update(first)] for t in trackers]
-    for frame in it:
-        for t, out in zip(trackers, points, strict=True):
-            out.append(t.update(frame))
+    points: list[list[TrackPoint]] = [[] for _ in trackers]
+    for k, frame in enumerate(itertools.chain([first], it)):
+        for j, (t, out) in enumerate(zip(trackers, points, strict=True)):
+            out.append(t.update(frame, reach=reach(k) if reach is not None and j == 0 else None))
+    if reasons is not None:
+        reasons[:] = [p.reason for p in points[0]]
     return [
         (np.array([[p.u, p.v] for p in pts], float), np.array([p.confidence for p in pts], float))
         for pts in points
@@ -393,9 +440,14 @@ def track_session(
     roi: tuple[int, int, int, int] | None = None,
     config: TrackerConfig | None = None,
     shoulder_roi: tuple[int, int, int, int] | None = None,
+    reach: Callable[[float], np.ndarray | None] | None = None,
 ):
-    """CAMSHIFT over a session's video; returns the ``camera.csv`` table (with a ``confidence``
-    column; a frame whose picture repeats the previous one, a frozen camera, gets no position).
+    """CAMSHIFT over a session's video; returns the ``camera.csv`` table (with ``confidence`` and
+    ``lost_reason`` columns, see :data:`LOST_REASONS`; a frame whose picture repeats the previous
+    one, a frozen camera, gets no position). ``reach(t)``: the region (convex polygon, px) the band
+    can occupy at frame time ``t`` (s, the session's clock), e.g.
+    ``estimator.fusion.reach.ArmReach(session)``; where the band's region in the first frame lies
+    outside it (a wrong camera pose or lengths), it is not used, with a warning.
     Frame times come from ``video_t0``/``video_fps`` in ``session.json`` when given, else from the
     container's timestamps. ``roi`` defaults to the simulator's ``simulation.band_roi``, else to
     the box a previous ``armtrack track`` stored (``tracking.band_roi``). ``shoulder_roi`` (default:
@@ -427,6 +479,46 @@ def track_session(
 
     rois = [tuple(roi)] + ([tuple(shoulder_roi)] if shoulder_roi is not None else [])
     stamps, repeated = [], []
+    meta = session.meta
+    recorded = None
+    if "video_timestamps" in meta:  # a recording: frame times on the session clock
+        from .session import Schema, read_table
+
+        name = meta["video_timestamps"]
+        recorded = read_table(session.path / name, Schema(name, ("t",)))["t"]
+
+    def frame_time(k: int) -> float:
+        if recorded is not None:
+            return float(recorded[k]) if k < len(recorded) else float("nan")
+        if "video_fps" in meta:
+            return float(meta.get("video_t0", 0.0)) + k / float(meta["video_fps"])
+        return stamps[k] + float(meta.get("video_t0", 0.0))
+
+    use_reach = reach is not None
+
+    def region(k: int):
+        nonlocal use_reach
+        if not use_reach:
+            return None
+        polygon = reach(frame_time(k))
+        if k == 0 and polygon is not None:
+            x, y, w, h = rois[0]
+            centre = (float(x + w / 2), float(y + h / 2))
+            contour = np.asarray(polygon, np.float32).reshape(-1, 1, 2)
+            if cv2.pointPolygonTest(contour, centre, False) < 0:
+                import warnings
+
+                warnings.warn(
+                    f"{session.path}: the band's region {tuple(rois[0])} lies outside where the arm can put "
+                    "it (session.json's camera pose or lengths disagree with the video); tracking over the "
+                    "whole frame",
+                    stacklevel=3,
+                )
+                use_reach = False
+                return None
+        return polygon
+
+    reasons: list[str] = []
     with VideoSource.open(video) as source:
 
         def frames_of():
@@ -436,7 +528,7 @@ def track_session(
                 yield f.image
 
         try:
-            tracked = track_targets(frames_of(), rois, config)
+            tracked = track_targets(frames_of(), rois, config, region, reasons)
             (uv, confidence), shoulder = tracked[0], tracked[1:]
         except SessionError:
             raise
@@ -445,30 +537,26 @@ def track_session(
     # a frozen camera's repeated pictures hold no position at their times (sensors.video)
     again = np.asarray(repeated[: len(uv)], bool)
     uv[again], confidence[again] = np.nan, 0.0
+    reasons = ["repeated_frame" if r else why for why, r in zip(reasons, again, strict=True)]
     shoulder_uv = shoulder[0][0] if shoulder else None
     if shoulder_uv is not None:
         shoulder_uv[again] = np.nan
-    meta = session.meta
     if source.dropped:
         import warnings
 
         warnings.warn(
             f"{video}: {source.dropped} dropped frames detected in {len(source.gaps)} gaps", stacklevel=2
         )
-    if "video_timestamps" in meta:  # a recording: frame times on the session clock
-        from .session import Schema, read_table
-
-        ts = read_table(session.path / meta["video_timestamps"], Schema(meta["video_timestamps"], ("t",)))[
-            "t"
-        ]
-        n = min(len(ts), len(uv))  # a killed recording may hold one more time than frames, or fewer
-        uv, confidence, t = uv[:n], confidence[:n], ts[:n]
+    if recorded is not None:
+        n = min(len(recorded), len(uv))  # a killed recording may hold one more time than frames, or fewer
+        uv, confidence, t, reasons = uv[:n], confidence[:n], recorded[:n], reasons[:n]
         shoulder_uv = None if shoulder_uv is None else shoulder_uv[:n]
     elif "video_fps" in meta and not source.dropped:
         t = float(meta.get("video_t0", 0.0)) + np.arange(len(uv)) / float(meta["video_fps"])
     else:
         t = np.asarray(stamps) + float(meta.get("video_t0", 0.0))
-    return camera_table(t, uv, {"confidence": [f"{c:.3f}" for c in confidence]}, shoulder_uv)
+    extra = {"confidence": [f"{c:.3f}" for c in confidence], "lost_reason": list(reasons)}
+    return camera_table(t, uv, extra, shoulder_uv)
 
 
 def tracking_errors(tracked, truth) -> dict:

@@ -210,3 +210,107 @@ def test_a_prediction_on_the_first_frame_is_taken(short_video_sim):
     assert p.tracked and np.hypot(*(np.array([p.u, p.v]) - sim.wrist_pixel[0])) < 2.0
     far = sim.wrist_pixel[0] + [80.0, 0.0]
     assert not CamShiftTracker(sim.frames[0], roi).update(sim.frames[0], predicted=tuple(far)).tracked
+
+
+# --- the arm bounds the tracker (estimator.fusion.reach) ---
+
+
+@pytest.fixture(scope="module")
+def hidden_band():
+    """4 s of elbow flexion, the band hidden by a hand for 0.8 s from 1.5 s; its reach from the IMU."""
+    from estimator.fusion.reach import ArmReach
+    from sensors.simulate import simulate
+
+    sim = simulate(seconds=4.0, seed=3, exercise="elbow_flexion", occlusions=((1.5, 0.8),))
+    reach = ArmReach(sim.session)
+    return sim, [reach(t) for t in sim.cam_t]
+
+
+def _with_lookalike(sim, offset_px, moving):
+    """The frames with a disc of the band's own colour (a green mug) offset_px from the band's
+    first position, still or circling it at that distance once every 4 s."""
+    frames = []
+    for k, frame in enumerate(sim.frames):
+        angle = 2 * np.pi * sim.cam_t[k] / 4.0 if moving else 0.0
+        c = sim.wrist_pixel[0] + offset_px * np.array([np.cos(angle), np.sin(angle)])
+        frame = frame.copy()
+        cv2.circle(frame, (int(c[0]), int(c[1])), 9, sim.config.band_bgr, -1, lineType=cv2.LINE_AA)
+        frames.append(frame)
+    return frames
+
+
+def test_the_arms_reach_holds_the_band_and_excludes_what_is_far_from_it(hidden_band):
+    sim, polygons = hidden_band
+    inside = np.array(
+        [
+            cv2.pointPolygonTest(p.reshape(-1, 1, 2), tuple(map(float, w)), True)
+            for p, w in zip(polygons, sim.wrist_pixel, strict=True)
+        ]
+    )
+    assert (inside > 5.0).all()  # the true band, with room to spare (measured: 21 px at least)
+    far = np.array(
+        [
+            cv2.pointPolygonTest(p.reshape(-1, 1, 2), tuple(map(float, w + [150.0, 0.0])), True)
+            for p, w in zip(polygons, sim.wrist_pixel, strict=True)
+        ]
+    )
+    assert (far < 0).all()  # 150 px from the band: out of the arm's reach (forearm 27 cm at ~2 m)
+    from estimator.fusion.reach import ArmReach
+
+    with pytest.raises(ValueError, match="reach margin"):
+        ArmReach(sim.session, margin_m=-0.01)
+    assert ArmReach(sim.session)(sim.imu_t[-1] + 1.0) is None  # no IMU there: no bound
+
+
+@pytest.mark.parametrize("offset_px, moving", [(150, False), (250, False), (200, True)])
+def test_a_lookalike_out_of_the_arms_reach_is_never_taken_for_the_band(hidden_band, offset_px, moving):
+    """The issue's case: the band hidden, an object of its colour elsewhere in the room. Over the
+    whole frame the re-acquisition takes the object (measured: 25 of the 26 hidden frames reported,
+    and followed after the band is back); within the arm's reach it is never taken."""
+    from sensors.camshift import track_targets
+
+    sim, polygons = hidden_band
+    frames = _with_lookalike(sim, offset_px, moving)
+    roi = sim.session.meta["simulation"]["band_roi"]
+    hidden, visible = sim.band_fraction < 0.05, sim.band_fraction >= 0.5
+    assert hidden.sum() >= 20
+    ((free, _),) = track_targets(frames, [roi])
+    assert (~np.isnan(free[hidden, 0])).sum() > 10  # the failure the arm's reach removes
+    reasons: list[str] = []
+    ((uv, _),) = track_targets(frames, [roi], None, lambda k: polygons[k], reasons)
+    tracked = ~np.isnan(uv[:, 0])
+    err = np.linalg.norm(uv - sim.wrist_pixel, axis=1)
+    (a, b), *_ = _runs(hidden)
+    assert tracked[a:b].sum() <= 2  # at most 2 frames reported while hidden
+    back = b + np.flatnonzero(visible[b:])[0]
+    assert tracked[back] and err[back] < 5.0  # re-acquired on the first frame the band is back
+    assert (tracked & (err < 5.0))[visible].mean() >= 0.95
+    assert all(reasons[k] in ("hidden", "outside_reach") for k in range(a, b) if not tracked[k])
+    assert "outside_reach" in reasons[a:b]  # the object was there, out of reach
+    assert all(r == "" for r, t in zip(reasons, tracked, strict=True) if t)
+
+
+def test_track_bounds_the_band_by_the_imu_and_says_why_frames_are_lost(tmp_path, hidden_band, capsys):
+    import json
+
+    from estimator.app.cli import main
+
+    sim, _ = hidden_band
+    folder = write_simulation(sim, tmp_path / "s")
+    assert main(["track", str(folder)]) == 0
+    out = capsys.readouterr().out
+    assert "within the arm's reach (+8 cm)" in out and " hidden" in out, out
+    table = read_session(folder).camera
+    reasons = table.extra["lost_reason"]
+    lost = np.isnan(table["u"])
+    assert lost.sum() >= 20 and all(bool(r) == bool(x) for r, x in zip(reasons, lost, strict=True))
+    assert set(reasons) <= {"", "hidden", "outside_reach", "refused", "repeated_frame"}
+    assert main(["track", str(folder), "--reach-margin", "-1"]) == 2
+    assert "--reach-margin: expected 0-100 cm" in capsys.readouterr().err
+    # a camera pose that puts the arm elsewhere: the bound is not used, with a warning
+    meta = json.loads((folder / "session.json").read_text())
+    meta["camera"]["t"] = [meta["camera"]["t"][0] + 1.0, *meta["camera"]["t"][1:]]
+    (folder / "session.json").write_text(json.dumps(meta))
+    with pytest.warns(UserWarning, match="lies outside where the arm can put it"):
+        assert main(["track", str(folder)]) == 0
+    assert np.isnan(read_session(folder).camera["u"]).sum() == lost.sum()  # as over the whole frame

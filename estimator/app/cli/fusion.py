@@ -247,6 +247,7 @@ def _with_sensors(mode, specs: list[str]):
 def _cmd_demo(args) -> int:
     from estimator.analysis.metrics import write_estimates
     from estimator.app.plot import plot_comparison
+    from estimator.fusion.reach import ArmReach
     from estimator.modes import available_modes, mode_from_params
     from estimator.replay import replay
     from sensors.camshift import track_session, tracking_errors
@@ -260,7 +261,7 @@ def _cmd_demo(args) -> int:
     write_simulation(sim, folder, overwrite=True)
     print(f"simulated {args.seconds:g} s of '{args.exercise}' (seed {args.seed}) with video -> {folder}")
     session = read_session(folder)
-    table = track_session(session)
+    table = track_session(session, reach=ArmReach(session))  # where the IMU's arm can put the band
     write_table(folder / "camera.csv", table)
     tracking = tracking_errors(table, read_table(folder / "truth_camera.csv", CAMERA_SCHEMA))
     print(

@@ -102,6 +102,19 @@ def _add_track(sub) -> None:
         help="X,Y,W,H of a second target, on the shoulder, in the first frame (px): camera.csv gains "
         "shoulder_u,shoulder_v (for --shoulder free)",
     )
+    t.add_argument(
+        "--reach-margin",
+        type=float,
+        default=8.0,
+        metavar="CM",
+        help="the band is searched for only where the arm can put it: inside the image of the sphere "
+        "of forearm length around the IMU's elbow, grown by this much (cm; default: 8)",
+    )
+    t.add_argument(
+        "--no-reach",
+        action="store_true",
+        help="search the whole frame, not only where the IMU's arm can put the band",
+    )
     _add_bad_rows(t)
 
 
@@ -277,7 +290,7 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_track(args) -> int:
-    from sensors.camshift import track_session
+    from sensors.camshift import LOST_REASONS, track_session
     from sensors.session import update_session_json, write_table
 
     session = _read_session(args, args.session)
@@ -285,7 +298,14 @@ def _cmd_track(args) -> int:
     if args.auto_roi is not None:
         roi, how = _auto_roi(session, args.auto_roi), f"--auto-roi {args.auto_roi}"
         print(f"band found at {','.join(map(str, roi))} (x,y,w,h px in the first frame)")
-    table = track_session(session, roi, shoulder_roi=args.shoulder_roi)
+    reach = None
+    if not args.no_reach:
+        from estimator.fusion.reach import ArmReach
+
+        if not 0.0 <= args.reach_margin <= 100.0:
+            raise UsageError(f"--reach-margin: expected 0-100 cm, got {args.reach_margin:g}")
+        reach = ArmReach(session, margin_m=args.reach_margin / 100.0)
+    table = track_session(session, roi, shoulder_roi=args.shoulder_roi, reach=reach)
     if roi is not None or args.shoulder_roi is not None:  # stored: the next `track` starts from them
         tracking = dict(session.meta.get("tracking", {}))
         if roi is not None:
@@ -295,10 +315,13 @@ def _cmd_track(args) -> int:
         update_session_json(args.session, lambda meta: {**meta, "tracking": tracking})
     write_table(args.session / "camera.csv", table)
     lost = int(sum(1 for u in table["u"] if u != u))
-    also = ""
+    why = [r for r in table.extra["lost_reason"] if r]
+    counts = ", ".join(f"{why.count(r)} {r.replace('_', ' ')}" for r in LOST_REASONS if r in why)
+    also = f": {counts}" if counts else ""
     if "shoulder_u" in table:
-        also = f", the shoulder target lost in {int(np.isnan(table['shoulder_u']).sum())}"
-    print(f"tracked {len(table)} frames ({lost} lost{also}) -> {args.session / 'camera.csv'}")
+        also += f"; the shoulder target lost in {int(np.isnan(table['shoulder_u']).sum())}"
+    bound = "over the whole frame" if reach is None else f"within the arm's reach (+{args.reach_margin:g} cm)"
+    print(f"tracked {len(table)} frames {bound} ({lost} lost{also}) -> {args.session / 'camera.csv'}")
     return 0
 
 
