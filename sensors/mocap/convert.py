@@ -20,6 +20,7 @@ marker set (``RSHO1-4`` acromion, ``RUAR1-4`` upper arm, ``RLAR1-4`` forearm, ``
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -220,10 +221,15 @@ def import_trial(
     up: str = "z",
     outlier_m: float = 0.01,
     elbow_centre: str = "epicondyles",
+    functional: Sequence[str | os.PathLike | MarkerData] = (),
 ) -> MocapTrial:
     """Import one task trial with its static calibration trial (paths or :class:`MarkerData`).
     ``elbow_centre``: ``"epicondyles"`` (their midpoint, carried by the upper-arm cluster) or
-    ``"functional"`` (that point moved onto the functional flexion axis; the module says how)."""
+    ``"functional"`` (that point moved onto the functional flexion axis; the module says how).
+    ``functional``: the subject's other trials of the same arm (paths or :class:`MarkerData`),
+    pooled with this one to locate the shoulder's centre and the elbow's axis (one 3-5 s task
+    alone may move the joint too little); the report then gives the single trial's fit beside
+    the pooled one."""
     side = side.upper()
     if side not in ("R", "L"):
         raise MocapError(f"side {side!r}: expected R or L")
@@ -254,11 +260,37 @@ def import_trial(
         carried = fits_static[key].to_world(local_lm[lm])
         err = np.linalg.norm(carried - static_s[name], axis=-1)
         static_residual[lm] = {"median": float(1000 * np.nanmedian(err)), "max": float(1000 * np.nanmax(err))}
+    pooled, sources = [], [trial.source]
+    for other in functional:
+        other = other if isinstance(other, MarkerData) else read_markers(other)
+        sources.append(other.source)
+        missing = [n for names in clusters.values() for n in names if n not in other]
+        if missing:
+            raise MocapError(
+                f"{other.source}: marker(s) {', '.join(missing)} not in the file (see --markers)"
+            )
+        other_s = other.transformed(A)  # the same axes as this trial: one set of cluster frames
+        pooled.append(
+            {
+                k: fit_cluster(other_s, clusters[k], fits[k].local, outlier_m)
+                for k in ("acromion", "upper_arm", "forearm")
+            }
+        )
     try:
-        gh = joint_centre(fits["acromion"], fits["upper_arm"])
-        axis = hinge_axis(fits["upper_arm"], fits["forearm"])
+        gh = joint_centre(
+            fits["acromion"], fits["upper_arm"], more=[(f["acromion"], f["upper_arm"]) for f in pooled]
+        )
+        axis = hinge_axis(
+            fits["upper_arm"], fits["forearm"], more=[(f["upper_arm"], f["forearm"]) for f in pooled]
+        )
     except MocapError as exc:
         raise MocapError(f"{trial.source}: {exc}") from None
+    single = None
+    if pooled:  # this trial's own fit, for the report
+        try:
+            single = joint_centre(fits["acromion"], fits["upper_arm"])
+        except MocapError as exc:
+            single = str(exc)
     shoulder = gh.world(fits["acromion"], fits["upper_arm"])
     carry = lambda lm: fits[LANDMARKS[lm]].to_world(local_lm[lm])  # noqa: E731
     wrist = 0.5 * (carry("radial_styloid") + carry("ulnar_styloid"))
@@ -303,6 +335,8 @@ def import_trial(
         "frames": len(trial),
         "frames_with_truth": int(ok.sum()),
         "glenohumeral_residual_mm": 1000 * gh.rms_m,
+        "glenohumeral_condition": gh.condition,
+        "functional_trials": sources,  # the trials the joint centres were located from
         "elbow_axis_residual_mm": 1000 * axis.rms_m,
         "static_landmark_residual_mm": static_residual,
         "rejected_markers": {k: f.rejected for k, f in fits.items() if f.rejected},
@@ -317,5 +351,17 @@ def import_trial(
         "shoulder_displacement_mean_cm": float(100 * move.mean()),
         "shoulder_displacement_max_cm": float(100 * move.max()),
     }
+    if isinstance(single, JointCentre):
+        own = single.world(fits["acromion"], fits["upper_arm"])  # the fits are already shifted by origin
+        report["single_trial"] = {
+            "glenohumeral_residual_mm": 1000 * single.rms_m,
+            "glenohumeral_condition": single.condition,
+            "upper_arm_length_m": float(np.nanmedian(np.linalg.norm(elbow - own, axis=-1)[ok])),
+            "shoulder_centre_shift_mm": float(
+                1000 * np.nanmedian(np.linalg.norm(own - shoulder, axis=-1)[ok])
+            ),
+        }
+    elif single is not None:
+        report["single_trial"] = {"error": single}
     elbow_local = centre_upper if elbow_centre == "functional" else mid_upper
     return MocapTrial(trial.t, shoulder, elbow, wrist, side, fits, local_lm, gh, axis, report, elbow_local)

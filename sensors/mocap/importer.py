@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 from ..session import atomic_write_text, read_json, validate_meta, write_session, write_table
@@ -31,13 +32,17 @@ def import_to_session(
     overwrite: bool = False,
     up: str = "z",
     elbow_centre: str = "epicondyles",
+    functional: Sequence[str | os.PathLike] = (),
 ) -> tuple[MocapTrial, dict, list[Path]]:
     """Import and write; returns the trial, the report (with the model's floors when virtual
-    sensors were made) and the files written."""
+    sensors were made) and the files written. ``functional``: the subject's other trials of the
+    same arm, pooled with this one for the joint centres (:func:`~sensors.mocap.convert.import_trial`)."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise MocapError(f"{out}: exists and is not a folder")
-    imported = import_trial(trial, static, side, marker_map, up, elbow_centre=elbow_centre)
+    imported = import_trial(
+        trial, static, side, marker_map, up, elbow_centre=elbow_centre, functional=functional
+    )
     report = dict(imported.report)
     recorded = (out / "session.json").exists() and virtual is None
     targets = ["truth.csv", "mocap.json"] + (["imu.csv", "camera.csv", "session.json"] if virtual else [])

@@ -114,6 +114,13 @@ def landmarks_in_cluster(static: MarkerData, fit: ClusterFit, names) -> dict[str
     return out
 
 
+# A SCoRE fit's condition number above this: the joint moved too little in too few directions to
+# locate its centre well. Measured on UE_ADL (the 44 trials of ADL001-005): one trial alone 19-176
+# (the reaching tasks mostly above 60, their centres 13-66 mm from the subject's pooled one, the
+# upper arm up to 1.8 cm off), the subject's trials pooled 7-12.
+POORLY_DETERMINED_CONDITION = 60.0
+
+
 @dataclass(frozen=True)
 class JointCentre:
     """A ball joint between two clusters: its coordinates in each frame and its residual."""
@@ -129,23 +136,34 @@ class JointCentre:
         return 0.5 * (a.to_world(self.local_a) + b.to_world(self.local_b))
 
 
-def _stacked(a: ClusterFit, b: ClusterFit) -> tuple[np.ndarray, np.ndarray, int]:
-    ok = a.valid & b.valid
-    if ok.sum() < 10:
-        raise MocapError(f"only {int(ok.sum())} frames see both clusters; a joint needs at least 10")
-    A = np.concatenate([a.R[ok], -b.R[ok]], axis=2).reshape(-1, 6)
-    rhs = (b.p[ok] - a.p[ok]).reshape(-1)
-    return A, rhs, int(ok.sum())
+def _stacked(a: ClusterFit, b: ClusterFit, more=()) -> tuple[np.ndarray, np.ndarray, int]:
+    """The stacked SCoRE/SARA system of the pair ``(a, b)`` and of the ``more`` pairs (the same two
+    segments in other trials, with the same cluster layouts: pooled functional trials)."""
+    blocks, rhs, n = [], [], 0
+    for a_, b_ in ((a, b), *more):
+        ok = a_.valid & b_.valid
+        blocks.append(np.concatenate([a_.R[ok], -b_.R[ok]], axis=2).reshape(-1, 6))
+        rhs.append((b_.p[ok] - a_.p[ok]).reshape(-1))
+        n += int(ok.sum())
+    if n < 10:
+        raise MocapError(f"only {n} frames see both clusters; a joint needs at least 10")
+    return np.concatenate(blocks), np.concatenate(rhs), n
 
 
-def joint_centre(a: ClusterFit, b: ClusterFit, min_motion_deg: float = 15.0) -> JointCentre:
+def joint_centre(a: ClusterFit, b: ClusterFit, min_motion_deg: float = 15.0, more=()) -> JointCentre:
     """SCoRE: the point fixed in both frames. Needs the segments to rotate relative to each other
-    (at least ``min_motion_deg``), or the centre is not determined; that raises a MocapError."""
-    A, rhs, n = _stacked(a, b)
+    (at least ``min_motion_deg``), or the centre is not determined; that raises a MocapError.
+    ``more``: the same pair of clusters in other trials (fitted with the same layouts), pooled
+    into one fit, as labs find joint centres from several trials."""
+    A, rhs, n = _stacked(a, b, more)
     x, *_ = np.linalg.lstsq(A, rhs, rcond=None)
     s = np.linalg.svd(A, compute_uv=False)
-    ok = a.valid & b.valid
-    rel = np.einsum("tji,tjk->tik", a.R[ok], b.R[ok])
+    rel = np.concatenate(
+        [
+            np.einsum("tji,tjk->tik", a_.R[a_.valid & b_.valid], b_.R[a_.valid & b_.valid])
+            for a_, b_ in ((a, b), *more)
+        ]
+    )
     angle = np.degrees(np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1)))
     if np.ptp(angle) < min_motion_deg:
         raise MocapError(
@@ -169,9 +187,10 @@ class HingeAxis:
     frames: int
 
 
-def hinge_axis(a: ClusterFit, b: ClusterFit) -> HingeAxis:
-    """SARA: the axis fixed in both frames (direction: the stacked system's near-null vector)."""
-    A, rhs, n = _stacked(a, b)
+def hinge_axis(a: ClusterFit, b: ClusterFit, more=()) -> HingeAxis:
+    """SARA: the axis fixed in both frames (direction: the stacked system's near-null vector);
+    ``more`` as in :func:`joint_centre`."""
+    A, rhs, n = _stacked(a, b, more)
     U, s, Vt = np.linalg.svd(A, full_matrices=False)
     v = Vt[-1]
     x = Vt[:-1].T @ ((U[:, :-1].T @ rhs) / s[:-1])

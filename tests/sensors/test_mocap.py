@@ -178,10 +178,12 @@ def test_kabsch_recovers_a_motion_and_rejects_an_outlier_marker():
     assert np.isnan(R2).all() and np.isnan(rms).all()
 
 
-def _segments(rng, n, joint_a, joint_b, hinge=None):
-    """Two clusters moving about a shared ball joint (or a hinge about ``hinge`` in a's frame)."""
-    local = rng.normal(scale=0.04, size=(4, 3))
-    local -= local.mean(0)
+def _segments(rng, n, joint_a, joint_b, hinge=None, local=None):
+    """Two clusters moving about a shared ball joint (or a hinge about ``hinge`` in a's frame);
+    ``local``: the clusters' marker layout (default: a random one)."""
+    if local is None:
+        local = rng.normal(scale=0.04, size=(4, 3))
+        local -= local.mean(0)
     Ra = rotvec_to_matrix(rng.normal(scale=0.4, size=(n, 3)))
     pa = rng.normal(scale=0.05, size=(n, 3))
     if hinge is None:
@@ -219,6 +221,66 @@ def test_score_finds_the_shared_centre_and_sara_the_hinge():
     fa, fb, _ = _segments(rng, 200, ja, jb, hinge=axis * 0.05)  # 6 deg of motion: not enough
     with pytest.raises(MocapError, match="turns by .* deg only"):
         joint_centre(fa, fb)
+
+
+def test_trials_pooled_locate_a_centre_that_no_single_trial_determines():
+    """Each trial turns the joint about one axis only (a hinge: its centre is anywhere on that
+    axis); two trials about different axes, pooled, locate it exactly (issue 35, part 4)."""
+    rng = np.random.default_rng(4)
+    ja, jb = np.array([0.02, -0.15, 0.01]), np.array([0.0, 0.12, 0.03])
+    local = rng.normal(scale=0.04, size=(4, 3))
+    local -= local.mean(0)
+    first = _segments(rng, 150, ja, jb, hinge=np.array([1.0, 0.0, 0.0]), local=local)
+    second = _segments(rng, 150, ja, jb, hinge=np.array([0.0, 0.6, 0.8]), local=local)
+    alone = joint_centre(first[0], first[1])
+    pooled = joint_centre(first[0], first[1], more=[second[:2]])
+    assert alone.condition > 1e6 and np.linalg.norm(alone.local_a - ja) > 1e-3  # not determined
+    assert pooled.condition < 100 and pooled.frames == 300
+    np.testing.assert_allclose(pooled.local_a, ja, atol=1e-9)
+    np.testing.assert_allclose(pooled.local_b, jb, atol=1e-9)
+
+
+def test_import_pools_the_subjects_trials_for_the_joint_centres():
+    """The drinking and combing excerpts of one subject: alone, their shoulder centres put the upper
+    arm at 27.98 and 26.86 cm; pooled, both trials give 28.50 and 28.46 cm, with a better
+    conditioned fit (19.6 against 51.8 and 32.4), and the report keeps the single trial's fit."""
+    alone = [import_trial(t, STATIC, "R") for t in (RIGHT, COMBING)]
+    pooled = [
+        import_trial(RIGHT, STATIC, "R", functional=[COMBING]),
+        import_trial(COMBING, STATIC, "R", functional=[RIGHT]),
+    ]
+    ua = lambda t: t.report["upper_arm_length_m"]  # noqa: E731
+    assert abs(ua(alone[0]) - ua(alone[1])) > 0.008
+    assert abs(ua(pooled[0]) - ua(pooled[1])) < 0.001
+    for one, both in zip(alone, pooled, strict=True):
+        assert both.report["glenohumeral_condition"] < 0.7 * one.report["glenohumeral_condition"]
+        single = both.report["single_trial"]
+        assert single["upper_arm_length_m"] == pytest.approx(ua(one), abs=1e-9)
+        assert single["glenohumeral_condition"] == pytest.approx(one.report["glenohumeral_condition"])
+        assert single["shoulder_centre_shift_mm"] > 20.0
+        assert len(both.report["functional_trials"]) == 2
+    with pytest.raises(MocapError, match="nope.csv"):
+        import_trial(RIGHT, STATIC, "R", functional=[DATA / "nope.csv"])
+
+
+def test_import_mocap_warns_of_a_poorly_determined_centre_and_pools_on_request(tmp_path, capsys, monkeypatch):
+    import sensors.mocap.segments as segments
+
+    args = ["import-mocap", str(RIGHT), "--static", str(STATIC), "--side", "R", "--out", str(tmp_path / "s")]
+    assert main(args) == 0
+    out = capsys.readouterr()
+    assert "(condition 52)" in out.out and "poorly determined" not in out.err  # under the threshold (60)
+    monkeypatch.setattr(segments, "POORLY_DETERMINED_CONDITION", 40.0)
+    assert main(args + ["--overwrite"]) == 0
+    err = capsys.readouterr().err
+    assert "the shoulder's centre is poorly determined by this trial alone (condition 52 > 40)" in err
+    assert "--functional" in err and len(err.strip().splitlines()) == 1
+    assert main(args + ["--overwrite", "--functional", str(COMBING)]) == 0
+    out = capsys.readouterr()
+    assert "2 trials pooled" in out.out and "this trial alone: upper arm 28.0 cm, condition 52" in out.out
+    assert "poorly determined" not in out.err
+    report = json.loads((tmp_path / "s" / "mocap.json").read_text())
+    assert report["upper_arm_length_m"] == pytest.approx(0.2850, abs=5e-4)
 
 
 @pytest.mark.parametrize("side", ["R", "L"])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -174,6 +175,16 @@ def _add_import_mocap(sub) -> None:
         choices=("epicondyles", "functional"),
         help="the truth's elbow: the epicondyles' midpoint (default), or that point moved onto the "
         "functional flexion axis (held by both segments; the forearm's length then holds to ~1 mm)",
+    )
+    im.add_argument(
+        "--functional",
+        type=Path,
+        nargs="+",
+        metavar="TRIAL",
+        default=(),
+        help="the subject's other trials of the same arm, pooled with this one to locate the shoulder's "
+        "centre and the elbow's axis (one short task may move the joints too little); the single trial's "
+        "fit is reported beside the pooled one",
     )
     im.add_argument(
         "--virtual-sensors", action="store_true", help="also synthesise imu.csv, camera.csv, session.json"
@@ -405,6 +416,7 @@ def _cmd_import_xbus(args) -> int:
 
 def _cmd_import_mocap(args) -> int:
     from sensors.mocap import UE_ADL_MAP, MarkerMap, VirtualSensors, import_to_session
+    from sensors.mocap.segments import POORLY_DETERMINED_CONDITION
 
     marker_map = MarkerMap.from_json(args.markers) if args.markers else UE_ADL_MAP
     virtual = None
@@ -438,6 +450,7 @@ def _cmd_import_mocap(args) -> int:
         args.overwrite,
         args.up,
         elbow_centre=args.elbow_centre,
+        functional=args.functional,
     )
     print(
         f"{args.trial.name}: {report['frames_with_truth']}/{report['frames']} frames with truth, "
@@ -445,9 +458,25 @@ def _cmd_import_mocap(args) -> int:
         f"upper arm {100 * report['upper_arm_length_m']:.1f} cm, "
         f"forearm {100 * report['forearm_length_m']:.1f} cm (std {report['forearm_length_std_mm']:.1f} mm, "
         f"elbow at the {report['elbow_centre']}), "
-        f"glenohumeral residual {report['glenohumeral_residual_mm']:.1f} mm, "
+        f"glenohumeral residual {report['glenohumeral_residual_mm']:.1f} mm "
+        f"(condition {report['glenohumeral_condition']:.0f}"
+        f"{f', {len(args.functional) + 1} trials pooled' if args.functional else ''}), "
         f"shoulder moves {report['shoulder_displacement_mean_cm']:.1f} cm on average"
     )
+    single = report.get("single_trial", {})
+    if "upper_arm_length_m" in single:
+        print(
+            f"this trial alone: upper arm {100 * single['upper_arm_length_m']:.1f} cm, condition "
+            f"{single['glenohumeral_condition']:.0f}, its shoulder centre "
+            f"{single['shoulder_centre_shift_mm']:.0f} mm from the pooled one"
+        )
+    elif not args.functional and report["glenohumeral_condition"] > POORLY_DETERMINED_CONDITION:
+        print(
+            f"armtrack: warning: {args.trial.name}: the shoulder's centre is poorly determined by this trial "
+            f"alone (condition {report['glenohumeral_condition']:.0f} > {POORLY_DETERMINED_CONDITION:g}); "
+            "--functional with the subject's other trials pools them",
+            file=sys.stderr,
+        )
     if "floors" in report:
         f = report["floors"]
         print(
