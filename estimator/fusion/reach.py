@@ -23,14 +23,13 @@ import numpy as np
 from estimator.fusion.inputs import setup_parts
 from models import so3
 from models.arm import elbow_position
-from models.camera import pixel_to_normalized, project
+from models.camera import pixel_to_normalized
 
 __all__ = ["ArmReach", "ReachRegion", "DEFAULT_MARGIN_M"]
 
 DEFAULT_MARGIN_M = 0.08  # the shoulder's 1-3 cm, lengths by tape +-1.5 cm, a few degrees of IMU error
 
 _euler_to_matrix = jax.jit(so3.euler_zyx_to_matrix)
-_project = jax.jit(project)
 
 
 def _sphere_directions(n: int) -> np.ndarray:
@@ -52,7 +51,7 @@ class ReachRegion:
             raise ValueError(f"reach margin: expected metres >= 0, got {margin_m!r}")
         self.margin_m = float(margin_m)
         self.radius_m = float(forearm_length) + self.margin_m
-        self._camera = camera
+        self._K, self._dist = np.asarray(camera.K, float), np.asarray(camera.dist, float)
         self._R, self._tc = np.asarray(camera.R, float), np.asarray(camera.t, float)
         self._dirs = _sphere_directions(points)
         # Beyond the image's corners radial distortion folds back: normalized points are held to
@@ -70,8 +69,10 @@ class ReachRegion:
             return None
         r = np.linalg.norm(X[:, :2] / X[:, 2:3], axis=1, keepdims=True)
         X[:, :2] *= np.minimum(1.0, self._r_max / np.maximum(r, 1e-12))
-        uv = np.asarray(_project(self._camera, (X - self._tc) @ self._R), float)  # back in S
-        return cv2.convexHull(uv.astype(np.float32)).reshape(-1, 2)
+        # OpenCV's projection of the same camera model as models.camera.project (no JAX dispatch
+        # per frame: a tenth of a millisecond)
+        uv, _ = cv2.projectPoints(X.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self._K, self._dist)
+        return cv2.convexHull(uv.reshape(-1, 2).astype(np.float32)).reshape(-1, 2)
 
 
 class ArmReach:

@@ -294,9 +294,12 @@ def test_cli_live_fuses_a_users_sensor_from_an_emulated_stream(live_run, tmp_pat
     with_marker = dataclasses.replace(get_mode("ekf"), extra_sensors=(load_sensor(marker),))
     res = replay(recorded, with_marker).result
     # (a replay leaves frames after the IMU's last sample unestimated; the live run, whose IMU
-    # may end before its last frame, predicts them)
+    # may end before its last frame, predicts them. How many there are depends on the machine's
+    # load: the recorder stamps each IMU sample with the smallest host-minus-device offset seen so
+    # far, so samples read late at the start are stamped late and the IMU's stamps end early;
+    # measured 0-9 frames of 120 on this project's 2-core machine, up to 18 with other work on it)
     within = np.asarray(res.t) <= recorded.imu["t"][-1]
-    assert within.sum() >= len(rows) - 2
+    assert within.sum() >= len(rows) - 30 and not np.isnan(np.asarray(res.elbow)[within]).any()
     np.testing.assert_allclose(np.asarray(res.elbow)[within], rows[within, 1:4], atol=1e-9)
     np.testing.assert_allclose(np.asarray(res.wrist)[within], rows[within, 4:7], atol=1e-9)
     # and the marker moved the elbow toward the truth (frame k of the live run is frame k simulated)
