@@ -8,24 +8,6 @@ import os
 # tests/estimator/app/test_runtime.py checks that both give the same estimates.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
-# Programs compiled once per run of the suite, not once per test module and worker: JAX's persistent
-# compilation cache in a folder made fresh for this run (by the first process, so that pytest-xdist's
-# workers and the command-line subprocesses the tests start inherit it) and deleted at its end.
-# Test modules still drop JAX's in-memory programs between them (below); a program another module
-# or worker compiled before is then loaded rather than compiled again. ARMTRACK_SUITE_CACHE=off
-# compiles everything in every process, as before.
-if "ARMTRACK_SUITE_CACHE" not in os.environ:
-    import atexit
-    import shutil
-    import tempfile
-
-    os.environ["ARMTRACK_SUITE_CACHE"] = tempfile.mkdtemp(prefix="armtrack-suite-programs-")
-    atexit.register(shutil.rmtree, os.environ["ARMTRACK_SUITE_CACHE"], ignore_errors=True)
-if os.environ["ARMTRACK_SUITE_CACHE"] != "off":
-    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["ARMTRACK_SUITE_CACHE"])
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
-
 import jax  # noqa: E402
 import pytest
 
