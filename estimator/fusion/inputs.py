@@ -27,6 +27,7 @@ __all__ = [
     "prepare",
     "time_origin",
     "setup_parts",
+    "imu_rotations",
     "device_array",
     "is_traced",
 ]
@@ -86,10 +87,7 @@ def prepare(
     cam = session.require_camera()
     dtype = dtype or jnp.zeros(()).dtype
     imu = session.imu
-    rpy = np.radians(imu.stack("roll", "pitch", "yaw")).astype(dtype)
-    n = len(rpy)
-    padded = np.concatenate([rpy, np.zeros((bucket_length(n) - n, 3), dtype)])  # one program per bucket
-    R = session.reference_to_shoulder @ np.asarray(_euler_to_matrix(device_array(padded)))[:n]
+    R = imu_rotations(session, dtype)
     uv = cam.stack("u", "v")
     valid = ~np.isnan(uv).any(axis=1)
     origin = time_origin(session)
@@ -117,6 +115,15 @@ def prepare(
         device_array(session.reference_to_shoulder, dtype),
         streams,
     )
+
+
+def imu_rotations(session: Session, dtype) -> np.ndarray:
+    """``imu.csv``'s orientations as rotation matrices ``(n, 3, 3)`` of M in S (the device's Euler
+    angles composed with ``imu.reference_to_shoulder``), as recorded: no mounting taken out."""
+    rpy = np.radians(session.imu.stack("roll", "pitch", "yaw")).astype(dtype)
+    n = len(rpy)
+    padded = np.concatenate([rpy, np.zeros((bucket_length(n) - n, 3), dtype)])  # one program per bucket
+    return session.reference_to_shoulder @ np.asarray(_euler_to_matrix(device_array(padded)))[:n]
 
 
 def setup_parts(session: Session):

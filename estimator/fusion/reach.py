@@ -17,19 +17,15 @@ out as :func:`estimator.fusion.inputs.prepare` does.
 from __future__ import annotations
 
 import cv2
-import jax
 import numpy as np
 
-from estimator.fusion.inputs import setup_parts
-from models import so3
+from estimator.fusion.inputs import imu_rotations, setup_parts
 from models.arm import elbow_position
 from models.camera import pixel_to_normalized
 
 __all__ = ["ArmReach", "ReachRegion", "DEFAULT_MARGIN_M"]
 
 DEFAULT_MARGIN_M = 0.08  # the shoulder's 1-3 cm, lengths by tape +-1.5 cm, a few degrees of IMU error
-
-_euler_to_matrix = jax.jit(so3.euler_zyx_to_matrix)
 
 
 def _sphere_directions(n: int) -> np.ndarray:
@@ -85,10 +81,8 @@ class ArmReach:
         geometry, mount, time_offset, _band = setup_parts(session)
         self.region = ReachRegion(session.camera_model, geometry.forearm_length, margin_m, points)
         self.margin_m = self.region.margin_m
-        imu = session.imu
-        rpy = np.radians(imu.stack("roll", "pitch", "yaw"))
-        R = session.reference_to_shoulder @ np.asarray(_euler_to_matrix(rpy)) @ mount.T
-        self._t = np.asarray(imu["t"], float)
+        R = imu_rotations(session, np.float64) @ mount.T  # the mounting taken out, as prepare does
+        self._t = np.asarray(session.imu["t"], float)
         self._elbow = np.asarray(elbow_position(R, geometry), float)
         self._time_offset = time_offset
 
