@@ -251,6 +251,7 @@ class XbusEmulator(_PtyDevice):
     ):
         super().__init__(speed, stable_path)
         self.t, self.R, self.gyr, self.acc = _imu_arrays(imu)
+        self._frames: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # per output frame
         self.playback = Playback(self.t, seconds)  # seconds: ping-pong for that long (soak runs)
         self.corruption = corruption
         self.precision, self.frame = precision, frame
@@ -261,23 +262,22 @@ class XbusEmulator(_PtyDevice):
         self.configured: list[int] = []  # message ids received, in order
         # keep_sent: the stream's steps written to the terminal (tests: what reached the driver)
         self.sent_rows: list[int] | None = [] if keep_sent else None
+        self.sent_at: list[float] | None = [] if keep_sent else None  # time.monotonic() of each
         self._k = 0  # the stream's step now
         self._k_on, self._at_on = 0, 0.0  # step and play time when the device last powered up
+        self._in_frame()
 
     def _payload(self, k: int, row: int | None = None, at: float = 0.0, back: bool = False):
         """``(mid, data)`` of step ``k`` of the stream: table row ``row`` at play time ``at`` (s,
         by default those of :attr:`playback`); played backwards, the rate of turn changes sign."""
         if row is None:
             row, at, back = self.playback.step(k)
-        R = self.R[row]
-        if self.frame != xsens.XDI.ENU:
-            R = np.linalg.inv(xsens._TO_ENU[{4: "NED", 8: "NWU"}[self.frame]]) @ R
-        q = matrix_to_quat(R)
+        R, q, euler = (a[row] for a in self._in_frame())
         k, at = k - self._k_on, at - self._at_on  # the device counts from its power-up
         ticks = int(round(at * 10000)) & 0xFFFFFFFF
         gyr = None if self.gyr is None else (-self.gyr[row] if back else self.gyr[row])
         if self.layout is not None:
-            s = xsens.Sample(counter=k & 0xFFFF, R=R, quaternion=q, euler_deg=matrix_to_euler_deg(R))
+            s = xsens.Sample(counter=k & 0xFFFF, R=R, quaternion=q, euler_deg=euler)
             s.acc = self.acc[row] if self.acc is not None else np.zeros(3)
             s.gyr = gyr if gyr is not None else np.zeros(3)
             s.mag = np.array([0.3, 0.0, -0.4])
@@ -289,6 +289,16 @@ class XbusEmulator(_PtyDevice):
             packets.append((xsens.XDI.Acceleration, self.acc[row]))
         packets.append((xsens.XDI.StatusWord, 0))
         return xsens.MID.MTData2, xsens.encode_mtdata2(packets, self.precision, self.frame)
+
+    def _in_frame(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The table's orientations in the output frame: matrices, quaternions and Euler angles
+        (deg), converted once for the whole table (not per sample in the streaming thread)."""
+        if self.frame not in self._frames:
+            R = self.R
+            if self.frame != xsens.XDI.ENU:
+                R = np.linalg.inv(xsens._TO_ENU[{4: "NED", 8: "NWU"}[self.frame]]) @ R
+            self._frames[self.frame] = (R, matrix_to_quat(R), matrix_to_euler_deg(R))
+        return self._frames[self.frame]
 
     def _handle(self, fr: xsens.Frame):
         M = xsens.MID
@@ -354,6 +364,7 @@ class XbusEmulator(_PtyDevice):
                         self.sent += 1
                         if self.sent_rows is not None:
                             self.sent_rows.append(k)
+                            self.sent_at.append(time.monotonic())
                 self._k = k + 1
                 now = self.playback.step(self._k)
 

@@ -125,6 +125,7 @@ def open_imu(
     default) a :class:`ReconnectingImu`: the port is reopened (and the device configured again)
     when it goes away. Use a stable device name for that (``/dev/serial/by-id/...`` on Linux):
     a replugged adapter may come back as another ``/dev/ttyUSB*``."""
+    from .rotations import warm_up
     from .serial_imu import TextFormat, TextImu, XsensImu, open_port
     from .xsens import LegacyLayout, XbusError
 
@@ -150,6 +151,7 @@ def open_imu(
             raise SessionError(f"{url}: {exc}") from None
         return dev
 
+    warm_up()  # the per-sample conversions compiled here, not in the reader thread on its first sample
     return ReconnectingImu(opener, url) if reconnect else opener()
 
 
@@ -236,9 +238,18 @@ class _Acquisition:
     def __init__(self, out_dir, stats, stop, done, clock, monitor, on_sample, on_read):
         self.out_dir, self.stats, self.stop, self.done, self.clock = out_dir, stats, stop, done, clock
         self.monitor, self.on_sample, self.on_read = monitor, on_sample, on_read
-        self.lock = threading.Lock()
+        self.lock = threading.Lock()  # a row is written and counted under it, or not at all
+        self.closed = False  # set under the lock when the recording's counts are taken
+        # one per loop, set when it has ended (after Ctrl-C, Python 3.11's Thread.join and is_alive
+        # can say a thread has ended when it has not: an interrupted join marks it stopped)
+        self.ended: list[threading.Event] = []
 
-    def imu_loop(self, imu_reader):
+    def _ended(self) -> threading.Event:
+        event = threading.Event()
+        self.ended.append(event)
+        return event
+
+    def imu_loop(self, imu_reader, ended: threading.Event):
         mapper = ClockMapper()
         table = None
         last = None
@@ -257,13 +268,15 @@ class _Acquisition:
                     header += ["gyr_x", "gyr_y", "gyr_z"] if reading.gyr is not None else []
                     header += ["acc_x", "acc_y", "acc_z"] if reading.acc is not None else []
                     table = AppendCsv(self.out_dir / "imu.csv", header)
-                if table is not None:
-                    if len(row) != len(table.header):  # a sample without the gyro/acc of the first
-                        row = (row[:4] + last[4:])[: len(table.header)] if last else None
-                    if row is not None:
-                        table.write(row)
-                        last = row
                 with self.lock:
+                    if self.closed:  # the counts were taken (a join given up on): nothing more
+                        break
+                    if table is not None:
+                        if len(row) != len(table.header):  # a sample without the gyro/acc of the first
+                            row = (row[:4] + last[4:])[: len(table.header)] if last else None
+                        if row is not None:
+                            table.write(row)
+                            last = row
                     self.stats.imu_samples += 1
                 if self.on_sample is not None:
                     self.on_sample("imu", t, reading)
@@ -273,8 +286,9 @@ class _Acquisition:
             self.stop.set()
             if table is not None:
                 table.close()
+            ended.set()
 
-    def camera_loop(self, frames):
+    def camera_loop(self, frames, ended: threading.Event):
         write = self.out_dir is not None
         stamps = AppendCsv(self.out_dir / "video_frames.csv", ["t", "dropped_before"]) if write else None
         video = open(self.out_dir / "video.mjpeg", "xb") if write else None
@@ -290,10 +304,13 @@ class _Acquisition:
                     ok, jpg = cv2.imencode(".jpg", frame.image, [cv2.IMWRITE_JPEG_QUALITY, 90])
                     if not ok:
                         continue
-                    video.write(jpg.tobytes())
-                    video.flush()
-                    stamps.write([frame.t, frame.dropped_before])
                 with self.lock:
+                    if self.closed:
+                        break
+                    if write:
+                        video.write(jpg.tobytes())
+                        video.flush()
+                        stamps.write([frame.t, frame.dropped_before])
                     self.stats.frames += 1
                     self.stats.dropped_frames += frame.dropped_before
                 if self.on_sample is not None:
@@ -305,6 +322,7 @@ class _Acquisition:
             if write:
                 video.close()
                 stamps.close()
+            ended.set()
 
 
 def record(
@@ -354,9 +372,13 @@ def record(
         return stop.is_set() or (deadline is not None and clock() >= deadline)
 
     run = _Acquisition(out_dir if write else None, stats, stop, done, clock, monitor, on_sample, on_read)
-    threads = [threading.Thread(target=run.imu_loop, args=(imu_reader,), name="imu", daemon=True)]
+    loops = [("imu", run.imu_loop, imu_reader)]
     if frames is not None:
-        threads.append(threading.Thread(target=run.camera_loop, args=(frames,), name="camera", daemon=True))
+        loops.append(("camera", run.camera_loop, frames))
+    threads = [
+        threading.Thread(target=loop, args=(arg, run._ended()), name=name, daemon=True)
+        for name, loop, arg in loops
+    ]
     t_start = clock()
     for th in threads:
         th.start()
@@ -369,8 +391,11 @@ def record(
                 monitor.poll(clock(), imu_reader, camera=camera)
     except KeyboardInterrupt:
         stop.set()
-        for th in threads:
-            th.join(timeout=5.0)
+        deadline = time.monotonic() + 5.0
+        for ended in run.ended:
+            ended.wait(timeout=max(deadline - time.monotonic(), 0.0))
+    with run.lock:  # what is counted is what is in the files: a thread still running writes no more
+        run.closed = True
     stats.seconds = clock() - t_start
     if monitor is not None:
         monitor.close(clock())

@@ -20,6 +20,7 @@ __all__ = [
     "matrix_to_euler_deg",
     "rotvec_to_matrix",
     "kabsch",
+    "warm_up",
 ]
 
 _quat_to_matrix = jax.jit(so3.quat_to_matrix)
@@ -50,6 +51,19 @@ def matrix_to_euler_deg(R) -> np.ndarray:
 
 def rotvec_to_matrix(w) -> np.ndarray:
     return np.asarray(_exp(np.asarray(w, float)), float)
+
+
+def warm_up() -> None:
+    """Compile the one-sample conversions a device driver calls per sample (a quaternion, a
+    rotation matrix, three angles), so that a reader thread does not compile them on its first
+    sample: that stalls the stream for ~0.1-0.5 s, long enough for a serial buffer to overflow or
+    a monitor to call the device silent. Device readers call it when they open."""
+    quat_to_matrix(np.array([1.0, 0.0, 0.0, 0.0]))
+    R = np.eye(3)
+    matrix_to_quat(R)
+    matrix_to_euler_deg(R)
+    euler_to_matrix(np.zeros(3))
+    rotvec_to_matrix(np.zeros(3))
 
 
 def kabsch(local, world, weights=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -9,7 +9,9 @@ Timestamps (s):
   monotonic clock zeroed when the source opens) read when each frame is returned, so that a dropped
   frame shows as a longer interval instead of shifting every later frame by one period;
 - files played as a camera (``realtime=True``, for demos and emulated set-ups): each frame is held
-  back until its container time has passed on ``clock()``, then stamped like a live frame.
+  back until its container time has passed on ``clock()`` and stamped with that due time, the
+  moment the emulated camera took it (as a driver's capture stamp is), however late the reader
+  came for it: a busy machine delays the frames, it does not move them in time.
 
 A frame whose picture is exactly the previous one (every 4th pixel of every 4th row compared: a
 camera's sensor noise makes two real frames differ there) is marked ``repeated``: a frozen camera
@@ -132,10 +134,11 @@ class VideoSource:
             if self.realtime and not self.live:
                 if k == 0:
                     file_t0 = t
-                wait = t0_clock + (t - file_t0) - self.clock()
+                due = t0_clock + (t - file_t0)
+                wait = due - self.clock()
                 if wait > 0:
                     time.sleep(wait)
-                t = self.clock()
+                t = due
             elif k == 0:
                 file_t0 = t
             missing = 0
@@ -162,3 +165,4 @@ class VideoSource:
 
 def _same_picture(a: np.ndarray, b: np.ndarray) -> bool:
     return a.shape == b.shape and bool(np.array_equal(a[::4, ::4], b[::4, ::4]))
+

@@ -5,6 +5,7 @@ sample that reached it."""
 import io
 import json
 import threading
+import time
 
 import cv2
 import numpy as np
@@ -51,11 +52,13 @@ def faulty_run(tmp_path_factory):
         source = VideoSource(capture, "faulty camera", fps=30.0, clock=clock, realtime=True)
         imu = open_imu(emu.path)  # the device streams from here
         imu_start = clock()
+        to_session = clock() - time.monotonic()  # the emulator's times on the session clock
         threading.Timer(DISCONNECT_AT, emu.disconnect, args=(AWAY_S,)).start()
         roi = tuple(setup["simulation"]["band_roi"])
         _, stats = run_live(fusion, setup, imu, iter(source), roi, tmp / "rec", monitor=monitor)
         source.close()
     rows = np.array([[float(x) for x in line.split(",")] for line in out.getvalue().splitlines()[1:]])
+    emu.to_session = to_session
     return sim, fusion, stats, rows, said, monitor, emu, corruption, imu_start, read_session(tmp / "rec")
 
 
@@ -75,15 +78,23 @@ def test_live_runs_through_the_faults_and_reports_each_once(faulty_run):
 
 @pytest.mark.slow
 def test_each_fault_is_reported_at_its_time(faulty_run):
-    _, _, _, _, _, monitor, emu, _, imu_start, session = faulty_run
+    _, _, _, _, _, monitor, emu, corruption, imu_start, session = faulty_run
     video_start = _first_frame(session)
     at = {f.kind: f for f in monitor.faults}
-    assert at["imu_disconnected"].t - imu_start == pytest.approx(DISCONNECT_AT, abs=0.25)
+    # The IMU's faults are judged from when they happened: the cable pulled by a timer and the
+    # damaged bytes sent by the emulator's thread, both late on a busy machine. The camera's are in
+    # the video's own time (its frames carry their capture times, however late they are read).
+    pulled = emu.disconnections[0][0] + emu.to_session
+    assert pulled - imu_start == pytest.approx(DISCONNECT_AT, abs=1.0)  # the timer: roughly on time
+    assert at["imu_disconnected"].t == pytest.approx(pulled, abs=0.25)
     assert at["imu_disconnected"].until - at["imu_disconnected"].t == pytest.approx(AWAY_S, abs=0.5)
     assert at["camera_stalled"].t - video_start == pytest.approx(STALL[0], abs=0.1)
     assert at["camera_stalled"].until - video_start == pytest.approx(STALL[1], abs=0.15)
     # the samples are damaged from IMU step 500 on (5.0 s of the stream, which plays on unplugged)
-    assert at["imu_corrupted"].t - imu_start == pytest.approx(CORRUPT_STEPS[0] / 100, abs=0.35)
+    first = emu.sent_rows.index(min(set(corruption.touched) & set(emu.sent_rows)))
+    damaged = emu.sent_at[first] + emu.to_session
+    assert damaged - imu_start == pytest.approx(CORRUPT_STEPS[0] / 100, abs=1.0)
+    assert at["imu_corrupted"].t == pytest.approx(damaged, abs=0.35)
     assert at["camera_slow"].t - video_start == pytest.approx(SLOW[0], abs=0.4)
     assert at["camera_slow"].until - video_start == pytest.approx(SLOW[1], abs=0.4)
     assert at["camera_frozen"].t - video_start == pytest.approx(FREEZE[0] + 1 / 30, abs=0.1)

@@ -122,3 +122,33 @@ def test_record_survives_a_pulled_cable_and_says_so(tmp_path, source_session):
         fault["until"] - fault["t"], abs=0.1
     )
     assert "1 sensor fault(s) during the run (imu_disconnected)" in err
+
+
+@pytest.mark.slow
+def test_the_counts_are_what_the_files_hold_when_a_thread_outlives_ctrl_c(tmp_path):
+    # A reader that ignores the stop request (a driver stuck in a read) outlives Ctrl-C's wait for
+    # it (on Python 3.11 an interrupted join can return at once): session.json's count is taken
+    # then, and the thread writes no more rows. Before the fix: 31 counted, 59 in the file.
+    import _thread
+    import threading
+
+    from sensors.record import record
+    from sensors.serial_imu import ImuReading
+
+    class Stubborn:
+        def readings(self, stop):
+            k = 0
+            while k < 2000:  # 20 s at most
+                time.sleep(0.01)
+                yield ImuReading(t=k * 0.01, R=np.eye(3))
+                k += 1
+
+    threading.Timer(0.5, _thread.interrupt_main).start()
+    t0 = time.monotonic()
+    stats = record(tmp_path / "rec", Stubborn(), None, {}, {"upper_arm_length": 0.3, "forearm_length": 0.25})
+    assert time.monotonic() - t0 > 5.0  # it waited its 5 s for the thread (not at once: Python 3.11)
+    time.sleep(0.3)  # the thread is still reading
+    meta = json.loads((tmp_path / "rec" / "session.json").read_text())
+    rows = len((tmp_path / "rec" / "imu.csv").read_text().splitlines()) - 1  # less the header
+    assert meta["recording"]["complete"] and stats.imu_samples > 10
+    assert meta["recording"]["imu_samples"] == stats.imu_samples == rows
