@@ -18,6 +18,13 @@ sees a target on the shoulder. ``--pixel-noise`` and ``--outliers`` make the vir
 noisier than the modes' stated 1.5 px (what a webcam's band tracking gives); after the table, each
 filter mode's camera NIS per degree of freedom, gated frames and the pixel noise it learnt
 (``noise_adaptation``), and its wrist against ``geometric``'s trial by trial.
+
+With ``--video`` each trial is also rendered through the same virtual camera
+(``import-mocap --video``: the simulator's room, the torso, arm, hand and band), tracked by
+CAMSHIFT within the arm's reach (``armtrack track``), and fused by each mode from the tracked
+pixels; a second table gives, per task, the tracker's error against the band's true pixel and each
+mode's wrist from the tracked pixels beside its wrist from the virtual ones. ``--subjects`` keeps
+some subjects (e.g. ``ADL004,ADL005``, the validation subjects).
 """
 
 from __future__ import annotations
@@ -33,11 +40,13 @@ from tqdm import tqdm
 
 import estimator
 from estimator.fusion import load_sensor
+from estimator.fusion.reach import ArmReach
 from estimator.fusion.synthesis import add_sensor_columns
 from estimator.replay import replay
+from sensors.camshift import track_session
 from sensors.datasets import mocap_trials
 from sensors.mocap import VirtualSensors, import_to_session
-from sensors.session import read_session
+from sensors.session import CAMERA_SCHEMA, read_session, read_table, write_table
 
 TASKS = {"A": "reach across", "C": "comb hair", "D": "drink", "F": "forward reach"}
 
@@ -73,13 +82,21 @@ def main(argv=None) -> int:
         help="a sensor of your own (PATH.py:CLASS, e.g. examples/elbow_marker.py:ElbowMarker): the virtual "
         "sensors emit its columns, and a mode named NAME+sensor fuses it",
     )
+    p.add_argument(
+        "--video",
+        action="store_true",
+        help="also render each trial as video, track it and fuse the tracked pixels (a second table)",
+    )
+    p.add_argument("--subjects", help="only these subjects, comma-separated (e.g. ADL004,ADL005)")
     args = p.parse_args(argv)
     estimator.configure()
     sensor = load_sensor(args.sensor) if args.sensor else None
     modes = args.modes.split(",")
     params = json.loads(args.params.read_text()) if args.params else {}
     rows = []
-    todo = [(t.path, t.static, t.task, t.side) for t in mocap_trials(args.root)]
+    keep = set(args.subjects.split(",")) if args.subjects else None
+    trials = [t for t in mocap_trials(args.root) if not keep or t.subject in keep]
+    todo = [(t.path, t.static, t.task, t.side) for t in trials]
     if not todo:
         raise SystemExit(f"{args.root}: no <SUBJECT>_static.csv with task trials found")
     for path, static, task, side in tqdm(todo, desc="trials", unit="trial"):
@@ -105,56 +122,129 @@ def main(argv=None) -> int:
             "floors": report["floors"],
             "forearm_length_std_mm": report["forearm_length_std_mm"],
             "upper_arm_length_std_mm": report["upper_arm_length_std_mm"],
-            "modes": {},
         }
-        for name in modes:
-            start = time.perf_counter()
-            base, *variants = name.split("+")  # NAME+free, NAME+both, NAME+raw, NAME+free+both
-            mode = estimator.get_mode(base)
-            if params and mode.probabilistic:
-                mode = mode.with_params(**params)
-            if "free" in variants:
-                mode = mode.with_params(shoulder="free")
-            if "both" in variants:
-                mode = mode.with_params(imu_model="both")
-            if "raw" in variants:
-                mode = mode.with_params(imu_model="raw")
-            if "nomag" in variants:
-                mode = mode.with_params(magnetometer=False)
-            if "sensor" in variants:
-                if sensor is None:
-                    raise SystemExit(f"mode {name}: give --sensor PATH.py:CLASS")
-                mode = dataclasses.replace(mode, extra_sensors=(sensor,))
-            rep = replay(session, mode)
-            m = rep.metrics
-            row["modes"][name] = {
-                "elbow_mean_cm": m["elbow"]["mean_cm"],
-                "elbow_p95_cm": m["elbow"]["p95_cm"],
-                "wrist_mean_cm": m["wrist"]["mean_cm"],
-                "wrist_p95_cm": m["wrist"]["p95_cm"],
-                "wrist_frames": m["wrist"]["frames"],
-                "camera_frames": m["frames"],
-                "seconds": time.perf_counter() - start,
-                # the camera measurement's degrees of freedom (2: pixel, 3: ray_sphere), for NIS per dof
-                **({"camera_dim": mode.camera.dim} if mode.probabilistic else {}),
-                **{
-                    k: m[k]
-                    for k in (
-                        "camera_updates",
-                        "camera_rejected",
-                        "camera_mean_nis",
-                        "camera_mean_nis_accepted",
-                        "camera_noise_px",
-                    )
-                    if k in m
-                },
-                **({"shoulder_mean_cm": m["shoulder"]["mean_cm"]} if "shoulder" in m else {}),
-            }
+        row["modes"] = _run_modes(session, modes, params, sensor)
+        if args.video:
+            row.update(_video(path, static, side, args, virtual, modes, params, sensor))
         rows.append(row)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(rows, indent=2) + "\n")
     print_table(rows, modes, args.flexion_axis)
+    if args.video:
+        print()
+        print_video_table(rows, modes)
     return 0
+
+
+def _video(path, static, side, args, virtual, modes, params, sensor) -> dict:
+    """The trial rendered, tracked (with the arm's reach) and fused by each mode; the tracker's
+    error against the band's true pixel (frames where at least half of the band shows)."""
+    folder = args.out / f"{path.stem}-video"
+    virtual = dataclasses.replace(virtual, video=True)
+    start = time.perf_counter()
+    import_to_session(
+        path, static, side, folder, virtual=virtual, overwrite=True, elbow_centre=args.elbow_centre
+    )
+    rendered = time.perf_counter() - start
+    session = read_session(folder)
+    start = time.perf_counter()
+    table = track_session(session, reach=ArmReach(session))
+    tracked = time.perf_counter() - start
+    write_table(folder / "camera.csv", table)
+    if sensor is not None:
+        add_sensor_columns(folder, [sensor], args.seed)
+    truth = read_table(folder / "truth_camera.csv", CAMERA_SCHEMA)
+    fraction = np.array([float(x) for x in truth.extra["band_fraction"]])
+    err = np.linalg.norm(table.stack("u", "v") - truth.stack("u", "v"), axis=1)
+    shown = fraction > 0.5
+    tracking = {
+        "frames": len(table),
+        "shown": int(shown.sum()),
+        "within_5px": float(np.mean(err[shown] < 5.0)) if shown.any() else None,
+        "median_px": float(np.nanmedian(err[shown])) if shown.any() else None,
+        "p95_px": float(np.nanpercentile(err[shown], 95)) if np.isfinite(err[shown]).any() else None,
+        "lost": int(np.isnan(err).sum()),
+        "render_fps": len(table) / rendered,
+        "track_fps": len(table) / tracked,
+    }
+    return {"tracking": tracking, "video_modes": _run_modes(read_session(folder), modes, params, sensor)}
+
+
+def _run_modes(session, modes, params, sensor) -> dict:
+    """Each mode's errors and camera statistics on ``session``."""
+    out = {}
+    for name in modes:
+        start = time.perf_counter()
+        base, *variants = name.split("+")  # NAME+free, NAME+both, NAME+raw, NAME+free+both
+        mode = estimator.get_mode(base)
+        if params and mode.probabilistic:
+            mode = mode.with_params(**params)
+        if "free" in variants:
+            mode = mode.with_params(shoulder="free")
+        if "both" in variants:
+            mode = mode.with_params(imu_model="both")
+        if "raw" in variants:
+            mode = mode.with_params(imu_model="raw")
+        if "nomag" in variants:
+            mode = mode.with_params(magnetometer=False)
+        if "sensor" in variants:
+            if sensor is None:
+                raise SystemExit(f"mode {name}: give --sensor PATH.py:CLASS")
+            mode = dataclasses.replace(mode, extra_sensors=(sensor,))
+        rep = replay(session, mode)
+        m = rep.metrics
+        out[name] = {
+            "elbow_mean_cm": m["elbow"]["mean_cm"],
+            "elbow_p95_cm": m["elbow"]["p95_cm"],
+            "wrist_mean_cm": m["wrist"]["mean_cm"],
+            "wrist_p95_cm": m["wrist"]["p95_cm"],
+            "wrist_frames": m["wrist"]["frames"],
+            "camera_frames": m["frames"],
+            "seconds": time.perf_counter() - start,
+            # the camera measurement's degrees of freedom (2: pixel, 3: ray_sphere), for NIS per dof
+            **({"camera_dim": mode.camera.dim} if mode.probabilistic else {}),
+            **{
+                k: m[k]
+                for k in (
+                    "camera_updates",
+                    "camera_rejected",
+                    "camera_mean_nis",
+                    "camera_mean_nis_accepted",
+                    "camera_noise_px",
+                )
+                if k in m
+            },
+            **({"shoulder_mean_cm": m["shoulder"]["mean_cm"]} if "shoulder" in m else {}),
+        }
+    return out
+
+
+def print_video_table(rows, modes) -> None:
+    """Per task: the tracker on the rendered videos (share of the frames showing the band that are
+    within 5 px of its true pixel, median error, lost frames) and each mode's wrist mean from the
+    tracked pixels against the virtual ones (cm, and the mean over trials of their ratio)."""
+    print(f"{'task':<14}{'n':>3}{'<5 px':>7}{'median':>8}{'lost':>6}  " + "".join(f"{m:>30}" for m in modes))
+    print(f"{'':<14}{'':>3}{'':>7}{'px':>8}{'%':>6}  " + "".join(f"{'tracked/virtual':>30}" for _ in modes))
+    every = [r for r in rows if "tracking" in r]
+    for task, label in [*TASKS.items(), ("*", "all")]:
+        sel = [r for r in every if task in ("*", r["task"])]
+        if not sel:
+            continue
+        tr = [r["tracking"] for r in sel]
+        line = f"{label:<14}{len(sel):>3}{100 * np.mean([x['within_5px'] for x in tr]):>6.1f}%"
+        line += f"{np.mean([x['median_px'] for x in tr]):>8.2f}"
+        line += f"{100 * np.sum([x['lost'] for x in tr]) / np.sum([x['frames'] for x in tr]):>6.1f}  "
+        for m in modes:
+            v = np.array([r["video_modes"][m]["wrist_mean_cm"] for r in sel])
+            p = np.array([r["modes"][m]["wrist_mean_cm"] for r in sel])
+            line += f"{v.mean():>7.2f}/{p.mean():<5.2f}{(v / p).mean():>5.2f}x (max {(v / p).max():.2f})"
+        print(line)
+    fps = [(r["tracking"]["render_fps"], r["tracking"]["track_fps"]) for r in every]
+    print(
+        "wrist mean (cm) per trial from the tracked pixels / from the virtual ones (1.5 px), averaged; "
+        f"rendering {np.median([f[0] for f in fps]):.0f} frames/s (with the import), "
+        f"tracking {np.median([f[1] for f in fps]):.0f} frames/s (median over trials)"
+    )
 
 
 def print_table(rows, modes, axis: str = "epicondyles") -> None:

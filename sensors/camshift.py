@@ -52,6 +52,7 @@ __all__ = [
     "CamShiftTracker",
     "TrackPoint",
     "LOST_REASONS",
+    "roi_within",
     "read_video",
     "track_frames",
     "find_band",
@@ -435,6 +436,21 @@ def track_targets(
     ]
 
 
+def roi_within(roi, polygon) -> bool:
+    """Whether the centre of ``roi`` (X, Y, W, H, px) lies inside ``polygon`` (the arm's reach)."""
+    x, y, w, h = roi
+    contour = np.asarray(polygon, np.float32).reshape(-1, 1, 2)
+    return cv2.pointPolygonTest(contour, (float(x + w / 2), float(y + h / 2)), False) >= 0
+
+
+def outside_reach_message(roi) -> str:
+    """What is said when the band's first region lies outside the arm's reach."""
+    return (
+        f"the band's region {tuple(roi)} lies outside where the arm can put it (session.json's camera "
+        "pose or lengths disagree with the video); tracking over the whole frame"
+    )
+
+
 def track_session(
     session,
     roi: tuple[int, int, int, int] | None = None,
@@ -449,9 +465,10 @@ def track_session(
     ``estimator.fusion.reach.ArmReach(session)``; where the band's region in the first frame lies
     outside it (a wrong camera pose or lengths), it is not used, with a warning.
     Frame times come from ``video_t0``/``video_fps`` in ``session.json`` when given, else from the
-    container's timestamps. ``roi`` defaults to the simulator's ``simulation.band_roi``, else to
-    the box a previous ``armtrack track`` stored (``tracking.band_roi``). ``shoulder_roi`` (default:
-    ``simulation.shoulder_roi`` or ``tracking.shoulder_roi`` where given) is a second target's
+    container's timestamps. ``roi`` defaults to the renderer's box (``simulation.band_roi``, or
+    ``virtual_sensors.band_roi`` of a video rendered from motion capture), else to the box a
+    previous ``armtrack track`` stored (``tracking.band_roi``). ``shoulder_roi`` (default: the
+    same blocks' ``shoulder_roi`` where given) is a second target's
     region, on the shoulder: the table gains ``shoulder_u, shoulder_v``."""
     from .session import SessionError, camera_table
 
@@ -462,19 +479,16 @@ def track_session(
         )
     if not video.exists():
         raise SessionError(f"{video}: video named in session.json not found")
+    rendered = [session.meta.get(k, {}) for k in ("simulation", "virtual_sensors", "tracking")]
     if roi is None:
-        roi = session.meta.get("simulation", {}).get("band_roi") or session.meta.get("tracking", {}).get(
-            "band_roi"
-        )
+        roi = next((block["band_roi"] for block in rendered if block.get("band_roi")), None)
         if roi is None:
             raise SessionError(
                 f"{session.path}: no default region for the band; give --roi X,Y,W,H (px, first frame) "
                 "or --auto-roi COLOUR"
             )
     if shoulder_roi is None:
-        shoulder_roi = session.meta.get("simulation", {}).get("shoulder_roi") or session.meta.get(
-            "tracking", {}
-        ).get("shoulder_roi")
+        shoulder_roi = next((block["shoulder_roi"] for block in rendered if block.get("shoulder_roi")), None)
     from .video import VideoSource
 
     rois = [tuple(roi)] + ([tuple(shoulder_roi)] if shoulder_roi is not None else [])
@@ -501,21 +515,12 @@ def track_session(
         if not use_reach:
             return None
         polygon = reach(frame_time(k))
-        if k == 0 and polygon is not None:
-            x, y, w, h = rois[0]
-            centre = (float(x + w / 2), float(y + h / 2))
-            contour = np.asarray(polygon, np.float32).reshape(-1, 1, 2)
-            if cv2.pointPolygonTest(contour, centre, False) < 0:
-                import warnings
+        if k == 0 and polygon is not None and not roi_within(rois[0], polygon):
+            import warnings
 
-                warnings.warn(
-                    f"{session.path}: the band's region {tuple(rois[0])} lies outside where the arm can put "
-                    "it (session.json's camera pose or lengths disagree with the video); tracking over the "
-                    "whole frame",
-                    stacklevel=3,
-                )
-                use_reach = False
-                return None
+            warnings.warn(f"{session.path}: {outside_reach_message(rois[0])}", stacklevel=3)
+            use_reach = False
+            return None
         return polygon
 
     reasons: list[str] = []

@@ -34,7 +34,7 @@ import numpy as np
 
 from .session import SessionClock, SessionError
 
-__all__ = ["Frame", "VideoSource", "VideoError", "Gap"]
+__all__ = ["Frame", "VideoSource", "VideoError", "Gap", "write_video"]
 
 
 class VideoError(SessionError):
@@ -166,3 +166,23 @@ class VideoSource:
 def _same_picture(a: np.ndarray, b: np.ndarray) -> bool:
     return a.shape == b.shape and bool(np.array_equal(a[::4, ::4], b[::4, ::4]))
 
+
+def write_video(path: str | Path, frames, fps: float) -> Path:
+    """Write BGR frames as an MJPG ``.avi`` at ``fps``, atomically: a hidden file in the same
+    folder, renamed over ``path`` when complete (an error leaves what was there)."""
+    path = Path(path)
+    frames = list(frames)
+    if not frames:
+        raise VideoError(f"{path}: no frames to write")
+    h, w = frames[0].shape[:2]
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"MJPG"), float(fps), (w, h))
+    if not writer.isOpened():
+        raise OSError(f"{tmp}: OpenCV cannot write MJPG video here")
+    try:
+        for frame in frames:
+            writer.write(frame)
+    finally:
+        writer.release()
+    tmp.replace(path)
+    return path

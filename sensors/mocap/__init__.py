@@ -3,7 +3,8 @@
 - :mod:`.readers`: Vicon Nexus CSV, TRC, C3D (optional ``c3d`` package) to :class:`MarkerData` (m).
 - :mod:`.segments`: cluster poses (Kabsch), carried landmarks, SCoRE joint centre, SARA hinge axis.
 - :mod:`.convert`: a trial's joints in the shoulder frame S (left arms mirrored), the import report.
-- :mod:`.virtual`: virtual IMU and camera on the real motion: a complete session.
+- :mod:`.virtual`: virtual IMU and camera on the real motion: a complete session, or the motion
+  rendered as the camera's video (:func:`virtual_video`).
 - :mod:`.importer`: ``armtrack import-mocap``.
 """
 
@@ -19,7 +20,7 @@ from .readers import (
     write_c3d,
     write_trc,
 )
-from .virtual import FLEXION_AXES, VirtualSensors, virtual_session
+from .virtual import FLEXION_AXES, VirtualSensors, VirtualVideo, virtual_session, virtual_video
 
 __all__ = [
     "MarkerData",
@@ -39,5 +40,7 @@ __all__ = [
     "VirtualSensors",
     "FLEXION_AXES",
     "virtual_session",
+    "VirtualVideo",
+    "virtual_video",
     "import_to_session",
 ]

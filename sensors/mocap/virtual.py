@@ -19,6 +19,13 @@ biomechanics tools validate inertial pipelines on optical data:
   90: towards the other shoulder), the true wrist projected with pixel noise and outliers; frames
   where the wrist leaves the image are gaps, and ``gap_fraction`` of the frames are lost in
   0.2-1 s gaps (the band occluded).
+- **Video** (``video=True``, :func:`virtual_video`): instead of the projected wrist, the trial's
+  kinematics rendered through the same camera by the simulator's renderer: the torso from the two
+  acromion clusters (down to the hips, 55 cm below), the head above their midpoint, the upper arm
+  from the glenohumeral centre, the forearm, the hand and the band at the wrist, the shoulder target
+  where asked, in the simulator's room with its lighting, and ``occlusions`` (another hand sliding
+  over the band) and a circling look-alike (``distractor``) where asked. ``camera.csv`` is then
+  made by ``armtrack track`` from ``video.avi``; ``truth_camera.csv`` gives the band's true pixel.
 - ``session.json`` with the measured segment lengths, or lengths as a tape measure gives them
   (``taped_lengths_cm``: uniform error within ± that bound).
 """
@@ -26,7 +33,7 @@ biomechanics tools validate inertial pipelines on optical data:
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import jax
 import numpy as np
@@ -40,10 +47,19 @@ from ..calibration import DEFAULT_DIST, DEFAULT_K
 from ..rotations import matrix_to_euler_deg, rotvec_to_matrix
 from ..session import FORMAT, Session, Table, camera_table
 from ..simulate import heading_drift, inertial_signals, noisy_pixels
+from ..simulate.motion import in_view
 from .convert import MocapTrial, arc_distance
 from .readers import MocapError
 
-__all__ = ["VirtualSensors", "virtual_session", "sensor_axes", "GRAVITY", "FLEXION_AXES"]
+__all__ = [
+    "VirtualSensors",
+    "VirtualVideo",
+    "virtual_session",
+    "virtual_video",
+    "sensor_axes",
+    "GRAVITY",
+    "FLEXION_AXES",
+]
 
 FLEXION_AXES = ("epicondyles", "functional", "fitted")
 
@@ -85,6 +101,12 @@ class VirtualSensors:
     taped_lengths_cm: float | None = None
     width: int = 640
     height: int = 480
+    # video.avi rendered from the trial instead of camera.csv's projected wrist (its own random
+    # stream, so that the IMU is the same with it or without); occlusions ((start_s, seconds), ...)
+    # from the trial's first frame; distractor: a ball of nearby hue circling the band
+    video: bool = False
+    occlusions: tuple = ()
+    distractor: bool = False
 
     def validate(self) -> VirtualSensors:
         if self.flexion_axis not in FLEXION_AXES:
@@ -95,6 +117,11 @@ class VirtualSensors:
             raise MocapError(f"IMU rate {self.imu_rate_hz}: expected a positive rate (Hz)")
         if not self.camera_distance_m > 0.3:
             raise MocapError(f"camera distance {self.camera_distance_m} m: expected more than 0.3 m")
+        for i, occlusion in enumerate(self.occlusions):
+            if len(occlusion) != 2 or not (occlusion[0] >= 0 and occlusion[1] > 0):
+                raise MocapError(f"occlusion {i + 1} {occlusion}: expected (start s >= 0, seconds > 0)")
+        if (self.occlusions or self.distractor) and not self.video:
+            raise MocapError("occlusions and a distractor are drawn in the video: they need video=True")
         return self
 
 
@@ -149,10 +176,13 @@ def _gaps(rng: np.random.Generator, t: np.ndarray, fraction: float) -> np.ndarra
     return lost
 
 
-def virtual_session(trial: MocapTrial, options: VirtualSensors | None = None) -> tuple[Session, dict]:
+def virtual_session(
+    trial: MocapTrial, options: VirtualSensors | None = None, video: VirtualVideo | None = None
+) -> tuple[Session, dict]:
     """The session (meta, imu, camera, truth) and the model's floors on it (``floors``: shoulder
     displacement, distance of the true wrist from the model's flexion arc for each axis of
-    ``FLEXION_AXES``)."""
+    ``FLEXION_AXES``). With ``options.video`` the session has no camera table but a video (``video``:
+    the trial's :func:`virtual_video` when already rendered)."""
     cfg = (options or VirtualSensors()).validate()
     rng = np.random.default_rng(cfg.seed)
     fit = trial.fits["upper_arm"]
@@ -163,7 +193,15 @@ def virtual_session(trial: MocapTrial, options: VirtualSensors | None = None) ->
         )
     first = int(np.flatnonzero(ok)[0])
     imu, imu_meta, M = _virtual_imu(trial, cfg, rng, ok)
-    camera, camera_meta, sim = _virtual_camera(trial, cfg, rng, first)
+    camera, camera_meta, sim = _virtual_camera(trial, cfg, rng)
+    video = {}
+    if cfg.video:  # the camera is a video to track: camera.csv comes from armtrack track
+        view = video or virtual_video(trial, cfg)
+        camera = None
+        video = {"video": "video.avi", "video_fps": cfg.camera_rate_hz, "video_t0": float(view.t[0])}
+        sim["band_roi"] = view.band_roi
+        if view.shoulder_roi is not None:
+            sim["shoulder_roi"] = view.shoulder_roi
     report = trial.report
     ul, fl = report["upper_arm_length_m"], report["forearm_length_m"]
     if cfg.taped_lengths_cm:
@@ -181,6 +219,7 @@ def virtual_session(trial: MocapTrial, options: VirtualSensors | None = None) ->
         },
         "imu": imu_meta,
         "camera": camera_meta,
+        **video,
         "mocap": dict(report, floors=floors),
         "virtual_sensors": {
             **{k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
@@ -254,10 +293,11 @@ def _virtual_imu(trial: MocapTrial, cfg: VirtualSensors, rng, ok):
     return imu, meta, M
 
 
-def _virtual_camera(trial: MocapTrial, cfg: VirtualSensors, rng, first: int):
-    """camera.csv of a camera looking at the arm (the true wrist projected, with noise, outliers,
-    gaps and, where asked, the shoulder target), its ``session.json`` block and what was simulated
-    (the outlier and gap frames, the camera's position)."""
+def _camera_view(trial: MocapTrial, cfg: VirtualSensors):
+    """The virtual camera (in front of the arm's workspace), its frame times from the trial's first
+    frame with the upper arm (s), and the trial's times of the frames with all joints on that clock."""
+    fit = trial.fits["upper_arm"]
+    first = int(np.flatnonzero(fit.valid & trial.valid)[0])
     valid = trial.valid
     tv = trial.t[valid] - trial.t[first]
     wrist, elbow = trial.wrist[valid], trial.elbow[valid]
@@ -269,16 +309,92 @@ def _virtual_camera(trial: MocapTrial, cfg: VirtualSensors, rng, first: int):
     R_cam, t_cam = (np.asarray(a, float) for a in look_at(position_cam, target))
     cam = PinholeCamera(np.asarray(DEFAULT_K), np.asarray(DEFAULT_DIST), R_cam, t_cam, cfg.width, cfg.height)
     cam_t = np.arange(cfg.camera_start_s, tv[-1], 1.0 / cfg.camera_rate_hz)
-    wrist_c = np.stack([np.interp(cam_t, tv, wrist[:, i]) for i in range(3)], -1)
+    return cam, cam_t, tv, position_cam
+
+
+def _at(times, tv, X):
+    """``X`` (rows at ``tv``) linearly interpolated at ``times``."""
+    return np.stack([np.interp(times, tv, X[:, i]) for i in range(X.shape[-1])], -1)
+
+
+@dataclass
+class VirtualVideo:
+    """A trial rendered through the virtual camera: frames (BGR), their times (s, the session's
+    clock), the band's true pixel and visible fraction per frame, and the boxes to start tracking."""
+
+    frames: list
+    t: np.ndarray
+    band_px: np.ndarray  # (m, 2)
+    visible: np.ndarray  # (m,) the band's centre in the image, in front of the camera
+    band_fraction: np.ndarray  # (m,) of the band's area not covered (by the hand, an occluder)
+    band_roi: list | None
+    shoulder_roi: list | None
+
+
+def virtual_video(trial: MocapTrial, options: VirtualSensors | None = None) -> VirtualVideo:
+    """The trial's kinematics rendered by the simulator's renderer through the virtual camera of
+    :func:`virtual_session` (the same pose and lens), with ``options``' shoulder target, occlusions
+    and distractor; seeded by ``(seed, 31)``."""
+    from ..simulate import SimulationConfig
+    from ..simulate.motion import _band_centre
+    from ..simulate.render import render_figure
+
+    cfg = replace(options or VirtualSensors(), video=True).validate()
+    cam, cam_t, tv, _ = _camera_view(trial, cfg)
+    valid = trial.valid
+    shoulder, elbow, wrist = (_at(cam_t, tv, X[valid]) for X in (trial.shoulder, trial.elbow, trial.wrist))
+    torso, head = _torso_and_head(trial, cam_t, tv, shoulder)
+    scene = SimulationConfig(
+        width=cfg.width,
+        height=cfg.height,
+        camera_rate_hz=cfg.camera_rate_hz,
+        shoulder_target=cfg.shoulder_target,
+        occlusions=tuple((float(a), float(d)) for a, d in cfg.occlusions),
+        distractor_hue_offset=15 if cfg.distractor else None,
+        seed=cfg.seed,
+    )
+    band = _band_centre(scene, elbow, wrist)
+    px = np.asarray(_project(cam, band), float)
+    depth = (band @ np.asarray(cam.R).T + np.asarray(cam.t))[:, 2]
+    visible = in_view(px, depth, cfg.width, cfg.height)
+    rng = np.random.default_rng([cfg.seed, 31])
+    frames, roi, fraction, shoulder_roi = render_figure(
+        scene, rng, cam, shoulder, elbow, wrist, torso, head, visible, cam_t, roi_inside=True
+    )
+    return VirtualVideo(frames, cam_t, px, visible, fraction, roi, shoulder_roi)
+
+
+def _torso_and_head(trial: MocapTrial, cam_t, tv, shoulder):
+    """The torso's corners ``(m, 4, 3)`` (the two acromion clusters' centres, and 55 cm below them:
+    a seated subject's hips) and the head's centre ``(m, 3)`` (26 cm above their midpoint), at the
+    frame times; without the other side's cluster, the simulator's torso moved with the shoulder."""
+    from ..simulate.render import HEAD, TORSO
+
+    valid = trial.valid
+    fits = trial.fits
+    both = [fits.get(name) for name in ("acromion", "other_acromion")]
+    if any(f is None or f.valid[valid].sum() < 2 for f in both):
+        offset = shoulder - trial.shoulder[valid][0]
+        return TORSO[None] + offset[:, None], HEAD[None] + offset
+    here, there = (_at(cam_t, tv[f.valid[valid]], f.p[valid][f.valid[valid]]) for f in both)
+    down = np.array([0.0, 0.0, -0.55])
+    torso = np.stack([here, there, there + down, here + down], 1)
+    head = 0.5 * (here + there) + np.array([0.0, 0.0, 0.26])
+    return torso, head
+
+
+def _virtual_camera(trial: MocapTrial, cfg: VirtualSensors, rng):
+    """camera.csv of a camera looking at the arm (the true wrist projected, with noise, outliers,
+    gaps and, where asked, the shoulder target), its ``session.json`` block and what was simulated
+    (the outlier and gap frames, the camera's position)."""
+    valid = trial.valid
+    cam, cam_t, tv, position_cam = _camera_view(trial, cfg)
+    R_cam, t_cam = np.asarray(cam.R), np.asarray(cam.t)
+    wrist = trial.wrist[valid]
+    wrist_c = _at(cam_t, tv, wrist)
     px = np.asarray(_project(cam, wrist_c), float)
     depth = (wrist_c @ R_cam.T + t_cam)[:, 2]
-    visible = (
-        (depth > 0.1)
-        & (px[:, 0] > 4)
-        & (px[:, 0] < cfg.width - 4)
-        & (px[:, 1] > 4)
-        & (px[:, 1] < cfg.height - 4)
-    )
+    visible = in_view(px, depth, cfg.width, cfg.height)
     noisy, outliers = noisy_pixels(rng, px, cfg.pixel_noise_px, cfg.outlier_fraction, cfg.outlier_px)
     noisy[~visible] = np.nan
     gaps = _gaps(rng, cam_t, cfg.gap_fraction) if cfg.gap_fraction > 0 else np.zeros(len(cam_t), bool)
@@ -286,7 +402,7 @@ def _virtual_camera(trial: MocapTrial, cfg: VirtualSensors, rng, first: int):
     shoulder_px = None
     if cfg.shoulder_target:
         shoulder = trial.shoulder[valid]
-        shoulder_c = np.stack([np.interp(cam_t, tv, shoulder[:, i]) for i in range(3)], -1)
+        shoulder_c = _at(cam_t, tv, shoulder)
         shoulder_px = np.asarray(_project(cam, shoulder_c), float)
         shoulder_px = shoulder_px + rng.normal(size=shoulder_px.shape) * cfg.pixel_noise_px
     meta = {

@@ -31,6 +31,7 @@ from sensors.simulate.motion import heading_drift as heading_drift
 from sensors.simulate.motion import inertial_signals as inertial_signals
 from sensors.simulate.motion import noisy_pixels as noisy_pixels
 from sensors.simulate.session import simulate as simulate
+from sensors.simulate.session import truth_camera_table as truth_camera_table
 from sensors.simulate.session import write_simulation as write_simulation
 
 __all__ = [
@@ -42,6 +43,7 @@ __all__ = [
     "Simulation",
     "simulate",
     "write_simulation",
+    "truth_camera_table",
     "heading_drift",
     "inertial_signals",
     "noisy_pixels",

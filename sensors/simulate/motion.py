@@ -176,6 +176,18 @@ def _joints(cfg: SimulationConfig, R, flexion, geom, t=None):
     return shoulder, shoulder + elbow, shoulder + wrist
 
 
+def in_view(px, depth, width: int, height: int, margin: float = 4.0) -> np.ndarray:
+    """Points a camera sees: in front of it (depth > 0.1 m) and ``margin`` px inside the image."""
+    px = np.asarray(px)
+    return (
+        (np.asarray(depth) > 0.1)
+        & (px[..., 0] > margin)
+        & (px[..., 0] < width - margin)
+        & (px[..., 1] > margin)
+        & (px[..., 1] < height - margin)
+    )
+
+
 def _band_centre(cfg: SimulationConfig, elbow, wrist):
     """Where the tracked band's centre is: ``band_offset_m`` up the forearm from the wrist joint."""
     forearm = wrist - elbow

@@ -83,21 +83,42 @@ def _occluded(cfg: SimulationConfig, t: float) -> float:
     return cover
 
 
+# the simulated subject's torso (corners: shoulders, then hips) and head centre in S, m
+TORSO = np.array([[0.0, 0.05, 0.05], [0.0, 0.38, 0.05], [0.02, 0.33, -0.55], [0.02, 0.02, -0.55]])
+HEAD = np.array([0.0, 0.19, 0.28])
+
+
 def _render(cfg, rng, cam, Rc, flex_c, geom, visible, cam_t):
-    """Render the video frames; returns the frames, the band's bounding box in the first frame, and
-    the visible fraction of the band per frame."""
-    background = _background(cfg, rng)
+    """Render the simulated arm's video frames (:func:`render_figure` on the model's joints)."""
     shoulder_c, elbow, wrist = _joints(cfg, Rc, flex_c, geom, cam_t)
+    return render_figure(cfg, rng, cam, shoulder_c, elbow, wrist, TORSO, HEAD, visible, cam_t)
+
+
+def render_figure(cfg, rng, cam, shoulder_c, elbow, wrist, torso, head, visible, cam_t, roi_inside=False):
+    """Render video frames of a figure in the simulator's room: the torso (``(4, 3)`` corners, or
+    ``(m, 4, 3)`` per frame), the head (``(3,)`` or ``(m, 3)``, 10 cm radius), the upper arm, the
+    forearm, the hand (11 cm on from the wrist, along the forearm), the band ``cfg.band_offset_m`` up
+    the forearm, the shoulder target where ``cfg.shoulder_target``, and ``cfg``'s lighting,
+    occluders and look-alikes. Joints ``(m, 3)`` in S (m) at the frame times ``cam_t``; the band is
+    drawn where ``visible``. Returns the frames, the band's box in its first visible frame (the inner
+    half of its outline's box, as a user would draw it; ``roi_inside``: the largest square of band
+    pixels, as a careful user draws it where the band is seen end-on, a ring around the hand), the
+    visible fraction of the band per frame, and the shoulder target's box (None without it)."""
+    background = _background(cfg, rng)
     forearm = wrist - elbow
     unit = forearm / np.linalg.norm(forearm, axis=-1, keepdims=True)
     hand_start = wrist + (0.5 * cfg.band_width + 0.035) * unit
     hand = wrist + 0.11 * unit
     R_cam, t_cam = np.asarray(cam.R), np.asarray(cam.t)
-    torso = np.array([[0.0, 0.05, 0.05], [0.0, 0.38, 0.05], [0.02, 0.33, -0.55], [0.02, 0.02, -0.55]])
-    head = np.array([0.0, 0.19, 0.28])
-    fixed_px = np.asarray(_project(cam, np.vstack([torso, head[None]])))
+    m = len(wrist)
+    torso, head = np.asarray(torso, float), np.asarray(head, float)
+    if torso.ndim == 2:  # fixed in the room: projected once
+        fixed_px = np.broadcast_to(np.asarray(_project(cam, np.vstack([torso, head[None]]))), (m, 5, 2))
+        head = np.broadcast_to(head, (m, 3))
+    else:
+        body = np.concatenate([torso, head[:, None]], 1)
+        fixed_px = np.asarray(_project(cam, body.reshape(-1, 3))).reshape(m, 5, 2)
     shoulder_px = np.asarray(_project(cam, shoulder_c))
-    m = len(Rc)
     band = _band_centre(cfg, elbow, wrist)
     band_pts = np.stack([_band_outline(band[k], forearm[k], cfg) for k in range(m)])
     band_px = np.asarray(_project(cam, band_pts.reshape(-1, 3))).reshape(m, -1, 2)
@@ -119,8 +140,8 @@ def _render(cfg, rng, cam, Rc, flex_c, geom, visible, cam_t):
     for k in range(m):
         img = background.copy()
         label[:] = 0
-        cv2.fillConvexPoly(img, np.round(fixed_px[:4]).astype(np.int32), shirt)
-        cv2.circle(img, tuple(int(round(c)) for c in fixed_px[4]), int(f * 0.1 / depth(head)), skin, -1)
+        cv2.fillConvexPoly(img, np.round(fixed_px[k, :4]).astype(np.int32), shirt)
+        cv2.circle(img, tuple(int(round(c)) for c in fixed_px[k, 4]), int(f * 0.1 / depth(head[k])), skin, -1)
         sh = tuple(int(round(c)) for c in shoulder_px[k])
         el, wr, hs, ha = (tuple(int(round(c)) for c in arm_px[k, j]) for j in range(4))
         cv2.line(img, sh, el, shirt, max(2, int(f * 0.09 / depth(elbow[k]))))
@@ -137,7 +158,7 @@ def _render(cfg, rng, cam, Rc, flex_c, geom, visible, cam_t):
         if visible[k]:
             cv2.fillConvexPoly(img, hull, cfg.band_bgr, lineType=cv2.LINE_AA, shift=4)
             cv2.fillConvexPoly(label, hull, 1, shift=4)
-            if roi is None:
+            if roi is None and not roi_inside:
                 # The inner half of the band's bounding box, as a user would draw it.
                 x, y, w, h = cv2.boundingRect(hull // 16)
                 roi = [int(x + w // 4), int(y + h // 4), max(2, w // 2), max(2, h // 2)]
@@ -184,6 +205,12 @@ def _render(cfg, rng, cam, Rc, flex_c, geom, visible, cam_t):
                 cv2.circle(img, (int(c[0]), int(c[1])), r_px, pass_bgr, -1, lineType=cv2.LINE_AA)
                 cv2.circle(label, (int(c[0]), int(c[1])), r_px, 0, -1)
         fractions[k] = cv2.countNonZero(label) / band_area if band_area else 0.0
+        if roi is None and roi_inside and visible[k]:
+            inside = cv2.distanceTransform(label, cv2.DIST_L2, 3)
+            y, x = np.unravel_index(int(np.argmax(inside)), inside.shape)
+            r = int(inside[y, x] / math.sqrt(2))
+            if r >= 1:  # a 3x3 square at least, all band
+                roi = [int(x) - r, int(y) - r, 2 * r + 1, 2 * r + 1]
         gain = 1.0 + 0.06 * math.sin(2 * math.pi * 0.07 * k / cfg.camera_rate_hz + light_phase)
         lamp, warmth = _lighting(cfg, cam_t[k])
         if lamp != 1.0 or warmth != 0.0:

@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import asdict, replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from models.arm import ArmGeometry
@@ -21,9 +20,11 @@ from sensors.simulate.motion import (
     _project,
     _random_rotation,
     _raw_imu,
+    in_view,
     noisy_pixels,
 )
 from sensors.simulate.render import _render
+from sensors.video import write_video
 
 
 def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
@@ -48,14 +49,7 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
     band_c = _band_centre(cfg, elbow_c, wrist_c)
     wrist_px = np.asarray(_project(cam, band_c))  # what the tracker follows: the band's centre
     depth = (band_c @ R_cam.T + t_cam)[:, 2]
-    margin = 4.0
-    visible = (
-        (depth > 0.1)
-        & (wrist_px[:, 0] > margin)
-        & (wrist_px[:, 0] < cfg.width - margin)
-        & (wrist_px[:, 1] > margin)
-        & (wrist_px[:, 1] < cfg.height - margin)
-    )
+    visible = in_view(wrist_px, depth, cfg.width, cfg.height)
 
     stated_ul, stated_fl = cfg.upper_arm_length, cfg.forearm_length
     if cfg.length_error_m > 0:  # a tape measure: each length off by up to length_error_m
@@ -152,31 +146,23 @@ def write_simulation(sim: Simulation, folder: str | Path, overwrite: bool = Fals
         raise SessionError(f"{folder}: already holds a session; choose another folder")
     folder.mkdir(parents=True, exist_ok=True)
     if sim.frames is not None:
-        tmp = folder / ".video.tmp.avi"
-        writer = cv2.VideoWriter(
-            str(tmp),
-            cv2.VideoWriter_fourcc(*"MJPG"),
-            sim.config.camera_rate_hz,
-            (sim.config.width, sim.config.height),
-        )
-        if not writer.isOpened():
-            raise OSError(f"{tmp}: OpenCV cannot write MJPG video here")
-        for frame in sim.frames:
-            writer.write(frame)
-        writer.release()
-        tmp.replace(folder / sim.session.meta["video"])
+        write_video(folder / sim.session.meta["video"], sim.frames, sim.config.camera_rate_hz)
     write_table(
         folder / "truth_camera.csv",
-        Table(
-            {
-                "t": sim.cam_t + sim.config.camera_delay_s,
-                "u": sim.wrist_pixel[:, 0],
-                "v": sim.wrist_pixel[:, 1],
-            },
-            {
-                "visible": [str(int(v)) for v in sim.visible],
-                "band_fraction": [f"{x:.3f}" for x in sim.band_fraction],
-            },
+        truth_camera_table(
+            sim.cam_t + sim.config.camera_delay_s, sim.wrist_pixel, sim.visible, sim.band_fraction
         ),
     )
     return write_session(sim.session, folder)
+
+
+def truth_camera_table(t, band_px, visible, band_fraction) -> Table:
+    """``truth_camera.csv``: the band's true pixel per video frame (s, px), whether its centre is in
+    the image, and the fraction of its area not covered."""
+    return Table(
+        {"t": np.asarray(t, float), "u": band_px[:, 0], "v": band_px[:, 1]},
+        {
+            "visible": [str(int(v)) for v in visible],
+            "band_fraction": [f"{x:.3f}" for x in band_fraction],
+        },
+    )

@@ -117,6 +117,32 @@ def _add_bad_rows(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--on-bad-rows", choices=("error", "drop"), default="error", help=_BAD_ROWS_HELP)
 
 
+def _add_reach(parser: argparse.ArgumentParser) -> None:
+    """``--reach-margin CM`` / ``--no-reach``: the tracker's search held to the arm's reach."""
+    parser.add_argument(
+        "--reach-margin",
+        type=float,
+        default=8.0,
+        metavar="CM",
+        help="the band is searched for only where the arm can put it: inside the image of the sphere "
+        "of forearm length around the IMU's elbow, grown by this much (cm; default: 8)",
+    )
+    parser.add_argument(
+        "--no-reach",
+        action="store_true",
+        help="search the whole frame, not only where the IMU's arm can put the band",
+    )
+
+
+def _reach_margin_m(args) -> float | None:
+    """The reach margin (m) of ``--reach-margin`` (0-100 cm), or None with ``--no-reach``."""
+    if args.no_reach:
+        return None
+    if not 0.0 <= args.reach_margin <= 100.0:
+        raise UsageError(f"--reach-margin: expected 0-100 cm, got {args.reach_margin:g}")
+    return args.reach_margin / 100.0
+
+
 def _report_dropped(display, summary: dict | None) -> None:
     """One stderr line for the rows that ``--on-bad-rows drop`` skipped in a file (if any)."""
     from sensors.session import describe_dropped

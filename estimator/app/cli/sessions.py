@@ -15,6 +15,7 @@ from estimator.app.cli.common import (
     _UNMODELLED_HELP,
     UsageError,
     _add_bad_rows,
+    _add_reach,
     _add_sensor_option,
     _camera_meta,
     _known_mode,
@@ -22,6 +23,7 @@ from estimator.app.cli.common import (
     _load_sensors,
     _mode,
     _output,
+    _reach_margin_m,
     _read_session,
     _roi,
     _sim_overrides,
@@ -103,19 +105,7 @@ def _add_track(sub) -> None:
         help="X,Y,W,H of a second target, on the shoulder, in the first frame (px): camera.csv gains "
         "shoulder_u,shoulder_v (for --shoulder free)",
     )
-    t.add_argument(
-        "--reach-margin",
-        type=float,
-        default=8.0,
-        metavar="CM",
-        help="the band is searched for only where the arm can put it: inside the image of the sphere "
-        "of forearm length around the IMU's elbow, grown by this much (cm; default: 8)",
-    )
-    t.add_argument(
-        "--no-reach",
-        action="store_true",
-        help="search the whole frame, not only where the IMU's arm can put the band",
-    )
+    _add_reach(t)
     _add_bad_rows(t)
 
 
@@ -218,6 +208,23 @@ def _add_import_mocap(sub) -> None:
         "--camera-azimuth", type=float, default=0.0, help="deg from straight ahead towards the other shoulder"
     )
     im.add_argument("--taped-lengths", type=float, help="segment lengths as taped: uniform error within +-CM")
+    im.add_argument(
+        "--video",
+        action="store_true",
+        help="render the trial through the virtual camera as video.avi (the simulator's room, the torso, "
+        "arm, hand and band; implies --virtual-sensors): camera.csv then comes from `armtrack track OUT`, "
+        "truth_camera.csv holds the band's true pixel",
+    )
+    im.add_argument(
+        "--occlusion",
+        action="append",
+        default=[],
+        metavar="START,SECONDS",
+        help="with --video: another hand slides over the band at START s for SECONDS (repeatable)",
+    )
+    im.add_argument(
+        "--distractor", action="store_true", help="with --video: a ball of nearby hue circling the band"
+    )
     im.add_argument("--overwrite", action="store_true", help="replace existing files in --out")
     _add_sensor_option(im, "its columns synthesised from the markers as well (with --virtual-sensors)")
 
@@ -309,13 +316,11 @@ def _cmd_track(args) -> int:
     if args.auto_roi is not None:
         roi, how = _auto_roi(session, args.auto_roi), f"--auto-roi {args.auto_roi}"
         print(f"band found at {','.join(map(str, roi))} (x,y,w,h px in the first frame)")
-    reach = None
-    if not args.no_reach:
+    reach, margin = None, _reach_margin_m(args)
+    if margin is not None:
         from estimator.fusion.reach import ArmReach
 
-        if not 0.0 <= args.reach_margin <= 100.0:
-            raise UsageError(f"--reach-margin: expected 0-100 cm, got {args.reach_margin:g}")
-        reach = ArmReach(session, margin_m=args.reach_margin / 100.0)
+        reach = ArmReach(session, margin_m=margin)
     table = track_session(session, roi, shoulder_roi=args.shoulder_roi, reach=reach)
     if roi is not None or args.shoulder_roi is not None:  # stored: the next `track` starts from them
         tracking = dict(session.meta.get("tracking", {}))
@@ -420,7 +425,10 @@ def _cmd_import_mocap(args) -> int:
 
     marker_map = MarkerMap.from_json(args.markers) if args.markers else UE_ADL_MAP
     virtual = None
-    if args.virtual_sensors:
+    if (args.occlusion or args.distractor) and not args.video:
+        raise UsageError("--occlusion and --distractor are drawn in the video: they need --video")
+    occlusions = tuple(_occlusion(text) for text in args.occlusion)
+    if args.video or args.virtual_sensors:
         virtual = VirtualSensors(
             seed=args.seed,
             flexion_axis=args.flexion_axis,
@@ -434,12 +442,18 @@ def _cmd_import_mocap(args) -> int:
             camera_distance_m=args.camera_distance,
             camera_azimuth_deg=args.camera_azimuth,
             taped_lengths_cm=args.taped_lengths,
+            video=args.video,
+            occlusions=occlusions,
+            distractor=args.distractor,
         )
     sensors = _load_sensors(args.sensor)
-    if sensors and not args.virtual_sensors:
+    if sensors and virtual is None:
         raise UsageError(
             "--sensor needs --virtual-sensors: its columns are synthesised with the virtual camera"
         )
+    if sensors and args.video:
+        raise UsageError("--sensor adds columns to camera.csv, which --video leaves to `armtrack track`")
+    started = time.perf_counter()
     _, report, written = import_to_session(
         args.trial,
         args.static,
@@ -483,6 +497,16 @@ def _cmd_import_mocap(args) -> int:
             f"model floor: true wrist {f['arc_distance_' + args.flexion_axis + '_mean_cm']:.1f} cm (mean) "
             f"from the 4-DOF flexion arc ({args.flexion_axis} axis)"
         )
+    if args.video:
+        from sensors.session import CAMERA_SCHEMA, read_table
+
+        truth_px = read_table(args.out / "truth_camera.csv", CAMERA_SCHEMA)
+        seen = sum(v == "1" for v in truth_px.extra["visible"])
+        print(
+            f"{args.out / 'video.avi'}: {len(truth_px)} frames ({virtual.width}x{virtual.height}, "
+            f"{virtual.camera_rate_hz:g} fps), the band in view on {seen}, rendered in "
+            f"{time.perf_counter() - started:.1f} s; camera.csv: armtrack track {args.out}"
+        )
     if sensors:
         from estimator.fusion.synthesis import add_sensor_columns
 
@@ -490,6 +514,18 @@ def _cmd_import_mocap(args) -> int:
         print(f"{args.out / 'camera.csv'}: added {', '.join(added) or 'no columns'}")
     print("wrote " + ", ".join(str(p) for p in written))
     return 0
+
+
+def _occlusion(text: str) -> tuple[float, float]:
+    """``--occlusion START,SECONDS``."""
+    parts = text.split(",")
+    try:
+        start, seconds = (float(p) for p in parts)
+    except ValueError:
+        raise UsageError(f"--occlusion {text!r}: expected START,SECONDS (s), e.g. 1.5,0.8") from None
+    if not (start >= 0 and seconds > 0):
+        raise UsageError(f"--occlusion {text!r}: expected START >= 0 and SECONDS > 0")
+    return start, seconds
 
 
 def _cmd_export(args) -> int:
