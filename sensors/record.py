@@ -93,7 +93,8 @@ class AppendCsv:
         self.rows = 0
 
     def write(self, values) -> None:
-        self.f.write(",".join(_format_cell(v) for v in values) + "\n")  # one write: whole lines
+        cells = (v if isinstance(v, str) else _format_cell(v) for v in values)
+        self.f.write(",".join(cells) + "\n")  # one write: whole lines
         self.f.flush()
         self.rows += 1
 

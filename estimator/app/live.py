@@ -19,6 +19,7 @@ import dataclasses
 import heapq
 import io
 import math
+import sys
 import threading
 from collections.abc import Callable
 
@@ -34,6 +35,7 @@ from estimator.core.kalman import Events, init, step
 from estimator.fusion.base import SensorStream
 from estimator.fusion.geometric import ARC_TOLERANCE, EPSILON, geometric_fusion
 from estimator.fusion.inputs import FusionInputs, _euler_to_matrix  # the conversion replay uses
+from estimator.fusion.reach import DEFAULT_MARGIN_M, ReachRegion
 from estimator.fusion.start import initial_flexion
 from estimator.modes.filters import (
     ArmFilterMode,
@@ -508,6 +510,7 @@ def run_live(
     preview=None,
     monitor=None,
     emulated: dict | None = None,
+    reach_margin_m: float | None = DEFAULT_MARGIN_M,
 ) -> tuple[LiveFusion, object]:
     """Acquire (and record, when ``record_dir`` is given), track and fuse until the streams end,
     ``seconds`` pass or ``stop`` is set. ``setup`` is the ``session.json`` object the fusion was
@@ -520,13 +523,23 @@ def run_live(
     predicts), frames are fused without an IMU that has gone quiet, a disconnected IMU is
     reopened (:class:`sensors.record.ReconnectingImu`). ``emulated``
     (:func:`~estimator.app.emulated.emulated_samples`): the mode's extra sensors' samples, the
-    ``k``-th pushed with the ``k``-th camera frame."""
-    from sensors.camshift import CamShiftTracker
+    ``k``-th pushed with the ``k``-th camera frame. ``reach_margin_m`` (m; None: the whole frame):
+    the tracker searches only where the arm can put the band, the image of the sphere of forearm
+    length (plus this margin) around the elbow of the IMU's latest sample (as ``armtrack track``
+    does with a session's ``imu.csv``; :mod:`estimator.fusion.reach`); where the band's first
+    region lies outside it, the bound is dropped with a warning. The recorded ``camera.csv`` says
+    why a frame has no position (``lost_reason``)."""
+    from sensors.camshift import CamShiftTracker, outside_reach_message, roi_within
     from sensors.record import AppendCsv, imu_row, record
 
     camera, clock = fusion.camera, fusion.clock
     stop = stop or threading.Event()
     tracker = None
+    region = None
+    if reach_margin_m is not None and frames is not None:
+        region = ReachRegion(camera, float(fusion.geometry.forearm_length), reach_margin_m)
+    upper_arm = np.array([float(fusion.geometry.upper_arm_length), 0.0, 0.0])
+    elbow = None  # the IMU's latest elbow (m, S): R_SM [UL, 0, 0]
     cam_csv = None
     frame_index = 0
     frames_for_preview: dict = {}
@@ -539,26 +552,33 @@ def run_live(
         fusion.camera_started(t - 0.002)  # margin for the read-to-callback gap
 
     def on_sample(kind, t, value):
-        nonlocal tracker, cam_csv, frame_index
+        nonlocal tracker, cam_csv, frame_index, region, elbow
         if kind == "imu":
             rpy = imu_row(t, value)[1:4]
-            fusion.push(IMU, t, fusion.imu_matrix(rpy))
+            R = fusion.imu_matrix(rpy)
+            fusion.push(IMU, t, R)
+            elbow = np.asarray(R, float) @ upper_arm
             return
         image = value.image
+        reach = region.polygon(elbow) if region is not None and elbow is not None else None
         if tracker is None:
             if roi is None:
                 raise ValueError("live fusion with a camera needs the band's region (--roi X,Y,W,H)")
             tracker = CamShiftTracker(image, roi)
+            if reach is not None and not roi_within(roi, reach):
+                print(f"armtrack: warning: {outside_reach_message(roi)}", file=sys.stderr)
+                region = reach = None
         if value.repeated:  # a frozen camera's old picture: no position at this time
             u = v = math.nan
-            confidence, tracked = 0.0, False
+            confidence, tracked, why = 0.0, False, "repeated_frame"
         else:
-            p = tracker.update(image)
-            u, v, confidence, tracked = p.u, p.v, p.confidence, p.tracked
+            p = tracker.update(image, reach=reach)
+            u, v, confidence, tracked, why = p.u, p.v, p.confidence, p.tracked, p.reason
         if record_dir is not None:
             if cam_csv is None:
-                cam_csv = AppendCsv(Path(record_dir) / "camera.csv", ["t", "u", "v", "confidence"])
-            cam_csv.write([t, u, v, confidence])
+                header = ["t", "u", "v", "confidence", "lost_reason"]
+                cam_csv = AppendCsv(Path(record_dir) / "camera.csv", header)
+            cam_csv.write([t, u, v, confidence, why])
         if preview is not None:
             frames_for_preview[t - fusion.time_offset] = image  # keyed by the estimate's time
         fusion.push(CAMERA, t, (u, v) if tracked else (math.nan, math.nan), tracked)

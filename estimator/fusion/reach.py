@@ -21,7 +21,6 @@ import numpy as np
 
 from estimator.fusion.inputs import imu_rotations, setup_parts
 from models.arm import elbow_position
-from models.camera import pixel_to_normalized
 
 __all__ = ["ArmReach", "ReachRegion", "DEFAULT_MARGIN_M"]
 
@@ -52,10 +51,12 @@ class ReachRegion:
         self._dirs = _sphere_directions(points)
         # Beyond the image's corners radial distortion folds back: normalized points are held to
         # just outside the corners' radius (the region inside the image is unchanged).
+        # (OpenCV's undistortion of the same model: no JAX program to compile, so that a live run
+        # can make its region after the sensors have started)
         w, h = float(camera.width), float(camera.height)
-        corners = np.array([[0.0, 0.0], [w, 0.0], [0.0, h], [w, h]])
-        radii = np.linalg.norm(np.asarray(pixel_to_normalized(camera, corners)), axis=1)
-        self._r_max = 1.05 * float(np.max(radii))
+        corners = np.array([[[0.0, 0.0]], [[w, 0.0]], [[0.0, h]], [[w, h]]])
+        normalized = cv2.undistortPoints(corners, self._K, self._dist).reshape(-1, 2)
+        self._r_max = 1.05 * float(np.max(np.linalg.norm(normalized, axis=1)))
 
     def polygon(self, elbow) -> np.ndarray | None:
         X = (

@@ -10,10 +10,12 @@ from pathlib import Path
 from estimator.app.cli.common import (
     UsageError,
     _add_bad_rows,
+    _add_reach,
     _add_sensor_option,
     _camera_meta,
     _load_params,
     _load_sensors,
+    _reach_margin_m,
     _read_session,
     _roi,
 )
@@ -40,6 +42,7 @@ def _add_live(sub) -> None:
         "--setup", type=Path, required=True, help="a session.json (or its folder): subject, camera pose"
     )
     lv.add_argument("--mode", default="ekf", help="an online filter mode: ekf (default) or ukf")
+    _add_reach(lv)
     lv.add_argument("--params", type=Path, help="mode parameters from a JSON file")
     lv.add_argument("--roi", type=_roi, help="X,Y,W,H of the band in the first frame (px)")
     lv.add_argument("--out", default="-", help="estimates CSV (default: stdout)")
@@ -198,6 +201,7 @@ def _cmd_live(args) -> int:
     roi = args.roi or (setup.get("simulation", {}) if isinstance(setup, dict) else {}).get("band_roi")
     if roi is None:
         raise UsageError("--roi: live tracking needs the band's box in the first frame (X,Y,W,H in px)")
+    reach_margin = _reach_margin_m(args)
     if args.out != "-" and Path(args.out).exists():
         raise SessionError(f"{args.out}: already exists; live output never overwrites a file")
     out = sys.stdout if args.out == "-" else open(args.out, "x", encoding="utf-8")
@@ -223,6 +227,7 @@ def _cmd_live(args) -> int:
             preview=preview,
             monitor=monitor,
             emulated=emulated[1] if emulated else None,
+            reach_margin_m=reach_margin,
         )
     except ValueError as exc:
         raise SessionError(str(exc)) from None

@@ -317,3 +317,48 @@ def test_cli_live_fuses_a_users_sensor_from_an_emulated_stream(live_run, tmp_pat
     assert main(argv + ["--sensor", marker]) == 2
     err = capsys.readouterr().err
     assert "--emulate-sensors" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_live_tracking_is_held_to_the_arms_reach(tmp_path, capsys):
+    """`armtrack live` bounds the tracker by the IMU's latest elbow, as `track` does: with the band
+    hidden for 0.8 s and a disc of its colour 150 px away (out of the forearm's reach), the live
+    recording reports no position while the band is hidden and says why; with --no-reach the
+    whole-frame search takes the disc."""
+    from estimator.app.cli import main
+    from sensors.session import CAMERA_SCHEMA, read_table
+    from sensors.video import write_video
+
+    sim = simulate(seconds=4.0, seed=3, exercise="elbow_flexion", occlusions=((1.5, 0.8),))
+    folder = write_simulation(sim, tmp_path / "src")
+    frames = []
+    for frame in sim.frames:  # a green mug on the table, 150 px to the right of the band's start
+        frame = frame.copy()
+        c = sim.wrist_pixel[0] + [150.0, 0.0]
+        cv2.circle(frame, (int(c[0]), int(c[1])), 9, sim.config.band_bgr, -1, lineType=cv2.LINE_AA)
+        frames.append(frame)
+    write_video(folder / "video.avi", frames, sim.config.camera_rate_hz)
+    roi = ",".join(str(int(v)) for v in sim.session.meta["simulation"]["band_roi"])
+    hidden = (
+        np.array(
+            [float(x) for x in read_table(folder / "truth_camera.csv", CAMERA_SCHEMA).extra["band_fraction"]]
+        )
+        < 0.25
+    )
+    reported = {}
+    for name, extra in (("reach", []), ("whole", ["--no-reach"])):
+        rec = tmp_path / f"rec-{name}"
+        with XbusEmulator(sim.session.imu) as emu:
+            argv = ["live", "--setup", str(folder), "--imu", emu.path, "--camera", str(folder / "video.avi")]
+            argv += ["--roi", roi, "--out", str(tmp_path / f"{name}.csv"), "--record", str(rec)]
+            assert main(argv + extra) == 0, capsys.readouterr().err
+        cam = read_table(rec / "camera.csv", CAMERA_SCHEMA)
+        n = min(len(cam), len(hidden))
+        found = np.isfinite(np.asarray(cam["u"][:n], float))
+        reported[name] = int((found & hidden[:n]).sum()), np.array(cam.extra["lost_reason"][:n])
+    assert hidden.sum() >= 20
+    count, reasons = reported["reach"]
+    assert count <= 2  # measured: 0
+    assert set(reasons[hidden[: len(reasons)] & (reasons != "")]) <= {"hidden", "outside_reach"}
+    assert (reasons == "outside_reach").sum() >= 10  # the disc was seen, and refused
+    assert reported["whole"][0] >= hidden.sum() - 5  # without the bound the disc is taken
