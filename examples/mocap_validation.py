@@ -31,7 +31,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import datetime
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -88,6 +90,11 @@ def main(argv=None) -> int:
         help="also render each trial as video, track it and fuse the tracked pixels (a second table)",
     )
     p.add_argument("--subjects", help="only these subjects, comma-separated (e.g. ADL004,ADL005)")
+    p.add_argument(
+        "--page",
+        type=Path,
+        help="with --video: write the video table as a results page (e.g. docs/results/real-video.md)",
+    )
     args = p.parse_args(argv)
     estimator.configure()
     sensor = load_sensor(args.sensor) if args.sensor else None
@@ -133,6 +140,12 @@ def main(argv=None) -> int:
     if args.video:
         print()
         print_video_table(rows, modes)
+        if args.page:
+            command = "python examples/mocap_validation.py " + " ".join(
+                argv if argv is not None else sys.argv[1:]
+            )
+            args.page.write_text(video_page(rows, modes, command))
+            print(f"wrote {args.page}")
     return 0
 
 
@@ -217,6 +230,86 @@ def _run_modes(session, modes, params, sensor) -> dict:
             **({"shoulder_mean_cm": m["shoulder"]["mean_cm"]} if "shoulder" in m else {}),
         }
     return out
+
+
+def video_page(rows, modes, command: str) -> str:
+    """The results page of ``--video --page``: per task and over all trials, the tracker on the
+    rendered videos and each mode's wrist from tracked against virtual pixels, with which subjects
+    the modes' defaults were chosen on."""
+    from tune_real_arms import commit  # (this folder's script: the commit line of a results page)
+
+    from sensors.datasets import DATASETS
+
+    ue = DATASETS["ue-adl"]
+    subjects = sorted({r["trial"][:6] for r in rows})
+    role = lambda s: "validation" if s in ue.validation else "tuning" if s in ue.tuning else "other"  # noqa: E731
+    lines = [
+        "# Real arms on video: the tracker and the modes from rendered trials",
+        "",
+        f"Generated {datetime.date.today().isoformat()} at commit `{commit()}` by",
+        "",
+        f"    {command}",
+        "",
+        "Each trial of real arm motion (UE_ADL motion capture) is rendered through the virtual camera",
+        "(`armtrack import-mocap --video`: the simulator's room, the torso and head from the acromion",
+        "clusters, the arm, hand and band from the markers' joints), tracked by CAMSHIFT within the arm's",
+        "reach (`armtrack track`), and fused by each mode with its defaults; beside it the same trial with",
+        "the virtual camera's pixels (the true wrist projected, 1.5 px noise; the IMU is the same).",
+        "Subjects: " + ", ".join(f"{s} ({role(s)})" for s in subjects) + ". The modes' defaults were",
+        f"chosen on the tuning subjects ({', '.join(ue.tuning)}); no setting was chosen on these videos.",
+        "",
+        "*<5 px*: share of the frames showing at least half of the band whose tracked pixel is within",
+        "5 px of its true centre; *median*, *p95*: that error (px); *lost*: frames without a position;",
+        "per mode: the wrist's mean error (cm, per trial, averaged) from the tracked pixels / from the",
+        "virtual ones, and their ratio trial by trial (mean, and the worst trial).",
+        "",
+    ]
+    head = "| task | trials | <5 px | median px | p95 px | lost |" + "".join(f" `{m}` |" for m in modes)
+    lines += [head, "|" + "---|" * (6 + len(modes))]
+    for task, label in [*TASKS.items(), ("*", "all")]:
+        sel = [r for r in rows if "tracking" in r and task in ("*", r["task"])]
+        if not sel:
+            continue
+        tr = [r["tracking"] for r in sel]
+        cells = [
+            label if task != "*" else "**all**",
+            str(len(sel)),
+            f"{100 * np.mean([x['within_5px'] for x in tr]):.1f} %",
+            f"{np.mean([x['median_px'] for x in tr]):.2f}",
+            f"{np.mean([x['p95_px'] for x in tr]):.1f}",
+            f"{100 * np.sum([x['lost'] for x in tr]) / np.sum([x['frames'] for x in tr]):.1f} %",
+        ]
+        for m in modes:
+            v = np.array([r["video_modes"][m]["wrist_mean_cm"] for r in sel])
+            p = np.array([r["modes"][m]["wrist_mean_cm"] for r in sel])
+            cells.append(f"{v.mean():.2f} / {p.mean():.2f}; {(v / p).mean():.2f}x (max {(v / p).max():.2f})")
+        lines.append("| " + " | ".join(cells) + " |")
+    fps = [(r["tracking"]["render_fps"], r["tracking"]["track_fps"]) for r in rows if "tracking" in r]
+    lines += [
+        "",
+        "Trial by trial (wrist mean, cm, tracked / virtual):",
+        "",
+        "| trial | <5 px | lost |" + "".join(f" `{m}` |" for m in modes),
+        "|" + "---|" * (3 + len(modes)),
+    ]
+    for r in rows:
+        if "tracking" not in r:
+            continue
+        t = r["tracking"]
+        cells = [r["trial"], f"{100 * t['within_5px']:.0f} %", f"{t['lost']} of {t['frames']}"]
+        cells += [
+            f"{r['video_modes'][m]['wrist_mean_cm']:.2f} / {r['modes'][m]['wrist_mean_cm']:.2f}"
+            for m in modes
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Cost on the machine that made this page (medians over the trials): rendering "
+        f"{np.median([f[0] for f in fps]):.0f} frames/s (the import included), tracking "
+        f"{np.median([f[1] for f in fps]):.0f} frames/s.",
+        "",
+    ]
+    return "\n".join(lines)
 
 
 def print_video_table(rows, modes) -> None:

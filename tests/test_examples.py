@@ -73,7 +73,7 @@ def test_mocap_validation_example_scores_a_real_trial(tmp_path):
     shutil.copy(data / "ADL001DR1_excerpt.csv", tmp_path / "root" / "ADL001" / "ADL001DR1.csv")
     proc = subprocess.run(
         [sys.executable, str(ROOT / "examples" / "mocap_validation.py"), "root", "--out", "out"]
-        + ["--modes", "geometric"],
+        + ["--modes", "geometric", "--video", "--page", "page.md"],
         capture_output=True,
         text=True,
         timeout=300,
@@ -86,6 +86,15 @@ def test_mocap_validation_example_scores_a_real_trial(tmp_path):
     assert 0.3 < shoulder < 3.0 and 1.0 < arc < 15.0  # the real arm is not the 4-DOF model
     assert elbow < 5.0 and wrist < 8.0  # geometric on 3 s of real drinking motion
     assert (tmp_path / "out" / "ADL001DR1" / "truth.csv").exists()
+    # --video: the trial rendered, tracked and fused from the tracked pixels, beside the virtual ones
+    page = (tmp_path / "page.md").read_text()
+    assert "ADL001 (tuning)" in page and "python examples/mocap_validation.py root" in page
+    row = next(line for line in page.splitlines() if line.startswith("| drink | 1 |"))
+    within, tracked, virtual, ratio = re.search(
+        r"\| ([\d.]+) % \|.*\| ([\d.]+) / ([\d.]+); ([\d.]+)x", row
+    ).groups()
+    assert float(within) >= 95.0 and float(ratio) == pytest.approx(float(tracked) / float(virtual), abs=0.01)
+    assert float(ratio) < 1.25  # geometric from the tracked band within 1.25x of the virtual pixels
 
 
 def test_the_minimal_hand_written_session_reads_and_fuses():
