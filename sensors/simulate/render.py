@@ -141,7 +141,12 @@ def render_figure(cfg, rng, cam, shoulder_c, elbow, wrist, torso, head, visible,
         img = background.copy()
         label[:] = 0
         cv2.fillConvexPoly(img, np.round(fixed_px[k, :4]).astype(np.int32), shirt)
-        cv2.circle(img, tuple(int(round(c)) for c in fixed_px[k, 4]), int(f * 0.1 / depth(head[k])), skin, -1)
+        head_c, head_r = tuple(int(round(c)) for c in fixed_px[k, 4]), int(f * 0.1 / depth(head[k]))
+        head_in_front = depth(head[k]) < depth(
+            band[k]
+        )  # the band behind the head (the hand at the back of it)
+        if not head_in_front:
+            cv2.circle(img, head_c, head_r, skin, -1)
         sh = tuple(int(round(c)) for c in shoulder_px[k])
         el, wr, hs, ha = (tuple(int(round(c)) for c in arm_px[k, j]) for j in range(4))
         cv2.line(img, sh, el, shirt, max(2, int(f * 0.09 / depth(elbow[k]))))
@@ -166,6 +171,9 @@ def render_figure(cfg, rng, cam, shoulder_c, elbow, wrist, torso, head, visible,
         if hand_in_front:
             cv2.line(img, hs, ha, skin, max(2, int(f * 0.035 / depth(hand[k]))))
             cv2.line(label, hs, ha, 0, max(2, int(f * 0.035 / depth(hand[k]))))
+        if head_in_front:
+            cv2.circle(img, head_c, head_r, skin, -1)
+            cv2.circle(label, head_c, head_r, 0, -1)
         bx, by, bw, bh = cv2.boundingRect(hull // 16)
         centre = np.array([bx + bw / 2, by + bh / 2])
         if cfg.distractor_hue_offset is not None:
