@@ -194,11 +194,11 @@ def virtual_session(
     first = int(np.flatnonzero(ok)[0])
     imu, imu_meta, M = _virtual_imu(trial, cfg, rng, ok)
     camera, camera_meta, sim = _virtual_camera(trial, cfg, rng)
-    video = {}
+    video_meta = {}
     if cfg.video:  # the camera is a video to track: camera.csv comes from armtrack track
-        view = video or virtual_video(trial, cfg)
+        view = video if video is not None else virtual_video(trial, cfg)
         camera = None
-        video = {"video": "video.avi", "video_fps": cfg.camera_rate_hz, "video_t0": float(view.t[0])}
+        video_meta = {"video": "video.avi", "video_fps": cfg.camera_rate_hz, "video_t0": float(view.t[0])}
         sim["band_roi"] = view.band_roi
         if view.shoulder_roi is not None:
             sim["shoulder_roi"] = view.shoulder_roi
@@ -219,7 +219,7 @@ def virtual_session(
         },
         "imu": imu_meta,
         "camera": camera_meta,
-        **video,
+        **video_meta,
         "mocap": dict(report, floors=floors),
         "virtual_sensors": {
             **{k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},

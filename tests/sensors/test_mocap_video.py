@@ -4,6 +4,7 @@ excerpt under tests/data/ue-adl (see its SOURCES.md): 3 s of drinking, 90 frames
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -63,6 +64,10 @@ def test_the_video_is_the_virtual_cameras_view_of_the_trial(drink):
     np.testing.assert_array_equal(with_video.imu["roll"], pixels.imu["roll"])
     assert with_video.camera is None and with_video.meta["video"] == "video.avi"
     assert with_video.meta["virtual_sensors"]["band_roi"] == view.band_roi
+    # a view already rendered is used, not rendered again
+    given = dataclasses.replace(view, band_roi=[1, 2, 3, 3])
+    again, _ = virtual_session(drink, VirtualSensors(pixel_noise_px=0.0, video=True), given)
+    assert again.meta["virtual_sensors"]["band_roi"] == [1, 2, 3, 3]
 
 
 @pytest.mark.slow
