@@ -51,6 +51,7 @@ nav:
       - The simulator: concepts/simulator.md
   - Results:
       - Real arms: results/real-arms.md
+      - Real arms on video: results/real-video.md
       - Reliability: results/reliability.md
   - Reference:
       - API: reference/api.md
