@@ -498,6 +498,9 @@ def _preview_drawer(camera, frames: dict, preview):
     return draw
 
 
+STALE_ELBOW_S = 0.25  # an IMU sample older than this at a frame does not bound the tracker
+
+
 def run_live(
     fusion: LiveFusion,
     setup: dict,
@@ -526,7 +529,8 @@ def run_live(
     ``k``-th pushed with the ``k``-th camera frame. ``reach_margin_m`` (m; None: the whole frame):
     the tracker searches only where the arm can put the band, the image of the sphere of forearm
     length (plus this margin) around the elbow of the IMU's latest sample (as ``armtrack track``
-    does with a session's ``imu.csv``; :mod:`estimator.fusion.reach`); where the band's first
+    does with a session's ``imu.csv``; :mod:`estimator.fusion.reach`), unless that sample is
+    more than ``STALE_ELBOW_S`` from the frame (an IMU gone quiet); where the band's first
     region lies outside it, the bound is dropped with a warning. The recorded ``camera.csv`` says
     why a frame has no position (``lost_reason``)."""
     from sensors.camshift import CamShiftTracker, outside_reach_message, roi_within
@@ -539,7 +543,7 @@ def run_live(
     if reach_margin_m is not None and frames is not None:
         region = ReachRegion(camera, float(fusion.geometry.forearm_length), reach_margin_m)
     upper_arm = np.array([float(fusion.geometry.upper_arm_length), 0.0, 0.0])
-    elbow = None  # the IMU's latest elbow (m, S): R_SM [UL, 0, 0]
+    elbow, elbow_t = None, -math.inf  # the IMU's latest elbow (m, S): R_SM [UL, 0, 0], and its time
     cam_csv = None
     frame_index = 0
     frames_for_preview: dict = {}
@@ -552,15 +556,17 @@ def run_live(
         fusion.camera_started(t - 0.002)  # margin for the read-to-callback gap
 
     def on_sample(kind, t, value):
-        nonlocal tracker, cam_csv, frame_index, region, elbow
+        nonlocal tracker, cam_csv, frame_index, region, elbow, elbow_t
         if kind == "imu":
             rpy = imu_row(t, value)[1:4]
             R = fusion.imu_matrix(rpy)
             fusion.push(IMU, t, R)
-            elbow = np.asarray(R, float) @ upper_arm
+            elbow, elbow_t = np.asarray(R, float) @ upper_arm, t
             return
         image = value.image
-        reach = region.polygon(elbow) if region is not None and elbow is not None else None
+        # an IMU that has gone quiet (unplugged, stalled) bounds nothing: its elbow is old
+        fresh = region is not None and elbow is not None and abs(t - elbow_t) <= STALE_ELBOW_S
+        reach = region.polygon(elbow) if fresh else None
         if tracker is None:
             if roi is None:
                 raise ValueError("live fusion with a camera needs the band's region (--roi X,Y,W,H)")

@@ -169,6 +169,10 @@ def test_a_frozen_picture_is_not_tracked(faulty_run):
     assert len(frozen) == round((FREEZE[1] - FREEZE[0]) * 30) - 1
     assert t[frozen[0]] == pytest.approx(FREEZE[0] + 1 / 30, abs=0.1)
     assert len(lost) - len(frozen) <= 3  # besides: the tracker's own losses (after the stall)
+    # the arm's reach bounds the tracker only while the IMU is fresh: not from an elbow left over
+    # from before the cable was pulled
+    reasons = session.camera.extra["lost_reason"]
+    assert "outside_reach" not in reasons and reasons.count("repeated_frame") == len(frozen)
 
 
 # --- the pieces, without a live run ---------------------------------------------------------------
