@@ -264,8 +264,35 @@ def video_page(rows, modes, command: str) -> str:
         "virtual ones, and their ratio trial by trial (mean, and the worst trial).",
         "",
     ]
+    lines += video_table(rows, modes)
+    lines += [
+        "",
+        "Trial by trial (wrist mean, cm, tracked / virtual):",
+        "",
+        "| trial | <5 px | lost |" + "".join(f" `{m}` |" for m in modes),
+        "|" + "---|" * (3 + len(modes)),
+    ]
+    for r in rows:
+        if "tracking" not in r:
+            continue
+        t = r["tracking"]
+        cells = [r["trial"], f"{100 * t['within_5px']:.0f} %", f"{t['lost']} of {t['frames']}"]
+        cells += [
+            f"{r['video_modes'][m]['wrist_mean_cm']:.2f} / {r['modes'][m]['wrist_mean_cm']:.2f}"
+            for m in modes
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", video_cost(rows), ""]
+    return "\n".join(lines)
+
+
+def video_table(rows, modes) -> list[str]:
+    """The per-task table (Markdown) of the tracker on the rendered videos (share of the frames
+    showing at least half of the band within 5 px of its true pixel, median and p95 error, lost
+    frames) and each mode's wrist mean from the tracked pixels against the virtual ones (cm, the
+    mean over trials of their ratio and the worst trial)."""
     head = "| task | trials | <5 px | median px | p95 px | lost |" + "".join(f" `{m}` |" for m in modes)
-    lines += [head, "|" + "---|" * (6 + len(modes))]
+    lines = [head, "|" + "---|" * (6 + len(modes))]
     for task, label in [*TASKS.items(), ("*", "all")]:
         sel = [r for r in rows if "tracking" in r and task in ("*", r["task"])]
         if not sel:
@@ -284,60 +311,23 @@ def video_page(rows, modes, command: str) -> str:
             p = np.array([r["modes"][m]["wrist_mean_cm"] for r in sel])
             cells.append(f"{v.mean():.2f} / {p.mean():.2f}; {(v / p).mean():.2f}x (max {(v / p).max():.2f})")
         lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def video_cost(rows) -> str:
     fps = [(r["tracking"]["render_fps"], r["tracking"]["track_fps"]) for r in rows if "tracking" in r]
-    lines += [
-        "",
-        "Trial by trial (wrist mean, cm, tracked / virtual):",
-        "",
-        "| trial | <5 px | lost |" + "".join(f" `{m}` |" for m in modes),
-        "|" + "---|" * (3 + len(modes)),
-    ]
-    for r in rows:
-        if "tracking" not in r:
-            continue
-        t = r["tracking"]
-        cells = [r["trial"], f"{100 * t['within_5px']:.0f} %", f"{t['lost']} of {t['frames']}"]
-        cells += [
-            f"{r['video_modes'][m]['wrist_mean_cm']:.2f} / {r['modes'][m]['wrist_mean_cm']:.2f}"
-            for m in modes
-        ]
-        lines.append("| " + " | ".join(cells) + " |")
-    lines += [
-        "",
+    return (
         "Cost on the machine that made this page (medians over the trials): rendering "
         f"{np.median([f[0] for f in fps]):.0f} frames/s (the import included), tracking "
-        f"{np.median([f[1] for f in fps]):.0f} frames/s.",
-        "",
-    ]
-    return "\n".join(lines)
+        f"{np.median([f[1] for f in fps]):.0f} frames/s."
+    )
 
 
 def print_video_table(rows, modes) -> None:
-    """Per task: the tracker on the rendered videos (share of the frames showing the band that are
-    within 5 px of its true pixel, median error, lost frames) and each mode's wrist mean from the
-    tracked pixels against the virtual ones (cm, and the mean over trials of their ratio)."""
-    print(f"{'task':<14}{'n':>3}{'<5 px':>7}{'median':>8}{'lost':>6}  " + "".join(f"{m:>30}" for m in modes))
-    print(f"{'':<14}{'':>3}{'':>7}{'px':>8}{'%':>6}  " + "".join(f"{'tracked/virtual':>30}" for _ in modes))
-    every = [r for r in rows if "tracking" in r]
-    for task, label in [*TASKS.items(), ("*", "all")]:
-        sel = [r for r in every if task in ("*", r["task"])]
-        if not sel:
-            continue
-        tr = [r["tracking"] for r in sel]
-        line = f"{label:<14}{len(sel):>3}{100 * np.mean([x['within_5px'] for x in tr]):>6.1f}%"
-        line += f"{np.mean([x['median_px'] for x in tr]):>8.2f}"
-        line += f"{100 * np.sum([x['lost'] for x in tr]) / np.sum([x['frames'] for x in tr]):>6.1f}  "
-        for m in modes:
-            v = np.array([r["video_modes"][m]["wrist_mean_cm"] for r in sel])
-            p = np.array([r["modes"][m]["wrist_mean_cm"] for r in sel])
-            line += f"{v.mean():>7.2f}/{p.mean():<5.2f}{(v / p).mean():>5.2f}x (max {(v / p).max():.2f})"
-        print(line)
-    fps = [(r["tracking"]["render_fps"], r["tracking"]["track_fps"]) for r in every]
-    print(
-        "wrist mean (cm) per trial from the tracked pixels / from the virtual ones (1.5 px), averaged; "
-        f"rendering {np.median([f[0] for f in fps]):.0f} frames/s (with the import), "
-        f"tracking {np.median([f[1] for f in fps]):.0f} frames/s (median over trials)"
-    )
+    """:func:`video_table` and :func:`video_cost` on the terminal."""
+    print("\n".join(video_table(rows, modes)))
+    print("wrist mean (cm) per trial from the tracked pixels / from the virtual ones (1.5 px), averaged")
+    print(video_cost(rows))
 
 
 def print_table(rows, modes, axis: str = "epicondyles") -> None:

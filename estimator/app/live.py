@@ -542,8 +542,8 @@ def run_live(
     region = None
     if reach_margin_m is not None and frames is not None:
         region = ReachRegion(camera, float(fusion.geometry.forearm_length), reach_margin_m)
-    upper_arm = np.array([float(fusion.geometry.upper_arm_length), 0.0, 0.0])
-    elbow, elbow_t = None, -math.inf  # the IMU's latest elbow (m, S): R_SM [UL, 0, 0], and its time
+    upper_arm_length = float(fusion.geometry.upper_arm_length)
+    imu_R, imu_t = None, -math.inf  # the IMU's latest orientation R_SM and its time
     cam_csv = None
     frame_index = 0
     frames_for_preview: dict = {}
@@ -556,17 +556,18 @@ def run_live(
         fusion.camera_started(t - 0.002)  # margin for the read-to-callback gap
 
     def on_sample(kind, t, value):
-        nonlocal tracker, cam_csv, frame_index, region, elbow, elbow_t
+        nonlocal tracker, cam_csv, frame_index, region, imu_R, imu_t
         if kind == "imu":
             rpy = imu_row(t, value)[1:4]
-            R = fusion.imu_matrix(rpy)
-            fusion.push(IMU, t, R)
-            elbow, elbow_t = np.asarray(R, float) @ upper_arm, t
+            imu_R, imu_t = fusion.imu_matrix(rpy), t
+            fusion.push(IMU, t, imu_R)
             return
         image = value.image
+        reach = None
         # an IMU that has gone quiet (unplugged, stalled) bounds nothing: its elbow is old
-        fresh = region is not None and elbow is not None and abs(t - elbow_t) <= STALE_ELBOW_S
-        reach = region.polygon(elbow) if fresh else None
+        if region is not None and imu_R is not None and abs(t - imu_t) <= STALE_ELBOW_S:
+            # the elbow R_SM [UL, 0, 0] (models.arm.elbow_position) in numpy: no JAX dispatch per frame
+            reach = region.polygon(upper_arm_length * np.asarray(imu_R, float)[:, 0])
         if tracker is None:
             if roi is None:
                 raise ValueError("live fusion with a camera needs the band's region (--roi X,Y,W,H)")

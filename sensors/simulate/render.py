@@ -142,9 +142,8 @@ def render_figure(cfg, rng, cam, shoulder_c, elbow, wrist, torso, head, visible,
         label[:] = 0
         cv2.fillConvexPoly(img, np.round(fixed_px[k, :4]).astype(np.int32), shirt)
         head_c, head_r = tuple(int(round(c)) for c in fixed_px[k, 4]), int(f * 0.1 / depth(head[k]))
-        head_in_front = depth(head[k]) < depth(
-            band[k]
-        )  # the band behind the head (the hand at the back of it)
+        # the band behind the head (the hand at the back of it): the head is drawn over it
+        head_in_front = depth(head[k]) < depth(band[k])
         if not head_in_front:
             cv2.circle(img, head_c, head_r, skin, -1)
         sh = tuple(int(round(c)) for c in shoulder_px[k])

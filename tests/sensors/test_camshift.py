@@ -63,16 +63,12 @@ def test_track_session_writes_frame_times_and_confidence(tmp_path, short_video_s
 
 
 def test_track_session_gives_no_position_on_a_frozen_picture(tmp_path, short_video_sim):
-    import cv2
+    from sensors.video import write_video
 
     folder = write_simulation(short_video_sim, tmp_path / "s")
     frames = list(short_video_sim.frames)
     frames[41:50] = [frames[40]] * 9  # the camera delivered the picture of frame 40 nine more times
-    h, w = frames[0].shape[:2]
-    writer = cv2.VideoWriter(str(folder / "video.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (w, h))
-    for f in frames:
-        writer.write(f)
-    writer.release()
+    write_video(folder / "video.avi", frames, 30.0)
     u = np.asarray(track_session(read_session(folder))["u"])
     assert np.isnan(u[41:50]).all() and np.isfinite(u[:41]).all() and np.isfinite(u[50:]).mean() > 0.95
 

@@ -504,7 +504,7 @@ def _cmd_import_mocap(args) -> int:
         seen = sum(v == "1" for v in truth_px.extra["visible"])
         print(
             f"{args.out / 'video.avi'}: {len(truth_px)} frames ({virtual.width}x{virtual.height}, "
-            f"{virtual.camera_rate_hz:g} fps), the band in view on {seen}, rendered in "
+            f"{virtual.camera_rate_hz:g} fps), the band in view on {seen}, imported and rendered in "
             f"{time.perf_counter() - started:.1f} s; camera.csv: armtrack track {args.out}"
         )
     if sensors:
