@@ -15,6 +15,8 @@ one output row in the ``EST.csv`` layout plus ``latency_ms`` (sensor timestamp t
 
 from __future__ import annotations
 
+import bisect
+import collections
 import dataclasses
 import heapq
 import io
@@ -498,7 +500,31 @@ def _preview_drawer(camera, frames: dict, preview):
     return draw
 
 
-STALE_ELBOW_S = 0.25  # an IMU sample older than this at a frame does not bound the tracker
+STALE_ELBOW_S = 0.25  # an IMU sample further than this from a frame does not bound the tracker
+IMU_HISTORY = 512  # the IMU's latest samples kept for the frames' reach (5 s at 100 Hz)
+
+
+class ImuHistory:
+    """The IMU's latest orientations by time, for bounding each camera frame by the elbow at the
+    frame's own time: a camera loop that falls behind (a busy machine) still gets the sample
+    nearest its frame, not the newest one, which may be a second later. Appended by one thread,
+    read by another (``collections.deque`` appends and ``list`` copies are atomic)."""
+
+    def __init__(self, maxlen: int = IMU_HISTORY):
+        self._samples: collections.deque = collections.deque(maxlen=maxlen)
+
+    def append(self, t: float, R) -> None:
+        self._samples.append((t, R))
+
+    def nearest(self, t: float, within: float = STALE_ELBOW_S):
+        """The orientation of the sample nearest ``t`` (s), or None where none is within ``within``."""
+        samples = list(self._samples)
+        if not samples:
+            return None
+        times = [s[0] for s in samples]
+        k = bisect.bisect_left(times, t)
+        near = min((j for j in (k - 1, k) if 0 <= j < len(samples)), key=lambda j: abs(times[j] - t))
+        return samples[near][1] if abs(times[near] - t) <= within else None
 
 
 def run_live(
@@ -528,9 +554,9 @@ def run_live(
     (:func:`~estimator.app.emulated.emulated_samples`): the mode's extra sensors' samples, the
     ``k``-th pushed with the ``k``-th camera frame. ``reach_margin_m`` (m; None: the whole frame):
     the tracker searches only where the arm can put the band, the image of the sphere of forearm
-    length (plus this margin) around the elbow of the IMU's latest sample (as ``armtrack track``
-    does with a session's ``imu.csv``; :mod:`estimator.fusion.reach`), unless that sample is
-    more than ``STALE_ELBOW_S`` from the frame (an IMU gone quiet); where the band's first
+    length (plus this margin) around the elbow of the IMU's sample nearest the frame's time (as
+    ``armtrack track`` does with a session's ``imu.csv``; :mod:`estimator.fusion.reach`), unless
+    none is within ``STALE_ELBOW_S`` of the frame (an IMU gone quiet); where the band's first
     region lies outside it, the bound is dropped with a warning. The recorded ``camera.csv`` says
     why a frame has no position (``lost_reason``)."""
     from sensors.camshift import CamShiftTracker, outside_reach_message, roi_within
@@ -543,7 +569,7 @@ def run_live(
     if reach_margin_m is not None and frames is not None:
         region = ReachRegion(camera, float(fusion.geometry.forearm_length), reach_margin_m)
     upper_arm_length = float(fusion.geometry.upper_arm_length)
-    imu_R, imu_t = None, -math.inf  # the IMU's latest orientation R_SM and its time
+    imu_history = ImuHistory()  # the IMU's recent orientations R_SM by time
     cam_csv = None
     frame_index = 0
     frames_for_preview: dict = {}
@@ -556,16 +582,18 @@ def run_live(
         fusion.camera_started(t - 0.002)  # margin for the read-to-callback gap
 
     def on_sample(kind, t, value):
-        nonlocal tracker, cam_csv, frame_index, region, imu_R, imu_t
+        nonlocal tracker, cam_csv, frame_index, region
         if kind == "imu":
             rpy = imu_row(t, value)[1:4]
-            imu_R, imu_t = fusion.imu_matrix(rpy), t
-            fusion.push(IMU, t, imu_R)
+            R = fusion.imu_matrix(rpy)
+            imu_history.append(t, R)
+            fusion.push(IMU, t, R)
             return
         image = value.image
         reach = None
         # an IMU that has gone quiet (unplugged, stalled) bounds nothing: its elbow is old
-        if region is not None and imu_R is not None and abs(t - imu_t) <= STALE_ELBOW_S:
+        imu_R = imu_history.nearest(t) if region is not None else None
+        if imu_R is not None:
             # the elbow R_SM [UL, 0, 0] (models.arm.elbow_position) in numpy: no JAX dispatch per frame
             reach = region.polygon(upper_arm_length * np.asarray(imu_R, float)[:, 0])
         if tracker is None:

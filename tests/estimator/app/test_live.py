@@ -320,12 +320,14 @@ def test_cli_live_fuses_a_users_sensor_from_an_emulated_stream(live_run, tmp_pat
 
 
 @pytest.mark.slow
-def test_live_tracking_is_held_to_the_arms_reach(tmp_path, capsys):
-    """`armtrack live` bounds the tracker by the IMU's latest elbow, as `track` does: with the band
-    hidden for 0.8 s and a disc of its colour 150 px away (out of the forearm's reach), the live
-    recording reports no position while the band is hidden and says why; with --no-reach the
-    whole-frame search takes the disc."""
+def test_live_tracking_is_held_to_the_arms_reach(tmp_path, capsys, monkeypatch):
+    """`armtrack live` bounds the tracker by the IMU's elbow at each frame, as `track` does: with the
+    band hidden for 0.8 s and a disc of its colour 150 px away (out of the forearm's reach), the live
+    recording reports no position while the band is hidden and says why, also when the camera loop
+    falls a second behind the IMU (as on a busy machine); with --no-reach the whole-frame search
+    takes the disc."""
     from estimator.app.cli import main
+    from sensors.camshift import CamShiftTracker
     from sensors.session import CAMERA_SCHEMA, read_table
     from sensors.video import write_video
 
@@ -346,8 +348,16 @@ def test_live_tracking_is_held_to_the_arms_reach(tmp_path, capsys):
         < 0.25
     )
     reported = {}
-    for name, extra in (("reach", []), ("whole", ["--no-reach"])):
+    update = CamShiftTracker.update
+
+    def late_update(self, *args, **kwargs):  # 45 ms a frame of 33 ms: 1.4 s behind after 4 s
+        time.sleep(0.045)
+        return update(self, *args, **kwargs)
+
+    for name, extra in (("reach", []), ("whole", ["--no-reach"]), ("late", [])):
         rec = tmp_path / f"rec-{name}"
+        if name == "late":
+            monkeypatch.setattr(CamShiftTracker, "update", late_update)
         with XbusEmulator(sim.session.imu) as emu:
             argv = ["live", "--setup", str(folder), "--imu", emu.path, "--camera", str(folder / "video.avi")]
             argv += ["--roi", roi, "--out", str(tmp_path / f"{name}.csv"), "--record", str(rec)]
@@ -362,3 +372,25 @@ def test_live_tracking_is_held_to_the_arms_reach(tmp_path, capsys):
     assert set(reasons[hidden[: len(reasons)] & (reasons != "")]) <= {"hidden", "outside_reach"}
     assert (reasons == "outside_reach").sum() >= 10  # the disc was seen, and refused
     assert reported["whole"][0] >= hidden.sum() - 5  # without the bound the disc is taken
+    # a late camera loop is bounded by the IMU sample at its frame's time (the newest sample was
+    # 0.5-1 s later while the band was hidden; with it, measured: 25 hidden frames taken)
+    count, reasons = reported["late"]
+    assert count <= 2 and (reasons == "outside_reach").sum() >= 10
+
+
+def test_a_frame_is_bounded_by_the_imu_sample_nearest_its_time():
+    """The live tracker's reach comes from the IMU sample nearest the frame's time, not the newest:
+    a camera loop that runs late on a busy machine still has an elbow (the failure it fixes: frames
+    0.3-1.5 s behind the IMU were searched over the whole picture and took a look-alike)."""
+    from estimator.app.live import STALE_ELBOW_S, ImuHistory
+
+    h = ImuHistory(maxlen=300)
+    assert h.nearest(1.0) is None
+    for k in range(300):  # 3 s at 100 Hz
+        h.append(k * 0.01, k)
+    assert h.nearest(1.004) == 100 and h.nearest(1.006) == 101  # the nearest, on either side
+    assert h.nearest(0.5) == 50  # a frame 2.5 s behind the newest sample
+    assert h.nearest(2.99 + STALE_ELBOW_S - 1e-6) == 299  # ahead of the IMU, within the limit
+    assert h.nearest(2.99 + STALE_ELBOW_S + 1e-3) is None  # an IMU gone quiet bounds nothing
+    h.append(3.0, 300)  # the oldest sample leaves the history
+    assert h.nearest(-STALE_ELBOW_S + 0.005) is None and h.nearest(0.01) == 1
