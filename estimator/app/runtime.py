@@ -61,6 +61,7 @@ __all__ = [
     "YNN_FLAG",
     "configure_xla",
     "wanted_flags",
+    "fast_compile_flags",
     "parse_version",
     "memory_maps",
     "relieve_memory_maps",
@@ -100,6 +101,20 @@ def wanted_flags() -> list[str]:
     if _version("jaxlib") >= (0, 10):
         flags.append(YNN_FLAG)
     return flags
+
+
+FUSION_EMITTERS_FLAG = "--xla_cpu_use_fusion_emitters=false"
+
+
+def fast_compile_flags() -> list[str]:
+    """XLA flags that trade run time for compile time, for processes that compile many programs
+    and run each briefly (the test suite sets them, ``tests/conftest.py``): XLA:CPU's elemental
+    emitters instead of its fusion emitters. Measured on the 2-core machine (jaxlib 0.10.2): an
+    ``ekf`` and an ``rts`` replay compiled in 4.3 s instead of 7.7 s (optimisations off) and 37.9 s
+    instead of 48.2 s for ekf, rts and batch with them on; the filters run as fast, ``batch``'s
+    solve 24 % slower. Only for a jaxlib known to have the flag (XLA aborts on an unknown one):
+    0.10; none otherwise."""
+    return [FUSION_EMITTERS_FLAG] if _version("jaxlib")[:2] == (0, 10) else []
 
 
 def configure_xla(relieve_maps: bool = True) -> bool:

@@ -130,18 +130,26 @@ np.save(sys.argv[1], np.stack(wrists))
 
 @pytest.mark.slow
 def test_the_suites_unoptimised_compilation_gives_the_production_estimates(tmp_path):
-    """The suite compiles with XLA's optimisations off (tests/conftest.py); the command line and
-    library users compile with them on. The same ekf and rts replays, compiled both ways in fresh
-    processes, agree to 1e-9 m in float64."""
+    """The suite compiles with XLA's optimisations off and its elemental emitters
+    (tests/conftest.py); the command line and library users compile with the optimisations and
+    the fusion emitters. The same ekf and rts replays, compiled both ways in fresh processes,
+    agree to 1e-9 m in float64."""
     import subprocess
     import sys
 
     import numpy as np
 
+    from estimator.app.runtime import fast_compile_flags
+
     (tmp_path / "run.py").write_text(_ESTIMATES)
+    suite = os.environ.get("XLA_FLAGS", "").split()
+    assert os.environ.get("ARMTRACK_SUITE_FAST_COMPILE") == "0" or set(fast_compile_flags()) <= set(suite)
+    production = " ".join(f for f in suite if f not in fast_compile_flags())
     got = {}
     for flag in ("0", "1"):
         env = {**os.environ, "JAX_DISABLE_MOST_OPTIMIZATIONS": flag}
+        if flag == "0":
+            env["XLA_FLAGS"] = production
         out = tmp_path / f"wrist{flag}.npy"
         proc = subprocess.run(
             [sys.executable, str(tmp_path / "run.py"), str(out)],
