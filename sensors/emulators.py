@@ -260,6 +260,7 @@ class XbusEmulator(_PtyDevice):
         self.layout: xsens.LegacyLayout | None = None
         self._mode = self._settings = None
         self.configured: list[int] = []  # message ids received, in order
+        self.config_at: list[int] = []  # ``sent`` when each GoToConfig came (a reader (re)configuring)
         # keep_sent: the stream's steps written to the terminal (tests: what reached the driver)
         self.sent_rows: list[int] | None = [] if keep_sent else None
         self.sent_at: list[float] | None = [] if keep_sent else None  # time.monotonic() of each
@@ -305,6 +306,7 @@ class XbusEmulator(_PtyDevice):
         self.configured.append(fr.mid)
         reply = None
         if fr.mid == M.GoToConfig:
+            self.config_at.append(self.sent)
             self.measuring = False
             reply = (M.GoToConfigAck, b"")
         elif fr.mid == M.ReqDID:

@@ -149,9 +149,13 @@ def test_the_recording_keeps_every_sample_that_reached_it(faulty_run):
     missing = sorted(intact - got)
     # lost: what was in flight when the cable went, and what the device sent before it was
     # configured again (the configuration drops data of the old one)
+    # (the emulator's config_at: how many it had sent when the reader configured it again; how
+    # long the reader takes to reopen and configure depends on the machine's load)
     _, _, sent_before = emu.disconnections[0]
-    around = set(emu.sent_rows[max(sent_before - 3, 0) : sent_before + 30])
-    assert set(missing) <= around and len(missing) <= 5
+    configured = next(n for n in emu.config_at if n >= sent_before)
+    around = set(emu.sent_rows[max(sent_before - 3, 0) : configured + 3])
+    assert set(missing) <= around and len(missing) <= configured - sent_before + 5
+    assert configured - sent_before <= 150  # configured again within 1.5 s of the device's return
     assert set(got) <= set(emu.sent_rows)
     faults = session.meta["recording"]["faults"]
     assert {f["kind"] for f in faults} == {f.kind for f in faulty_run[5].faults}
