@@ -16,13 +16,9 @@ from estimator.app.runtime import configure_xla, fast_compile_flags, memory_maps
 # For the same reason the suite compiles with XLA:CPU's elemental emitters (fast_compile_flags:
 # 35 % less time for tests/estimator/modes/test_noise_adaptation.py); ARMTRACK_SUITE_FAST_COMPILE=0
 # compiles as users do. test_runtime.py holds both to the same estimates.
-if os.environ.get("ARMTRACK_SUITE_FAST_COMPILE", "1") != "0":
-    _given = os.environ.get("XLA_FLAGS", "").split()
-    _names = {f.split("=", 1)[0] for f in _given}
-    os.environ["XLA_FLAGS"] = " ".join(
-        _given + [f for f in fast_compile_flags() if f.split("=", 1)[0] not in _names]
-    )
-configure_xla()  # before the first computation (see estimator.app.runtime)
+_FAST = os.environ.get("ARMTRACK_SUITE_FAST_COMPILE", "1") != "0"
+# before the first computation (see estimator.app.runtime)
+configure_xla(extra_flags=fast_compile_flags() if _FAST else ())
 # The command line's persistent compilation cache stays off in the suite (the CLI tests run main()
 # in this process); tests of the cache give their subprocesses a folder of their own.
 os.environ.setdefault("ARMTRACK_CACHE_DIR", "off")

@@ -117,8 +117,9 @@ def fast_compile_flags() -> list[str]:
     return [FUSION_EMITTERS_FLAG] if _version("jaxlib")[:2] == (0, 10) else []
 
 
-def configure_xla(relieve_maps: bool = True) -> bool:
-    """Add the :func:`wanted_flags` missing from ``XLA_FLAGS`` (unless ``ARMTRACK_KEEP_XLA_FLAGS=1``).
+def configure_xla(relieve_maps: bool = True, extra_flags: list[str] | tuple = ()) -> bool:
+    """Add the :func:`wanted_flags` (and ``extra_flags``, e.g. :func:`fast_compile_flags`) missing
+    from ``XLA_FLAGS`` (unless ``ARMTRACK_KEEP_XLA_FLAGS=1``).
     True if all of them are set, here or before, with these values. Call it before the first JAX
     computation of the process. ``relieve_maps``: the application's choice that each replay first
     relieves the memory maps (:func:`relieve_memory_maps`, through :func:`replay_hook`): a
@@ -128,8 +129,9 @@ def configure_xla(relieve_maps: bool = True) -> bool:
     flags = os.environ.get("XLA_FLAGS", "")
     given = flags.split()
     names = {f.split("=", 1)[0] for f in given}
-    missing = [f for f in wanted_flags() if f.split("=", 1)[0] not in names]
-    in_effect = all(f in given for f in wanted_flags() if f not in missing)
+    wanted = [*wanted_flags(), *extra_flags]
+    missing = [f for f in wanted if f.split("=", 1)[0] not in names]
+    in_effect = all(f in given for f in wanted if f not in missing)
     if not missing:
         return in_effect
     if os.environ.get("ARMTRACK_KEEP_XLA_FLAGS") == "1":
