@@ -31,6 +31,13 @@ first; ``armtrack cache`` shows it and ``armtrack cache --clear`` empties it. Se
 lengths share programs because the filters pad their event sequences to a few bucket lengths
 (``estimator.modes.filters.bucket_length``).
 
+**Stored programs.** JAX's cache is keyed on the lowered program, so a process still traces and
+lowers every program before it can look it up. With the cache on, the fusion programs (the
+filters, the smoother, the batch solver, the geometric pass and the joints' positions) are also
+stored in its ``programs`` subfolder under a key of armtrack's own, computed from the arguments
+before anything is traced, and loaded without tracing (:mod:`estimator.core.stored`);
+``--no-cache`` turns them off with the cache, ``ARMTRACK_STORED_PROGRAMS=0`` on their own.
+
 **Compiled programs and memory maps.** Each program XLA:CPU compiles keeps memory mappings for
 as long as JAX caches it, and a replay compiles many. Linux allows a process ``vm.max_map_count``
 maps (65,530 by default), and past it XLA fails inside a compilation ("LLVM compilation error:
@@ -170,11 +177,15 @@ def relieve_memory_maps(fraction: float = 0.5) -> bool:
         return False
     import jax
 
+    from estimator.core import stored
+
     jax.clear_caches()
+    stored.forget()  # the stored programs loaded into this process hold maps too
     return True
 
 
 _OFF = ("", "0", "off", "no", "none", "false")
+PROGRAMS = "programs"  # the stored programs' subfolder of the cache (estimator.core.stored)
 
 
 def cache_dir() -> Path | None:
@@ -203,7 +214,11 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | No
     Before JAX is imported this sets JAX's own environment variables (so that importing JAX stays
     lazy); afterwards it updates ``jax.config``, which works until the first compilation of the
     process (JAX opens its cache once)."""
+    from estimator.core import stored
+
     folder = Path(path).expanduser() if path is not None else cache_dir()
+    keep = folder is not None and os.environ.get("ARMTRACK_STORED_PROGRAMS", "1").strip().lower() not in _OFF
+    stored.use_folder(folder / PROGRAMS if keep else None, _max_bytes())
     if folder is None:
         return None
     settings = {
@@ -227,6 +242,9 @@ def disable_compilation_cache() -> None:
     """Compile every program afresh in this process: no persistent compilation cache, not even one
     that JAX's own ``JAX_COMPILATION_CACHE_DIR`` names (``armtrack --no-cache``). Like
     :func:`enable_compilation_cache`, it acts before the process's first compilation."""
+    from estimator.core import stored
+
+    stored.use_folder(None)
     if "jax" in sys.modules:
         import jax
 

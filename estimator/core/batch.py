@@ -46,6 +46,7 @@ from jaxtyping import Array, Float, PyTree
 
 from estimator.core.kalman import EKF, Events, System, run_filter, value_and_jacfwd
 from estimator.core.smoother import rts_smoother
+from estimator.core.stored import stored_jit
 from models.measurements import Prepared
 from models.noise import Full
 
@@ -269,7 +270,7 @@ class MapResult(eqx.Module):
     cost: Array
 
 
-@eqx.filter_jit
+@stored_jit
 def _solve(problem: MapProblem, rtol, atol, max_steps: int) -> MapResult:
     n_states = problem.events.t.shape[0]
     dim = problem.system.space.dim
@@ -284,7 +285,7 @@ def _solve(problem: MapProblem, rtol, atol, max_steps: int) -> MapResult:
     return MapResult(means, covs, sol.result, sol.stats["num_steps"], cost)
 
 
-@eqx.filter_jit
+@stored_jit
 def map_problem(system: System, events: Events, x0, P0, t0, x_ref, P_ref) -> MapProblem:
     """The least-squares problem of ``system`` over ``events``: prior ``N(x0, P0)`` at time ``t0``
     (predicted to the first event, as the filters do), the process model between events, every

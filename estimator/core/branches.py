@@ -49,6 +49,7 @@ from estimator.core.kalman import (
     scan_outputs,
     step,
 )
+from estimator.core.stored import stored_jit
 
 __all__ = [
     "BranchSettings",
@@ -155,7 +156,7 @@ def branch_step(filt, system: System, carry: _Carry, event, camera_kind: int, se
     return new, _take(new.pair, 0)
 
 
-@eqx.filter_jit
+@stored_jit
 def run_branch_filter(
     filt,
     system: System,

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PyTree
 
+from estimator.core.stored import stored_jit
 from models.dynamics import AbstractProcess
 from models.measurements import AbstractMeasurement, AbstractReacquiring
 from models.state import AbstractStateSpace
@@ -570,7 +571,7 @@ def scan_outputs(outputs: StepOutput, keep_predicted: bool = True) -> FilterResu
     )
 
 
-@eqx.filter_jit
+@stored_jit
 def run_filter(
     filt, system: System, events: Events, x0, P0, t0, keep_predicted: bool = True, batch_axis=None
 ) -> FilterResult:

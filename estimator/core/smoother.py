@@ -17,6 +17,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, PyTree
 
 from estimator.core.kalman import Events, FilterResult, System
+from estimator.core.stored import stored_jit
 
 __all__ = ["SmootherResult", "rts_smoother", "sample_smoothed"]
 
@@ -27,7 +28,7 @@ class SmootherResult(eqx.Module):
     smoothed_cross_covariances: Float[Array, "N-1 n n"]  # Cov(x_k, x_k+1 | all data)
 
 
-@eqx.filter_jit
+@stored_jit
 def rts_smoother(filt, system: System, events: Events, filtered: FilterResult) -> SmootherResult:
     space = system.space
     take = lambda tree, sl: jax.tree_util.tree_map(lambda a: a[sl], tree)  # noqa: E731

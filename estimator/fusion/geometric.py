@@ -33,6 +33,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from estimator.core.kalman import bucket_length, is_traced
+from estimator.core.stored import stored_jit
 from models import so3
 from models.arm import arc_distance, elbow_position, flexion_from_wrist
 from models.camera import back_project
@@ -116,7 +117,7 @@ def cut_rows(tree, m: int):
     return jax.tree_util.tree_map(lambda a: jax.device_put(np.asarray(a)[:m]), tree)
 
 
-@jax.jit
+@stored_jit(semantics="jit")
 def _geometric_fusion(inputs: FusionInputs, epsilon, arc_tolerance):
     geom = inputs.geometry
     R = so3.interpolate(inputs.cam_t, inputs.imu_t, inputs.imu_R)

@@ -19,6 +19,7 @@ import numpy as np
 from jaxtyping import Array, Float, PyTree
 
 from estimator.core.kalman import System, is_traced
+from estimator.core.stored import stored_jit
 from estimator.errors import ModeParameterError
 from estimator.fusion.base import AbstractSensor, MissingStreamError
 from estimator.fusion.geometric import ARC_TOLERANCE, EPSILON, geometric_fusion
@@ -50,7 +51,7 @@ def initial_flexion(inputs: FusionInputs):
     return _clipped_flexion(jax.device_put(R[k]), jax.device_put(wrist[k]), geom)
 
 
-@jax.jit
+@stored_jit(semantics="jit")
 def _clipped_flexion(R, wrist, geom):
     a, _ = flexion_from_wrist(R, wrist, geom)
     return jnp.clip(a, geom.flexion_min, geom.flexion_max)
@@ -165,7 +166,7 @@ _PRIOR_SIGMA = {
 }
 
 
-@eqx.filter_jit
+@stored_jit
 def _prior(space: StateSpace, R0, flexion, sig: dict):
     """The prior's mean and diagonal covariance: one compiled program instead of a dozen small ones."""
     return space.make(R0.dtype, orientation=R0, flexion=flexion), space.diagonal(sig, R0.dtype)

@@ -43,6 +43,7 @@ from estimator.core.kalman import (
     run_filter,
 )
 from estimator.core.smoother import SmootherResult, rts_smoother, sample_smoothed
+from estimator.core.stored import stored_jit
 from estimator.fusion import AbstractSensor, OrientationSensor, WristBandSensor, assemble, sensor_events
 from estimator.fusion import start as fusion_start
 from estimator.fusion.geometric import cut_rows
@@ -481,7 +482,7 @@ def posterior_samples(mode: ArmFilterMode, inputs: FusionInputs, n: int = 100, s
     return np.asarray(elbow), np.asarray(wrist)
 
 
-@jax.jit
+@stored_jit(semantics="jit")
 def _sampled_joints(states, geometry):
     """Elbow and wrist of states stacked ``(draws, frames, ...)``; compiled once per shape."""
     one = lambda x: (elbow_of(x, geometry), wrist_of(x, geometry))  # noqa: E731
@@ -520,7 +521,7 @@ def branch_diagnostics(run: FilterRun) -> dict:
     }
 
 
-@jax.jit
+@stored_jit(semantics="jit")
 def _positions_and_covariances(space, geometry, means, covs, idx, model_variance=0.0):
     """The joints and their covariances at the events ``idx``, and the means there (one program:
     the gathers too). ``model_variance`` (m², per axis) is added to both joints' covariances: the

@@ -158,12 +158,22 @@ def _cmd_cache(args) -> int:
     if folder is None:
         print("the compilation cache is off (ARMTRACK_CACHE_DIR is set to turn it off)")
         return 0
+    from estimator.app.runtime import PROGRAMS
+    from estimator.core import stored
+
     programs, size = cache_usage(folder)
+    kept, kept_size = stored.usage(folder / PROGRAMS)
     if args.clear:
-        freed = clear_cache(folder)
-        print(f"{folder}: deleted {programs} compiled programs ({freed / 2**20:.1f} MB)")
+        freed = clear_cache(folder) + stored.clear(folder / PROGRAMS)
+        print(
+            f"{folder}: deleted {programs} compiled programs and {kept} stored programs "
+            f"({freed / 2**20:.1f} MB)"
+        )
     else:
-        print(f"{folder}: {programs} compiled programs, {size / 2**20:.1f} MB")
+        print(
+            f"{folder}: {programs} compiled programs, {kept} stored programs, "
+            f"{(size + kept_size) / 2**20:.1f} MB"
+        )
     return 0
 
 

@@ -14,6 +14,7 @@ import pytest
 
 from estimator import get_mode, prepare, replay
 from estimator.app import runtime
+from estimator.core import stored
 from estimator.core.kalman import bucket_length
 from estimator.fusion.geometric import _geometric_fusion, geometric_fusion
 from estimator.modes.filters import smooth_session
@@ -202,6 +203,7 @@ def test_clearing_the_cache_deletes_only_its_entries(tmp_path):
 _CACHED_RUN = """
 import json, logging, re, sys
 from estimator.app.cli import main
+from estimator.core import stored
 found = {"hits": [], "misses": []}
 class Listen(logging.Handler):
     def emit(self, record):
@@ -212,15 +214,17 @@ class Listen(logging.Handler):
 log = logging.getLogger("jax")
 log.addHandler(Listen()); log.setLevel(logging.DEBUG)
 rc = main(sys.argv[1:])
-print(json.dumps({"rc": rc, **found}))
+print(json.dumps({"rc": rc, **found, "stored": stored.STATS}))
 """
 
 
 @pytest.mark.slow
 def test_the_command_line_reuses_compiled_programs_across_processes_and_lengths(tmp_path, two_lengths):
-    """`armtrack replay` keeps its programs in ARMTRACK_CACHE_DIR; the next process, on a session of
-    another length in the same buckets, compiles almost nothing; `--no-cache` and `armtrack cache
-    --clear` do what they say."""
+    """`armtrack replay` keeps its programs in ARMTRACK_CACHE_DIR (the fusion's as stored programs,
+    the small ones in JAX's cache); the next process, on a session of another length in the same
+    buckets, loads the fusion's without tracing them, compiles almost nothing and gives the
+    estimates of a process without the cache; `--no-cache` and `armtrack cache --clear` do what
+    they say."""
     folders = [tmp_path / "s0", tmp_path / "s1"]
     for sim, folder in zip(two_lengths, folders, strict=True):
         write_simulation(sim, folder)
@@ -239,21 +243,32 @@ def test_the_command_line_reuses_compiled_programs_across_processes_and_lengths(
         assert proc.returncode == 0, proc.stderr
         return json.loads(proc.stdout.strip().splitlines()[-1])
 
-    first = run("replay", str(folders[0]), "--mode", "geometric")
+    # the UKF: its sigma points take a Cholesky factor, a LAPACK kernel a loading process must register
+    replay = ("replay", "--mode", "ukf", "--out")
+    first = run(replay[0], str(folders[0]), *replay[1:], str(tmp_path / "e0.csv"))
     assert first["rc"] == 0 and len(first["misses"]) >= 5 and not first["hits"], first
-    assert "jit__geometric_fusion" in first["misses"]
+    assert first["stored"]["compiled"] >= 5 and first["stored"]["loaded"] == 0, first
+    assert stored.usage(cache / runtime.PROGRAMS)[0] == first["stored"]["compiled"]
     programs, size = runtime.cache_usage(cache)
     assert programs >= len(set(first["misses"])) - 5 and size > 0
-    second = run("replay", str(folders[1]), "--mode", "geometric")
-    assert second["rc"] == 0 and "jit__geometric_fusion" in second["hits"], second
-    assert "jit__geometric_fusion" not in second["misses"], second
-    assert len(second["misses"]) <= 2, second
-    held = runtime.cache_usage(cache)
+    second = run(replay[0], str(folders[1]), *replay[1:], str(tmp_path / "e1.csv"))
+    assert second["rc"] == 0 and second["stored"]["loaded"] == first["stored"]["compiled"], second
+    assert second["stored"]["compiled"] == 0 and len(second["misses"]) <= 2, second
+    held = runtime.cache_usage(cache), stored.usage(cache / runtime.PROGRAMS)
     # --no-cache compiles afresh even where JAX's own variable names a cache (the suite's does)
     off = run(
-        "--no-cache", "replay", str(folders[1]), "--mode", "geometric", JAX_COMPILATION_CACHE_DIR=str(cache)
+        "--no-cache",
+        replay[0],
+        str(folders[1]),
+        *replay[1:],
+        str(tmp_path / "off.csv"),
+        JAX_COMPILATION_CACHE_DIR=str(cache),
     )
-    assert off["rc"] == 0 and not off["hits"] and runtime.cache_usage(cache) == held
+    assert off["rc"] == 0 and not off["hits"] and off["stored"]["loaded"] == 0, off
+    assert (runtime.cache_usage(cache), stored.usage(cache / runtime.PROGRAMS)) == held
+    loaded, fresh = (np.genfromtxt(tmp_path / f, delimiter=",", names=True) for f in ("e1.csv", "off.csv"))
+    for name in ("wrist_x", "wrist_y", "wrist_z", "elbow_x"):
+        np.testing.assert_allclose(loaded[name], fresh[name], rtol=0, atol=1e-9)
     proc = subprocess.run(
         [sys.executable, "-m", "estimator", "cache", "--clear"],
         capture_output=True,
@@ -261,9 +276,10 @@ def test_the_command_line_reuses_compiled_programs_across_processes_and_lengths(
         env={**os.environ, "ARMTRACK_CACHE_DIR": str(cache)},
         timeout=60,
     )
-    deleted = re.search(r": deleted (\d+) compiled programs", proc.stdout)
-    assert proc.returncode == 0 and deleted and int(deleted.group(1)) == held[0], proc.stdout
-    assert runtime.cache_usage(cache) == (0, 0)
+    deleted = re.search(r": deleted (\d+) compiled programs and (\d+) stored programs", proc.stdout)
+    assert proc.returncode == 0 and deleted, proc.stdout
+    assert (int(deleted.group(1)), int(deleted.group(2))) == (held[0][0], held[1][0]), proc.stdout
+    assert runtime.cache_usage(cache) == (0, 0) and stored.usage(cache / runtime.PROGRAMS) == (0, 0)
 
 
 def test_the_gate_quantile_needs_no_scipy_stats():
