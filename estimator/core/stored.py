@@ -46,7 +46,7 @@ __all__ = ["stored_jit", "use_folder", "folder", "program_key", "usage", "clear"
 _STATE: dict = {"folder": None, "max_bytes": 2048 * 2**20}
 STATS = {"loaded": 0, "compiled": 0, "unstorable": 0, "traced": 0}  # calls of this process
 _SUFFIX = ".program"
-_UNSTABLE = re.compile(r" at 0x[0-9a-fA-F]+|\.\.\.")  # an address, or numpy's abbreviation
+_UNSTABLE = re.compile(r" at 0x[0-9a-fA-F]+|\.\.\.")  # an address, or an abbreviation
 _PACKAGES = ("estimator", "models", "sensors")
 _LOADED: list = []  # every stored function's programs held by this process (forget)
 _CONFIG_SKIP = ("cache", "log", "traceback", "debug", "profil", "explain", "dir", "timer", "raise")
@@ -173,8 +173,13 @@ def _spec(x) -> str:
 def program_key(name: str, leaves, treedef, dynamic: list[bool]) -> str | None:
     """The stored program's key for a call (None: the call cannot be stored, see the module's
     notes)."""
-    statics = [repr(x) for x, d in zip(leaves, dynamic, strict=True) if not d]
-    tree = _describe(treedef)
+    import numpy as np
+
+    # numpy prints floats to 8 digits and abbreviates long arrays; written out exactly here (a
+    # static array or number in a setting's repr: two settings 1e-10 apart are two programs)
+    with np.printoptions(threshold=sys.maxsize, floatmode="unique"):
+        statics = [repr(x) for x, d in zip(leaves, dynamic, strict=True) if not d]
+        tree = _describe(treedef)
     if any(_UNSTABLE.search(s) for s in [tree, *statics]):
         return None
     specs = [_spec(x) for x, d in zip(leaves, dynamic, strict=True) if d]

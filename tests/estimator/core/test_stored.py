@@ -2,6 +2,7 @@
 programs loaded from disk giving the estimates of a fresh compilation."""
 
 import hashlib
+import warnings
 
 import equinox as eqx
 import jax
@@ -64,6 +65,15 @@ def test_the_key_sees_every_static_value_shape_dtype_and_structure_but_not_array
         _key(Model(jnp.float64(2.0), 1.5), x, 0.25),
     ]
     assert len({base, *others}) == len(others) + 1
+    # a static array (equinox warns, a user may still do it) is written out exactly: numpy's
+    # printing would show these alike (8 digits; the first and last three of 2,000)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        close = [_key(Model(jnp.float64(2.0), np.array([v])), x) for v in (0.1, 0.1 + 1e-12)]
+        long = [np.zeros(2000), np.zeros(2000)]
+        long[1][1000] = 1.0
+        arrays = [_key(Model(jnp.float64(2.0), a), x) for a in long]
+    assert close[0] != close[1] and arrays[0] != arrays[1]
     # under jax.jit's semantics a Python float is traced: its value is not in the key, its kind is
     assert _key(x, 0.5, semantics="jit") == _key(x, 0.25, semantics="jit")
     assert _key(x, 0.5, semantics="jit") != _key(x, 1, semantics="jit")
