@@ -189,11 +189,12 @@ def program_key(name: str, leaves, treedef, dynamic: list[bool]) -> str | None:
 
 @functools.cache
 def _prepare_backend() -> None:
-    """Load the LAPACK kernels a stored program may call. JAX registers them with XLA:CPU when it
+    """Load the LAPACK kernels a stored program calls. JAX registers them with XLA:CPU when it
     first lowers a linear-algebra operation (a Cholesky factor, an LU solve); a process that only
     loads stored programs lowers none, and a program calling an unregistered kernel crashes the
     process (measured: the UKF's filter, whose sigma points take a Cholesky factor). JAX's own
-    export loader does the same (``jax._src.export``)."""
+    export loader does the same (``jax._src.export``). Only for programs that call one: it
+    imports scipy.linalg (0.13 s)."""
     import jax
 
     if jax.devices()[0].platform != "cpu":
@@ -261,10 +262,11 @@ class _Stored:
         file = self._file(path, key)
         try:
             with open(file, "rb") as handle:
-                stored_key, payload, in_tree, template, static_out = pickle.load(handle)
+                stored_key, payload, in_tree, template, static_out, lapack = pickle.load(handle)
             if stored_key != key:
                 return None
-            _prepare_backend()
+            if lapack:
+                _prepare_backend()
             compiled = deserialize_and_load(payload, in_tree, jax.tree_util.tree_structure(template))
         except FileNotFoundError:
             return None
@@ -307,7 +309,8 @@ class _Stored:
             # loses equinox's sentinels (its node data compares by identity), a pickled module
             # does not.
             template = out_tree.unflatten([np.int8(0)] * out_tree.num_leaves)
-            blob = pickle.dumps((key, payload, in_tree, template, static_out))
+            lapack = "lapack" in compiled.as_text()  # calls a LAPACK kernel (_prepare_backend)
+            blob = pickle.dumps((key, payload, in_tree, template, static_out, lapack))
         except Exception:  # e.g. a program with closed-over constants: used, not stored
             return self._programs[key]
         _write(self._file(path, key), blob)

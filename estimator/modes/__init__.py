@@ -145,7 +145,7 @@ def mode_from_params(name: str, params: Mapping) -> tuple[FusionMode, list[str]]
     table = type(get_mode(name)).PARAMETERS  # an unknown mode: UnknownModeError
     skipped = sorted(k for k in params if k not in table)
     known = set()
-    for other in BUILTIN_MODES:
+    for other in BUILTIN_MODES if skipped else ():  # the other modes are imported only to judge these
         known |= set(mode_class(other).PARAMETERS)
     unknown = [k for k in skipped if k not in known]
     if unknown:
