@@ -4,7 +4,9 @@
   the ratio time(600 s) / time(60 s) that shows the linear cost;
 - ``many``: ``ekf`` over many 20 s sessions at once with ``replay_many``'s vectorised filter (one
   slice of the sessions per CPU core, in threads), in filter steps (events) per second, against
-  filterpy's ExtendedKalmanFilter on the same models run one session after another.
+  filterpy's ExtendedKalmanFilter on the same models run one session after another;
+- ``features``: what each block of the default ``ekf`` (the forearm's deviation, the heading bias,
+  the noise adaptation) costs that vectorised filter, each turned off in turn, side by side.
 
 - ``live``: live ``ekf`` against the emulators in real time (20 s), latency per event;
 - ``soak``: the same for an hour (``seconds``): a 30 s simulated clip and its IMU log played
@@ -21,6 +23,10 @@
 - ``archive``: ``armtrack replay-all``'s engine (:func:`estimator.app.archive.replay_archive`, ``ekf``)
   over simulated sessions of 30 s, in sessions per minute: in this process, and on local Dask
   clusters of 1 and 2 worker processes.
+
+:func:`bench_targets` sets the figures a run measured against the start-up targets
+(:data:`TARGETS`), with what stands in the way of a missed one; ``armtrack bench --quick`` measures
+them all in one run.
 
 Numbers depend on the machine: quote them with its description (``platform.processor()``, cores).
 """
@@ -43,6 +49,8 @@ from sensors.simulate import simulate
 __all__ = [
     "bench_batch",
     "bench_many",
+    "bench_features",
+    "bench_targets",
     "bench_tracker",
     "bench_live",
     "bench_soak",
@@ -111,33 +119,42 @@ def _filterpy_steps_per_second(session, n_sessions=2) -> float:
     return n_sessions * run.n_events / t
 
 
+def _many_inputs(n_sessions: int) -> tuple[list, list]:
+    """``n_sessions`` prepared 20 s sessions (copies of 8 simulations of the four exercises)."""
+    base = [
+        simulate(seed=k, exercise=("reach", "mixed", "abduction", "elbow_flexion")[k % 4], video=False)
+        for k in range(8)
+    ]
+    return base, [prepare(base[k % len(base)].session) for k in range(n_sessions)]
+
+
+def _vectorised(mode, inputs, lanes: bool = False):
+    """``(run, steps)``: one call of ``replay_many``'s vectorised filter over ``inputs`` (one slice
+    per CPU core, in threads) and the sessions' real events. The stacked events are padded to a
+    bucket length, which is computed but not counted."""
+    st = stack_jobs([(inp, mode) for inp in inputs])
+    args = (st.system, st.events, st.x0, st.P0, st.t0)
+    filt = mode.filter_algorithm()
+    shared = shared_schedule(st.events)
+    workers = cpu_workers()
+    fn = lambda *a: _filter_many(filt, *a, shared, False, lanes)  # noqa: E731
+    steps = sum(int(i.imu_t.shape[0]) + int(i.cam_t.shape[0]) for i in inputs)
+    return (lambda: jax.block_until_ready(split_run(fn, args, workers).parts)), steps
+
+
 def bench_many(n_sessions=256, repeats: int = 7, log=print) -> dict:
     """Vectorised ekf throughput over ``n_sessions`` 20 s sessions (median of ``repeats`` warm runs,
     and their range), the same filter batched by ``jax.vmap`` (job axis first) side by side, and
     filterpy's for reference. The filter keeps what ``replay_many`` keeps for ``ekf``: filtered
     means and covariances, NIS and gate decisions at every event (no predicted moments: only the
     smoothers need those)."""
-    base = [
-        simulate(seed=k, exercise=("reach", "mixed", "abduction", "elbow_flexion")[k % 4], video=False)
-        for k in range(8)
-    ]
+    base, inputs = _many_inputs(n_sessions)
     mode = get_mode("ekf")
-    inputs = [prepare(base[k % len(base)].session) for k in range(n_sessions)]
-    st = stack_jobs([(inp, mode) for inp in inputs])
-    sy, ev, x0, P0, t0 = st.system, st.events, st.x0, st.P0, st.t0
-    filt = mode.filter_algorithm()
-    shared = shared_schedule(ev)
     workers = cpu_workers()
-    # the sessions' real events (the stacked events are padded to a bucket length, which is computed
-    # but not counted)
-    steps = sum(int(i.imu_t.shape[0]) + int(i.cam_t.shape[0]) for i in inputs)
-    variants = {
-        "vmap": lambda *a: _filter_many(filt, *a, shared, False),  # the default batching
-        "lanes": lambda *a: _filter_many(filt, *a, shared, False, True),
-    }
-    out: dict = {"sessions": n_sessions, "threads": workers, "steps": steps}
-    for name, fn in variants.items():
-        run = lambda fn=fn: jax.block_until_ready(split_run(fn, (sy, ev, x0, P0, t0), workers).parts)  # noqa: E731
+    out: dict = {"sessions": n_sessions, "threads": workers}
+    for name in ("vmap", "lanes"):  # vmap: the default batching
+        run, steps = _vectorised(mode, inputs, lanes=name == "lanes")
+        out["steps"] = steps
         _, compile_s = _timed(run)
         times = [_timed(run)[1] for _ in range(repeats)]
         warm = float(np.median(times))
@@ -168,6 +185,53 @@ def bench_many(n_sessions=256, repeats: int = 7, log=print) -> dict:
         speedup=ours / theirs,
     )
     return out
+
+
+# the default ekf's blocks that cost filter steps, each turned off in turn (bench_features)
+FEATURES = {
+    "forearm deviation": {"forearm_deviation": False},
+    "heading bias": {"heading_bias": False},
+    "noise adaptation": {"noise_adaptation": False},
+}
+
+
+def bench_features(n_sessions: int = 256, repeats: int = 5, rounds: int = 3, log=print) -> dict:
+    """What each block of the default ``ekf`` costs the vectorised filter: steps per second over
+    ``n_sessions`` 20 s sessions (``jax.vmap``, the default batching) for the default and with each
+    of :data:`FEATURES` turned off, side by side: ``rounds`` rounds through every variant, each
+    the median of ``repeats`` warm runs; a variant's figure is the median over its rounds."""
+    _, inputs = _many_inputs(n_sessions)
+    variants = {"default": {}, **{f"without {k}": v for k, v in FEATURES.items()}}
+    runs = {}
+    for name, settings in variants.items():
+        run, steps = _vectorised(get_mode("ekf", **settings), inputs)
+        run()  # compile
+        runs[name] = run
+    rates: dict = {name: [] for name in variants}
+    for _ in range(rounds):
+        for name, run in runs.items():
+            rates[name].append(steps / _timed(run, repeats)[1])
+    out: dict = {"sessions": n_sessions, "steps": steps}
+    base = float(np.median(rates["default"]))
+    out["default"] = {"steps_per_s": base, "rounds": rates["default"]}
+    log(
+        f"ekf x {n_sessions} sessions, default settings: {base:,.0f} steps/s "
+        f"(jax.vmap; rounds {_rates(rates['default'])})"
+    )
+    for feature in FEATURES:
+        name = f"without {feature}"
+        rate = float(np.median(rates[name]))
+        cost = 1.0 - base / rate
+        out[name] = {"steps_per_s": rate, "rounds": rates[name], "cost": cost}
+        log(
+            f"  {name}: {rate:,.0f} steps/s (rounds {_rates(rates[name])}): "
+            f"the {feature} costs {100 * cost:.0f} %"
+        )
+    return out
+
+
+def _rates(values) -> str:
+    return ", ".join(f"{v:,.0f}" for v in values)
 
 
 def bench_tracker(seconds: float = 10.0, repeats: int = 3, log=print) -> dict:
@@ -405,20 +469,23 @@ def _soak_figure(lat, t, mem_t, mem, window_s, path) -> None:
     plt.close(fig)
 
 
-def _wall(argv: list[str], env: dict, cwd) -> float:
-    """Wall time (s) of ``python -m estimator ARGV`` in a fresh process; raises if it fails."""
+def _wall(argv: list[str], env: dict, cwd, code: str | None = None) -> float:
+    """Wall time (s) of ``python -m estimator ARGV`` (or ``python -c CODE``) in a fresh process;
+    raises if it fails."""
     import subprocess
     import sys
 
+    command = [sys.executable, "-c", code] if code is not None else [sys.executable, "-m", "estimator", *argv]
     start = time.perf_counter()
-    proc = subprocess.run(
-        [sys.executable, "-m", "estimator", *argv], capture_output=True, text=True, env=env, cwd=cwd
-    )
+    proc = subprocess.run(command, capture_output=True, text=True, env=env, cwd=cwd)
     wall = time.perf_counter() - start
     if proc.returncode != 0:
         tail = (proc.stderr.strip().splitlines() or [""])[-1]
         raise RuntimeError(f"armtrack {' '.join(argv)} exited {proc.returncode}: {tail}")
     return wall
+
+
+_IMPORTS = "import jax, jax.numpy, estimator.app.cli, estimator.modes.filters, estimator.replay"
 
 
 def bench_startup(
@@ -442,6 +509,13 @@ def bench_startup(
         helps = [_wall(["--help"], env, root) for _ in range(help_repeats)]
         out["help_s"] = float(np.median(helps))
         log(f"armtrack --help: {out['help_s']:.2f} s (median of {help_repeats})")
+        # what every replay pays before it reads a file: Python, JAX and the filter modes
+        imports = [_wall([], env, root, code=_IMPORTS) for _ in range(help_repeats)]
+        out["import_s"] = float(np.median(imports))
+        log(
+            f"starting Python and importing JAX and the filters: {out['import_s']:.2f} s "
+            f"(median of {help_repeats})"
+        )
         for name in modes:
             env["ARMTRACK_CACHE_DIR"] = str(root / f"cache-{name}")
             argv = ["replay", str(session), "--mode", name, "--out", str(root / f"est_{name}.csv")]
@@ -453,7 +527,7 @@ def bench_startup(
     return out
 
 
-def bench_demo(seconds: float = 10.0, log=print) -> dict:
+def bench_demo(seconds: float = 20.0, log=print) -> dict:
     """Wall time (s) of ``armtrack demo --seconds SECONDS`` in a fresh process with an empty
     compilation cache (cold), then with the cache it left (warm)."""
     import tempfile
@@ -509,3 +583,97 @@ def bench_archive(n_sessions: int = 32, seconds: float = 30.0, workers=(None, 1,
                 f"{60.0 * ok / wall:.0f} sessions/min"
             )
     return out
+
+
+# The start-up issue's targets: (figure, where it is in the results, target, "max" or "min", unit)
+TARGETS = (
+    ("replay --mode ekf (30 s), warm", ("startup", "replay", "ekf", "warm_s"), 1.0, "max", "s"),
+    ("replay --mode ekf (30 s), cold", ("startup", "replay", "ekf", "cold_s"), 5.0, "max", "s"),
+    ("replay --mode rts (30 s), warm", ("startup", "replay", "rts", "warm_s"), 1.2, "max", "s"),
+    ("replay --mode batch (30 s), warm", ("startup", "replay", "batch", "warm_s"), 3.0, "max", "s"),
+    ("replay --mode batch (30 s), cold", ("startup", "replay", "batch", "cold_s"), 15.0, "max", "s"),
+    ("batch on a 600 s session, after compilation", ("batch", "600", "warm_s"), 20.0, "max", "s"),
+    ("armtrack demo (20 s), cold", ("demo", "cold_s"), 30.0, "max", "s"),
+    ("batched ekf, default settings", ("many", "steps_per_s"), 1.2e6, "min", "steps/s"),
+    ("batched ekf / filterpy, same run", ("many", "speedup"), 1000.0, "min", "x"),
+)
+
+
+def _find(results: dict, path):
+    for key in path:
+        if not isinstance(results, dict) or key not in results:
+            return None
+        results = results[key]
+    return results
+
+
+def _value(x: float, unit: str) -> str:
+    if unit == "steps/s":
+        return f"{x:,.0f} steps/s"
+    return f"{x:.0f}x" if unit == "x" else f"{x:.2f} s"
+
+
+def _hindrance(name: str, results: dict) -> str:
+    """What stands in the way of a missed target, from the run's own figures."""
+    st = results.get("startup", {})
+    if name.startswith("replay") and "warm" in name and st.get("import_s") is not None:
+        return f"starting Python and importing JAX and the filters alone takes {st['import_s']:.2f} s"
+    if name.startswith("replay") and "cold" in name:
+        mode = name.split("--mode ")[1].split(" ")[0]
+        r = st.get("replay", {}).get(mode, {})
+        if r:
+            compiling = r["cold_s"] - r["warm_s"]
+            return f"compiling (cold - warm) takes {compiling:.1f} s: XLA's compile of the fusion's programs"
+    if name.startswith("batch on a 600 s"):
+        b = results["batch"]["600"]
+        return (
+            f"{b['steps']} Levenberg-Marquardt steps of {b['warm_s'] / max(b['steps'], 1):.2f} s each "
+            f"on {b['events']} events ({b['status'].split('.')[0].lower()})"
+        )
+    if name.startswith("batched ekf /"):
+        many = results["many"]
+        need = 1000.0 * many["filterpy_steps_per_s"]
+        lanes = many.get("lanes", {}).get("steps_per_s")
+        extra = f", the opt-in lanes batching {lanes:,.0f}" if lanes else ""
+        return (
+            f"filterpy runs {many['filterpy_steps_per_s']:,.0f} steps/s here: 1000x needs {need:,.0f}; "
+            f"the default batching reaches {many['steps_per_s']:,.0f}{extra}"
+        )
+    if name.startswith("batched ekf"):
+        feats = results.get("features", {})
+        costs = [f"{k[8:]} {100 * v['cost']:.0f} %" for k, v in feats.items() if k.startswith("without ")]
+        if costs:
+            return "the default's blocks cost (bench features): " + ", ".join(costs)
+    return ""
+
+
+def bench_targets(results: dict, log=print) -> list[dict]:
+    """Each of :data:`TARGETS` that the run measured, against its target, with what stands in
+    the way of a missed one (measured in the same run where it can be)."""
+    rows = []
+    for name, path, target, kind, unit in TARGETS:
+        value = _find(results, path)
+        if value is None:
+            continue
+        met = value <= target if kind == "max" else value >= target
+        rows.append(
+            {
+                "figure": name,
+                "value": float(value),
+                "target": target,
+                "unit": unit,
+                "kind": kind,
+                "met": bool(met),
+                "hindrance": "" if met else _hindrance(name, results),
+            }
+        )
+    if rows:
+        width = max(len(r["figure"]) for r in rows)
+        log("targets:")
+        for r in rows:
+            sign = "<=" if r["kind"] == "max" else ">="
+            state = "met" if r["met"] else "NOT MET"
+            value, target = _value(r["value"], r["unit"]), _value(r["target"], r["unit"])
+            line = f"  {r['figure']:<{width}}  {value:>16}  target {sign} {target}: {state}"
+            log(line + (f" ({r['hindrance']})" if r["hindrance"] else ""))
+    return rows

@@ -30,6 +30,7 @@ def _add_bench(sub) -> None:
         "--what",
         default="many,batch,tracker,live",
         help="comma-separated: many (batched filters), batch (MAP mode at 60 s and 600 s), "
+        "features (what each block of the default ekf costs the batched filter, side by side), "
         "tracker (CAMSHIFT), live (latency against emulators), soak (live for an hour: latency of the "
         "last 5 minutes against the first 5, memory), startup (--help and replay wall times "
         "in fresh processes, cold and with a warm compilation cache), demo (armtrack demo, cold and "
@@ -42,9 +43,10 @@ def _add_bench(sub) -> None:
     b.add_argument(
         "--quick",
         action="store_true",
-        help="every figure users wait for, small: startup for geometric, ekf, rts and batch, the "
-        "batched filters over 32 sessions, demo, and an archive of 16 sessions (overrides --what and "
-        "--sessions)",
+        help="every figure of the start-up targets in one run, each against its target: startup for "
+        "geometric, ekf, rts and batch, the batched filters over --sessions sessions and what each "
+        "default block costs them, batch on a 600 s session, demo, and an archive of 16 sessions "
+        "(overrides --what)",
     )
     b.add_argument("--sessions", type=int, default=256, help="sessions for the batched filter benchmark")
     b.add_argument("--out", type=Path, help="write the numbers as JSON")
@@ -117,19 +119,21 @@ def _cmd_bench(args) -> int:
     print(f"machine: {bench.machine()}")
     results = {"machine": bench.machine()}
     what = {w.strip() for w in args.what.split(",") if w.strip()}
-    known = ("many", "batch", "tracker", "live", "soak", "startup", "demo", "archive")
+    known = ("many", "features", "batch", "tracker", "live", "soak", "startup", "demo", "archive")
     unknown = what - set(known)
     if unknown:
         names = ", ".join(sorted(unknown))
         raise UsageError(f"--what: unknown benchmark(s) {names}; expected {', '.join(known)}")
     sessions, modes = args.sessions, ("geometric", "ekf", "ukf", "rts", "batch")
     if args.quick:
-        what, sessions = {"startup", "many", "demo", "archive"}, 32
+        what = {"startup", "many", "features", "batch", "demo", "archive"}
         modes = ("geometric", "ekf", "rts", "batch")
     if "startup" in what:
         results["startup"] = bench.bench_startup(modes=modes)
     if "batch" in what:
-        results["batch"] = bench.bench_batch()
+        results["batch"] = (
+            bench.bench_batch(lengths=(600.0,), repeats=1) if args.quick else bench.bench_batch()
+        )
     if "tracker" in what:
         results["tracker"] = bench.bench_tracker()
     if "live" in what:
@@ -142,10 +146,13 @@ def _cmd_bench(args) -> int:
         results["soak"] = bench.bench_soak(args.soak_seconds, window_s=window, plot=args.soak_plot)
     if "many" in what:
         results["many"] = bench.bench_many(sessions, repeats=3 if args.quick else 7)
+    if "features" in what:
+        results["features"] = bench.bench_features(sessions, repeats=3 if args.quick else 5)
     if "demo" in what:
         results["demo"] = bench.bench_demo()
     if "archive" in what:
         results["archive"] = bench.bench_archive(16 if args.quick else 64)
+    results["targets"] = bench.bench_targets(results)
     if args.out:
         _write_json(args.out, results)
     return 0
