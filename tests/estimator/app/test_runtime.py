@@ -52,20 +52,22 @@ def test_ynn_flag_only_for_a_jaxlib_that_knows_it(fresh_backend):
 
 
 @pytest.mark.parametrize(
-    "text, parsed",
+    "text, parsed, ynn",
     [
-        ("0.10.2", (0, 10, 2)),
-        ("0.10.2.dev20260101", (0, 10, 2)),
-        ("0.10rc1", (0, 10)),
-        ("0.9.0+cuda12", (0, 9, 0)),
-        ("1.2", (1, 2)),
-        ("unknown", ()),
+        ("0.10.2", (0, 10, 2), True),
+        ("0.10.2.dev20260101", (0, 10, 2), True),
+        ("0.10rc1", (0, 10), True),  # a pre-release of 0.10 knows the flag
+        ("0.9.0+cuda12", (0, 9, 0), False),
+        ("0.9.12", (0, 9, 12), False),  # by number, not by text ("0.9.12" > "0.10" as strings)
+        ("1.2", (1, 2), True),
+        ("unknown", (), False),
     ],
 )
-def test_version_strings_compare_as_releases(text, parsed):
+def test_version_strings_compare_as_releases(monkeypatch, text, parsed, ynn):
     assert runtime.parse_version(text) == parsed
-    # what decides the YNN flag: pre-releases and local builds of 0.10 count as 0.10
-    assert (runtime.parse_version(text) >= (0, 10)) == (parsed[:2] >= (0, 10))
+    # what the version decides: whether XLA is given the YNN flag
+    monkeypatch.setattr(runtime.metadata, "version", lambda package: text)
+    assert (runtime.YNN_FLAG in runtime.wanted_flags()) is ynn
 
 
 def test_a_missing_package_has_no_version():
