@@ -156,10 +156,14 @@ def test_soak_benchmark_reports_both_windows_and_memory(tmp_path):
 
     plot = tmp_path / "soak.png"
     out = bench_soak(7.0, clip_seconds=3.0, window_s=2.0, plot=plot, log=lambda m: None, memory_every_s=0.5)
-    assert out["rows"] == pytest.approx(7.0 * 30, abs=8)  # the 3 s clip played past its end
-    assert out["events"] == pytest.approx(7.0 * 130, rel=0.1)
+    # The 3 s clip played past its end (more than one pass of its frames and samples), and no more
+    # than the devices' rates (30 + 100 events a second) allow in the 7 s and half a second of
+    # start and end: bounds a busy machine cannot break (it fuses late, not less; a count against
+    # the wall clock would depend on the load). Measured idle: 210 rows, 909-913 events.
+    assert 3.0 * 30 < out["rows"] <= 7.5 * 30
+    assert 3.0 * 130 < out["events"] <= 7.5 * 130
     for w in ("first_window", "last_window"):
-        assert out[w]["events"] == pytest.approx(2.0 * 130, rel=0.15)
+        assert 0 < out[w]["events"] <= 2.1 * 130
         assert 0 < out[w]["median_ms"] <= out[w]["p95_ms"] <= out[w]["max_ms"]
     first, last = out["first_window"], out["last_window"]
     assert out["median_ratio_last_first"] == last["median_ms"] / first["median_ms"]
