@@ -628,7 +628,8 @@ def _hindrance(name: str, results: dict) -> str:
         b = results["batch"]["600"]
         return (
             f"{b['steps']} Levenberg-Marquardt steps of {b['warm_s'] / max(b['steps'], 1):.2f} s each "
-            f"on {b['events']} events ({b['status'].split('.')[0].lower()})"
+            f"on {b['events']} events ({b['status'].split('.')[0].lower()}; docs/guide/startup.md: "
+            "the forearm's deviation against the heading bias)"
         )
     if name.startswith("batched ekf /"):
         many = results["many"]

@@ -90,7 +90,8 @@ def test_the_targets_table_sets_each_measured_figure_against_its_target():
     assert "heading bias 25 %" in rows["batched ekf, default settings"]["hindrance"]
     assert rows["batch on a 600 s session, after compilation"]["hindrance"] == (
         "50 Levenberg-Marquardt steps of 0.60 s each on 78000 events "
-        "(the maximum number of steps was reached)"
+        "(the maximum number of steps was reached; docs/guide/startup.md: the forearm's deviation "
+        "against the heading bias)"
     )
     assert rows["replay --mode ekf (30 s), cold"]["hindrance"] == ""
     assert lines[0] == "targets:" and len(lines) == 8
