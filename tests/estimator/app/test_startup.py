@@ -282,6 +282,49 @@ def test_the_command_line_reuses_compiled_programs_across_processes_and_lengths(
     assert runtime.cache_usage(cache) == (0, 0) and stored.usage(cache / runtime.PROGRAMS) == (0, 0)
 
 
+@pytest.mark.slow
+def test_programs_are_stored_from_a_fresh_compilation_even_where_jax_s_cache_holds_them(
+    tmp_path, two_lengths
+):
+    """An executable XLA:CPU loaded from JAX's cache serializes without part of its code (the next
+    process failed with "Function ... not found"), so a process whose JAX cache already holds the
+    fusion's programs (written with stored programs off) compiles them afresh to store them; a
+    third process loads them and gives the same estimates."""
+    folder = write_simulation(two_lengths[0], tmp_path / "s")
+    cache = tmp_path / "cache"
+    (tmp_path / "run.py").write_text(_CACHED_RUN)
+
+    def run(out, **env):
+        proc = subprocess.run(
+            [
+                sys.executable,
+                str(tmp_path / "run.py"),
+                "replay",
+                str(folder),
+                "--mode",
+                "ekf",
+                "--out",
+                str(out),
+            ],
+            capture_output=True,
+            text=True,
+            cwd=tmp_path,
+            timeout=300,
+            env={**os.environ, "ARMTRACK_CACHE_DIR": str(cache), **env},
+        )
+        assert proc.returncode == 0, proc.stderr
+        return json.loads(proc.stdout.strip().splitlines()[-1])
+
+    jax_only = run(tmp_path / "a.csv", ARMTRACK_STORED_PROGRAMS="0")
+    assert jax_only["stored"]["compiled"] == 0 and "jit_run_filter" in jax_only["misses"], jax_only
+    storing = run(tmp_path / "b.csv")
+    assert storing["stored"]["compiled"] >= 5 and "jit_run_filter" not in storing["hits"], storing
+    loading = run(tmp_path / "c.csv")
+    assert loading["stored"]["loaded"] == storing["stored"]["compiled"] and loading["stored"]["compiled"] == 0
+    texts = [(tmp_path / f).read_text() for f in ("a.csv", "b.csv", "c.csv")]
+    assert texts[0] == texts[1] == texts[2]
+
+
 def test_the_gate_quantile_needs_no_scipy_stats():
     """The chi-square gate without scipy.stats (a second of start-up): exact for the pixel camera's
     two degrees of freedom, scipy.special otherwise, infinity (no gate) at probability 1."""
