@@ -218,6 +218,23 @@ print(json.dumps({"rc": rc, **found, "stored": stored.STATS}))
 """
 
 
+def _cached_run(tmp_path, cache, *argv, **env) -> dict:
+    """``_CACHED_RUN`` in a fresh process with the compilation cache in ``cache``: the command's
+    exit status, JAX's cache hits and misses by program, and the stored programs' counts."""
+    script = tmp_path / "run.py"
+    script.write_text(_CACHED_RUN)
+    proc = subprocess.run(
+        [sys.executable, str(script), *argv],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=300,
+        env={**os.environ, "ARMTRACK_CACHE_DIR": str(cache), **env},
+    )
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
 @pytest.mark.slow
 def test_the_command_line_reuses_compiled_programs_across_processes_and_lengths(tmp_path, two_lengths):
     """`armtrack replay` keeps its programs in ARMTRACK_CACHE_DIR (the fusion's as stored programs,
@@ -229,19 +246,9 @@ def test_the_command_line_reuses_compiled_programs_across_processes_and_lengths(
     for sim, folder in zip(two_lengths, folders, strict=True):
         write_simulation(sim, folder)
     cache = tmp_path / "cache"
-    (tmp_path / "run.py").write_text(_CACHED_RUN)
 
     def run(*argv, **env):
-        proc = subprocess.run(
-            [sys.executable, str(tmp_path / "run.py"), *argv],
-            capture_output=True,
-            text=True,
-            cwd=tmp_path,
-            timeout=300,
-            env={**os.environ, "ARMTRACK_CACHE_DIR": str(cache), **env},
-        )
-        assert proc.returncode == 0, proc.stderr
-        return json.loads(proc.stdout.strip().splitlines()[-1])
+        return _cached_run(tmp_path, cache, *argv, **env)
 
     # the UKF: its sigma points take a Cholesky factor, a LAPACK kernel a loading process must register
     replay = ("replay", "--mode", "ukf", "--out")
@@ -292,28 +299,9 @@ def test_programs_are_stored_from_a_fresh_compilation_even_where_jax_s_cache_hol
     third process loads them and gives the same estimates."""
     folder = write_simulation(two_lengths[0], tmp_path / "s")
     cache = tmp_path / "cache"
-    (tmp_path / "run.py").write_text(_CACHED_RUN)
 
     def run(out, **env):
-        proc = subprocess.run(
-            [
-                sys.executable,
-                str(tmp_path / "run.py"),
-                "replay",
-                str(folder),
-                "--mode",
-                "ekf",
-                "--out",
-                str(out),
-            ],
-            capture_output=True,
-            text=True,
-            cwd=tmp_path,
-            timeout=300,
-            env={**os.environ, "ARMTRACK_CACHE_DIR": str(cache), **env},
-        )
-        assert proc.returncode == 0, proc.stderr
-        return json.loads(proc.stdout.strip().splitlines()[-1])
+        return _cached_run(tmp_path, cache, "replay", str(folder), "--mode", "ekf", "--out", str(out), **env)
 
     jax_only = run(tmp_path / "a.csv", ARMTRACK_STORED_PROGRAMS="0")
     assert jax_only["stored"]["compiled"] == 0 and "jit_run_filter" in jax_only["misses"], jax_only
