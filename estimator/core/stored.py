@@ -15,7 +15,7 @@ by a key computed from its arguments before anything is traced:
   (``jax.config``, less the cache, logging and debugging ones);
 - the arguments' tree structure with every static value in it (the settings of the models, the
   filters and the mode, which equinox keeps in the tree's node data, by their exact ``repr``), and
-  each array argument's shape, dtype and weak type.
+  each array argument's shape, dtype, weak type and placement (a JAX array's sharding).
 
 A static value whose ``repr`` cannot identify it (an object printed with its address, such as a
 function or a closure, or an abbreviated array) makes the call unstorable: it runs through ordinary
@@ -164,10 +164,22 @@ def _is_dynamic(semantics: str):
 def _spec(x) -> str:
     import numpy as np
 
-    if isinstance(x, (bool, int, float, complex)):  # jax.jit traces these as weakly typed scalars
+    # jax.jit traces Python scalars as weakly typed (NumPy's float64 is a float, but not weak)
+    if isinstance(x, (bool, int, float, complex)) and not isinstance(x, np.generic):
         return f"py-{type(x).__name__}"
     weak = bool(getattr(x, "weak_type", False))
-    return f"{tuple(np.shape(x))}:{np.dtype(x.dtype)}:{weak}"
+    # a JAX array's placement where it is not the default device's (a NumPy array goes there): a
+    # program is compiled for its inputs' devices
+    sharding = getattr(x, "sharding", None)
+    place = "" if sharding is None or sharding.device_set == {_default_device()} else str(sharding)
+    return f"{tuple(np.shape(x))}:{np.dtype(x.dtype)}:{weak}:{place}"
+
+
+@functools.cache
+def _default_device():
+    import jax
+
+    return jax.devices()[0]
 
 
 def program_key(name: str, leaves, treedef, dynamic: list[bool]) -> str | None:

@@ -52,6 +52,7 @@ def test_the_key_sees_every_static_value_shape_dtype_and_structure_but_not_array
     x = jnp.ones(3)
     base = _key(Model(jnp.float64(2.0), 1.5), x)
     assert base == _key(Model(jnp.float64(7.0), 1.5), x + 4.0)  # other values, one program
+    assert base == _key(Model(np.float64(2.0), 1.5), np.ones(3))  # NumPy's arrays: the default device's
     assert base != _key(Model(jnp.float64(2.0), 1.5), x, name="g")  # another function
     others = [
         _key(Model(jnp.float64(2.0), 1.25), x),  # a static field
