@@ -90,6 +90,25 @@ def test_levenberg_marquardt_on_a_linear_chain_reaches_the_least_squares_solutio
     np.testing.assert_allclose(np.asarray(sol.value).ravel(), dense, atol=1e-8)
 
 
+@pytest.mark.parametrize("max_steps", [2, 3, 100])
+def test_the_solvers_last_state_holds_the_blocks_and_residuals_at_its_solution(max_steps):
+    """The covariances and the cost are read from the solver's last state (_at_solution), not
+    evaluated again: they are those of the returned value, however the iteration ended (its step
+    limit, or converged)."""
+    from estimator.core.batch import _at_solution
+
+    residuals, normal_blocks, N, n = _random_chain(N=9, n=2, seed=5)
+    solver = BlockTridiagonalLM(1e-10, 1e-12, descent=BlockTridiagonalDampedNewton(normal_blocks))
+    sol = optx.least_squares(residuals, solver, jnp.zeros((N, n)), max_steps=max_steps, throw=False)
+    blocks, res = _at_solution(sol)
+    fresh = normal_blocks(sol.value)
+    assert float(jnp.max(jnp.abs(sol.value))) > 0.0  # it moved from the start
+    assert (sol.result == optx.RESULTS.successful) == (max_steps == 100)  # both endings
+    mine = (blocks.D, blocks.U, blocks.g, *res)
+    for a, b in zip(mine, (fresh.D, fresh.U, fresh.g, *residuals(sol.value)), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
+
+
 def test_robust_losses_are_square_roots_of_their_costs():
     c = 3.0
     for s in (0.5, 2.9, 3.1, 10.0, 100.0):
