@@ -400,7 +400,8 @@ def update_session_camera(folder: Path, updates: dict, provenance: dict, subject
     """Write ``updates`` into ``session.json``'s camera block (and ``subject`` into its subject
     block), keeping the previous file as ``session.json.bak`` (or ``.bak.1``, ``.bak.2`` ... if
     backups exist). Returns the backup path. The new file is validated before it replaces the old
-    one, and written atomically, once."""
+    one, and written atomically, once. A pose (``R``, ``t``) replaces ``new-session``'s placeholder
+    mark ``"pose": "uncalibrated"``, which would otherwise keep ``check`` and the report warning."""
     from .session import update_session_json
 
     def change(meta):
@@ -408,6 +409,8 @@ def update_session_camera(folder: Path, updates: dict, provenance: dict, subject
             raise CalibrationError(f"{Path(folder) / 'session.json'}: field 'camera': expected an object")
         new = dict(meta)
         new["camera"] = {**meta["camera"], **updates, "calibration": provenance}
+        if "R" in updates or "t" in updates:
+            new["camera"].pop("pose", None)
         if subject:
             new["subject"] = {**meta.get("subject", {}), **subject}
         return new

@@ -113,6 +113,43 @@ def test_the_minimal_hand_written_session_reads_and_fuses():
     np.testing.assert_allclose(flexion[late], 45.0 * t[late], atol=1.0)
 
 
+def test_the_own_recording_steps_walk_through_on_the_minimal_example(tmp_path, capsys):
+    """docs/tutorials/own-recording.md's five steps on examples/sessions/minimal: `new-session`;
+    the IMU's and the camera's tables (copied from the example: what `import-xbus` and `track`
+    write); the example's pose, written as `calibrate-pose` writes it (which also retires the
+    placeholder's `"pose": "uncalibrated"`); `check`; `replay --plot`; then `report`."""
+    import json
+    import shutil
+
+    import numpy as np
+
+    from estimator.app.cli import main
+    from sensors.calibration import update_session_camera
+    from tests.figures import assert_figure
+
+    example, mine = ROOT / "examples" / "sessions" / "minimal", tmp_path / "mine"
+    given = json.loads((example / "session.json").read_text())
+    assert main(["new-session", str(mine), "--upper-arm", "0.30", "--forearm", "0.26"]) == 0  # 1.
+    assert json.loads((mine / "session.json").read_text())["camera"]["pose"] == "uncalibrated"
+    for name in ("imu.csv", "camera.csv"):  # 2. and 3.
+        shutil.copy(example / name, mine / name)
+    capsys.readouterr()
+    assert main(["check", str(mine), "--strict"]) == 2  # the placeholder pose is worth a warning
+    assert "'camera.pose' is 'uncalibrated'" in capsys.readouterr().err
+    pose = {k: given["camera"][k] for k in ("K", "dist", "R", "t")}
+    update_session_camera(mine, pose, {"method": "by hand"})  # 4.
+    assert "pose" not in json.loads((mine / "session.json").read_text())["camera"]
+    assert main(["check", str(mine), "--strict"]) == 0  # 5.
+    assert main(["replay", str(mine), "--mode", "geometric", "--plot", str(mine / "geometric.png")]) == 0
+    assert_figure(mine / "geometric.png", min_size=(600, 400), colours=1)
+    rows = np.genfromtxt(mine / "est_geometric.csv", delimiter=",", names=True)
+    late = (rows["t"] > 0.5) & np.isfinite(rows["elbow_flexion"])
+    np.testing.assert_allclose(rows["elbow_flexion"][late], 45.0 * rows["t"][late], atol=1.0)  # the example's
+    assert main(["report", str(mine), "--mode", "geometric", "--static"]) == 0
+    page = (mine / "report.html").read_text()
+    assert "uncalibrated" not in page and "<html" in page.lower()
+
+
 def test_the_real_arm_tuning_solves_the_model_error_that_makes_the_nees_one():
     """examples/tune_real_arms.py's arithmetic: errors drawn with a covariance 3 mm per axis wider
     than the filter states have a NEES/dof above 2, and the model error it solves for (3 mm)
