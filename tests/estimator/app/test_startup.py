@@ -276,13 +276,21 @@ def test_the_command_line_reuses_compiled_programs_across_processes_and_lengths(
     loaded, fresh = (np.genfromtxt(tmp_path / f, delimiter=",", names=True) for f in ("e1.csv", "off.csv"))
     for name in ("wrist_x", "wrist_y", "wrist_z", "elbow_x"):
         np.testing.assert_allclose(loaded[name], fresh[name], rtol=0, atol=1e-9)
-    proc = subprocess.run(
-        [sys.executable, "-m", "estimator", "cache", "--clear"],
-        capture_output=True,
-        text=True,
-        env={**os.environ, "ARMTRACK_CACHE_DIR": str(cache)},
-        timeout=60,
-    )
+
+    def cache_command(*argv):
+        return subprocess.run(
+            [sys.executable, "-m", "estimator", "cache", *argv],
+            capture_output=True,
+            text=True,
+            env={**os.environ, "ARMTRACK_CACHE_DIR": str(cache)},
+            timeout=60,
+        )
+
+    proc = cache_command()
+    mb = (held[0][1] + held[1][1]) / 2**20
+    shown = f"{cache}: {held[0][0]} compiled programs, {held[1][0]} stored programs, {mb:.1f} MB"
+    assert proc.returncode == 0 and proc.stdout.strip() == shown, proc.stdout
+    proc = cache_command("--clear")
     deleted = re.search(r": deleted (\d+) compiled programs and (\d+) stored programs", proc.stdout)
     assert proc.returncode == 0 and deleted, proc.stdout
     assert (int(deleted.group(1)), int(deleted.group(2))) == (held[0][0], held[1][0]), proc.stdout
