@@ -613,25 +613,25 @@ def _value(x: float, unit: str) -> str:
     return f"{x:.0f}x" if unit == "x" else f"{x:.2f} s"
 
 
-def _hindrance(name: str, results: dict) -> str:
-    """What stands in the way of a missed target, from the run's own figures."""
+def _hindrance(path: tuple, results: dict) -> str:
+    """What stands in the way of a missed target (its figure's ``path`` in the results), from the
+    run's own figures."""
     st = results.get("startup", {})
-    if name.startswith("replay") and "warm" in name and st.get("import_s") is not None:
+    if path[0] == "startup" and path[-1] == "warm_s" and st.get("import_s") is not None:
         return f"starting Python and importing JAX and the filters alone takes {st['import_s']:.2f} s"
-    if name.startswith("replay") and "cold" in name:
-        mode = name.split("--mode ")[1].split(" ")[0]
-        r = st.get("replay", {}).get(mode, {})
-        if r:
+    if path[0] == "startup" and path[-1] == "cold_s":
+        r = st["replay"][path[2]]
+        if "warm_s" in r:
             compiling = r["cold_s"] - r["warm_s"]
             return f"compiling (cold - warm) takes {compiling:.1f} s: XLA's compile of the fusion's programs"
-    if name.startswith("batch on a 600 s"):
+    if path[0] == "batch":
         b = results["batch"]["600"]
         return (
             f"{b['steps']} Levenberg-Marquardt steps of {b['warm_s'] / max(b['steps'], 1):.2f} s each "
             f"on {b['events']} events ({b['status'].split('.')[0].lower()}; docs/guide/startup.md: "
             "the forearm's deviation against the heading bias)"
         )
-    if name.startswith("batched ekf /"):
+    if path == ("many", "speedup"):
         many = results["many"]
         need = 1000.0 * many["filterpy_steps_per_s"]
         lanes = many.get("lanes", {}).get("steps_per_s")
@@ -640,7 +640,7 @@ def _hindrance(name: str, results: dict) -> str:
             f"filterpy runs {many['filterpy_steps_per_s']:,.0f} steps/s here: 1000x needs {need:,.0f}; "
             f"the default batching reaches {many['steps_per_s']:,.0f}{extra}"
         )
-    if name.startswith("batched ekf"):
+    if path == ("many", "steps_per_s"):
         feats = results.get("features", {})
         costs = [f"{k[8:]} {100 * v['cost']:.0f} %" for k, v in feats.items() if k.startswith("without ")]
         if costs:
@@ -665,7 +665,7 @@ def bench_targets(results: dict, log=print) -> list[dict]:
                 "unit": unit,
                 "kind": kind,
                 "met": bool(met),
-                "hindrance": "" if met else _hindrance(name, results),
+                "hindrance": "" if met else _hindrance(path, results),
             }
         )
     if rows:

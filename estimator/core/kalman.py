@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PyTree
 
-from estimator.core.stored import stored_jit
+from estimator.core.stored import is_traced, stored_jit
 from models.dynamics import AbstractProcess
 from models.measurements import AbstractMeasurement, AbstractReacquiring
 from models.state import AbstractStateSpace
@@ -53,12 +53,6 @@ __all__ = [
     "scan_outputs",
     "value_and_jacfwd",
 ]
-
-
-def is_traced(tree) -> bool:
-    """Whether any leaf of ``tree`` is a tracer (the caller is being traced by ``jit``, ``vmap``,
-    ...): host-side shortcuts such as padding on the host do not apply then."""
-    return any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves(tree))
 
 
 class System(eqx.Module):

@@ -41,7 +41,17 @@ import re
 import sys
 from pathlib import Path
 
-__all__ = ["stored_jit", "use_folder", "folder", "program_key", "usage", "clear", "forget", "STATS"]
+__all__ = [
+    "stored_jit",
+    "is_traced",
+    "use_folder",
+    "folder",
+    "program_key",
+    "usage",
+    "clear",
+    "forget",
+    "STATS",
+]
 
 _STATE: dict = {"folder": None, "max_bytes": 2048 * 2**20}
 STATS = {"loaded": 0, "compiled": 0, "unstorable": 0, "traced": 0}  # calls of this process
@@ -50,6 +60,14 @@ _UNSTABLE = re.compile(r" at 0x[0-9a-fA-F]+|\.\.\.")  # an address, or an abbrev
 _PACKAGES = ("estimator", "models", "sensors")
 _LOADED: list = []  # every stored function's programs held by this process (forget)
 _CONFIG_SKIP = ("cache", "log", "traceback", "debug", "profil", "explain", "dir", "timer", "raise")
+
+
+def is_traced(tree) -> bool:
+    """Whether any leaf of ``tree`` is a tracer (the caller is being traced by ``jit``, ``vmap``,
+    ...): host-side shortcuts such as padding on the host, or a stored program, do not apply then."""
+    import jax
+
+    return any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves(tree))
 
 
 def use_folder(path: str | os.PathLike | None, max_bytes: int = 2048 * 2**20) -> Path | None:
@@ -204,23 +222,14 @@ def _prepare_backend() -> None:
     """Load the LAPACK kernels a stored program calls. JAX registers them with XLA:CPU when it
     first lowers a linear-algebra operation (a Cholesky factor, an LU solve); a process that only
     loads stored programs lowers none, and a program calling an unregistered kernel crashes the
-    process (measured: the UKF's filter, whose sigma points take a Cholesky factor). JAX's own
-    export loader does the same (``jax._src.export``). Only for programs that call one: it
-    imports scipy.linalg (0.13 s)."""
+    process (measured: the UKF's filter, whose sigma points take a Cholesky factor). So one
+    Cholesky factor is lowered (not compiled), which registers them all. Only for programs that
+    call one: it imports scipy.linalg (0.13 s)."""
     import jax
+    import jax.numpy as jnp
 
-    if jax.devices()[0].platform != "cpu":
-        return
-    try:
-        from jax._src.lax import linalg
-    except ImportError:  # pragma: no cover - another JAX layout: lower one to register them
-        linalg = None
-    if linalg is not None and hasattr(linalg, "initialize_lapack"):
-        linalg.initialize_lapack()
-    else:  # pragma: no cover
-        import jax.numpy as jnp
-
-        jax.jit(jnp.linalg.cholesky).lower(jnp.eye(2)).compile()
+    if jax.devices()[0].platform == "cpu":
+        jax.jit(jnp.linalg.cholesky).lower(jax.ShapeDtypeStruct((2, 2), jnp.float32))  # nothing runs
 
 
 class _Stored:
@@ -243,7 +252,7 @@ class _Stored:
         if path is None:
             return self._jit(*args, **kwargs)
         leaves, treedef = jax.tree_util.tree_flatten((args, kwargs))
-        if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        if is_traced(leaves):
             STATS["traced"] += 1
             return self._jit(*args, **kwargs)
         is_dynamic = _is_dynamic(self._semantics)
@@ -343,28 +352,27 @@ def _compile_fresh(lowered):
     An executable XLA:CPU loaded from JAX's cache serializes without part of its code (measured
     with jax 0.10.2: a stored geometric pass compiled from a cache hit failed in the next process
     with "Function multiply_bitcast_fusion not found"), so only fresh compilations are stored.
-    The cache is turned off for this compilation (its state is reset around it, as JAX's own
-    tests do); ``fresh`` is False where a cache hit happened anyway (another thread, or a JAX
-    without these hooks), and then the program is used but not stored."""
+    The cache is turned off for this compilation (``jax_enable_compilation_cache``, with the
+    cache's state reset around it by ``jax.experimental.compilation_cache``'s ``reset_cache``:
+    JAX decides once per process whether it uses the cache); ``fresh`` is False where a cache hit
+    happened anyway (another thread compiling meanwhile), and then the program is used but not
+    stored. ``tests/estimator/app/test_startup.py`` runs a process whose JAX cache holds the
+    programs already, and a third that loads what it stored."""
     import jax
+    from jax.experimental.compilation_cache import compilation_cache
 
     if not _HITS["listening"]:
         jax.monitoring.register_event_listener(_count_hits)
         _HITS["listening"] = True
     before = _HITS["n"]
-    try:
-        from jax._src import compilation_cache, config
-    except ImportError:  # pragma: no cover - another JAX layout
-        compiled = lowered.compile()
-        return compiled, _HITS["n"] == before
-    if not compilation_cache.is_persistent_cache_enabled():
-        compiled = lowered.compile()
-        return compiled, _HITS["n"] == before
+    if jax.config.jax_compilation_cache_dir is None or not jax.config.jax_enable_compilation_cache:
+        return lowered.compile(), _HITS["n"] == before
     compilation_cache.reset_cache()
+    jax.config.update("jax_enable_compilation_cache", False)
     try:
-        with config.enable_compilation_cache(False):
-            compiled = lowered.compile()
+        compiled = lowered.compile()
     finally:
+        jax.config.update("jax_enable_compilation_cache", True)
         compilation_cache.reset_cache()  # the next compilation opens the cache again
     return compiled, _HITS["n"] == before
 
