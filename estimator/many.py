@@ -36,6 +36,7 @@ from estimator.core.kalman import (
 from estimator.core.lanes import AbstractBatching, LanesBatching, from_last, to_last
 from estimator.core.smoother import rts_smoother
 from estimator.fusion.inputs import FusionInputs, prepare
+from estimator.fusion.shoulder import hold_undetermined_shoulder
 from estimator.modes import FusionMode, ModeParameterError, get_mode
 from estimator.modes.filters import (
     ArmFilterMode,
@@ -344,7 +345,8 @@ def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]], lanes: bool
         else:
             means, covs = r.filtered_means, r.filtered_covariances
         diag = mode.diagnostics(r, ci)
-        out.append(camera_frame_result(inputs, system, means, covs, ci, diag, model_variance(mode, system)))
+        result = camera_frame_result(inputs, system, means, covs, ci, diag, model_variance(mode, system))
+        out.append(hold_undetermined_shoulder(mode, inputs, result))  # the mode's own run falls back alike
     return out
 
 

@@ -191,6 +191,9 @@ class Accelerometer(AbstractReacquiring):
     ``acceleration_block`` names that block (the arm's free shoulder: ``shoulder_acceleration``,
     with samples moved from the sensor to the shoulder joint by :func:`lever_arm_force`); ``up`` is
     the reference frame's vertical (gravity is ``-g up``; a shoulder frame S need not have z up).
+    ``bias_block`` (optional) names a block added to ``a`` where the state has it: a slow error of
+    the samples in the reference frame (a tilt error times g), so that a lasting acceleration need
+    not be read as a displaced spring (``h(x) = Rᵀ (a + b - g)``).
 
     The noise is ``noise`` (the sensor's, plus motion the state does not follow) on each axis, its
     standard deviation grown by ``acceleration_gain`` times ``| |z| - g |`` (m/s²): a sample taken
@@ -210,6 +213,9 @@ class Accelerometer(AbstractReacquiring):
     reacquire_acceleration_std: float = 2.0
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)
     acceleration_block: str = eqx.field(static=True, default=ACCELERATION)
+    # a block the samples read on top of the acceleration where the state has it (reference frame,
+    # m/s²; the free shoulder's slow bias, what a tilt error times g looks like), else nothing
+    bias_block: str | None = eqx.field(static=True, default=None)
     dim: int = eqx.field(static=True, default=3)
 
     def reinitialize(self, space, x, P, z):
@@ -232,7 +238,10 @@ class Accelerometer(AbstractReacquiring):
         R = x[ORIENTATION]
         g = jnp.asarray(self.gravity, R.dtype) * jnp.asarray(self.up, R.dtype)  # f = Rᵀ (a - g_vec)
         if self.acceleration_block in space:
-            return R.T @ (x[self.acceleration_block] + g)
+            a = x[self.acceleration_block]
+            if self.bias_block is not None and self.bias_block in space:
+                a = a + x[self.bias_block]
+            return R.T @ (a + g)
         return R.T @ g
 
     def difference(self, z, z_hat):

@@ -46,6 +46,7 @@ __all__ = [
     "SHOULDER_POSITION",
     "SHOULDER_VELOCITY",
     "SHOULDER_ACCELERATION",
+    "SHOULDER_ACCELERATION_BIAS",
     "FOREARM_DEVIATION",
 ]
 
@@ -57,6 +58,8 @@ HEADING_BIAS = "heading_bias"
 SHOULDER_POSITION = "shoulder_position"  # free-shoulder extensions: the joint centre in S (m)
 SHOULDER_VELOCITY = "shoulder_velocity"  # its velocity in S (m/s)
 SHOULDER_ACCELERATION = "shoulder_acceleration"  # its acceleration in S (m/s²)
+# what the accelerometer at the joint reads beyond it, in S (m/s²): a tilt error times g, the sensor's bias
+SHOULDER_ACCELERATION_BIAS = "shoulder_acceleration_bias"
 FOREARM_DEVIATION = "forearm_deviation"  # the forearm's angle out of the sensor's flexion plane (rad)
 
 

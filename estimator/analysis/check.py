@@ -187,13 +187,29 @@ def check_session(session: Session) -> list[Finding]:
     return _lengths(session) + _radians(session) + _rates(session) + _camera(session)
 
 
+SHOULDER_DETERMINED = 0.9  # of the frames: fewer with a determined free shoulder is a warning
+
+
 def check_result(session: Session, metrics: dict) -> list[Finding]:
     """Warnings from a fusion's metrics: ``camera_gated`` when more than 20 % of the camera frames
-    were refused by the gate."""
+    were refused by the gate; ``shoulder_undetermined`` when a free shoulder was not determined by
+    the data on more than 10 % of the frames (they hold the fixed shoulder's estimate)."""
+    found = []
+    shoulder_frames, determined = metrics.get("shoulder_frames"), metrics.get("shoulder_determined_frames")
+    if shoulder_frames and determined is not None and determined < SHOULDER_DETERMINED * shoulder_frames:
+        found.append(
+            Finding(
+                "shoulder_undetermined",
+                f"the free shoulder was determined by the data on {determined} of {shoulder_frames} frames "
+                f"({100 * determined / shoulder_frames:.0f} %); the others hold the fixed shoulder's "
+                "estimate (the accelerometer alone cannot tell a slow shoulder motion from a tilt error: "
+                "a shoulder target, camera.csv's shoulder_u,shoulder_v, can)",
+            )
+        )
     frames, rejected = metrics.get("frames") or 0, metrics.get("camera_rejected")
     if rejected is None or frames == 0 or rejected <= GATED_FRACTION * frames:
-        return []
-    return [
+        return found
+    return found + [
         Finding(
             "camera_gated",
             f"{_where(session, 'camera.csv')}: the {metrics.get('mode')} gate refused {rejected} of {frames} "

@@ -36,13 +36,15 @@ class AccelerometerSensor(AbstractSensor):
     ``imu.lever_arm_m``, m in the sensor frame, by default half the upper arm along its x axis).
     Through ``model`` (``models.inertial.Accelerometer``: gravity along S's vertical, plus the
     shoulder's acceleration where the state has it). With ``motion`` the shoulder joint moves (the
-    free shoulder's state part); without, the samples give the tilt only."""
+    free shoulder's state part), and with ``bias`` as well their slow error at the joint (the
+    model's ``bias_block``); without, the samples give the tilt only."""
 
     name = "accelerometer"
     model: Accelerometer = Accelerometer(
         noise=Isotropic(0.1), acceleration_gain=0.0, acceleration_block=SHOULDER_ACCELERATION
     )
     motion: AbstractStatePart | None = None  # the free shoulder's (estimator.fusion.shoulder)
+    bias: AbstractStatePart | None = None  # with motion: the samples' slow error at the joint
 
     def columns(self):
         return RAW_COLUMNS_TEXT
@@ -67,4 +69,6 @@ class AccelerometerSensor(AbstractSensor):
         return with_gate(eqx.tree_at(lambda a: a.up, self.model, up), gate_probability)
 
     def state_parts(self):
-        return () if self.motion is None else (self.motion,)
+        if self.motion is None:
+            return ()
+        return (self.motion,) if self.bias is None else (self.motion, self.bias)

@@ -17,7 +17,9 @@ from estimator.fusion.shoulder import (
     FreeShoulderSettings,
     ShoulderMotion,
     ShoulderTargetSensor,
+    accelerometer_at_joint,
     free_shoulder_sensors,
+    wrist_camera,
 )
 from estimator.fusion.wrist import WristBandSensor
 
@@ -71,9 +73,9 @@ def arm_sensors(mode, inputs) -> tuple[AbstractSensor, ...]:
         out.append(
             OrientationSensor(mode.imu, HeadingBias(mode.heading_prior_deg) if mode.heading_bias else None)
         )
-    out.append(WristBandSensor(mode.camera))
+    out.append(WristBandSensor(wrist_camera(mode, mode.camera)))
     if "accelerometer" in has and (motion is not None or raw):
-        out.append(AccelerometerSensor(mode.accelerometer, motion))
+        out.append(AccelerometerSensor(*accelerometer_at_joint(mode, mode.accelerometer, motion)))
     out.extend(shoulder_target)
     if raw:
         out.append(GyroscopeSensor(mode.gyroscope, GyroBias(mode.q_gyro_bias)))

@@ -7,6 +7,7 @@ is the whole of the free shoulder above the models."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -18,16 +19,28 @@ from estimator.core.kalman import Stream
 from estimator.errors import ModeParameterError
 from estimator.fusion.base import AbstractSensor, AbstractStatePart, SensorStream, with_gate
 from estimator.settings import Parameter, choose
+from models.dynamics import RandomWalk
 from models.inertial import MeanRevertingTranslation
 from models.measurements import ShoulderPixel
-from models.state import SHOULDER_ACCELERATION, SHOULDER_POSITION, SHOULDER_VELOCITY, VectorBlock
+from models.state import (
+    SHOULDER_ACCELERATION,
+    SHOULDER_ACCELERATION_BIAS,
+    SHOULDER_POSITION,
+    SHOULDER_VELOCITY,
+    VectorBlock,
+)
 
 __all__ = [
     "ShoulderMotion",
+    "AccelerationBias",
     "ShoulderTargetSensor",
     "FreeShoulderSettings",
     "SHOULDERS",
     "free_shoulder_sensors",
+    "wrist_camera",
+    "accelerometer_at_joint",
+    "shoulder_determination",
+    "hold_undetermined_shoulder",
 ]
 
 SHOULDERS = ("fixed", "free")
@@ -65,6 +78,28 @@ class ShoulderMotion(AbstractStatePart):
             i = space.index(block)
             P0 = P0.at[i, i].set(std**2 * shape)
         return P0
+
+
+class AccelerationBias(AbstractStatePart):
+    """What the accelerometer at the shoulder joint reads beyond the joint's acceleration, in S
+    (m/s²): a tilt error of the arm's orientation times g (0.05° is 0.009 m/s²), the sensor's own
+    bias, the lever arm's error. A random walk of ``q`` ((m/s²)²/s) from a prior of ``prior_std``
+    (m/s²) on each axis. Without it the shoulder's spring reads a lasting 0.01 m/s² as the joint
+    held 2 cm from its rest point (``p = -a τ²`` at ``τ`` 1.5 s); with it, a slow error is the bias's
+    and the accelerometer moves the shoulder only as fast as the bias cannot."""
+
+    name = "shoulder_acceleration_bias"
+    q: float = 1e-4
+    prior_std: float = 0.05
+
+    def blocks(self):
+        return (VectorBlock(SHOULDER_ACCELERATION_BIAS, 3),)
+
+    def process(self, inputs):
+        return RandomWalk(SHOULDER_ACCELERATION_BIAS, q=self.q)
+
+    def prior_sigma(self, inputs):
+        return {SHOULDER_ACCELERATION_BIAS: self.prior_std}
 
 
 class ShoulderTargetSensor(AbstractSensor):
@@ -114,6 +149,23 @@ class FreeShoulderSettings:
         "shoulder_hold_s": Parameter("shoulder_process", lambda p: p.hold_time_constant, doc="s"),
         "shoulder_depth_std_m": Parameter("shoulder_depth_std_m", doc="m"),
         "shoulder_pixel_noise_px": Parameter("shoulder_target", lambda m: m.noise.sigma, doc="px"),
+        "shoulder_acc_bias_std": Parameter(
+            "shoulder_acc_bias",
+            lambda b: b.prior_std,
+            doc="m/s² (the accelerometer's slow error at the joint, in S; 0: none)",
+        ),
+        "shoulder_acc_bias_q": Parameter("shoulder_acc_bias", lambda b: b.q, doc="(m/s²)²/s"),
+        "shoulder_determined": Parameter(
+            "shoulder_determined",
+            doc="the free shoulder's least determination (1 - its posterior's variance over its prior's)"
+            " for a frame to keep it; below, the fixed shoulder's estimate (0: always the free one)",
+        ),
+        "shoulder_from_wrist": Parameter(
+            "shoulder_from_wrist",
+            to_model=lambda v, _: bool(v),
+            doc="the wristband's pixel moves the free shoulder too (off: only the accelerometer and the"
+            " shoulder target do)",
+        ),
     }
 
     # "free": the shoulder joint moves (position, velocity, acceleration in the state), held near
@@ -123,10 +175,42 @@ class FreeShoulderSettings:
     shoulder_process: MeanRevertingTranslation = SHOULDER_PROCESS
     shoulder_target: ShoulderPixel = ShoulderPixel()
     shoulder_depth_std_m: float = 0.01  # the shoulder's spread along the camera's optical axis
+    # the wristband's pixel cannot tell the shoulder's shift from the forearm's model error and the
+    # heading: off, its updates hold the shoulder's blocks (a Schmidt "consider" part: their
+    # uncertainty counts, their estimate is not moved), which only its own sensors move
+    shoulder_from_wrist: bool = False
+    shoulder_acc_bias: AccelerationBias = AccelerationBias()
+    # do no harm: a frame whose shoulder the data determined less than this (1 - posterior variance
+    # over prior variance of its position) takes the fixed shoulder's estimate
+    shoulder_determined: float = 0.5
 
     def check_settings(self) -> None:
         if self.shoulder not in SHOULDERS:
             raise ValueError(f"shoulder must be one of {', '.join(SHOULDERS)}, got {self.shoulder!r}")
+        if not 0.0 <= float(self.shoulder_determined) <= 1.0:
+            raise ValueError(f"shoulder_determined must be from 0 to 1, got {self.shoulder_determined!r}")
+
+
+def accelerometer_at_joint(mode, model, motion):
+    """The accelerometer's model, the shoulder's motion and its bias part for a mode: with a free
+    shoulder (``motion``) and ``shoulder_acc_bias_std`` above 0 the model reads the bias block."""
+    bias = mode.shoulder_acc_bias
+    if motion is None or not bias.prior_std > 0:
+        return model, motion, None
+    return (
+        dataclasses.replace(model, bias_block=SHOULDER_ACCELERATION_BIAS),
+        motion,
+        bias,
+    )
+
+
+def wrist_camera(mode, camera):
+    """The wristband's camera model in ``mode``: with a free shoulder and ``shoulder_from_wrist``
+    off, one that holds the shoulder's blocks (gain fraction 0, ``estimator.core.kalman.held_gain``)."""
+    if mode.shoulder != "free" or mode.shoulder_from_wrist:
+        return camera
+    held = {**dict(camera.gain_fractions), **dict.fromkeys(SHOULDER_BLOCKS, 0.0)}
+    return dataclasses.replace(camera, gain_fractions=tuple(held.items()))
 
 
 def free_shoulder_sensors(mode, streams) -> tuple[ShoulderMotion | None, tuple[AbstractSensor, ...]]:
@@ -143,3 +227,47 @@ def free_shoulder_sensors(mode, streams) -> tuple[ShoulderMotion | None, tuple[A
     motion = ShoulderMotion(mode.shoulder_process, mode.shoulder_depth_std_m)
     target = (ShoulderTargetSensor(mode.shoulder_target, motion),) if "shoulder_target" in streams else ()
     return motion, target
+
+
+def shoulder_determination(mode, result) -> np.ndarray | None:
+    """Per camera frame, how much the free shoulder's posterior has shrunk below its prior: ``1 -
+    tr(P) / tr(P∞)`` of its position (0: the data told nothing, 1: known exactly); None where the
+    shoulder is fixed."""
+    if result.shoulder_cov is None:
+        return None
+    std, depth = float(mode.shoulder_process.position_std), float(mode.shoulder_depth_std_m)
+    prior = 2.0 * std**2 + depth**2  # the stationary spread: std across the view, depth along it
+    return 1.0 - np.trace(np.asarray(result.shoulder_cov, float), axis1=1, axis2=2) / prior
+
+
+def hold_undetermined_shoulder(mode, inputs, result):
+    """Do no harm: where a free shoulder's determination (:func:`shoulder_determination`) is below
+    ``mode.shoulder_determined``, the frames take the fixed shoulder's estimate (the same mode with
+    ``shoulder="fixed"``): the data could not tell the shoulder's motion there, and a shoulder that
+    moves anyway takes up the other sensors' errors. ``diagnostics`` gains
+    ``shoulder_determined_frames`` (of ``shoulder_frames``)."""
+    d = shoulder_determination(mode, result)
+    if d is None:
+        return result
+    determined = d >= float(mode.shoulder_determined)
+    diagnostics = {
+        **result.diagnostics,
+        "shoulder_frames": int(d.size),
+        "shoulder_determined_frames": int(determined.sum()),
+        "shoulder_determination_median": round(float(np.median(d)), 3) if d.size else None,
+    }
+    if determined.all():
+        return dataclasses.replace(result, diagnostics=diagnostics)
+    fixed = dataclasses.replace(mode, shoulder="fixed").run(inputs)
+    out = {}
+    for name in ("elbow", "wrist", "R", "flexion", "elbow_std", "wrist_std", "elbow_cov", "wrist_cov"):
+        free_rows, fixed_rows = getattr(result, name), getattr(fixed, name)
+        if free_rows is None or fixed_rows is None:
+            continue
+        keep = determined.reshape((-1,) + (1,) * (np.ndim(free_rows) - 1))
+        out[name] = jnp.where(jnp.asarray(keep), free_rows, fixed_rows)
+    shoulder = jnp.where(jnp.asarray(determined)[:, None], result.shoulder, 0.0)
+    # the counts of the run whose estimates the frames hold (the fixed one's where none is the free one's)
+    counts = fixed.diagnostics if not determined.any() else result.diagnostics
+    counts = {**counts, **{k: v for k, v in diagnostics.items() if k.startswith("shoulder_")}}
+    return dataclasses.replace(result, **out, shoulder=shoulder, diagnostics=counts)

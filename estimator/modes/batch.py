@@ -14,6 +14,7 @@ import optimistix as optx
 from estimator.core.batch import MapProblem, map_problem, solve_map
 from estimator.core.kalman import EKF
 from estimator.fusion.inputs import FusionInputs, jax_tree_astype
+from estimator.fusion.shoulder import hold_undetermined_shoulder
 from estimator.modes import ModeParameterError, Parameter, choose, register_mode
 from estimator.modes.filters import (
     ARM_PARAMETERS,
@@ -114,7 +115,7 @@ class BatchMode(ArmFilterMode):
         )
         diagnostics["batch_steps"] = int(sol.steps)
         diagnostics["batch_cost"] = float(sol.cost)
-        return camera_frame_result(
+        result = camera_frame_result(
             inputs,
             f.system,
             sol.means,
@@ -123,3 +124,4 @@ class BatchMode(ArmFilterMode):
             diagnostics,
             model_variance(self, f.system),
         )
+        return hold_undetermined_shoulder(self, inputs, result)

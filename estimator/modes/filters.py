@@ -49,7 +49,7 @@ from estimator.fusion import start as fusion_start
 from estimator.fusion.geometric import cut_rows
 from estimator.fusion.inputs import FusionInputs
 from estimator.fusion.presets import SENSOR_PARAMETERS, SensorSettings, arm_sensors
-from estimator.fusion.shoulder import SHOULDERS
+from estimator.fusion.shoulder import SHOULDERS, hold_undetermined_shoulder
 from estimator.fusion.start import InitialState
 from estimator.modes import FusionMode, ModeParameterError, Parameter, choose, register_mode
 from estimator.modes.results import FusionResult
@@ -573,6 +573,10 @@ def camera_frame_result(
     )
     elbow, wrist, elbow_cov, wrist_cov, elbow_std, wrist_std = cut_rows(joints, m)
     means = cut_rows(means, m)
+    shoulder_cov = None
+    if SHOULDER_POSITION in system.space:
+        i = system.space.index(SHOULDER_POSITION)
+        shoulder_cov = np.asarray(covs[np.asarray(cam_index)][:, i, i])
     return FusionResult(
         inputs.cam_t,
         elbow,
@@ -585,6 +589,7 @@ def camera_frame_result(
         wrist_cov,
         diagnostics,
         means.get(SHOULDER_POSITION),
+        shoulder_cov,
     )
 
 
@@ -601,7 +606,7 @@ class EKFMode(ArmFilterMode):
         return EKF()
 
     def run(self, inputs: FusionInputs) -> FusionResult:
-        return _filtered_result(self, inputs)
+        return hold_undetermined_shoulder(self, inputs, _filtered_result(self, inputs))
 
 
 @register_mode
@@ -618,7 +623,7 @@ class UKFMode(ArmFilterMode):
         return UKF(self.points)
 
     def run(self, inputs: FusionInputs) -> FusionResult:
-        return _filtered_result(self, inputs)
+        return hold_undetermined_shoulder(self, inputs, _filtered_result(self, inputs))
 
 
 @register_mode
@@ -644,7 +649,7 @@ class RTSMode(ArmFilterMode):
         r = smooth_session(self, inputs)
         sm, f = r.smoothed, r.run
         diag = {**self.diagnostics(f.filtered, f.camera_index), **branch_diagnostics(f)}
-        return camera_frame_result(
+        result = camera_frame_result(
             inputs,
             f.system,
             sm.smoothed_means,
@@ -653,3 +658,4 @@ class RTSMode(ArmFilterMode):
             diag,
             model_variance(self, f.system),
         )
+        return hold_undetermined_shoulder(self, inputs, result)

@@ -35,6 +35,7 @@ class FusionResult(eqx.Module):
     wrist_cov: Float[Array, "m 3 3"] | None = None
     diagnostics: dict = eqx.field(static=True, default_factory=dict)
     shoulder: Float[Array, "m 3"] | None = None  # the shoulder joint (free-shoulder modes; else None)
+    shoulder_cov: Float[Array, "m 3 3"] | None = None  # its covariance (m²)
 
     def without_rows(self, rows, **diagnostics) -> FusionResult:
         """The same result with the estimates of ``rows`` (a boolean mask) set to NaN ("no
@@ -58,6 +59,7 @@ class FusionResult(eqx.Module):
             "elbow_cov",
             "wrist_cov",
             "shoulder",
+            "shoulder_cov",
         )
         return dataclasses.replace(
             self,

@@ -160,7 +160,7 @@ def test_the_folder_keeps_its_size_limit_least_recently_used_first(tmp_path):
 # --- every setting of the filter modes reaches a stored program's key or inputs ---------------------
 
 _CHOICES = {"camera_model": ("pixel", "ray_sphere"), "imu_model": IMU_MODELS, "shoulder": SHOULDERS}
-_FRACTIONS = {"gate_probability", "camera_heading_gain", "branch_prior"}
+_FRACTIONS = {"gate_probability", "camera_heading_gain", "branch_prior", "shoulder_determined"}
 # settings that act only where another setting turns their part on
 _CONTEXT = {
     "epsilon": {"camera_model": "ray_sphere"},
@@ -168,6 +168,10 @@ _CONTEXT = {
     "shoulder_hold_s": {"shoulder": "free"},
     "shoulder_depth_std_m": {"shoulder": "free"},
     "shoulder_pixel_noise_px": {"shoulder": "free"},
+    "shoulder_acc_bias_std": {"shoulder": "free"},
+    "shoulder_acc_bias_q": {"shoulder": "free"},
+    "shoulder_from_wrist": {"shoulder": "free"},
+    "shoulder_determined": {"shoulder": "free"},
     "acc_noise_m_s2": {"imu_model": "both"},
     "gyro_noise_rad_s": {"imu_model": "both"},
     "magnetometer": {"imu_model": "both"},
@@ -177,6 +181,11 @@ _CONTEXT = {
     "branch_separation_deg": {"branches": 2},
     "branch_swap_margin": {"branches": 2},
 }
+
+
+# settings that act on the programs' results on the host, not inside a program (the do-no-harm choice
+# of which frames keep the free shoulder's estimate: tests/estimator/fusion/test_shoulder_do_no_harm.py)
+_AFTER_PROGRAMS = {"shoulder_determined"}
 
 
 def _other(name, value):
@@ -270,6 +279,8 @@ def test_every_setting_of_a_filter_mode_changes_a_stored_programs_key_or_inputs(
         baseline = _calls_of(mode, short_inputs, monkeypatch=monkeypatch)[:2]
         assert [c for c in baseline[0] if c[0] in ("run_filter", "run_branch_filter")], baseline[0]
         for setting in settings:
+            if setting in _AFTER_PROGRAMS:
+                continue
             value = mode.parameter_values()[setting]
             try:
                 changed = mode.with_params(**{setting: _other(setting, value)})

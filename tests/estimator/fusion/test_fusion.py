@@ -94,7 +94,9 @@ def test_the_flags_build_their_sensor_compositions(marked):
     # the free shoulder's motion is one part, held once, though two sensors need it
     free = arm_system(inputs, get_mode("ekf", shoulder="free")).space
     fixed = arm_system(inputs, get_mode("ekf")).space  # 10: the forearm's deviation by default
-    assert free.names.count("shoulder_position") == 1 and free.dim == fixed.dim + 9 == 10 + 9
+    # (+3: the accelerometer's slow error at the joint, its bias part)
+    assert free.names.count("shoulder_position") == 1 and free.dim == fixed.dim + 9 + 3 == 10 + 12
+    assert free.names[-1] == "shoulder_acceleration_bias"
 
 
 class _Bias(AbstractStatePart):
