@@ -224,6 +224,9 @@ def _run_modes(session, modes, params, sensor) -> dict:
                     "camera_mean_nis",
                     "camera_mean_nis_accepted",
                     "camera_noise_px",
+                    "shoulder_frames",
+                    "shoulder_determined_frames",
+                    "shoulder_determination_median",
                 )
                 if k in m
             },

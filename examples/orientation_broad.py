@@ -8,7 +8,9 @@ For every trial (HDF5 file) in the folder: armtrack's orientation estimator (``e
 total / heading / inclination RMSE (degrees, on the trial's ``movement`` samples, BROAD's
 definitions) beside VQF's from the folder's SOURCES.md, with the ratios the project's targets are
 stated in: inclination <= 1.25x VQF's on every trial, 9D total <= 1.5x, smoothed better than VQF on
-the mean. A 6D estimate has no absolute heading: only its inclination is compared.
+the mean. A 6D estimate has no absolute heading: only its inclination is compared. Each trial's
+role comes from SOURCES.md: the tuning trials (the parameters were chosen on them) and the
+validation trials (never used to choose anything), summarised separately.
 
 ``--gyro-delay`` (s, default 0.0035: one sample) is this IMU's: its gyroscope samples lag its
 accelerometer's and the optical reference. It was measured on trial 07 (fast rotation, where timing
@@ -32,14 +34,18 @@ sys.path.insert(0, str(ROOT))
 
 
 def vqf_reference(folder: Path) -> dict[str, dict[str, float]]:
-    """VQF's RMSE per trial from the table in SOURCES.md (degrees)."""
+    """VQF's RMSE per trial from the tables in SOURCES.md (degrees), and each trial's role: the
+    table after the "Validation trials" heading holds the trials no parameter may be chosen on
+    (``"validation"``), the one before it the tuning trials (``"tuning"``)."""
     text = (folder / "SOURCES.md").read_text(encoding="utf-8")
+    split = text.find("Validation trials")
     out = {}
     for m in re.finditer(r"^\|\s*(\d\d_[\w]+)\s*\|([^\n]+)\|\s*$", text, re.M):
         values = [float(v) for v in m.group(2).split("|")]
         out[m.group(1)] = dict(
             zip(("total", "heading", "inclination", "inclination_6d"), values, strict=True)
         )
+        out[m.group(1)]["role"] = "validation" if 0 <= split < m.start() else "tuning"
     if not out:
         raise SystemExit(f"{folder / 'SOURCES.md'}: no table of VQF results found")
     return out
@@ -78,7 +84,7 @@ def main(argv=None) -> int:
     params = OrientationParams(gyro_delay=args.gyro_delay)
     rows = []
     head = (
-        f"{'trial':<34}{'VQF 9D tot/head/incl':>22}{'9D filtered':>20}{'9D smoothed':>20}"
+        f"{'trial':<44}{'role':>11}{'VQF 9D tot/head/incl':>22}{'9D filtered':>20}{'9D smoothed':>20}"
         f"{'VQF 6D':>8}{'6D filt/smooth':>16}{'incl x':>8}{'total x':>8}{'s':>6}"
     )
     print(head)
@@ -108,7 +114,7 @@ def main(argv=None) -> int:
         fmt = lambda a: "/".join(f"{x:.2f}" for x in a)  # noqa: E731
         vqf = fmt((v["total"], v["heading"], v["inclination"])) if v else "-"
         print(
-            f"{name:<34}{vqf:>22}{fmt(e['9f']):>20}{fmt(e['9s']):>20}"
+            f"{name:<44}{v.get('role', '-'):>11}{vqf:>22}{fmt(e['9f']):>20}{fmt(e['9s']):>20}"
             f"{v.get('inclination_6d', float('nan')):>8.2f}"
             f"{fmt((e['6f'][2], e['6s'][2])):>16}{incl_ratio:>8.2f}{total_ratio:>8.2f}{seconds:>6.0f}"
         )
@@ -123,22 +129,30 @@ def main(argv=None) -> int:
                 "samples": len(t),
             }
         )
-    scored = [r for r in rows if r["vqf"]]
-    if scored:
-        mean = lambda key, field: float(np.mean([r["armtrack"][key][field] for r in scored]))  # noqa: E731
+    for role in ("tuning", "validation"):
+        scored = [r for r in rows if r["vqf"].get("role") == role]
+        if not scored:
+            continue
+
+        def mean(key, field, scored=scored):
+            return float(np.mean([r["armtrack"][key][field] for r in scored]))
+
         vqf_total = float(np.mean([r["vqf"]["total"] for r in scored]))
         vqf_incl = float(np.mean([r["vqf"]["inclination"] for r in scored]))
         print(
-            f"mean over {len(scored)} trials: VQF 9D total {vqf_total:.2f}, inclination {vqf_incl:.2f}; "
+            f"{role} trials ({len(scored)}; the parameters were "
+            f"{'chosen on these' if role == 'tuning' else 'not chosen on these'}): VQF 9D total "
+            f"{vqf_total:.2f}, inclination {vqf_incl:.2f}; "
             f"armtrack filtered {mean('9f', 'total_deg'):.2f} / {mean('9f', 'inclination_deg'):.2f}, "
             f"smoothed {mean('9s', 'total_deg'):.2f} / {mean('9s', 'inclination_deg'):.2f}"
         )
         incl_ok = sum(r["inclination_ratio"] <= 1.25 for r in scored)
         total_ok = sum(r["total_ratio"] <= 1.5 for r in scored)
-        side = "below" if mean("9s", "total_deg") < vqf_total else "above"
+        smooth_ok = sum(r["armtrack"]["9s"]["total_deg"] <= r["vqf"]["total"] for r in scored)
         print(
-            f"targets: inclination <= 1.25x VQF on {incl_ok}/{len(scored)} trials, 9D total <= 1.5x on "
-            f"{total_ok}/{len(scored)}; smoothed mean total {side} VQF's"
+            f"  targets: inclination <= 1.25x VQF on {incl_ok}/{len(scored)} trials, 9D total <= 1.5x on "
+            f"{total_ok}/{len(scored)}; smoothed 9D total no worse than (offline) VQF's on "
+            f"{smooth_ok}/{len(scored)}"
         )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))

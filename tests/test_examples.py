@@ -169,3 +169,31 @@ def test_the_real_arm_tuning_solves_the_model_error_that_makes_the_nees_one():
     assert tool.nees_per_dof(rows[0]) > 2.0  # overconfident
     assert abs(tool.nees_per_dof(rows[0], 0.003) - 1.0) < 0.05
     assert abs(tool.model_error_for(rows) - 0.3) < 0.03  # cm
+
+
+def test_the_broad_script_reports_tuning_and_validation_trials_apart(tmp_path):
+    """examples/orientation_broad.py reads VQF's figures and each trial's role from the data's
+    SOURCES.md: the table after "Validation trials" holds the trials no parameter was chosen on."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("orientation_broad", EXAMPLES / "orientation_broad.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    (tmp_path / "SOURCES.md").write_text(
+        "| trial | total | heading | incl | incl 6D |\n|---|---|---|---|---|\n"
+        "| 02_undisturbed_slow_rotation_B | 1.01 | 0.97 | 0.31 | 0.31 |\n\n"
+        "**Validation trials** (report these separately)\n\n"
+        "| trial | total | heading | incl | incl 6D |\n|---|---|---|---|---|\n"
+        "| 05_undisturbed_slow_rotation_with_breaks_B | 0.63 | 0.57 | 0.27 | 0.28 |\n",
+        encoding="utf-8",
+    )
+    ref = tool.vqf_reference(tmp_path)
+    assert ref["02_undisturbed_slow_rotation_B"] == {
+        "total": 1.01,
+        "heading": 0.97,
+        "inclination": 0.31,
+        "inclination_6d": 0.31,
+        "role": "tuning",
+    }
+    assert ref["05_undisturbed_slow_rotation_with_breaks_B"]["role"] == "validation"
+    assert ref["05_undisturbed_slow_rotation_with_breaks_B"]["inclination_6d"] == 0.28
