@@ -33,7 +33,16 @@ CAMSHIFT, the checks and the whole-frame re-acquisition see nothing of the band'
 it: an object of the band's colour out of the arm's reach is never taken for the band. A frame with
 no position says why (``TrackPoint.reason``): ``hidden`` (nothing of the band's size found),
 ``outside_reach`` (a blob of the band's size and colour was there, but outside the reachable
-region), ``refused`` (a window that failed a check).
+region), ``lookalike`` (one inside it, where a look-alike is), ``refused`` (a window that failed a
+check).
+
+Look-alikes: the arm cannot exclude an object of the band's colour *within* its reach. Every blob
+of the band's colour and size seen apart from the accepted band is followed, frame by frame over
+the whole picture (nearest blob within the motion gate, its velocity kept), for
+``lookalike_frames`` frames after it was last seen; the band's search has them cut out (a disc of
+their size at their predicted place, but for one over the band's last position), and the band is
+never re-acquired where one of them is. While the band is not accepted, no new look-alike is taken
+on: the band coming back must not become one.
 """
 
 from __future__ import annotations
@@ -129,10 +138,14 @@ class TrackerConfig:
     recent_frames: int = 30  # the band's recent mass: the largest of the last accepted frames
     recent_rate: float = 0.2  # how fast the band's recent size follows accepted frames
     max_doubt_frames: int = 15  # refused this many frames in a row: start afresh from CAMSHIFT
+    # look-alikes: blobs of the band's colour and size seen apart from the band are followed frame
+    # by frame, and the band is never (re)acquired where one of them is now; one unseen this many
+    # frames is forgotten (0: no memory)
+    lookalike_frames: int = 60
 
 
 # why a frame has no position (camera.csv's lost_reason; empty where the band was tracked)
-LOST_REASONS = ("hidden", "outside_reach", "refused", "repeated_frame")
+LOST_REASONS = ("hidden", "outside_reach", "refused", "repeated_frame", "lookalike")
 
 
 @dataclass(frozen=True)
@@ -148,6 +161,24 @@ class TrackPoint:
     @property
     def tracked(self) -> bool:
         return not np.isnan(self.u)
+
+
+@dataclass
+class _Lookalike:
+    """An object of the band's colour and size seen apart from the band: where it was (px), its
+    motion per frame and the frames since it was last seen."""
+
+    at: np.ndarray
+    velocity: np.ndarray
+    size: float  # sqrt(w h) of its blob (px)
+    unseen: int = 0
+
+    def predicted(self) -> np.ndarray:
+        return self.at + self.velocity * (self.unseen + 1)
+
+    def radius(self) -> float:
+        """How far (px) from its predicted place it may be: its half size, more as it moves unseen."""
+        return 0.6 * self.size + 1.0 + float(np.hypot(*self.velocity)) * self.unseen
 
 
 class CamShiftTracker:
@@ -190,6 +221,7 @@ class CamShiftTracker:
         self._velocity = np.zeros(2)  # ... and its motion per frame
         self._gap = 0  # frames since then
         self._why = "hidden"  # why the frame being tracked has no position, when it has none
+        self._lookalikes: list[_Lookalike] = []  # objects of the band's colour seen apart from it
 
     def _mask(self, hsv: np.ndarray) -> np.ndarray:
         c = self.config
@@ -200,24 +232,40 @@ class CamShiftTracker:
         prob &= mask
         return prob
 
-    def _blobs(self, prob: np.ndarray):
-        """Connected blobs of the back-projection: ``(box, mass, centroid)`` each."""
+    def _blobs(self, prob: np.ndarray, min_mass: float = 0.0):
+        """Connected blobs (8-connected) of the back-projection above a quarter of its range:
+        ``(box, mass, centroid)`` each, of those that can hold ``min_mass`` (at most 255 a pixel).
+        By their outer contours: a frame's few blobs cost a few tens of microseconds, where
+        labelling every pixel cost 1.8 ms (640x480, one thread)."""
         _, binary = cv2.threshold(prob, 64, 255, cv2.THRESH_BINARY)
-        n, labels, stats, centroids = cv2.connectedComponentsWithStats(binary, connectivity=8)
+        contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         out = []
-        for k in range(1, n):
-            x, y, w, h, _area = (int(v) for v in stats[k])
-            mass = float(prob[y : y + h, x : x + w][labels[y : y + h, x : x + w] == k].sum())
-            out.append(((x, y, w, h), mass, centroids[k]))
+        for contour in contours:
+            x, y, w, h = cv2.boundingRect(contour)
+            if 255.0 * w * h < min_mass:
+                continue
+            inside = np.zeros((h, w), np.uint8)
+            cv2.drawContours(inside, [contour - np.array([x, y], np.int32)], -1, 255, cv2.FILLED)
+            inside &= binary[y : y + h, x : x + w]  # the blob's own pixels (not its holes)
+            m = cv2.moments(inside, binaryImage=True)
+            if m["m00"] <= 0:
+                continue
+            mass = float(prob[y : y + h, x : x + w][inside > 0].sum())
+            out.append(((x, y, w, h), mass, np.array([x + m["m10"] / m["m00"], y + m["m01"] / m["m00"]])))
         return out
 
-    def _reacquire(self, prob: np.ndarray) -> tuple[int, int, int, int] | None:
+    def _reacquire(self, prob: np.ndarray, lookalikes: bool = False) -> tuple[int, int, int, int] | None:
         """The heaviest blob of the band's size (from ``reacquire_fraction`` of the first frame's
-        mass to ``max_growth`` times the recent mass), or None."""
+        mass to ``max_growth`` times the recent mass), not where a followed look-alike is (unless
+        ``lookalikes``), or None."""
         c = self.config
         lo = c.reacquire_fraction * self.reference_mass
         hi = c.max_growth * self.recent_mass if self.recent_mass else np.inf
-        fits = [(mass, box) for box, mass, _ in self._blobs(prob) if lo <= mass <= hi]
+        fits = [
+            (mass, box)
+            for box, mass, centre in self._blobs(prob)
+            if lo <= mass <= hi and (lookalikes or not self._is_lookalike(centre))
+        ]
         return max(fits)[1] if fits else None
 
     def _near(self, prob: np.ndarray, at: np.ndarray, gate: float):
@@ -228,9 +276,66 @@ class CamShiftTracker:
         fits = [
             (float(np.hypot(*(centre - at))), box)
             for box, mass, centre in self._blobs(prob)
-            if lo <= mass <= hi and np.hypot(*(centre - at)) <= gate
+            if lo <= mass <= hi and np.hypot(*(centre - at)) <= gate and not self._is_lookalike(centre)
         ]
         return min(fits)[1] if fits else None
+
+    def _separation(self) -> float:
+        """How far (px) a blob's centre must be from another's to be a different object: the
+        motion gate's base, ``jump_px`` or ``jump_sizes`` band sizes."""
+        c = self.config
+        return max(c.jump_px, c.jump_sizes * self.recent_size)
+
+    def _is_lookalike(self, centre) -> bool:
+        """Whether ``centre`` (px) is where a followed look-alike is now (:meth:`_Lookalike.radius`)."""
+        return any(np.hypot(*(centre - o.predicted())) <= o.radius() for o in self._lookalikes)
+
+    def _without_lookalikes(self, prob: np.ndarray) -> np.ndarray:
+        """``prob`` with the followed look-alikes cut out (a disc of :meth:`_Lookalike.radius` at
+        each predicted place), but for one over the band's last position (the band is not cut)."""
+        cut = None
+        for o in self._lookalikes:
+            at = o.predicted()
+            if self._last is not None and np.hypot(*(at - self._last)) < o.radius():
+                continue
+            cut = prob.copy() if cut is None else cut
+            cv2.circle(cut, (int(round(at[0])), int(round(at[1]))), int(np.ceil(o.radius())), 0, -1)
+        return prob if cut is None else cut
+
+    def _follow_lookalikes(self, prob: np.ndarray, band: np.ndarray | None) -> None:
+        """Follow the look-alikes in this frame's back-projection: each to the nearest blob of the
+        band's size within its motion gate. Where the band was accepted (``band``, px), blobs of its
+        size apart from it that no look-alike took are new ones; where it was not, none is added
+        (the band coming back must not become a look-alike)."""
+        c = self.config
+        if not c.lookalike_frames:
+            return
+        lo = c.lost_fraction * self.reference_mass
+        hi = c.max_growth * self.recent_mass if self.recent_mass else np.inf
+        sep = self._separation()
+        found = [
+            (np.asarray(centre, float), float(np.sqrt(box[2] * box[3])))
+            for box, mass, centre in self._blobs(prob, lo)
+            if lo <= mass <= hi and (band is None or np.hypot(*(centre - band)) > sep)
+        ]
+        centres = [x for x, _ in found]
+        taken = set()
+        for o in sorted(self._lookalikes, key=lambda o: o.unseen):
+            gate = sep * (1.0 + 0.5 * o.unseen)
+            options = [
+                (float(np.hypot(*(x - o.predicted()))), i) for i, x in enumerate(centres) if i not in taken
+            ]
+            d, i = min(options) if options else (np.inf, -1)
+            if d <= gate:
+                o.velocity = (centres[i] - o.at) / (o.unseen + 1)
+                o.at, o.size, o.unseen = centres[i], found[i][1], 0
+                taken.add(i)
+            else:
+                o.unseen += 1
+        self._lookalikes = [o for o in self._lookalikes if o.unseen < c.lookalike_frames]
+        if band is not None:
+            new = [_Lookalike(x, np.zeros(2), size) for i, (x, size) in enumerate(found) if i not in taken]
+            self._lookalikes += new
 
     def _colour(self, hsv: np.ndarray, mask: np.ndarray, window) -> float:
         x, y, w, h = window
@@ -266,9 +371,12 @@ class CamShiftTracker:
 
     def _reason(self, prob: np.ndarray, outside: np.ndarray | None) -> str:
         """Why a frame has no position when nothing of the band's size was found in ``prob``: a
-        blob of its size in the back-projection ``outside`` the reachable region, or hidden."""
-        if outside is not None and self._reacquire(outside) is not None:
+        blob of its size in the back-projection ``outside`` the reachable region, one inside it
+        where a followed look-alike is (``lookalike``), or hidden."""
+        if outside is not None and self._reacquire(outside, lookalikes=True) is not None:
             return "outside_reach"
+        if self._lookalikes and self._reacquire(self._reachable, lookalikes=True) is not None:
+            return "lookalike"
         return "hidden"
 
     def update(
@@ -281,17 +389,27 @@ class CamShiftTracker:
         the caller has a prediction; else the band's own constant-velocity extrapolation.
         ``reach``: the convex region (``(k, 2)`` polygon, px) the band can occupy in this frame;
         nothing outside it is taken for the band (None: the whole frame)."""
-        c = self.config
         hsv = cv2.cvtColor(frame, cv2.COLOR_BGR2HSV)
         mask = self._mask(hsv)
-        prob = self._backproject(hsv, mask)
+        prob = whole = self._backproject(hsv, mask)
         outside = None
         if reach is not None:
             inside = np.zeros(prob.shape, np.uint8)
             cv2.fillConvexPoly(inside, np.round(np.asarray(reach, float)).astype(np.int32), 255)
             outside = cv2.bitwise_and(prob, cv2.bitwise_not(inside))
             prob = cv2.bitwise_and(prob, inside)
+        point = self._track(hsv, mask, prob, outside, predicted)
+        # look-alikes are followed over the whole frame: one that leaves the arm's reach and comes back
+        # while the band is hidden is still known
+        self._follow_lookalikes(whole, np.array([point.u, point.v]) if point.tracked else None)
+        return point
+
+    def _track(self, hsv, mask, prob, outside, predicted) -> TrackPoint:
+        c = self.config
         self._why = "hidden"
+        self._reachable = prob  # what the band's search may see, look-alikes included
+        prob = self._without_lookalikes(prob)
+        returning = self.lost or self._gap > 0  # the band was not accepted on the last frame
         if self.lost:
             found = self._reacquire(prob)
             if found is None:
@@ -331,7 +449,8 @@ class CamShiftTracker:
             self.recent_aspect = window[2] / window[3]
         growth = mass / self.recent_mass
         shape = self._shape(window)
-        if growth > c.max_growth or jump > gate or colour < c.min_colour or shape < c.min_shape:
+        lookalike = returning and self._is_lookalike(centre)  # coming back onto an object seen apart
+        if growth > c.max_growth or jump > gate or colour < c.min_colour or shape < c.min_shape or lookalike:
             # Not the band alone (something of its colour over or beside it, or the window ran off
             # its path): the band's size of blob near where it should be, if there is one.
             near = self._near(prob, at if at is not None else centre, gate)

@@ -261,17 +261,21 @@ def test_the_arms_reach_holds_the_band_and_excludes_what_is_far_from_it(hidden_b
 @pytest.mark.parametrize("offset_px, moving", [(150, False), (250, False), (200, True)])
 def test_a_lookalike_out_of_the_arms_reach_is_never_taken_for_the_band(hidden_band, offset_px, moving):
     """The issue's case: the band hidden, an object of its colour elsewhere in the room. Over the
-    whole frame the re-acquisition takes the object (measured: 25 of the 26 hidden frames reported,
-    and followed after the band is back); within the arm's reach it is never taken."""
-    from sensors.camshift import track_targets
+    whole frame and without the look-alike memory the re-acquisition takes the object (measured:
+    25 of the 26 hidden frames reported, and followed after the band is back); the memory of the
+    object seen before the band was hidden refuses it even over the whole frame, and within the
+    arm's reach it is never taken."""
+    from sensors.camshift import TrackerConfig, track_targets
 
     sim, polygons = hidden_band
     frames = _with_lookalike(sim, offset_px, moving)
     roi = sim.session.meta["simulation"]["band_roi"]
     hidden, visible = sim.band_fraction < 0.05, sim.band_fraction >= 0.5
     assert hidden.sum() >= 20
-    ((free, _),) = track_targets(frames, [roi])
+    ((free, _),) = track_targets(frames, [roi], TrackerConfig(lookalike_frames=0))
     assert (~np.isnan(free[hidden, 0])).sum() > 10  # the failure the arm's reach removes
+    ((remembered, _),) = track_targets(frames, [roi])
+    assert (~np.isnan(remembered[hidden, 0])).sum() <= 2  # the memory alone removes it as well
     reasons: list[str] = []
     ((uv, _),) = track_targets(frames, [roi], None, lambda k: polygons[k], reasons)
     tracked = ~np.isnan(uv[:, 0])
@@ -310,3 +314,40 @@ def test_track_bounds_the_band_by_the_imu_and_says_why_frames_are_lost(tmp_path,
     with pytest.warns(UserWarning, match="lies outside where the arm can put it"):
         assert main(["track", str(folder)]) == 0
     assert np.isnan(read_session(folder).camera["u"]).sum() == lost.sum()  # as over the whole frame
+
+
+def _check_occlusion(sim, uv):
+    """The issue's targets on one clip: at most 2 frames reported while the band is hidden,
+    re-acquired on the first frame it is back, 95 % of the visible frames within 5 px."""
+    hidden, visible = sim.band_fraction < 0.05, sim.band_fraction >= 0.5
+    tracked = ~np.isnan(uv[:, 0])
+    err = np.linalg.norm(uv - sim.wrist_pixel, axis=1)
+    (a, b), *_ = _runs(hidden)
+    back = b + np.flatnonzero(visible[b:])[0]
+    return (
+        int(tracked[a:b].sum()),
+        bool(tracked[back] and err[back] < 5.0),
+        float((tracked & (err < 5.0))[visible].mean()),
+    )
+
+
+@pytest.mark.parametrize("offset_px, moving", [(40, False), (60, False), (60, True)])
+def test_a_lookalike_within_the_arms_reach_is_remembered_and_never_taken(hidden_band, offset_px, moving):
+    """An object of the band's own colour and size inside the arm's reach (40 or 60 px from the
+    band at ~2 m, 15-22 cm), still or circling it: the reach cannot exclude it, but it was seen apart
+    from the band before the band was hidden, so the tracker follows it as a look-alike (over the
+    whole frame: the circling one leaves the reach and comes back) and cuts it from the band's
+    search. Measured without the memory (lookalike_frames=0): 25, 25 and 14 of the 26 hidden frames
+    reported, the band not re-acquired, 46-47 % of the visible frames within 5 px; with it: 0,
+    re-acquired, 100 %."""
+    from sensors.camshift import TrackerConfig, track_targets
+
+    sim, polygons = hidden_band
+    frames = _with_lookalike(sim, offset_px, moving)
+    roi = sim.session.meta["simulation"]["band_roi"]
+    ((before, _),) = track_targets(frames, [roi], TrackerConfig(lookalike_frames=0), lambda k: polygons[k])
+    reported, back, near = _check_occlusion(sim, before)
+    assert reported > 10 and not back  # the failure the memory removes
+    ((uv, _),) = track_targets(frames, [roi], None, lambda k: polygons[k])
+    reported, back, near = _check_occlusion(sim, uv)
+    assert reported <= 2 and back and near >= 0.95, (reported, back, near)

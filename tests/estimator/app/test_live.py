@@ -329,7 +329,7 @@ def test_live_tracking_is_held_to_the_arms_reach(tmp_path, capsys, monkeypatch):
     band hidden for 0.8 s and a disc of its colour 150 px away (out of the forearm's reach), the live
     recording reports no position while the band is hidden and says why, also when the camera loop
     falls a second behind the IMU (as on a busy machine); with --no-reach the whole-frame search
-    takes the disc."""
+    refuses the disc as a look-alike seen before."""
     from estimator.app.cli import main
     from sensors.camshift import CamShiftTracker
     from sensors.session import CAMERA_SCHEMA, read_table
@@ -375,7 +375,10 @@ def test_live_tracking_is_held_to_the_arms_reach(tmp_path, capsys, monkeypatch):
     assert count <= 2  # measured: 0
     assert set(reasons[hidden[: len(reasons)] & (reasons != "")]) <= {"hidden", "outside_reach"}
     assert (reasons == "outside_reach").sum() >= 10  # the disc was seen, and refused
-    assert reported["whole"][0] >= hidden.sum() - 5  # without the bound the disc is taken
+    # without the bound, the disc, seen beside the band before it was hidden, is a look-alike the
+    # tracker remembers (before the look-alike memory: 25 of the 26 hidden frames took it)
+    count, reasons = reported["whole"]
+    assert count <= 2 and (reasons == "lookalike").sum() >= 10
     # a late camera loop is bounded by the IMU sample at its frame's time (the newest sample was
     # 0.5-1 s later while the band was hidden; with it, measured: 25 hidden frames taken)
     count, reasons = reported["late"]
