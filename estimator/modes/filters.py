@@ -268,6 +268,18 @@ ARM_PARAMETERS = {
         math.degrees,
         "deg (the magnetometer's heading)",
     ),
+    "mag_norm_tolerance": Parameter(
+        "magnetometer_model",
+        lambda m: m.norm_tolerance,
+        doc="of the field's norm: a sample further from the session's first ones' is refused (0: no check)",
+    ),
+    "mag_dip_tolerance_deg": Parameter(
+        "magnetometer_model",
+        lambda m: m.dip_tolerance,
+        lambda v, _: v * (math.pi / 180.0),
+        math.degrees,
+        "deg: a sample whose dip is further from the session's first ones' is refused",
+    ),
     "q_gyro_bias": Parameter("q_gyro_bias", doc="(rad/s)²/s"),
     "gate_probability": Parameter("gate_probability"),
     "noise_adaptation": Parameter(

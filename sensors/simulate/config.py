@@ -120,6 +120,9 @@ class SimulationConfig:
     sensor_offset_m: tuple[float, float, float] = (0.15, 0.0, -0.04)
     magnetometer: bool = False
     mag_noise: float = 0.01  # of the unit field
+    # magnetic disturbances ((start_s, seconds, (dx, dy, dz)), ...): a steel object or a magnet near
+    # the sensor, a field (in S, units of the earth's) added to the earth's for that long
+    mag_disturbances: tuple = ()
     # a second target on the shoulder joint: in the video a magenta disc 5 cm across (`armtrack
     # track` follows it from simulation.shoulder_roi); without video camera.csv's shoulder_u,
     # shoulder_v, the projected joint with shoulder_pixel_noise_px

@@ -101,8 +101,10 @@ def _raw_imu(cfg: SimulationConfig, t, R_sensor, position) -> dict:
     out.update({f"acc_{a}": force[:, i] for i, a in enumerate("xyz")})
     if cfg.magnetometer:
         dip = math.radians(60.0)
-        field_S = np.array([0.0, math.cos(dip), -math.sin(dip)])
-        mag = np.einsum("tji,j->ti", R_sensor, field_S) + rng.normal(size=(n, 3)) * cfg.mag_noise
+        field_S = np.broadcast_to(np.array([0.0, math.cos(dip), -math.sin(dip)]), (n, 3)).copy()
+        for start, seconds, field in cfg.mag_disturbances:  # a magnet or steel near the sensor
+            field_S[(t >= start) & (t < start + seconds)] += np.asarray(field, float)
+        mag = np.einsum("tji,tj->ti", R_sensor, field_S) + rng.normal(size=(n, 3)) * cfg.mag_noise
         out.update({f"mag_{a}": mag[:, i] for i, a in enumerate("xyz")})
     return out
 

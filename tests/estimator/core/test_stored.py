@@ -176,6 +176,8 @@ _CONTEXT = {
     "gyro_noise_rad_s": {"imu_model": "both"},
     "magnetometer": {"imu_model": "both"},
     "mag_noise_deg": {"imu_model": "both"},
+    "mag_norm_tolerance": {"imu_model": "both"},
+    "mag_dip_tolerance_deg": {"imu_model": "both"},
     "q_gyro_bias": {"imu_model": "both"},
     "branch_prior": {"branches": 2},
     "branch_separation_deg": {"branches": 2},
