@@ -197,3 +197,29 @@ def test_the_broad_script_reports_tuning_and_validation_trials_apart(tmp_path):
     }
     assert ref["05_undisturbed_slow_rotation_with_breaks_B"]["role"] == "validation"
     assert ref["05_undisturbed_slow_rotation_with_breaks_B"]["inclination_6d"] == 0.28
+
+
+def test_the_interval_calibration_is_the_file_the_coverage_script_writes_and_its_arithmetic():
+    """estimator.analysis.measures.REAL_ARM_INTERVALS is examples/params/interval_margins.json (what
+    examples/interval_coverage.py chose on the tuning subjects), and the split conformal margin it
+    chooses holds the truth at its level on draws it was not chosen on."""
+    import importlib.util
+    import json
+
+    from estimator.analysis.measures import REAL_ARM_INTERVALS
+
+    chosen = json.loads((EXAMPLES / "params" / "interval_margins.json").read_text())
+    assert chosen == REAL_ARM_INTERVALS
+    # the validation coverage the guide quotes for the issue's three measures
+    for name in ("elbow_rom_deg", "movement_time_s", "reach_extent_m"):
+        assert chosen["coverage"][name]["validation"] >= 0.8
+    spec = importlib.util.spec_from_file_location("interval_coverage", EXAMPLES / "interval_coverage.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    rng = np.random.default_rng(0)
+    scores = np.abs(rng.normal(size=4000))  # how far outside its interval each truth fell
+    margin = tool.conformal_margin(scores[:200], 0.9)
+    assert abs((scores[200:] <= margin).mean() - 0.9) < 0.04
+    assert tool.conformal_margin(scores[:5], 0.9) == float("inf")  # too few to choose from
+    row = {"lo": 1.0, "hi": 2.0, "truth": 2.5}
+    assert tool.outside(row) == 0.5 and tool.outside({**row, "truth": 1.5}) == 0.0

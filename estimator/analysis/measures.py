@@ -60,6 +60,7 @@ from sensors.mocap.convert import flexion_angle
 
 __all__ = [
     "MEASURES",
+    "REAL_ARM_INTERVALS",
     "Trajectory",
     "Repetition",
     "Measures",
@@ -93,6 +94,114 @@ MEASURES: dict[str, tuple[str, str]] = {
     "elevation_plane_deg": ("deg", "plane of elevation at the largest elevation (0 = forward)"),
     "reach_extent_m": ("m", "largest wrist distance from the shoulder"),
     "shoulder_displacement_m": ("m", "largest shoulder displacement from onset (free shoulder)"),
+}
+
+
+# The intervals' calibration on real arms (examples/interval_coverage.py, which writes
+# examples/params/interval_margins.json; a test holds these to it): the posterior's 90%
+# intervals, widened on either side by a margin per measure (its unit) chosen on the UE_ADL tuning
+# subjects' repetitions by split conformal calibration; "coverage" is how often the truth fell inside,
+# the posterior's alone on the tuning and the validation subjects and the widened one's on the
+# validation subjects, which the choice never saw; "repetitions": tuning, validation. A measure without
+# a margin (the speed peaks' count, the free shoulder's displacement) has no interval to trust.
+REAL_ARM_INTERVALS: dict = {
+    "level": 0.9,
+    "draws": 100,
+    "margins": {
+        "movement_time_s": 0.743,
+        "peak_speed_m_s": 0.136,
+        "peak_speed_time_s": 0.743,
+        "path_length_m": 0.137,
+        "straightness": 0.00989,
+        "sparc": 0.482,
+        "ldlj": 0.947,
+        "elbow_rom_deg": 7.99,
+        "elbow_max_deg": 9.95,
+        "elevation_range_deg": 10.4,
+        "elevation_max_deg": 1.41,
+        "elevation_plane_deg": 4.25,
+        "reach_extent_m": 0.0102,
+    },
+    "coverage": {
+        "movement_time_s": {
+            "posterior_tuning": 0.529,
+            "posterior_validation": 0.75,
+            "validation": 1.0,
+            "repetitions": [34, 24],
+        },
+        "peak_speed_m_s": {
+            "posterior_tuning": 0.382,
+            "posterior_validation": 0.542,
+            "validation": 0.958,
+            "repetitions": [34, 24],
+        },
+        "peak_speed_time_s": {
+            "posterior_tuning": 0.676,
+            "posterior_validation": 0.792,
+            "validation": 1.0,
+            "repetitions": [34, 24],
+        },
+        "path_length_m": {
+            "posterior_tuning": 0.265,
+            "posterior_validation": 0.5,
+            "validation": 1.0,
+            "repetitions": [34, 24],
+        },
+        "straightness": {
+            "posterior_tuning": 0.765,
+            "posterior_validation": 0.75,
+            "validation": 0.833,
+            "repetitions": [34, 24],
+        },
+        "sparc": {
+            "posterior_tuning": 0.765,
+            "posterior_validation": 0.833,
+            "validation": 1.0,
+            "repetitions": [34, 24],
+        },
+        "ldlj": {
+            "posterior_tuning": 0.441,
+            "posterior_validation": 0.583,
+            "validation": 0.833,
+            "repetitions": [34, 24],
+        },
+        "elbow_rom_deg": {
+            "posterior_tuning": 0.382,
+            "posterior_validation": 0.625,
+            "validation": 0.958,
+            "repetitions": [34, 24],
+        },
+        "elbow_max_deg": {
+            "posterior_tuning": 0.618,
+            "posterior_validation": 0.583,
+            "validation": 0.958,
+            "repetitions": [34, 24],
+        },
+        "elevation_range_deg": {
+            "posterior_tuning": 0.529,
+            "posterior_validation": 0.917,
+            "validation": 1.0,
+            "repetitions": [34, 24],
+        },
+        "elevation_max_deg": {
+            "posterior_tuning": 0.559,
+            "posterior_validation": 0.708,
+            "validation": 1.0,
+            "repetitions": [34, 24],
+        },
+        "elevation_plane_deg": {
+            "posterior_tuning": 0.735,
+            "posterior_validation": 0.583,
+            "validation": 1.0,
+            "repetitions": [34, 24],
+        },
+        "reach_extent_m": {
+            "posterior_tuning": 0.294,
+            "posterior_validation": 0.417,
+            "validation": 1.0,
+            "repetitions": [34, 24],
+        },
+    },
 }
 
 
@@ -479,7 +588,10 @@ def _measures_on(traj: Trajectory, base: Measures, window_s: float = 0.5) -> lis
 
 
 def measure_intervals(
-    base: Measures, samples: Sequence[Trajectory], level: float = 0.95
+    base: Measures,
+    samples: Sequence[Trajectory],
+    level: float = 0.95,
+    margins: Mapping[str, float] | None = None,
 ) -> list[dict[str, tuple[float, float]]]:
     """Per repetition of ``base``, a ``level`` confidence interval of each measure from trajectory
     ``samples`` (draws from a smoother's posterior, :func:`estimator.modes.filters.posterior_samples`),
@@ -488,7 +600,12 @@ def measure_intervals(
     A draw carries the posterior's frame-to-frame noise, which the posterior mean does not: ranges
     of a draw are wider and its smoothness lower than the mean's. The interval is therefore the
     draws' spread about their own median, placed on ``base``'s value: ``[v + q_lo - q_50, v + q_hi
-    - q_50]`` (a percentile-basic interval)."""
+    - q_50]`` (a percentile-basic interval).
+
+    ``margins`` (measure -> amount in its unit, e.g. :data:`REAL_ARM_INTERVALS`'s) widen each
+    interval by that much on either side: what the posterior's model leaves out. With ``margins``,
+    a measure that has none gets no interval (NaN): its posterior interval alone is not to be
+    trusted."""
     if not samples:
         raise ValueError("measure_intervals needs at least one sample trajectory")
     per_sample = [_measures_on(s, base) for s in samples]
@@ -499,9 +616,10 @@ def measure_intervals(
         for name in MEASURES:
             vals = np.array([ps[k][name] for ps in per_sample], float)
             vals = vals[np.isfinite(vals)]
-            if vals.size and np.isfinite(row[name]):
+            widen = 0.0 if margins is None else margins.get(name, math.nan)
+            if vals.size and np.isfinite(row[name]) and math.isfinite(widen):
                 q_lo, q_mid, q_hi = np.percentile(vals, [lo, 50, hi])
-                ci[name] = (float(row[name] + q_lo - q_mid), float(row[name] + q_hi - q_mid))
+                ci[name] = (float(row[name] + q_lo - q_mid - widen), float(row[name] + q_hi - q_mid + widen))
             else:
                 ci[name] = (math.nan, math.nan)
         out.append(ci)

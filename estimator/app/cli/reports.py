@@ -93,7 +93,10 @@ def _add_report(sub) -> None:
         "--measures", type=Path, help="measures per repetition as CSV (default: SESSION/measures_MODE.csv)"
     )
     rp.add_argument(
-        "--samples", type=int, default=100, help="posterior draws for the 95 %% intervals (0: none)"
+        "--samples",
+        type=int,
+        default=100,
+        help="posterior draws for the measures' intervals (90 %%, held to real arms; 0: none)",
     )
     rp.add_argument("--static", action="store_true", help="PNG figures instead of interactive ones")
     rp.add_argument("--params", type=Path, help="mode parameters from a JSON file")

@@ -39,10 +39,13 @@ class Assessment:
     metrics: dict
     measures: M.Measures
     summary: dict
-    intervals: list | None = None  # per repetition: {measure: (lo, hi)}, 95 %
+    intervals: list | None = None  # per repetition: {measure: (lo, hi)}, calibrated on real arms (90 %)
     quality: list = field(default_factory=list)  # (level, text) notes
     date: dt.datetime | None = None
     truth_measures: M.Measures | None = None
+    # how the intervals were made: M.REAL_ARM_INTERVALS (level, margins, their coverage on real arms)
+    # where they were calibrated, None for the posterior's own
+    calibration: dict | None = None
 
 
 def session_date(session: Session) -> dt.datetime | None:
@@ -105,12 +108,21 @@ def quality_notes(session: Session, metrics: dict, warnings=()) -> list[tuple[st
 
 
 def assess(
-    session: Session, mode="rts", samples: int = 100, seed: int = 0, progress=None, **settings
+    session: Session,
+    mode="rts",
+    samples: int = 100,
+    seed: int = 0,
+    progress=None,
+    calibrated: bool = True,
+    **settings,
 ) -> Assessment:
     """Fuse ``session`` with ``mode`` (a name or a mode object), measure it and, for a filter mode
-    with ``samples`` > 0, put 95 % intervals on the measures from that many posterior draws.
-    ``settings`` go to :func:`estimator.analysis.measures.measure_session`; the truth, when the session has
-    one, is measured too (``truth_measures``)."""
+    with ``samples`` > 0, put intervals on the measures from that many posterior draws: with
+    ``calibrated`` (the default) at :data:`~estimator.analysis.measures.REAL_ARM_INTERVALS`'s level
+    (90 %), widened by its margins (chosen on real arms; a measure without one gets none), else the
+    posterior's own 95 % intervals. ``settings`` go to
+    :func:`estimator.analysis.measures.measure_session`; the truth, when the session has one, is
+    measured too (``truth_measures``)."""
     from estimator.analysis.check import check_result, check_session
     from estimator.fusion.inputs import prepare
     from estimator.modes import get_mode
@@ -132,7 +144,11 @@ def assess(
         say(f"drawing {samples} trajectories from the posterior")
         E, W = posterior_samples(mode, prepare(session, setup=True), samples, seed)
         draws = [M.Trajectory(traj.t, np.zeros_like(E[k]), E[k], W[k]) for k in range(len(E))]
-        intervals = M.measure_intervals(measures, draws)
+        if calibrated:
+            cal = M.REAL_ARM_INTERVALS
+            intervals = M.measure_intervals(measures, draws, cal["level"], cal["margins"])
+        else:
+            intervals = M.measure_intervals(measures, draws)
     truth_measures = None
     if session.truth is not None:
         truth_measures = M.measure_session(M.trajectory_from_table(session.truth), **settings)
@@ -149,12 +165,13 @@ def assess(
         quality_notes(session, rep.metrics, warnings),
         session_date(session),
         truth_measures,
+        M.REAL_ARM_INTERVALS if calibrated and intervals is not None else None,
     )
 
 
 def measures_table(a: Assessment) -> Table:
     """The measures as a table (one row per repetition; ``NAME_lo``/``NAME_hi`` columns hold the
-    95 % interval when there is one)."""
+    interval when there is one)."""
     rows = a.measures.rows
     data = {
         "repetition": np.array([r["repetition"] for r in rows], float),

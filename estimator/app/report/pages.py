@@ -55,13 +55,29 @@ LABELS = {
 }
 
 
+def _posterior_range(cal: dict) -> str:
+    """The posterior intervals' coverage on the validation repetitions, lowest to highest."""
+    c = [v["posterior_validation"] for v in cal["coverage"].values()]
+    return f"{100 * min(c):.0f}–{100 * max(c):.0f} %"
+
+
 def _measures_html(a: Assessment) -> str:
     names = [n for n in M.MEASURES if np.isfinite(a.measures.column(n)).any()] if a.measures.rows else []
     if not names:
         return "<p>No complete repetition was found (see the segmentation rule below).</p>"
+    cal = a.calibration if a.intervals is not None else None
+
+    def trust(n):  # beside each heading: how far its interval can be believed on a real arm
+        if cal is None:
+            return ""
+        c = cal["coverage"].get(n)
+        if c is None:
+            return "<br><small class='note'>no interval: not held to real arms</small>"
+        return f"<br><small class='note'>interval held {100 * c['validation']:.0f} % on real arms</small>"
+
     head = "".join(
         f"<th title='{html.escape(M.MEASURES[n][1])}'>{LABELS[n]}"
-        f"<br><small>{_unit_label(M.MEASURES[n][0])}</small></th>"
+        f"<br><small>{_unit_label(M.MEASURES[n][0])}</small>{trust(n)}</th>"
         for n in names
     )
     body = []
@@ -70,7 +86,7 @@ def _measures_html(a: Assessment) -> str:
         for n in names:
             unit = M.MEASURES[n][0]
             v = _fmt(row[n], unit)
-            if a.intervals is not None:
+            if a.intervals is not None and np.isfinite(a.intervals[k][n]).all():
                 lo, hi = a.intervals[k][n]
                 v += f"<br><small>{_fmt(lo, unit)} – {_fmt(hi, unit)}</small>"
             cells.append(f"<td>{v}</td>")
@@ -91,7 +107,15 @@ def _measures_html(a: Assessment) -> str:
             f"<tr class='summary truth'><td colspan=2>truth mean ({a.truth_measures.count} reps)</td>"
             f"{cells}</tr>"
         )
-    ci = "; below each value its 95 % interval" if a.intervals is not None else ""
+    ci = ""
+    if a.intervals is not None:
+        ci = (
+            f"; below each value its {100 * cal['level']:g} % interval, widened by what real arms showed the "
+            "model leaves out (under each heading: how often it held the truth on the repetitions of "
+            "subjects the widening was not chosen on; a measure without one is shown without an interval)"
+            if cal is not None
+            else "; below each value its 95 % interval (the posterior's own)"
+        )
     return (
         "<div style='overflow-x:auto'><table class='measures'><thead><tr><th>rep.</th><th>onset s</th>"
         f"{head}</tr></thead>"
@@ -212,8 +236,17 @@ def report_html(a: Assessment, session: Session, interactive: bool | None = None
         "the upper arm's angle from hanging down; the plane of elevation is 0° forward, −90° to the "
         "side.</li>"
         + (
-            "<li>Intervals: 95 %, from draws of the RTS smoother's posterior, each draw measured on the "
-            "same repetitions; the spread of the draws is placed on the estimate's value.</li>"
+            "<li>Intervals: from draws of the RTS smoother's posterior, each draw measured on the "
+            "same repetitions; the spread of the draws is placed on the estimate's value. "
+            + (
+                f"At {100 * a.calibration['level']:g} %, widened on either side by a margin per measure chosen on "
+                "real arm motion (motion capture of three subjects, split conformal calibration) and "
+                "checked on two others: the posterior alone held the truth on only "
+                f"{_posterior_range(a.calibration)} of those repetitions, for it knows only the errors its "
+                "model has (not the shoulder's motion, not the forearm leaving its plane).</li>"
+                if a.calibration is not None
+                else "At 95 %: the posterior's own, which knows only the errors its model has.</li>"
+            )
             if a.intervals is not None
             else ""
         )

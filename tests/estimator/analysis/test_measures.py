@@ -266,6 +266,29 @@ def test_intervals_are_centred_on_the_estimate_and_widen_with_the_spread():
         assert hi - lo < 2.0
 
 
+def test_margins_widen_each_interval_and_a_measure_without_one_has_none():
+    """With margins (the real-arm calibration's), each interval grows by its measure's margin on
+    either side and a measure without a margin gets NaN: no interval to trust."""
+    traj, _ = _elbow_exercise()
+    base = M.measure_session(traj)
+    rng = np.random.default_rng(2)
+    draws = [
+        M.Trajectory(traj.t, traj.shoulder, traj.elbow, traj.elbow + s * (traj.wrist - traj.elbow))
+        for s in rng.normal(1.0, 0.05, 40)
+    ]
+    plain = M.measure_intervals(base, draws, 0.9)
+    wide = M.measure_intervals(base, draws, 0.9, {"reach_extent_m": 0.01, "elbow_rom_deg": 2.0})
+    for p, w in zip(plain, wide, strict=True):
+        assert w["reach_extent_m"] == pytest.approx(
+            (p["reach_extent_m"][0] - 0.01, p["reach_extent_m"][1] + 0.01)
+        )
+        assert w["elbow_rom_deg"] == pytest.approx((p["elbow_rom_deg"][0] - 2.0, p["elbow_rom_deg"][1] + 2.0))
+        assert np.isnan(w["speed_peaks"]).all() and np.isfinite(p["speed_peaks"]).all()
+    cal = M.REAL_ARM_INTERVALS
+    assert set(cal["margins"]) == set(cal["coverage"]) and "speed_peaks" not in cal["margins"]
+    assert cal["level"] == 0.9 and all(m > 0 for m in cal["margins"].values())
+
+
 class _Euclidean:
     def boxplus(self, x, d):
         return x + d

@@ -92,6 +92,16 @@ def test_report_page_is_self_contained_and_holds_the_measures(reported):
         assert np.all(lo <= v + 1e-9) and np.all(v <= hi + 1e-9)
     rom = table["elbow_rom_deg"]
     assert np.all((rom > 80) & (rom < 140))  # the exercise sweeps the elbow by ~110 deg
+    # the intervals are held to real arms: each measure says how often its interval held the truth
+    # there, a measure without a margin is shown without one (the speed peaks' count)
+    from estimator.analysis.measures import REAL_ARM_INTERVALS
+
+    held = REAL_ARM_INTERVALS["coverage"]["elbow_rom_deg"]["validation"]
+    assert f"interval held {100 * held:.0f} % on real arms" in page
+    assert "no interval: not held to real arms" in page and "90 % interval" in page
+    assert np.isnan(table["speed_peaks_lo"]).all() and np.isfinite(table["elbow_rom_deg_lo"]).all()
+    margin = REAL_ARM_INTERVALS["margins"]["elbow_rom_deg"]
+    assert np.all(table["elbow_rom_deg_hi"] - table["elbow_rom_deg_lo"] >= 2 * margin - 1e-9)
 
 
 def _browser():
