@@ -53,18 +53,11 @@ CALIBRATED = (
 )
 
 
-def match(truth, est, within: float = 1.0) -> list[tuple[int, int]]:
-    """(truth row, estimate row) pairs: each truth repetition with the estimate's nearest onset."""
-    pairs = []
-    for i, r in enumerate(truth.rows):
-        d = [abs(q["onset_s"] - r["onset_s"]) for q in est.rows]
-        if d and min(d) < within:
-            pairs.append((i, int(np.argmin(d))))
-    return pairs
-
-
 def trial_rows(session, draws: int, level: float, seed: int = 0) -> list[dict]:
-    """Per matched repetition and measure: the truth, the estimate and its interval."""
+    """Per matched repetition and measure: the truth, the estimate and its interval (a truth
+    repetition matched to the estimate's with the nearest onset, as measures_validation.py does)."""
+    from measures_validation import match  # (this folder's script)
+
     from estimator.analysis import measures as M
     from estimator.fusion.inputs import prepare
     from estimator.modes import get_mode
