@@ -239,9 +239,9 @@ def report_html(a: Assessment, session: Session, interactive: bool | None = None
             "<li>Intervals: from draws of the RTS smoother's posterior, each draw measured on the "
             "same repetitions; the spread of the draws is placed on the estimate's value. "
             + (
-                f"At {100 * a.calibration['level']:g} %, widened on either side by a margin per measure chosen on "
-                "real arm motion (motion capture of three subjects, split conformal calibration) and "
-                "checked on two others: the posterior alone held the truth on only "
+                f"At {100 * a.calibration['level']:g} %, widened on either side by a margin per measure "
+                "chosen on real arm motion (motion capture of three subjects, split conformal "
+                "calibration) and checked on two others: the posterior alone held the truth on only "
                 f"{_posterior_range(a.calibration)} of those repetitions, for it knows only the errors its "
                 "model has (not the shoulder's motion, not the forearm leaving its plane).</li>"
                 if a.calibration is not None
