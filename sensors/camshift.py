@@ -174,11 +174,15 @@ class _Lookalike:
     unseen: int = 0
 
     def predicted(self) -> np.ndarray:
-        return self.at + self.velocity * (self.unseen + 1)
+        """Where it is now: carried by its motion for at most 3 frames unseen (then it is where the
+        motion would have left it; a guess further on would cut the picture at random)."""
+        return self.at + self.velocity * min(self.unseen + 1, 3)
 
     def radius(self) -> float:
-        """How far (px) from its predicted place it may be: its half size, more as it moves unseen."""
-        return 0.6 * self.size + 1.0 + float(np.hypot(*self.velocity)) * self.unseen
+        """How far (px) from its predicted place it may be: its half size, more as it moves unseen,
+        by at most its size."""
+        spread = min(float(np.hypot(*self.velocity)) * self.unseen, self.size)
+        return 0.6 * self.size + 1.0 + spread
 
 
 class CamShiftTracker:
@@ -303,10 +307,12 @@ class CamShiftTracker:
         return prob if cut is None else cut
 
     def _follow_lookalikes(self, prob: np.ndarray, band: np.ndarray | None) -> None:
-        """Follow the look-alikes in this frame's back-projection: each to the nearest blob of the
-        band's size within its motion gate. Where the band was accepted (``band``, px), blobs of its
-        size apart from it that no look-alike took are new ones; where it was not, none is added
-        (the band coming back must not become a look-alike)."""
+        """Follow the look-alikes in this frame's back-projection: each to the nearest blob within
+        its motion gate that holds a quarter of the band's mass (one partly hidden, or at the
+        picture's edge, is still followed). Where the band was accepted (``band``, px), blobs that
+        could be taken for it (its re-acquisition mass, at least half its size) apart from it that
+        no look-alike took are new ones; where it was not, none is added (the band coming back
+        must not become a look-alike)."""
         c = self.config
         if not c.lookalike_frames:
             return
@@ -314,28 +320,34 @@ class CamShiftTracker:
         hi = c.max_growth * self.recent_mass if self.recent_mass else np.inf
         sep = self._separation()
         found = [
-            (np.asarray(centre, float), float(np.sqrt(box[2] * box[3])))
+            (np.asarray(centre, float), float(np.sqrt(box[2] * box[3])), mass)
             for box, mass, centre in self._blobs(prob, lo)
             if lo <= mass <= hi and (band is None or np.hypot(*(centre - band)) > sep)
         ]
-        centres = [x for x, _ in found]
         taken = set()
         for o in sorted(self._lookalikes, key=lambda o: o.unseen):
             gate = sep * (1.0 + 0.5 * o.unseen)
             options = [
-                (float(np.hypot(*(x - o.predicted()))), i) for i, x in enumerate(centres) if i not in taken
+                (float(np.hypot(*(x - o.predicted()))), i)
+                for i, (x, _, _) in enumerate(found)
+                if i not in taken
             ]
             d, i = min(options) if options else (np.inf, -1)
             if d <= gate:
-                o.velocity = (centres[i] - o.at) / (o.unseen + 1)
-                o.at, o.size, o.unseen = centres[i], found[i][1], 0
+                x, size, _ = found[i]
+                o.velocity = 0.5 * o.velocity + 0.5 * (x - o.at) / (o.unseen + 1)
+                o.at, o.size, o.unseen = x, max(size, 0.5 * o.size), 0
                 taken.add(i)
             else:
                 o.unseen += 1
         self._lookalikes = [o for o in self._lookalikes if o.unseen < c.lookalike_frames]
-        if band is not None:
-            new = [_Lookalike(x, np.zeros(2), size) for i, (x, size) in enumerate(found) if i not in taken]
-            self._lookalikes += new
+        if band is not None:  # what could be taken for the band (not the specks of a room's texture)
+            strong = c.reacquire_fraction * self.reference_mass
+            self._lookalikes += [
+                _Lookalike(x, np.zeros(2), size)
+                for i, (x, size, mass) in enumerate(found)
+                if i not in taken and mass >= strong and size >= 0.5 * self.recent_size
+            ]
 
     def _colour(self, hsv: np.ndarray, mask: np.ndarray, window) -> float:
         x, y, w, h = window

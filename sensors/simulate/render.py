@@ -128,6 +128,10 @@ def render_figure(cfg, rng, cam, shoulder_c, elbow, wrist, torso, head, visible,
     f = float(cam.K[0, 0])
     skin, shirt = (120, 160, 215), (110, 70, 60)
     noise = np.empty((cfg.height, cfg.width, 3), np.uint8)
+    # the sensor noise below is OpenCV's (cv2.randn, fast), whose generator is the process's own:
+    # seeded here from the simulation's seed (its own stream), the frames do not depend on what else
+    # the process drew from it before (another rendered clip)
+    cv2.setRNGSeed(int(np.random.default_rng([cfg.seed, 31]).integers(1, 2**31 - 1)))
     frames = []
     fractions = np.zeros(m)
     roi = None

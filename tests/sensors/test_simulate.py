@@ -20,6 +20,21 @@ def test_seeded_and_reproducible():
     assert not np.allclose(a.session.imu["yaw"], c.session.imu["yaw"])
 
 
+def test_rendered_frames_do_not_depend_on_what_the_process_drew_before():
+    """The video's sensor noise comes from OpenCV's generator, which the whole process shares: it
+    is seeded from the simulation's seed, so the same seed renders the same frames after another
+    clip (before, the tracker saw other noise after import-mocap had rendered a trial, and a test
+    of the shoulder target failed in the suite but not alone)."""
+    import cv2
+
+    a = simulate(seconds=0.6, seed=4)
+    cv2.randn(np.empty((8, 8), np.uint8), 0, 10)  # someone else's draw
+    b = simulate(seconds=0.6, seed=4)
+    c = simulate(seconds=0.6, seed=5)
+    assert all(np.array_equal(x, y) for x, y in zip(a.frames, b.frames, strict=True))
+    assert not np.array_equal(a.frames[0], c.frames[0])
+
+
 @pytest.mark.slow
 def test_rates_and_truth_are_consistent(sims):
     sim = sims["reach"]
