@@ -346,7 +346,7 @@ def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]], lanes: bool
             means, covs = r.filtered_means, r.filtered_covariances
         diag = mode.diagnostics(r, ci)
         result = camera_frame_result(inputs, system, means, covs, ci, diag, model_variance(mode, system))
-        out.append(hold_undetermined_shoulder(mode, inputs, result))  # the mode's own run falls back alike
+        out.append(hold_undetermined_shoulder(mode, inputs, result))  # as the mode's own run does
     return out
 
 

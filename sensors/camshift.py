@@ -381,13 +381,14 @@ class CamShiftTracker:
         self._last = None
         return TrackPoint(np.nan, np.nan, confidence, self._why)
 
-    def _reason(self, prob: np.ndarray, outside: np.ndarray | None) -> str:
-        """Why a frame has no position when nothing of the band's size was found in ``prob``: a
-        blob of its size in the back-projection ``outside`` the reachable region, one inside it
-        where a followed look-alike is (``lookalike``), or hidden."""
+    def _reason(self, reachable: np.ndarray, outside: np.ndarray | None) -> str:
+        """Why a frame has no position when nothing of the band's size was found: a blob of its
+        size in the back-projection ``outside`` the reachable region, one in the ``reachable``
+        back-projection (look-alikes not cut out) where a followed look-alike is (``lookalike``),
+        or hidden."""
         if outside is not None and self._reacquire(outside, lookalikes=True) is not None:
             return "outside_reach"
-        if self._lookalikes and self._reacquire(self._reachable, lookalikes=True) is not None:
+        if self._lookalikes and self._reacquire(reachable, lookalikes=True) is not None:
             return "lookalike"
         return "hidden"
 
@@ -419,19 +420,18 @@ class CamShiftTracker:
     def _track(self, hsv, mask, prob, outside, predicted) -> TrackPoint:
         c = self.config
         self._why = "hidden"
-        self._reachable = prob  # what the band's search may see, look-alikes included
-        prob = self._without_lookalikes(prob)
+        reachable, prob = prob, self._without_lookalikes(prob)
         returning = self.lost or self._gap > 0  # the band was not accepted on the last frame
         if self.lost:
             found = self._reacquire(prob)
             if found is None:
-                return TrackPoint(np.nan, np.nan, 0.0, self._reason(prob, outside))
+                return TrackPoint(np.nan, np.nan, 0.0, self._reason(reachable, outside))
             self.window, self.lost = found, False
         criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, c.max_iterations, c.epsilon_px)
         _, window = cv2.CamShift(prob, self.window, criteria)
         x, y, w, h = window
         if w < c.min_window_px or h < c.min_window_px:
-            self._why = self._reason(prob, outside)
+            self._why = self._reason(reachable, outside)
             return self._lose()
         mass, centre, colour = self._measure(prob, hsv, mask, window)
         self._gap += 1
@@ -444,7 +444,7 @@ class CamShiftTracker:
         if centre is None or mass < c.lost_fraction * self.reference_mass:
             near = self._near(prob, at, gate) if at is not None else None  # the band moved on
             if near is None:
-                self._why = self._reason(prob, outside)
+                self._why = self._reason(reachable, outside)
                 return self._lose(mass / self.reference_mass)
             window = near
             mass, centre, colour = self._measure(prob, hsv, mask, window)

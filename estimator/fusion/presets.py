@@ -73,9 +73,10 @@ def arm_sensors(mode, inputs) -> tuple[AbstractSensor, ...]:
         out.append(
             OrientationSensor(mode.imu, HeadingBias(mode.heading_prior_deg) if mode.heading_bias else None)
         )
-    out.append(WristBandSensor(wrist_camera(mode, mode.camera)))
+    out.append(WristBandSensor(wrist_camera(mode)))
     if "accelerometer" in has and (motion is not None or raw):
-        out.append(AccelerometerSensor(*accelerometer_at_joint(mode, mode.accelerometer, motion)))
+        model, bias = accelerometer_at_joint(mode, mode.accelerometer, motion)
+        out.append(AccelerometerSensor(model, motion, bias))
     out.extend(shoulder_target)
     if raw:
         out.append(GyroscopeSensor(mode.gyroscope, GyroBias(mode.q_gyro_bias)))

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -192,21 +193,20 @@ class FreeShoulderSettings:
 
 
 def accelerometer_at_joint(mode, model, motion):
-    """The accelerometer's model, the shoulder's motion and its bias part for a mode: with a free
-    shoulder (``motion``) and ``shoulder_acc_bias_std`` above 0 the model reads the bias block."""
+    """The accelerometer's model and the bias part it reads, for a mode: with a free shoulder
+    (``motion``) and ``shoulder_acc_bias_std`` above 0 the model reads the bias block; else
+    ``(model, None)``."""
     bias = mode.shoulder_acc_bias
     if motion is None or not bias.prior_std > 0:
-        return model, motion, None
-    return (
-        dataclasses.replace(model, bias_block=SHOULDER_ACCELERATION_BIAS),
-        motion,
-        bias,
-    )
+        return model, None
+    return dataclasses.replace(model, bias_block=SHOULDER_ACCELERATION_BIAS), bias
 
 
-def wrist_camera(mode, camera):
+def wrist_camera(mode):
     """The wristband's camera model in ``mode``: with a free shoulder and ``shoulder_from_wrist``
-    off, one that holds the shoulder's blocks (gain fraction 0, ``estimator.core.kalman.held_gain``)."""
+    off, ``mode.camera`` holding the shoulder's blocks (gain fraction 0,
+    ``estimator.core.kalman.held_gain``)."""
+    camera = mode.camera
     if mode.shoulder != "free" or mode.shoulder_from_wrist:
         return camera
     held = {**dict(camera.gain_fractions), **dict.fromkeys(SHOULDER_BLOCKS, 0.0)}
@@ -265,8 +265,8 @@ def hold_undetermined_shoulder(mode, inputs, result):
         if free_rows is None or fixed_rows is None:
             continue
         keep = determined.reshape((-1,) + (1,) * (np.ndim(free_rows) - 1))
-        out[name] = jnp.where(jnp.asarray(keep), free_rows, fixed_rows)
-    shoulder = jnp.where(jnp.asarray(determined)[:, None], result.shoulder, 0.0)
+        out[name] = jax.device_put(np.where(keep, np.asarray(free_rows), np.asarray(fixed_rows)))
+    shoulder = jax.device_put(np.where(determined[:, None], np.asarray(result.shoulder), 0.0))
     # the counts of the run whose estimates the frames hold (the fixed one's where none is the free one's)
     counts = fixed.diagnostics if not determined.any() else result.diagnostics
     counts = {**counts, **{k: v for k, v in diagnostics.items() if k.startswith("shoulder_")}}

@@ -14,7 +14,6 @@ import optimistix as optx
 from estimator.core.batch import MapProblem, map_problem, solve_map
 from estimator.core.kalman import EKF
 from estimator.fusion.inputs import FusionInputs, jax_tree_astype
-from estimator.fusion.shoulder import hold_undetermined_shoulder
 from estimator.modes import ModeParameterError, Parameter, choose, register_mode
 from estimator.modes.filters import (
     ARM_PARAMETERS,
@@ -101,7 +100,7 @@ class BatchMode(ArmFilterMode):
             run.system.measurements[wrist].noise.scaled(scale),
         )
 
-    def run(self, inputs: FusionInputs) -> FusionResult:
+    def estimate(self, inputs: FusionInputs) -> FusionResult:
         with jax.enable_x64(True):
             return self._run64(jax_tree_astype(inputs, jnp.float64))
 
@@ -115,7 +114,7 @@ class BatchMode(ArmFilterMode):
         )
         diagnostics["batch_steps"] = int(sol.steps)
         diagnostics["batch_cost"] = float(sol.cost)
-        result = camera_frame_result(
+        return camera_frame_result(
             inputs,
             f.system,
             sol.means,
@@ -124,4 +123,3 @@ class BatchMode(ArmFilterMode):
             diagnostics,
             model_variance(self, f.system),
         )
-        return hold_undetermined_shoulder(self, inputs, result)

@@ -397,6 +397,15 @@ class ArmFilterMode(SensorSettings, FusionMode):
     def filter_algorithm(self):
         """The filter object (``EKF()`` or ``UKF(points)``)."""
 
+    @abc.abstractmethod
+    def estimate(self, inputs: FusionInputs) -> FusionResult:
+        """The mode's own estimate of a session (filtered, smoothed or solved)."""
+
+    def run(self, inputs: FusionInputs) -> FusionResult:
+        """:meth:`estimate`, with a free shoulder held to the fixed one's estimate on the frames the
+        data did not determine it (:func:`estimator.fusion.shoulder.hold_undetermined_shoulder`)."""
+        return hold_undetermined_shoulder(self, inputs, self.estimate(inputs))
+
     def diagnostics(self, res: FilterResult, cam_index) -> dict:
         """Camera update counts, the log-likelihood and the mean camera NIS of a filter run, and
         the re-initialisations: where ``camera.reset_after`` frames in a row failed the gate (the
@@ -588,7 +597,7 @@ def camera_frame_result(
     shoulder_cov = None
     if SHOULDER_POSITION in system.space:
         i = system.space.index(SHOULDER_POSITION)
-        shoulder_cov = np.asarray(covs[np.asarray(cam_index)][:, i, i])
+        shoulder_cov = np.asarray(covs)[np.asarray(cam_index)][:, i, i]  # on the host: no gather to compile
     return FusionResult(
         inputs.cam_t,
         elbow,
@@ -617,8 +626,8 @@ class EKFMode(ArmFilterMode):
     def filter_algorithm(self):
         return EKF()
 
-    def run(self, inputs: FusionInputs) -> FusionResult:
-        return hold_undetermined_shoulder(self, inputs, _filtered_result(self, inputs))
+    def estimate(self, inputs: FusionInputs) -> FusionResult:
+        return _filtered_result(self, inputs)
 
 
 @register_mode
@@ -634,8 +643,8 @@ class UKFMode(ArmFilterMode):
     def filter_algorithm(self):
         return UKF(self.points)
 
-    def run(self, inputs: FusionInputs) -> FusionResult:
-        return hold_undetermined_shoulder(self, inputs, _filtered_result(self, inputs))
+    def estimate(self, inputs: FusionInputs) -> FusionResult:
+        return _filtered_result(self, inputs)
 
 
 @register_mode
@@ -657,11 +666,11 @@ class RTSMode(ArmFilterMode):
     def filter_algorithm(self):
         return UKF(self.points) if self.unscented else EKF()
 
-    def run(self, inputs: FusionInputs) -> FusionResult:
+    def estimate(self, inputs: FusionInputs) -> FusionResult:
         r = smooth_session(self, inputs)
         sm, f = r.smoothed, r.run
         diag = {**self.diagnostics(f.filtered, f.camera_index), **branch_diagnostics(f)}
-        result = camera_frame_result(
+        return camera_frame_result(
             inputs,
             f.system,
             sm.smoothed_means,
@@ -670,4 +679,3 @@ class RTSMode(ArmFilterMode):
             diag,
             model_variance(self, f.system),
         )
-        return hold_undetermined_shoulder(self, inputs, result)
