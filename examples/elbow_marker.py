@@ -121,10 +121,11 @@ def main(out_dir: str = "elbow-marker-demo", seconds: float = 6.0, seed: int = 1
     from estimator.modes.filters import IDEAL_ARM
     from estimator.replay import replay
     from sensors.session import read_session
+    from sensors.simulate import IDEAL_ARM as IDEAL_ARM_TRAITS
     from sensors.simulate import simulate, write_simulation
 
     estimator.configure()
-    sim = simulate(seconds=seconds, seed=seed, exercise="abduction", video=False)
+    sim = simulate(seconds=seconds, seed=seed, exercise="abduction", video=False, **IDEAL_ARM_TRAITS)
     folder = write_simulation(sim, Path(out_dir))
     add_sensor_columns(folder, [ElbowMarker()], seed=seed, camera=sim.camera_true)
     session = read_session(folder)

@@ -156,9 +156,9 @@ def choose(tuning: list, geo: list) -> tuple[dict, list]:
     """The grid's winner on the tuning sessions (see the module docstring) and the candidates'
     scores. A setting that does not follow the simulated long-session drift (``DRIFT``) is not
     eligible."""
-    from sensors.simulate import simulate
+    from sensors.simulate import IDEAL_ARM, simulate
 
-    drift = simulate(**DRIFT).session
+    drift = simulate(**DRIFT, **IDEAL_ARM).session  # the drift alone, on the model's arm
     drift_geo = replay(drift, "geometric").metrics["elbow"]["mean_cm"]
     table = []
     for values in tqdm(list(itertools.product(*GRID.values())), desc="grid", unit="setting"):
@@ -240,8 +240,9 @@ def page(params, results, grid, subjects, command) -> str:
     lines += [
         "",
         "The grid (tuning subjects, exact set-up, `ekf`, before `model_error_cm`). drift: the elbow",
-        f"against `geometric`'s on a simulated {DRIFT['seconds']:g} s session whose IMU heading drifts",
-        f"{DRIFT['heading_drift_deg_per_s']:g} deg/s; a setting above {DRIFT_RATIO:g} is not eligible"
+        f"against `geometric`'s on a simulated {DRIFT['seconds']:g} s session (the ideal arm) whose",
+        f"IMU heading drifts {DRIFT['heading_drift_deg_per_s']:g} deg/s; a setting above",
+        f"{DRIFT_RATIO:g} is not eligible"
         + (
             "."
             if any(c[1]["drift_ratio"] <= DRIFT_RATIO for c in grid)

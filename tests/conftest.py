@@ -50,9 +50,10 @@ def _release_compiled_programs():
 @pytest.fixture(autouse=True, scope="module")
 def _ideal_arm(request):
     """A test module that sets ``IDEAL_ARM_SIMULATOR = True`` tests the filters' maths on the simulator's
-    ideal arm (exactly the 4-DOF model): every mode it gets by name starts from
-    ``estimator.modes.filters.IDEAL_ARM`` (the settings before the real-arm defaults) instead of
-    the real-arm defaults. Active before the module's own fixtures (autouse, module scope)."""
+    ideal arm (exactly the 4-DOF model; it simulates with ``tests.ideal.simulate``): every mode it
+    gets by name starts from ``estimator.modes.filters.IDEAL_ARM`` (the settings before the real-arm
+    defaults) instead of the real-arm defaults. Active before the module's own fixtures (autouse,
+    module scope)."""
     if not getattr(request.module, "IDEAL_ARM_SIMULATOR", False):
         yield
         return

@@ -223,3 +223,39 @@ def test_the_interval_calibration_is_the_file_the_coverage_script_writes_and_its
     assert tool.conformal_margin(scores[:5], 0.9) == float("inf")  # too few to choose from
     row = {"lo": 1.0, "hi": 2.0, "truth": 2.5}
     assert tool.outside(row) == 0.5 and tool.outside({**row, "truth": 1.5}) == 0.0
+
+
+def test_simulator_traits_example_measures_the_real_arm_beside_the_simulators(tmp_path):
+    """examples/simulator_traits.py on the committed excerpts: the real forearm leaves the IMU's
+    flexion plane by 18-21 deg on these excerpts (the whole trials: 14.0, 10.0, 17.8) and the shoulder
+    moves by centimetres; the simulator's default arm is of the same size, its ideal arm has neither."""
+    import shutil
+
+    data = ROOT / "tests" / "data" / "ue-adl"
+    (tmp_path / "root" / "ADL001").mkdir(parents=True)
+    shutil.copy(data / "ADL001_static.csv", tmp_path / "root" / "ADL001" / "ADL001_static.csv")
+    for trial in ("ADL001CR1", "ADL001DL1", "ADL001DR1"):
+        shutil.copy(data / f"{trial}_excerpt.csv", tmp_path / "root" / "ADL001" / f"{trial}.csv")
+    rows = {}
+    for flags in ([], ["--ideal-arm"]):
+        proc = subprocess.run(
+            [sys.executable, str(ROOT / "examples" / "simulator_traits.py"), "root", "--subjects", "ADL001"]
+            + ["--seeds", "1", "--per-trial", *flags],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            cwd=tmp_path,
+        )
+        assert proc.returncode == 0, proc.stderr
+        for name, *values in re.findall(
+            r"^(\w[\w ]*?) ([\d.]+) ([\d.]+) ([\d.]+) ([\d.]+)$", proc.stdout, re.M
+        ):
+            rows[(name, bool(flags))] = [float(v) for v in values]
+    for trial in ("ADL001CR1", "ADL001DL1", "ADL001DR1"):
+        out_of_plane, _, shoulder_rms, _ = rows[(trial, False)]
+        assert 7.0 < out_of_plane < 22.0 and 0.3 < shoulder_rms < 4.0, (trial, rows[(trial, False)])
+    simulated = [v for (name, ideal), v in rows.items() if "seed" in name and not ideal]
+    ideal = [v for (name, ideal), v in rows.items() if "seed" in name and ideal]
+    assert len(simulated) == len(ideal) == 5
+    assert all(10.0 < v[0] < 20.0 and 0.5 < v[2] < 3.0 for v in simulated), simulated
+    assert all(v == [0.0, 0.0, 0.0, 0.0] for v in ideal), ideal

@@ -19,7 +19,9 @@ What is simulated
   changes and MJPG compression. ``truth_camera.csv`` gives the wrist's true pixel per frame.
 """
 
+from sensors.simulate.config import IDEAL_ARM as IDEAL_ARM
 from sensors.simulate.config import LIVING_ROOM as LIVING_ROOM
+from sensors.simulate.config import REAL_ARM as REAL_ARM
 from sensors.simulate.config import REALISTIC_SETUP as REALISTIC_SETUP
 from sensors.simulate.config import UNMODELLED_ERRORS as UNMODELLED_ERRORS
 from sensors.simulate.config import Simulation as Simulation
@@ -35,6 +37,8 @@ from sensors.simulate.session import truth_camera_table as truth_camera_table
 from sensors.simulate.session import write_simulation as write_simulation
 
 __all__ = [
+    "IDEAL_ARM",
+    "REAL_ARM",
     "LIVING_ROOM",
     "UNMODELLED_ERRORS",
     "REALISTIC_SETUP",

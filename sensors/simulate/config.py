@@ -14,8 +14,10 @@ from sensors.simulate.exercises import EXERCISES
 SHOULDER_TARGET_BGR = (200, 40, 200)  # magenta (OpenCV hue ~150), far from the band's green
 
 
-# What a real set-up adds on top of the sensor noise: a 2 deg sensor mounting error, 2 cm of
-# shoulder-girdle motion per 90 deg of elevation, and a camera pose calibrated to 0.5 deg / 1 cm.
+# What a real set-up adds on top of the sensor noise (``--unmodelled-errors``; made for the ideal
+# arm, whose values of the first two it sets; on the real arm it sets them lower): a 2 deg sensor
+# mounting error, 2 cm of shoulder-girdle motion per 90 deg of elevation, and a camera pose
+# calibrated to 0.5 deg / 1 cm.
 UNMODELLED_ERRORS = {
     "mounting_error_deg": 2.0,
     "shoulder_motion_m": 0.02,
@@ -24,11 +26,36 @@ UNMODELLED_ERRORS = {
 }
 
 
-# A real set-up's systematic errors that a calibration must learn (``--realistic-setup``): arm
-# lengths from a tape measure (up to 1.5 cm off), the camera pose off by 5 mm / 0.4 deg, the IMU
-# strapped 3 deg off the humerus, the band's centroid 2 cm up the forearm from the wrist joint, the
-# camera's clock 25 ms late, and a forearm that leaves the sensor's flexion plane (a 10 deg
-# carrying angle at full extension, less when flexed), with the shoulder girdle moving.
+# The real arm's traits that the 4-DOF model leaves out, on by default, sized from the shared real
+# arms' tuning subjects (examples/simulator_traits.py): the forearm out of the sensor's flexion
+# plane (a carrying angle that flexion keeps, wandering a few degrees), the sensor strapped a few
+# degrees off the humerus, and the shoulder joint moving with elevation and with the trunk.
+REAL_ARM = {
+    "carrying_angle_deg": 13.5,
+    "carrying_angle_fade": 0.0,
+    "forearm_wander_deg": 5.0,
+    "mounting_error_deg": 3.0,
+    "shoulder_motion_m": 0.03,
+    "shoulder_sway_m": 0.025,
+}
+# The arm the 4-DOF model describes (``--ideal-arm``): for tests of the maths.
+IDEAL_ARM = {
+    "carrying_angle_deg": 0.0,
+    "carrying_angle_fade": 2.0 / 3.0,
+    "forearm_wander_deg": 0.0,
+    "mounting_error_deg": 0.0,
+    "shoulder_motion_m": 0.0,
+    "shoulder_sway_m": 0.0,
+}
+
+
+# A real set-up's systematic errors that a calibration must learn (``--realistic-setup``), on
+# whichever arm: arm lengths from a tape measure (up to 1.5 cm off), the camera pose off by 5 mm /
+# 0.4 deg, the IMU strapped 3 deg off the humerus, the band's centroid 2 cm up the forearm from the
+# wrist joint, the camera's clock 25 ms late. (Before the real arm was the default this preset also
+# held the arm's traits: a 10 deg carrying angle losing two thirds by 90 deg of flexion and 2 cm of
+# shoulder motion; ``{**IDEAL_ARM, **REALISTIC_SETUP, "carrying_angle_deg": 10.0,
+# "shoulder_motion_m": 0.02}`` is that session.)
 REALISTIC_SETUP = {
     "length_error_m": 0.015,
     "extrinsics_error_deg": 0.4,
@@ -36,8 +63,6 @@ REALISTIC_SETUP = {
     "mounting_error_deg": 3.0,
     "band_offset_m": 0.02,
     "camera_delay_s": 0.025,
-    "carrying_angle_deg": 10.0,
-    "shoulder_motion_m": 0.02,
 }
 
 
@@ -71,16 +96,20 @@ class SimulationConfig:
     heading_drift_deg_per_s: float = 0.1
     heading_random_walk_deg: float = 0.15  # per sqrt(s)
     soft_tissue_deg: float = 1.0
-    # Error sources the 4-DOF model does not represent, off by default (see UNMODELLED_ERRORS):
-    mounting_error_deg: float = 0.0  # the sensor's x axis is never exactly along the humerus
-    shoulder_motion_m: float = 0.0  # shoulder-girdle lift per 90 deg of arm elevation
+    # The real arm's traits that the 4-DOF model does not represent, on by default (REAL_ARM;
+    # IDEAL_ARM turns them off; shoulder_sway_m below is one of them):
+    mounting_error_deg: float = REAL_ARM["mounting_error_deg"]  # the strap is never along the humerus
+    shoulder_motion_m: float = REAL_ARM["shoulder_motion_m"]  # shoulder-girdle lift per 90 deg of elevation
+    carrying_angle_deg: float = REAL_ARM["carrying_angle_deg"]  # the forearm out of the flexion plane
+    carrying_angle_fade: float = REAL_ARM["carrying_angle_fade"]  # the share of it lost by 90 deg of flexion
+    forearm_wander_deg: float = REAL_ARM["forearm_wander_deg"]  # its slow random change (std, below 0.3 Hz)
+    # A calibrated camera pose, off by default (see UNMODELLED_ERRORS):
     extrinsics_error_deg: float = 0.0  # session.json's camera pose is a calibration, not the truth
     extrinsics_error_m: float = 0.0
     # A real set-up's systematic errors, off by default (see REALISTIC_SETUP):
     length_error_m: float = 0.0  # session.json's lengths are off by up to this (tape measure)
     band_offset_m: float = 0.0  # the band's centre lies this far up the forearm from the wrist joint
     camera_delay_s: float = 0.0  # camera timestamps are this much later than the capture
-    carrying_angle_deg: float = 0.0  # the forearm's angle out of the flexion plane at full extension
     pixel_noise_px: float = 1.5  # only for camera.csv written without video
     outlier_fraction: float = 0.0  # camera.csv without video: frames off by outlier_px
     outlier_px: tuple[float, float] = (20.0, 60.0)
@@ -107,7 +136,7 @@ class SimulationConfig:
     lighting_changes: tuple = ()  # ((time_s, gain, warmth), ...): brightness gain, colour cast
     # The shoulder's sway with the trunk (a seated patient leaning, breathing): a slow random
     # displacement in S's horizontal plane, this large at most (m), beside shoulder_motion_m's lift
-    shoulder_sway_m: float = 0.0
+    shoulder_sway_m: float = REAL_ARM["shoulder_sway_m"]
     # Raw inertial signals in imu.csv (gyr_*, acc_*, mag_* with magnetometer), in the sensor's frame
     # (the device orientation's, without its heading drift and noise): the rate of turn with a
     # constant bias, the specific force of the sensor at sensor_offset_m (m, the humerus frame,

@@ -8,7 +8,7 @@ import functools
 import numpy as np
 
 from sensors.session import Session, Table
-from sensors.simulate.config import Simulation
+from sensors.simulate.config import IDEAL_ARM, Simulation
 from sensors.simulate.session import simulate
 
 HOSTILE_KINDS = (
@@ -46,8 +46,10 @@ def _hostile_base(
     exercise: str, imu_rate_hz: float, camera_rate_hz: float, seconds: float, seed: int
 ) -> Simulation:
     """The simulations hostile sessions are cut from (cached: simulating costs far more than
-    cutting, and sessions of new lengths would compile the simulator's JAX parts anew)."""
+    cutting, and sessions of new lengths would compile the simulator's JAX parts anew), on the
+    ideal arm: what they break is the streams, not the arm's model."""
     return simulate(
+        **IDEAL_ARM,
         seconds=seconds,
         seed=seed,
         exercise=exercise,

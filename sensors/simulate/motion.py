@@ -140,11 +140,29 @@ def _random_rotation(rng, angle_deg: float) -> np.ndarray:
     return rotvec_to_matrix(axis / np.linalg.norm(axis) * math.radians(angle_deg))
 
 
-def carrying_angle(cfg: SimulationConfig, flexion) -> np.ndarray:
+def carrying_angle(cfg: SimulationConfig, flexion, t=None) -> np.ndarray:
     """The true forearm's deviation out of the flexion plane (rad): ``carrying_angle_deg`` at full
-    extension, falling to a third of it at 90 deg of flexion and beyond (as the carrying angle does)."""
-    fade = 1.0 - (2.0 / 3.0) * np.clip(np.asarray(flexion) / (np.pi / 2), 0.0, 1.0)
-    return math.radians(cfg.carrying_angle_deg) * fade
+    extension, losing ``carrying_angle_fade`` of it by 90 deg of flexion (the anatomical carrying
+    angle's two thirds; the real arms' angle to the IMU's plane keeps it), plus, at times ``t``, a
+    slow random wander of ``forearm_wander_deg`` (std; its own random stream (seed, 17))."""
+    fade = 1.0 - cfg.carrying_angle_fade * np.clip(np.asarray(flexion) / (np.pi / 2), 0.0, 1.0)
+    angle = math.radians(cfg.carrying_angle_deg) * fade
+    if t is not None and cfg.forearm_wander_deg > 0:
+        angle = angle + math.radians(cfg.forearm_wander_deg) * _slow_noise(
+            np.random.default_rng([cfg.seed, 17]), t
+        )
+    return angle
+
+
+def _slow_noise(rng, t, bands=(0.05, 0.3), terms: int = 4) -> np.ndarray:
+    """A smooth random signal of unit standard deviation at times ``t`` (s): ``terms`` sines with
+    frequencies drawn from ``bands`` (Hz) and random phases."""
+    t = np.asarray(t, float)
+    out = np.zeros(len(t))
+    for _ in range(terms):
+        f, phase = rng.uniform(*bands), rng.uniform(0, 2 * np.pi)
+        out += np.sqrt(2.0 / terms) * np.sin(2 * np.pi * f * t + phase)
+    return out
 
 
 def _sway(cfg: SimulationConfig, t) -> np.ndarray:
@@ -174,7 +192,7 @@ def _joints(cfg: SimulationConfig, R, flexion, geom, t=None):
     if t is not None:
         shoulder = shoulder + _sway(cfg, t)
     elbow = np.asarray(_elbow(R, geom))
-    wrist = np.asarray(_wrist(R, flexion, geom, carrying_angle(cfg, flexion)))
+    wrist = np.asarray(_wrist(R, flexion, geom, carrying_angle(cfg, flexion, t)))
     return shoulder, shoulder + elbow, shoulder + wrist
 
 

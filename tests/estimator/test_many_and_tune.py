@@ -11,7 +11,8 @@ from estimator import get_mode, replay
 from estimator.app.cli import main
 from estimator.calibrate.tune import tune
 from estimator.many import parameter_grid, replay_many
-from sensors.simulate import simulate, write_simulation
+from sensors.simulate import write_simulation
+from tests.ideal import simulate
 
 # the filters' maths on the simulator's ideal arm: modes by name start from IDEAL_ARM (tests/conftest.py)
 IDEAL_ARM_SIMULATOR = True

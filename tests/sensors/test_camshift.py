@@ -78,8 +78,10 @@ def living_room(request):
     """8 s clips with a ball of nearby hue (15 hue units off) circling the wrist, a hand passing in
     front of the band for 0.6 s and 1.0 s, a lamp going down to 60 % and up to 125 %, someone
     walking past in front of the camera, and an object 4 hue units off the band's colour carried
-    slowly across the band (it hides the band for ~8 frames and stays beside it before and after)."""
-    from sensors.simulate import LIVING_ROOM, simulate
+    slowly across the band (it hides the band for ~8 frames and stays beside it before and after).
+    On the ideal arm, whose motion these clips' occlusions and pass were laid over."""
+    from sensors.simulate import LIVING_ROOM
+    from tests.ideal import simulate
 
     seed, exercise = request.param
     sim = simulate(seconds=8.0, seed=seed, exercise=exercise, **LIVING_ROOM)

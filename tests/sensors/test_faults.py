@@ -18,8 +18,9 @@ from sensors.faults import StreamMonitor
 from sensors.record import ClockMapper, open_imu
 from sensors.serial_imu import ImuReading
 from sensors.session import read_session
-from sensors.simulate import simulate, write_simulation
+from sensors.simulate import write_simulation
 from sensors.video import VideoSource
+from tests.ideal import simulate
 
 # the filters' maths on the simulator's ideal arm: modes by name start from IDEAL_ARM (tests/conftest.py)
 IDEAL_ARM_SIMULATOR = True

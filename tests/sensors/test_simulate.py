@@ -114,8 +114,36 @@ def test_realistic_setup_has_the_systematic_errors_it_states():
     wrist = truth.stack("wrist_x", "wrist_y", "wrist_z") - shoulder
     alpha, off = flexion_from_wrist(sim.R_true, wrist, geom)
     np.testing.assert_allclose(alpha, sim.flexion_true, atol=1e-9)
-    beta = carrying_angle(cfg, sim.flexion_true)
+    beta = carrying_angle(cfg, sim.flexion_true, sim.imu_t)
     np.testing.assert_allclose(off, cfg.forearm_length * np.sin(beta), atol=1e-9)
-    assert np.degrees(beta).max() > 8.0 and np.degrees(carrying_angle(cfg, np.pi / 2)) == pytest.approx(
-        10 / 3
-    )
+    # the real arm's (REAL_ARM): 13.5 deg whatever the flexion, wandering by 5 deg (std, slow)
+    assert np.degrees(carrying_angle(cfg, np.array([0.0, np.pi / 2]))) == pytest.approx([13.5, 13.5])
+    assert 5.0 < np.degrees(beta).min() and np.degrees(beta).max() < 22.0 and np.degrees(np.ptp(beta)) > 1.0
+
+
+def test_the_default_arm_is_the_real_arm_and_the_ideal_arm_the_model():
+    """The simulator's defaults carry REAL_ARM's traits (the forearm out of the sensor's plane, the
+    strap off the humerus, the shoulder moving); IDEAL_ARM gives the 4-DOF model's arm back, the
+    session the simulator made before the real arm was its default (its random streams unchanged)."""
+    from models.arm import ArmGeometry, flexion_from_wrist
+    from sensors.simulate import IDEAL_ARM, REAL_ARM
+
+    real = simulate(seconds=3.0, seed=5, exercise="reach", video=False)
+    ideal = simulate(seconds=3.0, seed=5, exercise="reach", video=False, **IDEAL_ARM)
+    assert {k: getattr(real.config, k) for k in REAL_ARM} == REAL_ARM
+    np.testing.assert_array_equal(real.R_true, ideal.R_true)  # the same motion of the humerus
+    np.testing.assert_array_equal(ideal.mounting, np.eye(3))
+    assert np.degrees(float(so3.rotation_angle(real.mounting))) == pytest.approx(3.0)
+    geom = ArmGeometry(ideal.config.upper_arm_length, ideal.config.forearm_length)
+    for sim, moved_cm, off_cm in ((ideal, (0.0, 1e-9), (0.0, 1e-9)), (real, (0.5, 4.0), (4.0, 9.0))):
+        truth = sim.session.truth
+        shoulder = truth.stack("shoulder_x", "shoulder_y", "shoulder_z")
+        moved = 100 * np.linalg.norm(shoulder - shoulder.mean(0), axis=1).max()
+        _, off = flexion_from_wrist(sim.R_true, truth.stack("wrist_x", "wrist_y", "wrist_z") - shoulder, geom)
+        assert moved_cm[0] <= moved <= moved_cm[1] and off_cm[0] <= 100 * np.abs(off).max() <= off_cm[1]
+    # the camera pixels of the ideal arm are the 4-DOF model's: the same as before the real arm
+    np.testing.assert_allclose(ideal.wrist_pixel[:3], IDEAL_REACH_SEED5_PIXELS, atol=1e-3)
+
+
+# the first three true pixels of reach, seed 5, as the simulator made them before REAL_ARM (99e455e)
+IDEAL_REACH_SEED5_PIXELS = [[396.80481, 228.40018], [397.44394, 228.42140], [398.09390, 228.45602]]

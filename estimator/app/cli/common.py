@@ -52,14 +52,22 @@ _UNMODELLED_HELP = (
 
 _REALISTIC_HELP = (
     "a real set-up's systematic errors: taped lengths, camera pose and clock off, IMU strapped 3 deg "
-    "off, band 2 cm from the wrist joint, a carrying angle, shoulder motion"
+    "off, band 2 cm from the wrist joint"
+)
+
+
+_IDEAL_ARM_HELP = (
+    "the arm the 4-DOF model describes, without the real arm's traits that the simulator has by "
+    "default (the forearm out of the sensor's plane, the strap 3 deg off, the shoulder moving)"
 )
 
 
 def _sim_overrides(args) -> dict:
-    from sensors.simulate import LIVING_ROOM, REALISTIC_SETUP, UNMODELLED_ERRORS
+    from sensors.simulate import IDEAL_ARM, LIVING_ROOM, REALISTIC_SETUP, UNMODELLED_ERRORS
 
-    out = dict(UNMODELLED_ERRORS) if args.unmodelled_errors else {}
+    out = dict(IDEAL_ARM) if getattr(args, "ideal_arm", False) else {}
+    if args.unmodelled_errors:
+        out.update(UNMODELLED_ERRORS)
     if getattr(args, "realistic_setup", False):
         out.update(REALISTIC_SETUP)
     if getattr(args, "living_room", False):

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from estimator.app.cli.common import (
+    _IDEAL_ARM_HELP,
     _REALISTIC_HELP,
     _UNMODELLED_HELP,
     UsageError,
@@ -54,6 +55,7 @@ def _add_demo(sub) -> None:
     )
     d.add_argument("--unmodelled-errors", action="store_true", help=_UNMODELLED_HELP)
     d.add_argument("--realistic-setup", action="store_true", help=_REALISTIC_HELP)
+    d.add_argument("--ideal-arm", action="store_true", help=_IDEAL_ARM_HELP)
     d.add_argument("--params", type=Path, help="parameters for the filter modes from a JSON file")
 
 

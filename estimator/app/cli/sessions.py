@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from estimator.app.cli.common import (
+    _IDEAL_ARM_HELP,
     _REALISTIC_HELP,
     _UNMODELLED_HELP,
     UsageError,
@@ -58,6 +59,7 @@ def _add_simulate(sub) -> None:
     )
     s.add_argument("--unmodelled-errors", action="store_true", help=_UNMODELLED_HELP)
     s.add_argument("--realistic-setup", action="store_true", help=_REALISTIC_HELP)
+    s.add_argument("--ideal-arm", action="store_true", help=_IDEAL_ARM_HELP)
     s.add_argument(
         "--living-room",
         action="store_true",

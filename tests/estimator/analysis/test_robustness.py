@@ -142,7 +142,7 @@ def test_unix_time_stamps_fuse_in_float32_as_relative_ones_in_float64():
 
     from estimator.fusion.inputs import prepare, time_origin
     from estimator.replay import replay
-    from sensors.simulate import simulate
+    from tests.ideal import simulate
 
     plain = simulate(seconds=2.0, seed=3, video=False).session
     stamped = copy.deepcopy(plain)

@@ -82,7 +82,7 @@ def test_single_process_and_a_local_dask_cluster_write_the_same_results(archive,
         ("p2/day1", "ok"),
         ("p2/day2", "error"),
     ]
-    assert all(float(r["wrist_mean_cm"]) < 3.0 for r in rows[:3])  # simulated sessions: cm-level
+    assert all(float(r["wrist_mean_cm"]) < 6.0 for r in rows[:3])  # simulated sessions: cm-level
     assert rows[3]["frames"] == "" and "armtrack-session/1" in rows[3]["error"]
     for r in rows[:3]:
         metrics = json.loads((here / r["session"] / "metrics_ekf.json").read_text())

@@ -41,7 +41,7 @@ def test_replay_writes_the_contract_files(sim_folder, tmp_path, capsys):
     m = json.loads(met.read_text())
     assert m["mode"] == "geometric" and m["frames"] == len(rows) - 1
     assert set(m["wrist"]) >= {"mean_cm", "rmse_cm", "p95_cm", "max_cm", "rmse_xyz_cm"}
-    assert 0.1 < m["elbow"]["mean_cm"] < 3.0 and 0.1 < m["wrist"]["mean_cm"] < 6.0  # sane, not a target
+    assert 0.1 < m["elbow"]["mean_cm"] < 6.0 and 0.1 < m["wrist"]["mean_cm"] < 8.0  # sane, not a target
     assert_figure(plot, min_size=(1000, 700))  # the mode's line drawn
     assert "geometric" in capsys.readouterr().out
 
@@ -163,15 +163,17 @@ def test_corrupt_session_exits_2_from_the_console_entry_point(sim_folder, tmp_pa
 
 @pytest.mark.slow
 def test_demo_prints_the_table_and_writes_both_files(tmp_path, capsys):
-    """The demo pipeline (reach, seed 0, rendered and tracked; 8 s instead of the default 20 s to
-    keep the suite short): the paper's accuracy."""
+    """The demo pipeline (reach, seed 0, the simulator's real arm, rendered and tracked; 8 s instead
+    of the default 20 s to keep the suite short): the paper's wrist accuracy (4-6 cm), the elbow as
+    the IMU alone gives it on real arms (geometric 2.4-2.9 cm on the shared trials; measured here
+    3.0; the paper's 2 cm holds on the ideal arm)."""
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--seconds", "8"]) == 0
     text = capsys.readouterr().out
     assert "geometric" in text and "wrist mean" in text
     metrics = json.loads((out / "metrics.json").read_text())
     (geo,) = [m for m in metrics["modes"] if m["mode"] == "geometric"]
-    assert geo["elbow"]["mean_cm"] <= 2.0 and geo["wrist"]["mean_cm"] <= 6.0
+    assert geo["elbow"]["mean_cm"] <= 3.5 and geo["wrist"]["mean_cm"] <= 6.0
     assert metrics["tracking"]["lost"] == 0 and metrics["tracking"]["median_px"] < 4.0
     assert_figure(out / "comparison.png", min_size=(1000, 700), colours=4)  # the modes, one colour each
     assert (out / "session" / "camera.csv").exists()
@@ -201,6 +203,16 @@ def test_simulate_realistic_setup_writes_its_errors(tmp_path):
     for key, value in REALISTIC_SETUP.items():
         assert meta["simulation"][key] == pytest.approx(value), key
     assert meta["subject"]["forearm_length"] != 0.27  # taped, not the truth
+
+
+def test_simulate_has_the_real_arm_by_default_and_the_ideal_arm_on_request(tmp_path):
+    from sensors.simulate import IDEAL_ARM, REAL_ARM
+
+    for flags, arm in (([], REAL_ARM), (["--ideal-arm"], IDEAL_ARM)):
+        folder = tmp_path / f"arm{len(flags)}"
+        assert main(["simulate", str(folder), "--seconds", "1", "--no-video", *flags]) == 0
+        meta = json.loads((folder / "session.json").read_text())["simulation"]
+        assert {k: meta[k] for k in arm} == pytest.approx(arm), flags
 
 
 def test_replay_without_a_mode_smooths_and_one_parameter_file_drives_every_mode(sim_folder, tmp_path, capsys):

@@ -17,9 +17,10 @@ from estimator.replay import replay
 from sensors.emulators import XbusEmulator
 from sensors.record import open_imu
 from sensors.session import SessionClock, read_session
-from sensors.simulate import simulate, write_simulation
+from sensors.simulate import write_simulation
 from sensors.video import VideoSource
 from tests.figures import assert_figure
+from tests.ideal import simulate
 from tests.paths import ROOT
 
 # the filters' maths on the simulator's ideal arm: modes by name start from IDEAL_ARM (tests/conftest.py)

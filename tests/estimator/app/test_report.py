@@ -32,7 +32,8 @@ def _csv(path: Path) -> dict[str, np.ndarray]:
 
 @pytest.fixture(scope="module")
 def reported(tmp_path_factory):
-    """A 12 s simulated elbow-flexion session with a date, and `armtrack report` run on it once."""
+    """A 12 s simulated elbow-flexion session (the ideal arm) with a date, and `armtrack report` run
+    on it once."""
     folder = tmp_path_factory.mktemp("report") / "s1"
     assert (
         main(
@@ -48,6 +49,7 @@ def reported(tmp_path_factory):
                 "2",
                 "--date",
                 "2026-03-02",
+                "--ideal-arm",
             ]
         )
         == 0
@@ -60,7 +62,7 @@ def reported(tmp_path_factory):
 def test_report_page_is_self_contained_and_holds_the_measures(reported):
     from html.parser import HTMLParser
 
-    from sensors.simulate import simulate
+    from tests.ideal import simulate
 
     page = (reported / "report.html").read_text()
 
@@ -358,7 +360,7 @@ def test_measures_from_the_smoothed_estimate_match_the_truths_on_seeded_sessions
     the session's repetitions mean |elbow range error| < 3 deg, |SPARC error| < 5 %, |movement
     time error| < 50 ms (examples/measures_validation.py measures 12 sessions and every mode)."""
     from estimator.replay import replay
-    from sensors.simulate import simulate
+    from tests.ideal import simulate
 
     rom, sparc, mt = [], [], []
     for exercise, seed in (("reach", 0), ("abduction", 1)):

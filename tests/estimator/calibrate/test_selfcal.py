@@ -26,7 +26,8 @@ from models.camera import PinholeCamera, look_at
 from models.measurements import WristPixel
 from models.noise import Cauchy, Isotropic, Robust
 from models.robust import robust_sqrt
-from sensors.simulate import simulate, write_simulation
+from sensors.simulate import write_simulation
+from tests.ideal import simulate  # the camera's pose alone, on the model's arm
 
 
 def _angle_deg(A, B):

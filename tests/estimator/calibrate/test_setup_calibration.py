@@ -11,7 +11,8 @@ from estimator.app.cli import main
 from estimator.calibrate.setup import PRIOR_STD, calibrate_session_setup
 from estimator.replay import replay
 from sensors.session import read_session
-from sensors.simulate import simulate, write_simulation
+from sensors.simulate import write_simulation
+from tests.ideal import simulate  # the set-up's errors alone, on the model's arm
 
 DELAY = 0.025  # the simulated camera's clock: 25 ms late
 

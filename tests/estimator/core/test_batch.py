@@ -18,7 +18,7 @@ from estimator.core.batch import (
 )
 from estimator.fusion.inputs import jax_tree_astype
 from models.robust import robust_sqrt
-from sensors.simulate import simulate
+from tests.ideal import simulate
 
 # the filters' maths on the simulator's ideal arm: modes by name start from IDEAL_ARM (tests/conftest.py)
 IDEAL_ARM_SIMULATOR = True

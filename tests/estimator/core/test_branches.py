@@ -14,7 +14,7 @@ from estimator.fusion.inputs import prepare
 from estimator.modes import ModeParameterError
 from estimator.modes.filters import IDEAL_ARM, WRIST, arm_system
 from sensors.mocap import VirtualSensors, import_trial, virtual_session
-from sensors.simulate import simulate
+from tests.ideal import simulate
 from tests.paths import DATA as _DATA
 
 # the filters' maths on the simulator's ideal arm: modes by name start from IDEAL_ARM (tests/conftest.py)

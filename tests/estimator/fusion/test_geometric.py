@@ -9,7 +9,7 @@ from models import so3
 from models.arm import ArmGeometry, forward_kinematics
 from models.camera import PinholeCamera, look_at, project
 from models.geometry import choose_candidate
-from sensors.simulate import simulate
+from tests.ideal import simulate  # the paper's geometry on the arm it describes
 
 GEOM = ArmGeometry.from_degrees(0.30, 0.27)
 DOWN = np.asarray(so3.euler_zyx_to_matrix(np.array([0.0, np.pi / 2, 0.0])))  # arm hanging down

@@ -12,7 +12,7 @@ import pytest
 import estimator
 from estimator.fusion.magnetometer import field_reference
 from estimator.replay import replay
-from sensors.simulate import simulate
+from tests.ideal import simulate  # the refusal on the model's arm
 
 KW = dict(seconds=10.0, seed=3, exercise="abduction", video=False, raw_imu=True, magnetometer=True)
 # 4 s of a field 0.05 east and 0.1 up of the earth's (unit, 60 deg dip): the heading turns by 6

@@ -14,7 +14,7 @@ from estimator.fusion.start import raw_start
 from estimator.modes import ModeParameterError
 from estimator.modes.filters import arm_system
 from models import so3
-from sensors.simulate import simulate
+from tests.ideal import simulate
 
 # the filters' maths on the simulator's ideal arm: modes by name start from IDEAL_ARM (tests/conftest.py)
 IDEAL_ARM_SIMULATOR = True

@@ -19,7 +19,8 @@ from estimator.replay import replay
 from models import so3
 from sensors.rotations import rotvec_to_matrix
 from sensors.session import read_session
-from sensors.simulate import inertial_signals, simulate, write_simulation
+from sensors.simulate import inertial_signals, write_simulation
+from tests.ideal import simulate  # a still shoulder unless a test moves it
 
 
 def _rigid_body(n=1001, rate=200.0):

@@ -18,7 +18,7 @@ from estimator.modes.filters import arm_system, initial_state, session_events
 from estimator.replay import replay
 from sensors.mocap import VirtualSensors, import_to_session
 from sensors.session import read_session
-from sensors.simulate import simulate
+from tests.ideal import simulate  # a still shoulder: the model's arm
 from tests.paths import DATA
 
 # the free shoulder as it was before the do-no-harm parts: moved by the wrist's pixel, no bias

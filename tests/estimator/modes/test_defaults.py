@@ -17,6 +17,7 @@ from estimator.modes.filters import IDEAL_ARM, REAL_ARM, arm_system, initial_sta
 from estimator.replay import replay
 from sensors.mocap import VirtualSensors, import_to_session
 from sensors.session import read_session
+from sensors.simulate import IDEAL_ARM as IDEAL_ARM_TRAITS
 from sensors.simulate import simulate
 from tests.paths import DATA, ROOT
 
@@ -145,10 +146,46 @@ def test_a_long_sessions_heading_drift_is_followed_only_slowly_by_the_defaults()
     """A simulated 120 s session whose IMU heading drifts 0.1 deg/s (12 deg). The trade-off the
     real-arm defaults make: the camera's small share of the heading correction and the small
     starting heading uncertainty keep the forearm's errors out of the upper arm, and they follow
-    this drift only a little (measured: elbow 2.18 cm against geometric's 2.27); the ideal arm's
-    settings follow it (0.37 cm), and without the heading state the elbow keeps the drift."""
-    sim = simulate(seconds=120.0, seed=0, exercise="reach", video=False, heading_drift_deg_per_s=0.1)
-    geo = replay(sim.session, "geometric").metrics["elbow"]["mean_cm"]
-    ekf = replay(sim.session, "ekf").metrics["elbow"]["mean_cm"]
-    ideal = replay(sim.session, estimator.get_mode("ekf", **IDEAL_ARM)).metrics["elbow"]["mean_cm"]
+    this drift only a little (measured: on the real arm elbow 3.74 cm against geometric's 3.81; on
+    the ideal arm 2.18 against 2.27); the ideal arm's settings follow it there (0.37 cm), and
+    without the heading state the elbow keeps the drift."""
+    drift = dict(seconds=120.0, seed=0, exercise="reach", video=False, heading_drift_deg_per_s=0.1)
+    real = simulate(**drift).session
+    real_geo = replay(real, "geometric").metrics["elbow"]["mean_cm"]
+    assert replay(real, "ekf").metrics["elbow"]["mean_cm"] < real_geo
+    ideal_arm = simulate(**drift, **IDEAL_ARM_TRAITS).session
+    geo = replay(ideal_arm, "geometric").metrics["elbow"]["mean_cm"]
+    ekf = replay(ideal_arm, "ekf").metrics["elbow"]["mean_cm"]
+    ideal = replay(ideal_arm, estimator.get_mode("ekf", **IDEAL_ARM)).metrics["elbow"]["mean_cm"]
     assert ekf < geo and ideal < 0.3 * geo
+
+
+# docs/results/real-arms.md, the tuning subjects' 28 trials (exact set-up): mean elbow, wrist (cm)
+REAL_ARMS_TUNING = {"geometric": (2.36, 3.25), "ekf": (2.32, 2.97), "rts": (2.26, 2.76)}
+
+
+@pytest.mark.slow
+def test_on_the_simulators_real_arm_the_defaults_err_as_on_real_arms():
+    """The simulator's default arm (sensors.simulate.REAL_ARM, sized on the tuning subjects by
+    examples/simulator_traits.py): each mode's mean elbow and wrist error within 1.5x of its error
+    on the real tuning trials, the filters' elbow no worse than the IMU alone gives it, their wrist
+    no worse than the paper's rule (measured, seed 0, 20 s of each exercise: geometric 1.88 / 2.32,
+    ekf 1.84 / 2.21, rts 1.81 / 2.11 cm); the ideal arm flatters the smoother 3-5x (0.4 / 1.0)."""
+    sessions = [
+        simulate(seconds=20.0, seed=0, exercise=ex, video=False).session
+        for ex in ("reach", "elbow_flexion", "abduction", "mixed")
+    ]
+    errors = {}
+    for name in REAL_ARMS_TUNING:
+        metrics = [replay(s, name).metrics for s in sessions]
+        errors[name] = np.array([(m["elbow"]["mean_cm"], m["wrist"]["mean_cm"]) for m in metrics])
+        ratio = np.asarray(REAL_ARMS_TUNING[name]) / errors[name].mean(0)
+        assert np.all((ratio > 1 / 1.5) & (ratio < 1.5)), (name, ratio)
+    for name in ("ekf", "rts"):
+        assert np.all(errors[name][:, 0] <= errors["geometric"][:, 0] + 0.02), name  # the IMU's elbow
+    assert errors["ekf"][:, 1].mean() <= errors["geometric"][:, 1].mean()
+    assert errors["rts"][:, 1].mean() <= 0.95 * errors["geometric"][:, 1].mean()
+    ideal = simulate(seconds=20.0, seed=0, exercise="reach", video=False, **IDEAL_ARM_TRAITS).session
+    flattered = replay(ideal, "rts").metrics
+    assert flattered["elbow"]["mean_cm"] < REAL_ARMS_TUNING["rts"][0] / 3
+    assert flattered["wrist"]["mean_cm"] < REAL_ARMS_TUNING["rts"][1] / 2

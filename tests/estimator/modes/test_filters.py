@@ -11,7 +11,7 @@ from estimator.analysis.filterpy_bridge import filterpy_arm_ekf
 from estimator.core.kalman import EKF, init, run_filter, step
 from estimator.modes.filters import arm_system, initial_state, session_events
 from models.arm import wrist_of
-from sensors.simulate import simulate
+from tests.ideal import simulate
 
 # the filters' maths on the simulator's ideal arm: modes by name start from IDEAL_ARM (tests/conftest.py)
 IDEAL_ARM_SIMULATOR = True
@@ -279,7 +279,8 @@ def test_realistic_setup_keeps_the_filter_within_the_paper_rule():
     the set-up calibrated.)"""
     from sensors.simulate import REALISTIC_SETUP
 
-    sim = simulate(seconds=12.0, seed=2, exercise="abduction", video=False, **REALISTIC_SETUP)
+    arm = {"carrying_angle_deg": 10.0, "shoulder_motion_m": 0.02}  # the preset's arm before REAL_ARM
+    sim = simulate(seconds=12.0, seed=2, exercise="abduction", video=False, **REALISTIC_SETUP, **arm)
     geo = replay(sim.session, "geometric").metrics
     dev = replay(sim.session, get_mode("ekf", forearm_deviation=True)).metrics
     assert dev["camera_rejected"] <= 0.05 * dev["frames"]

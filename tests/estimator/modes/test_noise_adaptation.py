@@ -10,7 +10,7 @@ from estimator import get_mode, prepare, replay
 from estimator.many import replay_many
 from estimator.modes.filters import filter_session
 from models.noise import NoiseAdaptation
-from sensors.simulate import simulate
+from tests.ideal import simulate
 from tests.paths import ROOT
 
 # the filters' maths on the simulator's ideal arm: modes by name start from IDEAL_ARM (tests/conftest.py)

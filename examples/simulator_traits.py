@@ -1,0 +1,116 @@
+"""The real arm's traits that the 4-DOF model leaves out, measured on real motion beside the simulator's.
+
+    python examples/simulator_traits.py ../shared/data/ue-adl [--subjects ADL001,ADL002,ADL003]
+        [--seeds 3] [--ideal-arm]
+
+Per trial of the motion-capture folder (the dataset's tuning subjects unless ``--subjects``) and per
+simulated session (every exercise but ``calibration``, 20 s, ``--seeds`` seeds, the simulator's
+defaults or ``--ideal-arm``), in the frame the IMU gives the filters (the virtual IMU's axes on the
+upper-arm cluster; the simulator's sensor with its mounting):
+
+- *out of plane*: the forearm's angle out of the sensor's flexion plane (deg), the median's size
+  (a carrying angle, or a strap turned about the humerus) and its spread within the trial (std);
+- *shoulder*: the joint centre's distance from its mean place (cm), RMS and largest.
+
+The simulator's defaults (``sensors.simulate.REAL_ARM``) are set from the real rows' medians.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from sensors.datasets import DATASETS, mocap_trials
+from sensors.mocap import import_trial
+from sensors.mocap.virtual import sensor_axes
+from sensors.simulate import EXERCISES, IDEAL_ARM, REAL_ARM, simulate
+
+
+def traits(R_SM, shoulder, elbow, wrist) -> dict:
+    """One trial's traits (see the module docstring) from the sensor's orientation ``R_SM`` (T, 3, 3)
+    and the joints (T, 3) in S; rows with a NaN are left out."""
+    ok = ~(
+        np.isnan(R_SM).any((1, 2))
+        | np.isnan(shoulder).any(1)
+        | np.isnan(elbow).any(1)
+        | np.isnan(wrist).any(1)
+    )
+    R_SM, shoulder, elbow, wrist = R_SM[ok], shoulder[ok], elbow[ok], wrist[ok]
+    f = wrist - elbow
+    f /= np.linalg.norm(f, axis=1, keepdims=True)
+    out_of_plane = np.degrees(np.arcsin(np.clip(np.einsum("ti,ti->t", R_SM[:, :, 1], f), -1.0, 1.0)))
+    moved = 100 * np.linalg.norm(shoulder - shoulder.mean(0), axis=1)
+    return {
+        "out_of_plane_deg": float(abs(np.median(out_of_plane))),
+        "out_of_plane_std_deg": float(out_of_plane.std()),
+        "shoulder_rms_cm": float(np.sqrt(np.mean(moved**2))),
+        "shoulder_max_cm": float(moved.max()),
+    }
+
+
+def real_traits(root: Path, subjects: list[str]) -> dict[str, dict]:
+    rows = {}
+    for trial in mocap_trials(root):
+        if trial.subject not in subjects:
+            continue
+        imported = import_trial(trial.path, trial.static, trial.side)
+        R = imported.fits["upper_arm"].R @ sensor_axes(imported, "epicondyles")
+        rows[trial.path.stem] = traits(R, imported.shoulder, imported.elbow, imported.wrist)
+    return rows
+
+
+def simulated_traits(seeds: int, overrides: dict) -> dict[str, dict]:
+    rows = {}
+    for exercise in EXERCISES:
+        if exercise == "calibration":
+            continue
+        for seed in range(seeds):
+            sim = simulate(seed=seed, exercise=exercise, video=False, seconds=20.0, **overrides)
+            truth = sim.session.truth
+            joints = [truth.stack(*(f"{j}_{a}" for a in "xyz")) for j in ("shoulder", "elbow", "wrist")]
+            t = np.asarray(truth["t"])
+            R = (sim.R_true @ (np.eye(3) if sim.mounting is None else sim.mounting))[
+                np.clip(np.searchsorted(sim.imu_t, t), 0, len(sim.imu_t) - 1)
+            ]
+            rows[f"{exercise} seed {seed}"] = traits(R, *joints)
+    return rows
+
+
+def table(title: str, rows: dict[str, dict]) -> list[str]:
+    keys = list(next(iter(rows.values())))
+    a = np.array([[r[k] for k in keys] for r in rows.values()])
+    lo, med, hi = np.percentile(a, [10, 50, 90], axis=0)
+    return [
+        f"| {title} | {len(rows)} | "
+        + " | ".join(f"{m:.1f} ({x:.1f}-{y:.1f})" for m, x, y in zip(med, lo, hi, strict=True))
+        + " |"
+    ]
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("root", type=Path, help="a motion-capture folder (../shared/data/ue-adl)")
+    p.add_argument("--subjects", default=",".join(DATASETS["ue-adl"].tuning))
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--ideal-arm", action="store_true", help="the simulator without the real arm's traits")
+    p.add_argument("--per-trial", action="store_true")
+    args = p.parse_args(argv)
+    real = real_traits(args.root, args.subjects.split(","))
+    if not real:
+        raise SystemExit(f"{args.root}: no trial of {args.subjects}")
+    sim = simulated_traits(args.seeds, IDEAL_ARM if args.ideal_arm else REAL_ARM)
+    print("median (10th-90th percentile) over trials\n")
+    print("| data | trials | out of plane (deg) | its std (deg) | shoulder RMS (cm) | shoulder max (cm) |")
+    print("|---|---|---|---|---|---|")
+    print("\n".join(table(f"real, {args.subjects}", real)))
+    print("\n".join(table("simulator, ideal arm" if args.ideal_arm else "simulator, defaults", sim)))
+    if args.per_trial:
+        for name, r in {**real, **sim}.items():
+            print(name, " ".join(f"{v:.1f}" for v in r.values()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
