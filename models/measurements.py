@@ -45,7 +45,7 @@ from .arm import (
 from .camera import PinholeCamera, back_project, project
 from .geometry import TWO_POINTS, choose_candidate, ray_sphere
 from .noise import AbstractNoise, Diagonal, Isotropic, NoiseAdaptation
-from .state import FLEXION, FLEXION_RATE, FOREARM_DEVIATION, ORIENTATION, StateSpace
+from .state import DEVIATION_LIMIT, FLEXION, FLEXION_RATE, FOREARM_DEVIATION, ORIENTATION, StateSpace
 
 __all__ = [
     "Prepared",
@@ -142,7 +142,7 @@ class AbstractCameraMeasurement(AbstractReacquiring):
         z,
         min_separation: float,
         arc_tolerance: float = 0.05,
-        deviation_limit: float = math.radians(35.0),
+        deviation_limit: float = DEVIATION_LIMIT,
     ):
         """The state on the other ray-sphere branch of the pixel ``z``, and whether there is one.
 

@@ -61,6 +61,10 @@ SHOULDER_ACCELERATION = "shoulder_acceleration"  # its acceleration in S (m/s²)
 # what the accelerometer at the joint reads beyond it, in S (m/s²): a tilt error times g, the sensor's bias
 SHOULDER_ACCELERATION_BIAS = "shoulder_acceleration_bias"
 FOREARM_DEVIATION = "forearm_deviation"  # the forearm's angle out of the sensor's flexion plane (rad)
+# The largest forearm deviation a real arm shows (rad): a carrying angle and the strap's roll about
+# the humerus, 32.7 deg at most on the shared real arms' tuning subjects (24.0 on the validation
+# subjects; examples/simulator_traits.py's frame). The state's deviation is held within it.
+DEVIATION_LIMIT = math.radians(35.0)
 
 
 class AbstractBlock(eqx.Module):
@@ -375,9 +379,10 @@ def arm_space(
 ) -> StateSpace:
     """The 4-DOF arm's state (see the module docstring), flexion limits (rad) as a constraint;
     ``forearm_deviation`` adds the forearm's out-of-plane angle (a fifth degree of freedom that
-    lets the wrist leave the sensor's flexion plane); ``free_shoulder`` adds the shoulder joint's
-    position, velocity and acceleration in S (m, m/s, m/s²; ``models.arm.shoulder_of`` puts the
-    arm on it); ``extra_blocks`` are appended (e.g. ``VectorBlock("shoulder_position", 3)``)."""
+    lets the wrist leave the sensor's flexion plane), held within ``DEVIATION_LIMIT``;
+    ``free_shoulder`` adds the shoulder joint's position, velocity and acceleration in S (m, m/s,
+    m/s²; ``models.arm.shoulder_of`` puts the arm on it); ``extra_blocks`` are appended (e.g.
+    ``VectorBlock("shoulder_position", 3)``)."""
     blocks = [
         SO3Block(ORIENTATION),
         VectorBlock(FLEXION),
@@ -395,4 +400,8 @@ def arm_space(
             VectorBlock(SHOULDER_ACCELERATION, 3),
         ]
     constraints = () if flexion_limits is None else (BoxLimits(*flexion_limits),)
+    if forearm_deviation:
+        constraints += (
+            BoxLimits(-DEVIATION_LIMIT, DEVIATION_LIMIT, block=FOREARM_DEVIATION, rate_block=None),
+        )
     return StateSpace(tuple(blocks) + tuple(extra_blocks), constraints)

@@ -189,3 +189,26 @@ def test_on_the_simulators_real_arm_the_defaults_err_as_on_real_arms():
     flattered = replay(ideal, "rts").metrics
     assert flattered["elbow"]["mean_cm"] < REAL_ARMS_TUNING["rts"][0] / 3
     assert flattered["wrist"]["mean_cm"] < REAL_ARMS_TUNING["rts"][1] / 2
+
+
+@pytest.mark.slow
+def test_fast_flexion_near_extension_keeps_the_forearm_deviation_within_a_real_arms():
+    """Elbow flexion at up to 150 deg/s on the simulator's real arm (seed 2): leaving full extension,
+    the camera's pixel is explained by the forearm turned 57-66 deg out of the plane with the elbow
+    straight (a real forearm leaves it by 33 deg at most: models.state.DEVIATION_LIMIT), and the
+    re-initialised flexion kept that deviation; held within the limit, ekf's wrist 5.60 -> 3.59 cm
+    and rts's 5.36 -> 3.28 against geometric's 3.26 (p95 22.9 -> 7.7 and 19.8 -> 7.6 against 7.9).
+    On the shared real trials the limit changes no estimate."""
+    from estimator.fusion.inputs import prepare
+    from estimator.modes.filters import filter_session
+    from models.state import DEVIATION_LIMIT, FOREARM_DEVIATION
+
+    session = simulate(seconds=20.0, seed=2, exercise="elbow_flexion", video=False).session
+    geo = replay(session, "geometric").metrics["wrist"]
+    ekf = replay(session, "ekf").metrics["wrist"]
+    rts = replay(session, "rts").metrics["wrist"]
+    assert ekf["mean_cm"] < 1.15 * geo["mean_cm"] and rts["mean_cm"] < 1.05 * geo["mean_cm"]
+    assert ekf["p95_cm"] < geo["p95_cm"] and rts["p95_cm"] < geo["p95_cm"]
+    run = filter_session(estimator.get_mode("ekf"), prepare(session))
+    beta = np.asarray(run.filtered.filtered_means[FOREARM_DEVIATION])
+    assert np.abs(beta).max() <= DEVIATION_LIMIT + 1e-12 and np.abs(beta).max() > np.radians(20.0)
