@@ -18,9 +18,11 @@ Choosing, on the tuning subjects' exact-set-up trials, with ``ekf``:
    settings that still follow a long session's heading drift (``DRIFT``), the setting
    whose elbow is worst against the IMU alone (``geometric``'s elbow) by the least, then the
    smallest mean wrist error against ``geometric``'s, trial by trial;
-2. ``model_error_cm``, the arm's unmodelled motion added to the joints' reported covariance: the
-   value that makes the median wrist NEES per degree of freedom 1 (solved on the errors and
-   covariances of step 1's winner).
+2. the model error added to the joints' reported covariances, on the errors and covariances of step
+   1's winner: ``model_error_cm``, the arm's unmodelled motion, is the elbow's error beyond its
+   stated uncertainty (per axis, the median over trials; the elbow gets it, and the wrist along the
+   camera's ray, :func:`models.geometry.ray_point_covariance`), then ``model_error_lateral_cm``, the
+   wrist's own, the value that makes the median wrist NEES per degree of freedom 1.
 
 The settings that are not chosen here are fixed in the file: ``upper_arm_from_imu`` (the camera never
 turns the upper arm), ``forearm_deviation`` and ``noise_adaptation``.
@@ -46,6 +48,8 @@ from tqdm import tqdm
 import estimator
 from estimator.many import replay_many
 from estimator.replay import replay
+from models.camera import camera_center
+from models.geometry import ray_point_covariance
 from sensors.datasets import DATASETS, mocap_trials
 from sensors.mocap import VirtualSensors, import_to_session
 from sensors.session import read_session
@@ -85,8 +89,9 @@ def import_all(root: Path, out: Path, seed: int, reuse: bool = False) -> dict:
 
 
 def scores(sessions: list, mode) -> list[dict]:
-    """Per session: elbow and wrist mean/p95 (cm) and, for a filter, the wrist errors (m) and
-    covariances (m²) at the frames with an estimate."""
+    """Per session: elbow and wrist mean/p95 (cm) and, for a filter, at the frames with an estimate:
+    the wrist's and the elbow's errors (m), covariances (m²) and estimates (m, S), and the camera's
+    centre (m, S)."""
     if mode.probabilistic:
         reps = [r[0] for r in replay_many(sessions, mode)]
     else:
@@ -103,26 +108,52 @@ def scores(sessions: list, mode) -> list[dict]:
         if r.wrist_cov is not None:
             t, w, tr = np.asarray(r.t), np.asarray(r.wrist), s.truth
             ok = ~np.isnan(w).any(1) & (t >= tr["t"][0]) & (t <= tr["t"][-1])
-            truth = np.stack([np.interp(t[ok], tr["t"], tr[f"wrist_{a}"]) for a in "xyz"], -1)
-            row["error"], row["cov"] = w[ok] - truth, np.asarray(r.wrist_cov)[ok]
+            truth = {
+                j: np.stack([np.interp(t[ok], tr["t"], tr[f"{j}_{a}"]) for a in "xyz"], -1)
+                for j in ("wrist", "elbow")
+            }
+            row["error"], row["cov"] = w[ok] - truth["wrist"], np.asarray(r.wrist_cov)[ok]
+            row["wrist_at"], row["elbow_at"] = w[ok], np.asarray(r.elbow)[ok]
+            row["elbow_error"], row["elbow_cov"] = (
+                row["elbow_at"] - truth["elbow"],
+                np.asarray(r.elbow_cov)[ok],
+            )
+            row["centre"] = np.asarray(camera_center(s.camera_model))
         rows.append(row)
     return rows
 
 
-def nees_per_dof(row: dict, added_m: float = 0.0) -> float:
+def nees_per_dof(row: dict, added_m: float = 0.0, elbow_m: float = 0.0) -> float:
     """The mean wrist NEES per degree of freedom with ``added_m`` (m) per axis added to the
-    covariances."""
+    covariances and the elbow's ``elbow_m`` (m per axis) carried along the camera's ray, as the
+    filter modes report them (:func:`models.geometry.ray_point_covariance`)."""
     C = row["cov"] + added_m**2 * np.eye(3)
+    if elbow_m > 0:
+        C = row["cov"] + np.asarray(
+            ray_point_covariance(row["wrist_at"], row["elbow_at"], row["centre"], elbow_m**2, added_m**2)
+        )
     e = row["error"]
     return float(np.mean(np.einsum("ni,nij,nj->n", e, np.linalg.inv(C), e)) / 3.0)
 
 
-def model_error_for(rows: list[dict], target: float = 1.0) -> float:
-    """The ``model_error_cm`` (0.1 mm steps) at which the median NEES/dof is ``target``."""
+def elbow_model_error_for(rows: list[dict]) -> float:
+    """``model_error_cm``: the elbow's error beyond its stated uncertainty, per axis (cm, the median
+    over the trials of the root of the mean squared error's excess over the stated variance)."""
+    excess = [
+        np.mean(np.sum(r["elbow_error"] ** 2, 1)) / 3
+        - np.mean(np.trace(r["elbow_cov"], axis1=1, axis2=2)) / 3
+        for r in rows
+    ]
+    return round(100.0 * float(np.sqrt(max(np.median(excess), 0.0))), 2)
+
+
+def model_error_for(rows: list[dict], target: float = 1.0, elbow_cm: float = 0.0) -> float:
+    """The wrist's own model error (cm, 0.1 mm steps; ``model_error_lateral_cm``) at which the median
+    NEES/dof is ``target``, with the elbow's ``elbow_cm`` carried along the ray."""
     lo, hi = 0.0, 0.2  # m
     for _ in range(40):
         mid = 0.5 * (lo + hi)
-        if np.median([nees_per_dof(r, mid) for r in rows]) > target:
+        if np.median([nees_per_dof(r, mid, 0.01 * elbow_cm) for r in rows]) > target:
             lo = mid
         else:
             hi = mid
@@ -163,7 +194,7 @@ def choose(tuning: list, geo: list) -> tuple[dict, list]:
     table = []
     for values in tqdm(list(itertools.product(*GRID.values())), desc="grid", unit="setting"):
         setting = dict(zip(GRID, values, strict=True))
-        mode = estimator.get_mode("ekf", **FIXED, **setting, model_error_cm=0.0)
+        mode = estimator.get_mode("ekf", **FIXED, **setting, model_error_cm=0.0, model_error_lateral_cm=0.0)
         rows = scores(tuning, mode)
         s = summary(rows, geo)
         s["drift_ratio"] = replay(drift, mode).metrics["elbow"]["mean_cm"] / drift_geo
@@ -239,7 +270,7 @@ def page(params, results, grid, subjects, command) -> str:
         )
     lines += [
         "",
-        "The grid (tuning subjects, exact set-up, `ekf`, before `model_error_cm`). drift: the elbow",
+        "The grid (tuning subjects, exact set-up, `ekf`, before the model error). drift: the elbow",
         f"against `geometric`'s on a simulated {DRIFT['seconds']:g} s session (the ideal arm) whose",
         f"IMU heading drifts {DRIFT['heading_drift_deg_per_s']:g} deg/s; a setting above",
         f"{DRIFT_RATIO:g} is not eligible"
@@ -291,7 +322,13 @@ def main(argv=None) -> int:
     tuning = [sessions["exact"][k][1] for k in split["tuning"]]
     geo = scores(tuning, estimator.get_mode("geometric"))
     (setting, _, rows), grid = choose(tuning, geo)
-    params = {**FIXED, **setting, "model_error_cm": model_error_for(rows)}
+    elbow_cm = elbow_model_error_for(rows)
+    params = {
+        **FIXED,
+        **setting,
+        "model_error_cm": elbow_cm,
+        "model_error_lateral_cm": model_error_for(rows, elbow_cm=elbow_cm),
+    }
     print("chosen:", json.dumps(params))
     results = {}
     for data, cond in itertools.product(split, CONDITIONS):

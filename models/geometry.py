@@ -8,7 +8,15 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, Int
 
-__all__ = ["RaySphere", "ray_sphere", "choose_candidate", "MISS", "TANGENT", "TWO_POINTS"]
+__all__ = [
+    "RaySphere",
+    "ray_sphere",
+    "choose_candidate",
+    "ray_point_covariance",
+    "MISS",
+    "TANGENT",
+    "TWO_POINTS",
+]
 
 MISS, TANGENT, TWO_POINTS = 0, 1, 2
 
@@ -56,6 +64,34 @@ def ray_sphere(
     near = origin + lam_near[..., None] * direction
     far = origin + lam_far[..., None] * direction
     return RaySphere(count, L, closest, near, far, lam_near, lam_far)
+
+
+def ray_point_covariance(
+    point: Float[ArrayLike, "... 3"],
+    center: Float[ArrayLike, "... 3"],
+    camera_center: Float[ArrayLike, 3],
+    center_variance: Float[ArrayLike, ""],
+    own_variance: Float[ArrayLike, ""] = 0.0,
+    cos_floor: float = 0.2,
+) -> Float[Array, "... 3 3"]:
+    """The covariance (m², ``(..., 3, 3)``) of a point that lies where a camera ray meets a sphere,
+    when the sphere's centre is uncertain by ``center_variance`` (m², per axis) and the point by
+    ``own_variance`` (m², per axis) of its own. A shift δ of the centre moves the point along the ray
+    (the camera holds it across) by ``n·δ / n·d``, with n the sphere's normal at the point and d the
+    ray's direction: variance ``center_variance / (n·d)²`` along d, ``|n·d|`` floored at
+    ``cos_floor`` where the ray grazes the sphere (there the intersection's first-order motion is
+    unbounded; 0.2: at most 5x the centre's)."""
+    point = jnp.asarray(point)
+    center = jnp.asarray(center, point.dtype)
+    d = point - jnp.asarray(camera_center, point.dtype)
+    d = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+    n = point - center
+    n = n / jnp.linalg.norm(n, axis=-1, keepdims=True)
+    cos2 = jnp.maximum(jnp.sum(n * d, axis=-1) ** 2, cos_floor**2)
+    along = (jnp.asarray(center_variance, point.dtype) / cos2)[..., None, None] * (
+        d[..., :, None] * d[..., None, :]
+    )
+    return along + jnp.asarray(own_variance, point.dtype) * jnp.eye(3, dtype=point.dtype)
 
 
 def choose_candidate(prev, has_prev, near, far, ok_near, ok_far, arc_near, arc_far):

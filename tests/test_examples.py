@@ -153,7 +153,9 @@ def test_the_own_recording_steps_walk_through_on_the_minimal_example(tmp_path, c
 def test_the_real_arm_tuning_solves_the_model_error_that_makes_the_nees_one():
     """examples/tune_real_arms.py's arithmetic: errors drawn with a covariance 3 mm per axis wider
     than the filter states have a NEES/dof above 2, and the model error it solves for (3 mm)
-    restores 1, within the sampling's spread."""
+    restores 1, within the sampling's spread; with the elbow 1 cm per axis off beyond its stated
+    uncertainty and that carried along the camera's ray to the wrist, it finds the 1 cm and the
+    wrist's own 3 mm."""
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("tune_real_arms", EXAMPLES / "tune_real_arms.py")
@@ -169,6 +171,28 @@ def test_the_real_arm_tuning_solves_the_model_error_that_makes_the_nees_one():
     assert tool.nees_per_dof(rows[0]) > 2.0  # overconfident
     assert abs(tool.nees_per_dof(rows[0], 0.003) - 1.0) < 0.05
     assert abs(tool.model_error_for(rows) - 0.3) < 0.03  # cm
+    # the elbow's excess error (1 cm per axis) is the arm's model error; carried along the camera's
+    # ray to the wrist, it leaves the wrist's own (3 mm) to solve for
+    from models.geometry import ray_point_covariance
+
+    wrist, elbow, centre = (
+        np.array([0.3, 0.0, -0.3]),
+        np.array([0.05, 0.05, -0.28]),
+        np.array([2.0, 0.3, 0.0]),
+    )
+    along = np.asarray(ray_point_covariance(wrist, elbow, centre, 0.01**2, 0.003**2))
+    for row in rows:
+        row["elbow_error"] = rng.multivariate_normal(np.zeros(3), stated + 0.01**2 * np.eye(3), size=4000)
+        row["elbow_cov"] = row["cov"]
+        row["error"] = rng.multivariate_normal(np.zeros(3), stated + along, size=4000)
+        row["wrist_at"], row["elbow_at"], row["centre"] = (
+            np.tile(wrist, (4000, 1)),
+            np.tile(elbow, (4000, 1)),
+            centre,
+        )
+    assert abs(tool.elbow_model_error_for(rows) - 1.0) < 0.05  # cm
+    assert abs(tool.model_error_for(rows, elbow_cm=1.0) - 0.3) < 0.05  # cm
+    assert tool.nees_per_dof(rows[0], 0.003, 0.01) == pytest.approx(1.0, abs=0.06)
 
 
 def test_the_broad_script_reports_tuning_and_validation_trials_apart(tmp_path):

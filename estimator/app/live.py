@@ -41,6 +41,7 @@ from estimator.fusion.reach import DEFAULT_MARGIN_M, ReachRegion
 from estimator.fusion.start import initial_flexion
 from estimator.modes.filters import (
     ArmFilterMode,
+    ModelError,
     _positions_and_covariances,
     arm_system,
     initial_state,
@@ -48,7 +49,7 @@ from estimator.modes.filters import (
 )
 from models import so3
 from models.arm import ArmGeometry
-from models.camera import PinholeCamera
+from models.camera import PinholeCamera, camera_center
 from models.state import FLEXION, ORIENTATION
 from sensors.session import SessionClock
 
@@ -64,9 +65,10 @@ EST_COLUMNS = ",".join(
 
 
 @eqx.filter_jit
-def _live_step(filt, system, geometry, carry, event, branches: BranchSettings | None = None, model_var=0.0):
+def _live_step(filt, system, geometry, carry, event, branches: BranchSettings | None, model_var, centre):
     """One online step and the outputs of a row: elbow, wrist, R, flexion, wrist and elbow std
-    (with the mode's model variance, m² per axis, as a replay reports them). With ``branches`` the
+    (with the mode's model error, ``estimator.modes.filters.ModelError``, carried along the ray from
+    the camera's centre ``centre`` as a replay reports them). With ``branches`` the
     carry is the two-hypothesis filter's and the row is the leader's."""
     if branches is None:
         new, _ = step(filt, system, carry, event)
@@ -76,7 +78,7 @@ def _live_step(filt, system, geometry, carry, event, branches: BranchSettings | 
     x, P = lead.mean, lead.covariance
     one = jax.tree_util.tree_map(lambda a: a[None], x)
     (elbow, wrist, _, _, elbow_std, wrist_std), _ = _positions_and_covariances(
-        system.space, geometry, one, P[None], jnp.zeros(1, jnp.int32), model_var
+        system.space, geometry, one, P[None], jnp.zeros(1, jnp.int32), model_var, centre
     )
     rpy = jnp.degrees(so3.matrix_to_euler_zyx(x[ORIENTATION]))
     row = jnp.concatenate(
@@ -118,7 +120,8 @@ class LiveFusion:
         self.clock = clock
         self.dtype = dtype or jnp.zeros(()).dtype  # float64 with jax_enable_x64, else float32
         self.filt = mode.filter_algorithm()
-        self._model_var = 0.0  # the mode's model variance (m² per axis), once the system is built
+        self._model_var = ModelError()  # the mode's model error, once the system is built
+        self._centre = camera_center(camera)  # the camera's centre (m, S): the wrist's ray starts there
         # event kinds: the device's orientation, the wristband, then the mode's extra sensors, whose
         # samples are pushed by name with the camera's stamps (push("elbow_marker", t, (u, v)))
         self.extra = tuple(mode.extra_sensors)
@@ -361,7 +364,16 @@ class LiveFusion:
                 np.asarray(True),
             )
             jax.block_until_ready(
-                _live_step(self.filt, system, inputs.geometry, carry, ev, self._branches, self._model_var)
+                _live_step(
+                    self.filt,
+                    system,
+                    inputs.geometry,
+                    carry,
+                    ev,
+                    self._branches,
+                    self._model_var,
+                    self._centre,
+                )
             )
         self.imu_matrix([0.0, 0.0, 0.0])
         self._buffer = []
@@ -401,7 +413,14 @@ class LiveFusion:
             np.asarray(t - (self._origin or 0.0), d), np.asarray(kind, np.int32), zs, np.asarray(valid)
         )
         self.carry, row = _live_step(
-            self.filt, self.system, self.geometry, self.carry, event, self._branches, self._model_var
+            self.filt,
+            self.system,
+            self.geometry,
+            self.carry,
+            event,
+            self._branches,
+            self._model_var,
+            self._centre,
         )
         if kind == CAMERA:
             row = np.asarray(row)

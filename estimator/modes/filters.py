@@ -23,7 +23,7 @@ from __future__ import annotations
 import abc
 import math
 from dataclasses import dataclass, replace
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import equinox as eqx
 import jax
@@ -54,7 +54,9 @@ from estimator.fusion.start import InitialState
 from estimator.modes import FusionMode, ModeParameterError, Parameter, choose, register_mode
 from estimator.modes.results import FusionResult
 from models.arm import elbow_of, wrist_of
+from models.camera import camera_center
 from models.dynamics import ConstantRateArm
+from models.geometry import ray_point_covariance
 from models.inertial import Accelerometer, Gyroscope, MagnetometerHeading
 from models.measurements import (
     AbstractCameraMeasurement,
@@ -92,6 +94,7 @@ __all__ = [
     "posterior_samples",
     "camera_frame_result",
     "model_variance",
+    "ModelError",
     "WRIST",
     "SHOULDERS",
     "IMU_MODELS",
@@ -112,7 +115,8 @@ REAL_ARM = {
     "q_flexion": 3.0,
     "deviation_std_deg": 20.0,
     "deviation_time_constant": 10.0,
-    "model_error_cm": 1.53,
+    "model_error_cm": 1.46,
+    "model_error_lateral_cm": 0.73,
 }
 # The ideal arm, exactly the 4-DOF model (the simulator's by default): the settings before the
 # real-arm defaults, for tests of the filters' maths where the arm has no unmodelled freedom.
@@ -126,6 +130,7 @@ IDEAL_ARM = {
     "deviation_std_deg": math.degrees(0.2),
     "deviation_time_constant": 2.0,
     "model_error_cm": 0.0,
+    "model_error_lateral_cm": 0.0,
 }
 UPPER_ARM = (ORIENTATION, ANGULAR_VELOCITY)  # the blocks the IMU alone moves with upper_arm_from_imu
 
@@ -309,7 +314,11 @@ ARM_PARAMETERS = {
     "model_error_cm": Parameter(
         "model_error_cm",
         doc="cm per axis: the arm's unmodelled motion (the fixed shoulder's, soft tissue), added to the "
-        "joints' reported uncertainty",
+        "elbow's reported uncertainty and carried to the wrist along the camera's ray",
+    ),
+    "model_error_lateral_cm": Parameter(
+        "model_error_lateral_cm",
+        doc="cm per axis: the wrist's own unmodelled displacement, added to its reported uncertainty",
     ),
     "branches": Parameter(
         "branches", to_model=lambda v, _: int(v), doc="1, or 2: hold both ray-sphere branches"
@@ -348,6 +357,7 @@ class ArmFilterMode(SensorSettings, FusionMode):
     # cm per axis: what the arm model leaves out (with the shoulder fixed: the shoulder girdle's
     # motion, soft tissue, tape-measured lengths), added to the joints' reported covariances
     model_error_cm: float = REAL_ARM["model_error_cm"]
+    model_error_lateral_cm: float = REAL_ARM["model_error_lateral_cm"]  # the wrist's own, cm per axis
     gate_probability: float = 0.999
     accelerometer: Accelerometer = Accelerometer(
         noise=Isotropic(0.1), acceleration_gain=0.0, acceleration_block=SHOULDER_ACCELERATION
@@ -543,46 +553,54 @@ def branch_diagnostics(run: FilterRun) -> dict:
 
 
 @stored_jit(semantics="jit")
-def _positions_and_covariances(space, geometry, means, covs, idx, model_variance=0.0):
+def _positions_and_covariances(space, geometry, means, covs, idx, model_error, camera_centre):
     """The joints and their covariances at the events ``idx``, and the means there (one program:
-    the gathers too). ``model_variance`` (m², per axis) is added to both joints' covariances: the
-    model error that no state holds (:func:`model_variance`)."""
+    the gathers too). ``model_error`` (:class:`ModelError`, :func:`model_variance`), the model error
+    that no state holds, is added: to the elbow's covariance its variance per axis; to the wrist's
+    that variance carried along the ray from ``camera_centre`` (m, S) through the wrist
+    (:func:`models.geometry.ray_point_covariance`: the camera holds the wrist across its ray, and the
+    elbow's error moves it along the ray), and the wrist's own variance per axis."""
     means = jax.tree_util.tree_map(lambda a: a[idx], means)
 
     def one(x, P):
         zero = jnp.zeros(space.dim, P.dtype)
         Je = jax.jacfwd(lambda d: elbow_of(space.boxplus(x, d), geometry))(zero)
         Jw = jax.jacfwd(lambda d: wrist_of(space.boxplus(x, d), geometry))(zero)
-        extra = jnp.asarray(model_variance, P.dtype) * jnp.eye(3, dtype=P.dtype)
-        Ce, Cw = Je @ P @ Je.T + extra, Jw @ P @ Jw.T + extra
+        elbow, wrist = elbow_of(x, geometry), wrist_of(x, geometry)
+        sphere = jnp.asarray(model_error.elbow, P.dtype)
+        Ce = Je @ P @ Je.T + sphere * jnp.eye(3, dtype=P.dtype)
+        Cw = Jw @ P @ Jw.T + ray_point_covariance(wrist, elbow, camera_centre, sphere, model_error.wrist)
         Ce, Cw = 0.5 * (Ce + Ce.T), 0.5 * (Cw + Cw.T)  # symmetric to the last bit (float32: 5e-5)
-        return (
-            elbow_of(x, geometry),
-            wrist_of(x, geometry),
-            Ce,
-            Cw,
-            jnp.sqrt(jnp.trace(Ce)),
-            jnp.sqrt(jnp.trace(Cw)),
-        )
+        return (elbow, wrist, Ce, Cw, jnp.sqrt(jnp.trace(Ce)), jnp.sqrt(jnp.trace(Cw)))
 
     return jax.vmap(one)(means, covs[idx]), means
 
 
-def model_variance(mode, system: System) -> float:
-    """The variance (m², per axis) that a mode adds to its joints' reported covariances: its
-    ``model_error_cm`` squared where the shoulder is fixed (the arm's unmodelled motion: the shoulder
-    girdle's 1-3 cm, soft tissue, lengths off by a tape measure's error), 0 with a free shoulder, whose
-    state holds the shoulder's motion."""
+class ModelError(NamedTuple):
+    """The model error that a mode adds to its joints' reported covariances (m², per axis): the
+    elbow's (the arm's unmodelled motion, carried to the wrist along the camera's ray) and the
+    wrist's own."""
+
+    elbow: float = 0.0
+    wrist: float = 0.0
+
+
+def model_variance(mode, system: System) -> ModelError:
+    """What a mode adds to its joints' reported covariances (:class:`ModelError`): its
+    ``model_error_cm`` and ``model_error_lateral_cm`` squared where the shoulder is fixed (the arm's
+    unmodelled motion: the shoulder girdle's 1-3 cm, soft tissue, lengths off by a tape measure's
+    error), none with a free shoulder, whose state holds the shoulder's motion."""
     if SHOULDER_POSITION in system.space:
-        return 0.0
-    return (0.01 * float(mode.model_error_cm)) ** 2
+        return ModelError()
+    cm2 = lambda v: (0.01 * float(v)) ** 2  # noqa: E731
+    return ModelError(cm2(mode.model_error_cm), cm2(mode.model_error_lateral_cm))
 
 
 def camera_frame_result(
-    inputs: FusionInputs, system: System, means, covs, cam_index, diagnostics, model_variance=0.0
+    inputs: FusionInputs, system: System, means, covs, cam_index, diagnostics, model_variance=None
 ) -> FusionResult:
     """A posterior (filtered or smoothed, one row per event) at the camera frame times, the joints'
-    covariances with ``model_variance`` (m² per axis, :func:`model_variance`) added. The frames
+    covariances with ``model_variance`` (:class:`ModelError`, :func:`model_variance`) added. The frames
     are padded to :func:`estimator.core.kalman.bucket_length` for the compiled joint positions (one
     program serves sessions of different lengths) and cut back."""
     m = len(cam_index)
@@ -590,7 +608,13 @@ def camera_frame_result(
     if m:
         idx = np.concatenate([idx, np.full(bucket_length(m) - m, idx[-1])])
     joints, means = _positions_and_covariances(
-        system.space, inputs.geometry, means, covs, jax.device_put(idx), model_variance
+        system.space,
+        inputs.geometry,
+        means,
+        covs,
+        jax.device_put(idx),
+        model_variance or ModelError(),
+        camera_center(inputs.camera),
     )
     elbow, wrist, elbow_cov, wrist_cov, elbow_std, wrist_std = cut_rows(joints, m)
     means = cut_rows(means, m)
