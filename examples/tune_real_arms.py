@@ -37,6 +37,7 @@ import argparse
 import datetime
 import itertools
 import json
+import re
 import shlex
 import subprocess
 import sys
@@ -67,6 +68,15 @@ GRID = {
 DRIFT = {"seconds": 120.0, "exercise": "reach", "heading_drift_deg_per_s": 0.1, "video": False, "seed": 0}
 DRIFT_RATIO = 0.8
 CONDITIONS = {"exact": {}, "realistic": {"taped_lengths_cm": 1.5}}
+TASKS = {"A": "reach across", "C": "comb hair", "D": "drink", "F": "forward reach"}
+
+
+def mocap_task(name: str) -> str:
+    """A UE_ADL trial's task letter (``<SUBJECT><TASK><SIDE><k>``)."""
+    m = re.match(r"^.+?([ACDF])[RL]\d+$", name)
+    return m.group(1) if m else "?"
+
+
 REPORTED = ("geometric", "ekf", "rts")
 
 
@@ -160,6 +170,22 @@ def model_error_for(rows: list[dict], target: float = 1.0, elbow_cm: float = 0.0
     return round(100.0 * hi, 2)
 
 
+def along_the_ray(row: dict) -> tuple[float, float]:
+    """How much of a trial's wrist error lies along the camera's ray (the share of its squared
+    error), and how much of that the elbow's error explains: the wrist moved along the ray by
+    ``n·δ / n·d`` for the elbow's error δ (n the forearm's direction, d the ray's;
+    :func:`models.geometry.ray_point_covariance`'s first order), as ``1 - SS(residual) / SS``."""
+    d = row["wrist_at"] - row["centre"]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    n = row["wrist_at"] - row["elbow_at"]
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    cos = np.einsum("ni,ni->n", n, d)
+    along = np.einsum("ni,ni->n", row["error"], d)
+    moved = np.einsum("ni,ni->n", n, row["elbow_error"]) / (np.sign(cos) * np.maximum(np.abs(cos), 0.2))
+    share = float(np.sum(along**2) / np.sum(row["error"] ** 2))
+    return share, float(1.0 - np.sum((along - moved) ** 2) / np.sum(along**2))
+
+
 def summary(rows: list[dict], geo: list[dict]) -> dict:
     def mean(key, rs):
         return float(np.mean([r[key] for r in rs]))
@@ -179,7 +205,10 @@ def summary(rows: list[dict], geo: list[dict]) -> dict:
             float(max(nees)),
         )
         out["nees_in_band"] = int(sum(0.5 <= x <= 2.0 for x in nees))
+        out["along"] = [along_the_ray(r) for r in rows]
     out["trials"] = len(rows)
+    out["rows_wrist"] = [r["wrist"] for r in rows]
+    out["rows_x"] = [r["wrist"] / g["wrist"] for r, g in zip(rows, geo, strict=True)]
     return out
 
 
@@ -225,7 +254,8 @@ def commit() -> str:
         return "unknown"
 
 
-def page(params, results, grid, subjects, command) -> str:
+def page(params, results, grid, subjects, command, tasks) -> str:
+    """The results page; ``tasks``: ``{data: {task: [row indices]}}``."""
     tuning, validation = subjects
     lines = [
         "# Real arms: the defaults and how they hold",
@@ -268,6 +298,32 @@ def page(params, results, grid, subjects, command) -> str:
             f"| {data} | {cond} | {mode} | {s['trials']} | {s['elbow']:.2f} | {s['wrist']:.2f} | "
             f"{s['wrist_p95']:.2f} | {ratio} | {worse} | {bad} | {nees} |"
         )
+    lines += [
+        "",
+        "What stands in the way of the wrist's gain over the paper's rule, per task (exact set-up, `rts`):",
+        "the share of the wrist's squared error that lies along the camera's ray, and how much of that",
+        "the elbow's error explains (the wrist moves along the ray by `n·δ / n·d` for an elbow error δ,",
+        "n the forearm's direction, d the ray's; 1 - residual / total, median over the task's trials;",
+        "below 0 where that first-order motion overshoots: rays that graze the sphere, near the face).",
+        "Where the elbow explains it, the filters' wrist is the IMU's elbow error carried along the ray,",
+        "as `geometric`'s is: no camera model moves it, only a better elbow (a shoulder target, a",
+        "shoulder that the IMU holds in place).",
+        "",
+        "| data | task | trials | rts wrist | x geometric | along the ray | explained by the elbow |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for (data, cond, mode), s in results.items():
+        if mode != "rts" or cond != "exact":
+            continue
+        for task, idx in tasks[data].items():
+            share = np.median([s["along"][i][0] for i in idx])
+            explained = np.median([s["along"][i][1] for i in idx])
+            wrist = np.mean([s["rows_wrist"][i] for i in idx])
+            ratio = np.mean([s["rows_x"][i] for i in idx])
+            lines.append(
+                f"| {data} | {task} | {len(idx)} | {wrist:.2f} | {ratio:.2f}x | {100 * share:.0f} % | "
+                f"{100 * explained:.0f} % |"
+            )
     lines += [
         "",
         "The grid (tuning subjects, exact set-up, `ekf`, before the model error). drift: the elbow",
@@ -320,6 +376,10 @@ def main(argv=None) -> int:
         "validation": [k for k, (subj, _) in sessions["exact"].items() if subj in held_out],
     }
     tuning = [sessions["exact"][k][1] for k in split["tuning"]]
+    tasks = {data: {} for data in split}  # the trials of each task (the name's task letter)
+    for data, names in split.items():
+        for i, name in enumerate(names):
+            tasks[data].setdefault(TASKS.get(mocap_task(name), mocap_task(name)), []).append(i)
     geo = scores(tuning, estimator.get_mode("geometric"))
     (setting, _, rows), grid = choose(tuning, geo)
     elbow_cm = elbow_model_error_for(rows)
@@ -349,7 +409,7 @@ def main(argv=None) -> int:
     if args.page:
         held = sorted(held_out)
         args.page.write_text(
-            page(params, results, grid, ([s for s in subjects if s not in held_out], held), command)
+            page(params, results, grid, ([s for s in subjects if s not in held_out], held), command, tasks)
         )
     return 0
 

@@ -193,6 +193,17 @@ def test_the_real_arm_tuning_solves_the_model_error_that_makes_the_nees_one():
     assert abs(tool.elbow_model_error_for(rows) - 1.0) < 0.05  # cm
     assert abs(tool.model_error_for(rows, elbow_cm=1.0) - 0.3) < 0.05  # cm
     assert tool.nees_per_dof(rows[0], 0.003, 0.01) == pytest.approx(1.0, abs=0.06)
+    # what stands in the way: a wrist error that is the elbow's carried along the ray is all along
+    # the ray and all explained by it; an error across the ray is neither
+    d = (wrist - centre) / np.linalg.norm(wrist - centre)
+    n = (wrist - elbow) / np.linalg.norm(wrist - elbow)
+    row = rows[0]
+    row["error"] = np.outer(row["elbow_error"] @ n / (n @ d), d)
+    share, explained = tool.along_the_ray(row)
+    assert share == pytest.approx(1.0) and explained == pytest.approx(1.0)
+    row["error"] = np.outer(row["elbow_error"][:, 0], np.cross(d, n) / np.linalg.norm(np.cross(d, n)))
+    share, explained = tool.along_the_ray(row)
+    assert share < 1e-12 and explained < 0.0
 
 
 def test_the_broad_script_reports_tuning_and_validation_trials_apart(tmp_path):
