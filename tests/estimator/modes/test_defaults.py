@@ -211,3 +211,25 @@ def test_fast_flexion_near_extension_keeps_the_forearm_deviation_within_a_real_a
     run = filter_session(estimator.get_mode("ekf"), prepare(session))
     beta = np.asarray(run.filtered.filtered_means[FOREARM_DEVIATION])
     assert np.abs(beta).max() <= DEVIATION_LIMIT + 1e-12 and np.abs(beta).max() > np.radians(20.0)
+
+
+@pytest.mark.slow
+def test_the_wrists_uncertainty_lies_along_the_cameras_ray_in_float64_and_float32(real_trials):
+    """The reported wrist covariance on a real trial (drinking): the model error carried along the
+    camera's ray makes it longest along the ray (at least 1.46 cm there, the elbow's model error),
+    0.73 cm plus the filter's own across it; float32 reports the same to 1e-3 relative."""
+    from models.camera import camera_center
+
+    session = real_trials["ADL001DR1"]
+    r64 = replay(session, "rts", dtype=jnp.float64).result
+    r32 = replay(session, "rts", dtype=jnp.float32).result
+    ok = ~np.isnan(np.asarray(r64.wrist)).any(1)
+    C = np.asarray(r64.wrist_cov)[ok]
+    d = np.asarray(r64.wrist)[ok] - np.asarray(camera_center(session.camera_model))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    along = np.sqrt(np.einsum("ni,nij,nj->n", d, C, d))
+    eig = np.linalg.eigh(C)
+    largest = eig.eigenvectors[:, :, -1]
+    assert np.median(np.abs(np.einsum("ni,ni->n", largest, d))) > 0.99  # the longest axis is the ray
+    assert along.min() >= 0.0146 and np.median(np.sqrt(eig.eigenvalues[:, 0])) < 0.012
+    np.testing.assert_allclose(np.asarray(r32.wrist_std)[ok], np.asarray(r64.wrist_std)[ok], rtol=1e-3)
