@@ -12,6 +12,9 @@ What is simulated
   (``imu_noise_deg`` per axis), b a heading drift (linear plus random walk) about the vertical, and w
   the soft-tissue wobble of the skin-mounted sensor: a damped 6 Hz response to the segment's angular
   acceleration plus a slow rotation with muscle contraction (flexion).
+- **The real arm's traits** (``REAL_ARM``, by default; ``IDEAL_ARM`` is the 4-DOF model's arm): the
+  forearm out of the sensor's flexion plane (13.5°, wandering 5°), the strap 3° off the humerus, the
+  shoulder joint rising with elevation and swaying with the trunk, sized on the shared real arms.
 - **Camera** (30 Hz) in front of the subject with the real lens of ``../shared/data/opencv-calib``
   (K and distortion of OpenCV's own calibration), looking at the arm's workspace.
 - **Video**: a cluttered room (furniture-like blocks, posters, distractors of other hues), the
