@@ -50,7 +50,7 @@ import estimator
 from estimator.many import replay_many
 from estimator.replay import replay
 from models.camera import camera_center
-from models.geometry import ray_point_covariance
+from models.geometry import ray_point_covariance, ray_point_jacobian
 from sensors.datasets import DATASETS, mocap_trials
 from sensors.mocap import VirtualSensors, import_to_session
 from sensors.session import read_session
@@ -137,11 +137,11 @@ def nees_per_dof(row: dict, added_m: float = 0.0, elbow_m: float = 0.0) -> float
     """The mean wrist NEES per degree of freedom with ``added_m`` (m) per axis added to the
     covariances and the elbow's ``elbow_m`` (m per axis) carried along the camera's ray, as the
     filter modes report them (:func:`models.geometry.ray_point_covariance`)."""
-    C = row["cov"] + added_m**2 * np.eye(3)
     if elbow_m > 0:
-        C = row["cov"] + np.asarray(
-            ray_point_covariance(row["wrist_at"], row["elbow_at"], row["centre"], elbow_m**2, added_m**2)
-        )
+        extra = ray_point_covariance(row["wrist_at"], row["elbow_at"], row["centre"], elbow_m**2, added_m**2)
+    else:
+        extra = added_m**2 * np.eye(3)
+    C = row["cov"] + np.asarray(extra)
     e = row["error"]
     return float(np.mean(np.einsum("ni,nij,nj->n", e, np.linalg.inv(C), e)) / 3.0)
 
@@ -172,16 +172,14 @@ def model_error_for(rows: list[dict], target: float = 1.0, elbow_cm: float = 0.0
 
 def along_the_ray(row: dict) -> tuple[float, float]:
     """How much of a trial's wrist error lies along the camera's ray (the share of its squared
-    error), and how much of that the elbow's error explains: the wrist moved along the ray by
-    ``n·δ / n·d`` for the elbow's error δ (n the forearm's direction, d the ray's;
-    :func:`models.geometry.ray_point_covariance`'s first order), as ``1 - SS(residual) / SS``."""
+    error), and how much of that the elbow's error explains: the wrist moved by
+    :func:`models.geometry.ray_point_jacobian` times the elbow's error (along the ray, the first
+    order that the reported covariance carries), as ``1 - SS(residual) / SS``."""
     d = row["wrist_at"] - row["centre"]
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    n = row["wrist_at"] - row["elbow_at"]
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    cos = np.einsum("ni,ni->n", n, d)
+    J = np.asarray(ray_point_jacobian(row["wrist_at"], row["elbow_at"], row["centre"]))
     along = np.einsum("ni,ni->n", row["error"], d)
-    moved = np.einsum("ni,ni->n", n, row["elbow_error"]) / (np.sign(cos) * np.maximum(np.abs(cos), 0.2))
+    moved = np.einsum("ni,nij,nj->n", d, J, row["elbow_error"])
     share = float(np.sum(along**2) / np.sum(row["error"] ** 2))
     return share, float(1.0 - np.sum((along - moved) ** 2) / np.sum(along**2))
 

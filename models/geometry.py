@@ -13,6 +13,7 @@ __all__ = [
     "ray_sphere",
     "choose_candidate",
     "ray_point_covariance",
+    "ray_point_jacobian",
     "MISS",
     "TANGENT",
     "TWO_POINTS",
@@ -66,6 +67,27 @@ def ray_sphere(
     return RaySphere(count, L, closest, near, far, lam_near, lam_far)
 
 
+def ray_point_jacobian(
+    point: Float[ArrayLike, "... 3"],
+    center: Float[ArrayLike, "... 3"],
+    camera_center: Float[ArrayLike, 3],
+    cos_floor: float = 0.2,
+) -> Float[Array, "... 3 3"]:
+    """How a point that lies where a camera ray meets a sphere moves with the sphere's centre (first
+    order, ``(..., 3, 3)``): a shift δ of the centre moves it along the ray (the camera holds it
+    across) by ``n·δ / n·d``, with n the sphere's normal at the point and d the ray's direction, so
+    ``J = d nᵀ / (n·d)``; ``|n·d|`` is floored at ``cos_floor`` where the ray grazes the sphere (there
+    the first-order motion is unbounded; 0.2: at most 5x the centre's)."""
+    point = jnp.asarray(point)
+    d = point - jnp.asarray(camera_center, point.dtype)
+    d = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+    n = point - jnp.asarray(center, point.dtype)
+    n = n / jnp.linalg.norm(n, axis=-1, keepdims=True)
+    cos = jnp.sum(n * d, axis=-1)
+    cos = jnp.where(cos < 0, -1.0, 1.0) * jnp.maximum(jnp.abs(cos), cos_floor)
+    return d[..., :, None] * n[..., None, :] / cos[..., None, None]
+
+
 def ray_point_covariance(
     point: Float[ArrayLike, "... 3"],
     center: Float[ArrayLike, "... 3"],
@@ -76,21 +98,12 @@ def ray_point_covariance(
 ) -> Float[Array, "... 3 3"]:
     """The covariance (m², ``(..., 3, 3)``) of a point that lies where a camera ray meets a sphere,
     when the sphere's centre is uncertain by ``center_variance`` (m², per axis) and the point by
-    ``own_variance`` (m², per axis) of its own. A shift δ of the centre moves the point along the ray
-    (the camera holds it across) by ``n·δ / n·d``, with n the sphere's normal at the point and d the
-    ray's direction: variance ``center_variance / (n·d)²`` along d, ``|n·d|`` floored at
-    ``cos_floor`` where the ray grazes the sphere (there the intersection's first-order motion is
-    unbounded; 0.2: at most 5x the centre's)."""
+    ``own_variance`` (m², per axis) of its own: ``center_variance J Jᵀ`` with
+    :func:`ray_point_jacobian`'s J (all of it along the ray, ``1 / (n·d)²`` times the centre's),
+    plus the point's own on every axis."""
     point = jnp.asarray(point)
-    center = jnp.asarray(center, point.dtype)
-    d = point - jnp.asarray(camera_center, point.dtype)
-    d = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
-    n = point - center
-    n = n / jnp.linalg.norm(n, axis=-1, keepdims=True)
-    cos2 = jnp.maximum(jnp.sum(n * d, axis=-1) ** 2, cos_floor**2)
-    along = (jnp.asarray(center_variance, point.dtype) / cos2)[..., None, None] * (
-        d[..., :, None] * d[..., None, :]
-    )
+    J = ray_point_jacobian(point, center, camera_center, cos_floor)
+    along = jnp.asarray(center_variance, point.dtype) * (J @ jnp.swapaxes(J, -1, -2))
     return along + jnp.asarray(own_variance, point.dtype) * jnp.eye(3, dtype=point.dtype)
 
 

@@ -148,20 +148,19 @@ def carrying_angle(cfg: SimulationConfig, flexion, t=None) -> np.ndarray:
     fade = 1.0 - cfg.carrying_angle_fade * np.clip(np.asarray(flexion) / (np.pi / 2), 0.0, 1.0)
     angle = math.radians(cfg.carrying_angle_deg) * fade
     if t is not None and cfg.forearm_wander_deg > 0:
-        angle = angle + math.radians(cfg.forearm_wander_deg) * _slow_noise(
-            np.random.default_rng([cfg.seed, 17]), t
-        )
+        wander = np.sqrt(0.5) * _sines(np.random.default_rng([cfg.seed, 17]), t, (0.05, 0.3), 4)  # std 1
+        angle = angle + math.radians(cfg.forearm_wander_deg) * wander
     return angle
 
 
-def _slow_noise(rng, t, bands=(0.05, 0.3), terms: int = 4) -> np.ndarray:
-    """A smooth random signal of unit standard deviation at times ``t`` (s): ``terms`` sines with
-    frequencies drawn from ``bands`` (Hz) and random phases."""
+def _sines(rng, t, bands: tuple[float, float], terms: int) -> np.ndarray:
+    """A smooth random signal at times ``t`` (s): the sum of ``terms`` unit sines with frequencies
+    drawn from ``bands`` (Hz) and random phases (each term draws its frequency, then its phase)."""
     t = np.asarray(t, float)
     out = np.zeros(len(t))
     for _ in range(terms):
         f, phase = rng.uniform(*bands), rng.uniform(0, 2 * np.pi)
-        out += np.sqrt(2.0 / terms) * np.sin(2 * np.pi * f * t + phase)
+        out += np.sin(2 * np.pi * f * t + phase)
     return out
 
 
@@ -175,9 +174,7 @@ def _sway(cfg: SimulationConfig, t) -> np.ndarray:
     rng = np.random.default_rng([cfg.seed, 16])
     out = np.zeros((len(t), 3))
     for axis, share in ((0, 1.0), (1, 0.5)):
-        for _ in range(3):
-            f, phase = rng.uniform(0.08, 0.4), rng.uniform(0, 2 * np.pi)
-            out[:, axis] += share * np.sin(2 * np.pi * f * t + phase) / 3.0
+        out[:, axis] = share * _sines(rng, t, (0.08, 0.4), 3) / 3.0
     return cfg.shoulder_sway_m * out
 
 
