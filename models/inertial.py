@@ -185,6 +185,27 @@ class Gyroscope(AbstractMeasurement):
         return _euclidean(z, z_hat)
 
 
+class AtRest(AbstractMeasurement):
+    """A zero-rate pseudo-measurement where the sensor was found at rest: ``h(x) = ω`` against
+    ``z = 0`` (rad/s), so that the gyroscope's reading there is its bias, on every axis (the
+    heading's included, which no accelerometer sees). Default noise 0.002 rad/s: what a resting
+    hand or table still turns."""
+
+    rotation_valued: ClassVar[bool] = False
+    noise: AbstractNoise = Isotropic(0.002)
+    gate: float = math.inf
+    dim: int = eqx.field(static=True, default=3)
+
+    def prepare(self, space, x, P, z):
+        return Prepared(z, self.noise, jnp.asarray(True))
+
+    def predict(self, space, x):
+        return x[ANGULAR_VELOCITY]
+
+    def difference(self, z, z_hat):
+        return _euclidean(z, z_hat)
+
+
 class Accelerometer(AbstractReacquiring):
     """Specific force in the sensor frame (m/s²): ``h(x) = Rᵀ (a - g)`` with ``g = [0, 0, -g]``,
     ``a`` the state's ``acceleration`` block (reference frame) or zero (quasi-static) without one.

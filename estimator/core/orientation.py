@@ -52,6 +52,12 @@ class OrientationParams:
     Start: the first ``init_window`` seconds (mean specific force, mean field), with standard
     deviations ``init_orientation_std`` (rad) and ``init_bias_std`` (rad/s).
 
+    Rest: where the sensor has been still for ``rest_min_time`` s (:func:`rest_samples`: the rate
+    within ``rest_gyro`` rad/s of zero and of its trailing ``rest_window``-second mean, the specific
+    force within ``rest_acc`` m/s² of its own), every ``rest_every``-th sample is a zero-rate update
+    (``models.inertial.AtRest``, ``rest_noise`` rad/s; 0 turns it off): the gyroscope's reading
+    there is its bias on every axis, the heading's included, which the accelerometer cannot see.
+
     The defaults were chosen on the BROAD trials (docs/concepts/orientation.md), so they are not a held-out
     result there."""
 
@@ -73,6 +79,12 @@ class OrientationParams:
     hold_time_constant: float = 0.4
     acceleration_time_constant: float = 0.05
     init_window: float = 0.5
+    rest_noise: float = 0.002
+    rest_gyro: float = math.radians(2.0)
+    rest_acc: float = 0.5
+    rest_window: float = 0.5
+    rest_min_time: float = 1.5
+    rest_every: int = 10
     init_orientation_std: float = math.radians(5.0)
     init_bias_std: float = 0.01
 
@@ -152,6 +164,30 @@ def initial_orientation(acc, mag=None, declination: float = 0.0) -> np.ndarray:
     return R
 
 
+def rest_samples(t, gyr, acc, *, gyro=0.035, acc_tol=0.5, window=0.5, min_time=1.5):
+    """Per sample: whether the sensor has been at rest for the last ``min_time`` seconds (causal):
+    every sample there with its rate and its trailing ``window``-second mean rate within ``gyro``
+    (rad/s) of zero and of each other, and its specific force within ``acc_tol`` (m/s²) of its
+    trailing mean."""
+    t, gyr, acc = np.asarray(t, float), np.asarray(gyr, float), np.asarray(acc, float)
+
+    def trailing_mean(a):
+        start = np.searchsorted(t, t - window)
+        c = np.concatenate([np.zeros((1, 3)), np.cumsum(a, axis=0)])
+        count = (np.arange(len(t)) + 1 - start)[:, None]
+        return (c[1:] - c[start]) / count
+
+    g_mean, a_mean = trailing_mean(gyr), trailing_mean(acc)
+    still = (
+        (np.linalg.norm(gyr, axis=1) < gyro)
+        & (np.linalg.norm(gyr - g_mean, axis=1) < gyro)
+        & (np.linalg.norm(g_mean, axis=1) < gyro)
+        & (np.linalg.norm(acc - a_mean, axis=1) < acc_tol)
+    )
+    last_moving = np.maximum.accumulate(np.where(still, -np.inf, t))
+    return (t - last_moving >= min_time) & (t - t[0] >= min_time)
+
+
 def _check(name, a, n):
     a = np.asarray(a, float)
     if a.shape != (n, 3):
@@ -186,6 +222,7 @@ def estimate_orientation(
     from models.dynamics import JointProcess
     from models.inertial import (
         Accelerometer,
+        AtRest,
         ConstantRateRotation,
         Gyroscope,
         MagnetometerHeading,
@@ -233,6 +270,14 @@ def estimate_orientation(
             )
         )
         streams.append(Stream(t, mag, np.array([0.0, 1.0, 0.0])))
+    if p.rest_noise > 0:
+        rest = rest_samples(
+            t, gyr, acc, gyro=p.rest_gyro, acc_tol=p.rest_acc, window=p.rest_window, min_time=p.rest_min_time
+        )
+        rest_t = t[rest][:: max(int(p.rest_every), 1)]
+        if rest_t.size:
+            models.append(AtRest(Isotropic(p.rest_noise)))
+            streams.append(Stream(rest_t, np.zeros((rest_t.size, 3)), np.zeros(3)))
     process = ConstantRateRotation(p.q_rotation, p.q_bias)
     if p.linear:
         held = MeanRevertingTranslation(p.position_std, p.hold_time_constant, p.acceleration_time_constant)
@@ -251,7 +296,7 @@ def estimate_orientation(
     if smooth:
         sm = rts_smoother(filt, system, events, result)
         means, covs = sm.smoothed_means, sm.smoothed_covariances
-    last = np.max(np.stack(index), axis=0)  # each sample's last event: the estimate after all of it
+    last = np.max(np.stack(index[: 2 + (mag is not None)]), axis=0)  # each sample's last event
     R = np.asarray(means["orientation"])[last].astype(float)
     bias = np.asarray(means["gyro_bias"])[last].astype(float)
     std = np.sqrt(np.clip(np.diagonal(np.asarray(covs)[last][:, :3, :3], axis1=1, axis2=2), 0, None))

@@ -16,6 +16,7 @@ from estimator.core.orientation import (
     estimate_orientation,
     initial_orientation,
     orientation_errors,
+    rest_samples,
 )
 from models import so3
 from models.inertial import (
@@ -167,6 +168,69 @@ def test_estimator_recovers_a_simulated_rotation_and_gyro_bias():
     assert orientation_errors(quasi.quat, q_true, t > 2.0)["total_deg"] < 0.25
     six = estimate_orientation(t, gyr, acc)
     assert orientation_errors(six.quat, q_true, t > 10.0)["inclination_deg"] < 0.3
+
+
+def _rest_rotation_rest(seed=0):
+    """6 s at rest, 8 s turning about every axis, 8 s at rest; 100 Hz, the gyroscope biased on
+    every axis, its bias about the sensor's z axis (vertical at rest) as large as the others."""
+    rng = np.random.default_rng(seed)
+    rate = 100.0
+    t = np.arange(int(22 * rate)) / rate
+    moving = (t >= 6.0) & (t < 14.0)
+    s = np.sin(np.pi * (t - 6.0) / 8.0) ** 2 * moving  # smooth start and stop
+    w = s[:, None] * np.stack([0.8 * np.sin(1.3 * t), 0.6 * np.cos(0.9 * t), 0.7 * np.sin(0.5 * t)], 1)
+    R = [_rot([5.0, -8.0, 40.0])]
+    for k in range(1, len(t)):
+        R.append(R[-1] @ np.asarray(so3.exp(0.5 * (w[k - 1] + w[k]) / rate)))
+    R = np.stack(R)
+    bias = np.array([0.006, -0.005, 0.008])
+    gyr = w + bias + 0.003 * rng.standard_normal(w.shape)
+    acc = np.einsum("nji,j->ni", R, [0.0, 0.0, 9.81]) + 0.03 * rng.standard_normal(w.shape)
+    return t, gyr, acc, R, bias, moving
+
+
+def test_rest_is_found_only_after_the_sensor_has_been_still_for_its_minimum_time():
+    t, gyr, acc, _, bias, moving = _rest_rotation_rest()
+    rest = rest_samples(t, gyr, acc, min_time=1.5)
+    assert not rest[t < 1.5].any() and rest[(t > 1.6) & (t < 5.9)].all()
+    turning = np.linalg.norm(gyr - bias, axis=1) > math.radians(3.0)
+    assert turning[moving].mean() > 0.8 and not rest[turning].any()
+    assert not rest[moving & (t > 7.0)].any()  # the slow start is rest for as long as it is slow
+    settled = t[np.argmax(rest & (t > 14.0))]  # the first rest sample after the motion
+    last_turn = t[turning].max()
+    assert last_turn + 1.5 <= settled < last_turn + 2.5  # 1.5 s still, once the slow end is still
+    assert rest[t > 17.0].all()
+
+
+@pytest.mark.slow
+def test_rest_pins_the_gyroscope_bias_about_the_vertical_without_a_magnetometer():
+    """6D (no magnetometer): where the sensor rests, a zero-rate update (``rest_noise``) makes
+    the gyroscope's reading its bias on every axis. Without it the bias about the vertical cannot
+    be seen before the sensor turns: through the first rest the heading drifts by that bias
+    (0.008 rad/s, 0.46 deg/s), and the motion starts with it unknown."""
+    t, gyr, acc, R, bias, _ = _rest_rotation_rest()
+    q_true = np.asarray(so3.matrix_to_quat(jnp.asarray(R)))
+    on = estimate_orientation(t, gyr, acc, params=OrientationParams(rest_noise=0.002))
+    off = estimate_orientation(t, gyr, acc, params=OrientationParams(rest_noise=0.0))
+    a, b = np.searchsorted(t, [2.0, 5.99])  # within the first rest, once it is found
+
+    def drift(res):  # deg of heading gained against the truth
+        e = _quat_heading(res.quat, q_true)
+        return abs(e[b] - e[a])
+
+    assert np.abs(on.gyro_bias[b] - bias).max() < 1e-3, on.gyro_bias[b]
+    assert abs(off.gyro_bias[b][2] - bias[2]) > 4e-3, off.gyro_bias[b]  # not seen yet
+    assert drift(on) < 0.1 and drift(off) > 1.0, (drift(on), drift(off))
+    incl = [orientation_errors(r.quat, q_true)["inclination_deg"] for r in (on, off)]
+    assert incl[0] < 0.15 and incl[1] > 2 * incl[0], incl  # measured 0.09 and 0.32 deg
+
+
+def _quat_heading(q_est, q_ref):
+    """The signed heading error (deg) of ``q_est conj(q_ref)``, per sample."""
+    from estimator.core.orientation import _quat_multiply
+
+    e = _quat_multiply(np.asarray(q_est), np.asarray(q_ref) * np.array([1, -1, -1, -1]))
+    return np.degrees(2 * np.arctan(e[:, 3] / e[:, 0]))
 
 
 def _excerpt():
