@@ -135,18 +135,25 @@ def test_initial_orientation_from_gravity_and_field():
 # --- the estimator on simulated and real data --------------------------------------------------------
 
 
+def _turned(w, rate, rpy0_deg, bias, rng, acc_noise):
+    """Orientations integrated from body rates ``w`` (rad/s, at ``rate`` Hz) from ``rpy0_deg``, and
+    the gyroscope (biased, 0.003 rad/s noise) and accelerometer samples of a sensor turning in place."""
+    R = [_rot(rpy0_deg)]
+    for k in range(1, len(w)):
+        R.append(R[-1] @ np.asarray(so3.exp(0.5 * (w[k - 1] + w[k]) / rate)))
+    R = np.stack(R)
+    gyr = w + bias + 0.003 * rng.standard_normal(w.shape)
+    acc = np.einsum("nji,j->ni", R, [0.0, 0.0, 9.81]) + acc_noise * rng.standard_normal(w.shape)
+    return R, gyr, acc
+
+
 def _simulated(seconds=20.0, rate=100.0, seed=0):
     rng = np.random.default_rng(seed)
     t = np.arange(int(seconds * rate)) / rate
     w = np.stack([0.8 * np.sin(0.9 * t), 0.6 * np.cos(0.7 * t), 0.5 * np.sin(0.4 * t + 1.0)], 1)
     w[t < 1.0] = 0.0  # a second at rest, as recordings start
-    R = [_rot([10.0, 20.0, 30.0])]
-    for k in range(1, len(t)):
-        R.append(R[-1] @ np.asarray(so3.exp(0.5 * (w[k - 1] + w[k]) / rate)))
-    R = np.stack(R)
     bias = np.array([0.01, -0.008, 0.012])
-    gyr = w + bias + 0.003 * rng.standard_normal(w.shape)
-    acc = np.einsum("nji,j->ni", R, [0.0, 0.0, 9.81]) + 0.05 * rng.standard_normal(w.shape)
+    R, gyr, acc = _turned(w, rate, [10.0, 20.0, 30.0], bias, rng, 0.05)
     mag = np.einsum("nji,j->ni", R, [0.0, 20.0, -40.0]) + 0.2 * rng.standard_normal(w.shape)
     return t, gyr, acc, mag, R, bias
 
@@ -179,13 +186,8 @@ def _rest_rotation_rest(seed=0):
     moving = (t >= 6.0) & (t < 14.0)
     s = np.sin(np.pi * (t - 6.0) / 8.0) ** 2 * moving  # smooth start and stop
     w = s[:, None] * np.stack([0.8 * np.sin(1.3 * t), 0.6 * np.cos(0.9 * t), 0.7 * np.sin(0.5 * t)], 1)
-    R = [_rot([5.0, -8.0, 40.0])]
-    for k in range(1, len(t)):
-        R.append(R[-1] @ np.asarray(so3.exp(0.5 * (w[k - 1] + w[k]) / rate)))
-    R = np.stack(R)
     bias = np.array([0.006, -0.005, 0.008])
-    gyr = w + bias + 0.003 * rng.standard_normal(w.shape)
-    acc = np.einsum("nji,j->ni", R, [0.0, 0.0, 9.81]) + 0.03 * rng.standard_normal(w.shape)
+    R, gyr, acc = _turned(w, rate, [5.0, -8.0, 40.0], bias, rng, 0.03)
     return t, gyr, acc, R, bias, moving
 
 
