@@ -188,11 +188,11 @@ class Gyroscope(AbstractMeasurement):
 class AtRest(AbstractMeasurement):
     """A zero-rate pseudo-measurement where the sensor was found at rest: ``h(x) = ω`` against
     ``z = 0`` (rad/s), so that the gyroscope's reading there is its bias, on every axis (the
-    heading's included, which no accelerometer sees). Default noise 0.002 rad/s: what a resting
-    hand or table still turns."""
+    heading's included, which no accelerometer sees). Default noise 0.005 rad/s (0.3°/s): what a
+    resting hand or table may still turn."""
 
     rotation_valued: ClassVar[bool] = False
-    noise: AbstractNoise = Isotropic(0.002)
+    noise: AbstractNoise = Isotropic(0.005)
     gate: float = math.inf
     dim: int = eqx.field(static=True, default=3)
 

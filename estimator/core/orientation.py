@@ -79,7 +79,7 @@ class OrientationParams:
     hold_time_constant: float = 0.4
     acceleration_time_constant: float = 0.05
     init_window: float = 0.5
-    rest_noise: float = 0.002
+    rest_noise: float = 0.005
     rest_gyro: float = math.radians(2.0)
     rest_acc: float = 0.5
     rest_window: float = 0.5

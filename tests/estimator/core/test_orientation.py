@@ -212,7 +212,7 @@ def test_rest_pins_the_gyroscope_bias_about_the_vertical_without_a_magnetometer(
     (0.008 rad/s, 0.46 deg/s), and the motion starts with it unknown."""
     t, gyr, acc, R, bias, _ = _rest_rotation_rest()
     q_true = np.asarray(so3.matrix_to_quat(jnp.asarray(R)))
-    on = estimate_orientation(t, gyr, acc, params=OrientationParams(rest_noise=0.002))
+    on = estimate_orientation(t, gyr, acc)  # the default: on
     off = estimate_orientation(t, gyr, acc, params=OrientationParams(rest_noise=0.0))
     a, b = np.searchsorted(t, [2.0, 5.99])  # within the first rest, once it is found
 
