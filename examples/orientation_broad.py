@@ -12,6 +12,11 @@ the mean. A 6D estimate has no absolute heading: only its inclination is compare
 role comes from SOURCES.md: the tuning trials (the parameters were chosen on them) and the
 validation trials (never used to choose anything), summarised separately.
 
+SOURCES.md's VQF figures are offline VQF's (it uses the whole recording, as ``--smooth`` does). With
+the ``vqf`` package installed (the ``broad`` extra) the script also runs VQF's causal filter on the
+same samples, so that the causal estimate is compared with a causal one as well ("causal x" columns:
+armtrack's filtered 9D total and inclination over causal VQF's).
+
 ``--gyro-delay`` (s, default 0.0035: one sample) is this IMU's: its gyroscope samples lag its
 accelerometer's and the optical reference. It was measured on trial 07 (fast rotation, where timing
 dominates the error: 0 / 1.75 / 3.5 / 5.25 ms gave a filtered 9D inclination RMSE of
@@ -51,6 +56,18 @@ def vqf_reference(folder: Path) -> dict[str, dict[str, float]]:
     return out
 
 
+def causal_vqf(t, gyr, acc, mag):
+    """VQF's causal 9D and 6D quaternions (``[w, x, y, z]``, sensor in ENU) on the same samples, with
+    its default parameters; None where the ``vqf`` package is not installed."""
+    try:
+        from vqf import VQF
+    except ImportError:
+        return None
+    c = np.ascontiguousarray
+    out = VQF(float(np.median(np.diff(t)))).updateBatch(c(gyr, float), c(acc, float), c(mag, float))
+    return out["quat9D"], out["quat6D"]
+
+
 def read_trial(path: Path):
     try:
         import h5py
@@ -85,7 +102,8 @@ def main(argv=None) -> int:
     rows = []
     head = (
         f"{'trial':<44}{'role':>11}{'VQF 9D tot/head/incl':>22}{'9D filtered':>20}{'9D smoothed':>20}"
-        f"{'VQF 6D':>8}{'6D filt/smooth':>16}{'incl x':>8}{'total x':>8}{'s':>6}"
+        f"{'VQF 6D':>8}{'6D filt/smooth':>16}{'incl x':>8}{'total x':>8}"
+        f"{'causal VQF 9D/6D':>22}{'causal x':>14}{'s':>6}"
     )
     print(head)
     for path in files:
@@ -105,26 +123,44 @@ def main(argv=None) -> int:
             runs[key] = orientation_errors(res.quat, d["opt_quat"], d["movement"])
             runs[key]["mag_refused"] = res.mag_refused
         seconds = time.perf_counter() - start
+        causal, c = causal_vqf(t, d["imu_gyr"], d["imu_acc"], d["imu_mag"]), None
+        if causal is not None:
+            c = orientation_errors(causal[0], d["opt_quat"], d["movement"])
+            c["inclination_6d_deg"] = orientation_errors(causal[1], d["opt_quat"], d["movement"])[
+                "inclination_deg"
+            ]
         v = ref.get(name, {})
         e = {k: (r["total_deg"], r["heading_deg"], r["inclination_deg"]) for k, r in runs.items()}
         incl_ratio = (
             max(e["9f"][2] / v["inclination"], e["6f"][2] / v["inclination_6d"]) if v else float("nan")
         )
         total_ratio = e["9f"][0] / v["total"] if v else float("nan")
+        nan = float("nan")
+        causal_incl = (
+            max(e["9f"][2] / c["inclination_deg"], e["6f"][2] / c["inclination_6d_deg"]) if c else nan
+        )
+        causal_total = e["9f"][0] / c["total_deg"] if c else nan
+        keys = ("total_deg", "heading_deg", "inclination_deg", "inclination_6d_deg")
+        causal_fmt = "/".join(f"{c[k]:.2f}" for k in keys) if c else "-"
         fmt = lambda a: "/".join(f"{x:.2f}" for x in a)  # noqa: E731
         vqf = fmt((v["total"], v["heading"], v["inclination"])) if v else "-"
         print(
             f"{name:<44}{v.get('role', '-'):>11}{vqf:>22}{fmt(e['9f']):>20}{fmt(e['9s']):>20}"
             f"{v.get('inclination_6d', float('nan')):>8.2f}"
-            f"{fmt((e['6f'][2], e['6s'][2])):>16}{incl_ratio:>8.2f}{total_ratio:>8.2f}{seconds:>6.0f}"
+            f"{fmt((e['6f'][2], e['6s'][2])):>16}{incl_ratio:>8.2f}{total_ratio:>8.2f}"
+            f"{causal_fmt:>22}"
+            f"{fmt((causal_incl, causal_total)):>14}{seconds:>6.0f}"
         )
         rows.append(
             {
                 "trial": name,
                 "vqf": v,
                 "armtrack": runs,
+                "vqf_causal": c,
                 "inclination_ratio": incl_ratio,
                 "total_ratio": total_ratio,
+                "causal_inclination_ratio": causal_incl,
+                "causal_total_ratio": causal_total,
                 "seconds": seconds,
                 "samples": len(t),
             }
@@ -154,6 +190,12 @@ def main(argv=None) -> int:
             f"{total_ok}/{len(scored)}; smoothed 9D total no worse than (offline) VQF's on "
             f"{smooth_ok}/{len(scored)}"
         )
+        if all(np.isfinite(r["causal_total_ratio"]) for r in scored):
+            print(
+                f"  against causal VQF: inclination <= 1.25x on "
+                f"{sum(r['causal_inclination_ratio'] <= 1.25 for r in scored)}/{len(scored)}, "
+                f"9D total <= 1.5x on {sum(r['causal_total_ratio'] <= 1.5 for r in scored)}/{len(scored)}"
+            )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0
