@@ -121,7 +121,8 @@ class OrientationParams:
 @dataclasses.dataclass(frozen=True)
 class OrientationResult:
     """Per IMU sample: time (s), ``R`` (N, 3, 3) sensor to reference, ``quat`` (N, 4) ``[w, x, y, z]``,
-    gyroscope bias (N, 3, rad/s), orientation standard deviation (N, 3, rad, body axes); how many
+    gyroscope bias (N, 3, rad/s), orientation standard deviation (N, 3, rad, body axes), whether the
+    sensor was found at rest (``at_rest``, all false with the rest update off); how many
     accelerometer and magnetometer samples the filter refused."""
 
     t: np.ndarray
@@ -129,6 +130,7 @@ class OrientationResult:
     quat: np.ndarray
     gyro_bias: np.ndarray
     orientation_std: np.ndarray
+    at_rest: np.ndarray
     acc_refused: int
     mag_refused: int
     mag_used: bool
@@ -270,6 +272,7 @@ def estimate_orientation(
             )
         )
         streams.append(Stream(t, mag, np.array([0.0, 1.0, 0.0])))
+    rest = np.zeros(n, bool)
     if p.rest_noise > 0:
         rest = rest_samples(
             t, gyr, acc, gyro=p.rest_gyro, acc_tol=p.rest_acc, window=p.rest_window, min_time=p.rest_min_time
@@ -308,6 +311,7 @@ def estimate_orientation(
         quat=quat,
         gyro_bias=bias,
         orientation_std=std,
+        at_rest=rest,
         acc_refused=int(rejected[index[1]].sum()),
         mag_refused=int(rejected[index[2]].sum()) if mag is not None else 0,
         mag_used=mag is not None,

@@ -205,6 +205,8 @@ def _cmd_orient(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)  # long recordings integrate many small rotations
+    import numpy as np
+
     from estimator.core.orientation import OrientationParams, estimate_orientation
 
     try:
@@ -227,7 +229,8 @@ def _cmd_orient(args) -> int:
         refused += f", {res.mag_refused} magnetometer (disturbed field)"
     print(
         f"{args.imu}: {len(res.t)} samples, {res.t[-1] - res.t[0]:.1f} s ({kind}); "
-        f"refused {refused} samples; {elapsed:.1f} s -> {args.out}"
+        f"refused {refused} samples; at rest {np.diff(res.t)[res.at_rest[1:]].sum():.1f} s (the gyroscope's "
+        f"bias read there); {elapsed:.1f} s -> {args.out}"
     )
     return 0
 

@@ -220,6 +220,8 @@ def test_rest_pins_the_gyroscope_bias_about_the_vertical_without_a_magnetometer(
         e = _quat_heading(res.quat, q_true)
         return abs(e[b] - e[a])
 
+    np.testing.assert_array_equal(on.at_rest, rest_samples(t, gyr, acc))
+    assert on.at_rest[a:b].all() and not off.at_rest.any()
     assert np.abs(on.gyro_bias[b] - bias).max() < 1e-3, on.gyro_bias[b]
     assert abs(off.gyro_bias[b][2] - bias[2]) > 4e-3, off.gyro_bias[b]  # not seen yet
     assert drift(on) < 0.1 and drift(off) > 1.0, (drift(on), drift(off))
@@ -309,7 +311,8 @@ def test_orient_command_writes_unit_quaternions_and_refuses_bad_files(tmp_path, 
     q = np.array([[float(c) for c in line.split(",")[1:]] for line in lines[1:]])
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)
     assert orientation_errors(q, truth, moving)["total_deg"] < 2.0
-    assert "refused" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "refused" in printed and "at rest 0.0 s" in printed  # the excerpt rests 1 s, under the 1.5 s
 
     six = tmp_path / "six.csv"
     six.write_text("t,gyr_x,gyr_y,gyr_z,acc_x,acc_y,acc_z\n0,0,0,0,0,0,9.8\n0.01,0,0,0,0,0,9.8\n")
