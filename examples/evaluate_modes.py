@@ -3,7 +3,8 @@
     python examples/evaluate_modes.py [--seeds 3] [--ideal-arm] [--unmodelled-errors]
         [--camera-model ray_sphere]
 
-Sessions are simulated without video (camera pixels = projected wrist + 1.5 px noise), 20 s each,
+Sessions are simulated without video (camera pixels: the projected band with the tracker's error on a
+real arm; with ``--ideal-arm`` 1.5 px of white noise), 20 s each,
 on the simulator's real arm (its default) or, with ``--ideal-arm``, on the arm the 4-DOF model
 describes.
 """

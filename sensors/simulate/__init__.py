@@ -14,7 +14,9 @@ What is simulated
   acceleration plus a slow rotation with muscle contraction (flexion).
 - **The real arm's traits** (``REAL_ARM``, by default; ``IDEAL_ARM`` is the 4-DOF model's arm): the
   forearm out of the sensor's flexion plane (13.5°, wandering 5°), the strap 3° off the humerus, the
-  shoulder joint rising with elevation and swaying with the trunk, sized on the shared real arms.
+  shoulder joint rising with elevation and swaying with the trunk, sized on the shared real arms;
+  without video, ``camera.csv``'s pixels err as the tracker does on a real arm (a steady offset, a
+  slow drift, 0.4 px of white noise; the ideal arm's camera: 1.5 px of white noise).
 - **Camera** (30 Hz) in front of the subject with the real lens of ``../shared/data/opencv-calib``
   (K and distortion of OpenCV's own calibration), looking at the arm's workspace.
 - **Video**: a cluttered room (furniture-like blocks, posters, distractors of other hues), the

@@ -29,7 +29,11 @@ UNMODELLED_ERRORS = {
 # The real arm's traits that the 4-DOF model leaves out, on by default, sized from the shared real
 # arms' tuning subjects (examples/simulator_traits.py): the forearm out of the sensor's flexion
 # plane (a carrying angle that flexion keeps, wandering a few degrees), the sensor strapped a few
-# degrees off the humerus, and the shoulder joint moving with elevation and with the trunk.
+# degrees off the humerus, and the shoulder joint moving with elevation and with the trunk. Without
+# video, camera.csv's pixels err as the tracker's do on rendered real arm motion (the tuning
+# subjects' 28 rendered trials, docs/concepts/tracker.md): a steady offset per session (1.8 px: the
+# band's visible part, beside the hand), a slow drift of 1.0 px per axis and 0.4 px of white noise,
+# where the ideal arm's camera has 1.5 px of white noise.
 REAL_ARM = {
     "carrying_angle_deg": 13.5,
     "carrying_angle_fade": 0.0,
@@ -37,6 +41,9 @@ REAL_ARM = {
     "mounting_error_deg": 3.0,
     "shoulder_motion_m": 0.03,
     "shoulder_sway_m": 0.025,
+    "pixel_noise_px": 0.4,
+    "tracker_offset_px": 1.55,
+    "tracker_drift_px": 1.0,
 }
 # The arm the 4-DOF model describes (``--ideal-arm``): for tests of the maths.
 IDEAL_ARM = {
@@ -46,6 +53,9 @@ IDEAL_ARM = {
     "mounting_error_deg": 0.0,
     "shoulder_motion_m": 0.0,
     "shoulder_sway_m": 0.0,
+    "pixel_noise_px": 1.5,
+    "tracker_offset_px": 0.0,
+    "tracker_drift_px": 0.0,
 }
 
 
@@ -110,7 +120,11 @@ class SimulationConfig:
     length_error_m: float = 0.0  # session.json's lengths are off by up to this (tape measure)
     band_offset_m: float = 0.0  # the band's centre lies this far up the forearm from the wrist joint
     camera_delay_s: float = 0.0  # camera timestamps are this much later than the capture
-    pixel_noise_px: float = 1.5  # only for camera.csv written without video
+    # camera.csv written without video: white noise, and the tracker's correlated error on a real
+    # arm (per axis: a steady offset's std, a slow drift's std, below 0.8 Hz; own random stream)
+    pixel_noise_px: float = REAL_ARM["pixel_noise_px"]
+    tracker_offset_px: float = REAL_ARM["tracker_offset_px"]
+    tracker_drift_px: float = REAL_ARM["tracker_drift_px"]
     outlier_fraction: float = 0.0  # camera.csv without video: frames off by outlier_px
     outlier_px: tuple[float, float] = (20.0, 60.0)
     camera_position: tuple[float, float, float] = (1.9, -0.6, 0.1)

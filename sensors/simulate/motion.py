@@ -164,6 +164,22 @@ def _sines(rng, t, bands: tuple[float, float], terms: int) -> np.ndarray:
     return out
 
 
+def tracker_error(cfg: SimulationConfig, t) -> np.ndarray:
+    """The tracker's correlated pixel error at frame times ``t`` (px, (N, 2)) for camera.csv written
+    without video: a steady offset (``tracker_offset_px`` per axis, std) and a slow drift
+    (``tracker_drift_px`` per axis, std; sums of sines between 0.1 and 0.8 Hz). Its own random
+    stream (seed, 19): sessions without it are unchanged."""
+    t = np.asarray(t, float)
+    out = np.zeros((len(t), 2))
+    if cfg.tracker_offset_px <= 0 and cfg.tracker_drift_px <= 0:
+        return out
+    rng = np.random.default_rng([cfg.seed, 19])
+    out += rng.normal(size=2) * cfg.tracker_offset_px
+    for axis in range(2):
+        out[:, axis] += cfg.tracker_drift_px * np.sqrt(0.5) * _sines(rng, t, (0.1, 0.8), 4)  # std 1
+    return out
+
+
 def _sway(cfg: SimulationConfig, t) -> np.ndarray:
     """The shoulder's sway with the trunk at times ``t`` (m, S): smooth, below 0.4 Hz, at most
     ``shoulder_sway_m`` from the rest point, mostly forwards and back (x) with some sideways (y).

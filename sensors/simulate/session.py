@@ -22,6 +22,7 @@ from sensors.simulate.motion import (
     _raw_imu,
     in_view,
     noisy_pixels,
+    tracker_error,
 )
 from sensors.simulate.render import _render
 from sensors.video import write_video
@@ -104,6 +105,7 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
         noisy, outliers = noisy_pixels(
             rng, wrist_px, cfg.pixel_noise_px, cfg.outlier_fraction, cfg.outlier_px
         )
+        noisy = noisy + tracker_error(cfg, cam_t)  # the tracker's on a real arm (REAL_ARM)
         meta["simulation"]["outlier_frames"] = np.flatnonzero(outliers).tolist()
         noisy[~visible] = np.nan
         shoulder_px = None

@@ -70,10 +70,38 @@ def test_exercises_move_the_arm_within_the_flexion_limits(sims):
     assert np.ptp(np.degrees(sims["elbow_flexion"].flexion_true)) > 80
 
 
-def test_pixels_match_the_projected_wrist(sims):
-    sim = sims["reach"]
-    err = np.linalg.norm(sim.session.camera.stack("u", "v") - sim.wrist_pixel, axis=1)
-    assert 1.0 < np.median(err) < 2.5  # 1.5 px per axis
+def _pixel_error(sim):
+    e = sim.session.camera.stack("u", "v") - sim.wrist_pixel
+    return e[np.isfinite(e).all(axis=1)]
+
+
+def _lag_correlation(e, frames):
+    c = e - e.mean(0)
+    return float(np.mean([np.corrcoef(c[:-frames, i], c[frames:, i])[0, 1] for i in range(2)]))
+
+
+def test_pixels_without_video_err_as_the_tracker_does_on_a_real_arm():
+    """camera.csv without video: on the ideal arm the projected band plus 1.5 px of white noise; on
+    the real arm (the default) the tracker's error on rendered real motion (docs/concepts/tracker.md:
+    a steady offset, 1.8 px median over the tuning trials, a slow drift of 1.0 px per axis whose
+    correlation a third of a second apart is 0.56, 0.4 px white), from its own random stream."""
+    from sensors.simulate import IDEAL_ARM, SimulationConfig
+    from sensors.simulate.motion import tracker_error
+
+    ideal = simulate(seconds=20.0, seed=3, exercise="reach", video=False, **IDEAL_ARM)
+    e = _pixel_error(ideal)
+    assert np.abs(e.mean(0)).max() < 0.2 and np.all(np.abs(e.std(0) - 1.5) < 0.15)
+    assert abs(_lag_correlation(e, 10)) < 0.15  # white
+    real = simulate(seconds=20.0, seed=3, exercise="reach", video=False)
+    e = _pixel_error(real)
+    model = tracker_error(real.config, real.cam_t)[np.isfinite(real.session.camera.stack("u", "v")).all(1)]
+    np.testing.assert_allclose(e.mean(0), model.mean(0), atol=0.1)  # the session's offset
+    assert np.all(np.abs((e - model).std(0) - 0.4) < 0.05)  # the white part
+    assert np.all(np.abs((model - model.mean(0)).std(0) - 1.0) < 0.5)  # the drift
+    assert _lag_correlation(e, 10) > 0.4
+    t = np.arange(0.0, 60.0, 0.1)
+    offsets = [tracker_error(SimulationConfig(seed=k), t).mean(0) for k in range(200)]
+    assert 1.5 < np.median(np.linalg.norm(offsets, axis=1)) < 2.1  # 1.8 px, as measured
 
 
 def test_written_session_reads_back_and_is_not_overwritten(tmp_path):

@@ -55,7 +55,10 @@ def _add_simulate(sub) -> None:
         help="reach, elbow_flexion, abduction, mixed, calibration or extremes (robustness tests)",
     )
     s.add_argument(
-        "--no-video", action="store_true", help="write camera.csv from the projected truth instead"
+        "--no-video",
+        action="store_true",
+        help="write camera.csv from the projected truth instead (with the tracker's error on a real arm: a"
+        " steady offset and a slow drift; with --ideal-arm 1.5 px of white noise)",
     )
     s.add_argument("--unmodelled-errors", action="store_true", help=_UNMODELLED_HELP)
     s.add_argument("--realistic-setup", action="store_true", help=_REALISTIC_HELP)

@@ -18,7 +18,7 @@ from estimator.core import stored
 from estimator.core.kalman import bucket_length
 from estimator.fusion.geometric import _geometric_fusion, geometric_fusion
 from estimator.modes.filters import smooth_session
-from sensors.simulate import simulate, write_simulation
+from sensors.simulate import IDEAL_ARM, simulate, write_simulation
 
 
 def _python(code: str, cwd, **env) -> subprocess.CompletedProcess:
@@ -84,8 +84,9 @@ def test_bucket_lengths():
 @pytest.fixture(scope="module")
 def two_lengths():
     """Two sessions whose IMU samples, frames and events fall in the same buckets (about 260/290
-    samples -> 384, 78/87 frames -> 96, 340/380 events -> 384)."""
-    return [simulate(seconds=s, seed=8, exercise="mixed", video=False) for s in (2.6, 2.9)]
+    samples -> 384, 78/87 frames -> 96, 340/380 events -> 384), on the ideal arm (the machinery, not
+    the accuracy, is under test here)."""
+    return [simulate(seconds=s, seed=8, exercise="mixed", video=False, **IDEAL_ARM) for s in (2.6, 2.9)]
 
 
 @pytest.mark.slow
