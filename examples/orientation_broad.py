@@ -131,18 +131,16 @@ def main(argv=None) -> int:
             ]
         v = ref.get(name, {})
         e = {k: (r["total_deg"], r["heading_deg"], r["inclination_deg"]) for k, r in runs.items()}
-        incl_ratio = (
-            max(e["9f"][2] / v["inclination"], e["6f"][2] / v["inclination_6d"]) if v else float("nan")
-        )
-        total_ratio = e["9f"][0] / v["total"] if v else float("nan")
         nan = float("nan")
+        incl_ratio = max(e["9f"][2] / v["inclination"], e["6f"][2] / v["inclination_6d"]) if v else nan
+        total_ratio = e["9f"][0] / v["total"] if v else nan
         causal_incl = (
             max(e["9f"][2] / c["inclination_deg"], e["6f"][2] / c["inclination_6d_deg"]) if c else nan
         )
         causal_total = e["9f"][0] / c["total_deg"] if c else nan
-        keys = ("total_deg", "heading_deg", "inclination_deg", "inclination_6d_deg")
-        causal_fmt = "/".join(f"{c[k]:.2f}" for k in keys) if c else "-"
         fmt = lambda a: "/".join(f"{x:.2f}" for x in a)  # noqa: E731
+        keys = ("total_deg", "heading_deg", "inclination_deg", "inclination_6d_deg")
+        causal_fmt = fmt([c[k] for k in keys]) if c else "-"
         vqf = fmt((v["total"], v["heading"], v["inclination"])) if v else "-"
         print(
             f"{name:<44}{v.get('role', '-'):>11}{vqf:>22}{fmt(e['9f']):>20}{fmt(e['9s']):>20}"

@@ -166,11 +166,13 @@ def initial_orientation(acc, mag=None, declination: float = 0.0) -> np.ndarray:
     return R
 
 
-def rest_samples(t, gyr, acc, *, gyro=0.035, acc_tol=0.5, window=0.5, min_time=1.5):
-    """Per sample: whether the sensor has been at rest for the last ``min_time`` seconds (causal):
-    every sample there with its rate and its trailing ``window``-second mean rate within ``gyro``
-    (rad/s) of zero and of each other, and its specific force within ``acc_tol`` (m/s²) of its
-    trailing mean."""
+def rest_samples(t, gyr, acc, params: OrientationParams | None = None):
+    """Per sample: whether the sensor has been at rest for the last ``rest_min_time`` seconds of
+    ``params`` (causal): every sample there with its rate and its trailing ``rest_window``-second
+    mean rate within ``rest_gyro`` (rad/s) of zero and of each other, and its specific force within
+    ``rest_acc`` (m/s²) of its trailing mean."""
+    p = params or OrientationParams()
+    gyro, acc_tol, window, min_time = p.rest_gyro, p.rest_acc, p.rest_window, p.rest_min_time
     t, gyr, acc = np.asarray(t, float), np.asarray(gyr, float), np.asarray(acc, float)
 
     def trailing_mean(a):
@@ -274,9 +276,7 @@ def estimate_orientation(
         streams.append(Stream(t, mag, np.array([0.0, 1.0, 0.0])))
     rest = np.zeros(n, bool)
     if p.rest_noise > 0:
-        rest = rest_samples(
-            t, gyr, acc, gyro=p.rest_gyro, acc_tol=p.rest_acc, window=p.rest_window, min_time=p.rest_min_time
-        )
+        rest = rest_samples(t, gyr, acc, p)
         rest_t = t[rest][:: max(int(p.rest_every), 1)]
         if rest_t.size:
             models.append(AtRest(Isotropic(p.rest_noise)))

@@ -193,7 +193,7 @@ def _rest_rotation_rest(seed=0):
 
 def test_rest_is_found_only_after_the_sensor_has_been_still_for_its_minimum_time():
     t, gyr, acc, _, bias, moving = _rest_rotation_rest()
-    rest = rest_samples(t, gyr, acc, min_time=1.5)
+    rest = rest_samples(t, gyr, acc)  # 1.5 s still, the default
     assert not rest[t < 1.5].any() and rest[(t > 1.6) & (t < 5.9)].all()
     turning = np.linalg.norm(gyr - bias, axis=1) > math.radians(3.0)
     assert turning[moving].mean() > 0.8 and not rest[turning].any()
