@@ -309,6 +309,7 @@ def stack_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]) -> StackedJobs:
     """Per-job systems, events and initial states, padded to one length and stacked for vmap."""
     systems, events, cam_idx, starts = [], [], [], []
     for inputs, mode in jobs:
+        inputs = mode.arm_inputs(inputs)
         system = arm_system(inputs, mode)
         ev, ci = session_events(inputs, mode)
         systems.append(system)
@@ -345,6 +346,7 @@ def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]], lanes: bool
         else:
             means, covs = r.filtered_means, r.filtered_covariances
         diag = mode.diagnostics(r, ci)
+        inputs = mode.arm_inputs(inputs)
         result = camera_frame_result(inputs, system, means, covs, ci, diag, model_variance(mode, system))
         out.append(hold_undetermined_shoulder(mode, inputs, result))  # as the mode's own run does
     return out

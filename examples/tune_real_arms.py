@@ -12,6 +12,10 @@ SOURCES.md names them: ADL004 and ADL005) are never looked at while choosing.
 
 Choosing, on the tuning subjects' exact-set-up trials, with ``ekf``:
 
+0. the shoulder joint's motion with the humerus (``shoulder_rhythm``): the matrix ``A`` that puts
+   the truth's moving glenohumeral centre at ``A (u - u0)`` by least squares over every IMU sample
+   (:func:`estimator.calibrate.rhythm.fit_shoulder_rhythm`; written to ``--write-rhythm``, the
+   library's :data:`estimator.fusion.inputs.SHOULDER_RHYTHM`), used by every step below;
 1. the camera's share of the heading correction (``camera_heading_gain``), the heading's starting
    uncertainty (``heading_prior_deg``), the flexion's acceleration (``q_flexion``) and the forearm's
    deviation (``deviation_std_deg``, ``deviation_time_constant``), over a small grid: among the
@@ -27,8 +31,8 @@ Choosing, on the tuning subjects' exact-set-up trials, with ``ekf``:
 The settings that are not chosen here are fixed in the file: ``upper_arm_from_imu`` (the camera never
 turns the upper arm), ``forearm_deviation`` and ``noise_adaptation``.
 Writes ``--write`` (the parameters: the library's defaults are these, a test checks that they
-agree) and ``--page`` (the results table, tuning and validation rows apart, with the date, the
-commit and this command).
+agree), ``--write-rhythm`` (step 0's matrix) and ``--page`` (the results table, tuning and
+validation rows apart, with the date, the commit and this command).
 """
 
 from __future__ import annotations
@@ -47,6 +51,7 @@ import numpy as np
 from tqdm import tqdm
 
 import estimator
+from estimator.calibrate.rhythm import elbow_errors, fit_shoulder_rhythm
 from estimator.many import replay_many
 from estimator.replay import replay
 from models.camera import camera_center
@@ -77,7 +82,7 @@ def mocap_task(name: str) -> str:
     return m.group(1) if m else "?"
 
 
-REPORTED = ("geometric", "ekf", "rts")
+REPORTED = ("geometric", "geometric+rhythm", "ekf", "rts")
 
 
 def import_all(root: Path, out: Path, seed: int, reuse: bool = False) -> dict:
@@ -210,10 +215,10 @@ def summary(rows: list[dict], geo: list[dict]) -> dict:
     return out
 
 
-def choose(tuning: list, geo: list) -> tuple[dict, list]:
-    """The grid's winner on the tuning sessions (see the module docstring) and the candidates'
-    scores. A setting that does not follow the simulated long-session drift (``DRIFT``) is not
-    eligible."""
+def choose(tuning: list, geo: list, rhythm) -> tuple[dict, list]:
+    """The grid's winner on the tuning sessions (see the module docstring) with the shoulder's
+    ``rhythm`` (3x3, m) and the candidates' scores. A setting that does not follow the simulated
+    long-session drift (``DRIFT``, on the model's arm: its shoulder fixed) is not eligible."""
     from sensors.simulate import IDEAL_ARM, simulate
 
     drift = simulate(**DRIFT, **IDEAL_ARM).session  # the drift alone, on the model's arm
@@ -221,10 +226,12 @@ def choose(tuning: list, geo: list) -> tuple[dict, list]:
     table = []
     for values in tqdm(list(itertools.product(*GRID.values())), desc="grid", unit="setting"):
         setting = dict(zip(GRID, values, strict=True))
-        mode = estimator.get_mode("ekf", **FIXED, **setting, model_error_cm=0.0, model_error_lateral_cm=0.0)
+        zero = {"model_error_cm": 0.0, "model_error_lateral_cm": 0.0}
+        mode = estimator.get_mode("ekf", **FIXED, **setting, **zero, shoulder_rhythm=rhythm)
         rows = scores(tuning, mode)
         s = summary(rows, geo)
-        s["drift_ratio"] = replay(drift, mode).metrics["elbow"]["mean_cm"] / drift_geo
+        fixed = estimator.get_mode("ekf", **FIXED, **setting, **zero, shoulder_rhythm=False)
+        s["drift_ratio"] = replay(drift, fixed).metrics["elbow"]["mean_cm"] / drift_geo
         table.append((setting, s, rows))
     eligible = [c for c in table if c[1]["drift_ratio"] <= DRIFT_RATIO]
     if not eligible:
@@ -252,7 +259,7 @@ def commit() -> str:
         return "unknown"
 
 
-def page(params, results, grid, subjects, command, tasks) -> str:
+def page(params, results, grid, subjects, command, tasks, fit) -> str:
     """The results page; ``tasks``: ``{data: {task: [row indices]}}``."""
     tuning, validation = subjects
     lines = [
@@ -278,6 +285,26 @@ def page(params, results, grid, subjects, command, tasks) -> str:
         json.dumps(params, indent=2),
         "```",
         "",
+        "`shoulder_rhythm: true` is the shoulder joint moving with the humerus direction u the IMU",
+        "gives, at `A (u - u0)` from where it was at the first sample (`models.arm`), with A fitted",
+        f"by least squares on the tuning subjects' {fit.sessions} trials ({fit.samples} IMU samples; the",
+        f"truth's joint {fit.rms_before_cm:.2f} cm RMS from S's origin, {fit.rms_after_cm:.2f} cm from"
+        " A (u - u0);",
+        "`examples/params/shoulder_rhythm.json`, `estimator.fusion.inputs.SHOULDER_RHYTHM`; rows S's x",
+        "forward, y towards the other shoulder, z up; m per unit of u):",
+        "",
+        "```json",
+        json.dumps(fit.spec()),
+        "```",
+        "",
+        "(`lower`, `upper`: each component of u is held to the range the trials covered, so the",
+        "rhythm is not extrapolated beyond the directions it was fitted on.)",
+        "",
+        "`geometric` is the paper's rule (the fixed shoulder); `geometric+rhythm` the same rule with the",
+        "moving shoulder, i.e. what the rhythm alone does. elbow > IMU counts trials against the IMU",
+        "alone with the fixed shoulder (`geometric`'s elbow), and, after the semicolon, against the",
+        "IMU alone with the moving shoulder.",
+        "",
         "| data | set-up | mode | trials | elbow | wrist | wrist p95 | x geometric (mean / p95) "
         "| elbow > IMU | wrist >10 % worse | NEES/dof |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
@@ -290,7 +317,13 @@ def page(params, results, grid, subjects, command, tasks) -> str:
             else ""
         )
         ratio = "1" if mode == "geometric" else f"{s['x_wrist']:.2f}x / {s['x_p95']:.2f}x"
-        worse = "" if mode == "geometric" else f"{s['elbow_worse']} (+{max(0.0, s['elbow_worst_cm']):.2f})"
+        moving = s["imu_rhythm_worse"]
+        worse = (
+            ""
+            if mode == "geometric"
+            else f"{s['elbow_worse']} (+{max(0.0, s['elbow_worst_cm']):.2f}); "
+            f"{sum(d > 0 for d in moving)} (+{max(0.0, max(moving)):.2f})"
+        )
         bad = "" if mode == "geometric" else str(s["wrist_10pc_worse"])
         lines.append(
             f"| {data} | {cond} | {mode} | {s['trials']} | {s['elbow']:.2f} | {s['wrist']:.2f} | "
@@ -360,6 +393,7 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--reuse", action="store_true", help="read the sessions already imported under --out")
     p.add_argument("--write", type=Path, help="write the chosen parameters (JSON) here")
+    p.add_argument("--write-rhythm", type=Path, help="write the shoulder's fitted rhythm (JSON) here")
     p.add_argument("--page", type=Path, help="write the results page (Markdown) here")
     args = p.parse_args(argv)
     command = "python " + " ".join(shlex.quote(a) for a in [sys.argv[0], *(argv or sys.argv[1:])])
@@ -379,22 +413,39 @@ def main(argv=None) -> int:
         for i, name in enumerate(names):
             tasks[data].setdefault(TASKS.get(mocap_task(name), mocap_task(name)), []).append(i)
     geo = scores(tuning, estimator.get_mode("geometric"))
-    (setting, _, rows), grid = choose(tuning, geo)
+    fit = fit_shoulder_rhythm(tuning)
+    rhythm = fit.spec()
+    print(
+        f"shoulder rhythm ({fit.sessions} trials, {fit.samples} samples): the joint "
+        f"{fit.rms_before_cm:.2f} cm RMS from S's origin, {fit.rms_after_cm:.2f} cm from A (u - u0); "
+        f"A = {json.dumps(rhythm['matrix'])}, held to u in {rhythm['lower']} .. {rhythm['upper']}"
+    )
+    (setting, _, rows), grid = choose(tuning, geo, rhythm)
     elbow_cm = elbow_model_error_for(rows)
     params = {
         **FIXED,
         **setting,
         "model_error_cm": elbow_cm,
         "model_error_lateral_cm": model_error_for(rows, elbow_cm=elbow_cm),
+        "shoulder_rhythm": True,
     }
     print("chosen:", json.dumps(params))
+    fitted = {**params, "shoulder_rhythm": rhythm}  # the library's True is this matrix once written
     results = {}
     for data, cond in itertools.product(split, CONDITIONS):
         group = [sessions[cond][k][1] for k in split[data]]
         geo_rows = scores(group, estimator.get_mode("geometric"))
         for mode in REPORTED:
-            rows = geo_rows if mode == "geometric" else scores(group, estimator.get_mode(mode, **params))
+            if mode == "geometric":
+                rows = geo_rows
+            elif mode == "geometric+rhythm":
+                rows = scores(group, estimator.get_mode("geometric", shoulder_rhythm=rhythm))
+            else:
+                rows = scores(group, estimator.get_mode(mode, **fitted))
             results[(data, cond, mode)] = summary(rows, geo_rows)
+            results[(data, cond, mode)]["imu_rhythm_worse"] = [
+                r["elbow"] - elbow_errors(sess, rhythm) for r, sess in zip(rows, group, strict=True)
+            ]
             s = results[(data, cond, mode)]
             print(
                 f"{data:<11}{cond:<10}{mode:<10} elbow {s['elbow']:.2f} wrist {s['wrist']:.2f} "
@@ -404,10 +455,26 @@ def main(argv=None) -> int:
             )
     if args.write:
         args.write.write_text(json.dumps(params, indent=2) + "\n")
+    if args.write_rhythm:
+        args.write_rhythm.write_text(
+            json.dumps(
+                {
+                    **rhythm,
+                    "trials": fit.sessions,
+                    "samples": fit.samples,
+                    "rms_fixed_cm": round(fit.rms_before_cm, 2),
+                    "rms_moving_cm": round(fit.rms_after_cm, 2),
+                },
+                indent=2,
+            )
+            + "\n"
+        )
     if args.page:
         held = sorted(held_out)
         args.page.write_text(
-            page(params, results, grid, ([s for s in subjects if s not in held_out], held), command, tasks)
+            page(
+                params, results, grid, ([s for s in subjects if s not in held_out], held), command, tasks, fit
+            )
         )
     return 0
 

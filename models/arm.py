@@ -12,6 +12,16 @@ with a roll): a state may carry the forearm's deviation β (rad) out of it, the 
 then being ``[cos β cos α, sin β, cos β sin α]`` (spherical angles about M's y axis, the flexion
 axis; β = 0 is the paper's model).
 
+The shoulder joint of a real arm is not fixed: the shoulder girdle lifts and comes forward as the
+humerus rises or crosses the body (the scapulohumeral rhythm; on the shared motion capture the
+joint moves 1.5-3 cm RMS within a 3-5 s task). An :class:`ArmGeometry` may carry that motion
+(:class:`ShoulderRhythm`) as a linear function of the humerus direction ``u = R_SM [1, 0, 0]`` (S):
+the joint sits at ``A (c(u) - c(u0))`` (m), ``u0`` the direction where S's origin was taken (a
+session's first IMU sample) and ``c`` each component held to the range the matrix was fitted on,
+so that the elbow is ``A (c(u) - c(u0)) + R_SM [UL, 0, 0]``. ``A`` is given in S's axes (x forward,
+y towards the other shoulder, z up: the trunk's). Without it (``shoulder_rhythm`` None) the joint
+is at S's origin, the paper's model.
+
 Lengths in metres, angles in radians. All functions take leading batch axes.
 """
 
@@ -28,6 +38,9 @@ __all__ = [
     "DEFAULT_FLEXION_LIMITS_DEG",
     "elbow_position",
     "wrist_position",
+    "shoulder_displacement",
+    "ShoulderRhythm",
+    "REAL_ARM_RHYTHM",
     "forward_kinematics",
     "flexion_from_wrist",
     "forearm_direction",
@@ -41,14 +54,59 @@ __all__ = [
 
 DEFAULT_FLEXION_LIMITS_DEG = (0.0, 149.75)
 
+# The shoulder joint's motion on real arms (:class:`ShoulderRhythm`'s matrix, m; rows S's x
+# forward, y towards the other shoulder, z up; columns the humerus direction's x, y, z) and the
+# range of each direction component it was fitted on: least squares over the motion capture of
+# the tuning subjects ADL001-003 (28 trials, the virtual IMU's orientation), by ``python
+# examples/tune_real_arms.py ../shared/data/ue-adl --write-rhythm
+# examples/params/shoulder_rhythm.json`` (a test holds the two together). From hanging to pointing
+# forward the joint rises 3.1 cm and comes 2.1 cm forward; lifted sideways (y -0.87, as far as the
+# trials went) it rises 2.9 cm and goes back 5.5 cm, as the clavicle retracts.
+REAL_ARM_RHYTHM = {
+    "matrix": ((0.0361, 0.0462, -0.0145), (0.0041, 0.0025, 0.0105), (-0.0077, 0.0099, 0.0381)),
+    "lower": (-0.07, -0.87, -1.0),
+    "upper": (0.98, 0.46, 0.69),
+}
+
+
+class ShoulderRhythm(eqx.Module):
+    """The shoulder joint's motion with the humerus direction ``u`` (S): at
+    ``trunk matrix (c(trunkᵀ u) - c(trunkᵀ origin))`` (m), ``c`` each component of a direction (in
+    the trunk's axes: x forward, y towards the other shoulder, z up) clipped to ``[lower, upper]``,
+    the directions the matrix was fitted on: it is not extrapolated beyond them. ``matrix`` 3x3 (m
+    per unit of direction, in the trunk's axes), ``origin``, ``lower``, ``upper`` (3,); ``trunk``
+    (3x3) the trunk's axes in S (None: S's own)."""
+
+    matrix: Float[ArrayLike, "3 3"]
+    origin: Float[ArrayLike, " 3"]
+    lower: Float[ArrayLike, " 3"]
+    upper: Float[ArrayLike, " 3"]
+    trunk: Float[ArrayLike, "3 3"] | None = None
+
+    def displacement(self, u: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3"]:
+        u = jnp.asarray(u)
+        A, u0, lo, hi = (jnp.asarray(a, u.dtype) for a in (self.matrix, self.origin, self.lower, self.upper))
+        if self.trunk is None:
+            return (jnp.clip(u, lo, hi) - jnp.clip(u0, lo, hi)) @ A.T
+        F = jnp.asarray(self.trunk, u.dtype)
+        return (jnp.clip(u @ F, lo, hi) - jnp.clip(u0 @ F, lo, hi)) @ A.T @ F.T
+
 
 class ArmGeometry(eqx.Module):
-    """Segment lengths (m) and elbow flexion limits (rad) of one subject's arm."""
+    """Segment lengths (m) and elbow flexion limits (rad) of one subject's arm; optionally the
+    shoulder joint's motion with the humerus (:class:`ShoulderRhythm`; see the module's text)."""
 
     upper_arm_length: Float[ArrayLike, ""] = 0.30
     forearm_length: Float[ArrayLike, ""] = 0.27
     flexion_min: Float[ArrayLike, ""] = math.radians(DEFAULT_FLEXION_LIMITS_DEG[0])
     flexion_max: Float[ArrayLike, ""] = math.radians(DEFAULT_FLEXION_LIMITS_DEG[1])
+    shoulder_rhythm: ShoulderRhythm | None = None
+
+    def with_rhythm(self, rhythm: ShoulderRhythm | None) -> ArmGeometry:
+        """This arm with the shoulder moving by ``rhythm`` (None: the fixed joint)."""
+        return ArmGeometry(
+            self.upper_arm_length, self.forearm_length, self.flexion_min, self.flexion_max, rhythm
+        )
 
     @classmethod
     def from_degrees(
@@ -67,10 +125,23 @@ def _upper_arm_vector(geom: ArmGeometry, like: Array) -> Array:
     return jnp.stack([ul, z, z])
 
 
-def elbow_position(R_SM: Float[ArrayLike, "... 3 3"], geom: ArmGeometry) -> Float[Array, "... 3"]:
-    """Elbow in S (m): ``R_SM [UL, 0, 0]``."""
+def shoulder_displacement(R_SM: Float[ArrayLike, "... 3 3"], geom: ArmGeometry) -> Float[Array, "... 3"]:
+    """Where the shoulder joint is (m, S) for upper-arm orientation ``R_SM``: the geometry's
+    :class:`ShoulderRhythm` of the humerus direction, the origin without one."""
     R_SM = jnp.asarray(R_SM)
-    return R_SM @ _upper_arm_vector(geom, R_SM)
+    if geom.shoulder_rhythm is None:
+        return jnp.zeros(R_SM.shape[:-1], R_SM.dtype)
+    return geom.shoulder_rhythm.displacement(R_SM[..., :, 0])
+
+
+def elbow_position(R_SM: Float[ArrayLike, "... 3 3"], geom: ArmGeometry) -> Float[Array, "... 3"]:
+    """Elbow in S (m): ``R_SM [UL, 0, 0]``, plus the shoulder's displacement where the geometry
+    has a ``shoulder_rhythm``."""
+    R_SM = jnp.asarray(R_SM)
+    elbow = R_SM @ _upper_arm_vector(geom, R_SM)
+    if geom.shoulder_rhythm is None:
+        return elbow
+    return elbow + shoulder_displacement(R_SM, geom)
 
 
 def forearm_direction(flexion, deviation=None):
@@ -97,7 +168,10 @@ def wrist_position(
     flexion = jnp.asarray(flexion, dtype=R_SM.dtype)
     fl = jnp.asarray(geom.forearm_length, dtype=R_SM.dtype)
     forearm_M = fl * forearm_direction(flexion, deviation)
-    return (R_SM @ (_upper_arm_vector(geom, R_SM) + forearm_M)[..., None])[..., 0]
+    wrist = (R_SM @ (_upper_arm_vector(geom, R_SM) + forearm_M)[..., None])[..., 0]
+    if geom.shoulder_rhythm is None:
+        return wrist
+    return wrist + shoulder_displacement(R_SM, geom)
 
 
 def forward_kinematics(

@@ -54,12 +54,14 @@ def _ideal_arm(request):
     gets by name starts from ``estimator.modes.filters.IDEAL_ARM`` (the settings before the real-arm
     defaults) instead of the real-arm defaults. Active before the module's own fixtures (autouse,
     module scope)."""
-    if not getattr(request.module, "IDEAL_ARM_SIMULATOR", False):
+    ideal = getattr(request.module, "IDEAL_ARM_SIMULATOR", False)
+    still = getattr(request.module, "STILL_JOINT_SIMULATOR", False)
+    if not (ideal or still):
         yield
         return
     from estimator.modes import set_default_settings
     from estimator.modes.filters import IDEAL_ARM
 
-    old = set_default_settings(IDEAL_ARM)
+    old = set_default_settings(IDEAL_ARM if ideal else {"shoulder_rhythm": False})
     yield
     set_default_settings(old)

@@ -292,5 +292,7 @@ def test_simulator_traits_example_measures_the_real_arm_beside_the_simulators(tm
     simulated = [v for (name, ideal), v in rows.items() if "seed" in name and not ideal]
     ideal = [v for (name, ideal), v in rows.items() if "seed" in name and ideal]
     assert len(simulated) == len(ideal) == 5
-    assert all(10.0 < v[0] < 20.0 and 0.5 < v[2] < 3.0 for v in simulated), simulated
+    # the simulated joint moves by the real arms' rhythm: 1.2-3.8 cm RMS over the exercises (measured;
+    # abduction lifts the arm sideways, where the rhythm takes the joint 5.5 cm back)
+    assert all(10.0 < v[0] < 20.0 and 0.5 < v[2] < 4.0 for v in simulated), simulated
     assert all(v == [0.0, 0.0, 0.0, 0.0] for v in ideal), ideal

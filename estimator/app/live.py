@@ -296,6 +296,8 @@ class LiveFusion:
                 return  # wait for the IMU sample after this frame
             self._tried += 1
             inputs, (t_first, R_first) = got
+            # the frame seen with the mode's shoulder, moving from the first IMU sample's humerus
+            inputs = self.mode.arm_inputs(inputs, np.asarray(R_first, float)[:, 0])
             wrist = geometric_fusion(inputs, EPSILON, ARC_TOLERANCE).wrist
             if bool(jnp.isnan(wrist[0]).any()):
                 continue
@@ -305,12 +307,15 @@ class LiveFusion:
     def _start(self, inputs: FusionInputs, t_first: float, R_first) -> None:
         """The same start as a replay: this frame's flexion, the state at the first IMU sample."""
         d = self.dtype
-        flexion = initial_flexion(inputs)
+        flexion = initial_flexion(inputs)  # this frame's, with the mode's shoulder (_try_start)
         imu_t, imu_R = np.array(inputs.imu_t), np.array(inputs.imu_R)  # numpy: nothing to compile
         imu_t[0], imu_R[0] = t_first - (self._origin or 0.0), R_first
         inputs = eqx.tree_at(
             lambda i: (i.imu_t, i.imu_R), inputs, (jnp.asarray(imu_t, d), jnp.asarray(imu_R, d))
         )
+        # the mode's shoulder (moving with the humerus from the first IMU sample), as a replay's
+        inputs = self.mode.arm_inputs(inputs)
+        self.geometry = inputs.geometry
         system = self._system(inputs)
         start = initial_state(inputs, system, self.mode, flexion)
         x0, P0, t0 = start.mean, start.covariance, start.time
@@ -351,6 +356,7 @@ class LiveFusion:
             (0.02, IMU, -1, R, True),
         ]
         inputs, first = self._frame_inputs(1)
+        inputs = self.mode.arm_inputs(inputs)  # the geometry's arrays as the run's (one program)
         system = self._system(inputs)
         start = initial_state(inputs, system, self.mode, initial_flexion(inputs))
         x0, P0, t0 = start.mean, start.covariance, start.time

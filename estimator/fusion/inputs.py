@@ -15,7 +15,7 @@ from estimator.core.kalman import bucket_length, is_traced
 from estimator.fusion.base import AbstractSensor, ReadContext, SensorStream
 from estimator.fusion.presets import STANDARD_READERS
 from models import so3
-from models.arm import ArmGeometry
+from models.arm import REAL_ARM_RHYTHM, ArmGeometry, ShoulderRhythm
 from models.camera import PinholeCamera
 from sensors.rotations import rotvec_to_matrix
 from sensors.session import Session
@@ -30,7 +30,15 @@ __all__ = [
     "imu_rotations",
     "device_array",
     "is_traced",
+    "SHOULDER_RHYTHM",
+    "shoulder_rhythm_setting",
+    "rhythm_spec",
+    "with_shoulder_rhythm",
 ]
+
+# The shoulder joint's motion on real arms (models.arm.REAL_ARM_RHYTHM): what a mode's
+# ``shoulder_rhythm: true`` stands for.
+SHOULDER_RHYTHM = REAL_ARM_RHYTHM
 
 _euler_to_matrix = jax.jit(so3.euler_zyx_to_matrix)
 
@@ -115,6 +123,98 @@ def prepare(
         device_array(session.reference_to_shoulder, dtype),
         streams,
     )
+
+
+def shoulder_rhythm_setting(value):
+    """A mode's ``shoulder_rhythm`` setting as the mode holds it: True (:data:`SHOULDER_RHYTHM`),
+    False (the fixed joint), or a user's own: a 3x3 matrix (m; rows S's x, y, z), or a mapping
+    ``{"matrix": ..., "lower": ..., "upper": ...}`` (the direction's range it holds to, as
+    ``examples/params/shoulder_rhythm.json`` has it), held as ``(matrix rows, lower, upper)``.
+    Raises ValueError on anything else."""
+    if isinstance(value, bool | np.bool_) or value is None:
+        return bool(value)
+    lower, upper = (-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)
+    if isinstance(value, dict):
+        unknown = set(value) - {"matrix", "lower", "upper"}
+        if unknown or "matrix" not in value:
+            raise ValueError(
+                f"shoulder_rhythm: expected the keys matrix, lower, upper, got {', '.join(sorted(value))}"
+            )
+        lower, upper = value.get("lower", lower), value.get("upper", upper)
+        value = value["matrix"]
+    try:
+        A = np.asarray(value, float)
+        lo, hi = np.asarray(lower, float), np.asarray(upper, float)
+    except (TypeError, ValueError):
+        A = lo = hi = np.zeros(0)
+    if A.shape != (3, 3) or not np.isfinite(A).all() or np.abs(A).max() > 1.0:
+        raise ValueError(
+            f"shoulder_rhythm {value!r}: expected true, false or a 3x3 matrix of finite metres (at most 1)"
+        )
+    if lo.shape != (3,) or hi.shape != (3,) or not (np.isfinite([*lo, *hi]).all() and (lo < hi).all()):
+        raise ValueError(
+            f"shoulder_rhythm: lower {lower!r}, upper {upper!r}: expected 3 numbers each, lower < upper"
+        )
+    return (tuple(tuple(float(v) for v in row) for row in A), tuple(lo.tolist()), tuple(hi.tolist()))
+
+
+def rhythm_spec(setting) -> dict | None:
+    """The rhythm (``{"matrix", "lower", "upper"}``) a ``shoulder_rhythm`` setting stands for, or
+    None (off)."""
+    if setting is True:
+        return SHOULDER_RHYTHM
+    if not setting:
+        return None
+    matrix, lower, upper = setting
+    return {"matrix": matrix, "lower": lower, "upper": upper}
+
+
+TRUNK_FROM_CAMERA_DEG = 45.0
+
+
+def trunk_axes(camera) -> np.ndarray:
+    """The trunk's axes in S (3x3; columns forward, towards the other shoulder, up) that the
+    shoulder's rhythm is given in: S's own where the camera stands within
+    :data:`TRUNK_FROM_CAMERA_DEG` of S's +x (an imported trial's S, the simulator's, a board
+    placed so: x forward), else turned about z to face the camera, whose direction then is the
+    best guess of forward (a session whose S is the IMU's reference frame: north along +y). The
+    patient faces the camera."""
+    if is_traced(camera.R) or is_traced(camera.t):
+        return np.eye(3)
+    c = -np.asarray(camera.R, float).T @ np.asarray(camera.t, float)  # the camera's centre in S
+    azimuth = float(np.arctan2(c[1], c[0]))
+    if abs(np.degrees(azimuth)) <= TRUNK_FROM_CAMERA_DEG:
+        return np.eye(3)
+    ca, sa = np.cos(azimuth), np.sin(azimuth)
+    return np.array([[ca, -sa, 0.0], [sa, ca, 0.0], [0.0, 0.0, 1.0]])
+
+
+def with_shoulder_rhythm(inputs: FusionInputs, spec: dict | None, origin=None) -> FusionInputs:
+    """``inputs`` whose geometry moves the shoulder joint with the humerus by ``spec`` (a
+    :func:`rhythm_spec`; None: a zero matrix, the fixed joint) from its place at the first IMU
+    sample (the humerus direction there: where an imported trial's S has its origin), in the
+    trunk's axes (:func:`trunk_axes`). Idempotent:
+    the rhythm is set, not added. Arm filters always carry it (zeros when off), so that sessions
+    with and without it share one vectorised program. ``origin``: the humerus direction at the
+    first sample, where the inputs do not begin there."""
+    R = inputs.imu_R
+    dtype = R.dtype
+    if origin is not None:  # a caller's first sample (armtrack live: inputs of one frame)
+        origin = device_array(np.asarray(origin, float), dtype)
+    elif is_traced(R):
+        origin = R[0, :, 0]
+    else:
+        origin = device_array(np.asarray(R)[0, :, 0], dtype)
+    if spec is None:
+        spec = {"matrix": np.zeros((3, 3)), "lower": -np.ones(3), "upper": np.ones(3)}
+    rhythm = ShoulderRhythm(
+        device_array(np.asarray(spec["matrix"], float), dtype),
+        origin,
+        device_array(np.asarray(spec["lower"], float), dtype),
+        device_array(np.asarray(spec["upper"], float), dtype),
+        device_array(trunk_axes(inputs.camera), dtype),
+    )
+    return dataclasses.replace(inputs, geometry=inputs.geometry.with_rhythm(rhythm))
 
 
 def imu_rotations(session: Session, dtype) -> np.ndarray:

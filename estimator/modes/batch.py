@@ -78,6 +78,7 @@ class BatchMode(ArmFilterMode):
 
     def problem(self, inputs: FusionInputs) -> tuple[SmootherRun, MapProblem]:
         """The RTS start and the least-squares problem."""
+        inputs = self.arm_inputs(inputs)
         r = smooth_session(self, inputs, bucket=False)  # the MAP problem has a state per real event
         start = initial_state(inputs, r.run.system, self)
         x0, P0, t0 = start.mean, start.covariance, start.time
@@ -102,7 +103,7 @@ class BatchMode(ArmFilterMode):
 
     def estimate(self, inputs: FusionInputs) -> FusionResult:
         with jax.enable_x64(True):
-            return self._run64(jax_tree_astype(inputs, jnp.float64))
+            return self._run64(jax_tree_astype(self.arm_inputs(inputs), jnp.float64))
 
     def _run64(self, inputs: FusionInputs) -> FusionResult:
         start, problem = self.problem(inputs)

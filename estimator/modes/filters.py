@@ -47,7 +47,7 @@ from estimator.core.stored import stored_jit
 from estimator.fusion import AbstractSensor, OrientationSensor, WristBandSensor, assemble, sensor_events
 from estimator.fusion import start as fusion_start
 from estimator.fusion.geometric import cut_rows
-from estimator.fusion.inputs import FusionInputs
+from estimator.fusion.inputs import FusionInputs, rhythm_spec, shoulder_rhythm_setting, with_shoulder_rhythm
 from estimator.fusion.presets import SENSOR_PARAMETERS, SensorSettings, arm_sensors
 from estimator.fusion.shoulder import SHOULDERS, hold_undetermined_shoulder
 from estimator.fusion.start import InitialState
@@ -110,13 +110,14 @@ REAL_ARM = {
     "forearm_deviation": True,
     "noise_adaptation": True,
     "upper_arm_from_imu": True,
-    "camera_heading_gain": 0.1,
-    "heading_prior_deg": 0.25,
+    "camera_heading_gain": 0.03,
+    "heading_prior_deg": 0.5,
     "q_flexion": 3.0,
-    "deviation_std_deg": 20.0,
+    "deviation_std_deg": 11.5,
     "deviation_time_constant": 10.0,
-    "model_error_cm": 1.46,
-    "model_error_lateral_cm": 0.73,
+    "model_error_cm": 0.75,
+    "model_error_lateral_cm": 0.29,
+    "shoulder_rhythm": True,
 }
 # The ideal arm, exactly the 4-DOF model (the simulator's by default): the settings before the
 # real-arm defaults, for tests of the filters' maths where the arm has no unmodelled freedom.
@@ -131,6 +132,7 @@ IDEAL_ARM = {
     "deviation_time_constant": 2.0,
     "model_error_cm": 0.0,
     "model_error_lateral_cm": 0.0,
+    "shoulder_rhythm": False,
 }
 UPPER_ARM = (ORIENTATION, ANGULAR_VELOCITY)  # the blocks the IMU alone moves with upper_arm_from_imu
 
@@ -210,6 +212,13 @@ def _camera_model(name, mode):
         adaptation=old.adaptation,
         gain_fractions=old.gain_fractions,
     )
+
+
+def _rhythm(value):
+    try:
+        return shoulder_rhythm_setting(value)
+    except ValueError as exc:
+        raise ModeParameterError(str(exc)) from None
 
 
 def _camera_model_name(camera):
@@ -320,6 +329,13 @@ ARM_PARAMETERS = {
         "model_error_lateral_cm",
         doc="cm per axis: the wrist's own unmodelled displacement, added to its reported uncertainty",
     ),
+    "shoulder_rhythm": Parameter(
+        "shoulder_rhythm",
+        to_model=lambda v, _: _rhythm(v),
+        from_model=lambda v: v if isinstance(v, bool) else rhythm_spec(v),
+        doc="the shoulder joint moves with the humerus: true (fitted on real arms), false, or a 3x3 "
+        "matrix (m; S's x forward, y to the other shoulder, z up), or {matrix, lower, upper}",
+    ),
     "branches": Parameter(
         "branches", to_model=lambda v, _: int(v), doc="1, or 2: hold both ray-sphere branches"
     ),
@@ -358,6 +374,9 @@ class ArmFilterMode(SensorSettings, FusionMode):
     # motion, soft tissue, tape-measured lengths), added to the joints' reported covariances
     model_error_cm: float = REAL_ARM["model_error_cm"]
     model_error_lateral_cm: float = REAL_ARM["model_error_lateral_cm"]  # the wrist's own, cm per axis
+    # the shoulder joint moves with the humerus (estimator.fusion.inputs.SHOULDER_RHYTHM, models.arm):
+    # True, False, or a user's own (estimator.fusion.inputs.shoulder_rhythm_setting)
+    shoulder_rhythm: bool | tuple = REAL_ARM["shoulder_rhythm"]
     gate_probability: float = 0.999
     accelerometer: Accelerometer = Accelerometer(
         noise=Isotropic(0.1), acceleration_gain=0.0, acceleration_block=SHOULDER_ACCELERATION
@@ -395,6 +414,12 @@ class ArmFilterMode(SensorSettings, FusionMode):
                     f"extra_sensors holds {type(sensor).__name__}, not an estimator.fusion.AbstractSensor"
                 )
 
+    def arm_inputs(self, inputs: FusionInputs, origin=None) -> FusionInputs:
+        """``inputs`` with this mode's shoulder: moving with the humerus where ``shoulder_rhythm``
+        (:func:`estimator.fusion.inputs.with_shoulder_rhythm`, from the humerus at ``inputs``'
+        first sample, or along ``origin``; every entry point applies it, once or again)."""
+        return with_shoulder_rhythm(inputs, rhythm_spec(self.shoulder_rhythm), origin)
+
     def sensors(self, inputs: FusionInputs) -> tuple[AbstractSensor, ...]:
         """The sensors this mode fuses on a session (:func:`estimator.fusion.presets.arm_sensors`:
         the settings above as a composition, then ``extra_sensors``)."""
@@ -414,6 +439,7 @@ class ArmFilterMode(SensorSettings, FusionMode):
     def run(self, inputs: FusionInputs) -> FusionResult:
         """:meth:`estimate`, with a free shoulder held to the fixed one's estimate on the frames the
         data did not determine it (:func:`estimator.fusion.shoulder.hold_undetermined_shoulder`)."""
+        inputs = self.arm_inputs(inputs)
         return hold_undetermined_shoulder(self, inputs, self.estimate(inputs))
 
     def diagnostics(self, res: FilterResult, cam_index) -> dict:
@@ -473,6 +499,7 @@ def filter_session(mode: ArmFilterMode, inputs: FusionInputs, bucket: bool = Tru
     """Run ``mode``'s filter over a session. With ``bucket`` the events are padded to
     :func:`estimator.core.kalman.bucket_length` with masked events (the results at the real events are
     the same), so that sessions of different lengths share one compiled filter."""
+    inputs = mode.arm_inputs(inputs)
     system = arm_system(inputs, mode)
     events, cam_index = session_events(inputs, mode)
     if bucket:
@@ -505,6 +532,7 @@ def posterior_samples(mode: ArmFilterMode, inputs: FusionInputs, n: int = 100, s
     arrays ``(n, frames, 3)``. What the clinical measures' intervals are computed from."""
     if not isinstance(mode, ArmFilterMode):
         raise TypeError(f"posterior samples need a filter mode (ekf, ukf, rts), not {mode.name!r}")
+    inputs = mode.arm_inputs(inputs)
     r = smooth_session(mode, inputs)
     states = sample_smoothed(r.run.system.space, r.smoothed, jax.random.PRNGKey(seed), int(n))
     idx = jnp.asarray(r.run.camera_index)
@@ -522,6 +550,7 @@ def _sampled_joints(states, geometry):
 
 def _filtered_result(mode: ArmFilterMode, inputs: FusionInputs) -> FusionResult:
     """A causal filter mode's result: the filtered posterior at the camera frames."""
+    inputs = mode.arm_inputs(inputs)
     r = filter_session(mode, inputs)
     f = r.filtered
     diag = {**mode.diagnostics(f, r.camera_index), **branch_diagnostics(r)}
@@ -691,6 +720,7 @@ class RTSMode(ArmFilterMode):
         return UKF(self.points) if self.unscented else EKF()
 
     def estimate(self, inputs: FusionInputs) -> FusionResult:
+        inputs = self.arm_inputs(inputs)
         r = smooth_session(self, inputs)
         sm, f = r.smoothed, r.run
         diag = {**self.diagnostics(f.filtered, f.camera_index), **branch_diagnostics(f)}

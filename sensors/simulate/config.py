@@ -29,7 +29,9 @@ UNMODELLED_ERRORS = {
 # The real arm's traits that the 4-DOF model leaves out, on by default, sized from the shared real
 # arms' tuning subjects (examples/simulator_traits.py): the forearm out of the sensor's flexion
 # plane (a carrying angle that flexion keeps, wandering a few degrees), the sensor strapped a few
-# degrees off the humerus, and the shoulder joint moving with elevation and with the trunk. Without
+# degrees off the humerus, and the shoulder joint moving with the humerus as the tuning subjects'
+# joints do (models.arm.REAL_ARM_RHYTHM: fitted on their motion capture, 1.6 cm RMS of their
+# joint's motion left about it) and swaying with the trunk. Without
 # video, camera.csv's pixels err as the tracker's do on rendered real arm motion (the tuning
 # subjects' 28 rendered trials, docs/concepts/tracker.md): a steady offset per session (1.8 px: the
 # band's visible part, beside the hand), a slow drift of 1.0 px per axis and 0.4 px of white noise,
@@ -39,7 +41,8 @@ REAL_ARM = {
     "carrying_angle_fade": 0.0,
     "forearm_wander_deg": 5.0,
     "mounting_error_deg": 3.0,
-    "shoulder_motion_m": 0.03,
+    "shoulder_motion_m": 0.0,
+    "shoulder_rhythm": 1.0,
     "shoulder_sway_m": 0.025,
     "pixel_noise_px": 0.4,
     "tracker_offset_px": 1.55,
@@ -52,6 +55,7 @@ IDEAL_ARM = {
     "forearm_wander_deg": 0.0,
     "mounting_error_deg": 0.0,
     "shoulder_motion_m": 0.0,
+    "shoulder_rhythm": 0.0,
     "shoulder_sway_m": 0.0,
     "pixel_noise_px": 1.5,
     "tracker_offset_px": 0.0,
@@ -110,6 +114,9 @@ class SimulationConfig:
     # IDEAL_ARM turns them off; shoulder_sway_m below is one of them):
     mounting_error_deg: float = REAL_ARM["mounting_error_deg"]  # the strap is never along the humerus
     shoulder_motion_m: float = REAL_ARM["shoulder_motion_m"]  # shoulder-girdle lift per 90 deg of elevation
+    # the joint moving with the humerus from where it was at the first sample, as real arms' joints
+    # do (models.arm.REAL_ARM_RHYTHM, the filters' default shoulder_rhythm), times this
+    shoulder_rhythm: float = REAL_ARM["shoulder_rhythm"]
     carrying_angle_deg: float = REAL_ARM["carrying_angle_deg"]  # the forearm out of the flexion plane
     carrying_angle_fade: float = REAL_ARM["carrying_angle_fade"]  # the share of it lost by 90 deg of flexion
     forearm_wander_deg: float = REAL_ARM["forearm_wander_deg"]  # its slow random change (std, below 0.3 Hz)

@@ -8,7 +8,7 @@ import jax
 import numpy as np
 
 from models import so3
-from models.arm import elbow_position, wrist_position
+from models.arm import REAL_ARM_RHYTHM, elbow_position, wrist_position
 from models.camera import project
 from sensors.rotations import euler_to_matrix, matrix_to_euler_deg, rotvec_to_matrix
 from sensors.simulate.config import SimulationConfig
@@ -194,14 +194,22 @@ def _sway(cfg: SimulationConfig, t) -> np.ndarray:
     return cfg.shoulder_sway_m * out
 
 
-def _joints(cfg: SimulationConfig, R, flexion, geom, t=None):
-    """True shoulder, elbow and wrist in S. The shoulder joint rises (and moves slightly forward and
-    out) with arm elevation, as the shoulder girdle does, and sways with the trunk (at times ``t``);
-    the 4-DOF model assumes it fixed. With a carrying angle the forearm leaves the flexion plane
+def _joints(cfg: SimulationConfig, R, flexion, geom, t=None, u0=None):
+    """True shoulder, elbow and wrist in S. The shoulder joint moves with the humerus as real arms'
+    joints do (``shoulder_rhythm`` times :data:`models.arm.REAL_ARM_RHYTHM`, from where it was with
+    the humerus along ``u0``, the first sample's: S's origin), rises (and moves slightly forward and
+    out) with arm elevation by ``shoulder_motion_m``, and sways with the trunk (at times ``t``); the
+    4-DOF model assumes it fixed. With a carrying angle the forearm leaves the flexion plane
     (``models.arm``'s deviation)."""
     elevation = np.arccos(np.clip(-R[:, 2, 0], -1.0, 1.0))
     direction = np.array([0.3, -0.2, 0.93]) / np.linalg.norm([0.3, -0.2, 0.93])
     shoulder = cfg.shoulder_motion_m * (elevation / (np.pi / 2))[:, None] * direction
+    if cfg.shoulder_rhythm:
+        rh = REAL_ARM_RHYTHM
+        lo, hi = np.asarray(rh["lower"]), np.asarray(rh["upper"])
+        u0 = R[0, :, 0] if u0 is None else np.asarray(u0, float)
+        moved = (np.clip(R[:, :, 0], lo, hi) - np.clip(u0, lo, hi)) @ np.asarray(rh["matrix"]).T
+        shoulder = shoulder + cfg.shoulder_rhythm * moved
     if t is not None:
         shoulder = shoulder + _sway(cfg, t)
     elbow = np.asarray(_elbow(R, geom))

@@ -88,9 +88,9 @@ TORSO = np.array([[0.0, 0.05, 0.05], [0.0, 0.38, 0.05], [0.02, 0.33, -0.55], [0.
 HEAD = np.array([0.0, 0.19, 0.28])
 
 
-def _render(cfg, rng, cam, Rc, flex_c, geom, visible, cam_t):
+def _render(cfg, rng, cam, Rc, flex_c, geom, visible, cam_t, u0=None):
     """Render the simulated arm's video frames (:func:`render_figure` on the model's joints)."""
-    shoulder_c, elbow, wrist = _joints(cfg, Rc, flex_c, geom, cam_t)
+    shoulder_c, elbow, wrist = _joints(cfg, Rc, flex_c, geom, cam_t, u0)
     return render_figure(cfg, rng, cam, shoulder_c, elbow, wrist, TORSO, HEAD, visible, cam_t)
 
 

@@ -36,7 +36,8 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
     R_true, flexion, profile = _arm_truth(cfg, rng, imu_t)
     euler_deg, heading, mount, R_sensor = _imu_measurements(cfg, rng, imu_t, R_true, flexion)
     geom = ArmGeometry.from_degrees(cfg.upper_arm_length, cfg.forearm_length, cfg.flexion_limits_deg)
-    shoulder, elbow, wrist = _joints(cfg, R_true, flexion, geom, imu_t)
+    u0 = R_true[0, :, 0]  # the humerus where S's origin is the joint (the first sample)
+    shoulder, elbow, wrist = _joints(cfg, R_true, flexion, geom, imu_t, u0)
 
     R_cam, t_cam = (np.asarray(a) for a in look_at(cfg.camera_position, cfg.camera_target))
     cam = PinholeCamera(np.asarray(cfg.K), np.asarray(cfg.dist), R_cam, t_cam, cfg.width, cfg.height)
@@ -46,7 +47,7 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
     t_cal = t_cam + cfg.extrinsics_error_m * offset / np.linalg.norm(offset)
     cam_t = np.arange(cfg.camera_start_s, imu_t[-1], 1.0 / cfg.camera_rate_hz)
     Rc, flex_c = _interp_truth(cam_t, imu_t, R_true, flexion)
-    shoulder_c, elbow_c, wrist_c = _joints(cfg, Rc, flex_c, geom, cam_t)
+    shoulder_c, elbow_c, wrist_c = _joints(cfg, Rc, flex_c, geom, cam_t, u0)
     band_c = _band_centre(cfg, elbow_c, wrist_c)
     wrist_px = np.asarray(_project(cam, band_c))  # what the tracker follows: the band's centre
     depth = (band_c @ R_cam.T + t_cam)[:, 2]
@@ -94,7 +95,9 @@ def simulate(config: SimulationConfig | None = None, **overrides) -> Simulation:
     camera = None
     band_fraction = visible.astype(float)
     if cfg.video:
-        frames, roi, band_fraction, shoulder_roi = _render(cfg, rng, cam, Rc, flex_c, geom, visible, cam_t)
+        frames, roi, band_fraction, shoulder_roi = _render(
+            cfg, rng, cam, Rc, flex_c, geom, visible, cam_t, u0
+        )
         meta["video"] = "video.avi"
         meta["video_fps"] = cfg.camera_rate_hz
         meta["video_t0"] = float(stamps[0])

@@ -59,14 +59,15 @@ def test_the_lanes_batching_is_opt_in_and_gives_the_vmap_estimates(mixed_lengths
 @pytest.mark.slow
 def test_a_grid_over_one_session_shares_its_schedule_and_equals_single_runs(mixed_lengths):
     """One session x a grid of settings: every job has the same event kinds, so the vectorised
-    filter runs only each event's own update (unbatched switch); results equal one-at-a-time runs."""
+    filter runs only each event's own update (unbatched switch); results equal one-at-a-time runs,
+    with the shoulder moving with the humerus in some jobs and fixed in others (a zero rhythm)."""
 
     from estimator.fusion.inputs import prepare
     from estimator.many import shared_schedule, stack_jobs
     from estimator.modes.filters import session_events
 
     session = mixed_lengths[0]
-    grid = parameter_grid({"pixel_noise_px": [1.0, 2.0], "q_flexion": [5.0, 20.0]})
+    grid = parameter_grid({"q_flexion": [5.0, 20.0], "shoulder_rhythm": [True, False]})
     jobs = [(prepare(session), get_mode("ekf", **g)) for g in grid]
     assert shared_schedule(stack_jobs(jobs).events)
     mixed = [(prepare(s), get_mode("ekf")) for s in mixed_lengths]

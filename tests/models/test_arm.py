@@ -85,3 +85,38 @@ def test_forearm_deviation_leaves_the_flexion_plane_on_the_sphere():
     band = np.asarray(band_of(x, GEOM, 0.02))
     np.testing.assert_allclose(np.linalg.norm(w[0] - band), 0.02, atol=1e-12)
     np.testing.assert_allclose(np.linalg.norm(band - e[0]), 0.25, atol=1e-12)
+
+
+def test_the_shoulder_rhythm_moves_the_joint_with_the_humerus_within_its_range():
+    """The joint at A (c(u) - c(u0)): zero where the humerus is along u0, linear inside the range
+    it was fitted on and held at its edge beyond it; the elbow and the wrist move with it (the
+    forearm's length and the flexion read back unchanged); float32 agrees with float64."""
+    from models.arm import REAL_ARM_RHYTHM, ShoulderRhythm, shoulder_displacement, wrist_position
+
+    rng = np.random.default_rng(1)
+    R = np.asarray(so3.exp(rng.normal(size=(9, 3))))
+    R0 = np.asarray(so3.euler_zyx_to_matrix(np.array([0.0, np.pi / 2, 0.0])))  # hanging: u0 = -z
+    A = np.asarray(REAL_ARM_RHYTHM["matrix"])
+    lo, hi = np.asarray(REAL_ARM_RHYTHM["lower"]), np.asarray(REAL_ARM_RHYTHM["upper"])
+    geom = GEOM.with_rhythm(ShoulderRhythm(A, R0[:, 0], lo, hi))
+    np.testing.assert_allclose(shoulder_displacement(R0, geom), 0.0, atol=1e-15)
+    expected = (np.clip(R[:, :, 0], lo, hi) - np.clip(R0[:, 0], lo, hi)) @ A.T
+    np.testing.assert_allclose(shoulder_displacement(R, geom), expected, atol=1e-15)
+    assert np.abs(expected).max() > 0.02  # a few cm: the real arms' size
+    e, e_fixed = elbow_position(R, geom), elbow_position(R, GEOM)
+    np.testing.assert_allclose(np.asarray(e) - np.asarray(e_fixed), expected, atol=1e-15)
+    flexion = rng.uniform(0.1, 2.5, 9)
+    w = wrist_position(R, flexion, geom)
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(w) - np.asarray(e), axis=1), 0.27, atol=1e-12)
+    back, off = flexion_from_wrist(R, w, geom)
+    np.testing.assert_allclose(back, flexion, atol=1e-9)
+    np.testing.assert_allclose(off, 0.0, atol=1e-12)
+    # pointed straight up (u_z 1, beyond the fitted 0.69): held where the range ends
+    up = np.asarray(so3.euler_zyx_to_matrix(np.array([0.0, -np.pi / 2, 0.0])))
+    edge = np.clip([0.0, 0.0, 1.0], lo, hi)
+    np.testing.assert_allclose(
+        shoulder_displacement(up, geom), A @ (edge - np.clip(R0[:, 0], lo, hi)), atol=1e-15
+    )
+    r32 = shoulder_displacement(R.astype(np.float32), jax.tree_util.tree_map(lambda a: np.float32(a), geom))
+    assert np.asarray(r32).dtype == np.float32
+    np.testing.assert_allclose(r32, expected, atol=1e-6)

@@ -14,6 +14,9 @@ from estimator.fusion.magnetometer import field_reference
 from estimator.replay import replay
 from tests.ideal import simulate  # the refusal on the model's arm
 
+# the real-arm defaults on a joint that does not follow the humerus: without the shoulder's rhythm
+STILL_JOINT_SIMULATOR = True
+
 KW = dict(seconds=10.0, seed=3, exercise="abduction", video=False, raw_imu=True, magnetometer=True)
 # 4 s of a field 0.05 east and 0.1 up of the earth's (unit, 60 deg dip): the heading turns by 6
 # deg, within the camera gate's reach, the norm falls by 8 %

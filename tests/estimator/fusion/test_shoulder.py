@@ -22,6 +22,9 @@ from sensors.session import read_session
 from sensors.simulate import inertial_signals, write_simulation
 from tests.ideal import simulate  # a still shoulder unless a test moves it
 
+# the real-arm defaults on a joint that does not follow the humerus: without the shoulder's rhythm
+STILL_JOINT_SIMULATOR = True
+
 
 def _rigid_body(n=1001, rate=200.0):
     """A body turning with a varying rate about a point that itself moves (m, rad, s)."""

@@ -21,6 +21,10 @@ from sensors.session import read_session
 from tests.ideal import simulate  # a still shoulder: the model's arm
 from tests.paths import DATA
 
+# the real-arm defaults on a joint that does not follow the humerus: without the shoulder's rhythm
+# (here on the real excerpt too: the free shoulder's parts are what is tested)
+STILL_JOINT_SIMULATOR = True
+
 # the free shoulder as it was before the do-no-harm parts: moved by the wrist's pixel, no bias
 # block, its estimate on every frame
 BEFORE = {"shoulder_from_wrist": True, "shoulder_acc_bias_std": 0.0, "shoulder_determined": 0.0}
@@ -78,15 +82,17 @@ def test_a_still_shoulder_with_the_accelerometer_alone_is_the_fixed_one_and_a_ta
     """A simulated reach whose shoulder does not move: with the accelerometer alone no frame is
     determined and the estimates are the fixed shoulder's; with a shoulder target nearly every frame
     is, and the free estimate stays near the rest point. Measured (ekf, elbow / wrist cm): fixed
-    0.46 / 0.64; before the do-no-harm parts 1.87 / 1.53; with the target 0.48 / 0.57, 179 of 180
-    frames determined."""
+    0.47 / 0.63; before the do-no-harm parts 1.60 / 1.23; with the target 0.48 / 0.57, 179 of 180
+    frames determined. (With the defaults before the shoulder's rhythm: fixed 0.46 / 0.64, before
+    the parts 1.87 / 1.53.)"""
     kw = dict(seconds=6.0, seed=2, exercise="reach", video=False, raw_imu=True)
     still = simulate(**kw).session
     fixed = replay(still, "ekf").metrics
     free = replay(still, estimator.get_mode("ekf", shoulder="free")).metrics
     assert free["shoulder_determined_frames"] == 0 and _cm(free) == _cm(fixed)
     before = replay(still, estimator.get_mode("ekf", shoulder="free", **BEFORE)).metrics
-    assert before["wrist"]["mean_cm"] > 2 * fixed["wrist"]["mean_cm"]
+    assert before["elbow"]["mean_cm"] > 3 * fixed["elbow"]["mean_cm"]
+    assert before["wrist"]["mean_cm"] > 1.7 * fixed["wrist"]["mean_cm"]
     target = simulate(shoulder_target=True, **kw).session
     seen = replay(target, estimator.get_mode("ekf", shoulder="free")).metrics
     assert seen["shoulder_determined_frames"] >= 0.95 * seen["shoulder_frames"]

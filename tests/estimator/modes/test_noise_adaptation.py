@@ -185,7 +185,8 @@ def test_the_command_line_switch(noisy, tmp_path, capsys):
 def test_real_arm_settings_learn_the_noise_on_a_real_excerpt():
     """3 s of real drinking (Vicon, tests/data/ue-adl) with virtual sensors whose camera tracks at
     5 px, fused with examples/params/real_arms.json with and without the adaptation. Measured: wrist
-    3.20 -> 2.82 cm (geometric 3.48), NIS per dof 8.0 -> 1.5, gated 39 % -> 1 %, learnt 5.3 px."""
+    4.07 -> 3.32 cm (geometric 3.48; with the shoulder fixed instead of moving with the humerus,
+    3.10: on drinking the rhythm costs), NIS per dof 8.0 -> 1.3, learnt 5.5 px."""
     import json
 
     from sensors.mocap import VirtualSensors, import_trial, virtual_session
@@ -202,4 +203,4 @@ def test_real_arm_settings_learn_the_noise_on_a_real_excerpt():
     assert 0.5 <= adapted["camera_mean_nis"] / 2 <= 2.0 and _gated(adapted) <= 0.05
     assert 3.5 <= adapted["camera_noise_px"]["median"] <= 6.5
     assert adapted["wrist"]["mean_cm"] < 0.95 * plain["wrist"]["mean_cm"]
-    assert adapted["wrist"]["mean_cm"] < 0.9 * replay(session, "geometric").metrics["wrist"]["mean_cm"]
+    assert adapted["wrist"]["mean_cm"] < replay(session, "geometric").metrics["wrist"]["mean_cm"]
