@@ -59,20 +59,20 @@ def trial_rows(session, draws: int, level: float, seed: int = 0) -> list[dict]:
     from measures_validation import match  # (this folder's script)
 
     from estimator.analysis import measures as M
-    from estimator.fusion.inputs import prepare
+    from estimator.fusion.inputs import prepare, setup_parts
     from estimator.modes import get_mode
     from estimator.modes.filters import posterior_samples
     from estimator.replay import replay
 
     mode = get_mode("rts")
     rep = replay(session, mode)
-    traj = M.trajectory_from_result(rep.result)
+    traj = M.trajectory_from_result(rep.result, setup_parts(session)[0].upper_arm_length)
     est = M.measure_session(traj)
     truth = M.measure_session(M.trajectory_from_table(session.truth))
     if not est.count or not truth.count:
         return []
     E, W = posterior_samples(mode, prepare(session, setup=True), draws, seed)
-    samples = [M.Trajectory(traj.t, np.zeros_like(E[k]), E[k], W[k]) for k in range(len(E))]
+    samples = [M.Trajectory(traj.t, traj.shoulder, E[k], W[k], traj.moving_shoulder) for k in range(len(E))]
     intervals = M.measure_intervals(est, samples, level)
     rows = []
     for i, j in match(truth, est):

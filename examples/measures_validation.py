@@ -7,9 +7,8 @@ truth, on simulated sessions and on real arm motion (motion-capture trials with 
 Simulated: the exercises reach, elbow_flexion and abduction, ``--seeds`` seeds each, 30 s, camera
 pixels from the projected band with the simulator's noise. Real: every trial of a UE_ADL-style
 folder (``examples/mocap_validation.py`` describes it) imported with virtual sensors; the filters
-run with ``examples/params/real_arms.json`` there (the forearm-deviation state; the user guide's
-real-arm measures were taken before that file also switched the noise adaptation on and lowered
-``q_flexion``).
+run with ``examples/params/real_arms.json`` there (the library's defaults), reported for the
+data set's tuning and validation subjects apart.
 
 A truth repetition is matched to the estimate's repetition with the nearest onset (within 1 s).
 Per mode the script prints: sessions where the count of completed repetitions (back at rest) is
@@ -31,6 +30,7 @@ from tqdm import tqdm
 
 import estimator
 from estimator.analysis import measures as M
+from estimator.fusion.inputs import setup_parts
 from estimator.modes import get_mode
 from estimator.replay import replay
 from sensors.session import read_session
@@ -60,7 +60,8 @@ def compare(session, modes, params) -> dict:
     for name in modes:
         mode = get_mode(name, **(params if name != "geometric" else {}))
         start = time.perf_counter()
-        est = M.measure_session(M.trajectory_from_result(replay(session, mode).result))
+        result = replay(session, mode).result
+        est = M.measure_session(M.trajectory_from_result(result, setup_parts(session)[0].upper_arm_length))
         pairs = match(truth, est)
         out["modes"][name] = {
             "count": est.completed,
@@ -129,20 +130,26 @@ def main(argv=None) -> int:
         exact = sum(r["truth_count"] == r["simulator_count"] for r in sim_results)
         print(f"the truth's own count equals the simulator's on {exact}/{len(sim_results)} sessions")
     if args.ue_adl:
-        from mocap_validation import trials
-
+        from sensors.datasets import DATASETS, mocap_trials
         from sensors.mocap import VirtualSensors, import_to_session
 
         params = json.loads(args.params.read_text())
+        held_out = set(DATASETS["ue-adl"].validation)
         real = []
-        for path, static, task, side in tqdm(list(trials(args.ue_adl)), desc="trials", unit="trial"):
-            folder = args.out / "ue-adl" / path.stem
-            import_to_session(path, static, side, folder, virtual=VirtualSensors(seed=0), overwrite=True)
+        for trial in tqdm(mocap_trials(args.ue_adl), desc="trials", unit="trial"):
+            folder = args.out / "ue-adl" / trial.path.stem
+            virtual = VirtualSensors(seed=0)
+            import_to_session(trial.path, trial.static, trial.side, folder, virtual=virtual, overwrite=True)
             r = compare(read_session(folder), modes, params)
-            r.update(trial=path.stem, task=task)
+            r.update(trial=trial.path.stem, task=trial.task, subject=trial.subject)
             real.append(r)
         report["ue_adl"] = real
-        table(real, modes, "real arm motion (UE-ADL, virtual sensors)")
+        for label, rows in (
+            ("tuning subjects", [r for r in real if r["subject"] not in held_out]),
+            ("validation subjects", [r for r in real if r["subject"] in held_out]),
+        ):
+            if rows:
+                table(rows, modes, f"real arm motion (UE-ADL, virtual sensors), {label}")
     (args.out / "results.json").write_text(json.dumps(report, indent=1, default=float) + "\n")
     print(f"\nwrote {args.out / 'results.json'}")
     return 0

@@ -108,97 +108,97 @@ REAL_ARM_INTERVALS: dict = {
     "level": 0.9,
     "draws": 100,
     "margins": {
-        "movement_time_s": 0.743,
-        "peak_speed_m_s": 0.136,
-        "peak_speed_time_s": 0.743,
-        "path_length_m": 0.137,
-        "straightness": 0.00989,
-        "sparc": 0.482,
-        "ldlj": 0.947,
-        "elbow_rom_deg": 7.99,
-        "elbow_max_deg": 9.95,
-        "elevation_range_deg": 10.4,
-        "elevation_max_deg": 1.41,
-        "elevation_plane_deg": 4.25,
-        "reach_extent_m": 0.0102,
+        "movement_time_s": 0.0233,
+        "peak_speed_m_s": 0.0584,
+        "peak_speed_time_s": 0.0167,
+        "path_length_m": 0.0334,
+        "straightness": 0.0127,
+        "sparc": 0.203,
+        "ldlj": 0.714,
+        "elbow_rom_deg": 8.26,
+        "elbow_max_deg": 5.56,
+        "elevation_range_deg": 0.416,
+        "elevation_max_deg": 0.24,
+        "elevation_plane_deg": 0.606,
+        "reach_extent_m": 0.00545,
     },
     "coverage": {
         "movement_time_s": {
-            "posterior_tuning": 0.529,
-            "posterior_validation": 0.75,
-            "validation": 1.0,
+            "posterior_tuning": 0.824,
+            "posterior_validation": 0.667,
+            "validation": 0.875,
             "repetitions": [34, 24],
         },
         "peak_speed_m_s": {
-            "posterior_tuning": 0.382,
-            "posterior_validation": 0.542,
-            "validation": 0.958,
+            "posterior_tuning": 0.706,
+            "posterior_validation": 0.625,
+            "validation": 0.875,
             "repetitions": [34, 24],
         },
         "peak_speed_time_s": {
-            "posterior_tuning": 0.676,
-            "posterior_validation": 0.792,
-            "validation": 1.0,
+            "posterior_tuning": 0.824,
+            "posterior_validation": 0.667,
+            "validation": 0.75,
             "repetitions": [34, 24],
         },
         "path_length_m": {
-            "posterior_tuning": 0.265,
-            "posterior_validation": 0.5,
-            "validation": 1.0,
+            "posterior_tuning": 0.676,
+            "posterior_validation": 0.542,
+            "validation": 0.875,
             "repetitions": [34, 24],
         },
         "straightness": {
-            "posterior_tuning": 0.765,
-            "posterior_validation": 0.75,
-            "validation": 0.833,
+            "posterior_tuning": 0.794,
+            "posterior_validation": 0.625,
+            "validation": 0.875,
             "repetitions": [34, 24],
         },
         "sparc": {
-            "posterior_tuning": 0.765,
-            "posterior_validation": 0.833,
-            "validation": 1.0,
+            "posterior_tuning": 0.794,
+            "posterior_validation": 0.667,
+            "validation": 0.917,
             "repetitions": [34, 24],
         },
         "ldlj": {
-            "posterior_tuning": 0.441,
-            "posterior_validation": 0.583,
-            "validation": 0.833,
+            "posterior_tuning": 0.412,
+            "posterior_validation": 0.292,
+            "validation": 0.792,
             "repetitions": [34, 24],
         },
         "elbow_rom_deg": {
-            "posterior_tuning": 0.382,
-            "posterior_validation": 0.625,
+            "posterior_tuning": 0.5,
+            "posterior_validation": 0.667,
             "validation": 0.958,
             "repetitions": [34, 24],
         },
         "elbow_max_deg": {
-            "posterior_tuning": 0.618,
-            "posterior_validation": 0.583,
-            "validation": 0.958,
+            "posterior_tuning": 0.676,
+            "posterior_validation": 0.542,
+            "validation": 0.917,
             "repetitions": [34, 24],
         },
         "elevation_range_deg": {
-            "posterior_tuning": 0.529,
-            "posterior_validation": 0.917,
-            "validation": 1.0,
+            "posterior_tuning": 0.618,
+            "posterior_validation": 0.75,
+            "validation": 0.917,
             "repetitions": [34, 24],
         },
         "elevation_max_deg": {
-            "posterior_tuning": 0.559,
+            "posterior_tuning": 0.735,
             "posterior_validation": 0.708,
-            "validation": 1.0,
+            "validation": 0.833,
             "repetitions": [34, 24],
         },
         "elevation_plane_deg": {
-            "posterior_tuning": 0.735,
-            "posterior_validation": 0.583,
-            "validation": 1.0,
+            "posterior_tuning": 0.882,
+            "posterior_validation": 0.667,
+            "validation": 0.917,
             "repetitions": [34, 24],
         },
         "reach_extent_m": {
-            "posterior_tuning": 0.294,
-            "posterior_validation": 0.417,
-            "validation": 1.0,
+            "posterior_tuning": 0.5,
+            "posterior_validation": 0.5,
+            "validation": 0.958,
             "repetitions": [34, 24],
         },
     },
@@ -236,12 +236,19 @@ def trajectory_from_table(table) -> Trajectory:
     return Trajectory(t, shoulder, elbow, wrist, moving)
 
 
-def trajectory_from_result(result) -> Trajectory:
-    """A :class:`Trajectory` from a fusion result (fixed shoulder at the origin of S)."""
+def trajectory_from_result(result, upper_arm_length: float | None = None) -> Trajectory:
+    """A :class:`Trajectory` from a fusion result. With the ``upper_arm_length`` (m) the fusion
+    used, the shoulder joint is where the result's elbow and upper-arm orientation put it,
+    ``elbow - UL R_SM [1, 0, 0]``: moving where the mode moved it (the shoulder's rhythm, a free
+    shoulder), so that the elevation and the reach are measured from it as the truth's are;
+    without, the fixed shoulder at the origin of S."""
     elbow = np.asarray(result.elbow, float)
-    return Trajectory(
-        np.asarray(result.t, float), np.zeros_like(elbow), elbow, np.asarray(result.wrist, float)
-    )
+    t, wrist = np.asarray(result.t, float), np.asarray(result.wrist, float)
+    if upper_arm_length is None:
+        return Trajectory(t, np.zeros_like(elbow), elbow, wrist)
+    shoulder = elbow - float(upper_arm_length) * np.asarray(result.R, float)[:, :, 0]
+    moving = bool(np.nanmax(np.abs(shoulder), initial=0.0) > 1e-4)
+    return Trajectory(t, shoulder if moving else np.zeros_like(elbow), elbow, wrist, moving)
 
 
 # ---------------------------------------------------------------- angles

@@ -536,6 +536,7 @@ def _occlusion(text: str) -> tuple[float, float]:
 def _cmd_export(args) -> int:
     from estimator.analysis.evaluate import EST_SCHEMA
     from estimator.analysis.measures import trajectory_from_result, trajectory_from_table
+    from estimator.fusion.inputs import setup_parts
     from estimator.replay import replay
     from sensors.mocap.readers import MarkerData, write_c3d, write_trc
     from sensors.session import Table, read_table, write_table
@@ -547,7 +548,7 @@ def _cmd_export(args) -> int:
         params = _load_params(args.params)
         session = _read_session(args, args.session)
         mode = _mode(_known_mode(args.mode), params)
-        traj = trajectory_from_result(replay(session, mode).result)
+        traj = trajectory_from_result(replay(session, mode).result, setup_parts(session)[0].upper_arm_length)
         label = mode.name
     out = _output(args.out or args.session / f"markers_{label}.{args.format}", "--out")
     if len(args.origin) != 3:

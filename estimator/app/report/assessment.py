@@ -124,7 +124,7 @@ def assess(
     :func:`estimator.analysis.measures.measure_session`; the truth, when the session has one, is
     measured too (``truth_measures``)."""
     from estimator.analysis.check import check_result, check_session
-    from estimator.fusion.inputs import prepare
+    from estimator.fusion.inputs import prepare, setup_parts
     from estimator.modes import get_mode
     from estimator.modes.filters import ArmFilterMode, posterior_samples
     from estimator.replay import replay
@@ -133,7 +133,7 @@ def assess(
     say = progress or (lambda text: None)
     say(f"fusing with {mode.name}")
     rep = replay(session, mode)
-    traj = M.trajectory_from_result(rep.result)
+    traj = M.trajectory_from_result(rep.result, setup_parts(session)[0].upper_arm_length)
     where = session.path if session.path else "session"
     try:
         measures = M.measure_session(traj, **settings)
@@ -143,7 +143,8 @@ def assess(
     if samples and isinstance(mode, ArmFilterMode) and measures.count:
         say(f"drawing {samples} trajectories from the posterior")
         E, W = posterior_samples(mode, prepare(session, setup=True), samples, seed)
-        draws = [M.Trajectory(traj.t, np.zeros_like(E[k]), E[k], W[k]) for k in range(len(E))]
+        # each draw measured from the estimate's shoulder (the rhythm's: its spread is a millimetre)
+        draws = [M.Trajectory(traj.t, traj.shoulder, E[k], W[k], traj.moving_shoulder) for k in range(len(E))]
         if calibrated:
             cal = M.REAL_ARM_INTERVALS
             intervals = M.measure_intervals(measures, draws, cal["level"], cal["margins"])

@@ -80,6 +80,12 @@ def test_geometric_with_the_rhythm_moves_the_imu_elbow_by_it(moving_shoulder):
         np.asarray(moved.elbow)[ok] - np.asarray(fixed.elbow)[ok], expected[ok], atol=1e-6
     )
     assert np.abs(expected).max() > 0.02
+    # the clinical measures read the shoulder where the mode put it (elevation, reach from it)
+    from estimator.analysis.measures import trajectory_from_result
+
+    traj = trajectory_from_result(moved, 0.30)
+    assert traj.moving_shoulder and not trajectory_from_result(fixed, 0.30).moving_shoulder
+    np.testing.assert_allclose(traj.shoulder[ok], expected[ok], atol=1e-6)
     assert estimator.get_mode("rts").shoulder_rhythm is True
     assert estimator.get_mode("geometric").shoulder_rhythm is False
     own = {"matrix": [[0.01, 0, 0], [0, 0, 0], [0, 0, 0.02]], "lower": [-1, -0.5, -1], "upper": [1, 0.5, 0.5]}
