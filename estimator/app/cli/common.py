@@ -59,7 +59,8 @@ _REALISTIC_HELP = (
 _IDEAL_ARM_HELP = (
     "the arm the 4-DOF model describes, without the real arm's traits that the simulator has by "
     "default (the forearm out of the sensor's plane, the strap 3 deg off, the shoulder moving; without "
-    "video, the tracker's offset and drift: 1.5 px of white noise instead)"
+    "video, the tracker's offset and drift: 1.5 px of white noise instead); its shoulder joint does not "
+    "move with the humerus, so fuse it with shoulder_rhythm false (demo does)"
 )
 
 

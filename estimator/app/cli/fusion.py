@@ -273,6 +273,8 @@ def _cmd_demo(args) -> int:
     session = read_session(folder)
     results, rows = {}, []
     params = _load_params(args.params)
+    if args.ideal_arm:  # its shoulder joint does not move with the humerus
+        params = {"shoulder_rhythm": False, **params}
     for name in available_modes():
         mode, _ = mode_from_params(name, params)
         rep = replay(session, mode)
