@@ -46,12 +46,22 @@ ERRORS = {  # name -> (measure, kind, unit)
 
 
 def match(truth: M.Measures, est: M.Measures, within: float = 1.0):
-    pairs = []
-    for i, r in enumerate(truth.rows):
-        d = [abs(q["onset_s"] - r["onset_s"]) for q in est.rows]
-        if d and min(d) < within:
-            pairs.append((i, int(np.argmin(d))))
-    return pairs
+    """``(truth row, estimate row)`` pairs, one to one: the closest onsets first (within ``within``
+    s), each repetition in at most one pair (an estimate that joins two movements into one is
+    matched to one of them, not to both); in the truth's order."""
+    gaps = sorted(
+        (abs(q["onset_s"] - r["onset_s"]), i, j)
+        for i, r in enumerate(truth.rows)
+        for j, q in enumerate(est.rows)
+        if abs(q["onset_s"] - r["onset_s"]) < within
+    )
+    used_t, used_e, pairs = set(), set(), []
+    for _, i, j in gaps:
+        if i not in used_t and j not in used_e:
+            used_t.add(i)
+            used_e.add(j)
+            pairs.append((i, j))
+    return sorted(pairs)
 
 
 def compare(session, modes, params) -> dict:

@@ -39,6 +39,7 @@ from .arm import (
     elbow_of,
     flexion_from_wrist,
     heading_of,
+    shoulder_displacement,
     shoulder_of,
     wrist_of,
 )
@@ -279,21 +280,26 @@ class WristPixel(AbstractCameraMeasurement):
 
 class ShoulderPixel(AbstractMeasurement):
     """A second colour target, on the shoulder, seen by the same camera (2-D, px): the shoulder
-    joint (``models.arm.shoulder_of``: the state's ``shoulder_position``) projected; default
-    noise 2 px. It places the shoulder across the camera's ray; the ray's depth stays with the
-    shoulder's motion model and the accelerometer."""
+    joint (``models.arm.shoulder_of``: the state's ``shoulder_position``, plus the shoulder's
+    rhythm where ``geometry`` has one: the joint the target sits on) projected; default noise 2 px.
+    It places the shoulder across the camera's ray; the ray's depth stays with the shoulder's
+    motion model and the accelerometer."""
 
     rotation_valued: ClassVar[bool] = False
     camera: PinholeCamera | None = None
     noise: AbstractNoise = Isotropic(2.0)
     gate: float = math.inf
     dim: int = eqx.field(static=True, default=2)
+    geometry: ArmGeometry | None = None
 
     def prepare(self, space, x, P, z):
         return Prepared(z, self.noise, jnp.asarray(True))
 
     def predict(self, space, x):
-        return project(self.camera, shoulder_of(x))
+        joint = shoulder_of(x)
+        if self.geometry is not None:
+            joint = joint + shoulder_displacement(x[ORIENTATION], self.geometry)
+        return project(self.camera, joint)
 
     def difference(self, z, z_hat):
         return _euclidean(z, z_hat)

@@ -34,6 +34,7 @@ __all__ = [
     "shoulder_rhythm_setting",
     "rhythm_spec",
     "with_shoulder_rhythm",
+    "rhythm_displacement",
 ]
 
 # The shoulder joint's motion on real arms (models.arm.REAL_ARM_RHYTHM): what a mode's
@@ -215,6 +216,19 @@ def with_shoulder_rhythm(inputs: FusionInputs, spec: dict | None, origin=None) -
         device_array(trunk_axes(inputs.camera), dtype),
     )
     return dataclasses.replace(inputs, geometry=inputs.geometry.with_rhythm(rhythm))
+
+
+def rhythm_displacement(geometry: ArmGeometry, u) -> np.ndarray:
+    """:meth:`models.arm.ShoulderRhythm.displacement` on the host (numpy, ``u`` ``(..., 3)``): the
+    shoulder joint where the geometry's rhythm puts it for humerus directions ``u`` (m, S); zeros
+    without a rhythm. No program is compiled per session length."""
+    u = np.asarray(u, float)
+    rh = geometry.shoulder_rhythm
+    if rh is None:
+        return np.zeros_like(u)
+    A, u0, lo, hi = (np.asarray(a, float) for a in (rh.matrix, rh.origin, rh.lower, rh.upper))
+    F = np.eye(3) if rh.trunk is None else np.asarray(rh.trunk, float)
+    return (np.clip(u @ F, lo, hi) - np.clip(u0 @ F, lo, hi)) @ A.T @ F.T
 
 
 def imu_rotations(session: Session, dtype) -> np.ndarray:

@@ -130,7 +130,12 @@ class ShoulderTargetSensor(AbstractSensor):
         return Stream(s.t, np.nan_to_num(np.asarray(s.z)), K[:2, 2], s.valid)
 
     def measurement(self, inputs, gate_probability):
-        model = eqx.tree_at(lambda m: m.camera, self.model, inputs.camera, is_leaf=lambda v: v is None)
+        model = eqx.tree_at(
+            lambda m: (m.camera, m.geometry),
+            self.model,
+            (inputs.camera, inputs.geometry),
+            is_leaf=lambda v: v is None,
+        )
         return with_gate(model, gate_probability)
 
     def state_parts(self):
@@ -266,7 +271,12 @@ def hold_undetermined_shoulder(mode, inputs, result):
             continue
         keep = determined.reshape((-1,) + (1,) * (np.ndim(free_rows) - 1))
         out[name] = jax.device_put(np.where(keep, np.asarray(free_rows), np.asarray(fixed_rows)))
-    shoulder = jax.device_put(np.where(determined[:, None], np.asarray(result.shoulder), 0.0))
+    from estimator.fusion.inputs import rhythm_displacement
+
+    # the fixed shoulder's joint: where the shoulder's rhythm puts it (the origin without one)
+    held = rhythm_displacement(inputs.geometry, np.asarray(fixed.R, float)[:, :, 0])
+    free = np.asarray(result.shoulder)
+    shoulder = jax.device_put(np.where(determined[:, None], free, held).astype(free.dtype))
     # the counts of the run whose estimates the frames hold (the fixed one's where none is the free one's)
     counts = fixed.diagnostics if not determined.any() else result.diagnostics
     counts = {**counts, **{k: v for k, v in diagnostics.items() if k.startswith("shoulder_")}}

@@ -47,7 +47,13 @@ from estimator.core.stored import stored_jit
 from estimator.fusion import AbstractSensor, OrientationSensor, WristBandSensor, assemble, sensor_events
 from estimator.fusion import start as fusion_start
 from estimator.fusion.geometric import cut_rows
-from estimator.fusion.inputs import FusionInputs, rhythm_spec, shoulder_rhythm_setting, with_shoulder_rhythm
+from estimator.fusion.inputs import (
+    FusionInputs,
+    rhythm_displacement,
+    rhythm_spec,
+    shoulder_rhythm_setting,
+    with_shoulder_rhythm,
+)
 from estimator.fusion.presets import SENSOR_PARAMETERS, SensorSettings, arm_sensors
 from estimator.fusion.shoulder import SHOULDERS, hold_undetermined_shoulder
 from estimator.fusion.start import InitialState
@@ -647,10 +653,14 @@ def camera_frame_result(
     )
     elbow, wrist, elbow_cov, wrist_cov, elbow_std, wrist_std = cut_rows(joints, m)
     means = cut_rows(means, m)
-    shoulder_cov = None
+    shoulder_cov, shoulder = None, None
     if SHOULDER_POSITION in system.space:
         i = system.space.index(SHOULDER_POSITION)
         shoulder_cov = np.asarray(covs)[np.asarray(cam_index)][:, i, i]  # on the host: no gather to compile
+        # the joint: the state's free part and the shoulder's rhythm (zero without one)
+        moved = rhythm_displacement(inputs.geometry, np.asarray(means[ORIENTATION])[:, :, 0])
+        free = np.asarray(means[SHOULDER_POSITION])
+        shoulder = jax.device_put((free + moved).astype(free.dtype))
     return FusionResult(
         inputs.cam_t,
         elbow,
@@ -662,7 +672,7 @@ def camera_frame_result(
         elbow_cov,
         wrist_cov,
         diagnostics,
-        means.get(SHOULDER_POSITION),
+        shoulder,
         shoulder_cov,
     )
 

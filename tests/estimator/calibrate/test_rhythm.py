@@ -133,3 +133,33 @@ def test_the_rhythm_turns_with_the_trunk_where_s_is_not_the_trunks_frame():
     ahead = np.asarray(ShoulderRhythm(spec[0], u0, spec[1], spec[2]).displacement(u))
     turned = np.asarray(ShoulderRhythm(spec[0], u0, spec[1], spec[2], F).displacement(u @ F.T))
     np.testing.assert_allclose(turned, ahead @ F.T, atol=1e-12)
+
+
+def test_the_shoulder_target_sees_the_joint_the_rhythm_moves():
+    """A free shoulder's state is the joint's motion beyond the rhythm: the shoulder target's
+    model projects the state's joint plus the rhythm's displacement (without a geometry, the
+    state's joint alone)."""
+    from models import so3
+    from models.arm import ArmGeometry
+    from models.arm import shoulder_displacement as displacement
+    from models.camera import PinholeCamera, look_at, project
+    from models.measurements import ShoulderPixel
+    from models.state import arm_space
+
+    R, t = (np.asarray(a) for a in look_at((2.0, -0.5, 0.1), (0.2, 0.0, -0.2)))
+    K = np.array([[530.0, 0.0, 320.0], [0.0, 530.0, 240.0], [0.0, 0.0, 1.0]])
+    camera = PinholeCamera(K, np.zeros(5), R, t, 640, 480)
+    space = arm_space(free_shoulder=True)
+    up = np.asarray(so3.euler_zyx_to_matrix(np.array([0.0, 0.3, 0.2])))
+    free = np.array([0.01, -0.02, 0.03])
+    x = space.make(np.float64, orientation=up, flexion=1.0, shoulder_position=free)
+    spec = [np.asarray(REAL_ARM_RHYTHM[k]) for k in ("matrix", "lower", "upper")]
+    arm = ArmGeometry.from_degrees(0.30, 0.27).with_rhythm(
+        ShoulderRhythm(spec[0], np.array([0.0, 0.0, -1.0]), spec[1], spec[2])
+    )
+    joint = free + np.asarray(displacement(up, arm))
+    seen = ShoulderPixel(camera=camera, geometry=arm).predict(space, x)
+    np.testing.assert_allclose(seen, project(camera, joint), atol=1e-9)
+    alone = ShoulderPixel(camera=camera).predict(space, x)
+    np.testing.assert_allclose(alone, project(camera, free), atol=1e-9)
+    assert np.linalg.norm(np.asarray(seen) - np.asarray(alone)) > 3.0  # px: the rhythm's few cm
