@@ -51,7 +51,7 @@ import numpy as np
 from tqdm import tqdm
 
 import estimator
-from estimator.calibrate.rhythm import elbow_errors, fit_shoulder_rhythm
+from estimator.calibrate.rhythm import fit_shoulder_rhythm
 from estimator.many import replay_many
 from estimator.replay import replay
 from models.camera import camera_center
@@ -435,16 +435,18 @@ def main(argv=None) -> int:
     for data, cond in itertools.product(split, CONDITIONS):
         group = [sessions[cond][k][1] for k in split[data]]
         geo_rows = scores(group, estimator.get_mode("geometric"))
+        # the IMU alone with the moving joint: geometric's elbow with the rhythm
+        moving_rows = scores(group, estimator.get_mode("geometric", shoulder_rhythm=rhythm))
         for mode in REPORTED:
             if mode == "geometric":
                 rows = geo_rows
             elif mode == "geometric+rhythm":
-                rows = scores(group, estimator.get_mode("geometric", shoulder_rhythm=rhythm))
+                rows = moving_rows
             else:
                 rows = scores(group, estimator.get_mode(mode, **fitted))
             results[(data, cond, mode)] = summary(rows, geo_rows)
             results[(data, cond, mode)]["imu_rhythm_worse"] = [
-                r["elbow"] - elbow_errors(sess, rhythm) for r, sess in zip(rows, group, strict=True)
+                r["elbow"] - g["elbow"] for r, g in zip(rows, moving_rows, strict=True)
             ]
             s = results[(data, cond, mode)]
             print(

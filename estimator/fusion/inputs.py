@@ -16,7 +16,7 @@ from estimator.fusion.base import AbstractSensor, ReadContext, SensorStream
 from estimator.fusion.presets import STANDARD_READERS
 from models import so3
 from models.arm import REAL_ARM_RHYTHM, ArmGeometry, ShoulderRhythm
-from models.camera import PinholeCamera
+from models.camera import PinholeCamera, camera_center
 from sensors.rotations import rotvec_to_matrix
 from sensors.session import Session
 
@@ -34,7 +34,7 @@ __all__ = [
     "shoulder_rhythm_setting",
     "rhythm_spec",
     "with_shoulder_rhythm",
-    "rhythm_displacement",
+    "joint_of",
 ]
 
 # The shoulder joint's motion on real arms (models.arm.REAL_ARM_RHYTHM): what a mode's
@@ -182,12 +182,11 @@ def trunk_axes(camera) -> np.ndarray:
     patient faces the camera."""
     if is_traced(camera.R) or is_traced(camera.t):
         return np.eye(3)
-    c = -np.asarray(camera.R, float).T @ np.asarray(camera.t, float)  # the camera's centre in S
+    c = np.asarray(camera_center(camera), float)
     azimuth = float(np.arctan2(c[1], c[0]))
     if abs(np.degrees(azimuth)) <= TRUNK_FROM_CAMERA_DEG:
         return np.eye(3)
-    ca, sa = np.cos(azimuth), np.sin(azimuth)
-    return np.array([[ca, -sa, 0.0], [sa, ca, 0.0], [0.0, 0.0, 1.0]])
+    return rotvec_to_matrix(np.array([0.0, 0.0, azimuth]))
 
 
 def with_shoulder_rhythm(inputs: FusionInputs, spec: dict | None, origin=None) -> FusionInputs:
@@ -218,17 +217,12 @@ def with_shoulder_rhythm(inputs: FusionInputs, spec: dict | None, origin=None) -
     return dataclasses.replace(inputs, geometry=inputs.geometry.with_rhythm(rhythm))
 
 
-def rhythm_displacement(geometry: ArmGeometry, u) -> np.ndarray:
-    """:meth:`models.arm.ShoulderRhythm.displacement` on the host (numpy, ``u`` ``(..., 3)``): the
-    shoulder joint where the geometry's rhythm puts it for humerus directions ``u`` (m, S); zeros
-    without a rhythm. No program is compiled per session length."""
-    u = np.asarray(u, float)
-    rh = geometry.shoulder_rhythm
-    if rh is None:
-        return np.zeros_like(u)
-    A, u0, lo, hi = (np.asarray(a, float) for a in (rh.matrix, rh.origin, rh.lower, rh.upper))
-    F = np.eye(3) if rh.trunk is None else np.asarray(rh.trunk, float)
-    return (np.clip(u @ F, lo, hi) - np.clip(u0 @ F, lo, hi)) @ A.T @ F.T
+def joint_of(geometry: ArmGeometry, elbow, R) -> np.ndarray:
+    """The shoulder joint (m, S, on the host) where an estimate's elbow and upper-arm orientation
+    put it: ``elbow - R_SM [UL, 0, 0]`` (the shoulder's rhythm, a free shoulder's state, both)."""
+    elbow = np.asarray(elbow)
+    ul = float(geometry.upper_arm_length)
+    return (elbow - ul * np.asarray(R)[..., :, 0]).astype(elbow.dtype)
 
 
 def imu_rotations(session: Session, dtype) -> np.ndarray:

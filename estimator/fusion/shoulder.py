@@ -271,10 +271,10 @@ def hold_undetermined_shoulder(mode, inputs, result):
             continue
         keep = determined.reshape((-1,) + (1,) * (np.ndim(free_rows) - 1))
         out[name] = jax.device_put(np.where(keep, np.asarray(free_rows), np.asarray(fixed_rows)))
-    from estimator.fusion.inputs import rhythm_displacement
+    from estimator.fusion.inputs import joint_of
 
-    # the fixed shoulder's joint: where the shoulder's rhythm puts it (the origin without one)
-    held = rhythm_displacement(inputs.geometry, np.asarray(fixed.R, float)[:, :, 0])
+    # the fixed shoulder's joint: where its elbow and upper arm put it (the shoulder's rhythm)
+    held = joint_of(inputs.geometry, fixed.elbow, fixed.R)
     free = np.asarray(result.shoulder)
     shoulder = jax.device_put(np.where(determined[:, None], free, held).astype(free.dtype))
     # the counts of the run whose estimates the frames hold (the fixed one's where none is the free one's)

@@ -146,10 +146,13 @@ def raw_start(
     turns = np.stack([_about(up, p) for p in psi])  # (h, 3, 3)
     points = np.einsum("hij,kjl,al->khai", turns, np.stack(R_frames), arm_M)  # (k, h, a, 3) in S
     if geom.shoulder_rhythm is not None:  # the joint moves with the humerus
-        from estimator.fusion.inputs import rhythm_displacement
-
+        # models.arm.ShoulderRhythm.displacement in numpy: no program to compile per session shape
+        rh = geom.shoulder_rhythm
+        A, u0, lo, hi = (np.asarray(a, float) for a in (rh.matrix, rh.origin, rh.lower, rh.upper))
+        F = np.eye(3) if rh.trunk is None else np.asarray(rh.trunk, float)
         u = np.einsum("hij,kj->khi", turns, np.stack(R_frames)[:, :, 0])  # (k, h, 3)
-        points = points + rhythm_displacement(geom, u)[:, :, None, :]
+        moved = (np.clip(u @ F, lo, hi) - np.clip(u0 @ F, lo, hi)) @ A.T @ F.T
+        points = points + moved[:, :, None, :]
     cam = inputs.camera
     depth = np.einsum("j,khaj->kha", np.asarray(cam.R, float)[2], points) + float(np.asarray(cam.t)[2])
     uv = np.asarray(project(cam, jnp.asarray(points.reshape(-1, 3), inputs.cam_uv.dtype)), float)

@@ -49,7 +49,7 @@ from estimator.fusion import start as fusion_start
 from estimator.fusion.geometric import cut_rows
 from estimator.fusion.inputs import (
     FusionInputs,
-    rhythm_displacement,
+    joint_of,
     rhythm_spec,
     shoulder_rhythm_setting,
     with_shoulder_rhythm,
@@ -657,10 +657,7 @@ def camera_frame_result(
     if SHOULDER_POSITION in system.space:
         i = system.space.index(SHOULDER_POSITION)
         shoulder_cov = np.asarray(covs)[np.asarray(cam_index)][:, i, i]  # on the host: no gather to compile
-        # the joint: the state's free part and the shoulder's rhythm (zero without one)
-        moved = rhythm_displacement(inputs.geometry, np.asarray(means[ORIENTATION])[:, :, 0])
-        free = np.asarray(means[SHOULDER_POSITION])
-        shoulder = jax.device_put((free + moved).astype(free.dtype))
+        shoulder = jax.device_put(joint_of(inputs.geometry, elbow, means[ORIENTATION]))
     return FusionResult(
         inputs.cam_t,
         elbow,

@@ -8,7 +8,7 @@ import jax
 import numpy as np
 
 from models import so3
-from models.arm import REAL_ARM_RHYTHM, elbow_position, wrist_position
+from models.arm import REAL_ARM_RHYTHM, ShoulderRhythm, elbow_position, wrist_position
 from models.camera import project
 from sensors.rotations import euler_to_matrix, matrix_to_euler_deg, rotvec_to_matrix
 from sensors.simulate.config import SimulationConfig
@@ -206,10 +206,9 @@ def _joints(cfg: SimulationConfig, R, flexion, geom, t=None, u0=None):
     shoulder = cfg.shoulder_motion_m * (elevation / (np.pi / 2))[:, None] * direction
     if cfg.shoulder_rhythm:
         rh = REAL_ARM_RHYTHM
-        lo, hi = np.asarray(rh["lower"]), np.asarray(rh["upper"])
         u0 = R[0, :, 0] if u0 is None else np.asarray(u0, float)
-        moved = (np.clip(R[:, :, 0], lo, hi) - np.clip(u0, lo, hi)) @ np.asarray(rh["matrix"]).T
-        shoulder = shoulder + cfg.shoulder_rhythm * moved
+        rhythm = ShoulderRhythm(*(np.asarray(a, float) for a in (rh["matrix"], u0, rh["lower"], rh["upper"])))
+        shoulder = shoulder + cfg.shoulder_rhythm * np.asarray(rhythm.displacement(R[:, :, 0]))
     if t is not None:
         shoulder = shoulder + _sway(cfg, t)
     elbow = np.asarray(_elbow(R, geom))
