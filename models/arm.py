@@ -49,6 +49,9 @@ __all__ = [
     "elbow_of",
     "wrist_of",
     "band_of",
+    "hand_cover_shift",
+    "HAND_COVER_SHAPE",
+    "TRACKED_HAND_COVER_M",
     "heading_of",
 ]
 
@@ -67,6 +70,20 @@ REAL_ARM_RHYTHM = {
     "lower": (-0.07, -0.87, -1.0),
     "upper": (0.98, 0.46, 0.69),
 }
+
+
+# Where a tracker's pixel lies when the hand covers part of the band (:func:`hand_cover_shift`):
+# the shape of the visible band's centroid shift with ``sin a`` (``a`` the angle between the
+# forearm, elbow to wrist, and the line from the wrist to the camera), as piecewise-linear nodes
+# ``(sin a, share of the largest shift)``, and the largest shift (m, in the image plane at the
+# band): least squares on CAMSHIFT's pixels over the tuning subjects' trials rendered as video
+# (28 trials, 4717 frames), by ``python examples/fit_hand_cover.py ../shared/data/ue-adl --write
+# examples/params/hand_cover.json`` (a test holds the two together). The shift rises from 0
+# end-on (the hand's image over the band's centre) to its peak at sin a 0.17, holds to 0.4 and is
+# gone by 0.85 (the hand's image clear of the band's); the tracked pixels lie 2.17 px from the
+# band's centre on those frames, 0.57 px from the model's point.
+HAND_COVER_SHAPE = ((0.0, 0.1, 0.17, 0.4, 0.6, 0.85, 1.0), (0.0, 0.297, 1.0, 0.904, 0.536, 0.057, 0.0))
+TRACKED_HAND_COVER_M = 0.01157
 
 
 class ShoulderRhythm(eqx.Module):
@@ -246,9 +263,45 @@ def heading_of(x: dict) -> Float[Array, ""]:
     return jnp.zeros((), x["orientation"].dtype)
 
 
-def band_of(x: dict, geom: ArmGeometry, band_offset=0.0) -> Float[Array, 3]:
+def band_of(x: dict, geom: ArmGeometry, band_offset=0.0, viewpoint=None, hand_cover=0.0) -> Float[Array, 3]:
     """What the camera follows (m, S): the band's centre, ``band_offset`` (m) up the forearm from
-    the wrist joint (a set-up parameter; 0: the band sits on the joint)."""
+    the wrist joint (a set-up parameter; 0: the band sits on the joint); seen from ``viewpoint``
+    (the camera's centre, S, m) with ``hand_cover`` (m, :func:`hand_cover_shift`), the centre of
+    the part of it the hand leaves visible."""
     elbow, wrist = elbow_of(x, geom), wrist_of(x, geom)
     fl = jnp.asarray(geom.forearm_length, wrist.dtype)
-    return wrist - (jnp.asarray(band_offset, wrist.dtype) / fl) * (wrist - elbow)
+    band = wrist - (jnp.asarray(band_offset, wrist.dtype) / fl) * (wrist - elbow)
+    if viewpoint is None:
+        return band
+    return band + hand_cover_shift(elbow, wrist, viewpoint, hand_cover)
+
+
+def hand_cover_shift(elbow, wrist, viewpoint, cover, shape=HAND_COVER_SHAPE) -> Float[Array, "... 3"]:
+    """How far (m, S) the centre of the band's visible part lies from its centre, seen from
+    ``viewpoint`` (m, S), where the hand, nearer the camera than the band, covers part of it.
+
+    A forearm pointing towards the camera puts the hand's image over the band's distal side: the
+    centroid a tracker reports moves towards the elbow's image. The shift lies in the image plane at
+    the band (perpendicular to the line of sight), along the forearm's component there, towards the
+    elbow; its size is ``cover`` (m) times ``shape`` (nodes ``(sin a, share)``, piecewise linear;
+    :data:`HAND_COVER_SHAPE`) at ``sin a`` (``a`` the angle
+    between the forearm and the line from the wrist to the camera), and 0 where the forearm points
+    away from the camera (the hand behind the band). Continuous in the arm, 0 end-on and side-on.
+    Leading batch axes allowed."""
+    elbow, wrist = jnp.asarray(elbow), jnp.asarray(wrist)
+    dtype = wrist.dtype
+    f = wrist - elbow
+    f = f / jnp.linalg.norm(f, axis=-1, keepdims=True)
+    r = jnp.asarray(viewpoint, dtype) - wrist
+    r = r / jnp.linalg.norm(r, axis=-1, keepdims=True)
+    c = jnp.sum(f * r, axis=-1, keepdims=True)
+    across = f - c * r  # the forearm's image-plane part, length sin a
+    s = jnp.sqrt(jnp.maximum(1.0 - c * c, 1e-12))
+    # piecewise linear in sin a, as a sum of clipped ramps (elementwise: batches without gathers)
+    xs, ys = (tuple(float(v) for v in a) for a in shape)
+    share = ys[0] + sum(
+        (ys[k + 1] - ys[k]) / (xs[k + 1] - xs[k]) * (jnp.clip(s, xs[k], xs[k + 1]) - xs[k])
+        for k in range(len(xs) - 1)
+    )
+    per_sin = share / jnp.maximum(s, 1e-3)  # share / sin a: finite end-on
+    return -jnp.where(c > 0, jnp.asarray(cover, dtype) * per_sin, 0.0) * across

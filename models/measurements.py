@@ -43,7 +43,7 @@ from .arm import (
     shoulder_of,
     wrist_of,
 )
-from .camera import PinholeCamera, back_project, project
+from .camera import PinholeCamera, back_project, camera_center, project
 from .geometry import TWO_POINTS, choose_candidate, ray_sphere
 from .noise import AbstractNoise, Diagonal, Isotropic, NoiseAdaptation
 from .state import DEVIATION_LIMIT, FLEXION, FLEXION_RATE, FOREARM_DEVIATION, ORIENTATION, StateSpace
@@ -113,7 +113,10 @@ class AbstractCameraMeasurement(AbstractReacquiring):
     fusion modes hold one and :meth:`bind` it to the session.
 
     ``band_offset`` (m, a set-up parameter bound from the session): how far up the forearm from
-    the wrist joint the band's centre lies (:func:`models.arm.band_of`). The set-up's other
+    the wrist joint the band's centre lies (:func:`models.arm.band_of`). ``hand_cover`` (m, bound
+    from the session: a tracker's pixels have one, projected points none): how far the centroid of
+    the band's visible part moves towards the elbow where the hand covers it
+    (:func:`models.arm.hand_cover_shift`); the camera sees that point. The set-up's other
     parameters (sensor mounting, camera clock offset, lengths) are applied to the inputs by
     ``estimator.inputs.prepare``.
     """
@@ -121,20 +124,27 @@ class AbstractCameraMeasurement(AbstractReacquiring):
     camera: eqx.AbstractVar[PinholeCamera | None]
     geometry: eqx.AbstractVar[ArmGeometry | None]
     band_offset: eqx.AbstractVar[float]
+    hand_cover: eqx.AbstractVar[float]
 
-    def bind(self, camera: PinholeCamera, geometry: ArmGeometry, gate: float, band_offset=0.0):
-        """This model for a session's camera, subject and band offset (m), with the given
-        chi-square gate."""
+    def bind(
+        self, camera: PinholeCamera, geometry: ArmGeometry, gate: float, band_offset=0.0, hand_cover=0.0
+    ):
+        """This model for a session's camera, subject, band offset and hand cover (m), with the
+        given chi-square gate."""
         return eqx.tree_at(
-            lambda m: (m.camera, m.geometry, m.gate, m.band_offset),
+            lambda m: (m.camera, m.geometry, m.gate, m.band_offset, m.hand_cover),
             self,
-            (camera, geometry, gate, band_offset),
+            (camera, geometry, gate, band_offset, hand_cover),
             is_leaf=lambda v: v is None,
         )
 
     def seen_point(self, space, x):
-        """What the camera sees (m, S): the band's centre."""
-        return band_of(x, self.geometry, self.band_offset)
+        """What the camera sees (m, S): the band's centre, or the centre of its part the hand leaves
+        visible where ``hand_cover`` is not 0."""
+        if isinstance(self.hand_cover, (int, float)) and self.hand_cover == 0.0:
+            return band_of(x, self.geometry, self.band_offset)
+        viewpoint = camera_center(self.camera)
+        return band_of(x, self.geometry, self.band_offset, viewpoint, self.hand_cover)
 
     def other_branch(
         self,
@@ -262,6 +272,7 @@ class WristPixel(AbstractCameraMeasurement):
     reset_after: int = eqx.field(static=True, default=3)
     dim: int = eqx.field(static=True, default=2)
     band_offset: float = 0.0
+    hand_cover: float = 0.0
     adaptation: NoiseAdaptation = NoiseAdaptation()
     gain_fractions: tuple[tuple[str, float], ...] = eqx.field(static=True, default=())
 
@@ -330,6 +341,7 @@ class RaySphereWrist(AbstractCameraMeasurement):
     reset_after: int = eqx.field(static=True, default=3)
     dim: int = eqx.field(static=True, default=3)
     band_offset: float = 0.0
+    hand_cover: float = 0.0
     adaptation: NoiseAdaptation = NoiseAdaptation()
     gain_fractions: tuple[tuple[str, float], ...] = eqx.field(static=True, default=())
 

@@ -48,7 +48,7 @@ from estimator.modes.filters import (
     model_variance,
 )
 from models import so3
-from models.arm import ArmGeometry
+from models.arm import TRACKED_HAND_COVER_M, ArmGeometry
 from models.camera import PinholeCamera, camera_center
 from models.state import FLEXION, ORIENTATION
 from sensors.session import SessionClock
@@ -109,6 +109,7 @@ class LiveFusion:
         mounting: np.ndarray | None = None,
         time_offset: float = 0.0,
         band_offset: float = 0.0,
+        hand_cover: float | None = None,
     ):
         self.mode, self.geometry, self.camera = mode, geometry, camera
         self.ref = np.asarray(reference_to_shoulder, float)
@@ -116,6 +117,10 @@ class LiveFusion:
         # mounting out of the orientations, the camera's clock offset out of its stamps
         self.unmount = np.eye(3) if mounting is None else np.asarray(mounting, float).T
         self.time_offset, self.band_offset = float(time_offset), float(band_offset)
+        # m, the set-up's hand cover; None: by the pixels' source, TRACKED_HAND_COVER_M once
+        # run_live says they are a tracker's (the centroid of the band's visible part), else 0
+        self.hand_cover = None if hand_cover is None else float(hand_cover)
+        self.tracked_pixels = False
         self.out = out
         self.clock = clock
         self.dtype = dtype or jnp.zeros(()).dtype  # float64 with jax_enable_x64, else float32
@@ -276,6 +281,7 @@ class LiveFusion:
             self.geometry,
             self.camera,
             jnp.asarray(self.band_offset, d),
+            hand_cover=jnp.asarray(self.pixel_hand_cover(), d),
         )
         # the extra sensors' streams: masked stand-ins (the start takes nothing from them)
         streams = {}
@@ -455,6 +461,14 @@ class LiveFusion:
         for e in redo:
             self._run_event(e, record_latency=False)
 
+    def pixel_hand_cover(self) -> float:
+        """The hand's cover (m) the camera model takes: the set-up's, else the tracker's default
+        where the pixels are a tracker's (``tracked_pixels``, which :func:`run_live` sets), else 0;
+        as ``estimator.fusion.inputs.hand_cover_of`` gives for the recording."""
+        if self.hand_cover is not None:
+            return self.hand_cover
+        return TRACKED_HAND_COVER_M if self.tracked_pixels else 0.0
+
     def imu_matrix(self, rpy_deg) -> np.ndarray:
         """The IMU orientation exactly as a replay builds it from ``imu.csv``'s degrees."""
         R = np.asarray(_euler_to_matrix(np.radians(np.asarray(rpy_deg, self.dtype))))
@@ -494,6 +508,7 @@ def live_fusion(
         mounting=mounting,
         time_offset=time_offset,
         band_offset=band_offset,
+        hand_cover=session.setup["hand_cover_m"],
     )
     fusion.warm_up()
     fusion.clock.restart()
@@ -588,6 +603,7 @@ def run_live(
     from sensors.record import AppendCsv, imu_row, record
 
     camera, clock = fusion.camera, fusion.clock
+    fusion.tracked_pixels = True  # the camera model sees the centroid of the band's visible part
     stop = stop or threading.Event()
     tracker = None
     region = None

@@ -113,6 +113,7 @@ class _PoseFit(PixelFit):
     height: int = eqx.field(static=True)
     with_forearm: bool = eqx.field(static=True)
     with_heading: bool = eqx.field(static=True)
+    hand_cover: jax.Array | float = 0.0  # m: a tracker's pixels (models.arm.hand_cover_shift)
 
     def unpack(self, y):
         R = self.R0 @ so3.exp(y["delta"])
@@ -126,7 +127,7 @@ class _PoseFit(PixelFit):
         geom = ArmGeometry(
             self.geometry.upper_arm_length, fl, self.geometry.flexion_min, self.geometry.flexion_max
         )
-        return WristPixel(camera=cam, geometry=geom, noise=self.noise)
+        return WristPixel(camera=cam, geometry=geom, noise=self.noise, hand_cover=self.hand_cover)
 
     def states(self, y, flexion=None):
         """The arm state at each frame (orientation with the heading drift removed, flexion)."""
@@ -185,6 +186,7 @@ def self_calibrate(
         height=cam.height,
         with_forearm=estimate_forearm,
         with_heading=estimate_heading_rate,
+        hand_cover=inputs.hand_cover,
     )
     y = {"delta": jnp.zeros(3, dtype), "t": jnp.asarray(cam.t, dtype), "s": jnp.zeros(W.shape[1], dtype)}
     if estimate_forearm:

@@ -160,6 +160,7 @@ class _SetupFit(PixelFit):
     prior: dict  # name -> the session's value (rad rotation vector, s, m)
     prior_std: dict
     free: tuple = eqx.field(static=True)
+    hand_cover: jax.Array | float = 0.0  # m: a tracker's pixels (models.arm.hand_cover_shift)
 
     def value(self, y, name):
         return y[name] if name in self.free else self.prior[name]
@@ -176,6 +177,7 @@ class _SetupFit(PixelFit):
             geometry=self.geometry,
             noise=self.noise,
             band_offset=self.value(y, "band_offset"),
+            hand_cover=self.hand_cover,
         )
 
     def priors(self, y):
@@ -239,6 +241,7 @@ def _fit(inputs, R_imu, frames, mean, free, options, knots=None):
         prior=mean,
         prior_std={k: jnp.asarray(v, dtype) for k, v in PRIOR_STD.items()},
         free=free,
+        hand_cover=inputs.hand_cover,
     )
     y = {n: mean[n] for n in free}
     y.update(s=jnp.zeros(W.shape[1], dtype), carrying=jnp.zeros((), dtype))

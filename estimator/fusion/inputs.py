@@ -15,7 +15,7 @@ from estimator.core.kalman import bucket_length, is_traced
 from estimator.fusion.base import AbstractSensor, ReadContext, SensorStream
 from estimator.fusion.presets import STANDARD_READERS
 from models import so3
-from models.arm import REAL_ARM_RHYTHM, ArmGeometry, ShoulderRhythm
+from models.arm import REAL_ARM_RHYTHM, TRACKED_HAND_COVER_M, ArmGeometry, ShoulderRhythm
 from models.camera import PinholeCamera, camera_center
 from sensors.rotations import rotvec_to_matrix
 from sensors.session import Session
@@ -27,6 +27,8 @@ __all__ = [
     "prepare",
     "time_origin",
     "setup_parts",
+    "tracked_pixels",
+    "hand_cover_of",
     "imu_rotations",
     "device_array",
     "is_traced",
@@ -59,7 +61,7 @@ class FusionInputs(eqx.Module):
     A session's calibrated ``setup`` block is applied: the sensor's mounting taken out of ``imu_R``
     (``R Exp(m)ᵀ``), the camera's clock offset out of ``cam_t``, its lengths in ``geometry``, and
     ``band_offset`` (m: the band's centre up the forearm from the wrist joint) kept for the camera
-    models.
+    models, as is ``hand_cover`` (m: :func:`hand_cover_of`).
     """
 
     imu_t: Float[Array, " n"]  # s since the session's time origin (time_origin): see prepare
@@ -76,6 +78,8 @@ class FusionInputs(eqx.Module):
     # (estimator.fusion: "accelerometer", "gyroscope", "magnetometer", "shoulder_target", a
     # user's sensor); a stream the session lacks is absent
     streams: dict[str, SensorStream] = eqx.field(default_factory=dict)
+    # m: how far the centroid of the band's visible part moves where the hand covers it
+    hand_cover: Float[Array, ""] = 0.0
 
 
 def time_origin(session: Session) -> float:
@@ -123,7 +127,28 @@ def prepare(
         jnp.asarray(band_offset, dtype),
         device_array(session.reference_to_shoulder, dtype),
         streams,
+        jnp.asarray(hand_cover_of(session, setup), dtype),
     )
+
+
+def tracked_pixels(session: Session) -> bool:
+    """Whether the session's camera.csv holds a tracker's pixels: ``armtrack track`` and ``live``
+    write its ``lost_reason`` column; projected points (a virtual camera, a marker system) have
+    none."""
+    cam = session.camera
+    return cam is not None and "lost_reason" in cam.extra
+
+
+def hand_cover_of(session: Session, setup: bool = True) -> float:
+    """How far (m) the tracked pixel's point lies from the band's centre where the hand covers the
+    band (:func:`models.arm.hand_cover_shift`): the set-up's ``hand_cover_m`` where it has one
+    (``setup``), else :data:`models.arm.TRACKED_HAND_COVER_M` for a tracker's pixels
+    (:func:`tracked_pixels`: the centroid of what the tracker sees of the band) and 0 for
+    projected points."""
+    value = session.setup["hand_cover_m"] if setup else None
+    if value is not None:
+        return float(value)
+    return TRACKED_HAND_COVER_M if tracked_pixels(session) else 0.0
 
 
 def shoulder_rhythm_setting(value):

@@ -30,4 +30,4 @@ class WristBandSensor(AbstractSensor):
 
     def measurement(self, inputs, gate_probability):
         gate = chi2_quantile(gate_probability, self.model.dim)
-        return self.model.bind(inputs.camera, inputs.geometry, gate, inputs.band_offset)
+        return self.model.bind(inputs.camera, inputs.geometry, gate, inputs.band_offset, inputs.hand_cover)

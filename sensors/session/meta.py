@@ -62,6 +62,8 @@ SETUP_FIELDS = {
     "mounting_deg": ((3,), False, (0.0, 0.0, 0.0)),  # rotation vector of the sensor on the humerus
     "band_offset_m": ((), False, 0.0),  # the band's centre, up the forearm from the wrist joint
     "time_offset_s": ((), False, 0.0),  # camera stamps minus the capture time
+    # m, the hand's cover of the band (models.arm.hand_cover_shift); None: by the pixels' source
+    "hand_cover_m": ((), False, None),
     "upper_arm_length": ((), True, None),  # m; None: subject.upper_arm_length
     "forearm_length": ((), True, None),  # m; None: subject.forearm_length
 }
@@ -84,6 +86,12 @@ def _validate_setup(meta: dict, display: str) -> None:
                 )
         else:
             _matrix(meta, f"setup.{name}", shape, display)
+    cover = block.get("hand_cover_m", 0.0)
+    if not 0.0 <= cover <= 0.05:
+        raise SessionError(
+            f"{display}: field 'setup.hand_cover_m': expected 0 to 0.05 m (the hand's cover of the band), "
+            f"got {cover!r}"
+        )
     band = block.get("band_offset_m", 0.0)
     forearm = block.get("forearm_length", meta["subject"].get("forearm_length"))
     if isinstance(forearm, int | float) and not abs(band) < 0.5 * forearm:
