@@ -259,7 +259,14 @@ def video_page(rows, modes, command: str) -> str:
         "reach (`armtrack track`), and fused by each mode with its defaults; beside it the same trial with",
         "the virtual camera's pixels (the true wrist projected, 1.5 px noise; the IMU is the same).",
         "Subjects: " + ", ".join(f"{s} ({role(s)})" for s in subjects) + ". The modes' defaults were",
-        f"chosen on the tuning subjects ({', '.join(ue.tuning)}); no setting was chosen on these videos.",
+        f"chosen on the tuning subjects ({', '.join(ue.tuning)}), and so was the hand's cover of the band",
+        "that the camera model takes for a tracker's pixels (`examples/fit_hand_cover.py`, on those",
+        "subjects' rendered trials; [The tracker](../concepts/tracker.md)): "
+        + (
+            "it was fitted on these videos."
+            if any(role(s) == "tuning" for s in subjects)
+            else "no setting was chosen on these videos."
+        ),
         "",
         "*<5 px*: share of the frames showing at least half of the band whose tracked pixel is within",
         "5 px of its true centre; *median*, *p95*: that error (px); *lost*: frames without a position;",

@@ -341,12 +341,17 @@ class RaySphereWrist(AbstractCameraMeasurement):
     reset_after: int = eqx.field(static=True, default=3)
     dim: int = eqx.field(static=True, default=3)
     band_offset: float = 0.0
-    hand_cover: float = 0.0
+    hand_cover: float = 0.0  # not used: the pixel's ray is met with the band's sphere
     adaptation: NoiseAdaptation = NoiseAdaptation()
     gain_fractions: tuple[tuple[str, float], ...] = eqx.field(static=True, default=())
 
     def reinitialize(self, space, x, P, z):
         return reacquire_flexion(space, self.camera, self.geometry, x, P, z)
+
+    def seen_point(self, space, x):
+        """The band's centre (m, S): the pseudo-measurement is a point of the band's sphere, so the
+        pixel is taken for the band's centre, as the paper's rule takes it (no hand's cover)."""
+        return band_of(x, self.geometry, self.band_offset)
 
     def _candidates(self, uv, elbow, fl):
         origin, d = back_project(self.camera, uv)
