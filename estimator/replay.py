@@ -72,6 +72,9 @@ def finish(session: Session, mode: FusionMode, result: FusionResult, inputs, run
     frames = metrics.get("camera_reinitialized_frames")
     if frames is not None:  # the frames' times on the session's clock
         metrics["camera_reinitialized_t"] = [round(float(frame_t[k]), 4) for k in frames]
+    cover = float(getattr(inputs, "hand_cover", 0.0))
+    if cover and mode.name != "geometric":  # the pixel model's point: the band's visible part
+        metrics["hand_cover_m"] = round(cover, 5)
     dropped = session.dropped_rows()
     if dropped:  # read with on_bad_rows="drop": what was skipped, per file
         metrics["dropped_rows"] = dropped

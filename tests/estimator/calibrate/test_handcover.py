@@ -135,9 +135,12 @@ def test_the_cover_makes_the_filters_better_on_tracked_reaching(tmp_path, tracke
     # Measured (seed 3): wrist mean ekf 1.22 against 1.31 cm with the centroid taken for the band's
     # centre, rts 1.17 against 1.23; geometric (the paper's rule) the same 1.69
     folder = _copy(tracked_reach, tmp_path / "s")
-    with_cover = replay(read_session(folder), "ekf").metrics["wrist"]["mean_cm"]
+    metrics = replay(read_session(folder), "ekf").metrics
+    assert metrics["hand_cover_m"] == pytest.approx(TRACKED_HAND_COVER_M)  # said in M.json
+    with_cover = metrics["wrist"]["mean_cm"]
     meta = json.loads((folder / "session.json").read_text())
     meta["setup"] = {"hand_cover_m": 0.0}
     (folder / "session.json").write_text(json.dumps(meta))
-    without = replay(read_session(folder), "ekf").metrics["wrist"]["mean_cm"]
-    assert with_cover < 0.96 * without
+    metrics = replay(read_session(folder), "ekf").metrics
+    assert "hand_cover_m" not in metrics
+    assert with_cover < 0.96 * metrics["wrist"]["mean_cm"]
