@@ -21,7 +21,7 @@ from sensors.mocap import (
     virtual_session,
     virtual_video,
 )
-from sensors.session import CAMERA_SCHEMA, read_session, read_table
+from sensors.session import CAMERA_SCHEMA, read_session, read_table, write_table
 from tests.paths import DATA
 
 STATIC = DATA / "ue-adl" / "ADL001_static.csv"
@@ -87,6 +87,28 @@ def test_the_tracker_follows_the_band_on_real_motion_and_says_when_it_is_hidden(
     assert set(reasons[hidden & np.isnan(err)]) == {"hidden"}
     t_hidden = np.asarray(truth["t"])[hidden]
     assert t_hidden.min() == pytest.approx(OCCLUSION[0], abs=0.1)
+
+
+@pytest.mark.slow
+def test_the_modes_fuse_the_tracked_pixels_as_well_as_the_virtual_cameras(tmp_path):
+    """Issue 35's end-to-end target on the excerpt, rendered without occluders: each filter's wrist
+    from the tracked pixels within 1.25x of its wrist from the virtual camera's (1.5 px). Measured:
+    ekf 1.86 against 2.05 cm, rts 2.23 against 2.35 (the tracker's pixel fused as the centroid of
+    the band's visible part, the hand's cover; geometric, which takes it for the band's centre,
+    2.17 against 2.01)."""
+    from estimator.replay import replay
+
+    video, virtual = tmp_path / "video", tmp_path / "virtual"
+    import_to_session(DRINK, STATIC, "R", video, virtual=VirtualSensors(video=True))
+    session = read_session(video)
+    write_table(video / "camera.csv", track_session(session, reach=ArmReach(session)))
+    import_to_session(DRINK, STATIC, "R", virtual, virtual=VirtualSensors())
+    tracked, projected = read_session(video), read_session(virtual)
+    for mode in ("ekf", "rts"):
+        from_video = replay(tracked, mode)
+        assert from_video.metrics["hand_cover_m"] > 0
+        ratio = from_video.metrics["wrist"]["mean_cm"] / replay(projected, mode).metrics["wrist"]["mean_cm"]
+        assert ratio < 1.1, (mode, ratio)
 
 
 def test_import_mocap_video_writes_the_video_and_leaves_camera_csv_to_track(tmp_path, capsys):
