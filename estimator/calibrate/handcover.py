@@ -122,6 +122,11 @@ def fit_hand_cover(samples: list[HandCoverSamples], shape=HAND_COVER_SHAPE, outl
         after = np.linalg.norm(res - basis @ values, axis=1)
         keep = after <= outlier_px
     peak = float(values.max())
+    if not peak > 0:
+        raise ValueError(
+            f"the tracked pixels show no shift towards the elbow (largest {100 * peak:.2f} cm): "
+            "no hand's cover to fit"
+        )
     interior = _interior(shape)
     share = list(shape[1])
     for j, v in zip(interior, values, strict=True):

@@ -129,6 +129,9 @@ def test_the_fit_recovers_a_known_cover_from_pixels_it_shifted(tracked_reach):
     assert fit.shape[1][2] == pytest.approx(0.5, abs=0.1)
     with pytest.raises(ValueError, match="no sessions"):
         fit_hand_cover([])
+    away = exact.residual - _interior_shift(exact, 0.01, shape)  # the pixels moved the other way
+    with pytest.raises(ValueError, match="no shift towards the elbow"):
+        fit_hand_cover([type(exact)(away, exact.basis, exact.sin_a, exact.toward)], shape)
 
 
 def test_the_cover_makes_the_filters_better_on_tracked_reaching(tmp_path, tracked_reach):
