@@ -72,9 +72,9 @@ def finish(session: Session, mode: FusionMode, result: FusionResult, inputs, run
     frames = metrics.get("camera_reinitialized_frames")
     if frames is not None:  # the frames' times on the session's clock
         metrics["camera_reinitialized_t"] = [round(float(frame_t[k]), 4) for k in frames]
-    cover = float(getattr(inputs, "hand_cover", 0.0))
-    if cover and mode.name != "geometric":  # the pixel model's point: the band's visible part
-        metrics["hand_cover_m"] = round(cover, 5)
+    camera = getattr(mode, "camera", None)  # a filter mode's camera model (geometric has none)
+    if float(inputs.hand_cover) and camera is not None and camera.sees_hand_cover:
+        metrics["hand_cover_m"] = round(float(inputs.hand_cover), 5)  # its point: the visible band's
     dropped = session.dropped_rows()
     if dropped:  # read with on_bad_rows="drop": what was skipped, per file
         metrics["dropped_rows"] = dropped

@@ -50,6 +50,7 @@ __all__ = [
     "wrist_of",
     "band_of",
     "hand_cover_shift",
+    "forearm_view",
     "HAND_COVER_SHAPE",
     "TRACKED_HAND_COVER_M",
     "heading_of",
@@ -100,13 +101,15 @@ class ShoulderRhythm(eqx.Module):
     upper: Float[ArrayLike, " 3"]
     trunk: Float[ArrayLike, "3 3"] | None = None
 
-    def displacement(self, u: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3"]:
-        u = jnp.asarray(u)
-        A, u0, lo, hi = (jnp.asarray(a, u.dtype) for a in (self.matrix, self.origin, self.lower, self.upper))
+    def displacement(self, u: Float[ArrayLike, "... 3"], xp=jnp) -> Float[Array, "... 3"]:
+        """The joint (m, S) for humerus directions ``u``; ``xp=numpy`` computes it on the host
+        (no program compiled per shape: the filters' start searches many directions once)."""
+        u = xp.asarray(u)
+        A, u0, lo, hi = (xp.asarray(a, u.dtype) for a in (self.matrix, self.origin, self.lower, self.upper))
         if self.trunk is None:
-            return (jnp.clip(u, lo, hi) - jnp.clip(u0, lo, hi)) @ A.T
-        F = jnp.asarray(self.trunk, u.dtype)
-        return (jnp.clip(u @ F, lo, hi) - jnp.clip(u0 @ F, lo, hi)) @ A.T @ F.T
+            return (xp.clip(u, lo, hi) - xp.clip(u0, lo, hi)) @ A.T
+        F = xp.asarray(self.trunk, u.dtype)
+        return (xp.clip(u @ F, lo, hi) - xp.clip(u0 @ F, lo, hi)) @ A.T @ F.T
 
 
 class ArmGeometry(eqx.Module):
@@ -276,6 +279,20 @@ def band_of(x: dict, geom: ArmGeometry, band_offset=0.0, viewpoint=None, hand_co
     return band + hand_cover_shift(elbow, wrist, viewpoint, hand_cover)
 
 
+def forearm_view(elbow, wrist, viewpoint, xp=jnp):
+    """How the forearm (elbow to wrist, m, S) is seen from ``viewpoint`` (m, S): ``cos a`` and
+    ``sin a`` (``(..., 1)``; ``a`` the angle between the forearm and the line from the wrist to the
+    viewpoint) and the forearm's unit direction's part across that line (``(..., 3)``, length
+    ``sin a``). ``xp=numpy`` on the host."""
+    elbow, wrist = xp.asarray(elbow), xp.asarray(wrist)
+    f = wrist - elbow
+    f = f / xp.linalg.norm(f, axis=-1, keepdims=True)
+    r = xp.asarray(viewpoint, wrist.dtype) - wrist
+    r = r / xp.linalg.norm(r, axis=-1, keepdims=True)
+    c = xp.sum(f * r, axis=-1, keepdims=True)
+    return c, xp.sqrt(xp.maximum(1.0 - c * c, 1e-12)), f - c * r
+
+
 def hand_cover_shift(elbow, wrist, viewpoint, cover, shape=HAND_COVER_SHAPE) -> Float[Array, "... 3"]:
     """How far (m, S) the centre of the band's visible part lies from its centre, seen from
     ``viewpoint`` (m, S), where the hand, nearer the camera than the band, covers part of it.
@@ -288,15 +305,8 @@ def hand_cover_shift(elbow, wrist, viewpoint, cover, shape=HAND_COVER_SHAPE) -> 
     between the forearm and the line from the wrist to the camera), and 0 where the forearm points
     away from the camera (the hand behind the band). Continuous in the arm, 0 end-on and side-on.
     Leading batch axes allowed."""
-    elbow, wrist = jnp.asarray(elbow), jnp.asarray(wrist)
-    dtype = wrist.dtype
-    f = wrist - elbow
-    f = f / jnp.linalg.norm(f, axis=-1, keepdims=True)
-    r = jnp.asarray(viewpoint, dtype) - wrist
-    r = r / jnp.linalg.norm(r, axis=-1, keepdims=True)
-    c = jnp.sum(f * r, axis=-1, keepdims=True)
-    across = f - c * r  # the forearm's image-plane part, length sin a
-    s = jnp.sqrt(jnp.maximum(1.0 - c * c, 1e-12))
+    dtype = jnp.asarray(wrist).dtype
+    c, s, across = forearm_view(elbow, wrist, viewpoint)
     # piecewise linear in sin a, as a sum of clipped ramps (elementwise: batches without gathers)
     xs, ys = (tuple(float(v) for v in a) for a in shape)
     share = ys[0] + sum(

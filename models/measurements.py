@@ -125,6 +125,9 @@ class AbstractCameraMeasurement(AbstractReacquiring):
     geometry: eqx.AbstractVar[ArmGeometry | None]
     band_offset: eqx.AbstractVar[float]
     hand_cover: eqx.AbstractVar[float]
+    # whether the model's point is where the hand's cover puts the tracked centroid (a model that
+    # meets the pixel's ray with the band's sphere takes the pixel for the band's centre)
+    sees_hand_cover: ClassVar[bool] = True
 
     def bind(
         self, camera: PinholeCamera, geometry: ArmGeometry, gate: float, band_offset=0.0, hand_cover=0.0
@@ -141,7 +144,8 @@ class AbstractCameraMeasurement(AbstractReacquiring):
     def seen_point(self, space, x):
         """What the camera sees (m, S): the band's centre, or the centre of its part the hand leaves
         visible where ``hand_cover`` is not 0."""
-        if isinstance(self.hand_cover, (int, float)) and self.hand_cover == 0.0:
+        unbound = isinstance(self.hand_cover, (int, float)) and self.hand_cover == 0.0
+        if unbound or not self.sees_hand_cover:
             return band_of(x, self.geometry, self.band_offset)
         viewpoint = camera_center(self.camera)
         return band_of(x, self.geometry, self.band_offset, viewpoint, self.hand_cover)
@@ -341,17 +345,15 @@ class RaySphereWrist(AbstractCameraMeasurement):
     reset_after: int = eqx.field(static=True, default=3)
     dim: int = eqx.field(static=True, default=3)
     band_offset: float = 0.0
-    hand_cover: float = 0.0  # not used: the pixel's ray is met with the band's sphere
+    hand_cover: float = 0.0
+    # the pseudo-measurement is a point of the band's sphere: the pixel is taken for the band's
+    # centre, as the paper's rule takes it
+    sees_hand_cover: ClassVar[bool] = False
     adaptation: NoiseAdaptation = NoiseAdaptation()
     gain_fractions: tuple[tuple[str, float], ...] = eqx.field(static=True, default=())
 
     def reinitialize(self, space, x, P, z):
         return reacquire_flexion(space, self.camera, self.geometry, x, P, z)
-
-    def seen_point(self, space, x):
-        """The band's centre (m, S): the pseudo-measurement is a point of the band's sphere, so the
-        pixel is taken for the band's centre, as the paper's rule takes it (no hand's cover)."""
-        return band_of(x, self.geometry, self.band_offset)
 
     def _candidates(self, uv, elbow, fl):
         origin, d = back_project(self.camera, uv)

@@ -36,7 +36,7 @@ from estimator.core.branches import BranchSettings, branch_step, init_pair
 from estimator.core.kalman import Events, init, step
 from estimator.fusion.base import SensorStream
 from estimator.fusion.geometric import ARC_TOLERANCE, EPSILON, geometric_fusion
-from estimator.fusion.inputs import FusionInputs, _euler_to_matrix  # the conversion replay uses
+from estimator.fusion.inputs import FusionInputs, _euler_to_matrix, hand_cover_for  # replay's conversion
 from estimator.fusion.reach import DEFAULT_MARGIN_M, ReachRegion
 from estimator.fusion.start import initial_flexion
 from estimator.modes.filters import (
@@ -48,7 +48,7 @@ from estimator.modes.filters import (
     model_variance,
 )
 from models import so3
-from models.arm import TRACKED_HAND_COVER_M, ArmGeometry
+from models.arm import ArmGeometry
 from models.camera import PinholeCamera, camera_center
 from models.state import FLEXION, ORIENTATION
 from sensors.session import SessionClock
@@ -465,9 +465,7 @@ class LiveFusion:
         """The hand's cover (m) the camera model takes: the set-up's, else the tracker's default
         where the pixels are a tracker's (``tracked_pixels``, which :func:`run_live` sets), else 0;
         as ``estimator.fusion.inputs.hand_cover_of`` gives for the recording."""
-        if self.hand_cover is not None:
-            return self.hand_cover
-        return TRACKED_HAND_COVER_M if self.tracked_pixels else 0.0
+        return hand_cover_for(self.hand_cover, self.tracked_pixels)
 
     def imu_matrix(self, rpy_deg) -> np.ndarray:
         """The IMU orientation exactly as a replay builds it from ``imu.csv``'s degrees."""

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.arm import HAND_COVER_SHAPE, hand_cover_shift
+from models.arm import HAND_COVER_SHAPE, forearm_view, hand_cover_shift
 from models.camera import camera_center, project
 from sensors.session import Session, Table
 
@@ -63,8 +63,8 @@ class HandCoverFit:
         return {"hand_cover_m": round(self.cover_m, 5), "shape": [list(self.shape[0]), list(self.shape[1])]}
 
 
-def _interior(shape) -> list[int]:
-    return [j for j, v in enumerate(shape[1]) if 0 < j < len(shape[1]) - 1]
+def _interior(shape) -> range:
+    return range(1, len(shape[1]) - 1)
 
 
 def hand_cover_samples(session: Session, tracked: Table, truth_camera: Table, shape=HAND_COVER_SHAPE):
@@ -94,12 +94,8 @@ def hand_cover_samples(session: Session, tracked: Table, truth_camera: Table, sh
         hat = (shape[0], tuple(1.0 if i == j else 0.0 for i in range(len(shape[1]))))
         shifted = wrist + np.asarray(hand_cover_shift(elbow, wrist, centre, _STEP_M, hat))
         columns.append((np.asarray(project(cam, shifted)) - np.asarray(project(cam, wrist))) / _STEP_M)
-    f = wrist - elbow
-    f /= np.linalg.norm(f, axis=1, keepdims=True)
-    r = centre - wrist
-    r /= np.linalg.norm(r, axis=1, keepdims=True)
-    c = (f * r).sum(1)
-    return HandCoverSamples(residual[keep], np.stack(columns, -1), np.sqrt(np.clip(1 - c * c, 0, 1)), c > 0)
+    c, sin_a, _ = forearm_view(elbow, wrist, centre, xp=np)
+    return HandCoverSamples(residual[keep], np.stack(columns, -1), sin_a[:, 0], c[:, 0] > 0)
 
 
 def fit_hand_cover(samples: list[HandCoverSamples], shape=HAND_COVER_SHAPE, outlier_px: float = 3.0):

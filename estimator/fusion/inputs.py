@@ -29,6 +29,7 @@ __all__ = [
     "setup_parts",
     "tracked_pixels",
     "hand_cover_of",
+    "hand_cover_for",
     "imu_rotations",
     "device_array",
     "is_traced",
@@ -145,10 +146,15 @@ def hand_cover_of(session: Session, setup: bool = True) -> float:
     (``setup``), else :data:`models.arm.TRACKED_HAND_COVER_M` for a tracker's pixels
     (:func:`tracked_pixels`: the centroid of what the tracker sees of the band) and 0 for
     projected points."""
-    value = session.setup["hand_cover_m"] if setup else None
+    return hand_cover_for(session.setup["hand_cover_m"] if setup else None, tracked_pixels(session))
+
+
+def hand_cover_for(value: float | None, tracked: bool) -> float:
+    """The hand's cover (m): a set-up's ``value``, else the tracker's default for ``tracked``
+    pixels and 0 for projected points (:func:`hand_cover_of`, ``armtrack live``)."""
     if value is not None:
         return float(value)
-    return TRACKED_HAND_COVER_M if tracked_pixels(session) else 0.0
+    return TRACKED_HAND_COVER_M if tracked else 0.0
 
 
 def shoulder_rhythm_setting(value):

@@ -146,12 +146,8 @@ def raw_start(
     turns = np.stack([_about(up, p) for p in psi])  # (h, 3, 3)
     points = np.einsum("hij,kjl,al->khai", turns, np.stack(R_frames), arm_M)  # (k, h, a, 3) in S
     if geom.shoulder_rhythm is not None:  # the joint moves with the humerus
-        # models.arm.ShoulderRhythm.displacement in numpy: no program to compile per session shape
-        rh = geom.shoulder_rhythm
-        A, u0, lo, hi = (np.asarray(a, float) for a in (rh.matrix, rh.origin, rh.lower, rh.upper))
-        F = np.eye(3) if rh.trunk is None else np.asarray(rh.trunk, float)
         u = np.einsum("hij,kj->khi", turns, np.stack(R_frames)[:, :, 0])  # (k, h, 3)
-        moved = (np.clip(u @ F, lo, hi) - np.clip(u0 @ F, lo, hi)) @ A.T @ F.T
+        moved = geom.shoulder_rhythm.displacement(u, xp=np)  # on the host: no program per shape
         points = points + moved[:, :, None, :]
     cam = inputs.camera
     depth = np.einsum("j,khaj->kha", np.asarray(cam.R, float)[2], points) + float(np.asarray(cam.t)[2])
