@@ -33,8 +33,8 @@ CAMSHIFT, the checks and the whole-frame re-acquisition see nothing of the band'
 it: an object of the band's colour out of the arm's reach is never taken for the band. A frame with
 no position says why (``TrackPoint.reason``): ``hidden`` (nothing of the band's size found),
 ``outside_reach`` (a blob of the band's size and colour was there, but outside the reachable
-region), ``lookalike`` (one inside it, where a look-alike is), ``refused`` (a window that failed a
-check).
+region), ``lookalike`` (one inside it, where a look-alike is), ``unconfirmed`` (a blob followed
+but held back, below), ``refused`` (a window that failed a check).
 
 Look-alikes: the arm cannot exclude an object of the band's colour *within* its reach. Every blob
 of the band's colour and size seen apart from the accepted band is followed, frame by frame over
@@ -43,6 +43,14 @@ the whole picture (nearest blob within the motion gate, its velocity kept), for
 their size at their predicted place, but for one over the band's last position), and the band is
 never re-acquired where one of them is. While the band is not accepted, no new look-alike is taken
 on: the band coming back must not become one.
+
+A band that comes back where it could hardly have gone: an object of the band's colour that first
+appears while the band is hidden is not a known look-alike. Each re-acquisition is scored by the
+speed (band sizes a second) the band would have needed to get there off its course from where it was
+last reported; above ``confirm_speed_sizes`` it is followed but not reported (``unconfirmed``) until
+it moves or ``confirm_frames`` pass, and for ``switch_frames`` after a re-acquisition a new blob of
+the band's size that needed half that speed or less takes its place (the band coming back from
+where it went), the first becoming a look-alike.
 """
 
 from __future__ import annotations
@@ -142,10 +150,22 @@ class TrackerConfig:
     # by frame, and the band is never (re)acquired where one of them is now; one unseen this many
     # frames is forgotten (0: no memory)
     lookalike_frames: int = 60
+    # a band re-acquired after it was lost farther off its course from where it was last reported
+    # than this many band sizes per second since (0.36 m/s for a 6 cm band; the shared real trials'
+    # wrist was at most 19 at any moment, 1.16 m/s) is followed but not reported until it has
+    # moved a band size or been followed ``confirm_frames`` frames (0: reported at once) ...
+    confirm_speed_sizes: float = 6.0
+    confirm_frames: int = 30
+    # ... and for ``switch_frames`` frames after any re-acquisition, a new blob of the band's size
+    # that would have come from where the band was last reported at half that speed or less is
+    # taken for the band instead (the band coming back from behind a hand, where an object of its
+    # colour appeared while it was hidden); 0: never
+    switch_frames: int = 60
+    frame_rate: float = 30.0  # frames per second, for frames given without their times (update's t)
 
 
 # why a frame has no position (camera.csv's lost_reason; empty where the band was tracked)
-LOST_REASONS = ("hidden", "outside_reach", "refused", "repeated_frame", "lookalike")
+LOST_REASONS = ("hidden", "outside_reach", "refused", "repeated_frame", "lookalike", "unconfirmed")
 
 
 @dataclass(frozen=True)
@@ -226,6 +246,19 @@ class CamShiftTracker:
         self._gap = 0  # frames since then
         self._why = "hidden"  # why the frame being tracked has no position, when it has none
         self._lookalikes: list[_Lookalike] = []  # objects of the band's colour seen apart from it
+        # where the band was last reported (px) and when (s: the frame's time, or its number over
+        # the frame rate where frames come without times)
+        self._frame, self._now = 0, 0.0
+        self._known, self._known_t = np.array([x + 0.5 * w, y + 0.5 * h]), 0.0
+        self._reacquired = False  # the window came from a re-acquisition, not yet accepted
+        # the band's last report before it was lost: where, when, its mass and its motion a frame
+        self._origin = (self._known, 0.0, None, np.zeros(2))
+        self._first_t: float | None = None  # the first frame's time (s), where frames have times
+        self._arrival = 0.0  # the implied speed (band sizes a second) of the band's last re-acquisition
+        self._arrived_at = self._known  # and where it was re-acquired (px)
+        self._unconfirmed = -1  # frames an unconfirmed band has been followed (-1: confirmed)
+        self._switchable = 0  # frames left in which a rival may take the band
+        self._search = None  # this frame's search (the band's back-projection within reach, look-alikes cut)
 
     def _mask(self, hsv: np.ndarray) -> np.ndarray:
         c = self.config
@@ -397,11 +430,19 @@ class CamShiftTracker:
         frame: np.ndarray,
         predicted: tuple[float, float] | None = None,
         reach: np.ndarray | None = None,
+        t: float | None = None,
     ) -> TrackPoint:
         """Track one BGR frame. ``predicted``: where the arm's model expects the band (px), when
         the caller has a prediction; else the band's own constant-velocity extrapolation.
         ``reach``: the convex region (``(k, 2)`` polygon, px) the band can occupy in this frame;
-        nothing outside it is taken for the band (None: the whole frame)."""
+        nothing outside it is taken for the band (None: the whole frame). ``t``: the frame's time
+        (s), so that a stalled or dropping camera's gaps count (None: frames ``frame_rate`` apart)."""
+        if t is not None and np.isfinite(t):
+            if self._first_t is None:  # times from the first frame's, which the tracker began at
+                self._first_t = float(t) - self._frame / self.config.frame_rate
+            self._now = float(t) - self._first_t
+        else:
+            self._now = self._now + 1.0 / self.config.frame_rate if self._frame else 0.0
         hsv = cv2.cvtColor(frame, cv2.COLOR_BGR2HSV)
         mask = self._mask(hsv)
         prob = whole = self._backproject(hsv, mask)
@@ -412,21 +453,105 @@ class CamShiftTracker:
             outside = cv2.bitwise_and(prob, cv2.bitwise_not(inside))
             prob = cv2.bitwise_and(prob, inside)
         point = self._track(hsv, mask, prob, outside, predicted)
+        band = None
+        if point.tracked:
+            point = self._arrived(point, hsv, mask)
+            band = np.array([point.u, point.v])
         # look-alikes are followed over the whole frame: one that leaves the arm's reach and comes back
         # while the band is hidden is still known
-        self._follow_lookalikes(whole, np.array([point.u, point.v]) if point.tracked else None)
+        self._follow_lookalikes(whole, band)
+        self._frame += 1
+        if point.reason:  # not reported (a band not yet confirmed keeps its position until here)
+            return TrackPoint(np.nan, np.nan, 0.0, point.reason)
         return point
+
+    def _speed(self, centre) -> float:
+        """How fast (band sizes a second) the band would have had to move off its course to be at
+        ``centre`` (px) in this frame: from where it was last reported before it was lost, standing
+        there or going on at its motion then, whichever is nearer (less half a band size for where
+        in it a centroid lies)."""
+        known, known_t, _, velocity = self._origin
+        seconds = max(self._now - known_t, 1.0 / self.config.frame_rate)
+        frames = seconds * self.config.frame_rate  # the motion a frame, at the frame rate
+        centre = np.asarray(centre)
+        off = min(np.hypot(*(centre - known)), np.hypot(*(centre - known - velocity * frames)))
+        gap = max(float(off) - 0.5 * self.recent_size, 0.0)
+        return gap / max(self.recent_size, 1.0) / seconds
+
+    def _arrived(self, point: TrackPoint, hsv, mask) -> TrackPoint:
+        """Where the band came back after it was lost (a re-acquisition, or a rival of it): whether
+        it is reported yet (:attr:`TrackerConfig.confirm_speed_sizes`), and the rival that takes it
+        when one arrives from where the band was last reported at half the speed or less. A point
+        withheld keeps its position with the reason ``unconfirmed`` (:meth:`update` drops it)."""
+        c = self.config
+        centre = np.array([point.u, point.v])
+        if self._reacquired:  # the first frame accepted since the band was re-acquired
+            self._reacquired = False
+            self._origin = (self._known, self._known_t, self.recent_mass, self._velocity.copy())
+            self._arrival, self._arrived_at = self._speed(centre), centre
+            self._switchable = c.switch_frames
+            self._unconfirmed = 0 if c.confirm_frames and self._arrival > c.confirm_speed_sizes else -1
+        elif (
+            self._switchable > 0
+            and self._search is not None
+            and np.hypot(*(centre - self._arrived_at)) <= self.recent_size  # still where it came back
+        ):
+            rival = self._rival(centre)
+            if rival is not None:
+                box, speed = rival
+                mass, at, colour = self._measure(self._search, hsv, mask, box)
+                if at is not None:
+                    # the band it was taken for is an object of its colour, seen apart from the band
+                    self._lookalikes.append(_Lookalike(centre, self._velocity.copy(), self.recent_size))
+                    self.window, self._last, self._velocity, self._gap = box, at, np.zeros(2), 0
+                    self._masses.append(mass)
+                    centre, self._arrival, self._arrived_at = at, speed, at
+                    self._unconfirmed = 0 if c.confirm_frames and speed > c.confirm_speed_sizes else -1
+                    score = min(mass / self.reference_mass, 1.0) * colour
+                    point = TrackPoint(float(at[0]), float(at[1]), score)
+        self._switchable = max(self._switchable - 1, 0)
+        if self._unconfirmed >= 0:
+            self._unconfirmed += 1
+            still = np.hypot(*(centre - self._arrived_at)) <= self.recent_size  # not moved off where it came
+            if self._unconfirmed <= c.confirm_frames and still:
+                return TrackPoint(point.u, point.v, 0.0, "unconfirmed")
+            self._unconfirmed = -1
+        self._known, self._known_t = centre, self._now
+        return point
+
+    def _rival(self, band: np.ndarray):
+        """A blob of the band's size in this frame's search, apart from the band (``band``, px) and
+        from the look-alikes, that would have come from where the band was last reported at half
+        the speed of the band's last re-acquisition or less: ``(box, speed)``, or None."""
+        c = self.config
+        lo = c.reacquire_fraction * self.reference_mass
+        before = self._origin[2]  # the band's mass before it was lost
+        hi = c.max_growth * before if before else np.inf
+        sep = self._separation()
+        options = [
+            (self._speed(centre), box)
+            for box, mass, centre in self._blobs(self._search, lo)
+            if lo <= mass <= hi
+            and np.sqrt(box[2] * box[3]) >= 0.5 * self.recent_size
+            and np.hypot(*(centre - band)) > sep
+            and not self._is_lookalike(centre)
+        ]
+        if not options:
+            return None
+        speed, box = min(options)
+        return (box, speed) if speed <= 0.5 * self._arrival else None
 
     def _track(self, hsv, mask, prob, outside, predicted) -> TrackPoint:
         c = self.config
         self._why = "hidden"
         reachable, prob = prob, self._without_lookalikes(prob)
+        self._search = prob
         returning = self.lost or self._gap > 0  # the band was not accepted on the last frame
         if self.lost:
             found = self._reacquire(prob)
             if found is None:
                 return TrackPoint(np.nan, np.nan, 0.0, self._reason(reachable, outside))
-            self.window, self.lost = found, False
+            self.window, self.lost, self._reacquired = found, False, True
         criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, c.max_iterations, c.epsilon_px)
         _, window = cv2.CamShift(prob, self.window, criteria)
         x, y, w, h = window
@@ -455,6 +580,7 @@ class CamShiftTracker:
             self._masses.clear()
             self._last, self._doubts = None, 0
             at, jump = None, 0.0
+            self._reacquired = True  # taken afresh: scored as a re-acquisition
         if not self._masses:
             self._masses.append(mass)
             self.recent_size = float(np.sqrt(window[2] * window[3]))
@@ -543,12 +669,14 @@ def track_targets(
     config: TrackerConfig | None = None,
     reach: Callable[[int], np.ndarray | None] | None = None,
     reasons: list[str] | None = None,
+    times: Callable[[int], float] | None = None,
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """One tracker per region of the first frame (the band, a shoulder target), all in one pass
     over the frames; ``(uv, confidence)`` per region, ``uv`` NaN where that target was lost.
     ``reach(k)``: the region (convex polygon, px) the first target (the band) can occupy in frame
     ``k``, or None (see :meth:`CamShiftTracker.update`). ``reasons``, when given, receives the
-    first target's :attr:`TrackPoint.reason` per frame."""
+    first target's :attr:`TrackPoint.reason` per frame. ``times(k)``: frame ``k``'s time (s; None:
+    frames ``TrackerConfig.frame_rate`` apart)."""
     it = iter(frames)
     try:
         first = next(it)
@@ -557,8 +685,9 @@ def track_targets(
     trackers = [CamShiftTracker(first, tuple(roi), config) for roi in rois]
     points: list[list[TrackPoint]] = [[] for _ in trackers]
     for k, frame in enumerate(itertools.chain([first], it)):
+        at = times(k) if times is not None else None
         for j, (t, out) in enumerate(zip(trackers, points, strict=True)):
-            out.append(t.update(frame, reach=reach(k) if reach is not None and j == 0 else None))
+            out.append(t.update(frame, reach=reach(k) if reach is not None and j == 0 else None, t=at))
     if reasons is not None:
         reasons[:] = [p.reason for p in points[0]]
     return [
@@ -664,7 +793,7 @@ def track_session(
                 yield f.image
 
         try:
-            tracked = track_targets(frames_of(), rois, config, region, reasons)
+            tracked = track_targets(frames_of(), rois, config, region, reasons, frame_time)
             (uv, confidence), shoulder = tracked[0], tracked[1:]
         except SessionError:
             raise

@@ -646,7 +646,7 @@ def run_live(
             u = v = math.nan
             confidence, tracked, why = 0.0, False, "repeated_frame"
         else:
-            p = tracker.update(image, reach=reach)
+            p = tracker.update(image, reach=reach, t=t)
             u, v, confidence, tracked, why = p.u, p.v, p.confidence, p.tracked, p.reason
         if record_dir is not None:
             if cam_csv is None:

@@ -92,6 +92,25 @@ def living_room(request):
 LIVING_ROOM_PASS = (7.0, 1.0)  # sensors.simulate.LIVING_ROOM["passes"][0]
 
 
+def test_a_cameras_gap_counts_in_how_fast_the_band_came_back():
+    """A camera that stalls for a second: the disc comes back 120 px on, a second's pace of it. Given
+    the frames' times the tracker reports it on its next frame; frames without times count as 1/30 s apart,
+    and the same jump in one frame is held back (``unconfirmed``) until the disc has moved on a band
+    size."""
+    from sensors.camshift import track_targets
+
+    frames, _ = _disc_frames(n=60, hidden=())
+    keep = [k for k in range(60) if not 20 <= k < 50]
+    clip = [frames[k] for k in keep]
+    timed: list[str] = []
+    ((uv, _),) = track_targets(clip, [(50, 110, 20, 20)], None, None, timed, times=lambda j: keep[j] / 30.0)
+    assert np.isnan(uv[:, 0]).sum() <= 1 and "unconfirmed" not in timed  # (CAMSHIFT's window lost it)
+    untimed: list[str] = []
+    ((uv, _),) = track_targets(clip, [(50, 110, 20, 20)], None, None, untimed)
+    held = [j for j, r in enumerate(untimed) if r == "unconfirmed"]
+    assert held and held[0] <= 21 and len(held) <= 8 and not np.isnan(uv[held[-1] + 1 :, 0]).any(), untimed
+
+
 def _runs(mask):
     runs, k = [], 0
     while k < len(mask):
@@ -224,6 +243,17 @@ def hidden_band():
     return sim, [reach(t) for t in sim.cam_t]
 
 
+def _forgetful():
+    """The tracker without its memory of look-alikes and without holding back a band that came back
+    where it could hardly have gone (both are what these tests show the need of)."""
+    from sensors.camshift import TrackerConfig
+
+    return TrackerConfig(lookalike_frames=0, confirm_frames=0, switch_frames=0)
+
+
+_FORGETFUL = _forgetful()
+
+
 def _with_lookalike(sim, offset_px, moving):
     """The frames with a disc of the band's own colour (a green mug) offset_px from the band's
     first position, still or circling it at that distance once every 4 s."""
@@ -263,18 +293,18 @@ def test_the_arms_reach_holds_the_band_and_excludes_what_is_far_from_it(hidden_b
 @pytest.mark.parametrize("offset_px, moving", [(150, False), (250, False), (200, True)])
 def test_a_lookalike_out_of_the_arms_reach_is_never_taken_for_the_band(hidden_band, offset_px, moving):
     """The issue's case: the band hidden, an object of its colour elsewhere in the room. Over the
-    whole frame and without the look-alike memory the re-acquisition takes the object (measured:
-    25 of the 26 hidden frames reported, and followed after the band is back); the memory of the
-    object seen before the band was hidden refuses it even over the whole frame, and within the
-    arm's reach it is never taken."""
-    from sensors.camshift import TrackerConfig, track_targets
+    whole frame, without the look-alike memory nor a band held back, the re-acquisition takes the
+    object (measured: 25 of the 26 hidden frames reported, and followed after the band is back);
+    the memory of the object seen before the band was hidden refuses it even over the whole frame,
+    and within the arm's reach it is never taken."""
+    from sensors.camshift import track_targets
 
     sim, polygons = hidden_band
     frames = _with_lookalike(sim, offset_px, moving)
     roi = sim.session.meta["simulation"]["band_roi"]
     hidden, visible = sim.band_fraction < 0.05, sim.band_fraction >= 0.5
     assert hidden.sum() >= 20
-    ((free, _),) = track_targets(frames, [roi], TrackerConfig(lookalike_frames=0))
+    ((free, _),) = track_targets(frames, [roi], _FORGETFUL)
     assert (~np.isnan(free[hidden, 0])).sum() > 10  # the failure the arm's reach removes
     ((remembered, _),) = track_targets(frames, [roi])
     assert (~np.isnan(remembered[hidden, 0])).sum() <= 2  # the memory alone removes it as well
@@ -339,17 +369,64 @@ def test_a_lookalike_within_the_arms_reach_is_remembered_and_never_taken(hidden_
     band at ~2 m, 15-22 cm), still or circling it: the reach cannot exclude it, but it was seen apart
     from the band before the band was hidden, so the tracker follows it as a look-alike (over the
     whole frame: the circling one leaves the reach and comes back) and cuts it from the band's
-    search. Measured without the memory (lookalike_frames=0): 25, 25 and 14 of the 26 hidden frames
+    search. Measured without the memory (lookalike_frames=0, and no band held back: confirm_frames=0,
+    switch_frames=0): 25, 25 and 14 of the 26 hidden frames
     reported, the band not re-acquired, 46-47 % of the visible frames within 5 px; with it: 0,
     re-acquired, 100 %."""
-    from sensors.camshift import TrackerConfig, track_targets
+    from sensors.camshift import track_targets
 
     sim, polygons = hidden_band
     frames = _with_lookalike(sim, offset_px, moving)
     roi = sim.session.meta["simulation"]["band_roi"]
-    ((before, _),) = track_targets(frames, [roi], TrackerConfig(lookalike_frames=0), lambda k: polygons[k])
+    ((before, _),) = track_targets(frames, [roi], _FORGETFUL, lambda k: polygons[k])
     reported, back, near = _check_occlusion(sim, before)
     assert reported > 10 and not back  # the failure the memory removes
     ((uv, _),) = track_targets(frames, [roi], None, lambda k: polygons[k])
     reported, back, near = _check_occlusion(sim, uv)
     assert reported <= 2 and back and near >= 0.95, (reported, back, near)
+
+
+def _appearing(sim, polygons, offset_px, after, sideways):
+    """The frames with a still disc of the band's colour that appears ``after`` frames into the
+    band's hiding, ``offset_px`` from where the band went: towards the middle of the arm's reach
+    (the elbow's side, along the forearm's image) or across that line."""
+    hidden = sim.band_fraction < 0.05
+    (a, _), *_ = _runs(hidden)
+    toward = polygons[a].reshape(-1, 2).mean(0) - sim.wrist_pixel[a]
+    toward /= np.linalg.norm(toward)
+    direction = np.array([-toward[1], toward[0]]) if sideways else toward
+    c = sim.wrist_pixel[a] + offset_px * direction
+    frames = []
+    for k, frame in enumerate(sim.frames):
+        if k >= a + after:
+            frame = frame.copy()
+            cv2.circle(frame, (int(c[0]), int(c[1])), 9, sim.config.band_bgr, -1, lineType=cv2.LINE_AA)
+        frames.append(frame)
+    return frames
+
+
+@pytest.mark.parametrize("offset_px, after, sideways", [(45, 3, False), (60, 3, True), (90, 10, False)])
+def test_a_lookalike_that_appears_while_the_band_is_hidden_is_held_back_and_given_up(
+    hidden_band, offset_px, after, sideways
+):
+    """An object of the band's colour that first appears while the band is hidden, inside the arm's
+    reach: never seen beside the band, so not a known look-alike. It lies where the band would
+    have had to move at 0.35-1.2 band sizes a frame to get to (0.6-2 m/s at 2 m), so it is followed
+    but not reported (``unconfirmed``), and the band, coming back from where it went, takes over on
+    its first frame back; the object is then a look-alike. Measured without the hold
+    (``_FORGETFUL``): 23 and 16 of the 26 hidden frames reported, the object followed for the rest
+    of the clip; with it: none, the band on its first frame back, 100 % of the visible frames within
+    5 px."""
+    from sensors.camshift import track_targets
+
+    sim, polygons = hidden_band
+    frames = _appearing(sim, polygons, offset_px, after, sideways)
+    roi = sim.session.meta["simulation"]["band_roi"]
+    ((before, _),) = track_targets(frames, [roi], _FORGETFUL, lambda k: polygons[k])
+    reported, back, near = _check_occlusion(sim, before)
+    assert reported > 10 and not back and near < 0.6  # the failure
+    reasons: list[str] = []
+    ((uv, _),) = track_targets(frames, [roi], None, lambda k: polygons[k], reasons)
+    reported, back, near = _check_occlusion(sim, uv)
+    assert reported <= 2 and back and near >= 0.95, (reported, back, near)
+    assert reasons.count("unconfirmed") >= 10  # held back, and said so
