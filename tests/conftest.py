@@ -19,9 +19,33 @@ from estimator.app.runtime import configure_xla, fast_compile_flags, memory_maps
 _FAST = os.environ.get("ARMTRACK_SUITE_FAST_COMPILE", "1") != "0"
 # before the first computation (see estimator.app.runtime)
 configure_xla(extra_flags=fast_compile_flags() if _FAST else ())
-# The command line's persistent compilation cache stays off in the suite (the CLI tests run main()
-# in this process); tests of the cache give their subprocesses a folder of their own.
+# The command line's own cache (stored programs and its compilation cache, ARMTRACK_CACHE_DIR) stays
+# off in the suite (the CLI tests run main() in this process); tests of it give their subprocesses a
+# folder of their own. The suite's shared JAX compilation cache is below.
 os.environ.setdefault("ARMTRACK_CACHE_DIR", "off")
+
+
+def _suite_compilation_cache() -> str | None:
+    """One JAX compilation cache for this run of the suite: its two workers (pytest-xdist) and the
+    subprocesses they start compile many of the same programs (the filters on sessions of the same
+    padded lengths); each is compiled once and loaded by the others. The run's first process (the
+    controller) makes a folder of its own; the workers and subprocesses inherit it through
+    ``JAX_COMPILATION_CACHE_DIR``, which JAX reads on import, so nothing carries over between runs.
+    A cache the caller names is used as it is. ``ARMTRACK_SUITE_JAX_CACHE=0`` compiles everything
+    in every process."""
+    if os.environ.get("ARMTRACK_SUITE_JAX_CACHE", "1") == "0" or "JAX_COMPILATION_CACHE_DIR" in os.environ:
+        return None
+    import tempfile
+
+    folder = tempfile.mkdtemp(prefix="armtrack-suite-jax-cache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = folder  # for the subprocesses
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.3"
+    jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.3)
+    return folder
+
+
+_SUITE_CACHE = _suite_compilation_cache()
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_disable_most_optimizations", os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] != "0")
 
@@ -65,3 +89,11 @@ def _ideal_arm(request):
     old = set_default_settings(IDEAL_ARM if ideal else {"shoulder_rhythm": False})
     yield
     set_default_settings(old)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """The run's compilation cache goes with the run (the controller removes it, after its workers)."""
+    if _SUITE_CACHE is not None and not hasattr(session.config, "workerinput"):
+        import shutil
+
+        shutil.rmtree(_SUITE_CACHE, ignore_errors=True)

@@ -34,6 +34,20 @@ def _double(x, y):
     return 2.0 * x + y
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _without_jax_cache():
+    """These tests count the programs compiled and stored; the suite's shared JAX compilation
+    cache (tests/conftest.py) stays out of them (its hits, another worker's entries)."""
+    from jax.experimental.compilation_cache import compilation_cache
+
+    was = jax.config.jax_enable_compilation_cache
+    compilation_cache.reset_cache()
+    jax.config.update("jax_enable_compilation_cache", False)
+    yield
+    jax.config.update("jax_enable_compilation_cache", was)
+    compilation_cache.reset_cache()
+
+
 @pytest.fixture
 def folder(tmp_path):
     stored.use_folder(tmp_path / "programs")
