@@ -144,7 +144,9 @@ def test_replay_many_splits_the_jobs_over_several_devices(tmp_path):
 
     script = tmp_path / "two.py"
     script.write_text(_TWO_DEVICES)
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    # the suite's XLA flags (tests/conftest.py: its fast compilation) kept, the two devices added
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2".strip()
+    env = {**os.environ, "XLA_FLAGS": flags}
     proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
