@@ -90,6 +90,54 @@ def test_the_tracker_follows_the_band_on_real_motion_and_says_when_it_is_hidden(
 
 
 @pytest.mark.slow
+def test_on_real_motion_a_lookalike_appearing_while_the_band_is_hidden_is_held_back(tmp_path):
+    """The excerpt rendered with a hand over the band for 0.5 s (17 frames), and a disc of the
+    band's colour that appears 0.1 s into it, 45 px from where the band went towards the elbow,
+    inside the arm's reach. Measured: without the look-alike memory and the hold (both off) the disc
+    was reported on 14 of the hidden frames and kept after the band came back (40 % of the visible
+    frames within 5 px); with them, on none, the band back on its first frame, 100 %."""
+    import cv2
+
+    from sensors.camshift import TrackerConfig, track_targets
+    from sensors.video import VideoSource
+
+    import_to_session(
+        DRINK, STATIC, "R", tmp_path / "s", virtual=VirtualSensors(video=True, occlusions=(OCCLUSION,))
+    )
+    session = read_session(tmp_path / "s")
+    truth = read_table(tmp_path / "s" / "truth_camera.csv", CAMERA_SCHEMA)
+    fraction = np.array([float(x) for x in truth.extra["band_fraction"]])
+    band, t = truth.stack("u", "v"), np.asarray(truth["t"])
+    reach = ArmReach(session)
+    polygons = [reach(x) for x in t]
+    hidden, visible = fraction < 0.05, fraction >= 0.5
+    a, b = np.flatnonzero(hidden)[0], np.flatnonzero(hidden)[-1] + 1
+    toward = polygons[a].reshape(-1, 2).mean(0) - band[a]
+    c = band[a] + 45.0 * toward / np.linalg.norm(toward)
+    with VideoSource.open(tmp_path / "s" / "video.avi") as source:
+        frames = [f.image for f in source]
+    for k in range(a + 3, len(frames)):
+        cv2.circle(frames[k], (int(c[0]), int(c[1])), 7, (40, 200, 60), -1, lineType=cv2.LINE_AA)
+    back = b + np.flatnonzero(visible[b:])[0]
+    runs = {}
+    for name, config in [
+        ("off", TrackerConfig(lookalike_frames=0, confirm_frames=0, switch_frames=0)),
+        ("on", None),
+    ]:
+        roi = session.meta["virtual_sensors"]["band_roi"]
+        ((uv, _),) = track_targets(frames, [roi], config, lambda k: polygons[k], times=lambda k: t[k])
+        err = np.linalg.norm(uv - band, axis=1)
+        tracked = ~np.isnan(err)
+        runs[name] = (
+            int(tracked[a:b].sum()),
+            bool(tracked[back] and err[back] < 5.0),
+            (tracked & (err < 5.0))[visible].mean(),
+        )
+    assert runs["off"][0] > 10 and not runs["off"][1] and runs["off"][2] < 0.6, runs
+    assert runs["on"][0] <= 2 and runs["on"][1] and runs["on"][2] >= 0.95, runs
+
+
+@pytest.mark.slow
 def test_the_modes_fuse_the_tracked_pixels_as_well_as_the_virtual_cameras(tmp_path):
     """Issue 35's end-to-end target on the excerpt, rendered without occluders: each filter's wrist
     from the tracked pixels within 1.25x of its wrist from the virtual camera's (1.5 px). Measured:
