@@ -47,8 +47,8 @@ on: the band coming back must not become one.
 A band that comes back where it could hardly have gone: an object of the band's colour that first
 appears while the band is hidden is not a known look-alike. Each re-acquisition is scored by the
 speed (band sizes a second) the band would have needed to get there off its course from where it was
-last reported; above ``confirm_speed_sizes`` it is followed but not reported (``unconfirmed``) until
-it moves or ``confirm_frames`` pass, and for ``switch_frames`` after a re-acquisition a new blob of
+last reported; above ``confirm_speed_sizes`` it is followed but not reported (``unconfirmed``) for
+``confirm_frames``, and for ``switch_frames`` after a re-acquisition a new blob of
 the band's size that needed half that speed or less takes its place (the band coming back from
 where it went), the first becoming a look-alike.
 """
@@ -152,11 +152,12 @@ class TrackerConfig:
     lookalike_frames: int = 60
     # a band re-acquired after it was lost farther off its course from where it was last reported
     # than this many band sizes per second since (0.36 m/s for a 6 cm band; the shared real trials'
-    # wrist was at most 19 at any moment, 1.16 m/s) is followed but not reported until it has
-    # moved a band size or been followed ``confirm_frames`` frames (0: reported at once) ...
+    # wrist was at most 19 at any moment, 1.16 m/s) is followed but not reported for
+    # ``confirm_frames`` frames (0: reported at once) ...
     confirm_speed_sizes: float = 6.0
     confirm_frames: int = 30
-    # ... and for ``switch_frames`` frames after any re-acquisition, a new blob of the band's size
+    # ... and for ``switch_frames`` frames after any re-acquisition, while what was taken is held
+    # back or still where it came back, a new blob of the band's size
     # that would have come from where the band was last reported at half that speed or less is
     # taken for the band instead (the band coming back from behind a hand, where an object of its
     # colour appeared while it was hidden); 0: never
@@ -494,7 +495,8 @@ class CamShiftTracker:
         elif (
             self._switchable > 0
             and self._search is not None
-            and np.hypot(*(centre - self._arrived_at)) <= self.recent_size  # still where it came back
+            # not yet reported, or still where it came back
+            and (self._unconfirmed >= 0 or np.hypot(*(centre - self._arrived_at)) <= self.recent_size)
         ):
             rival = self._rival(centre)
             if rival is not None:
@@ -512,8 +514,7 @@ class CamShiftTracker:
         self._switchable = max(self._switchable - 1, 0)
         if self._unconfirmed >= 0:
             self._unconfirmed += 1
-            still = np.hypot(*(centre - self._arrived_at)) <= self.recent_size  # not moved off where it came
-            if self._unconfirmed <= c.confirm_frames and still:
+            if self._unconfirmed <= c.confirm_frames:
                 return TrackPoint(point.u, point.v, 0.0, "unconfirmed")
             self._unconfirmed = -1
         self._known, self._known_t = centre, self._now

@@ -18,14 +18,14 @@ def test_tracks_the_rendered_band(short_video_sim):
     assert conf.min() > 0.3
 
 
-def _disc_frames(n=40, hidden=range(15, 25)):
+def _disc_frames(n=40, hidden=range(15, 25), step=4):
     rng = np.random.default_rng(0)
     background = rng.integers(0, 255, size=(240, 320, 3), dtype=np.uint8)
     background = cv2.cvtColor(cv2.cvtColor(background, cv2.COLOR_BGR2GRAY), cv2.COLOR_GRAY2BGR)  # no colour
     frames, centres = [], []
     for k in range(n):
         f = background.copy()
-        c = (60 + 4 * k, 120 + int(20 * np.sin(k / 5)))
+        c = (60 + step * k, 120 + int(20 * np.sin(k / 5)))
         if k not in hidden:
             cv2.circle(f, c, 12, (40, 200, 60), -1)
         frames.append(f)
@@ -93,14 +93,14 @@ LIVING_ROOM_PASS = (7.0, 1.0)  # sensors.simulate.LIVING_ROOM["passes"][0]
 
 
 def test_a_cameras_gap_counts_in_how_fast_the_band_came_back():
-    """A camera that stalls for a second: the disc comes back 120 px on, a second's pace of it. Given
-    the frames' times the tracker reports it on its next frame; frames without times count as 1/30 s apart,
-    and the same jump in one frame is held back (``unconfirmed``) until the disc has moved on a band
-    size."""
-    from sensors.camshift import track_targets
+    """A camera that stalls for a second: the disc comes back 60 px on, a second's pace of it. Given
+    the frames' times the tracker reports it on its next frame; frames without times count as
+    1/30 s apart, and the same jump in one frame is held back (``unconfirmed``) for
+    ``confirm_frames`` (30), then reported."""
+    from sensors.camshift import TrackerConfig, track_targets
 
-    frames, _ = _disc_frames(n=60, hidden=())
-    keep = [k for k in range(60) if not 20 <= k < 50]
+    frames, _ = _disc_frames(n=110, hidden=(), step=2)
+    keep = [k for k in range(110) if not 20 <= k < 50]
     clip = [frames[k] for k in keep]
     timed: list[str] = []
     ((uv, _),) = track_targets(clip, [(50, 110, 20, 20)], None, None, timed, times=lambda j: keep[j] / 30.0)
@@ -108,7 +108,8 @@ def test_a_cameras_gap_counts_in_how_fast_the_band_came_back():
     untimed: list[str] = []
     ((uv, _),) = track_targets(clip, [(50, 110, 20, 20)], None, None, untimed)
     held = [j for j, r in enumerate(untimed) if r == "unconfirmed"]
-    assert held and held[0] <= 21 and len(held) <= 8 and not np.isnan(uv[held[-1] + 1 :, 0]).any(), untimed
+    assert len(held) == TrackerConfig().confirm_frames and held[0] <= 21, untimed
+    assert held == list(range(held[0], held[-1] + 1)) and not np.isnan(uv[held[-1] + 1 :, 0]).any()
 
 
 def _runs(mask):
