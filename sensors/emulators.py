@@ -130,6 +130,14 @@ class _PtyDevice:
         self.path = self._link or real
 
     def _close_pty(self) -> None:
+        if self._link is not None:
+            # The name goes first, as a pulled adapter's does: once the terminal is closed the kernel
+            # may give its number to another process's terminal, which a reader reopening the name
+            # would otherwise reach (two runs side by side read each other's streams).
+            try:
+                os.unlink(self._link)
+            except FileNotFoundError:
+                pass
         with self._lock:
             fds, self.master, self._slave = (self.master, self._slave), None, None
         for fd in fds:
