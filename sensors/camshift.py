@@ -60,6 +60,7 @@ from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -184,6 +185,15 @@ class TrackPoint:
         return not np.isnan(self.u)
 
 
+class _Origin(NamedTuple):
+    """The band's last report before it was lost: where (px), when (s), its mass, its motion a frame."""
+
+    at: np.ndarray
+    t: float
+    mass: float | None
+    velocity: np.ndarray
+
+
 @dataclass
 class _Lookalike:
     """An object of the band's colour and size seen apart from the band: where it was (px), its
@@ -252,14 +262,12 @@ class CamShiftTracker:
         self._frame, self._now = 0, 0.0
         self._known, self._known_t = np.array([x + 0.5 * w, y + 0.5 * h]), 0.0
         self._reacquired = False  # the window came from a re-acquisition, not yet accepted
-        # the band's last report before it was lost: where, when, its mass and its motion a frame
-        self._origin = (self._known, 0.0, None, np.zeros(2))
+        self._origin = _Origin(self._known, 0.0, None, np.zeros(2))
         self._first_t: float | None = None  # the first frame's time (s), where frames have times
         self._arrival = 0.0  # the implied speed (band sizes a second) of the band's last re-acquisition
         self._arrived_at = self._known  # and where it was re-acquired (px)
         self._unconfirmed = -1  # frames an unconfirmed band has been followed (-1: confirmed)
         self._switchable = 0  # frames left in which a rival may take the band
-        self._search = None  # this frame's search (the band's back-projection within reach, look-alikes cut)
 
     def _mask(self, hsv: np.ndarray) -> np.ndarray:
         c = self.config
@@ -292,13 +300,17 @@ class CamShiftTracker:
             out.append(((x, y, w, h), mass, np.array([x + m["m10"] / m["m00"], y + m["m01"] / m["m00"]])))
         return out
 
+    def _mass_range(self, fraction: float, recent: float | None) -> tuple[float, float]:
+        """A blob that could be the band holds from ``fraction`` of the first frame's mass to
+        ``max_growth`` times the band's ``recent`` mass (no upper bound before there is one)."""
+        c = self.config
+        return fraction * self.reference_mass, c.max_growth * recent if recent else np.inf
+
     def _reacquire(self, prob: np.ndarray, lookalikes: bool = False) -> tuple[int, int, int, int] | None:
         """The heaviest blob of the band's size (from ``reacquire_fraction`` of the first frame's
         mass to ``max_growth`` times the recent mass), not where a followed look-alike is (unless
         ``lookalikes``), or None."""
-        c = self.config
-        lo = c.reacquire_fraction * self.reference_mass
-        hi = c.max_growth * self.recent_mass if self.recent_mass else np.inf
+        lo, hi = self._mass_range(self.config.reacquire_fraction, self.recent_mass)
         fits = [
             (mass, box)
             for box, mass, centre in self._blobs(prob)
@@ -308,9 +320,7 @@ class CamShiftTracker:
 
     def _near(self, prob: np.ndarray, at: np.ndarray, gate: float):
         """The blob of the band's size nearest to ``at`` within ``gate`` px, or None."""
-        c = self.config
-        lo = c.lost_fraction * self.reference_mass
-        hi = c.max_growth * self.recent_mass if self.recent_mass else np.inf
+        lo, hi = self._mass_range(self.config.lost_fraction, self.recent_mass)
         fits = [
             (float(np.hypot(*(centre - at))), box)
             for box, mass, centre in self._blobs(prob)
@@ -350,8 +360,7 @@ class CamShiftTracker:
         c = self.config
         if not c.lookalike_frames:
             return
-        lo = c.lost_fraction * self.reference_mass
-        hi = c.max_growth * self.recent_mass if self.recent_mass else np.inf
+        lo, hi = self._mass_range(c.lost_fraction, self.recent_mass)
         sep = self._separation()
         found = [
             (np.asarray(centre, float), float(np.sqrt(box[2] * box[3])), mass)
@@ -453,10 +462,11 @@ class CamShiftTracker:
             cv2.fillConvexPoly(inside, np.round(np.asarray(reach, float)).astype(np.int32), 255)
             outside = cv2.bitwise_and(prob, cv2.bitwise_not(inside))
             prob = cv2.bitwise_and(prob, inside)
-        point = self._track(hsv, mask, prob, outside, predicted)
+        search = self._without_lookalikes(prob)  # the band's: within reach, the look-alikes cut out
+        point = self._track(hsv, mask, prob, search, outside, predicted)
         band = None
         if point.tracked:
-            point = self._arrived(point, hsv, mask)
+            point = self._arrived(point, search, hsv, mask)
             band = np.array([point.u, point.v])
         # look-alikes are followed over the whole frame: one that leaves the arm's reach and comes back
         # while the band is hidden is still known
@@ -471,44 +481,42 @@ class CamShiftTracker:
         ``centre`` (px) in this frame: from where it was last reported before it was lost, standing
         there or going on at its motion then, whichever is nearer (less half a band size for where
         in it a centroid lies)."""
-        known, known_t, _, velocity = self._origin
-        seconds = max(self._now - known_t, 1.0 / self.config.frame_rate)
+        o = self._origin
+        seconds = max(self._now - o.t, 1.0 / self.config.frame_rate)
         frames = seconds * self.config.frame_rate  # the motion a frame, at the frame rate
         centre = np.asarray(centre)
-        off = min(np.hypot(*(centre - known)), np.hypot(*(centre - known - velocity * frames)))
+        off = min(np.hypot(*(centre - o.at)), np.hypot(*(centre - o.at - o.velocity * frames)))
         gap = max(float(off) - 0.5 * self.recent_size, 0.0)
         return gap / max(self.recent_size, 1.0) / seconds
 
-    def _arrived(self, point: TrackPoint, hsv, mask) -> TrackPoint:
+    def _arrived(self, point: TrackPoint, search, hsv, mask) -> TrackPoint:
         """Where the band came back after it was lost (a re-acquisition, or a rival of it): whether
-        it is reported yet (:attr:`TrackerConfig.confirm_speed_sizes`), and the rival that takes it
-        when one arrives from where the band was last reported at half the speed or less. A point
-        withheld keeps its position with the reason ``unconfirmed`` (:meth:`update` drops it)."""
+        it is reported yet (:attr:`TrackerConfig.confirm_speed_sizes`), and the rival in this
+        frame's ``search`` that takes it when one arrives from where the band was last reported at
+        half the speed or less. A point withheld keeps its position with the reason
+        ``unconfirmed`` (:meth:`update` drops it)."""
         c = self.config
         centre = np.array([point.u, point.v])
         if self._reacquired:  # the first frame accepted since the band was re-acquired
             self._reacquired = False
-            self._origin = (self._known, self._known_t, self.recent_mass, self._velocity.copy())
-            self._arrival, self._arrived_at = self._speed(centre), centre
+            self._origin = _Origin(self._known, self._known_t, self.recent_mass, self._velocity.copy())
+            self._arrive(centre, self._speed(centre))
             self._switchable = c.switch_frames
-            self._unconfirmed = 0 if c.confirm_frames and self._arrival > c.confirm_speed_sizes else -1
-        elif (
-            self._switchable > 0
-            and self._search is not None
+        elif self._switchable > 0 and (
             # not yet reported, or still where it came back
-            and (self._unconfirmed >= 0 or np.hypot(*(centre - self._arrived_at)) <= self.recent_size)
+            self._unconfirmed >= 0 or np.hypot(*(centre - self._arrived_at)) <= self.recent_size
         ):
-            rival = self._rival(centre)
+            rival = self._rival(search, centre)
             if rival is not None:
                 box, speed = rival
-                mass, at, colour = self._measure(self._search, hsv, mask, box)
+                mass, at, colour = self._measure(search, hsv, mask, box)
                 if at is not None:
                     # the band it was taken for is an object of its colour, seen apart from the band
                     self._lookalikes.append(_Lookalike(centre, self._velocity.copy(), self.recent_size))
                     self.window, self._last, self._velocity, self._gap = box, at, np.zeros(2), 0
                     self._masses.append(mass)
-                    centre, self._arrival, self._arrived_at = at, speed, at
-                    self._unconfirmed = 0 if c.confirm_frames and speed > c.confirm_speed_sizes else -1
+                    centre = at
+                    self._arrive(at, speed)
                     score = min(mass / self.reference_mass, 1.0) * colour
                     point = TrackPoint(float(at[0]), float(at[1]), score)
         self._switchable = max(self._switchable - 1, 0)
@@ -520,18 +528,23 @@ class CamShiftTracker:
         self._known, self._known_t = centre, self._now
         return point
 
-    def _rival(self, band: np.ndarray):
-        """A blob of the band's size in this frame's search, apart from the band (``band``, px) and
-        from the look-alikes, that would have come from where the band was last reported at half
-        the speed of the band's last re-acquisition or less: ``(box, speed)``, or None."""
+    def _arrive(self, centre: np.ndarray, speed: float) -> None:
+        """The band taken at ``centre`` (px), ``speed`` band sizes a second off its course: held
+        back when that is above ``confirm_speed_sizes``."""
         c = self.config
-        lo = c.reacquire_fraction * self.reference_mass
-        before = self._origin[2]  # the band's mass before it was lost
-        hi = c.max_growth * before if before else np.inf
+        self._arrival, self._arrived_at = speed, centre
+        self._unconfirmed = 0 if c.confirm_frames and speed > c.confirm_speed_sizes else -1
+
+    def _rival(self, search: np.ndarray, band: np.ndarray):
+        """A blob of the band's size in ``search``, apart from the band (``band``, px) and from the
+        look-alikes, that would have come from where the band was last reported at half the speed
+        of the band's last re-acquisition or less: ``(box, speed)``, or None. Its mass is weighed
+        against the band's before it was lost."""
+        lo, hi = self._mass_range(self.config.reacquire_fraction, self._origin.mass)
         sep = self._separation()
         options = [
             (self._speed(centre), box)
-            for box, mass, centre in self._blobs(self._search, lo)
+            for box, mass, centre in self._blobs(search, lo)
             if lo <= mass <= hi
             and np.sqrt(box[2] * box[3]) >= 0.5 * self.recent_size
             and np.hypot(*(centre - band)) > sep
@@ -542,11 +555,9 @@ class CamShiftTracker:
         speed, box = min(options)
         return (box, speed) if speed <= 0.5 * self._arrival else None
 
-    def _track(self, hsv, mask, prob, outside, predicted) -> TrackPoint:
+    def _track(self, hsv, mask, reachable, prob, outside, predicted) -> TrackPoint:
         c = self.config
         self._why = "hidden"
-        reachable, prob = prob, self._without_lookalikes(prob)
-        self._search = prob
         returning = self.lost or self._gap > 0  # the band was not accepted on the last frame
         if self.lost:
             found = self._reacquire(prob)
