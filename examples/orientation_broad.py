@@ -21,6 +21,9 @@ armtrack's filtered 9D total and inclination over causal VQF's).
 accelerometer's and the optical reference. It was measured on trial 07 (fast rotation, where timing
 dominates the error: 0 / 1.75 / 3.5 / 5.25 ms gave a filtered 9D inclination RMSE of
 1.63 / 1.02 / 0.53 / 0.64 deg with the default parameters) and is held for every trial.
+``--mag-delay`` (s, default 0.0157: 4.5 samples) is this IMU's magnetometer's lag: on every tuning
+trial its field, turned into the reference frame by the optical truth, scatters least when read 4-5
+samples late (docs/concepts/orientation.md). It too is held for every trial.
 """
 
 from __future__ import annotations
@@ -85,6 +88,7 @@ def main(argv=None) -> int:
     ap.add_argument("--broad", type=Path, default=ROOT.parent / "shared" / "data" / "broad")
     ap.add_argument("--trials", help="comma-separated trial numbers (e.g. 02,07); default: all in the folder")
     ap.add_argument("--gyro-delay", type=float, default=0.0035, help="s (this IMU's; see above)")
+    ap.add_argument("--mag-delay", type=float, default=0.0157, help="s (this IMU's; see above)")
     ap.add_argument("--json", type=Path, help="write the numbers as JSON")
     args = ap.parse_args(argv)
 
@@ -98,7 +102,7 @@ def main(argv=None) -> int:
     files = sorted(p for p in args.broad.glob("*.hdf5") if wanted is None or p.name[:2] in wanted)
     if not files:
         raise SystemExit(f"{args.broad}: no BROAD trial (*.hdf5) found")
-    params = OrientationParams(gyro_delay=args.gyro_delay)
+    params = OrientationParams(gyro_delay=args.gyro_delay, mag_delay=args.mag_delay)
     rows = []
     head = (
         f"{'trial':<44}{'role':>11}{'VQF 9D tot/head/incl':>22}{'9D filtered':>20}{'9D smoothed':>20}"

@@ -41,7 +41,7 @@ class OrientationParams:
     ``mag_norm_tolerance`` (a fraction) or its dip by more than ``mag_dip_tolerance`` (rad).
     ``declination`` (rad, east) turns magnetic north into the reference's +y. ``gyro_delay`` (s):
     how late the gyroscope's samples are stamped against the accelerometer's (an IMU's internal
-    filter delay).
+    filter delay); ``mag_delay`` (s) the same for the magnetometer's.
 
     Motion: ``q_rotation`` (rad²/s³) is the angular acceleration density, ``q_bias``
     ((rad/s)²/s) the bias random walk. With ``linear`` the sensor's position, velocity and
@@ -66,12 +66,13 @@ class OrientationParams:
     acceleration_gain: float = 0.0
     acc_gate: float = 100.0
     acc_reset_after: int = 5
-    mag_noise: float = math.radians(10.0)
+    mag_noise: float = math.radians(20.0)
     mag_norm_tolerance: float = 0.05
     mag_dip_tolerance: float = math.radians(3.0)
     mag_gate: float = math.inf
     declination: float = 0.0
     gyro_delay: float = 0.0
+    mag_delay: float = 0.0
     q_rotation: float = 1.0
     q_bias: float = 1e-9
     linear: bool = True
@@ -273,7 +274,7 @@ def estimate_orientation(
                 gate=p.mag_gate,
             )
         )
-        streams.append(Stream(t, mag, np.array([0.0, 1.0, 0.0])))
+        streams.append(Stream(t - p.mag_delay, mag, np.array([0.0, 1.0, 0.0])))
     rest = np.zeros(n, bool)
     if p.rest_noise > 0:
         rest = rest_samples(t, gyr, acc, p)

@@ -110,6 +110,7 @@ def _add_orient(sub) -> None:
         "--params", type=Path, help="JSON object of orientation parameters (docs/concepts/orientation.md)"
     )
     o.add_argument("--gyro-delay", type=float, help="s the gyroscope is stamped late (overrides --params)")
+    o.add_argument("--mag-delay", type=float, help="s the magnetometer is stamped late (overrides --params)")
     _add_bad_rows(o)
 
 
@@ -199,8 +200,11 @@ def _cmd_orient(args) -> int:
         changes = read_json(args.params)
         if not isinstance(changes, dict):
             raise SessionError(f"{args.params}: expected a JSON object of parameter names to values")
-    if args.gyro_delay is not None:
-        changes["gyro_delay"] = args.gyro_delay
+    flags = []  # the delays given as flags, named in an error
+    for key in ("gyro_delay", "mag_delay"):
+        if getattr(args, key) is not None:
+            changes[key] = getattr(args, key)
+            flags.append("--" + key.replace("_", "-"))
 
     import jax
 
@@ -212,7 +216,7 @@ def _cmd_orient(args) -> int:
     try:
         params = OrientationParams().replace(**changes)
     except ValueError as exc:
-        raise SessionError(f"{args.params or '--gyro-delay'}: {exc}") from None
+        raise SessionError(f"{args.params or ', '.join(flags)}: {exc}") from None
     gyr, acc = table.stack("gyr_x", "gyr_y", "gyr_z"), table.stack("acc_x", "acc_y", "acc_z")
     mag = table.stack("mag_x", "mag_y", "mag_z") if args.mag else None
     start = time.perf_counter()

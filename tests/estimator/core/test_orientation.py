@@ -177,6 +177,26 @@ def test_estimator_recovers_a_simulated_rotation_and_gyro_bias():
     assert orientation_errors(six.quat, q_true, t > 10.0)["inclination_deg"] < 0.3
 
 
+@pytest.mark.slow
+def test_a_late_magnetometer_is_read_at_the_time_its_samples_describe():
+    """A magnetometer whose samples describe the sensor 5 samples (50 ms) before their stamps, as
+    BROAD's IMU's describe it 4-5 samples before (docs/concepts/orientation.md): read on time, the
+    heading lags the turn and the dip check refuses samples; with ``mag_delay`` it is as good as an
+    on-time magnetometer's (measured: heading 1.04 -> 0.38 deg, on time 0.40; 176 -> 0 refused)."""
+    t, gyr, acc, mag, R, _ = _simulated(seconds=12.0)
+    late = np.concatenate([np.repeat(mag[:1], 5, axis=0), mag[:-5]])
+    q_true = np.asarray(so3.matrix_to_quat(jnp.asarray(R)))
+    runs = {
+        "on time": estimate_orientation(t, gyr, acc, mag),
+        "late": estimate_orientation(t, gyr, acc, late),
+        "late, delay": estimate_orientation(t, gyr, acc, late, params=OrientationParams(mag_delay=0.05)),
+    }
+    e = {k: orientation_errors(r.quat, q_true, t > 6.0)["heading_deg"] for k, r in runs.items()}
+    assert e["late"] > 2.0 * e["late, delay"], e
+    assert e["late, delay"] < 1.1 * e["on time"] + 0.02, e
+    assert runs["late"].mag_refused > 50 and runs["late, delay"].mag_refused == 0
+
+
 def _rest_rotation_rest(seed=0):
     """6 s at rest, 8 s turning about every axis, 8 s at rest; 100 Hz, the gyroscope biased on
     every axis, its bias about the sensor's z axis (vertical at rest) as large as the others."""
@@ -250,7 +270,8 @@ def _excerpt():
 def broad():
     table, truth, moving = _excerpt()
     gyr, acc, mag = (table.stack(f"{s}_x", f"{s}_y", f"{s}_z") for s in ("gyr", "acc", "mag"))
-    params = OrientationParams(gyro_delay=0.0035)  # this IMU's (see docs/guide/offline.md, BROAD table)
+    # this IMU's timing (docs/concepts/orientation.md, the BROAD benchmark)
+    params = OrientationParams(gyro_delay=0.0035, mag_delay=0.0157)
     runs = {
         "9D": estimate_orientation(table["t"], gyr, acc, mag, params=params),
         "9D smoothed": estimate_orientation(table["t"], gyr, acc, mag, smooth=True, params=params),
@@ -304,7 +325,8 @@ def test_estimator_refuses_bad_input_with_the_sample_named():
 def test_orient_command_writes_unit_quaternions_and_refuses_bad_files(tmp_path, capsys):
     table, truth, moving = _excerpt()
     out = tmp_path / "orient.csv"
-    argv = ["--no-cache", "orient", str(EXCERPT), "--mag", "--gyro-delay", "0.0035", "--out", str(out)]
+    argv = ["--no-cache", "orient", str(EXCERPT), "--mag", "--gyro-delay", "0.0035"]
+    argv += ["--mag-delay", "0.0157", "--out", str(out)]
     assert main(argv) == 0
     lines = out.read_text().splitlines()
     assert lines[0] == "t,qw,qx,qy,qz" and len(lines) == len(table) + 1
@@ -331,4 +353,6 @@ def test_orient_command_writes_unit_quaternions_and_refuses_bad_files(tmp_path, 
     params.write_text('{"acc_nois": 1}')
     assert main(["orient", str(EXCERPT), "--params", str(params), "--out", str(out)]) == 2
     assert "unknown orientation parameter(s) acc_nois" in capsys.readouterr().err
+    assert main(["orient", str(EXCERPT), "--mag", "--mag-delay", "nan", "--out", str(out)]) == 2
+    assert "--mag-delay: orientation parameter mag_delay: expected a number" in capsys.readouterr().err
     assert out.read_bytes() == before  # nothing already written was touched
