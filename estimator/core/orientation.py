@@ -22,6 +22,7 @@ __all__ = [
     "OrientationParams",
     "OrientationResult",
     "estimate_orientation",
+    "hard_iron_offsets",
     "initial_orientation",
     "orientation_errors",
 ]
@@ -49,6 +50,15 @@ class OrientationParams:
     ``position_std`` m, ``hold_time_constant`` s, ``acceleration_time_constant`` s), so that the
     accelerometer's motion part is told from gravity instead of being noise.
 
+    Hard iron (a magnet that moves with the sensor): every second, a sphere is fitted to the last
+    ``hard_iron_window`` seconds of the field and to each half of them (:func:`hard_iron_offsets`;
+    0 turns it off); where each fits (RMS residual under ``hard_iron_residual``, radius within
+    ``mag_norm_tolerance`` of the undisturbed norm, directions spread: the smallest eigenvalue of
+    their covariance over ``hard_iron_spread``) and the centres agree within
+    ``hard_iron_agreement``, the centre, where larger than ``hard_iron_min``, is taken off the
+    samples that follow, before the norm and dip checks (residual, agreement and size are
+    fractions of the undisturbed field's norm).
+
     Start: the first ``init_window`` seconds (mean specific force, mean field), with standard
     deviations ``init_orientation_std`` (rad) and ``init_bias_std`` (rad/s).
 
@@ -73,6 +83,11 @@ class OrientationParams:
     declination: float = 0.0
     gyro_delay: float = 0.0
     mag_delay: float = 0.0
+    hard_iron_window: float = 10.0
+    hard_iron_residual: float = 0.03
+    hard_iron_spread: float = 0.02
+    hard_iron_agreement: float = 0.02
+    hard_iron_min: float = 0.1
     q_rotation: float = 1.0
     q_bias: float = 1e-9
     linear: bool = True
@@ -124,7 +139,9 @@ class OrientationResult:
     """Per IMU sample: time (s), ``R`` (N, 3, 3) sensor to reference, ``quat`` (N, 4) ``[w, x, y, z]``,
     gyroscope bias (N, 3, rad/s), orientation standard deviation (N, 3, rad, body axes), whether the
     sensor was found at rest (``at_rest``, all false with the rest update off); how many
-    accelerometer and magnetometer samples the filter refused."""
+    accelerometer and magnetometer samples the filter refused; the hard-iron offset taken off each
+    magnetometer sample (``mag_offset``, N x 3, the field's units; zero where none was found, None
+    without a magnetometer)."""
 
     t: np.ndarray
     R: np.ndarray
@@ -136,6 +153,7 @@ class OrientationResult:
     mag_refused: int
     mag_used: bool
     smoothed: bool
+    mag_offset: np.ndarray | None = None
 
 
 def _rotation_between(a, b):
@@ -191,6 +209,66 @@ def rest_samples(t, gyr, acc, params: OrientationParams | None = None):
     )
     last_moving = np.maximum.accumulate(np.where(still, -np.inf, t))
     return (t - last_moving >= min_time) & (t - t[0] >= min_time)
+
+
+def _sphere_centre(m, norm, p: OrientationParams, spread: bool = True):
+    """The centre of the sphere fitted to field samples ``m`` (linear least squares,
+    ``|m|² = 2 m·b + c``), or None where they are not such a sphere: an RMS residual over
+    ``hard_iron_residual`` of ``norm``, a radius off ``norm`` by more than ``mag_norm_tolerance``,
+    or, with ``spread``, directions about the centre too few (the smallest eigenvalue of their
+    covariance under ``hard_iron_spread``: turning about one axis leaves the centre along it
+    unknown)."""
+    if len(m) < 10:
+        return None
+    sol = np.linalg.lstsq(np.c_[2 * m, np.ones(len(m))], (m**2).sum(1), rcond=None)[0]
+    b, radius2 = sol[:3], sol[3] + sol[:3] @ sol[:3]
+    if radius2 <= 0:
+        return None
+    radius = math.sqrt(radius2)
+    d = np.linalg.norm(m - b, axis=1)
+    if np.sqrt(np.mean((d - radius) ** 2)) >= p.hard_iron_residual * norm:
+        return None
+    if abs(radius - norm) >= p.mag_norm_tolerance * norm:
+        return None
+    if spread and np.linalg.eigvalsh(np.cov(((m - b) / d[:, None]).T))[0] <= p.hard_iron_spread:
+        return None
+    return b
+
+
+def hard_iron_offsets(t, mag, norm, params: OrientationParams | None = None) -> np.ndarray:
+    """Per sample, the offset of a magnet that turns with the sensor (hard iron), to take off the
+    magnetometer's sample (the field's units; causal: from fits to earlier samples only).
+
+    A magnet fixed to the sensor adds a constant vector to its field in the sensor's frame, so
+    as the sensor turns, its samples lie on a sphere of the earth field's norm about that vector.
+    Every second, a sphere is fitted to the last ``hard_iron_window`` seconds and to each half of
+    them (:func:`_sphere_centre`; the halves need not have turned about every axis). Where all
+    three fit and their centres agree within ``hard_iron_agreement`` of ``norm`` (one magnet
+    through the whole window), the window's centre is the offset from there on, or zero where it is
+    within ``hard_iron_min`` of ``norm`` (an undisturbed sensor's own calibration residual: on
+    BROAD's tapping trial such fits reach 5 % of the field, and taking them off made the smoothed
+    heading worse). A field that changes with where the sensor is rather than with how it turns (a
+    magnet in the room) is no sphere of the field's norm, and a window that holds a change of
+    magnet does not fit one sphere in both halves."""
+    p = params or OrientationParams()
+    t, mag = np.asarray(t, float), np.asarray(mag, float)
+    offsets = np.zeros_like(mag)
+    if p.hard_iron_window <= 0 or t[-1] - t[0] < p.hard_iron_window:
+        return offsets
+    current = np.zeros(3)
+    fit_times = np.arange(t[0] + p.hard_iron_window, t[-1] + 1e-9, 1.0)
+    bounds = np.searchsorted(t, np.r_[fit_times, np.inf], side="right")
+    for k, tf in enumerate(fit_times):
+        lo, mid = np.searchsorted(t, [tf - p.hard_iron_window, tf - p.hard_iron_window / 2], side="right")
+        centres = [_sphere_centre(mag[lo : bounds[k]], norm, p)]  # each half may have turned less
+        centres += [_sphere_centre(mag[a:b], norm, p, spread=False) for a, b in ((lo, mid), (mid, bounds[k]))]
+        if all(c is not None for c in centres) and all(
+            np.linalg.norm(c - centres[0]) < p.hard_iron_agreement * norm for c in centres[1:]
+        ):
+            b = centres[0]
+            current = b if np.linalg.norm(b) > p.hard_iron_min * norm else np.zeros(3)
+        offsets[bounds[k] : bounds[k + 1]] = current
+    return offsets
 
 
 def _check(name, a, n):
@@ -260,8 +338,11 @@ def estimate_orientation(
         ),
     ]
     streams = [Stream(t - p.gyro_delay, gyr, np.zeros(3)), Stream(t, acc, np.array([0.0, 0.0, 9.81]))]
+    offsets = None
     if mag is not None:
         norm = float(np.median(np.linalg.norm(mag[start], axis=1)))
+        offsets = hard_iron_offsets(t, mag, norm, p)
+        mag = mag - offsets
         dip = float(field_dip(jnp.asarray(R0), jnp.asarray(mag[start].mean(0))))
         models.append(
             MagnetometerHeading(
@@ -317,6 +398,7 @@ def estimate_orientation(
         mag_refused=int(rejected[index[2]].sum()) if mag is not None else 0,
         mag_used=mag is not None,
         smoothed=smooth,
+        mag_offset=offsets,
     )
 
 

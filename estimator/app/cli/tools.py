@@ -231,6 +231,11 @@ def _cmd_orient(args) -> int:
     refused = f"{res.acc_refused} accelerometer"
     if args.mag:
         refused += f", {res.mag_refused} magnetometer (disturbed field)"
+        magnet = np.linalg.norm(res.mag_offset[1:], axis=1) > 0
+        if magnet.any():
+            refused += (
+                f"; a magnet on the sensor taken off the field for {np.diff(res.t)[magnet].sum():.1f} s"
+            )
     print(
         f"{args.imu}: {len(res.t)} samples, {res.t[-1] - res.t[0]:.1f} s ({kind}); "
         f"refused {refused} samples; at rest {np.diff(res.t)[res.at_rest[1:]].sum():.1f} s (the gyroscope's "

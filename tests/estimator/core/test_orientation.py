@@ -1,6 +1,7 @@
 """Orientation from raw inertial data: the models, the estimator, a real BROAD excerpt, the CLI."""
 
 import math
+import re
 
 import jax
 import jax.numpy as jnp
@@ -195,6 +196,49 @@ def test_a_late_magnetometer_is_read_at_the_time_its_samples_describe():
     assert e["late"] > 2.0 * e["late, delay"], e
     assert e["late, delay"] < 1.1 * e["on time"] + 0.02, e
     assert runs["late"].mag_refused > 50 and runs["late, delay"].mag_refused == 0
+
+
+@pytest.mark.slow
+def test_a_magnet_on_the_sensor_is_found_and_taken_off_and_one_in_the_room_is_not(tmp_path, capsys):
+    """A magnet fixed to the sensor from 5 s (20 % of the field, along the sensor's z): the samples
+    fail the norm check until the last 10 s fit a sphere of the field's norm about it; its centre is
+    then taken off and the magnetometer holds the heading again (measured after 16 s: 0.31 deg
+    without, 0.07 with, 0.11 clean). A field added in the room (along the vertical, 5-15 s) is not a
+    sphere of the field's norm, and a window holding its end and clean samples fits no one sphere
+    in both halves (with the second before's fit as the check instead of the halves, such a window
+    gave a wrong offset for 2 s and the heading 1.1 deg off): no offset."""
+    t, gyr, acc, mag, R, _ = _simulated(seconds=30.0)
+    q_true = np.asarray(so3.matrix_to_quat(jnp.asarray(R)))
+    magnet = np.array([0.0, 0.0, 9.0])
+    attached = mag + np.where((t >= 5.0)[:, None], magnet, 0.0)
+    room = mag + np.where(((t >= 5.0) & (t < 15.0))[:, None], np.einsum("nji,j->ni", R, [0.0, 0.0, 8.0]), 0.0)
+    off = OrientationParams(hard_iron_window=0.0)
+    runs = {
+        "clean": estimate_orientation(t, gyr, acc, mag),
+        "attached": estimate_orientation(t, gyr, acc, attached),
+        "attached, off": estimate_orientation(t, gyr, acc, attached, params=off),
+        "room": estimate_orientation(t, gyr, acc, room),
+    }
+    heading = {k: orientation_errors(r.quat, q_true, t > 16.0)["heading_deg"] for k, r in runs.items()}
+    found = np.linalg.norm(runs["attached"].mag_offset, axis=1) > 0
+    assert 15.0 <= t[found][0] <= 16.0, t[found][0]  # once the window holds the magnet only
+    assert np.all(found[t > 17.0])
+    np.testing.assert_allclose(runs["attached"].mag_offset[-1], magnet, atol=0.2)
+    assert heading["attached"] < 0.6 * heading["attached, off"], heading
+    assert heading["attached"] < 1.2 * heading["clean"], heading
+    for name in ("clean", "room", "attached, off"):
+        assert not runs[name].mag_offset.any(), name
+    assert runs["room"].mag_refused > 0  # the room's field was refused by the checks instead
+    assert estimate_orientation(t[:200], gyr[:200], acc[:200]).mag_offset is None
+    # the command line says for how long it took a magnet off
+    csv = tmp_path / "imu.csv"
+    columns = np.column_stack([t, gyr, acc, attached])
+    header = "t," + ",".join(f"{s}_{a}" for s in ("gyr", "acc", "mag") for a in "xyz")
+    csv.write_text(header + "\n" + "\n".join(",".join(f"{v:.9g}" for v in row) for row in columns) + "\n")
+    assert main(["--no-cache", "orient", str(csv), "--mag", "--out", str(tmp_path / "q.csv")]) == 0
+    printed = capsys.readouterr().out
+    seconds = float(re.search(r"a magnet on the sensor taken off the field for ([\d.]+) s", printed).group(1))
+    assert seconds == pytest.approx(t[-1] - t[found][0], abs=0.05), printed
 
 
 def _rest_rotation_rest(seed=0):
