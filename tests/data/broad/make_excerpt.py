@@ -1,4 +1,5 @@
-"""Writes `07_fast_rotation_excerpt.csv` from the project's shared copy of BROAD (needs h5py).
+"""Writes `07_fast_rotation_excerpt.csv` and `35_attached_magnet_field.csv` from the project's shared
+copy of BROAD (needs h5py).
 
 python tests/data/broad/make_excerpt.py ../shared/data/broad
 """
@@ -10,6 +11,8 @@ import h5py
 import numpy as np
 
 START_S, END_S = 25.5, 33.5  # the trial's rest, then the first 7 s of fast rotation
+# trial 35's magnetometer alone, every 4th sample: the board without the magnet, then with it (from 41 s)
+MAGNET_START_S, MAGNET_END_S, MAGNET_EVERY = 38.0, 70.0, 4
 
 
 def main(folder: str) -> None:
@@ -35,6 +38,17 @@ def main(folder: str) -> None:
     out = Path(__file__).with_name("07_fast_rotation_excerpt.csv")
     out.write_text("\n".join(lines) + "\n")
     print(f"{out}: {keep.sum()} samples, {out.stat().st_size / 1024:.0f} KB")
+
+    with h5py.File(Path(folder) / "35_disturbed_attached_magnet_4cm.hdf5", "r") as f:
+        rate = float(f.attrs["sampling_rate"])
+        mag = np.asarray(f["imu_mag"])
+    t = np.arange(len(mag)) / rate
+    rows = np.flatnonzero((t >= MAGNET_START_S) & (t < MAGNET_END_S))[::MAGNET_EVERY]
+    lines = ["t,mag_x,mag_y,mag_z"]
+    lines += [",".join([f"{t[i] - MAGNET_START_S:.6f}"] + [f"{v:.6g}" for v in mag[i]]) for i in rows]
+    out = Path(__file__).with_name("35_attached_magnet_field.csv")
+    out.write_text("\n".join(lines) + "\n")
+    print(f"{out}: {len(rows)} samples, {out.stat().st_size / 1024:.0f} KB")
 
 
 if __name__ == "__main__":

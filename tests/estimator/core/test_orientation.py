@@ -15,6 +15,7 @@ from estimator.core.kalman import EKF, System
 from estimator.core.orientation import (
     OrientationParams,
     estimate_orientation,
+    hard_iron_offsets,
     initial_orientation,
     orientation_errors,
     rest_samples,
@@ -239,6 +240,25 @@ def test_a_magnet_on_the_sensor_is_found_and_taken_off_and_one_in_the_room_is_no
     printed = capsys.readouterr().out
     seconds = float(re.search(r"a magnet on the sensor taken off the field for ([\d.]+) s", printed).group(1))
     assert seconds == pytest.approx(t[-1] - t[found][0], abs=0.05), printed
+
+
+def test_the_magnet_on_a_real_board_is_found_from_its_field():
+    """BROAD's attached-magnet trial (tests/data/broad/35_attached_magnet_field.csv: its field from
+    3 s before the magnet is fixed to the board, every 4th sample): the offset is found once the
+    last 10 s hold the magnet only (measured: from 17.0 s, 19 % of the field along the sensor's -z,
+    as at the full rate), and the field less it has the undisturbed norm again (within 5 % on 98.6 %
+    of those samples, against 29 % as measured)."""
+    rows = np.loadtxt(DATA / "broad" / "35_attached_magnet_field.csv", delimiter=",", skiprows=1)
+    t, mag = rows[:, 0], rows[:, 1:]
+    norm = float(np.median(np.linalg.norm(mag[t <= 0.5], axis=1)))
+    offsets = hard_iron_offsets(t, mag, norm)
+    found = np.linalg.norm(offsets, axis=1) > 0
+    assert not found[t < 13.0].any()  # no window holds the magnet only before 3 + 10 s
+    assert 13.0 <= t[found][0] <= 19.0 and found[t > 19.0].all(), t[found][0]
+    b = offsets[-1] / norm
+    assert 0.15 < np.linalg.norm(b) < 0.22 and b[2] < -0.95 * np.linalg.norm(b), b
+    off = lambda m: np.abs(np.linalg.norm(m, axis=1) / norm - 1) > 0.05  # noqa: E731
+    assert off(mag[found] - offsets[found]).mean() < 0.05 and off(mag[found]).mean() > 0.5
 
 
 def _rest_rotation_rest(seed=0):
