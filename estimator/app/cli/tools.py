@@ -228,18 +228,16 @@ def _cmd_orient(args) -> int:
     q = res.quat
     write_table(args.out, Table({"t": res.t, "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3]}))
     kind = ("9D" if args.mag else "6D") + (", smoothed" if args.smooth else ", filtered")
-    refused = f"{res.acc_refused} accelerometer"
+    refused, magnet = f"{res.acc_refused} accelerometer", ""
     if args.mag:
         refused += f", {res.mag_refused} magnetometer (disturbed field)"
-        magnet = np.linalg.norm(res.mag_offset[1:], axis=1) > 0
-        if magnet.any():
-            refused += (
-                f"; a magnet on the sensor taken off the field for {np.diff(res.t)[magnet].sum():.1f} s"
-            )
+        found = np.linalg.norm(res.mag_offset[1:], axis=1) > 0
+        if found.any():
+            magnet = f"a magnet on the sensor taken off the field for {np.diff(res.t)[found].sum():.1f} s; "
     print(
         f"{args.imu}: {len(res.t)} samples, {res.t[-1] - res.t[0]:.1f} s ({kind}); "
-        f"refused {refused} samples; at rest {np.diff(res.t)[res.at_rest[1:]].sum():.1f} s (the gyroscope's "
-        f"bias read there); {elapsed:.1f} s -> {args.out}"
+        f"refused {refused} samples; {magnet}at rest {np.diff(res.t)[res.at_rest[1:]].sum():.1f} s (the "
+        f"gyroscope's bias read there); {elapsed:.1f} s -> {args.out}"
     )
     return 0
 

@@ -238,7 +238,8 @@ def test_a_magnet_on_the_sensor_is_found_and_taken_off_and_one_in_the_room_is_no
     csv.write_text(header + "\n" + "\n".join(",".join(f"{v:.9g}" for v in row) for row in columns) + "\n")
     assert main(["--no-cache", "orient", str(csv), "--mag", "--out", str(tmp_path / "q.csv")]) == 0
     printed = capsys.readouterr().out
-    seconds = float(re.search(r"a magnet on the sensor taken off the field for ([\d.]+) s", printed).group(1))
+    found_for = r"refused .* samples; a magnet on the sensor taken off the field for ([\d.]+) s; at rest"
+    seconds = float(re.search(found_for, printed).group(1))
     assert seconds == pytest.approx(t[-1] - t[found][0], abs=0.05), printed
 
 
