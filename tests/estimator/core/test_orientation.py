@@ -29,6 +29,7 @@ from models.inertial import (
     MeanRevertingTranslation,
     orientation_space,
 )
+from sensors.session import Table, write_table
 from tests.paths import DATA
 
 jax.config.update("jax_enable_x64", True)
@@ -233,9 +234,10 @@ def test_a_magnet_on_the_sensor_is_found_and_taken_off_and_one_in_the_room_is_no
     assert estimate_orientation(t[:200], gyr[:200], acc[:200]).mag_offset is None
     # the command line says for how long it took a magnet off
     csv = tmp_path / "imu.csv"
-    columns = np.column_stack([t, gyr, acc, attached])
-    header = "t," + ",".join(f"{s}_{a}" for s in ("gyr", "acc", "mag") for a in "xyz")
-    csv.write_text(header + "\n" + "\n".join(",".join(f"{v:.9g}" for v in row) for row in columns) + "\n")
+    columns = {"t": t}
+    for name, samples in (("gyr", gyr), ("acc", acc), ("mag", attached)):
+        columns.update({f"{name}_{a}": samples[:, i] for i, a in enumerate("xyz")})
+    write_table(csv, Table(columns))
     assert main(["--no-cache", "orient", str(csv), "--mag", "--out", str(tmp_path / "q.csv")]) == 0
     printed = capsys.readouterr().out
     found_for = r"refused .* samples; a magnet on the sensor taken off the field for ([\d.]+) s; at rest"
