@@ -31,6 +31,8 @@ the cost per iteration is linear in session length. The same factorisation at th
 the diagonal blocks of ``(JᵀJ)⁻¹``, the posterior covariance behind the ``*_std`` columns.
 optimistix's result status is reported (``batch_status``), never hidden. The solve runs in float64
 whatever the caller's precision (process residuals between events a few ms apart are stiff).
+Events padded to a bucket length (:func:`map_problem`'s ``n_events``) leave the solution at the real
+events as it is, so that sessions of different lengths share the compiled solver.
 """
 
 from __future__ import annotations
@@ -41,8 +43,9 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
-from jaxtyping import Array, Float, PyTree
+from jaxtyping import Array, Bool, Float, PyTree
 
 from estimator.core.kalman import EKF, Events, System, run_filter, value_and_jacfwd
 from estimator.core.smoother import rts_smoother
@@ -209,18 +212,24 @@ class MapProblem(eqx.Module):
     prior_mean: PyTree
     prior_noise: Full
     process_noise: Full  # stacked over the N-1 steps
+    real: Bool[Array, " N"]  # False at the padding after the last real event (see map_problem)
 
     def prior(self, d0):
         space = self.system.space
         x = space.boxplus(jax.tree_util.tree_map(lambda a: a[0], self.x_ref), d0)
         return self.prior_noise.sqrt_cost(space.boxminus(x, self.prior_mean))
 
-    def process(self, da, db, xa_ref, xb_ref, noise, dt):
+    def process(self, da, db, xa_ref, xb_ref, noise, dt, real_b):
         space = self.system.space
         xa, xb = space.boxplus(xa_ref, da), space.boxplus(xb_ref, db)
-        return noise.sqrt_cost(space.boxminus(xb, self.system.process.predict(space, xa, dt)))
+        r = noise.sqrt_cost(space.boxminus(xb, self.system.process.predict(space, xa, dt)))
+        return jnp.where(real_b, r, 0.0)
 
-    def measurement(self, d, x_ref, prepared, kind, valid):
+    def padding(self, delta):
+        """A padded state's own residual, its offset (unit weight; zero at the real states)."""
+        return jnp.where(self.real[:, None], 0.0, delta)
+
+    def measurement(self, d, x_ref, prepared, kind, valid, real):
         space = self.system.space
         x = space.boxplus(x_ref, d)
         parts = []
@@ -228,34 +237,37 @@ class MapProblem(eqx.Module):
             prep = prepared[k]
             r = prep.noise.sqrt_cost(model.difference(prep.z, model.predict(space, x)))
             parts.append(jnp.where((kind == k) & valid & prep.ok, r, 0.0))
-        parts.append(space.penalty(x))
+        parts.append(jnp.where(real, space.penalty(x), 0.0))
         return jnp.concatenate(parts)
 
     def _pairs(self):
         take = lambda sl: jax.tree_util.tree_map(lambda a: a[sl], self.x_ref)  # noqa: E731
         t = self.events.t
-        return take(slice(None, -1)), take(slice(1, None)), self.process_noise, t[1:] - t[:-1]
+        return take(slice(None, -1)), take(slice(1, None)), self.process_noise, t[1:] - t[:-1], self.real[1:]
 
     def _meas_args(self):
         ev = self.events
-        return self.x_ref, self.prepared, ev.kind, ev.valid
+        return self.x_ref, self.prepared, ev.kind, ev.valid, self.real
 
     def residuals(self, delta, _=None):
-        xa, xb, W, dt = self._pairs()
-        r_proc = jax.vmap(self.process)(delta[:-1], delta[1:], xa, xb, W, dt)
+        xa, xb, W, dt, real_b = self._pairs()
+        r_proc = jax.vmap(self.process)(delta[:-1], delta[1:], xa, xb, W, dt, real_b)
         r_meas = jax.vmap(self.measurement)(delta, *self._meas_args())
-        return self.prior(delta[0]), r_proc, r_meas
+        return self.prior(delta[0]), r_proc, r_meas, self.padding(delta)
 
     def normal_blocks(self, delta) -> NormalBlocks:
         J0, r0 = value_and_jacfwd(self.prior)(delta[0])
-        xa, xb, W, dt = self._pairs()
+        xa, xb, W, dt, real_b = self._pairs()
         jac_process = value_and_jacfwd(self.process, (0, 1))
-        (Ja, Jb), rp = _map_events(jac_process, delta[:-1], delta[1:], xa, xb, W, dt)
+        (Ja, Jb), rp = _map_events(jac_process, delta[:-1], delta[1:], xa, xb, W, dt, real_b)
         Jm, rm = _map_events(value_and_jacfwd(self.measurement), delta, *self._meas_args())
         tt = lambda A, B: jnp.einsum("...ri,...rj->...ij", A, B)  # noqa: E731
         tv = lambda A, r: jnp.einsum("...ri,...r->...i", A, r)  # noqa: E731
         D = tt(Jm, Jm).at[:-1].add(tt(Ja, Ja)).at[1:].add(tt(Jb, Jb)).at[0].add(tt(J0, J0))
         g = tv(Jm, rm).at[:-1].add(tv(Ja, rp)).at[1:].add(tv(Jb, rp)).at[0].add(tv(J0, r0))
+        pad = (~self.real).astype(delta.dtype)  # the padding residual's Jacobian is the identity
+        D = D + pad[:, None, None] * jnp.eye(delta.shape[1], dtype=delta.dtype)
+        g = g + self.padding(delta)
         return NormalBlocks(0.5 * (D + jnp.swapaxes(D, 1, 2)), tt(Ja, Jb), g)
 
 
@@ -294,25 +306,49 @@ def _at_solution(sol) -> tuple[NormalBlocks, Any]:
     return sol.state.descent_state.blocks, sol.state.f_info.residual
 
 
-@stored_jit
-def map_problem(system: System, events: Events, x0, P0, t0, x_ref, P_ref) -> MapProblem:
+def map_problem(
+    system: System, events: Events, x0, P0, t0, x_ref, P_ref, n_events: int | None = None
+) -> MapProblem:
     """The least-squares problem of ``system`` over ``events``: prior ``N(x0, P0)`` at time ``t0``
     (predicted to the first event, as the filters do), the process model between events, every
     measurement prepared at the reference trajectory ``(x_ref, P_ref)`` (one state and covariance
-    per event, e.g. the RTS smoother's)."""
+    per event, e.g. the RTS smoother's).
+
+    ``n_events``: how many of ``events`` are real, the rest being the masked padding of
+    :func:`estimator.core.kalman.pad_events` (None: all). A padded state has no process residual
+    to the one before (the process model's noise over its ``dt = 0`` is nothing: an infinitely
+    stiff tie) and no constraint penalty; its only residual is its own
+    offset (unit weight), so it stays at its reference, coupled to no other state: the solution and
+    covariances at the real events are those of the unpadded problem, and sessions of lengths in
+    one bucket share the compiled solver."""
+    n = int(events.t.shape[0])
+    n_events = n if n_events is None else int(n_events)
+    if not 1 <= n_events <= n:
+        raise ValueError(f"n_events {n_events}: expected 1 to {n} (the events given)")
+    real = jnp.asarray(np.arange(n) < n_events)  # made on the host: no program per length
+    return _map_problem(system, events, x0, P0, t0, x_ref, P_ref, real)
+
+
+@stored_jit
+def _map_problem(system: System, events: Events, x0, P0, t0, x_ref, P_ref, real) -> MapProblem:
     space = system.space
     t = events.t
     x0, P0 = EKF().predict(system, x0, jnp.asarray(P0, t.dtype), jnp.maximum(t[0] - t0, 0.0))
     dt = t[1:] - t[:-1]
     jitter = 1e-12 * jnp.eye(space.dim, dtype=t.dtype)
-    process_noise = jax.vmap(lambda d: Full.from_covariance(system.process.noise(space, d) + jitter))(dt)
+    unit = jnp.eye(space.dim, dtype=t.dtype)  # the padding's steps have no process residual (below)
+
+    def step_noise(d, is_real):
+        return Full.from_covariance(jnp.where(is_real, system.process.noise(space, d) + jitter, unit))
+
+    process_noise = jax.vmap(step_noise)(dt, real[1:])
 
     def prepare_all(x, P, z):
         prepared = tuple(m.prepare(space, x, P, z[k]) for k, m in enumerate(system.measurements))
         return jax.tree_util.tree_map(jnp.asarray, prepared)  # every leaf gets the event axis
 
     prepared = jax.vmap(prepare_all)(x_ref, P_ref, events.z)
-    return MapProblem(system, events, x_ref, prepared, x0, Full.from_covariance(P0), process_noise)
+    return MapProblem(system, events, x_ref, prepared, x0, Full.from_covariance(P0), process_noise, real)
 
 
 def solve_map(problem: MapProblem, rtol=1e-3, atol=1e-5, max_steps: int = 50) -> MapResult:

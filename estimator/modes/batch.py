@@ -9,6 +9,7 @@ from typing import ClassVar
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 
 from estimator.core.batch import MapProblem, map_problem, solve_map
@@ -79,13 +80,15 @@ class BatchMode(ArmFilterMode):
     def problem(self, inputs: FusionInputs) -> tuple[SmootherRun, MapProblem]:
         """The RTS start and the least-squares problem."""
         inputs = self.arm_inputs(inputs)
-        r = smooth_session(self, inputs, bucket=False)  # the MAP problem has a state per real event
+        # bucketed, as the filters are: the padding's states follow the last real one at no cost
+        # (estimator.core.batch.map_problem), so sessions of lengths in one bucket share programs
+        r = smooth_session(self, inputs)
         start = initial_state(inputs, r.run.system, self)
         x0, P0, t0 = start.mean, start.covariance, start.time
         sm = r.smoothed
-        problem = map_problem(
-            self._learnt_noise(r.run), r.run.events, x0, P0, t0, sm.smoothed_means, sm.smoothed_covariances
-        )
+        system = self._learnt_noise(r.run)
+        means, covs = sm.smoothed_means, sm.smoothed_covariances
+        problem = map_problem(system, r.run.events, x0, P0, t0, means, covs, r.run.n_events)
         return r, problem
 
     def _learnt_noise(self, run):
@@ -93,7 +96,8 @@ class BatchMode(ArmFilterMode):
         over the camera frames (``noise_adaptation``; else the system as it is)."""
         if not self.camera.adaptation.enabled or len(run.camera_index) == 0:
             return run.system
-        scale = jnp.median(run.filtered.noise_scale[jnp.asarray(run.camera_index)])
+        scales = np.asarray(run.filtered.noise_scale)  # on the host: no program per frame count
+        scale = jnp.asarray(np.median(scales[run.camera_index]), scales.dtype)
         wrist = run.system.kind(WRIST)
         return eqx.tree_at(
             lambda s: s.measurements[wrist].noise,

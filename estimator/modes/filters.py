@@ -189,13 +189,15 @@ def initial_state(inputs: FusionInputs, system: System, mode: ArmFilterMode, fle
 class FilterRun(eqx.Module):
     """A filter over one session: the bound system, the events, the result and the event index
     of each camera frame; with ``branches=2`` also the two-hypothesis run (``filtered`` is then its
-    better hypothesis after each event)."""
+    better hypothesis after each event). ``n_events``: how many of ``events`` are the session's
+    (the rest pad it to its bucket length; None: all)."""
 
     system: System
     events: Events
     filtered: FilterResult
     camera_index: np.ndarray
     branch_run: BranchRun | None = None
+    n_events: int | None = eqx.field(static=True, default=None)
 
 
 class SmootherRun(eqx.Module):
@@ -508,18 +510,18 @@ def filter_session(mode: ArmFilterMode, inputs: FusionInputs, bucket: bool = Tru
     inputs = mode.arm_inputs(inputs)
     system = arm_system(inputs, mode)
     events, cam_index = session_events(inputs, mode)
+    n_events = int(events.t.shape[0])
     if bucket:
-        events = pad_events(events, bucket_length(int(events.t.shape[0])))
+        events = pad_events(events, bucket_length(n_events))
     start = initial_state(inputs, system, mode)
     x0, P0, t0 = start.mean, start.covariance, start.time
     if mode.branches == 2:
         br = run_branch_filter(
             mode.filter_algorithm(), system, events, x0, P0, t0, system.kind(WRIST), mode.branch_settings
         )
-        return FilterRun(system, events, br.filtered, cam_index, br)
-    return FilterRun(
-        system, events, run_filter(mode.filter_algorithm(), system, events, x0, P0, t0), cam_index
-    )
+        return FilterRun(system, events, br.filtered, cam_index, br, n_events)
+    filtered = run_filter(mode.filter_algorithm(), system, events, x0, P0, t0)
+    return FilterRun(system, events, filtered, cam_index, None, n_events)
 
 
 def smooth_session(mode: ArmFilterMode, inputs: FusionInputs, bucket: bool = True) -> SmootherRun:

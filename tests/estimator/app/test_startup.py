@@ -176,6 +176,54 @@ def test_a_filter_replay_of_a_new_length_compiles_nothing(two_lengths, compiles)
     assert rep.metrics["wrist"]["mean_cm"] < 3.0
 
 
+@pytest.mark.slow
+def test_batch_padding_is_exact_and_shared_by_lengths(two_lengths, compiles):
+    """`batch` solves on the bucket-padded events (each padded state held at its reference by a
+    residual of its own, coupled to no other): the same means, covariances, step count and cost at
+    the real events as the solve on the exact events, and a session of another length in the same
+    buckets compiles nothing (before: a new solver per session length)."""
+    import jax.numpy as jnp
+
+    from estimator.core.batch import map_problem, solve_map
+    from estimator.fusion.inputs import jax_tree_astype
+    from estimator.modes.filters import initial_state
+
+    mode = get_mode("batch")
+    first, second = (prepare(sim.session) for sim in two_lengths)
+    mode.run(first)
+    compiles.clear()
+    result = mode.run(second)
+    assert compiles == [] and result.diagnostics["batch_status"] == "successful"
+    with jax.enable_x64(True):
+        inputs = jax_tree_astype(mode.arm_inputs(second), jnp.float64)
+        _, problem = mode.problem(inputs)
+        padded = solve_map(problem, mode.rtol, mode.atol, mode.max_steps)
+        r = smooth_session(mode, inputs, bucket=False)
+        start = initial_state(inputs, r.run.system, mode)
+        sm = r.smoothed
+        exact = map_problem(
+            mode._learnt_noise(r.run),
+            r.run.events,
+            start.mean,
+            start.covariance,
+            start.time,
+            sm.smoothed_means,
+            sm.smoothed_covariances,
+        )
+        plain = solve_map(exact, mode.rtol, mode.atol, mode.max_steps)
+    n = plain.covariances.shape[0]
+    assert problem.events.t.shape[0] == bucket_length(n) > n
+    assert int(padded.steps) == int(plain.steps) and float(padded.cost) == pytest.approx(float(plain.cost))
+    np.testing.assert_allclose(np.asarray(padded.covariances)[:n], np.asarray(plain.covariances), atol=1e-12)
+    for key in ("orientation", "flexion"):
+        a, b = np.asarray(padded.means[key])[:n], np.asarray(plain.means[key])
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-10)
+    # each padded state stays at its reference
+    np.testing.assert_allclose(
+        np.asarray(padded.means["flexion"])[n:], np.asarray(problem.x_ref["flexion"])[n:], atol=1e-12
+    )
+
+
 def test_cache_folder_from_the_environment(monkeypatch, tmp_path):
     monkeypatch.delenv("ARMTRACK_CACHE_DIR", raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
