@@ -77,12 +77,13 @@ class BatchMode(ArmFilterMode):
     def filter_algorithm(self):
         return EKF()
 
-    def problem(self, inputs: FusionInputs) -> tuple[SmootherRun, MapProblem]:
-        """The RTS start and the least-squares problem."""
+    def problem(self, inputs: FusionInputs, bucket: bool = True) -> tuple[SmootherRun, MapProblem]:
+        """The RTS start and the least-squares problem, on the events padded to their bucket length
+        as the filters' are (``bucket``; the padded states change nothing at the real events,
+        :func:`estimator.core.batch.map_problem`), so that sessions of lengths in one bucket share
+        the compiled programs."""
         inputs = self.arm_inputs(inputs)
-        # bucketed, as the filters are: the padding's states follow the last real one at no cost
-        # (estimator.core.batch.map_problem), so sessions of lengths in one bucket share programs
-        r = smooth_session(self, inputs)
+        r = smooth_session(self, inputs, bucket)
         start = initial_state(inputs, r.run.system, self)
         x0, P0, t0 = start.mean, start.covariance, start.time
         sm = r.smoothed

@@ -184,9 +184,8 @@ def test_batch_padding_is_exact_and_shared_by_lengths(two_lengths, compiles):
     buckets compiles nothing (before: a new solver per session length)."""
     import jax.numpy as jnp
 
-    from estimator.core.batch import map_problem, solve_map
+    from estimator.core.batch import solve_map
     from estimator.fusion.inputs import jax_tree_astype
-    from estimator.modes.filters import initial_state
 
     mode = get_mode("batch")
     first, second = (prepare(sim.session) for sim in two_lengths)
@@ -198,18 +197,7 @@ def test_batch_padding_is_exact_and_shared_by_lengths(two_lengths, compiles):
         inputs = jax_tree_astype(mode.arm_inputs(second), jnp.float64)
         _, problem = mode.problem(inputs)
         padded = solve_map(problem, mode.rtol, mode.atol, mode.max_steps)
-        r = smooth_session(mode, inputs, bucket=False)
-        start = initial_state(inputs, r.run.system, mode)
-        sm = r.smoothed
-        exact = map_problem(
-            mode._learnt_noise(r.run),
-            r.run.events,
-            start.mean,
-            start.covariance,
-            start.time,
-            sm.smoothed_means,
-            sm.smoothed_covariances,
-        )
+        _, exact = mode.problem(inputs, bucket=False)
         plain = solve_map(exact, mode.rtol, mode.atol, mode.max_steps)
     n = plain.covariances.shape[0]
     assert problem.events.t.shape[0] == bucket_length(n) > n
