@@ -35,6 +35,7 @@ from estimator.core.kalman import (
 )
 from estimator.core.lanes import AbstractBatching, LanesBatching, from_last, to_last
 from estimator.core.smoother import rts_smoother
+from estimator.core.stored import is_traced
 from estimator.fusion.inputs import FusionInputs, prepare
 from estimator.fusion.shoulder import hold_undetermined_shoulder
 from estimator.modes import FusionMode, ModeParameterError, get_mode
@@ -73,12 +74,24 @@ def parameter_grid(ranges: Mapping[str, Sequence[float]]) -> list[dict]:
 
 def _stack(trees):
     try:
-        return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
+        return jax.tree_util.tree_map(_stack_leaves, *trees)
     except ValueError as exc:
         raise ModeParameterError(
             "these sessions or settings change the model's structure (e.g. image size, heading_bias) "
             f"and cannot be batched together: {exc}"
         ) from None
+
+
+def _stack_leaves(*leaves):
+    """One leaf of :func:`_stack`: arrays (not weakly typed) are stacked on the host and put on the
+    device as one copy (``jnp.stack`` dispatches an operation per job: 4.8 s of a 1,000-session
+    replay; ``jnp.asarray`` would compile a small program per shape), anything else (Python floats,
+    weakly typed scalars, tracers) by ``jnp.stack``, which keeps their typing."""
+    if not is_traced(leaves) and all(
+        isinstance(a, np.ndarray | jax.Array) and not getattr(a, "weak_type", False) for a in leaves
+    ):
+        return jax.device_put(np.stack([np.asarray(a) for a in leaves]))
+    return jnp.stack(leaves)
 
 
 _JOBS = "jobs"  # the vmapped job axis (the filter's re-acquisition asks "does any job need it")
@@ -263,11 +276,30 @@ class Parts:
     size: int
     n: int
     axis: int = 0
+    _host: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
 
     def take(self, b: int):
-        k = b % self.size
+        """Job ``b``'s pytree, its arrays on the default device. A part's arrays are read to the
+        host once, job axis first, and each job's rows put back on the device as one copy
+        (indexing each array on the device costs an operation per job and array); weakly typed
+        arrays are indexed on the device, which keeps their typing."""
+        k, p = b % self.size, b // self.size
+        if p not in self._host:
+            leaves, treedef = jax.tree_util.tree_flatten(self.parts[p])
+            self._host[p] = treedef, leaves, [self._on_host(a) for a in leaves]
+        treedef, leaves, host = self._host[p]
         pick = (lambda a: a[k]) if self.axis == 0 else (lambda a: a[..., k])
-        return _on_default_device(jax.tree_util.tree_map(pick, self.parts[b // self.size]))
+        rows = [
+            jax.device_put(h[k]) if h is not None else _on_default_device(pick(a))
+            for a, h in zip(leaves, host, strict=True)
+        ]
+        return jax.tree_util.tree_unflatten(treedef, rows)
+
+    def _on_host(self, a):
+        """``a`` on the host, job axis first; None for what is indexed on the device."""
+        if not eqx.is_array(a) or getattr(a, "weak_type", False) or is_traced(a):
+            return None
+        return np.moveaxis(np.asarray(a), self.axis, 0)
 
     def joined(self):
         if len(self.parts) == 1:
@@ -293,9 +325,11 @@ def stack_systems(systems, dtype):
 
 class StackedJobs(eqx.Module):
     """Jobs (a session with a mode's settings each) ready for one vectorised filter: the per-job
-    systems and camera-frame event indices, and the stacked system, events (padded to one length)
-    and initial states, job axis first."""
+    inputs (as the mode's filter sees them, :meth:`ArmFilterMode.arm_inputs`), systems and
+    camera-frame event indices, and the stacked system, events (padded to one length) and initial
+    states, job axis first (``size`` jobs where :func:`stack_jobs` was asked to fill)."""
 
+    inputs: list
     systems: list
     camera_indices: list
     system: System
@@ -305,27 +339,37 @@ class StackedJobs(eqx.Module):
     t0: Array
 
 
-def stack_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]]) -> StackedJobs:
-    """Per-job systems, events and initial states, padded to one length and stacked for vmap."""
-    systems, events, cam_idx, starts = [], [], [], []
+def stack_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]], size: int | None = None) -> StackedJobs:
+    """Per-job systems, events and initial states, padded to one length and stacked for vmap.
+    ``size``: stack that many jobs, the last one repeated past ``len(jobs)`` (its host work done
+    once); the per-job lists hold the given jobs only."""
+    arm_inputs, systems, events, cam_idx, starts = [], [], [], [], []
     for inputs, mode in jobs:
         inputs = mode.arm_inputs(inputs)
         system = arm_system(inputs, mode)
         ev, ci = session_events(inputs, mode)
+        arm_inputs.append(inputs)
         systems.append(system)
         events.append(ev)
         cam_idx.append(ci)
         starts.append(initial_state(inputs, system, mode))
+    fill = max(0, (size or 0) - len(jobs))
     n = bucket_length(max(e.t.shape[0] for e in events))  # a few lengths: programs are shared
-    ev = _stack([pad_events(e, n) for e in events])
+    padded = [pad_events(e, n) for e in events]
+    ev = _stack(padded + padded[-1:] * fill)
+    starts += starts[-1:] * fill
     x0, P0, t0 = (_stack([getattr(s, k) for s in starts]) for k in ("mean", "covariance", "time"))
-    return StackedJobs(systems, cam_idx, stack_systems(systems, jobs[0][0].imu_R.dtype), ev, x0, P0, t0)
+    system = stack_systems(systems + systems[-1:] * fill, jobs[0][0].imu_R.dtype)
+    return StackedJobs(arm_inputs, systems, cam_idx, system, ev, x0, P0, t0)
 
 
-def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]], lanes: bool = False):
-    """One vectorised filter (and smoother) run; returns per-job FusionResults."""
+def _run_filter_jobs(
+    jobs: list[tuple[FusionInputs, ArmFilterMode]], lanes: bool = False, size: int | None = None
+):
+    """One vectorised filter (and smoother) run over ``size`` jobs (``jobs``, the last repeated:
+    see :func:`stack_jobs`); returns the given jobs' FusionResults."""
     filt = jobs[0][1].filter_algorithm()
-    st = stack_jobs(jobs)
+    st = stack_jobs(jobs, size)
     systems, cam_idx, sys, ev = st.systems, st.camera_indices, st.system, st.events
     x0, P0, t0 = st.x0, st.P0, st.t0
     shared = shared_schedule(ev)
@@ -338,7 +382,7 @@ def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]], lanes: bool
     if smoothed:
         sm = split_run(lambda *a: _smooth_many(filt, *a, lanes), (sys, ev), extra=res)
     out = []
-    for b, ((inputs, mode), system, ci) in enumerate(zip(jobs, systems, cam_idx, strict=True)):
+    for b, ((_, mode), inputs, system, ci) in enumerate(zip(jobs, st.inputs, systems, cam_idx, strict=True)):
         r = res.take(b)
         if smoothed:
             s_b = sm.take(b)
@@ -346,7 +390,6 @@ def _run_filter_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]], lanes: bool
         else:
             means, covs = r.filtered_means, r.filtered_covariances
         diag = mode.diagnostics(r, ci)
-        inputs = mode.arm_inputs(inputs)
         result = camera_frame_result(inputs, system, means, covs, ci, diag, model_variance(mode, system))
         out.append(hold_undetermined_shoulder(mode, inputs, result))  # as the mode's own run does
     return out
@@ -400,9 +443,9 @@ def replay_many(
         t0 = time.perf_counter()
         if batched:
             fill = len(jobs) > step or fill_chunks
-            padded = chunk + [chunk[-1]] * (step - len(chunk)) if fill else chunk
-            fused = _run_filter_jobs([(inputs[i], modes[j]) for i, j in padded], batching == "lanes")
-            fused = fused[: len(chunk)]
+            fused = _run_filter_jobs(
+                [(inputs[i], modes[j]) for i, j in chunk], batching == "lanes", step if fill else None
+            )
         else:
             fused = [modes[j].run(inputs[i]) for i, j in chunk]
         runtime = (time.perf_counter() - t0) / len(chunk)
