@@ -11,6 +11,7 @@ from estimator import get_mode, replay
 from estimator.app.cli import main
 from estimator.calibrate.tune import tune
 from estimator.many import parameter_grid, replay_many
+from estimator.modes.filters import initial_state
 from sensors.simulate import write_simulation
 from tests.ideal import simulate
 
@@ -27,9 +28,16 @@ def mixed_lengths():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["ekf", "rts", "geometric"])
-def test_replay_many_equals_one_at_a_time(mixed_lengths, name):
+def test_replay_many_equals_one_at_a_time(mixed_lengths, name, monkeypatch):
+    """Six jobs in chunks of 4: the second chunk's two filler jobs (its last job repeated) are run
+    by the vectorised filter but prepared once, as the job they repeat."""
+    import estimator.many as many
+
     grid = parameter_grid({"imu_noise_deg": [0.5, 1.0]}) if name != "geometric" else None
+    started = []
+    monkeypatch.setattr(many, "initial_state", lambda *a: started.append(1) or initial_state(*a))
     out = replay_many(mixed_lengths, name, grid, chunk_size=4)
+    assert len(started) == (6 if grid else 0)  # 8 before: the fillers were prepared each
     assert len(out) == 3 and all(len(row) == (2 if grid else 1) for row in out)
     for session, row in zip(mixed_lengths, out, strict=True):
         single = replay(session, get_mode(name, **(grid[-1] if grid else {})))
