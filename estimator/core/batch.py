@@ -325,7 +325,7 @@ def map_problem(
     n_events = n if n_events is None else int(n_events)
     if not 1 <= n_events <= n:
         raise ValueError(f"n_events {n_events}: expected 1 to {n} (the events given)")
-    real = jnp.asarray(np.arange(n) < n_events)  # made on the host: no program per length
+    real = jax.device_put(np.arange(n) < n_events)  # from the host: jnp.asarray compiles per shape
     return _map_problem(system, events, x0, P0, t0, x_ref, P_ref, real)
 
 

@@ -98,7 +98,7 @@ class BatchMode(ArmFilterMode):
         if not self.camera.adaptation.enabled or len(run.camera_index) == 0:
             return run.system
         scales = np.asarray(run.filtered.noise_scale)  # on the host: no program per frame count
-        scale = jnp.asarray(np.median(scales[run.camera_index]), scales.dtype)
+        scale = jax.device_put(np.asarray(np.median(scales[run.camera_index]), scales.dtype))
         wrist = run.system.kind(WRIST)
         return eqx.tree_at(
             lambda s: s.measurements[wrist].noise,
