@@ -22,6 +22,14 @@ Choosing, on the tuning subjects' exact-set-up trials, with ``ekf``:
    settings that still follow a long session's heading drift (``DRIFT``), the setting
    whose elbow is worst against the IMU alone (``geometric``'s elbow) by the least, then the
    smallest mean wrist error against ``geometric``'s, trial by trial;
+1b. the orientation's angular-acceleration density (``q_rotation``: how closely the filter's upper
+   arm follows each IMU sample rather than its own constant-rate motion) over ``Q_ROTATION``, at
+   step 1's winner (which the grid chose at ``START``'s value, so that the choice does not depend on
+   the library's current default): the value whose elbow is worst against the IMU alone *with the
+   shoulder's rhythm* (``geometric`` with it: the IMU's own elbow, the issue's target) by the least,
+   to 0.1 mm, then the smallest mean wrist error against ``geometric``'s, among the values that
+   follow the long session's drift at least as well as the grid's winner did (a smaller value
+   smooths the upper arm more, and the heading bias then follows the drift less);
 2. the model error added to the joints' reported covariances, on the errors and covariances of step
    1's winner: ``model_error_cm``, the arm's unmodelled motion, is the elbow's error beyond its
    stated uncertainty (per axis, the median over trials; the elbow gets it, and the wrist along the
@@ -72,6 +80,9 @@ GRID = {
 # whose IMU heading drifts 0.1 deg/s (12 deg in all), the elbow at most this fraction of geometric's
 DRIFT = {"seconds": 120.0, "exercise": "reach", "heading_drift_deg_per_s": 0.1, "video": False, "seed": 0}
 DRIFT_RATIO = 0.8
+# the grid's value of what step 1b chooses afterwards (the constant-rate model's value before it)
+START = {"q_rotation": 5.0}
+Q_ROTATION = (0.5, 1.0, 2.0, 5.0)
 CONDITIONS = {"exact": {}, "realistic": {"taped_lengths_cm": 1.5}}
 TASKS = {"A": "reach across", "C": "comb hair", "D": "drink", "F": "forward reach"}
 
@@ -227,10 +238,10 @@ def choose(tuning: list, geo: list, rhythm) -> tuple[dict, list]:
     for values in tqdm(list(itertools.product(*GRID.values())), desc="grid", unit="setting"):
         setting = dict(zip(GRID, values, strict=True))
         zero = {"model_error_cm": 0.0, "model_error_lateral_cm": 0.0}
-        mode = estimator.get_mode("ekf", **FIXED, **setting, **zero, shoulder_rhythm=rhythm)
+        mode = estimator.get_mode("ekf", **FIXED, **START, **setting, **zero, shoulder_rhythm=rhythm)
         rows = scores(tuning, mode)
         s = summary(rows, geo)
-        fixed = estimator.get_mode("ekf", **FIXED, **setting, **zero, shoulder_rhythm=False)
+        fixed = estimator.get_mode("ekf", **FIXED, **START, **setting, **zero, shoulder_rhythm=False)
         s["drift_ratio"] = replay(drift, fixed).metrics["elbow"]["mean_cm"] / drift_geo
         table.append((setting, s, rows))
     eligible = [c for c in table if c[1]["drift_ratio"] <= DRIFT_RATIO]
@@ -243,6 +254,34 @@ def choose(tuning: list, geo: list, rhythm) -> tuple[dict, list]:
         )
         eligible = table
     best = min(eligible, key=lambda c: (round(max(0.0, c[1]["elbow_worst_cm"]), 2), c[1]["x_wrist"]))
+    return best, table
+
+
+def choose_rotation(
+    tuning: list, geo: list, moving: list, setting: dict, rhythm, drift_bar: float
+) -> tuple[tuple, list]:
+    """Step 1b: ``q_rotation`` over ``Q_ROTATION`` at the grid's winner ``setting``; ``moving``:
+    the scores of ``geometric`` with the ``rhythm`` (the IMU alone); ``drift_bar``: the grid
+    winner's drift ratio, which an eligible value must not exceed. Returns the winner and the
+    candidates, each ``(value, summary, rows)`` (the summary's ``imu_worst_cm``, ``imu_worse``:
+    the elbow against the IMU alone, worst trial and count; ``drift_ratio`` as in the grid)."""
+    from sensors.simulate import IDEAL_ARM, simulate
+
+    drift = simulate(**DRIFT, **IDEAL_ARM).session
+    drift_geo = replay(drift, "geometric").metrics["elbow"]["mean_cm"]
+    zero = {"model_error_cm": 0.0, "model_error_lateral_cm": 0.0}
+    table = []
+    for q in tqdm(Q_ROTATION, desc="q_rotation", unit="value"):
+        kw = {**FIXED, **setting, **zero, "q_rotation": q}
+        rows = scores(tuning, estimator.get_mode("ekf", **kw, shoulder_rhythm=rhythm))
+        s = summary(rows, geo)
+        d = [r["elbow"] - m["elbow"] for r, m in zip(rows, moving, strict=True)]
+        s["imu_worst_cm"], s["imu_worse"] = float(max(d)), int(sum(x > 0 for x in d))
+        fixed = estimator.get_mode("ekf", **kw, shoulder_rhythm=False)
+        s["drift_ratio"] = replay(drift, fixed).metrics["elbow"]["mean_cm"] / drift_geo
+        table.append((q, s, rows))
+    eligible = [c for c in table if c[1]["drift_ratio"] <= drift_bar + 1e-9]
+    best = min(eligible, key=lambda c: (round(max(0.0, c[1]["imu_worst_cm"]), 2), c[1]["x_wrist"]))
     return best, table
 
 
@@ -259,8 +298,9 @@ def commit() -> str:
         return "unknown"
 
 
-def page(params, results, grid, subjects, command, tasks, fit) -> str:
-    """The results page; ``tasks``: ``{data: {task: [row indices]}}``."""
+def page(params, results, grid, subjects, command, tasks, fit, rotation=()) -> str:
+    """The results page; ``tasks``: ``{data: {task: [row indices]}}``; ``rotation``: step 1b's
+    candidates (:func:`choose_rotation`)."""
     tuning, validation = subjects
     lines = [
         "# Real arms: the defaults and how they hold",
@@ -378,6 +418,26 @@ def page(params, results, grid, subjects, command, tasks, fit) -> str:
             + f" | {s['elbow']:.2f} | {s['wrist']:.2f} | {s['x_wrist']:.3f} | {s['elbow_worse']}"
             f" (+{max(0.0, s['elbow_worst_cm']):.2f}) | {s['drift_ratio']:.2f} |"
         )
+    if rotation:
+        lines += [
+            "",
+            f"Then `q_rotation` (rad²/s³; the grid's was {START['q_rotation']:g}), at the grid's winner",
+            "(tuning subjects, exact set-up, `ekf`, before the model error): how closely the filter's",
+            "upper arm follows each IMU sample rather than its own constant-rate motion. Chosen by the",
+            "elbow's worst trial against the IMU alone with the shoulder's rhythm (`geometric+rhythm`'s",
+            "elbow), to 0.1 mm, then the wrist against `geometric`'s, among the values whose drift (as",
+            "in the grid) is no higher than the grid's winner's: a smaller value smooths the upper arm",
+            "more and the heading bias then follows the drift less.",
+            "",
+            "| q_rotation | elbow | wrist | x geometric (mean / p95) | elbow > IMU with the rhythm (worst) "
+            "| drift |",
+            "|---|---|---|---|---|---|",
+        ]
+        for q, s, _ in rotation:
+            lines.append(
+                f"| {q:g} | {s['elbow']:.2f} | {s['wrist']:.2f} | {s['x_wrist']:.3f} / {s['x_p95']:.3f} "
+                f"| {s['imu_worse']} (+{max(0.0, s['imu_worst_cm']):.3f}) | {s['drift_ratio']:.2f} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -420,7 +480,12 @@ def main(argv=None) -> int:
         f"{fit.rms_before_cm:.2f} cm RMS from S's origin, {fit.rms_after_cm:.2f} cm from A (u - u0); "
         f"A = {json.dumps(rhythm['matrix'])}, held to u in {rhythm['lower']} .. {rhythm['upper']}"
     )
-    (setting, _, rows), grid = choose(tuning, geo, rhythm)
+    (setting, won, rows), grid = choose(tuning, geo, rhythm)
+    moving = scores(tuning, estimator.get_mode("geometric", shoulder_rhythm=rhythm))
+    (q_rotation, _, rows), rotation = choose_rotation(
+        tuning, geo, moving, setting, rhythm, won["drift_ratio"]
+    )
+    setting = {**setting, "q_rotation": q_rotation}
     elbow_cm = elbow_model_error_for(rows)
     params = {
         **FIXED,
@@ -475,7 +540,14 @@ def main(argv=None) -> int:
         held = sorted(held_out)
         args.page.write_text(
             page(
-                params, results, grid, ([s for s in subjects if s not in held_out], held), command, tasks, fit
+                params,
+                results,
+                grid,
+                ([s for s in subjects if s not in held_out], held),
+                command,
+                tasks,
+                fit,
+                rotation,
             )
         )
     return 0

@@ -121,6 +121,7 @@ REAL_ARM = {
     "q_flexion": 3.0,
     "deviation_std_deg": 11.5,
     "deviation_time_constant": 10.0,
+    "q_rotation": 5.0,
     "model_error_cm": 0.75,
     "model_error_lateral_cm": 0.29,
     "shoulder_rhythm": True,
@@ -136,6 +137,7 @@ IDEAL_ARM = {
     "q_flexion": 10.0,
     "deviation_std_deg": math.degrees(0.2),
     "deviation_time_constant": 2.0,
+    "q_rotation": 5.0,
     "model_error_cm": 0.0,
     "model_error_lateral_cm": 0.0,
     "shoulder_rhythm": False,
@@ -152,6 +154,7 @@ def real_arm_camera(camera: AbstractCameraMeasurement) -> AbstractCameraMeasurem
 
 
 REAL_ARM_PROCESS = ConstantRateArm(
+    q_rotation=REAL_ARM["q_rotation"],
     q_flexion=REAL_ARM["q_flexion"],
     deviation_std=math.radians(REAL_ARM["deviation_std_deg"]),
     deviation_time_constant=REAL_ARM["deviation_time_constant"],
