@@ -80,6 +80,7 @@ GRID = {
 # whose IMU heading drifts 0.1 deg/s (12 deg in all), the elbow at most this fraction of geometric's
 DRIFT = {"seconds": 120.0, "exercise": "reach", "heading_drift_deg_per_s": 0.1, "video": False, "seed": 0}
 DRIFT_RATIO = 0.8
+ZERO_MODEL_ERROR = {"model_error_cm": 0.0, "model_error_lateral_cm": 0.0}  # steps 1 and 1b: before it
 # the grid's value of what step 1b chooses afterwards (the constant-rate model's value before it)
 START = {"q_rotation": 5.0}
 Q_ROTATION = (0.5, 1.0, 2.0, 5.0)
@@ -226,23 +227,32 @@ def summary(rows: list[dict], geo: list[dict]) -> dict:
     return out
 
 
-def choose(tuning: list, geo: list, rhythm) -> tuple[dict, list]:
-    """The grid's winner on the tuning sessions (see the module docstring) with the shoulder's
-    ``rhythm`` (3x3, m) and the candidates' scores. A setting that does not follow the simulated
-    long-session drift (``DRIFT``, on the model's arm: its shoulder fixed) is not eligible."""
+def drift_case():
+    """The simulated long session (``DRIFT``, on the model's arm: the drift alone) and a function
+    of a filter's settings giving its elbow over ``geometric``'s there, the shoulder fixed."""
     from sensors.simulate import IDEAL_ARM, simulate
 
-    drift = simulate(**DRIFT, **IDEAL_ARM).session  # the drift alone, on the model's arm
-    drift_geo = replay(drift, "geometric").metrics["elbow"]["mean_cm"]
+    drift = simulate(**DRIFT, **IDEAL_ARM).session
+    geo = replay(drift, "geometric").metrics["elbow"]["mean_cm"]
+
+    def ratio(**settings) -> float:
+        mode = estimator.get_mode("ekf", **settings, shoulder_rhythm=False)
+        return replay(drift, mode).metrics["elbow"]["mean_cm"] / geo
+
+    return ratio
+
+
+def choose(tuning: list, geo: list, rhythm, drift_ratio) -> tuple[dict, list]:
+    """The grid's winner on the tuning sessions (see the module docstring) with the shoulder's
+    ``rhythm`` (3x3, m) and the candidates' scores. A setting that does not follow the simulated
+    long-session drift (``drift_ratio``, :func:`drift_case`) is not eligible."""
     table = []
     for values in tqdm(list(itertools.product(*GRID.values())), desc="grid", unit="setting"):
         setting = dict(zip(GRID, values, strict=True))
-        zero = {"model_error_cm": 0.0, "model_error_lateral_cm": 0.0}
-        mode = estimator.get_mode("ekf", **FIXED, **START, **setting, **zero, shoulder_rhythm=rhythm)
-        rows = scores(tuning, mode)
+        kw = {**FIXED, **START, **setting, **ZERO_MODEL_ERROR}
+        rows = scores(tuning, estimator.get_mode("ekf", **kw, shoulder_rhythm=rhythm))
         s = summary(rows, geo)
-        fixed = estimator.get_mode("ekf", **FIXED, **START, **setting, **zero, shoulder_rhythm=False)
-        s["drift_ratio"] = replay(drift, fixed).metrics["elbow"]["mean_cm"] / drift_geo
+        s["drift_ratio"] = drift_ratio(**kw)
         table.append((setting, s, rows))
     eligible = [c for c in table if c[1]["drift_ratio"] <= DRIFT_RATIO]
     if not eligible:
@@ -258,27 +268,22 @@ def choose(tuning: list, geo: list, rhythm) -> tuple[dict, list]:
 
 
 def choose_rotation(
-    tuning: list, geo: list, moving: list, setting: dict, rhythm, drift_bar: float
+    tuning: list, geo: list, moving: list, setting: dict, rhythm, drift_ratio, drift_bar: float
 ) -> tuple[tuple, list]:
     """Step 1b: ``q_rotation`` over ``Q_ROTATION`` at the grid's winner ``setting``; ``moving``:
     the scores of ``geometric`` with the ``rhythm`` (the IMU alone); ``drift_bar``: the grid
-    winner's drift ratio, which an eligible value must not exceed. Returns the winner and the
-    candidates, each ``(value, summary, rows)`` (the summary's ``imu_worst_cm``, ``imu_worse``:
-    the elbow against the IMU alone, worst trial and count; ``drift_ratio`` as in the grid)."""
-    from sensors.simulate import IDEAL_ARM, simulate
-
-    drift = simulate(**DRIFT, **IDEAL_ARM).session
-    drift_geo = replay(drift, "geometric").metrics["elbow"]["mean_cm"]
-    zero = {"model_error_cm": 0.0, "model_error_lateral_cm": 0.0}
+    winner's ``drift_ratio`` (:func:`drift_case`), which an eligible value must not exceed. Returns
+    the winner and the candidates, each ``(value, summary, rows)`` (the summary's
+    ``imu_worst_cm``, ``imu_worse``: the elbow against the IMU alone, worst trial and count;
+    ``drift_ratio`` as in the grid)."""
     table = []
     for q in tqdm(Q_ROTATION, desc="q_rotation", unit="value"):
-        kw = {**FIXED, **setting, **zero, "q_rotation": q}
+        kw = {**FIXED, **setting, **ZERO_MODEL_ERROR, "q_rotation": q}
         rows = scores(tuning, estimator.get_mode("ekf", **kw, shoulder_rhythm=rhythm))
         s = summary(rows, geo)
         d = [r["elbow"] - m["elbow"] for r, m in zip(rows, moving, strict=True)]
         s["imu_worst_cm"], s["imu_worse"] = float(max(d)), int(sum(x > 0 for x in d))
-        fixed = estimator.get_mode("ekf", **kw, shoulder_rhythm=False)
-        s["drift_ratio"] = replay(drift, fixed).metrics["elbow"]["mean_cm"] / drift_geo
+        s["drift_ratio"] = drift_ratio(**kw)
         table.append((q, s, rows))
     eligible = [c for c in table if c[1]["drift_ratio"] <= drift_bar + 1e-9]
     best = min(eligible, key=lambda c: (round(max(0.0, c[1]["imu_worst_cm"]), 2), c[1]["x_wrist"]))
@@ -480,10 +485,11 @@ def main(argv=None) -> int:
         f"{fit.rms_before_cm:.2f} cm RMS from S's origin, {fit.rms_after_cm:.2f} cm from A (u - u0); "
         f"A = {json.dumps(rhythm['matrix'])}, held to u in {rhythm['lower']} .. {rhythm['upper']}"
     )
-    (setting, won, rows), grid = choose(tuning, geo, rhythm)
+    drift_ratio = drift_case()
+    (setting, won, rows), grid = choose(tuning, geo, rhythm, drift_ratio)
     moving = scores(tuning, estimator.get_mode("geometric", shoulder_rhythm=rhythm))
     (q_rotation, _, rows), rotation = choose_rotation(
-        tuning, geo, moving, setting, rhythm, won["drift_ratio"]
+        tuning, geo, moving, setting, rhythm, drift_ratio, won["drift_ratio"]
     )
     setting = {**setting, "q_rotation": q_rotation}
     elbow_cm = elbow_model_error_for(rows)
