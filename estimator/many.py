@@ -34,7 +34,7 @@ from estimator.core.kalman import (
     step,
 )
 from estimator.core.lanes import AbstractBatching, LanesBatching, from_last, to_last
-from estimator.core.smoother import rts_smoother
+from estimator.core.smoother import lag_windows, rts_smoother, window_posteriors
 from estimator.core.stored import is_traced
 from estimator.fusion.inputs import FusionInputs, prepare
 from estimator.fusion.shoulder import hold_undetermined_shoulder
@@ -43,6 +43,7 @@ from estimator.modes.filters import (
     ArmFilterMode,
     arm_system,
     camera_frame_result,
+    frame_windows,
     initial_state,
     model_variance,
     session_events,
@@ -195,6 +196,18 @@ def _smooth_many(filt, systems, events, results, job_last=False):
     return eqx.filter_vmap(lambda s, e, r: rts_smoother(filt, s, e, r))(systems, events, results)
 
 
+@eqx.filter_jit
+def _lag_many(filt, systems, t, windows, steps, results, job_last=False):
+    """Each job's frames given the IMU sample after each (:func:`estimator.modes.filters.frame_posteriors`),
+    from :func:`_filter_many`'s results (``job_last``: the lanes')."""
+    results = from_last(results) if job_last else results
+
+    def one(system, t, windows, steps, r):
+        return window_posteriors(filt, system, r.filtered_means, r.filtered_covariances, t, windows, steps)
+
+    return eqx.filter_vmap(one)(systems, t, windows, steps, results)
+
+
 def cpu_workers() -> int:
     """Threads for :func:`split_run`: the CPU cores this process may use (1 on other backends)."""
     if jax.default_backend() != "cpu":
@@ -337,6 +350,8 @@ class StackedJobs(eqx.Module):
     x0: PyTree
     P0: Array
     t0: Array
+    lag_windows: Array  # per stacked job, frame_windows' (one width and frame count for all)
+    lag_steps: Array
 
 
 def stack_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]], size: int | None = None) -> StackedJobs:
@@ -360,7 +375,17 @@ def stack_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]], size: int | None 
     starts += starts[-1:] * fill
     x0, P0, t0 = (_stack([getattr(s, k) for s in starts]) for k in ("mean", "covariance", "time"))
     system = stack_systems(systems + systems[-1:] * fill, jobs[0][0].imu_R.dtype)
-    return StackedJobs(arm_inputs, systems, cam_idx, system, ev, x0, P0, t0)
+    # each frame given the IMU sample after it (frame_posteriors), for the causal modes
+    lags = [lag_windows(np.asarray(e.t), ci, e.t.shape[0]) for e, ci in zip(events, cam_idx, strict=True)]
+    width = max(w.shape[1] for w, _ in lags) - 1
+    frames = bucket_length(max(len(ci) for ci in cam_idx))
+    lags = [
+        frame_windows(np.asarray(e.t), ci, e.t.shape[0], None, frames, width)
+        for e, ci in zip(events, cam_idx, strict=True)
+    ]
+    windows = jax.device_put(np.stack([w for w, _ in lags] + [lags[-1][0]] * fill))
+    steps = jax.device_put(np.stack([k for _, k in lags] + [lags[-1][1]] * fill))
+    return StackedJobs(arm_inputs, systems, cam_idx, system, ev, x0, P0, t0, windows, steps)
 
 
 def _run_filter_jobs(
@@ -381,16 +406,21 @@ def _run_filter_jobs(
     )
     if smoothed:
         sm = split_run(lambda *a: _smooth_many(filt, *a, lanes), (sys, ev), extra=res)
+    else:
+        # one call over every job (in split_run's threads both slices' calls hung, the CPU idle)
+        n = ev.t.shape[0]
+        lag = Parts([_lag_many(filt, sys, ev.t, st.lag_windows, st.lag_steps, res.joined(), lanes)], n, n)
     out = []
     for b, ((_, mode), inputs, system, ci) in enumerate(zip(jobs, st.inputs, systems, cam_idx, strict=True)):
         r = res.take(b)
         if smoothed:
             s_b = sm.take(b)
             means, covs = s_b.smoothed_means, s_b.smoothed_covariances
-        else:
-            means, covs = r.filtered_means, r.filtered_covariances
+            index = ci
+        else:  # as the causal mode's own run: each frame given the IMU sample after it
+            (means, covs), index = lag.take(b), np.arange(len(ci))
         diag = mode.diagnostics(r, ci)
-        result = camera_frame_result(inputs, system, means, covs, ci, diag, model_variance(mode, system))
+        result = camera_frame_result(inputs, system, means, covs, index, diag, model_variance(mode, system))
         out.append(hold_undetermined_shoulder(mode, inputs, result))  # as the mode's own run does
     return out
 

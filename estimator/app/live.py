@@ -10,7 +10,11 @@ so the filter sees exactly the order a replay of the recorded session sees.
 The filter starts like a replay does: at the first IMU sample, with the elbow flexion of the first
 camera frame that the paper's geometric method resolves (the events until then are buffered and
 then run through). Each event is one call of the compiled online ``step``; each camera frame gives
-one output row in the ``EST.csv`` layout plus ``latency_ms`` (sensor timestamp to estimate).
+one output row in the ``EST.csv`` layout plus ``latency_ms`` (sensor timestamp to estimate),
+written once the first event after the frame's time (the IMU sample after it, which the queue
+holds already when it releases the frame) has run: the row is the frame's posterior given it, as a
+replay's (``estimator.modes.filters.frame_posteriors``; with two branches the leader's, its own
+posterior at the frame where the lead changes hypotheses before that event).
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from estimator.app.emulated import emulated_samples as emulated_samples  # (live
 from estimator.app.latency import LatencyReport
 from estimator.core.branches import BranchSettings, branch_step, init_pair
 from estimator.core.kalman import Events, init, step
+from estimator.core.smoother import lagged_posteriors
 from estimator.fusion.base import SensorStream
 from estimator.fusion.geometric import ARC_TOLERANCE, EPSILON, geometric_fusion
 from estimator.fusion.inputs import FusionInputs, _euler_to_matrix, hand_cover_for  # replay's conversion
@@ -64,34 +69,41 @@ EST_COLUMNS = ",".join(
 )
 
 
-@eqx.filter_jit
-def _live_step(filt, system, geometry, carry, event, branches: BranchSettings | None, model_var, centre):
-    """One online step and the outputs of a row: elbow, wrist, R, flexion, wrist and elbow std
-    (with the mode's model error, ``estimator.modes.filters.ModelError``, carried along the ray from
-    the camera's centre ``centre`` as a replay reports them). With ``branches`` the
-    carry is the two-hypothesis filter's and the row is the leader's."""
-    if branches is None:
-        new, _ = step(filt, system, carry, event)
-        lead = new
-    else:
-        new, lead = branch_step(filt, system, carry, event, CAMERA, branches)
-    x, P = lead.mean, lead.covariance
+def _row(system, geometry, x, P, model_var, centre):
+    """An output row of the posterior ``(x, P)``: elbow, wrist, R, flexion, wrist and elbow std."""
     one = jax.tree_util.tree_map(lambda a: a[None], x)
     (elbow, wrist, _, _, elbow_std, wrist_std), _ = _positions_and_covariances(
         system.space, geometry, one, P[None], jnp.zeros(1, jnp.int32), model_var, centre
     )
     rpy = jnp.degrees(so3.matrix_to_euler_zyx(x[ORIENTATION]))
-    row = jnp.concatenate(
-        [
-            elbow[0],
-            wrist[0],
-            rpy,
-            jnp.degrees(x[FLEXION])[None],
-            wrist_std[:1],
-            elbow_std[:1],
-        ]
-    )
-    return new, row
+    flexion = jnp.degrees(x[FLEXION])[None]
+    return jnp.concatenate([elbow[0], wrist[0], rpy, flexion, wrist_std[:1], elbow_std[:1]])
+
+
+@eqx.filter_jit
+def _lagged_row(filt, system, geometry, means, covs, t, steps, model_var, centre):
+    """The row of a frame's posterior given the window's events up to the ``steps``-th (the
+    frame's first; :func:`estimator.core.smoother.lagged_posteriors`, as a replay makes it)."""
+    width = covs.shape[0]
+    windows = jnp.minimum(jnp.arange(width), steps)[None]
+    x, P = lagged_posteriors(filt, system, means, covs, t, windows, steps[None])
+    return _row(system, geometry, jax.tree_util.tree_map(lambda a: a[0], x), P[0], model_var, centre)
+
+
+@eqx.filter_jit
+def _live_step(filt, system, geometry, carry, event, branches: BranchSettings | None, model_var, centre):
+    """One online step and the outputs of a row: elbow, wrist, R, flexion, wrist and elbow std
+    (with the mode's model error, ``estimator.modes.filters.ModelError``, carried along the ray from
+    the camera's centre ``centre`` as a replay reports them). With ``branches`` the
+    carry is the two-hypothesis filter's and the row is the leader's. Also the leader's posterior
+    and whether the leader changed hypotheses at the event."""
+    if branches is None:
+        new, _ = step(filt, system, carry, event)
+        lead, swapped = new, jnp.asarray(False)
+    else:
+        new, lead, swapped = branch_step(filt, system, carry, event, CAMERA, branches)
+    row = _row(system, geometry, lead.mean, lead.covariance, model_var, centre)
+    return new, row, (lead.mean, lead.covariance), swapped
 
 
 class LiveFusion:
@@ -160,6 +172,8 @@ class LiveFusion:
         self._floor = -math.inf
         self._last_t = -math.inf
         self.rewinds = 0
+        # a frame waiting for the event after its time: [t, record_latency, [(x, P, t) per event]]
+        self._pending: list | None = None
         self.report = LatencyReport()
         self._buffer: list = []  # released events before the filter starts
         self._tried = 0
@@ -232,9 +246,10 @@ class LiveFusion:
             with self._cond:
                 ev = self._releasable()
                 while ev is None:
-                    if (self._imu_ended and self._cam_ended and not self._heap) or (
-                        stop.is_set() and not self._heap
-                    ):
+                    if self._imu_ended and self._cam_ended and not self._heap:
+                        self._write_pending()  # the last frame: no event after it
+                        return
+                    if stop.is_set() and not self._heap:
                         return
                     self._cond.wait(timeout=0.002)
                     ev = self._releasable()
@@ -387,6 +402,23 @@ class LiveFusion:
                     self._centre,
                 )
             )
+        # a frame's row, given the IMU sample after it (and the extras)
+        steps = 1 + len(self.extra)
+        width = 1 << max(steps - 1, 0).bit_length()
+        x = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[x0] * (width + 1))
+        jax.block_until_ready(
+            _lagged_row(
+                self.filt,
+                system,
+                inputs.geometry,
+                x,
+                jnp.stack([P0] * (width + 1)),
+                jnp.asarray(0.01 * np.arange(width + 1), d),
+                np.asarray(steps, np.int32),
+                self._model_var,
+                self._centre,
+            )
+        )
         self.imu_matrix([0.0, 0.0, 0.0])
         self._buffer = []
 
@@ -424,7 +456,7 @@ class LiveFusion:
         event = Events(
             np.asarray(t - (self._origin or 0.0), d), np.asarray(kind, np.int32), zs, np.asarray(valid)
         )
-        self.carry, row = _live_step(
+        self.carry, row, (x, P), swapped = _live_step(
             self.filt,
             self.system,
             self.geometry,
@@ -434,18 +466,16 @@ class LiveFusion:
             self._model_var,
             self._centre,
         )
+        if self._pending is not None:
+            if bool(swapped):  # the lead changed hypotheses: the frame keeps its own posterior
+                self._pending[2] = self._pending[2][:1]
+                self._write_pending()
+            else:
+                self._pending[2].append((x, P, event.t))
+                if t > self._pending[0]:
+                    self._write_pending()
         if kind == CAMERA:
-            row = np.asarray(row)
-            latency = 1000.0 * (self.clock() - t)
-            self.out.write(",".join(repr(float(v)) for v in (t, *row, latency)) + "\n")
-            self.out.flush()
-            if self.on_estimate is not None:
-                self.on_estimate(t, row[0:3], row[3:6])
-            self.rows += 1
-            if record_latency:
-                self.report.camera_latencies_ms.append(latency)
-                self.report.latencies_ms.append(latency)
-                self.report.latency_t.append(float(t))
+            self._pending = [t, record_latency, [(x, P, event.t)]]
         elif record_latency:
             jax.block_until_ready(self.carry)
             self.report.latencies_ms.append(1000.0 * (self.clock() - t))
@@ -460,6 +490,42 @@ class LiveFusion:
         self._last_t = t
         for e in redo:
             self._run_event(e, record_latency=False)
+
+    def _write_pending(self) -> None:
+        """The waiting frame's row, given the events run since it (none: its filtered posterior)."""
+        if self._pending is None:
+            return
+        t, record_latency, window = self._pending
+        self._pending = None
+        steps = len(window) - 1
+        width = 1 << max(steps - 1, 0).bit_length()  # as lag_windows pads a replay's windows
+        window = window + window[-1:] * (width + 1 - len(window))
+        means = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[w[0] for w in window])
+        covs, times = jnp.stack([w[1] for w in window]), jnp.stack([jnp.asarray(w[2]) for w in window])
+        row = _lagged_row(
+            self.filt,
+            self.system,
+            self.geometry,
+            means,
+            covs,
+            times,
+            np.asarray(steps, np.int32),
+            self._model_var,
+            self._centre,
+        )
+        self._write_row(t, np.asarray(row), record_latency)
+
+    def _write_row(self, t: float, row: np.ndarray, record_latency: bool) -> None:
+        latency = 1000.0 * (self.clock() - t)
+        self.out.write(",".join(repr(float(v)) for v in (t, *row, latency)) + "\n")
+        self.out.flush()
+        if self.on_estimate is not None:
+            self.on_estimate(t, row[0:3], row[3:6])
+        self.rows += 1
+        if record_latency:
+            self.report.camera_latencies_ms.append(latency)
+            self.report.latencies_ms.append(latency)
+            self.report.latency_t.append(float(t))
 
     def pixel_hand_cover(self) -> float:
         """The hand's cover (m) the camera model takes: the set-up's, else the tracker's default

@@ -150,10 +150,11 @@ def init_pair(x0, P0, t0, n_kinds: int) -> _Carry:
 
 
 def branch_step(filt, system: System, carry: _Carry, event, camera_kind: int, settings: BranchSettings):
-    """One event of the two-hypothesis filter (online, as ``estimator.core.kalman.step``): the new state
-    and the leading hypothesis after the event (a :class:`estimator.core.kalman.FilterCarry`)."""
-    new, _ = _branch_step(filt, system, camera_kind, settings, carry, event)
-    return new, _take(new.pair, 0)
+    """One event of the two-hypothesis filter (online, as ``estimator.core.kalman.step``): the new state,
+    the leading hypothesis after the event (a :class:`estimator.core.kalman.FilterCarry`) and
+    whether the two changed places at it (the lead went over to the other)."""
+    new, (_, _, _, _, swapped, _) = _branch_step(filt, system, camera_kind, settings, carry, event)
+    return new, _take(new.pair, 0), swapped
 
 
 @stored_jit

@@ -7,6 +7,11 @@ Backward over the events, with ``G_k`` the filter object's smoother gain for the
     P_k,k+1|N = G_k P_k+1|N            (cross-covariance, for batch solvers and analyses)
 
 Pure, a reverse ``lax.scan``; the same models as the filters.
+
+:func:`lagged_posteriors` is the same step over a short window: a causal filter's posterior at a
+camera frame given the events up to the first one after the frame's time (the IMU sample after
+it, which a live run already waits for before it fuses the frame), the window's predictions made
+again from its filtered posteriors as the filter makes them.
 """
 
 from __future__ import annotations
@@ -14,12 +19,20 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, PyTree
 
 from estimator.core.kalman import Events, FilterResult, System
 from estimator.core.stored import stored_jit
 
-__all__ = ["SmootherResult", "rts_smoother", "sample_smoothed"]
+__all__ = [
+    "SmootherResult",
+    "rts_smoother",
+    "sample_smoothed",
+    "lagged_posteriors",
+    "window_posteriors",
+    "lag_windows",
+]
 
 
 class SmootherResult(eqx.Module):
@@ -30,7 +43,6 @@ class SmootherResult(eqx.Module):
 
 @stored_jit
 def rts_smoother(filt, system: System, events: Events, filtered: FilterResult) -> SmootherResult:
-    space = system.space
     take = lambda tree, sl: jax.tree_util.tree_map(lambda a: a[sl], tree)  # noqa: E731
     last = take(filtered.filtered_means, -1)
     xs = (
@@ -43,17 +55,75 @@ def rts_smoother(filt, system: System, events: Events, filtered: FilterResult) -
 
     def body(carry, x):
         xs_next, Ps_next = carry
-        x_f, P_f, x_p, P_p, dt = x
-        G = filt.smoother_gain(system, x_f, P_f, x_p, P_p, dt)
-        x_s = space.constrain(space.boxplus(x_f, G @ space.boxminus(xs_next, x_p)))
-        P_s = P_f + G @ (Ps_next - P_p) @ G.T
-        P_s = 0.5 * (P_s + P_s.T)
+        x_s, P_s, G = _backward_step(filt, system, *x, xs_next, Ps_next)
         return (x_s, P_s), (x_s, P_s, G @ Ps_next)
 
     _, (means, covs, cross) = jax.lax.scan(body, (last, filtered.filtered_covariances[-1]), xs, reverse=True)
     means = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), means, last)
     covs = jnp.concatenate([covs, filtered.filtered_covariances[-1:]])
     return SmootherResult(means, covs, cross)
+
+
+def _backward_step(filt, system: System, x_f, P_f, x_p, P_p, dt, xs_next, Ps_next):
+    """One RTS step: the posterior at k from the filtered ``(x_f, P_f)`` there, the prediction
+    ``(x_p, P_p)`` of k+1 made from it, and the posterior ``(xs_next, Ps_next)`` at k+1; with
+    the gain ``G_k``."""
+    space = system.space
+    G = filt.smoother_gain(system, x_f, P_f, x_p, P_p, dt)
+    x_s = space.constrain(space.boxplus(x_f, G @ space.boxminus(xs_next, x_p)))
+    P_s = P_f + G @ (Ps_next - P_p) @ G.T
+    return x_s, 0.5 * (P_s + P_s.T), G
+
+
+def _window_start(filt, system: System, means, covs, t, steps):
+    """The posterior at a window's first event given its events up to the ``steps``-th (0: the
+    filtered one): backward over the window, each prediction made again from the filtered
+    posterior before it (``dt`` as the filter's step takes it, the prediction constrained)."""
+    space = system.space
+    take = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)  # noqa: E731
+
+    def body(carry, w):
+        x_next, P_next = carry
+        x_f, P_f = take(means, w), covs[w]
+        dt = jnp.maximum(t[w + 1] - t[w], 0.0)
+        x_p, P_p = filt.predict(system, x_f, P_f, dt)
+        x_s, P_s, _ = _backward_step(filt, system, x_f, P_f, space.constrain(x_p), P_p, dt, x_next, P_next)
+        on = w < steps
+        x_s = jax.tree_util.tree_map(lambda a, b: jnp.where(on, a, b), x_s, x_next)
+        return (x_s, jnp.where(on, P_s, P_next)), None
+
+    start = (take(means, steps), covs[steps])
+    (x, P), _ = jax.lax.scan(body, start, jnp.arange(covs.shape[0] - 1), reverse=True)
+    return x, P
+
+
+def window_posteriors(filt, system: System, means, covs, t, windows, steps):
+    """The posteriors at the first events of ``windows`` (``(m, W+1)`` event indices into the
+    filtered ``means``, ``covs`` and times ``t``, each window from its event on), each given its
+    events up to the ``steps``-th (:func:`lag_windows`). Returns the means (a tree of ``m`` rows)
+    and covariances ``(m, n, n)``. Traceable (under ``vmap`` over jobs, say)."""
+    take = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)  # noqa: E731
+    one = lambda w, k: _window_start(filt, system, take(means, w), covs[w], t[w], k)  # noqa: E731
+    return jax.vmap(one)(windows, steps)
+
+
+lagged_posteriors = stored_jit(window_posteriors)  # one session's, compiled (and stored)
+
+
+def lag_windows(t, index, n_events: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """For each event ``index`` (on the host): the window of events from it to the first event whose
+    time is later (the IMU sample after a camera frame; events at the frame's own time, such as a
+    sensor read with the frame, come with it), and its length in steps (0 where no event of the
+    first ``n_events`` comes later). Windows have ``W + 1`` events, W the longest rounded up to a
+    power of two (so that sessions share programs); indices past a window's end repeat its last."""
+    t = np.asarray(t)
+    n = len(t) if n_events is None else int(n_events)
+    index = np.asarray(index, np.int64)
+    later = np.searchsorted(t[:n], t[index], side="right")  # the first event with a later time
+    steps = np.where(later < n, later - index, 0)
+    width = 1 << max(int(steps.max(initial=1)) - 1, 0).bit_length()
+    windows = np.minimum(index[:, None] + np.arange(width + 1), (index + steps)[:, None])
+    return windows.astype(np.int32), steps.astype(np.int32)
 
 
 @eqx.filter_jit

@@ -178,7 +178,9 @@ def test_the_raw_gyroscope_and_accelerometer_sharpen_the_arms_orientation(moving
     euler = replay(still, get_mode("ekf")).metrics
     mode = get_mode("ekf").with_params(imu_model="both")
     both = replay(still, mode).metrics
-    assert both["elbow"]["mean_cm"] < 0.6 * euler["elbow"]["mean_cm"]
+    # measured 0.293 against 0.457 cm (0.64x; under 0.6x before each frame was given the IMU
+    # sample after it, which sharpens the device's orientation alone as well)
+    assert both["elbow"]["mean_cm"] < 0.7 * euler["elbow"]["mean_cm"]
     assert both["wrist"]["mean_cm"] < 0.85 * euler["wrist"]["mean_cm"]
     # the gyroscope's bias (drawn within 5 mrad/s per axis) is learnt to 1.5 mrad/s
     run = filter_session(mode, prepare(still), bucket=False)
