@@ -131,7 +131,7 @@ REAL_ARM = {
     "deviation_time_constant": 10.0,
     "q_rotation": 5.0,
     "model_error_cm": 0.75,
-    "model_error_lateral_cm": 0.29,
+    "model_error_lateral_cm": 0.35,
     "shoulder_rhythm": True,
 }
 # The ideal arm, exactly the 4-DOF model (the simulator's by default): the settings before the

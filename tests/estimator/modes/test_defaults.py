@@ -122,20 +122,23 @@ def _wrist_nees(rep, truth) -> float:
 @pytest.mark.slow
 def test_on_a_real_arm_the_defaults_keep_the_imu_elbow_and_state_their_uncertainty(real_trials):
     """The defaults on real motion: the elbow no worse than the IMU alone gives it (geometric's,
-    the joint fixed), ekf's wrist no more than 10 % worse than the paper's rule, the wrist's NEES per
-    degree of freedom near 1; the ideal arm's settings (the defaults before) turn the upper arm and
-    are overconfident. Measured (float64, elbow / wrist cm): combing geometric 3.15 / 8.57 (with the
-    shoulder's rhythm 1.47 / 8.46), ekf 1.36 / 3.07 (NEES 1.73), rts 1.33 / 2.93 (2.12), ideal ekf
-    6.25 / 9.36 (130); drinking geometric 1.42 / 2.01 (rhythm 1.07 / 2.11), ekf 0.99 / 2.05 (1.41),
-    rts 0.93 / 2.35 (1.34), ideal ekf 4.45 / 6.29 (98). On drinking the rhythm moves the joint more
+    the joint fixed, and with the shoulder's rhythm), ekf's wrist no more than 10 % worse than the
+    paper's rule, the wrist's NEES per degree of freedom near 1; the ideal arm's settings (the
+    defaults before) turn the upper arm and are overconfident. Measured (float64, elbow / wrist
+    cm): combing geometric 3.15 / 8.57 (with the shoulder's rhythm 1.47 / 8.46), ekf 1.37 / 3.13
+    (NEES 1.79), rts 1.33 / 2.93 (1.95), ideal ekf 6.25 / 9.36 (130); drinking geometric 1.42 /
+    2.01 (rhythm 1.07 / 2.11), ekf 0.98 / 2.05 (1.45), rts 0.93 / 2.35 (1.16), ideal ekf 4.45 /
+    6.29 (98). On drinking the rhythm moves the joint more
     than this subject's does (the smoother's wrist 1.17x the rule's on this 3 s excerpt, 0.85x over
     the whole trial); with the joint fixed, ekf was 3.05 / 5.59 and 1.31 / 2.06."""
     for name, session in real_trials.items():
         geo = replay(session, "geometric").metrics
+        imu_alone = replay(session, estimator.get_mode("geometric", shoulder_rhythm=True)).metrics
         for mode in ("ekf", "rts"):
             rep = replay(session, mode)
             m = rep.metrics
             assert m["elbow"]["mean_cm"] <= geo["elbow"]["mean_cm"], (name, mode)
+            assert m["elbow"]["mean_cm"] <= imu_alone["elbow"]["mean_cm"], (name, mode)  # with the rhythm
             worse = 1.1 if mode == "ekf" or name != "ADL001DR1" else 1.2
             assert m["wrist"]["mean_cm"] <= worse * geo["wrist"]["mean_cm"], (name, mode)
             assert 0.8 <= _wrist_nees(rep, session.truth) <= 2.5, (name, mode)
@@ -169,16 +172,17 @@ def test_a_long_sessions_heading_drift_is_followed_only_slowly_by_the_defaults()
 WHITE_PIXELS = {k: IDEAL_ARM_TRAITS[k] for k in ("pixel_noise_px", "tracker_offset_px", "tracker_drift_px")}
 
 # docs/results/real-arms.md, the tuning subjects' 28 trials (exact set-up): mean elbow, wrist (cm)
-REAL_ARMS_TUNING = {"geometric": (2.36, 3.25), "ekf": (1.44, 1.85), "rts": (1.36, 1.61)}
+REAL_ARMS_TUNING = {"geometric": (2.36, 3.25), "ekf": (1.41, 1.83), "rts": (1.36, 1.61)}
 
 
 @pytest.mark.slow
 def test_on_the_simulators_real_arm_the_defaults_err_as_on_real_arms():
     """The simulator's default arm (sensors.simulate.REAL_ARM, sized on the tuning subjects by
     examples/simulator_traits.py): each mode's mean elbow and wrist error within 1.5x of its error
-    on the real tuning trials, the filters' elbow no worse than the IMU alone gives it, their wrist
-    no worse than the paper's rule (measured, seed 0, 20 s of each exercise, the simulated joint
-    moving by the real arms' rhythm: geometric 2.19 / 2.61, ekf 1.68 / 2.21, rts 1.63 / 2.09 cm;
+    on the real tuning trials, the filters' elbow no worse than the IMU alone gives it (with the
+    moving joint: geometric+rhythm), their wrist no worse than the paper's rule (measured, seed 0,
+    20 s of each exercise, the simulated joint moving by the real arms' rhythm: geometric 2.19 /
+    2.61, geometric+rhythm 1.70 / 2.23, ekf 1.66 / 2.20, rts 1.63 / 2.09 cm;
     the real tuning trials are 0.83-1.25x these); the ideal arm (its joint fixed, the filters' rhythm
     off) flatters the smoother 2.1x at the elbow and 3.3x at the wrist (0.66 / 0.48)."""
     sessions = [
@@ -191,8 +195,13 @@ def test_on_the_simulators_real_arm_the_defaults_err_as_on_real_arms():
         errors[name] = np.array([(m["elbow"]["mean_cm"], m["wrist"]["mean_cm"]) for m in metrics])
         ratio = np.asarray(REAL_ARMS_TUNING[name]) / errors[name].mean(0)
         assert np.all((ratio > 1 / 1.5) & (ratio < 1.5)), (name, ratio)
+    # the IMU alone with the moving joint (geometric+rhythm): ekf's elbow on the mixed session was
+    # 1.689 against its 1.684 cm when a frame's upper arm was the last IMU sample's carried on, 1.660
+    # now that it is the frame's posterior given the sample after it, as geometric interpolates
+    imu_alone = [replay(s, estimator.get_mode("geometric", shoulder_rhythm=True)) for s in sessions]
+    imu_elbow = np.array([r.metrics["elbow"]["mean_cm"] for r in imu_alone])
     for name in ("ekf", "rts"):
-        assert np.all(errors[name][:, 0] <= errors["geometric"][:, 0] + 0.02), name  # the IMU's elbow
+        assert np.all(errors[name][:, 0] <= imu_elbow), (name, errors[name][:, 0], imu_elbow)
     assert errors["ekf"][:, 1].mean() <= errors["geometric"][:, 1].mean()
     assert errors["rts"][:, 1].mean() <= 0.98 * errors["geometric"][:, 1].mean()
     ideal = simulate(seconds=20.0, seed=0, exercise="reach", video=False, **IDEAL_ARM_TRAITS).session
@@ -229,7 +238,7 @@ def test_fast_flexion_near_extension_keeps_the_forearm_deviation_within_a_real_a
 def test_the_wrists_uncertainty_lies_along_the_cameras_ray_in_float64_and_float32(real_trials):
     """The reported wrist covariance on a real trial (drinking): the model error carried along the
     camera's ray makes it longest along the ray (at least the elbow's model error there,
-    ``model_error_cm``, 0.75 cm: measured 0.83), ``model_error_lateral_cm`` (0.29 cm) plus the
+    ``model_error_cm``, 0.75 cm: measured 0.83), ``model_error_lateral_cm`` (0.35 cm) plus the
     filter's own across it; float32 reports the same to 1e-3 relative."""
     from models.camera import camera_center
 
