@@ -34,7 +34,7 @@ from estimator.core.kalman import (
     step,
 )
 from estimator.core.lanes import AbstractBatching, LanesBatching, from_last, to_last
-from estimator.core.smoother import lag_windows, rts_smoother, window_posteriors
+from estimator.core.smoother import rts_smoother, window_posteriors
 from estimator.core.stored import is_traced
 from estimator.fusion.inputs import FusionInputs, prepare
 from estimator.fusion.shoulder import hold_undetermined_shoulder
@@ -376,15 +376,14 @@ def stack_jobs(jobs: list[tuple[FusionInputs, ArmFilterMode]], size: int | None 
     x0, P0, t0 = (_stack([getattr(s, k) for s in starts]) for k in ("mean", "covariance", "time"))
     system = stack_systems(systems + systems[-1:] * fill, jobs[0][0].imu_R.dtype)
     # each frame given the IMU sample after it (frame_posteriors), for the causal modes
-    lags = [lag_windows(np.asarray(e.t), ci, e.t.shape[0]) for e, ci in zip(events, cam_idx, strict=True)]
-    width = max(w.shape[1] for w, _ in lags) - 1
-    frames = bucket_length(max(len(ci) for ci in cam_idx))
-    lags = [
-        frame_windows(np.asarray(e.t), ci, e.t.shape[0], None, frames, width)
-        for e, ci in zip(events, cam_idx, strict=True)
-    ]
-    windows = jax.device_put(np.stack([w for w, _ in lags] + [lags[-1][0]] * fill))
-    steps = jax.device_put(np.stack([k for _, k in lags] + [lags[-1][1]] * fill))
+    lags = [frame_windows(np.asarray(e.t), ci, e.t.shape[0]) for e, ci in zip(events, cam_idx, strict=True)]
+    lags += lags[-1:] * fill
+    frames, width = (max(w.shape[k] for w, _ in lags) for k in (0, 1))  # one shape for all: edge-padded
+    windows = np.stack(
+        [np.pad(w, ((0, frames - w.shape[0]), (0, width - w.shape[1])), "edge") for w, _ in lags]
+    )
+    steps = np.stack([np.pad(k, (0, frames - len(k)), "edge") for _, k in lags])
+    windows, steps = jax.device_put(windows), jax.device_put(steps)
     return StackedJobs(arm_inputs, systems, cam_idx, system, ev, x0, P0, t0, windows, steps)
 
 

@@ -70,7 +70,9 @@ EST_COLUMNS = ",".join(
 
 
 def _row(system, geometry, x, P, model_var, centre):
-    """An output row of the posterior ``(x, P)``: elbow, wrist, R, flexion, wrist and elbow std."""
+    """An output row of the posterior ``(x, P)``: elbow, wrist, R, flexion, wrist and elbow std
+    (with the mode's model error, ``estimator.modes.filters.ModelError``, carried along the ray from
+    the camera's centre ``centre`` as a replay reports them)."""
     one = jax.tree_util.tree_map(lambda a: a[None], x)
     (elbow, wrist, _, _, elbow_std, wrist_std), _ = _positions_and_covariances(
         system.space, geometry, one, P[None], jnp.zeros(1, jnp.int32), model_var, centre
@@ -91,19 +93,16 @@ def _lagged_row(filt, system, geometry, means, covs, t, steps, model_var, centre
 
 
 @eqx.filter_jit
-def _live_step(filt, system, geometry, carry, event, branches: BranchSettings | None, model_var, centre):
-    """One online step and the outputs of a row: elbow, wrist, R, flexion, wrist and elbow std
-    (with the mode's model error, ``estimator.modes.filters.ModelError``, carried along the ray from
-    the camera's centre ``centre`` as a replay reports them). With ``branches`` the
-    carry is the two-hypothesis filter's and the row is the leader's. Also the leader's posterior
-    and whether the leader changed hypotheses at the event."""
+def _live_step(filt, system, carry, event, branches: BranchSettings | None):
+    """One online step: the new carry, the posterior ``(x, P)`` that a frame's row is made from
+    (:func:`_lagged_row`; with ``branches`` the carry is the two-hypothesis filter's and the
+    posterior the leader's) and whether the leader changed hypotheses at the event."""
     if branches is None:
         new, _ = step(filt, system, carry, event)
         lead, swapped = new, jnp.asarray(False)
     else:
         new, lead, swapped = branch_step(filt, system, carry, event, CAMERA, branches)
-    row = _row(system, geometry, lead.mean, lead.covariance, model_var, centre)
-    return new, row, (lead.mean, lead.covariance), swapped
+    return new, (lead.mean, lead.covariance), swapped
 
 
 class LiveFusion:
@@ -390,18 +389,7 @@ class LiveFusion:
                 tuple(np.asarray(f, d) for f in self._fillers),
                 np.asarray(True),
             )
-            jax.block_until_ready(
-                _live_step(
-                    self.filt,
-                    system,
-                    inputs.geometry,
-                    carry,
-                    ev,
-                    self._branches,
-                    self._model_var,
-                    self._centre,
-                )
-            )
+            jax.block_until_ready(_live_step(self.filt, system, carry, ev, self._branches))
         # a frame's row, given the IMU sample after it (and the extras)
         steps = 1 + len(self.extra)
         width = 1 << max(steps - 1, 0).bit_length()
@@ -456,16 +444,7 @@ class LiveFusion:
         event = Events(
             np.asarray(t - (self._origin or 0.0), d), np.asarray(kind, np.int32), zs, np.asarray(valid)
         )
-        self.carry, row, (x, P), swapped = _live_step(
-            self.filt,
-            self.system,
-            self.geometry,
-            self.carry,
-            event,
-            self._branches,
-            self._model_var,
-            self._centre,
-        )
+        self.carry, (x, P), swapped = _live_step(self.filt, self.system, self.carry, event, self._branches)
         if self._pending is not None:
             if bool(swapped):  # the lead changed hypotheses: the frame keeps its own posterior
                 self._pending[2] = self._pending[2][:1]

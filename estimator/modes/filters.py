@@ -594,19 +594,18 @@ def frame_posteriors(filt, system: System, t, filtered: FilterResult, cam_index,
     return means, covs, np.arange(len(cam_index))
 
 
-def frame_windows(t, cam_index, n_events=None, swapped=None, frames: int | None = None, width: int = 1):
-    """:func:`frame_posteriors`' windows and steps (on the host), padded to ``frames`` rows (at
-    least :func:`estimator.core.kalman.bucket_length` of the frames) and ``width + 1`` events (at
-    least :func:`estimator.core.smoother.lag_windows`')."""
+def frame_windows(t, cam_index, n_events=None, swapped=None):
+    """:func:`frame_posteriors`' windows and steps (on the host), the frames padded to
+    :func:`estimator.core.kalman.bucket_length` rows (the last repeated)."""
     m = len(cam_index)
+    if not m:  # no frame: windows of the first event alone, one per padded row
+        return np.zeros((bucket_length(0), 2), np.int32), np.zeros(bucket_length(0), np.int32)
     windows, steps = lag_windows(t, cam_index, n_events)
     if swapped is not None:
         swaps = np.concatenate([[0], np.cumsum(np.asarray(swapped, np.int64))])
         first = np.asarray(cam_index) + 1
         steps = np.where(swaps[first + steps] > swaps[first], 0, steps).astype(np.int32)
-    extra = max(width + 1 - windows.shape[1], 0)
-    windows = np.concatenate([windows, np.repeat(windows[:, -1:], extra, 1)], 1)
-    pad = max(frames or 0, bucket_length(m)) - m  # a few frame counts: programs are shared
+    pad = bucket_length(m) - m  # a few frame counts: programs are shared
     windows = np.concatenate([windows, np.repeat(windows[-1:], pad, 0)])
     steps = np.concatenate([steps, np.repeat(steps[-1:], pad)])
     return windows, steps
