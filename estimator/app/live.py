@@ -14,7 +14,9 @@ one output row in the ``EST.csv`` layout plus ``latency_ms`` (sensor timestamp t
 written once the first event after the frame's time (the IMU sample after it, which the queue
 holds already when it releases the frame) has run: the row is the frame's posterior given it, as a
 replay's (``estimator.modes.filters.frame_posteriors``; with two branches the leader's, its own
-posterior at the frame where the lead changes hypotheses before that event).
+posterior at the frame where the lead changes hypotheses before that event). A frame's samples
+(the wristband's and the mode's extra sensors') are queued together (:meth:`LiveFusion.push_frame`)
+and run together.
 """
 
 from __future__ import annotations
@@ -193,21 +195,41 @@ class LiveFusion:
             self._cam_busy = t - self.time_offset
 
     def push(self, kind: int | str, t: float, z, valid: bool = True) -> None:
-        """A sample of the sensor ``kind`` (an event kind, or the sensor's name) stamped ``t`` (s)."""
-        kind = self.kinds[kind] if isinstance(kind, str) else kind
+        """A sample of the sensor ``kind`` (an event kind, or the sensor's name) stamped ``t`` (s).
+
+        A camera frame's samples (the wristband's and the extra sensors') go in together with
+        :meth:`push_frame`: pushed one by one, the IMU sample after the frame can run between them,
+        and the frame's row is then written without the samples that came after it."""
+        with self._cond:
+            self._enqueue(kind, t, z, valid)
+            self._cond.notify()
+
+    def push_frame(self, t: float, wrist, tracked: bool = True, extras: dict | None = None) -> None:
+        """One camera frame stamped ``t`` (s): the wristband's pixel ``wrist`` (u, v) and the extra
+        sensors' samples at it, ``{name: (z, valid)}``, queued at once (so that the frame is
+        released to the filter with all of them, as a replay fuses it)."""
+        with self._cond:
+            self._enqueue(CAMERA, t, wrist, tracked)
+            for name, (z, valid) in (extras or {}).items():
+                self._enqueue(name, t, z, valid)
+            self._cond.notify()
+
+    def _enqueue(self, kind: int | str, t: float, z, valid: bool) -> None:
+        if isinstance(kind, str):
+            if kind not in self.kinds:
+                raise KeyError(f"live fusion has no sensor {kind!r}; it runs {', '.join(self.kinds)}")
+            kind = self.kinds[kind]
         if kind != IMU:
             t = t - self.time_offset  # the capture time
-        with self._cond:
-            if kind == IMU and t < self._released:  # older than a frame already fused without it
-                self.late_events += 1
-                return
-            heapq.heappush(self._heap, (t, kind, self._seq, z, valid))
-            self._seq += 1
-            if kind == IMU:
-                self._imu_mark = max(self._imu_mark, t)
-            else:
-                self._cam_busy = None
-            self._cond.notify()
+        if kind == IMU and t < self._released:  # older than a frame already fused without it
+            self.late_events += 1
+            return
+        heapq.heappush(self._heap, (t, kind, self._seq, z, valid))
+        self._seq += 1
+        if kind == IMU:
+            self._imu_mark = max(self._imu_mark, t)
+        else:
+            self._cam_busy = None
 
     def end(self, kind: int) -> None:
         with self._cond:
@@ -252,19 +274,24 @@ class LiveFusion:
                         return
                     self._cond.wait(timeout=0.002)
                     ev = self._releasable()
+                group = [ev]
+                # a frame's samples (the wristband's, the extra sensors') go through together: the
+                # events after the frame that a rewind runs again come after all of them
+                while ev[1] != IMU and self._heap and self._heap[0][0] == ev[0] and self._heap[0][1] != IMU:
+                    group.append(heapq.heappop(self._heap))
                 queued = len(self._heap)
                 self._released = max(self._released, ev[0])
             self.report.backlog.append(queued)
-            self._process(ev)
+            self._process(group)
 
-    def _process(self, ev) -> None:
+    def _process(self, group: list) -> None:
         if self._origin is None:
-            self._origin = float(ev[0])
+            self._origin = float(group[0][0])
         if self.carry is None:
-            self._buffer.append(ev)
+            self._buffer.extend(group)
             self._try_start()
             return
-        self._run_event(ev)
+        self._run_events(group)
 
     def _frame_inputs(self, k: int) -> FusionInputs | None:
         """The camera frame ``self._buffer[k]`` alone with the IMU samples around it: enough for the
@@ -342,11 +369,12 @@ class LiveFusion:
         self.system = system
         self._model_var = model_variance(self.mode, system)
         self.carry = self._init(x0, P0, t0, len(system.measurements))
-        buffered, self._buffer = self._buffer, []
+        # in a replay's order (a frame announced after IMU samples stamped later comes before them)
+        buffered, self._buffer = sorted(self._buffer, key=lambda e: e[:3]), []
         self.report.startup_s = self.clock() - buffered[0][0]
         self.report.buffered = len(buffered)
         for ev in buffered:
-            self._run_event(ev, record_latency=False)
+            self._run_events([ev], record_latency=False)
 
     def _system(self, inputs: FusionInputs):
         """The mode's system on the start's inputs, its event kinds checked against this
@@ -423,8 +451,10 @@ class LiveFusion:
         self.rewinds += 1
         return redo
 
-    def _run_event(self, ev, record_latency: bool = True) -> None:
-        t, kind, _, z, valid = ev
+    def _run_events(self, group: list, record_latency: bool = True) -> None:
+        """Run ``group`` (one IMU sample, or one frame's samples at one time); a frame stamped before
+        events already run goes in its place (the filter rewinds, and runs them again after it)."""
+        t, kind = group[0][:2]
         redo = []
         if t < self._last_t:
             if kind == IMU:  # cannot happen: IMU samples come in order, older ones are refused
@@ -432,8 +462,15 @@ class LiveFusion:
                 return
             redo = self._rewind(t)
             if redo is None:
-                self.late_events += 1
+                self.late_events += len(group)
                 return
+        for ev in group:
+            self._run_event(ev, record_latency)
+        for e in redo:
+            self._run_events([e], record_latency=False)
+
+    def _run_event(self, ev, record_latency: bool) -> None:
+        t, kind, _, z, valid = ev
         before = self.carry
         d = self.dtype
         # this kind's value (the orientation's always), every other kind's filler; numpy leaves:
@@ -467,8 +504,6 @@ class LiveFusion:
             if len(self._since_camera) > 512:  # no camera for seconds: keep the last few seconds
                 self._floor = self._since_camera.pop(0)[0][0]
         self._last_t = t
-        for e in redo:
-            self._run_event(e, record_latency=False)
 
     def _write_pending(self) -> None:
         """The waiting frame's row, given the events run since it (none: its filtered posterior)."""
@@ -700,10 +735,13 @@ def run_live(
             cam_csv.write([t, u, v, confidence, why])
         if preview is not None:
             frames_for_preview[t - fusion.time_offset] = image  # keyed by the estimate's time
-        fusion.push(CAMERA, t, (u, v) if tracked else (math.nan, math.nan), tracked)
-        for name, (z, valid) in (emulated or {}).items():  # after the wristband, as in a replay
-            if frame_index < len(z):
-                fusion.push(name, t, z[frame_index], bool(valid[frame_index]))
+        # the extra sensors' samples with the wristband's, in one push (after it, as in a replay)
+        extras = {
+            name: (z[frame_index], bool(valid[frame_index]))
+            for name, (z, valid) in (emulated or {}).items()
+            if frame_index < len(z)
+        }
+        fusion.push_frame(t, (u, v) if tracked else (math.nan, math.nan), tracked, extras)
         frame_index += 1
 
     if preview is not None:

@@ -70,7 +70,7 @@ def _emulated_sensors(args):
         raise UsageError(
             "--sensor: live fusion reads no device for a sensor of your own; give --emulate-sensors"
             " SESSION to fuse its recorded samples frame by frame (or push them from Python:"
-            " LiveFusion.push(name, t, z))"
+            " LiveFusion.push_frame(t, wrist, extras={name: (z, valid)}))"
         )
     from estimator.app.emulated import emulated_samples
 

@@ -207,8 +207,9 @@ class _Instant:
 
 @pytest.mark.slow
 def test_live_fusion_runs_a_users_sensor_as_a_replay_does(marked):
-    """The elbow marker's samples pushed by name with the frames' stamps (an emulated stream): the
-    live rows are the replay's with the marker, and not the replay's without it."""
+    """The elbow marker's samples pushed with the frames (``LiveFusion.push_frame``, as an emulated
+    stream does): the live rows are the replay's with the marker, and not the replay's without it,
+    even when the filter runs every event it can between the sensors' pushes."""
     import io
     import json
     import threading
@@ -221,19 +222,38 @@ def test_live_fusion_runs_a_users_sensor_as_a_replay_does(marked):
     out = io.StringIO()
     fusion = live_fusion(json.loads((marked / "session.json").read_text()), mode, out, _Instant())
     imu, cam = session.imu, session.camera
-    for t, r, p, y in zip(imu["t"], imu["roll"], imu["pitch"], imu["yaw"], strict=True):
-        fusion.push(IMU, float(t), fusion.imu_matrix([r, p, y]))
+    pushes = [
+        (float(t), 0, lambda t=t, r=r, p=p, y=y: fusion.push(IMU, float(t), fusion.imu_matrix([r, p, y])))
+        for t, r, p, y in zip(imu["t"], imu["roll"], imu["pitch"], imu["yaw"], strict=True)
+    ]
     marker = cam.numbers("elbow_u", "elbow_v")
     for t, u, v, m in zip(cam["t"], cam["u"], cam["v"], marker, strict=True):
-        fusion.push(CAMERA, float(t), np.array([u, v]), bool(np.isfinite([u, v]).all()))
-        fusion.push("elbow_marker", float(t), m, bool(np.isfinite(m).all()))
+        tracked = bool(np.isfinite([u, v]).all())
+        extras = {"elbow_marker": (m, bool(np.isfinite(m).all()))}
+        pushes.append(
+            (float(t), 1, lambda t=t, uv=(u, v), a=tracked, e=extras: fusion.push_frame(float(t), uv, a, e))
+        )
+    # in time order, the filter running all it can after each push (the worst a loaded machine
+    # does between the sensor threads' pushes), except that the first frame and every tenth reach
+    # it after the next two IMU samples (the filter goes back over them, after the frame's marker)
+    order = sorted(pushes, key=lambda p: p[:2])
+    frames = [k for k, p in enumerate(order) if p[1] == 1]
+    for k in reversed(frames[::10]):
+        later = [j for j in range(k + 1, len(order)) if order[j][1] == 0][:2]
+        if len(later) == 2 and all(order[j][1] == 0 for j in range(k + 1, later[-1] + 1)):
+            order.insert(later[-1], order.pop(k))
+    drained = threading.Event()
+    drained.set()
+    for _, _, push in order:
+        push()
+        fusion.run(drained)
     fusion.end(IMU)
     fusion.end(CAMERA)
-    fusion.run(threading.Event())
+    fusion.run(drained)
     rows = np.array([[float(x) for x in line.split(",")] for line in out.getvalue().splitlines()[1:]])
     with_marker = replay(session, mode).result
     without = replay(session, get_mode("ekf")).result
-    assert len(rows) == len(cam) and fusion.late_events == 0
+    assert len(rows) == len(cam) and fusion.late_events == 0 and fusion.rewinds >= len(frames[::10]) - 1
     np.testing.assert_allclose(rows[:, 4:7], np.asarray(with_marker.wrist), atol=1e-5)
     np.testing.assert_allclose(rows[:, 1:4], np.asarray(with_marker.elbow), atol=1e-5)
     assert np.abs(rows[:, 1:4] - np.asarray(without.elbow)).max() > 1e-4
