@@ -264,6 +264,14 @@ class EKF(eqx.Module):
         F, _ = _transition_jacobian(space, process, x, dt, P.dtype)
         return jnp.linalg.solve(P_pred, F @ P).T
 
+    def predict_with_gain(self, system: System, x, P, dt):
+        """:meth:`predict` (its mean constrained) and :meth:`smoother_gain` of that step, with one
+        transition Jacobian."""
+        space, process = system.space, system.process
+        F, x_pred = _transition_jacobian(space, process, x, dt, P.dtype)
+        P_pred = _sym(F @ P @ F.T + process.noise(space, dt))
+        return space.constrain(x_pred), P_pred, jnp.linalg.solve(P_pred, F @ P).T
+
     def update(self, system: System, model, x, P, z, noise_scale=1.0) -> Update:
         """The update with ``model``'s prepared noise covariance times ``noise_scale``."""
         space = system.space
@@ -308,9 +316,27 @@ class UKF(eqx.Module):
         wm, wc = self.points.weights(space.dim, P.dtype)
         offsets, chi = self._sigmas(space, x, P)
         ys = jax.vmap(lambda c: process.predict(space, c, dt))(chi)
+        return self._gain(space, wm, wc, offsets, ys, x_pred, P_pred)
+
+    def _gain(self, space, wm, wc, offsets, ys, x_pred, P_pred):
         e = jax.vmap(lambda y: space.boxminus(y, x_pred))(ys)
         C = (wc[:, None] * offsets).T @ (e - wm @ e)
         return jnp.linalg.solve(P_pred, C.T).T
+
+    def predict_with_gain(self, system: System, x, P, dt):
+        """:meth:`predict` (its mean constrained) and :meth:`smoother_gain` of that step, with one
+        set of sigma points carried through the process."""
+        space, process = system.space, system.process
+        wm, wc = self.points.weights(space.dim, P.dtype)
+        offsets, chi = self._sigmas(space, x, P)
+        ys = jax.vmap(lambda c: process.predict(space, c, dt))(chi)
+        ref = jax.tree_util.tree_map(lambda a: a[0], ys)
+        e = jax.vmap(lambda y: space.boxminus(y, ref))(ys)
+        e_mean = wm @ e
+        dev = e - e_mean
+        P_pred = _sym((wc[:, None] * dev).T @ dev + process.noise(space, dt))
+        x_pred = space.constrain(space.boxplus(ref, e_mean))
+        return x_pred, P_pred, self._gain(space, wm, wc, offsets, ys, x_pred, P_pred)
 
     def update(self, system: System, model, x, P, z, noise_scale=1.0) -> Update:
         """The update with ``model``'s prepared noise covariance times ``noise_scale``."""

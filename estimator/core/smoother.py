@@ -68,8 +68,12 @@ def _backward_step(filt, system: System, x_f, P_f, x_p, P_p, dt, xs_next, Ps_nex
     """One RTS step: the posterior at k from the filtered ``(x_f, P_f)`` there, the prediction
     ``(x_p, P_p)`` of k+1 made from it, and the posterior ``(xs_next, Ps_next)`` at k+1; with
     the gain ``G_k``."""
-    space = system.space
     G = filt.smoother_gain(system, x_f, P_f, x_p, P_p, dt)
+    return _gained_step(system, x_f, P_f, x_p, P_p, G, xs_next, Ps_next)
+
+
+def _gained_step(system: System, x_f, P_f, x_p, P_p, G, xs_next, Ps_next):
+    space = system.space
     x_s = space.constrain(space.boxplus(x_f, G @ space.boxminus(xs_next, x_p)))
     P_s = P_f + G @ (Ps_next - P_p) @ G.T
     return x_s, 0.5 * (P_s + P_s.T), G
@@ -79,15 +83,14 @@ def _window_start(filt, system: System, means, covs, t, steps):
     """The posterior at a window's first event given its events up to the ``steps``-th (0: the
     filtered one): backward over the window, each prediction made again from the filtered
     posterior before it (``dt`` as the filter's step takes it, the prediction constrained)."""
-    space = system.space
     take = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)  # noqa: E731
 
     def body(carry, w):
         x_next, P_next = carry
         x_f, P_f = take(means, w), covs[w]
         dt = jnp.maximum(t[w + 1] - t[w], 0.0)
-        x_p, P_p = filt.predict(system, x_f, P_f, dt)
-        x_s, P_s, _ = _backward_step(filt, system, x_f, P_f, space.constrain(x_p), P_p, dt, x_next, P_next)
+        x_p, P_p, G = filt.predict_with_gain(system, x_f, P_f, dt)  # one Jacobian for both
+        x_s, P_s, _ = _gained_step(system, x_f, P_f, x_p, P_p, G, x_next, P_next)
         on = w < steps
         x_s = jax.tree_util.tree_map(lambda a, b: jnp.where(on, a, b), x_s, x_next)
         return (x_s, jnp.where(on, P_s, P_next)), None

@@ -8,7 +8,7 @@ import pytest
 
 from estimator import get_mode, prepare, replay
 from estimator.analysis.filterpy_bridge import filterpy_arm_ekf
-from estimator.core.kalman import EKF, FilterResult, init, run_filter, step
+from estimator.core.kalman import EKF, UKF, FilterResult, init, run_filter, step
 from estimator.core.smoother import rts_smoother
 from estimator.modes.filters import (
     arm_system,
@@ -262,6 +262,34 @@ def test_a_frames_estimate_is_its_posterior_given_the_imu_sample_after_it(short_
     np.testing.assert_array_equal(alone["orientation"][:last], means["orientation"][:last])
     reported = mode.run(prepare(short_session))
     np.testing.assert_allclose(np.asarray(reported.R), means["orientation"][: len(idx)], atol=1e-12)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("filt", [EKF(), UKF()], ids=["ekf", "ukf"])
+def test_the_lags_prediction_and_gain_are_the_filters_and_the_smoothers(short_session, filt):
+    """The lag's one call per step (``predict_with_gain``: one transition Jacobian, or one set of
+    sigma points) gives the filter's prediction, constrained, and the smoother's gain of it."""
+    mode = get_mode("ekf")
+    inputs = mode.arm_inputs(prepare(short_session))
+    run = filter_session(mode, inputs, bucket=False)
+    system, f = run.system, run.filtered
+
+    @jax.jit
+    def both(x, P, dt):
+        x_ref, P_ref = filt.predict(system, x, P, dt)
+        x_ref = system.space.constrain(x_ref)
+        G_ref = filt.smoother_gain(system, x, P, x_ref, P_ref, dt)
+        return filt.predict_with_gain(system, x, P, dt), (x_ref, P_ref, G_ref)
+
+    for i in (5, 60):
+        x = jax.tree_util.tree_map(lambda a, i=i: a[i], f.filtered_means)
+        P, dt = f.filtered_covariances[i], run.events.t[i + 1] - run.events.t[i]
+        (x_p, P_p, G), (x_ref, P_ref, G_ref) = both(x, P, dt)
+        for key in x_ref:
+            np.testing.assert_allclose(x_p[key], x_ref[key], atol=1e-12)
+        np.testing.assert_allclose(P_p, P_ref, atol=1e-14)
+        np.testing.assert_allclose(G, G_ref, rtol=1e-8, atol=1e-10)
+        assert float(jnp.abs(G).max()) > 0.5  # a gain, not zeros
 
 
 @pytest.mark.slow
