@@ -220,10 +220,59 @@ def summary(rows: list[dict], geo: list[dict]) -> dict:
             float(max(nees)),
         )
         out["nees_in_band"] = int(sum(0.5 <= x <= 2.0 for x in nees))
+        out["rows_nees"] = nees
         out["along"] = [along_the_ray(r) for r in rows]
     out["trials"] = len(rows)
+    out["rows_elbow"] = [r["elbow"] for r in rows]
     out["rows_wrist"] = [r["wrist"] for r in rows]
     out["rows_x"] = [r["wrist"] / g["wrist"] for r, g in zip(rows, geo, strict=True)]
+    return out
+
+
+def best_common_scale(nees: list[float]) -> tuple[float, int]:
+    """The factor c on every trial's covariance that puts the most trials' NEES/dof (which goes as
+    1 / c) within [0.5, 2], and how many it puts there: a spread (max / min) above 4 leaves some
+    trial out whatever the factor."""
+    best = (1.0, 0)
+    for c in sorted({x / 2.0 for x in nees} | {x / 0.5 for x in nees} | {1.0}):
+        n = sum(0.5 <= x / c <= 2.0 for x in nees)
+        if n > best[1]:
+            best = (c, n)
+    return best
+
+
+RHYTHM_SCALES = (0.5, 1.0)
+
+
+def rhythm_across_subjects(named: dict, split: dict) -> list[tuple]:
+    """The shoulder's rhythm on subjects it was not fitted on (``geometric`` with it, so that
+    nothing else changes): fitted on all but one tuning subject and scored on that one, each in
+    turn, and fitted on the tuning subjects and scored on the validation ones, at each of
+    :data:`RHYTHM_SCALES` of its size. Rows ``(fitted on, scored on, scale, wrist ratios to
+    geometric's, elbow differences to geometric's (cm))``; ``named``: ``{trial: (subject, session)}``."""
+
+    def scored(fit_names, test_names, scale):
+        spec = fit_shoulder_rhythm([named[n][1] for n in fit_names]).spec()
+        spec = {**spec, "matrix": (scale * np.asarray(spec["matrix"])).tolist()}
+        test = [named[n][1] for n in test_names]
+        geo = scores(test, estimator.get_mode("geometric"))
+        moved = scores(test, estimator.get_mode("geometric", shoulder_rhythm=spec))
+        return (
+            [m["wrist"] / g["wrist"] for m, g in zip(moved, geo, strict=True)],
+            [m["elbow"] - g["elbow"] for m, g in zip(moved, geo, strict=True)],
+        )
+
+    subjects = sorted({named[n][0] for n in split["tuning"]})
+    out = []
+    for scale in RHYTHM_SCALES:
+        x, d = [], []
+        for held in subjects:
+            fit_on = [n for n in split["tuning"] if named[n][0] != held]
+            a, b = scored(fit_on, [n for n in split["tuning"] if named[n][0] == held], scale)
+            x, d = x + a, d + b
+        out.append(("the other tuning subjects", "each tuning subject", scale, x, d))
+        a, b = scored(split["tuning"], split["validation"], scale)
+        out.append(("the tuning subjects", "the validation subjects", scale, a, b))
     return out
 
 
@@ -303,9 +352,10 @@ def commit() -> str:
         return "unknown"
 
 
-def page(params, results, grid, subjects, command, tasks, fit, rotation=()) -> str:
+def page(params, results, grid, subjects, command, tasks, fit, rotation=(), names=None, across=()) -> str:
     """The results page; ``tasks``: ``{data: {task: [row indices]}}``; ``rotation``: step 1b's
-    candidates (:func:`choose_rotation`)."""
+    candidates (:func:`choose_rotation`); ``names``: ``{data: [trial]}`` in the rows' order;
+    ``across``: :func:`rhythm_across_subjects`' rows."""
     tuning, validation = subjects
     lines = [
         "# Real arms: the defaults and how they hold",
@@ -374,6 +424,8 @@ def page(params, results, grid, subjects, command, tasks, fit, rotation=()) -> s
             f"| {data} | {cond} | {mode} | {s['trials']} | {s['elbow']:.2f} | {s['wrist']:.2f} | "
             f"{s['wrist_p95']:.2f} | {ratio} | {worse} | {bad} | {nees} |"
         )
+    if names is not None:
+        lines += _in_the_way(results, names, across)
     lines += [
         "",
         "What stands in the way of the wrist's gain over the paper's rule, per task (exact set-up, `rts`):",
@@ -444,6 +496,72 @@ def page(params, results, grid, subjects, command, tasks, fit, rotation=()) -> s
                 f"| {s['imu_worse']} (+{max(0.0, s['imu_worst_cm']):.3f}) | {s['drift_ratio']:.2f} |"
             )
     return "\n".join(lines) + "\n"
+
+
+def _in_the_way(results, names, across) -> list[str]:
+    """The page's section on the per-trial targets that are missed: which trials, the rhythm on
+    subjects it was not fitted on, and the NEES's spread."""
+    geo = results[("validation", "exact", "geometric")]
+    moved = results[("validation", "exact", "geometric+rhythm")]
+    filters = {m: results[("validation", "exact", m)] for m in ("ekf", "rts")}
+    lines = [
+        "",
+        "What stands in the way of the per-trial targets (no trial's wrist more than 10 % worse than",
+        "`geometric`'s, the elbow no worse than the IMU alone's, the NEES/dof within [0.5, 2] on every",
+        "trial). The validation trials (exact set-up) on which `ekf` or `rts` misses one of the first",
+        "two, with the IMU alone's elbow (`geometric`: the fixed shoulder) and the rhythm's",
+        "(`geometric+rhythm`):",
+        "",
+        "| trial | elbow: geometric / geometric+rhythm / ekf / rts "
+        "| wrist x geometric: geometric+rhythm / ekf / rts |",
+        "|---|---|---|",
+    ]
+    missed = both = 0
+    for i, name in enumerate(names["validation"]):
+        g = geo["rows_elbow"][i]
+        if not any(f["rows_x"][i] > 1.1 or f["rows_elbow"][i] > g for f in filters.values()):
+            continue
+        missed += 1
+        both += moved["rows_x"][i] > 1.1 or moved["rows_elbow"][i] > g
+        elbows = " / ".join(f"{r['rows_elbow'][i]:.2f}" for r in (geo, moved, *filters.values()))
+        ratios = " / ".join(f"{r['rows_x'][i]:.2f}x" for r in (moved, *filters.values()))
+        lines.append(f"| {name} | {elbows} | {ratios} |")
+    lines += [
+        "",
+        f"On {both} of these {missed} the rhythm alone (`geometric+rhythm`) misses as well: there the",
+        "subject's shoulder stayed closer to where the fixed shoulder has it than to where the rhythm,",
+        "fitted on other subjects, moves it. How the rhythm holds on subjects it was not fitted on",
+        "(`geometric` with it, exact set-up; size: the fitted matrix scaled by this factor):",
+        "",
+        "| rhythm fitted on | scored on | size | trials | wrist x geometric (mean / worst) "
+        "| >10 % worse | elbow > IMU alone (worst) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for fitted_on, scored_on, scale, x, d in across:
+        lines.append(
+            f"| {fitted_on} | {scored_on} | {scale:g} | {len(x)} | {np.mean(x):.2f}x / {max(x):.2f}x "
+            f"| {sum(v > 1.1 for v in x)} | {sum(v > 0 for v in d)} (+{max(0.0, max(d)):.2f}) |"
+        )
+    lines += [
+        "",
+        "The NEES/dof's spread over trials (max / min): one factor on every trial's covariance moves all",
+        "of them together, so a spread above 4 leaves some trial outside [0.5, 2] whatever the factor;",
+        "the most trials one factor puts there:",
+        "",
+        "| data | set-up | mode | trials | NEES/dof spread | in [0.5, 2] now "
+        "| at best, one factor (the factor) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for (data, cond, mode), s in results.items():
+        if "rows_nees" not in s:
+            continue
+        nees = s["rows_nees"]
+        c, n = best_common_scale(nees)
+        lines.append(
+            f"| {data} | {cond} | {mode} | {len(nees)} | {max(nees) / min(nees):.1f} | {s['nees_in_band']} "
+            f"| {n} ({c:.2f}) |"
+        )
+    return lines
 
 
 def main(argv=None) -> int:
@@ -526,6 +644,12 @@ def main(argv=None) -> int:
                 f"elbow worse {s['elbow_worse']} (+{s['elbow_worst_cm']:.2f})"
                 + (f" NEES {s['nees_median']:.2f}" if "nees_median" in s else "")
             )
+    across = rhythm_across_subjects(sessions["exact"], split)
+    for fitted_on, scored_on, scale, x, _ in across:
+        print(
+            f"rhythm x{scale:g} fitted on {fitted_on}, scored on {scored_on}: wrist x geometric "
+            f"{np.mean(x):.3f} (worst {max(x):.2f}), {sum(v > 1.1 for v in x)} >10 % worse"
+        )
     if args.write:
         args.write.write_text(json.dumps(params, indent=2) + "\n")
     if args.write_rhythm:
@@ -554,6 +678,8 @@ def main(argv=None) -> int:
                 tasks,
                 fit,
                 rotation,
+                split,
+                across,
             )
         )
     return 0
