@@ -298,17 +298,22 @@ class UKF(eqx.Module):
         offsets = self.points.offsets(P)
         return offsets, jax.vmap(lambda d: space.boxplus(x, d))(offsets)
 
-    def predict(self, system: System, x, P, dt):
+    def _propagate(self, system: System, x, P, dt):
+        """The sigma points' offsets and images through the process, and the prediction from them."""
         space, process = system.space, system.process
         wm, wc = self.points.weights(space.dim, P.dtype)
-        _, chi = self._sigmas(space, x, P)
+        offsets, chi = self._sigmas(space, x, P)
         ys = jax.vmap(lambda c: process.predict(space, c, dt))(chi)
         ref = jax.tree_util.tree_map(lambda a: a[0], ys)
         e = jax.vmap(lambda y: space.boxminus(y, ref))(ys)
         e_mean = wm @ e
-        x_pred = space.boxplus(ref, e_mean)
         dev = e - e_mean
-        return x_pred, _sym((wc[:, None] * dev).T @ dev + process.noise(space, dt))
+        P_pred = _sym((wc[:, None] * dev).T @ dev + process.noise(space, dt))
+        return (wm, wc, offsets, ys), space.boxplus(ref, e_mean), P_pred
+
+    def predict(self, system: System, x, P, dt):
+        _, x_pred, P_pred = self._propagate(system, x, P, dt)
+        return x_pred, P_pred
 
     def smoother_gain(self, system: System, x, P, x_pred, P_pred, dt):
         """Unscented RTS gain ``G = C P_pred⁻¹``, C the sigma-point cross-covariance of the step."""
@@ -326,17 +331,9 @@ class UKF(eqx.Module):
     def predict_with_gain(self, system: System, x, P, dt):
         """:meth:`predict` (its mean constrained) and :meth:`smoother_gain` of that step, with one
         set of sigma points carried through the process."""
-        space, process = system.space, system.process
-        wm, wc = self.points.weights(space.dim, P.dtype)
-        offsets, chi = self._sigmas(space, x, P)
-        ys = jax.vmap(lambda c: process.predict(space, c, dt))(chi)
-        ref = jax.tree_util.tree_map(lambda a: a[0], ys)
-        e = jax.vmap(lambda y: space.boxminus(y, ref))(ys)
-        e_mean = wm @ e
-        dev = e - e_mean
-        P_pred = _sym((wc[:, None] * dev).T @ dev + process.noise(space, dt))
-        x_pred = space.constrain(space.boxplus(ref, e_mean))
-        return x_pred, P_pred, self._gain(space, wm, wc, offsets, ys, x_pred, P_pred)
+        (wm, wc, offsets, ys), x_pred, P_pred = self._propagate(system, x, P, dt)
+        x_pred = system.space.constrain(x_pred)
+        return x_pred, P_pred, self._gain(system.space, wm, wc, offsets, ys, x_pred, P_pred)
 
     def update(self, system: System, model, x, P, z, noise_scale=1.0) -> Update:
         """The update with ``model``'s prepared noise covariance times ``noise_scale``."""
