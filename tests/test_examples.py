@@ -204,6 +204,12 @@ def test_the_real_arm_tuning_solves_the_model_error_that_makes_the_nees_one():
     row["error"] = np.outer(row["elbow_error"][:, 0], np.cross(d, n) / np.linalg.norm(np.cross(d, n)))
     share, explained = tool.along_the_ray(row)
     assert share < 1e-12 and explained < 0.0
+    # one factor on every covariance divides every NEES by it: a spread of at most 4 fits the band
+    # whole, a wider one leaves the far trials out whatever the factor
+    c, n = tool.best_common_scale([0.3, 0.6, 1.2])
+    assert n == 3 and all(0.5 <= x / c <= 2.0 for x in (0.3, 0.6, 1.2))
+    assert tool.best_common_scale([0.2, 0.5, 1.0, 3.0, 9.0])[1] == 2  # no factor-4 window holds three
+    assert tool.best_common_scale([0.7, 1.3])[1] == 2
 
 
 def test_the_broad_script_reports_tuning_and_validation_trials_apart(tmp_path):
