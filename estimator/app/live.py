@@ -208,17 +208,24 @@ class LiveFusion:
         """One camera frame stamped ``t`` (s): the wristband's pixel ``wrist`` (u, v) and the extra
         sensors' samples at it, ``{name: (z, valid)}``, queued at once (so that the frame is
         released to the filter with all of them, as a replay fuses it)."""
+        extras = extras or {}
+        for name in extras:  # checked before anything is queued: a frame goes in whole or not at all
+            self._kind(name)
         with self._cond:
             self._enqueue(CAMERA, t, wrist, tracked)
-            for name, (z, valid) in (extras or {}).items():
+            for name, (z, valid) in extras.items():
                 self._enqueue(name, t, z, valid)
             self._cond.notify()
 
-    def _enqueue(self, kind: int | str, t: float, z, valid: bool) -> None:
+    def _kind(self, kind: int | str) -> int:
         if isinstance(kind, str):
             if kind not in self.kinds:
                 raise KeyError(f"live fusion has no sensor {kind!r}; it runs {', '.join(self.kinds)}")
-            kind = self.kinds[kind]
+            return self.kinds[kind]
+        return kind
+
+    def _enqueue(self, kind: int | str, t: float, z, valid: bool) -> None:
+        kind = self._kind(kind)
         if kind != IMU:
             t = t - self.time_offset  # the capture time
         if kind == IMU and t < self._released:  # older than a frame already fused without it

@@ -247,6 +247,11 @@ def test_live_fusion_runs_a_users_sensor_as_a_replay_does(marked):
     for _, _, push in order:
         push()
         fusion.run(drained)
+    # a frame with a sensor the fusion does not run is refused whole, before anything is queued
+    queued = len(fusion._heap)
+    with pytest.raises(KeyError, match="no sensor 'elbow_markr'"):
+        fusion.push_frame(99.0, (1.0, 2.0), True, {"elbow_markr": (np.zeros(2), True)})
+    assert len(fusion._heap) == queued
     fusion.end(IMU)
     fusion.end(CAMERA)
     fusion.run(drained)
