@@ -251,28 +251,28 @@ def rhythm_across_subjects(named: dict, split: dict) -> list[tuple]:
     :data:`RHYTHM_SCALES` of its size. Rows ``(fitted on, scored on, scale, wrist ratios to
     geometric's, elbow differences to geometric's (cm))``; ``named``: ``{trial: (subject, session)}``."""
 
-    def scored(fit_names, test_names, scale):
+    subjects = sorted({named[n][0] for n in split["tuning"]})
+    tuning = split["tuning"]
+    folds = [  # (fitted on, scored on): each tuning subject in turn, then the validation subjects
+        ([n for n in tuning if named[n][0] != held], [n for n in tuning if named[n][0] == held])
+        for held in subjects
+    ] + [(tuning, split["validation"])]
+    ratios = {scale: [([], []) for _ in folds] for scale in RHYTHM_SCALES}
+    for k, (fit_names, test_names) in enumerate(folds):  # one fit and one geometric run per fold
         spec = fit_shoulder_rhythm([named[n][1] for n in fit_names]).spec()
-        spec = {**spec, "matrix": (scale * np.asarray(spec["matrix"])).tolist()}
         test = [named[n][1] for n in test_names]
         geo = scores(test, estimator.get_mode("geometric"))
-        moved = scores(test, estimator.get_mode("geometric", shoulder_rhythm=spec))
-        return (
-            [m["wrist"] / g["wrist"] for m, g in zip(moved, geo, strict=True)],
-            [m["elbow"] - g["elbow"] for m, g in zip(moved, geo, strict=True)],
-        )
-
-    subjects = sorted({named[n][0] for n in split["tuning"]})
+        for scale in RHYTHM_SCALES:
+            sized = {**spec, "matrix": (scale * np.asarray(spec["matrix"])).tolist()}
+            moved = scores(test, estimator.get_mode("geometric", shoulder_rhythm=sized))
+            ratios[scale][k][0].extend(m["wrist"] / g["wrist"] for m, g in zip(moved, geo, strict=True))
+            ratios[scale][k][1].extend(m["elbow"] - g["elbow"] for m, g in zip(moved, geo, strict=True))
     out = []
-    for scale in RHYTHM_SCALES:
-        x, d = [], []
-        for held in subjects:
-            fit_on = [n for n in split["tuning"] if named[n][0] != held]
-            a, b = scored(fit_on, [n for n in split["tuning"] if named[n][0] == held], scale)
-            x, d = x + a, d + b
-        out.append(("the other tuning subjects", "each tuning subject", scale, x, d))
-        a, b = scored(split["tuning"], split["validation"], scale)
-        out.append(("the tuning subjects", "the validation subjects", scale, a, b))
+    for scale, per_fold in ratios.items():
+        held_x = [v for x, _ in per_fold[:-1] for v in x]
+        held_d = [v for _, d in per_fold[:-1] for v in d]
+        out.append(("the other tuning subjects", "each tuning subject", scale, held_x, held_d))
+        out.append(("the tuning subjects", "the validation subjects", scale, *per_fold[-1]))
     return out
 
 

@@ -40,7 +40,7 @@ from estimator.app.emulated import emulated_samples as emulated_samples  # (live
 from estimator.app.latency import LatencyReport
 from estimator.core.branches import BranchSettings, branch_step, init_pair
 from estimator.core.kalman import Events, init, step
-from estimator.core.smoother import lagged_posteriors
+from estimator.core.smoother import lagged_posteriors, window_width
 from estimator.fusion.base import SensorStream
 from estimator.fusion.geometric import ARC_TOLERANCE, EPSILON, geometric_fusion
 from estimator.fusion.inputs import FusionInputs, _euler_to_matrix, hand_cover_for  # replay's conversion
@@ -427,7 +427,7 @@ class LiveFusion:
             jax.block_until_ready(_live_step(self.filt, system, carry, ev, self._branches))
         # a frame's row, given the IMU sample after it (and the extras)
         steps = 1 + len(self.extra)
-        width = 1 << max(steps - 1, 0).bit_length()
+        width = window_width(steps)
         x = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[x0] * (width + 1))
         jax.block_until_ready(
             _lagged_row(
@@ -519,7 +519,7 @@ class LiveFusion:
         t, record_latency, window = self._pending
         self._pending = None
         steps = len(window) - 1
-        width = 1 << max(steps - 1, 0).bit_length()  # as lag_windows pads a replay's windows
+        width = window_width(steps)  # as lag_windows pads a replay's windows
         window = window + window[-1:] * (width + 1 - len(window))
         means = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[w[0] for w in window])
         covs, times = jnp.stack([w[1] for w in window]), jnp.stack([jnp.asarray(w[2]) for w in window])

@@ -32,6 +32,7 @@ __all__ = [
     "lagged_posteriors",
     "window_posteriors",
     "lag_windows",
+    "window_width",
 ]
 
 
@@ -113,6 +114,12 @@ def window_posteriors(filt, system: System, means, covs, t, windows, steps):
 lagged_posteriors = stored_jit(window_posteriors)  # one session's, compiled (and stored)
 
 
+def window_width(steps: int) -> int:
+    """The steps a window of ``steps`` steps is padded to: the next power of two, at least 1 (so that
+    sessions, and a live run's frames, share programs)."""
+    return 1 << max(int(steps) - 1, 0).bit_length()
+
+
 def lag_windows(t, index, n_events: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """For each event ``index`` (on the host): the window of events from it to the first event whose
     time is later (the IMU sample after a camera frame; events at the frame's own time, such as a
@@ -124,7 +131,7 @@ def lag_windows(t, index, n_events: int | None = None) -> tuple[np.ndarray, np.n
     index = np.asarray(index, np.int64)
     later = np.searchsorted(t[:n], t[index], side="right")  # the first event with a later time
     steps = np.where(later < n, later - index, 0)
-    width = 1 << max(int(steps.max(initial=1)) - 1, 0).bit_length()
+    width = window_width(steps.max(initial=1))
     windows = np.minimum(index[:, None] + np.arange(width + 1), (index + steps)[:, None])
     return windows.astype(np.int32), steps.astype(np.int32)
 
