@@ -302,3 +302,42 @@ def test_simulator_traits_example_measures_the_real_arm_beside_the_simulators(tm
     # abduction lifts the arm sideways, where the rhythm takes the joint 5.5 cm back)
     assert all(10.0 < v[0] < 20.0 and 0.5 < v[2] < 4.0 for v in simulated), simulated
     assert all(v == [0.0, 0.0, 0.0, 0.0] for v in ideal), ideal
+
+
+def test_simulator_traits_compares_each_modes_simulated_errors_with_the_real_arms_page(tmp_path):
+    """examples/simulator_traits.py --errors: the real arms' errors are read from the page's first
+    table (the exact set-up's rows; a later table with the same first cells is not read), the
+    exercises are averaged without and with ``extremes``, and each ratio is the simulator's over
+    the real data's."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("simulator_traits", EXAMPLES / "simulator_traits.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    head = "| data | set-up | mode | trials | elbow | wrist | wrist p95 | x geometric | elbow > IMU | worse | NEES |"
+    rows = [
+        f"| {data} | {setup} | {mode} | 28 | {e} | {w} | 9 | 1 |  |  |  |"
+        for data, offset in (("tuning", 0.0), ("validation", 1.0))
+        for setup in ("exact", "realistic")
+        for mode, e, w in (("geometric", 2.0, 4.0), ("ekf", 1.0, 2.0), ("rts", 1.0, 1.0))
+        for e, w in [(e + offset, w + offset) if setup == "exact" else (9.0, 9.0)]
+    ]
+    later = "| tuning | exact | ekf | 28 | 11.8 | 20 | 21 (1.02) |"  # the NEES table's row
+    page = tmp_path / "page.md"
+    page.write_text("\n".join([head, "|---|" * 11, *rows, "", later]) + "\n")
+    real = tool.real_errors(page)
+    assert real[("tuning", "ekf")] == (1.0, 2.0) and real[("validation", "rts")] == (2.0, 2.0)
+    assert len(real) == 6
+    sims = {
+        "reach seed 0": {"geometric": (2.0, 4.0), "ekf": (1.5, 3.0), "rts": (1.5, 2.0)},
+        "extremes seed 0": {"geometric": (5.0, 7.0), "ekf": (1.5, 6.0), "rts": (1.5, 5.0)},
+    }
+    table = tool.error_table(sims, real)
+    exercises_ekf = next(line for line in table if line.startswith("| the exercises | 1 | ekf |"))
+    assert exercises_ekf == "| the exercises | 1 | ekf | 1.50 | 3.00 | 0.75x | 1.50 / 1.50 | 0.75 / 1.00 |"
+    extremes_rts = next(line for line in table if line.startswith("| with extremes | 2 | rts |"))
+    assert extremes_rts == "| with extremes | 2 | rts | 1.50 | 3.50 | 0.64x | 1.50 / 3.50 | 0.75 / 1.75 |"
+    empty = tmp_path / "empty.md"
+    empty.write_text(later + "\n")
+    with pytest.raises(SystemExit, match="empty.md: no row"):
+        tool.real_errors(empty)
