@@ -314,7 +314,7 @@ def test_simulator_traits_compares_each_modes_simulated_errors_with_the_real_arm
     spec = importlib.util.spec_from_file_location("simulator_traits", EXAMPLES / "simulator_traits.py")
     tool = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tool)
-    head = "| data | set-up | mode | trials | elbow | wrist | wrist p95 | x geometric | elbow > IMU | worse | NEES |"
+    head = "| data | set-up | mode | trials | elbow | wrist | p95 | x geo | elbow > IMU | worse | NEES |"
     rows = [
         f"| {data} | {setup} | {mode} | 28 | {e} | {w} | 9 | 1 |  |  |  |"
         for data, offset in (("tuning", 0.0), ("validation", 1.0))
