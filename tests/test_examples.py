@@ -304,11 +304,15 @@ def test_simulator_traits_example_measures_the_real_arm_beside_the_simulators(tm
     assert all(v == [0.0, 0.0, 0.0, 0.0] for v in ideal), ideal
 
 
-def test_simulator_traits_compares_each_modes_simulated_errors_with_the_real_arms_page(tmp_path):
+@pytest.mark.slow
+def test_simulator_traits_compares_each_modes_simulated_errors_with_the_real_arms_page(
+    tmp_path, monkeypatch, capsys
+):
     """examples/simulator_traits.py --errors: the real arms' errors are read from the page's first
     table (the exact set-up's rows; a later table with the same first cells is not read), the
     exercises are averaged without and with ``extremes``, and each ratio is the simulator's over
-    the real data's."""
+    the real data's; the command prints them (``--errors``, here on one short session), and a page
+    without those rows stops it before anything is simulated."""
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("simulator_traits", EXAMPLES / "simulator_traits.py")
@@ -341,3 +345,20 @@ def test_simulator_traits_compares_each_modes_simulated_errors_with_the_real_arm
     empty.write_text(later + "\n")
     with pytest.raises(SystemExit, match="empty.md: no row"):
         tool.real_errors(empty)
+    # the command's --errors path, on one short session (the real traits' part stubbed)
+    from sensors.simulate import simulate
+
+    short = ("reach seed 0", simulate(seconds=2.0, seed=0, exercise="reach", video=False))
+    monkeypatch.setattr(tool, "simulations", lambda seeds, overrides: iter([short]))
+    monkeypatch.setattr(tool, "real_traits", lambda root, subjects: tool.simulated_traits([short]))
+    assert tool.main([str(tmp_path), "--errors", "--real-page", str(page), "--per-trial"]) == 0
+    out = capsys.readouterr().out
+    line = next(x for x in out.splitlines() if x.startswith("| the exercises | 1 | rts |"))
+    rts_elbow, rts_wrist = (float(v) for v in line.split("|")[4:6])
+    assert 0.0 < rts_elbow < 5.0 and 0.0 < rts_wrist < 6.0, line
+    assert re.search(
+        r"^reach seed 0 geometric [\d.]+ [\d.]+ ekf [\d.]+ [\d.]+ rts [\d.]+ [\d.]+$", out, re.M
+    ), out
+    monkeypatch.setattr(tool, "simulations", lambda *a: pytest.fail("simulated before the page was read"))
+    with pytest.raises(SystemExit, match="empty.md: no row"):
+        tool.main([str(tmp_path), "--errors", "--real-page", str(empty)])
