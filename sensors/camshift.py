@@ -50,7 +50,8 @@ speed (band sizes a second) the band would have needed to get there off its cour
 last reported; above ``confirm_speed_sizes`` it is followed but not reported (``unconfirmed``) for
 ``confirm_frames``, and for ``switch_frames`` after a re-acquisition a new blob of
 the band's size that needed half that speed or less takes its place (the band coming back from
-where it went), the first becoming a look-alike.
+where it went), the first becoming a look-alike; where what was taken has not moved since it
+came back (``still_px``, ``still_frames``: an object at rest), one that needed any lower speed.
 """
 
 from __future__ import annotations
@@ -163,6 +164,12 @@ class TrackerConfig:
     # taken for the band instead (the band coming back from behind a hand, where an object of its
     # colour appeared while it was hidden); 0: never
     switch_frames: int = 60
+    # ... or, where what was taken has stayed within ``still_px`` (px) of where it came back for
+    # ``still_frames`` frames or more, one that needed any lower speed: an object at rest that was
+    # uncovered while the band was hidden does not move, a band coming back with the arm does
+    # (``still_frames`` 0: only the half speed)
+    still_px: float = 1.0
+    still_frames: int = 10
     frame_rate: float = 30.0  # frames per second, for frames given without their times (update's t)
 
 
@@ -266,6 +273,7 @@ class CamShiftTracker:
         self._first_t: float | None = None  # the first frame's time (s), where frames have times
         self._arrival = 0.0  # the implied speed (band sizes a second) of the band's last re-acquisition
         self._arrived_at = self._known  # and where it was re-acquired (px)
+        self._still = 0  # frames since then that it has stayed within still_px of there (-1: moved)
         self._unconfirmed = -1  # frames an unconfirmed band has been followed (-1: confirmed)
         self._switchable = 0  # frames left in which a rival may take the band
 
@@ -506,7 +514,10 @@ class CamShiftTracker:
             # not yet reported, or still where it came back
             self._unconfirmed >= 0 or np.hypot(*(centre - self._arrived_at)) <= self.recent_size
         ):
-            rival = self._rival(search, centre)
+            if self._still >= 0:
+                self._still = self._still + 1 if np.hypot(*(centre - self._arrived_at)) <= c.still_px else -1
+            at_rest = c.still_frames > 0 and self._still >= c.still_frames
+            rival = self._rival(search, centre, 1.0 if at_rest else 0.5)
             if rival is not None:
                 box, speed = rival
                 mass, at, colour = self._measure(search, hsv, mask, box)
@@ -532,14 +543,14 @@ class CamShiftTracker:
         """The band taken at ``centre`` (px), ``speed`` band sizes a second off its course: held
         back when that is above ``confirm_speed_sizes``."""
         c = self.config
-        self._arrival, self._arrived_at = speed, centre
+        self._arrival, self._arrived_at, self._still = speed, centre, 0
         self._unconfirmed = 0 if c.confirm_frames and speed > c.confirm_speed_sizes else -1
 
-    def _rival(self, search: np.ndarray, band: np.ndarray):
+    def _rival(self, search: np.ndarray, band: np.ndarray, fraction: float = 0.5):
         """A blob of the band's size in ``search``, apart from the band (``band``, px) and from the
-        look-alikes, that would have come from where the band was last reported at half the speed
-        of the band's last re-acquisition or less: ``(box, speed)``, or None. Its mass is weighed
-        against the band's before it was lost."""
+        look-alikes, that would have come from where the band was last reported at ``fraction`` of
+        the speed of the band's last re-acquisition or less (below it where ``fraction`` is 1):
+        ``(box, speed)``, or None. Its mass is weighed against the band's before it was lost."""
         lo, hi = self._mass_range(self.config.reacquire_fraction, self._origin.mass)
         sep = self._separation()
         options = [
@@ -553,7 +564,8 @@ class CamShiftTracker:
         if not options:
             return None
         speed, box = min(options)
-        return (box, speed) if speed <= 0.5 * self._arrival else None
+        ok = speed < self._arrival if fraction >= 1.0 else speed <= fraction * self._arrival
+        return (box, speed) if ok else None
 
     def _track(self, hsv, mask, reachable, prob, outside, predicted) -> TrackPoint:
         c = self.config

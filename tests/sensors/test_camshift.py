@@ -364,6 +364,30 @@ def _check_occlusion(sim, uv):
     )
 
 
+@pytest.mark.parametrize("sideways", [False, True], ids=["towards the elbow", "across"])
+def test_an_object_at_rest_uncovered_while_the_band_is_hidden_gives_way_to_the_band(hidden_band, sideways):
+    """A still disc of the band's colour that appears a third of a second into the hiding, 30 px
+    from where the band went: where a wrist at 2.5 band sizes a second could be, so it is taken and
+    reported (16 of the 26 hidden frames: what neither the picture nor the arm's reach can tell).
+    The band comes back 40 px from where it went, at 1.7 band sizes a second, two thirds of the
+    disc's (measured), so the half-speed rule alone (``still_frames=0``) keeps the disc for the rest
+    of the clip (the band not found on its first frame back, 47 % of the visible frames within
+    5 px). The disc has not moved since it was taken (``still_px``, ``still_frames``), so the band,
+    needing the lower speed, takes its place on its first frame back: 100 %."""
+    from sensors.camshift import TrackerConfig, track_targets
+
+    sim, polygons = hidden_band
+    frames = _appearing(sim, polygons, 30, 10, sideways)
+    roi = sim.session.meta["simulation"]["band_roi"]
+    ((uv, _),) = track_targets(frames, [roi], TrackerConfig(still_frames=0), lambda k: polygons[k])
+    reported, back, near = _check_occlusion(sim, uv)
+    assert reported > 10 and not back and near < 0.6, (reported, back, near)  # the disc kept
+    ((uv, _),) = track_targets(frames, [roi], None, lambda k: polygons[k])
+    reported, back, near = _check_occlusion(sim, uv)
+    assert back and near >= 0.95, (reported, back, near)
+    assert reported > 10  # the hidden frames' disc: still reported (tracker.md says why)
+
+
 @pytest.mark.parametrize("offset_px, moving", [(40, False), (60, False), (60, True)])
 def test_a_lookalike_within_the_arms_reach_is_remembered_and_never_taken(hidden_band, offset_px, moving):
     """An object of the band's own colour and size inside the arm's reach (40 or 60 px from the
