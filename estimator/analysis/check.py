@@ -123,9 +123,17 @@ def _rates(session: Session) -> list[Finding]:
     return out
 
 
+def _geometric_inputs(session: Session):
+    """What the camera check's geometric pass runs on: the session's inputs with the paper's fixed
+    joint given as the arm filters carry it (a zero rhythm: the same numbers as none), so that
+    the pass and a filter's start (its first flexion) share one compiled program."""
+    from estimator.fusion.inputs import prepare, with_shoulder_rhythm
+
+    return with_shoulder_rhythm(prepare(session), None)
+
+
 def _camera(session: Session) -> list[Finding]:
     from estimator.fusion.geometric import HOLD, NEAR_MISS, geometric_fusion
-    from estimator.fusion.inputs import prepare
 
     out = []
     cam_meta = session.meta.get("camera", {})
@@ -164,7 +172,7 @@ def _camera(session: Session) -> list[Finding]:
                 f"the IMU's time span ({imu_t[0]:.3f}-{imu_t[-1]:.3f} s); they get no estimate",
             )
         )
-    g = geometric_fusion(prepare(session), MISS_MARGIN_M, 0.05)
+    g = geometric_fusion(_geometric_inputs(session), MISS_MARGIN_M, 0.05)
     case = np.asarray(g.case)[tracked & ~beyond]
     if len(case):
         miss = float(np.mean(case == HOLD))

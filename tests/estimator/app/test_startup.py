@@ -176,6 +176,27 @@ def test_a_filter_replay_of_a_new_length_compiles_nothing(two_lengths, compiles)
     assert rep.metrics["wrist"]["mean_cm"] < 3.0
 
 
+def test_the_camera_check_runs_the_program_a_filters_start_runs(two_lengths):
+    """The plausibility check's geometric pass (before every replay) and a filter's start (its
+    first flexion, the same pass) take inputs of one structure, shapes and dtypes, so one compiled
+    program serves both: the check's fixed joint is the filters' zero rhythm, whose cases and
+    wrists are those of no rhythm at all. (Before: the check's inputs had no rhythm, the filters'
+    had one, and a cold ekf replay compiled the pass twice, 1.0 and 1.1 s.)"""
+    from estimator.analysis.check import MISS_MARGIN_M, _geometric_inputs
+
+    session = two_lengths[0].session
+    ours = _geometric_inputs(session)
+    for name in ("ekf", "rts", "ukf"):
+        theirs = get_mode(name).arm_inputs(prepare(session))
+        assert jax.tree_util.tree_structure(ours) == jax.tree_util.tree_structure(theirs), name
+        avals = [(np.shape(a), np.asarray(a).dtype) for a in jax.tree_util.tree_leaves(ours)]
+        assert avals == [(np.shape(a), np.asarray(a).dtype) for a in jax.tree_util.tree_leaves(theirs)]
+    fixed = geometric_fusion(ours, MISS_MARGIN_M, 0.05)
+    plain = geometric_fusion(prepare(session), MISS_MARGIN_M, 0.05)
+    np.testing.assert_array_equal(np.asarray(fixed.case), np.asarray(plain.case))
+    np.testing.assert_array_equal(np.asarray(fixed.wrist), np.asarray(plain.wrist))
+
+
 @pytest.mark.slow
 def test_batch_padding_is_exact_and_shared_by_lengths(two_lengths, compiles):
     """`batch` solves on the bucket-padded events (each padded state held at its reference by a
