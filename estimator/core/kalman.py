@@ -251,10 +251,15 @@ class MerweScaledSigmaPoints(eqx.Module):
 class EKF(eqx.Module):
     """Extended Kalman filter; Jacobians by ``jax.jacfwd`` on the tangent space."""
 
-    def predict(self, system: System, x, P, dt):
+    def _propagate(self, system: System, x, P, dt):
+        """The step's transition Jacobian F and the prediction through it."""
         space, process = system.space, system.process
         F, x_pred = _transition_jacobian(space, process, x, dt, P.dtype)
-        return x_pred, _sym(F @ P @ F.T + process.noise(space, dt))
+        return F, x_pred, _sym(F @ P @ F.T + process.noise(space, dt))
+
+    def predict(self, system: System, x, P, dt):
+        _, x_pred, P_pred = self._propagate(system, x, P, dt)
+        return x_pred, P_pred
 
     def smoother_gain(self, system: System, x, P, x_pred, P_pred, dt):
         """RTS gain ``G = P Fᵀ P_pred⁻¹`` of the step from ``(x, P)`` to the prediction ``x_pred``."""
@@ -267,10 +272,8 @@ class EKF(eqx.Module):
     def predict_with_gain(self, system: System, x, P, dt):
         """:meth:`predict` (its mean constrained) and :meth:`smoother_gain` of that step, with one
         transition Jacobian."""
-        space, process = system.space, system.process
-        F, x_pred = _transition_jacobian(space, process, x, dt, P.dtype)
-        P_pred = _sym(F @ P @ F.T + process.noise(space, dt))
-        return space.constrain(x_pred), P_pred, jnp.linalg.solve(P_pred, F @ P).T
+        F, x_pred, P_pred = self._propagate(system, x, P, dt)
+        return system.space.constrain(x_pred), P_pred, jnp.linalg.solve(P_pred, F @ P).T
 
     def update(self, system: System, model, x, P, z, noise_scale=1.0) -> Update:
         """The update with ``model``'s prepared noise covariance times ``noise_scale``."""
